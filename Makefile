@@ -1,0 +1,31 @@
+# Two commands do all set-up on a fresh machine with only Python:
+#   make demo   generate a ballet session and archive it with Prefect's embedded server
+#   make test   lint and run the test suite
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+DEMO_DIR ?= out/demo
+
+.PHONY: demo test lint bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	PREFECT_HOME=$(CURDIR)/out/prefect-home $(BIN)/mocap-archive demo --out $(DEMO_DIR)
+
+lint: $(STAMP)
+	$(BIN)/ruff check flows tasks schemas archive tests bench $(wildcard synthetic)
+
+test: $(STAMP) lint
+	PREFECT_HOME=$(CURDIR)/out/prefect-test-home $(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/python bench/bench_ingest.py
+
+clean:
+	rm -rf $(VENV) out

@@ -1,0 +1,1 @@
+"""The archive store: layout on disk, atomic writes, packages, formats."""

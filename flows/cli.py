@@ -1,7 +1,121 @@
-"""Command-line interface: ``mocap-archive``."""
+"""Command-line interface: ``mocap-archive <subcommand>``.
+
+Runs flows on Prefect's embedded server (a temporary local server with SQLite started
+on first use), unless ``PREFECT_API_URL`` points at a real one.
+"""
 
 from __future__ import annotations
 
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def _prefect_environment() -> None:
+    # The archive machines are often offline: never phone home.
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("PREFECT_CLOUD_ENABLE_ORCHESTRATION_TELEMETRY", "false")
+    os.environ.setdefault("DO_NOT_TRACK", "1")
+    # Logs go to stderr so that --json output on stdout stays parseable.
+    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "INFO")
+
+
+def _print_table(results: list[dict[str, Any]], out=sys.stdout) -> None:
+    width = max((len(r["path"]) for r in results), default=4)
+    width = min(width, 70)
+    print(f"{'file':{width}}  {'status':11}  {'reader':12}  {'frames':>6}  {'points':>6}  {'rate':>7}", file=out)
+    for r in results:
+        path = r["path"] if len(r["path"]) <= width else "..." + r["path"][-(width - 3):]
+        rate = f"{r['rate']:.2f}" if r.get("rate") else "-"
+        print(f"{path:{width}}  {r['status']:11}  {(r.get('reader') or '-'):12}  "
+              f"{r.get('frames') if r.get('frames') is not None else '-':>6}  "
+              f"{r.get('points') if r.get('points') is not None else '-':>6}  {rate:>7}", file=out)
+        for e in r.get("errors", []):
+            print(f"    error: {e}", file=out)
+    counts = {s: sum(r["status"] == s for r in results) for s in ("archived", "quarantined", "duplicate")}
+    print(f"{len(results)} files: {counts['archived']} archived, {counts['quarantined']} quarantined, "
+          f"{counts['duplicate']} duplicates", file=out)
+
+
+def cmd_ingest(args: argparse.Namespace) -> int:
+    from flows.ingest import find_c3d_files, ingest_files
+
+    missing = [p for p in args.paths if not Path(p).exists()]
+    if missing:
+        print(f"mocap-archive ingest: no such file or folder: {', '.join(missing)}", file=sys.stderr)
+        return 2
+    files = find_c3d_files(args.paths)
+    if not files:
+        print("mocap-archive ingest: no .c3d files found", file=sys.stderr)
+    results = ingest_files(paths=[str(p) for p in args.paths], archive_root=str(args.archive))
+    if args.json:
+        keys = ("path", "sha256", "status", "capture_id", "reader", "frames", "points", "rate", "errors", "warnings")
+        json.dump([{k: r.get(k) for k in keys} for r in results], sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    else:
+        _print_table(results)
+        print(f"archive: {Path(args.archive).resolve()}")
+    accounted = len(results) == len(files)
+    return 0 if accounted else 1
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    from synthetic.session import write_session
+
+    folder = write_session(Path(args.out), seed=args.seed, n_trials=args.trials)
+    print(folder)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from flows.demo import run_demo
+
+    return run_demo(Path(args.out), seed=args.seed, n_trials=args.trials)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mocap-archive", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("ingest", help="archive every C3D under the given paths")
+    p.add_argument("paths", nargs="+", help="C3D files or folders (searched recursively)")
+    p.add_argument("--archive", required=True, type=Path, help="archive root folder")
+    p.add_argument("--json", action="store_true", help="print one JSON array, one object per file")
+    p.set_defaults(func=cmd_ingest)
+
+    p = sub.add_parser("generate", help="write a synthetic ballet session (C3D + truth)")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--trials", type=int, default=9)
+    p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("demo", help="generate a ballet session and archive it")
+    p.add_argument("--out", type=Path, default=Path("out/demo"))
+    p.add_argument("--seed", type=int, default=2003)
+    p.add_argument("--trials", type=int, default=9)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def _quiet_embedded_server_shutdown() -> None:
+    # When the process exits, Prefect stops its temporary server while the server's
+    # task-run recorder may still be flushing bookkeeping events; it then logs
+    # cancellation tracebacks. Our results are complete by then, so keep stderr readable.
+    logging.getLogger("prefect.server.services.task_run_recorder").setLevel(logging.CRITICAL)
+
 
 def main(argv: list[str] | None = None) -> int:
-    raise SystemExit("not yet wired")
+    _prefect_environment()
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    finally:
+        _quiet_embedded_server_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,173 @@
+"""The archive on disk: layout, safe names, atomic moves, originals, quarantine.
+
+Layout under the archive root::
+
+    captures/<capture_id>/capture.json              what the capture is (ids, session, hashes)
+    captures/<capture_id>/data/original/<file>.c3d  the original, byte-for-byte
+    captures/<capture_id>/data/derived/<version_key>/...
+    quarantine/<sha256>/<file>.c3d + report.json    a refused original and why
+    .staging/                                       work in progress, never read as archive
+
+Every package is assembled under ``.staging`` on the same filesystem and moved into
+place with one ``rename``, so an interrupted run leaves no partial package.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import shutil
+import tempfile
+import unicodedata
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from schemas.errors import ChecksumMismatch, UnsafeNameError
+from schemas.hashing import sha256_of_file
+
+MAX_NAME_CHARS = 80
+_UNSAFE_CHARS = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def safe_component(name: str) -> str:
+    """One path component made from an untrusted name (file name, label, session field).
+
+    Keeps ASCII letters, digits, ``.``, ``_`` and ``-``; everything else (separators,
+    NUL, ``..``) becomes ``_``. Never empty, never starts with a dot, at most
+    ``MAX_NAME_CHARS`` characters (a long name keeps a hash of the full one).
+    """
+    ascii_name = unicodedata.normalize("NFKD", name).encode("ascii", "ignore").decode()
+    cleaned = _UNSAFE_CHARS.sub("_", ascii_name).strip("._") or "unnamed"
+    if len(cleaned) > MAX_NAME_CHARS:
+        tag = hashlib.sha256(name.encode("utf-8", "surrogatepass")).hexdigest()[:8]
+        cleaned = cleaned[: MAX_NAME_CHARS - 9] + "-" + tag
+    return cleaned
+
+
+def contained_path(root: Path, *parts: str) -> Path:
+    """``root / parts`` after checking the result stays inside ``root``."""
+    for part in parts:
+        if "\x00" in part:
+            raise UnsafeNameError(part, "contains a NUL byte")
+    candidate = (root / Path(*parts)).resolve()
+    if not candidate.is_relative_to(root.resolve()):
+        raise UnsafeNameError("/".join(parts), f"leaves the archive root {root}")
+    return candidate
+
+
+def capture_id_for(file_name: str, sha256: str) -> str:
+    """Readable, unique, filesystem-safe capture id: file stem plus the hash's start."""
+    stem = Path(file_name.replace("\x00", "_")).stem
+    return f"{safe_component(stem)[:60]}-{sha256[:12]}"
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write JSON to ``path`` through a temporary file and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".json")
+    with os.fdopen(fd, "w") as handle:
+        json.dump(data, handle, indent=2, sort_keys=True, allow_nan=False)
+        handle.write("\n")
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+@dataclass(frozen=True)
+class Staged:
+    """An original copied into a staging package, its copy's hash checked."""
+
+    staging_dir: Path
+    original: Path
+    sha256: str
+    capture_id: str
+
+
+class ArchiveStore:
+    """An archive root on disk."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root).resolve()
+        self.captures = self.root / "captures"
+        self.quarantine = self.root / "quarantine"
+        self.staging = self.root / ".staging"
+        for d in (self.captures, self.quarantine, self.staging):
+            d.mkdir(parents=True, exist_ok=True)
+
+    # -- lookup -----------------------------------------------------------------
+    def capture_dir(self, capture_id: str) -> Path:
+        return contained_path(self.captures, safe_component(capture_id))
+
+    def find_sha256(self, sha256: str) -> tuple[str, str] | None:
+        """(status, id) of an earlier copy of this content: archived or quarantined."""
+        if not re.fullmatch(r"[0-9a-f]{64}", sha256):
+            raise UnsafeNameError(sha256, "not a sha256 hex digest")
+        for record in self.captures.glob(f"*-{sha256[:12]}/capture.json"):
+            if json.loads(record.read_text()).get("sha256") == sha256:
+                return "archived", record.parent.name
+        if (self.quarantine / sha256 / "report.json").exists():
+            return "quarantined", sha256
+        return None
+
+    # -- writing ----------------------------------------------------------------
+    def stage_original(self, source: str | Path, expected_sha256: str | None = None) -> Staged:
+        """Copy ``source`` into a new staging package and verify the copy's sha256.
+
+        The hash of the source is taken first (or given); the copy is hashed again
+        after writing, and a mismatch raises :class:`ChecksumMismatch`.
+        """
+        source = Path(source)
+        sha = expected_sha256 or sha256_of_file(source)
+        staging_dir = Path(tempfile.mkdtemp(dir=self.staging, prefix="pkg-"))
+        original_dir = staging_dir / "data" / "original"
+        original_dir.mkdir(parents=True)
+        stem = safe_component(Path(source.name).stem)
+        original = original_dir / f"{stem}{source.suffix.lower() if source.suffix else '.c3d'}"
+        shutil.copyfile(source, original)
+        actual = sha256_of_file(original)
+        if actual != sha:
+            shutil.rmtree(staging_dir, ignore_errors=True)
+            raise ChecksumMismatch(original, sha, actual)
+        return Staged(staging_dir, original, sha, capture_id_for(source.name, sha))
+
+    def commit(self, staged: Staged, record: dict[str, Any]) -> Path:
+        """Move a staged package into ``captures/<capture_id>`` with one rename.
+
+        Returns the package path. A package already there for the same id (a concurrent
+        writer won) raises ``FileExistsError`` and leaves the staged copy for cleanup.
+        """
+        write_json_atomic(staged.staging_dir / "capture.json", record)
+        target = self.capture_dir(staged.capture_id)
+        try:
+            os.rename(staged.staging_dir, target)
+        except OSError as exc:
+            if target.exists():
+                raise FileExistsError(f"capture {staged.capture_id} already archived") from exc
+            raise
+        return target
+
+    def quarantine_staged(self, staged: Staged, report: dict[str, Any]) -> Path:
+        """Move a refused original and its report to ``quarantine/<sha256>``."""
+        target = contained_path(self.quarantine, staged.sha256)
+        write_json_atomic(staged.staging_dir / "report.json", report)
+        holding = staged.staging_dir / "quarantine"
+        holding.mkdir()
+        shutil.move(str(staged.original), holding / staged.original.name)
+        shutil.move(str(staged.staging_dir / "report.json"), holding / "report.json")
+        try:
+            os.rename(holding, target)
+        except OSError:
+            if not target.exists():
+                raise
+        shutil.rmtree(staged.staging_dir, ignore_errors=True)
+        return target
+
+    def discard(self, staged: Staged) -> None:
+        shutil.rmtree(staged.staging_dir, ignore_errors=True)
+
+    def derived_dir(self, package: Path, key: str) -> Path:
+        return contained_path(package, "data", "derived", safe_component(key))
+

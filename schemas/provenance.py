@@ -1,0 +1,67 @@
+"""Provenance: what every derived file says about where it came from."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import platform
+from datetime import UTC, datetime
+from importlib import metadata
+from typing import Any
+
+PROVENANCE_VERSION = "1"
+_LIBRARIES = ("mocap-archive", "numpy", "scipy", "ezc3d", "c3d", "pyarrow", "prefect", "openexr")
+
+
+def library_versions() -> dict[str, str]:
+    """Installed versions of the project and the libraries its numbers depend on."""
+    out = {"python": platform.python_version()}
+    for name in _LIBRARIES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def stage_record(stage: str, version: str, parameters: dict[str, Any] | None = None) -> dict[str, Any]:
+    """One link of the derivation chain: a stage, its ALGORITHM_VERSION and parameters."""
+    return {"stage": stage, "algorithm_version": version, "parameters": dict(parameters or {})}
+
+
+def version_key(source_sha256: str, chain: list[dict[str, Any]]) -> str:
+    """Key of a derived output: the input's hash and the chain of stage versions.
+
+    Stable across runs and machines (canonical JSON); any change in a stage's version or
+    parameters gives a new key, so outputs made by older stages are never overwritten.
+    """
+    canonical = json.dumps({"input": source_sha256, "chain": chain}, sort_keys=True, separators=(",", ":"))
+    return "v-" + hashlib.sha256(canonical.encode()).hexdigest()[:16]
+
+
+def utc_now() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
+
+
+def build_provenance(
+    *,
+    source_sha256: str,
+    source_name: str,
+    chain: list[dict[str, Any]],
+    reader: str | None = None,
+    markerset: dict[str, str] | None = None,
+    flow_run_id: str | None = None,
+    session: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The provenance record written beside (and inside) every derived file."""
+    return {
+        "provenance_version": PROVENANCE_VERSION,
+        "source": {"sha256": source_sha256, "file": source_name, "reader": reader},
+        "markerset": markerset,
+        "chain": chain,
+        "version_key": version_key(source_sha256, chain),
+        "software": library_versions(),
+        "flow_run_id": flow_run_id,
+        "session": session or {},
+        "created_utc": utc_now(),
+    }

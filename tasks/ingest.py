@@ -1,0 +1,407 @@
+"""Ingest: read a C3D file into the canonical :class:`~schemas.capture.Capture`.
+
+Readers run in a child process (``tasks.c3d_child``) under a time and memory bound, so
+a reader crash, hang or refusal becomes a typed error naming the file. ezc3d is the
+primary reader; the pure-Python ``c3d`` reader is the fallback where ezc3d refuses a
+file or returns an empty one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import signal
+import subprocess
+import sys
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from schemas.capture import POINT_KIND_MARKER, Capture
+from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, UNIT_TO_METRES
+from schemas.errors import (
+    C3DReaderCrash,
+    C3DReaderMemory,
+    C3DReadError,
+    C3DReaderTimeout,
+)
+from schemas.hashing import sha256_of_file
+
+ALGORITHM_VERSION = "1.0.0"
+
+DEFAULT_TIMEOUT_S = 60.0
+DEFAULT_MEMORY_BYTES = 4 * 1024**3
+# A reader may need several times the file's size (float64 copies of float32 data).
+MEMORY_BYTES_PER_FILE_BYTE = 40
+
+# C3D POINT group parameters that list model outputs rather than markers.
+_NON_MARKER_GROUPS = {
+    "ANGLES": "angle",
+    "FORCES": "force",
+    "MOMENTS": "moment",
+    "POWERS": "power",
+    "SCALARS": "scalar",
+    "REACTIONS": "reaction",
+}
+_PROCESSOR_BY_CODE = {84: "Intel", 85: "DEC", 86: "MIPS"}
+
+
+@dataclass(frozen=True)
+class RawRead:
+    """What one reader gave, before conversion to the project's conventions.
+
+    points ``(n_frames, n_points, 3)`` float64 in the file's unit; residuals
+    ``(n_frames, n_points)`` float32; analog ``(n_channels, n_samples)`` float64.
+    """
+
+    reader: str
+    points: np.ndarray
+    residuals: np.ndarray
+    analog: np.ndarray
+    rate: float
+    first_frame: int
+    analog_rate: float
+    parameters: dict[str, Any]
+
+    @property
+    def is_empty(self) -> bool:
+        return self.points.shape[0] == 0 or self.points.shape[1] == 0
+
+
+def processor_type(path: str | Path) -> str:
+    """Processor type (Intel, DEC, MIPS) from the parameter section's fourth byte.
+
+    Read directly from the file: a few bytes, no reader needed. Returns ``"unknown"``
+    when the file is too short or the code is not one C3D defines.
+    """
+    try:
+        with open(path, "rb") as handle:
+            header = handle.read(2)
+            if len(header) < 2 or header[0] < 1:
+                return "unknown"
+            handle.seek((header[0] - 1) * 512 + 3)
+            code = handle.read(1)
+    except OSError:
+        return "unknown"
+    return _PROCESSOR_BY_CODE.get(code[0], "unknown") if code else "unknown"
+
+
+def _limit_child(memory_bytes: int):
+    def apply() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (memory_bytes, memory_bytes))
+        resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
+
+    return apply
+
+
+def parse_isolated(
+    path: str | Path,
+    reader: str = "ezc3d",
+    *,
+    timeout_s: float = DEFAULT_TIMEOUT_S,
+    memory_bytes: int | None = None,
+) -> RawRead:
+    """Parse ``path`` with ``reader`` in a child process under time and memory bounds.
+
+    Raises :class:`C3DReadError` (refused), :class:`C3DReaderCrash` (killed by a
+    signal), :class:`C3DReaderTimeout` or :class:`C3DReaderMemory`, each naming the file.
+    """
+    path = Path(path)
+    if memory_bytes is None:
+        memory_bytes = DEFAULT_MEMORY_BYTES + MEMORY_BYTES_PER_FILE_BYTE * path.stat().st_size
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    with tempfile.TemporaryDirectory(prefix="mocap-c3d-") as tmp:
+        cmd = [sys.executable, "-m", "tasks.c3d_child", reader, str(path), tmp]
+        try:
+            proc = subprocess.run(
+                cmd,
+                capture_output=True,
+                timeout=timeout_s,
+                env=env,
+                preexec_fn=_limit_child(memory_bytes),
+                cwd=str(Path(__file__).resolve().parent.parent),
+            )
+        except subprocess.TimeoutExpired as exc:
+            raise C3DReaderTimeout(path, f"{reader} did not finish within {timeout_s:g} s") from exc
+        out = Path(tmp)
+        rc = proc.returncode
+        if rc < 0:
+            name = signal.Signals(-rc).name if -rc in signal.valid_signals() else str(-rc)
+            raise C3DReaderCrash(path, f"{reader} reader process killed by signal {name}")
+        if rc == 3:
+            raise C3DReaderMemory(path, f"{reader} exceeded its memory bound of {memory_bytes} bytes")
+        if rc != 0:
+            err_file = out / "error.json"
+            if err_file.exists():
+                err = json.loads(err_file.read_text())
+                raise C3DReadError(path, f"{reader} refused the file: {err['type']}: {err['message']}")
+            tail = proc.stderr.decode("utf-8", "replace").strip().splitlines()[-1:] or [""]
+            if "MemoryError" in tail[0] or "bad_alloc" in tail[0]:
+                raise C3DReaderMemory(path, f"{reader} exceeded its memory bound: {tail[0]}")
+            raise C3DReadError(path, f"{reader} reader process failed (exit {rc}): {tail[0]}")
+        meta = json.loads((out / "meta.json").read_text())
+        with np.load(out / "arrays.npz") as arrays:
+            points = arrays["points"]
+            residuals = arrays["residuals"]
+            analog = arrays["analog"]
+    return RawRead(
+        reader=meta["reader"],
+        points=points,
+        residuals=residuals,
+        analog=analog,
+        rate=meta["rate"],
+        first_frame=meta["first_frame"],
+        analog_rate=meta["analog_rate"],
+        parameters=meta["parameters"],
+    )
+
+
+def read_with_fallback(
+    path: str | Path, *, timeout_s: float = DEFAULT_TIMEOUT_S, tolerant: bool = False
+) -> tuple[RawRead, list[str]]:
+    """ezc3d first; the ``c3d`` reader where ezc3d refuses or reads nothing.
+
+    Returns the read and the notes on readers that were tried and set aside.
+    ``tolerant`` asks ezc3d to ignore bad formatting (unsafe in-process: it can crash).
+    """
+    notes: list[str] = []
+    primary = "ezc3d-tolerant" if tolerant else "ezc3d"
+    failure: C3DReadError | None = None
+    try:
+        raw = parse_isolated(path, primary, timeout_s=timeout_s)
+        if not raw.is_empty:
+            return raw, notes
+        notes.append(f"{raw.reader} read 0 frames or 0 points; used the c3d reader instead")
+    except C3DReadError as exc:
+        failure = exc
+        notes.append(f"{exc.reason}; used the c3d reader instead")
+    try:
+        raw = parse_isolated(path, "c3d", timeout_s=timeout_s)
+    except C3DReadError as exc:
+        first = failure.reason if failure else "ezc3d read no data"
+        raise type(failure or exc)(path, f"no reader could parse the file: {first}; {exc.reason}") from exc
+    return raw, notes
+
+
+def parameter_value(parameters: dict[str, Any], group: str, name: str) -> Any:
+    """The value of C3D parameter GROUP:NAME, or None when absent."""
+    return parameters.get(group, {}).get(name, {}).get("value")
+
+
+def _strings(value: Any) -> list[str]:
+    if value is None:
+        return []
+    if isinstance(value, str):
+        return [value]
+    out: list[str] = []
+    for v in value:
+        out.extend(_strings(v) if isinstance(v, list) else [str(v)])
+    return out
+
+
+def raw_point_labels(parameters: dict[str, Any], n_points: int) -> list[str]:
+    """POINT:LABELS, continued by LABELS2, LABELS3 ... (files with > 255 points)."""
+    labels = _strings(parameter_value(parameters, "POINT", "LABELS"))
+    k = 2
+    while len(labels) < n_points and parameter_value(parameters, "POINT", f"LABELS{k}"):
+        labels += _strings(parameter_value(parameters, "POINT", f"LABELS{k}"))
+        k += 1
+    labels = [label.strip() for label in labels[:n_points]]
+    return labels + [""] * (n_points - len(labels))
+
+
+def clean_labels(raw: Sequence[str]) -> tuple[list[str], list[str], list[str]]:
+    """Cleaned labels, subjects and notes on what was changed.
+
+    Strips whitespace, splits a ``Subject:`` prefix into the subject, names empty labels
+    ``unlabelled_<n>`` (1-based point number) and makes duplicates unique with ``_2``,
+    ``_3`` ... suffixes. Every renaming is reported in the notes.
+    """
+    labels: list[str] = []
+    subjects: list[str] = []
+    notes: list[str] = []
+    for i, label in enumerate(raw):
+        label = label.strip()
+        subject = ""
+        if ":" in label:
+            subject, label = (part.strip() for part in label.split(":", 1))
+        if not label:
+            label = f"unlabelled_{i + 1}"
+            notes.append(f"point {i + 1} has no label; named {label}")
+        labels.append(label)
+        subjects.append(subject)
+    seen: dict[str, int] = {}
+    taken = set(labels)
+    for i, label in enumerate(labels):
+        if label not in seen:
+            seen[label] = 1
+            continue
+        n = seen[label]
+        while True:
+            n += 1
+            candidate = f"{label}_{n}"
+            if candidate not in taken:
+                break
+        seen[label] = n
+        taken.add(candidate)
+        labels[i] = candidate
+        notes.append(f"duplicate label {label!r} at point {i + 1} renamed {candidate!r}")
+    return labels, subjects, notes
+
+
+def point_kinds_from_parameters(parameters: dict[str, Any], raw_labels: Sequence[str]) -> list[str]:
+    """``"marker"`` or a model-output kind per point, from POINT:ANGLES, FORCES ..."""
+    kind_of: dict[str, str] = {}
+    for group_param, kind in _NON_MARKER_GROUPS.items():
+        for label in _strings(parameter_value(parameters, "POINT", group_param)):
+            if label.strip():
+                kind_of[label.strip()] = kind
+    return [kind_of.get(label.strip(), POINT_KIND_MARKER) for label in raw_labels]
+
+
+def missing_mask(points: np.ndarray, residuals: np.ndarray) -> tuple[np.ndarray, dict[str, int]]:
+    """Missing samples by the project's rule, and how many each rule caught.
+
+    points ``(n_frames, n_points, 3)`` in any unit; residuals ``(n_frames, n_points)``.
+    A sample is missing when any coordinate is not finite, its residual is negative, or
+    it is exactly (0, 0, 0). Counts overlap when a sample matches several rules.
+    """
+    nonfinite = ~np.isfinite(points).all(axis=2)
+    negative = np.asarray(residuals < 0)
+    zero = (points == 0.0).all(axis=2)
+    counts = {
+        "nan": int(nonfinite.sum()),
+        "negative_residual": int(negative.sum()),
+        "exact_zero": int(zero.sum()),
+    }
+    missing = nonfinite | negative | zero
+    counts["missing"] = int(missing.sum())
+    return missing, counts
+
+
+def infer_unit_scale(points: np.ndarray) -> tuple[str, float] | None:
+    """Guess the unit of human-scale capture data from its spread.
+
+    points ``(n_frames, n_points, 3)``, unit unknown, NaN where missing. The median over
+    frames of the bounding-box diagonal of the visible points is a body size (and the
+    capture volume for a still subject): a person spans 1-3 m. Returns (unit, factor to
+    metres), or None when no frame has two visible points to measure.
+    """
+    visible = np.isfinite(points).all(axis=2) & ~(points == 0).all(axis=2)
+    sizes = []
+    for frame, ok in zip(points, visible, strict=True):
+        if ok.sum() >= 2:
+            seen = frame[ok]
+            sizes.append(float(np.linalg.norm(seen.max(axis=0) - seen.min(axis=0))))
+    if not sizes:
+        return None
+    size = float(np.median(sizes))
+    if size > 100.0:
+        return "mm", 1e-3
+    if size > 10.0:
+        return "cm", 1e-2
+    return "m", 1.0
+
+
+def unit_scale(parameters: dict[str, Any], points: np.ndarray) -> tuple[str | None, float, bool, str | None]:
+    """(declared unit, factor to metres, inferred?, warning) for a file's POINT data.
+
+    When POINT:UNITS is absent or unknown the unit is inferred from the data; with no
+    data to measure, the C3D default (mm) is assumed. Either way a warning says so.
+    """
+    declared = _strings(parameter_value(parameters, "POINT", "UNITS"))
+    unit = declared[0].strip() if declared else ""
+    factor = UNIT_TO_METRES.get(unit.lower())
+    if factor is not None:
+        return unit, factor, False, None
+    what = f"POINT:UNITS is {unit!r}, not a known unit" if unit else "POINT:UNITS is absent"
+    guess = infer_unit_scale(points)
+    if guess is None:
+        return unit or None, 1e-3, True, f"{what} and no visible sample to infer from; assumed mm"
+    return unit or None, guess[1], True, f"{what}; unit inferred as {guess[0]} from the spread of the data"
+
+
+def manufacturer_of(parameters: dict[str, Any]) -> dict[str, str]:
+    """MANUFACTURER group (company, software, version) as strings; empty when absent."""
+    out = {}
+    for key in ("COMPANY", "SOFTWARE", "VERSION_LABEL", "VERSION"):
+        value = parameter_value(parameters, "MANUFACTURER", key)
+        if value is not None:
+            text = " ".join(_strings(value)) if not isinstance(value, int | float) else str(value)
+            out[key.lower()] = text.strip()
+    return out
+
+
+def analog_labels_of(parameters: dict[str, Any], n_channels: int) -> list[str]:
+    labels = [s.strip() for s in _strings(parameter_value(parameters, "ANALOG", "LABELS"))]
+    labels = labels[:n_channels] + [f"analog_{i + 1}" for i in range(len(labels), n_channels)]
+    cleaned, _, _ = clean_labels(labels)
+    return cleaned
+
+
+def capture_from_raw(raw: RawRead, *, source_path: str, source_sha256: str, processor: str, notes: Sequence[str] = ()) -> Capture:
+    """Convert a reader's output to the project's conventions (metres, NaN, labels)."""
+    n_points = raw.points.shape[1]
+    labels_raw = raw_point_labels(raw.parameters, n_points)
+    labels, subjects, label_notes = clean_labels(labels_raw)
+    kinds = point_kinds_from_parameters(raw.parameters, labels_raw)
+    missing, counts = missing_mask(raw.points, raw.residuals)
+    is_marker = np.array([k == POINT_KIND_MARKER for k in kinds], dtype=bool)
+    # Unit inference looks at every stored coordinate, residual aside: some systems
+    # (SIMI) flag every sample with residual -1 yet store real coordinates.
+    declared, factor, inferred, unit_warning = unit_scale(raw.parameters, raw.points[:, is_marker])
+    positions = np.where(missing[..., None], np.nan, raw.points)
+    positions[:, is_marker] *= factor
+    origin = np.where(missing, ORIGIN_MISSING, ORIGIN_MEASURED).astype(np.uint8)
+    warnings = list(notes) + label_notes + ([unit_warning] if unit_warning else [])
+    analog = raw.analog if raw.analog.size else None
+    rate = raw.rate
+    if not rate > 0:
+        rate_param = parameter_value(raw.parameters, "POINT", "RATE")
+        rate = float(rate_param[0] if isinstance(rate_param, list) else rate_param or 0.0)
+    return Capture(
+        positions=np.ascontiguousarray(positions, dtype=np.float64),
+        origin=origin,
+        residuals=np.ascontiguousarray(raw.residuals, dtype=np.float32),
+        labels_raw=tuple(labels_raw),
+        labels=tuple(labels),
+        subjects=tuple(subjects),
+        point_kinds=tuple(kinds),
+        rate=float(rate),
+        first_frame=int(raw.first_frame),
+        source_path=source_path,
+        source_sha256=source_sha256,
+        reader=raw.reader,
+        processor=processor,
+        units_declared=declared,
+        unit_scale=factor,
+        units_inferred=inferred,
+        manufacturer=manufacturer_of(raw.parameters),
+        parameters=raw.parameters,
+        analog=analog,
+        analog_rate=raw.analog_rate if analog is not None else 0.0,
+        analog_labels=tuple(analog_labels_of(raw.parameters, analog.shape[0])) if analog is not None else (),
+        missing_rule_counts=counts,
+        warnings=tuple(warnings),
+    )
+
+
+def read_c3d(path: str | Path, *, timeout_s: float = DEFAULT_TIMEOUT_S, tolerant: bool = False) -> Capture:
+    """Read one C3D file into a :class:`Capture`, the reader isolated in a child process.
+
+    Raises a :class:`~schemas.errors.C3DReadError` subclass naming the file when no
+    reader can parse it.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise C3DReadError(path, "no such file")
+    sha = sha256_of_file(path)
+    raw, notes = read_with_fallback(path, timeout_s=timeout_s, tolerant=tolerant)
+    return capture_from_raw(
+        raw, source_path=str(path), source_sha256=sha, processor=processor_type(path), notes=notes
+    )

@@ -1,0 +1,219 @@
+"""Gap filling: every missing marker sample filled by a named method, or left missing.
+
+Positions are float64 ``(n_frames, n_points, 3)`` in metres, lab frame, NaN where a
+sample is missing. Each filled sample gets the origin code of the method that produced
+it (``schemas.conventions``): 1 linear, 2 spline, 3 rigid-3, 4 rigid-LS, 5 PCA,
+6 combined (a weighted blend of several methods); 0 stays measured and 255 marks a
+sample left missing. Measured samples are returned bit-identical.
+
+Methods
+    ``linear``, ``spline``
+        Interpolation along the marker's own path; interior gaps only, each with a
+        maximum gap length.
+    ``rigid3``
+        The founding paper's dummy marker: a local frame from the three neighbours that
+        move most rigidly with the marker (least variation of distances over the trial
+        and the static reference), the marker's local coordinates carried across the gap
+        from both edges, the frame rebuilt in every frame.
+    ``rigid_ls``
+        The same with a weighted least-squares (Kabsch) frame over more neighbours.
+    ``pca``
+        Marker intercorrelations from a principal component analysis of the trial
+        (after Gløersen and Federolf 2016), joined to the measured path at both ends.
+    ``auto``
+        Per gap, every applicable method is tried on artificial gaps of the same length
+        cut from the marker's own measured frames next to the real gap; the best (or a
+        blend of the best two) is used, and the gap is left missing when even the best
+        is expected to be worse than ``auto_max_expected_error_m``.
+
+Gaps that touch either end of the trial cannot be interpolated; they are filled only by
+rigid methods from tightly rigid neighbours, and only up to ``edge_max_gap_s``.
+With fewer than three usable neighbours the rigid methods do not fill.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_NAMES
+from tasks.gapfill_context import DEFAULT_PARAMETERS, FillContext, GapOutcome, merged_parameters
+from tasks.gapfill_gaps import Gap, find_gaps, missing_mask
+from tasks.gapfill_methods import fill_linear, fill_rigid3, fill_rigid_ls, fill_spline
+
+ALGORITHM_VERSION = "1.0.0"
+
+GapFiller = Callable[[FillContext, Gap], GapOutcome]
+
+METHODS: dict[str, GapFiller] = {
+    "linear": fill_linear,
+    "spline": fill_spline,
+    "rigid3": fill_rigid3,
+    "rigid_ls": fill_rigid_ls,
+}
+
+
+def fill_gaps(
+    positions: np.ndarray,
+    *,
+    rate: float,
+    reference: np.ndarray | None = None,
+    method: str = "auto",
+    **params: Any,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fill the gaps of one trial.
+
+    Parameters
+    ----------
+    positions
+        float64 ``(n_frames, n_points, 3)``, metres, lab frame, NaN where missing.
+    rate
+        Frame rate in Hz.
+    reference
+        Optional static trial ``(n_ref_frames, n_points, 3)``, metres, same points in
+        the same order; used with the trial's own frames to judge which markers move
+        rigidly together.
+    method
+        One of ``linear``, ``spline``, ``rigid3``, ``rigid_ls``, ``pca``, ``auto``.
+    params
+        Overrides of ``DEFAULT_PARAMETERS`` (an unknown name raises TypeError).
+
+    Returns
+    -------
+    filled
+        float64 ``(n_frames, n_points, 3)`` metres; NaN where left unfilled.
+    origin
+        uint8 ``(n_frames, n_points)``: 0 measured, a method code where filled, 255
+        left missing.
+    """
+    filled, origin, _ = fill_gaps_with_report(
+        positions, rate=rate, reference=reference, method=method, **params
+    )
+    return filled, origin
+
+
+def fill_gaps_with_report(
+    positions: np.ndarray,
+    *,
+    rate: float,
+    reference: np.ndarray | None = None,
+    method: str = "auto",
+    **params: Any,
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """``fill_gaps`` plus its provenance record (see ``gapfill_record``)."""
+    ctx = _context(positions, rate, reference, params)
+    filler = _filler(method)
+    filled = ctx.positions.copy()
+    origin = np.where(ctx.measured, ORIGIN_MEASURED, ORIGIN_MISSING).astype(np.uint8)
+    filled[~ctx.measured] = np.nan
+    outcomes = [filler(ctx, gap) for gap in find_gaps(~ctx.measured)]
+    for outcome in outcomes:
+        if outcome.values is not None:
+            filled[outcome.gap.frames, outcome.gap.marker] = outcome.values
+            origin[outcome.gap.frames, outcome.gap.marker] = outcome.origin
+    return filled, origin, gapfill_record(method, ctx, outcomes)
+
+
+def gapfill_record(method: str, ctx: FillContext, outcomes: list[GapOutcome]) -> dict[str, Any]:
+    """JSON-serialisable provenance: method, parameters and one entry per gap.
+
+    Each gap entry gives the marker index, first missing frame, length in frames,
+    where it lies (``interior``, ``leading``, ``trailing`` or ``whole``), the method that
+    filled it and its origin code, or ``null`` and the reason it was left missing.
+    """
+    gaps = [_gap_entry(outcome) for outcome in outcomes]
+    filled_by = Counter(entry["method"] for entry in gaps if entry["filled"])
+    return {
+        "stage": "gapfill",
+        "algorithm_version": ALGORITHM_VERSION,
+        "method": method,
+        "parameters": {k: _jsonable(v) for k, v in ctx.parameters.items()},
+        "rate_hz": float(ctx.rate),
+        "reference_frames": 0 if ctx.reference is None else int(ctx.reference.shape[0]),
+        "origin_codes": {str(code): name for code, name in ORIGIN_NAMES.items()},
+        "summary": {
+            "gaps": len(gaps),
+            "gaps_filled": sum(entry["filled"] for entry in gaps),
+            "gaps_unfilled": sum(not entry["filled"] for entry in gaps),
+            "samples_filled": sum(entry["length"] for entry in gaps if entry["filled"]),
+            "samples_unfilled": sum(entry["length"] for entry in gaps if not entry["filled"]),
+            "gaps_by_method": dict(sorted(filled_by.items())),
+        },
+        "gaps": gaps,
+    }
+
+
+def _gap_entry(outcome: GapOutcome) -> dict[str, Any]:
+    gap = outcome.gap
+    filled = outcome.values is not None
+    return {
+        "marker": gap.marker,
+        "start": gap.start,
+        "length": gap.length,
+        "position": _position(gap),
+        "filled": filled,
+        "method": outcome.method if filled else None,
+        "tried": outcome.method,
+        "origin": int(outcome.origin),
+        "reason": outcome.reason,
+        **{k: _jsonable(v) for k, v in outcome.details.items()},
+    }
+
+
+def _position(gap: Gap) -> str:
+    if gap.is_leading and gap.is_trailing:
+        return "whole"
+    if gap.is_leading:
+        return "leading"
+    return "trailing" if gap.is_trailing else "interior"
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+def _filler(method: str) -> GapFiller:
+    if method not in METHODS:
+        raise ValueError(f"unknown gap-fill method {method!r}; choose from {sorted(METHODS)}")
+    return METHODS[method]
+
+
+def _context(
+    positions: np.ndarray, rate: float, reference: np.ndarray | None, params: dict[str, Any]
+) -> FillContext:
+    positions = np.asarray(positions)
+    if positions.ndim != 3 or positions.shape[2] != 3:
+        raise ValueError(f"positions must be (n_frames, n_points, 3), got {positions.shape}")
+    if positions.dtype != np.float64:
+        raise ValueError(f"positions must be float64, got {positions.dtype}")
+    if not rate > 0:
+        raise ValueError(f"rate must be positive, got {rate}")
+    if reference is not None:
+        reference = np.asarray(reference, dtype=np.float64)
+        if reference.ndim != 3 or reference.shape[1:] != positions.shape[1:]:
+            raise ValueError(
+                f"reference must be (n_ref_frames, {positions.shape[1]}, 3), got {reference.shape}"
+            )
+    measured = ~missing_mask(positions)
+    return FillContext(positions, measured, float(rate), reference, merged_parameters(params))
+
+
+__all__ = [
+    "ALGORITHM_VERSION",
+    "DEFAULT_PARAMETERS",
+    "METHODS",
+    "fill_gaps",
+    "fill_gaps_with_report",
+    "gapfill_record",
+]

@@ -1,0 +1,89 @@
+"""What every per-gap filler shares: the trial, its masks, parameters and outcome type."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+
+from tasks.gapfill_gaps import Gap
+from tasks.gapfill_rigid import Rigidity, pairwise_rigidity
+
+# Every tunable of every method, with its default. Lengths in metres, times in seconds.
+DEFAULT_PARAMETERS: dict[str, Any] = {
+    # Interpolation never extrapolates; these cap the gap it will bridge.
+    "linear_max_gap_s": 0.25,
+    "spline_max_gap_s": 0.5,
+    "spline_context_s": 0.25,
+    "spline_smoothing": None,
+    # Rigid fills: a neighbour whose distance to the marker varies more than this
+    # (standard deviation over the trial) is not treated as rigidly attached.
+    "rigid_max_distance_std_m": 0.03,
+    "rigid_ls_max_neighbours": 6,
+    "rigid_carry": "hermite",
+    "rigid_slope_frames": 3,
+    "rigid_max_gap_s": None,
+    # Gaps touching a trial end: only rigid fills, short, from tight neighbours.
+    "edge_max_gap_s": 0.5,
+    "edge_max_distance_std_m": 0.01,
+    # PCA (Gløersen and Federolf 2016 style).
+    "pca_variance_kept": 0.99,
+    "pca_target_weight": 0.02,
+    "pca_distance_scale": None,
+    "pca_window_s": None,
+    "pca_join_edges": True,
+    "pca_max_gap_s": None,
+    # Combined filler.
+    "auto_max_expected_error_m": 0.1,
+    "auto_validation_windows": 2,
+    "auto_pca_window_s": 4.0,
+}
+
+
+@dataclass
+class GapOutcome:
+    """The result for one gap: values ``(gap.length, 3)`` metres, or None and a reason."""
+
+    gap: Gap
+    values: np.ndarray | None
+    origin: int
+    method: str | None
+    reason: str | None = None
+    details: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class FillContext:
+    """One trial as the fillers see it.
+
+    ``positions`` ``(n_frames, n_points, 3)`` metres, lab frame, NaN where missing;
+    ``measured`` the boolean ``(n_frames, n_points)`` mask of measured samples;
+    ``reference`` an optional ``(n_ref_frames, n_points, 3)`` static trial.
+    Fillers read only measured samples, never another gap's fill, so the order in which
+    gaps are filled does not matter.
+    """
+
+    positions: np.ndarray
+    measured: np.ndarray
+    rate: float
+    reference: np.ndarray | None
+    parameters: dict[str, Any]
+
+    @cached_property
+    def rigidity(self) -> Rigidity:
+        """Pairwise distance statistics over the trial pooled with the reference."""
+        return pairwise_rigidity(self.positions, self.reference)
+
+    def seconds_to_frames(self, seconds: float | None) -> float:
+        """A duration as a frame count; None means no limit (infinite)."""
+        return np.inf if seconds is None else seconds * self.rate
+
+
+def merged_parameters(overrides: dict[str, Any]) -> dict[str, Any]:
+    """Defaults updated with ``overrides``; an unknown name is an error, not ignored."""
+    unknown = sorted(set(overrides) - set(DEFAULT_PARAMETERS))
+    if unknown:
+        raise TypeError(f"unknown gap-fill parameter(s): {', '.join(unknown)}")
+    return {**DEFAULT_PARAMETERS, **overrides}

@@ -1,0 +1,146 @@
+"""Single-method fillers: one gap in, one outcome out, each with its limits stated."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from schemas.conventions import (
+    ORIGIN_LINEAR,
+    ORIGIN_MISSING,
+    ORIGIN_RIGID3,
+    ORIGIN_RIGID_LS,
+    ORIGIN_SPLINE,
+)
+from tasks.gapfill_context import FillContext, GapOutcome
+from tasks.gapfill_gaps import Gap
+from tasks.gapfill_interp import linear_fill, spline_fill
+from tasks.gapfill_rigid import RigidSettings, choose_triplet, rigid_fill, usable_neighbours
+
+REASON_EDGE_INTERPOLATION = "gap touches a trial end: interpolation would extrapolate"
+REASON_TOO_LONG = "gap longer than the method's maximum"
+REASON_FEW_NEIGHBOURS = "fewer than three usable neighbours"
+REASON_NO_TRIPLET = "no three usable neighbours span a plane"
+REASON_NEVER_MEASURED = "marker never measured in the trial"
+REASON_EDGE_LOOSE = "gap touches a trial end and no tight rigid neighbours are available"
+REASON_EDGE_TOO_LONG = "gap touches a trial end and is longer than the edge maximum"
+
+
+def unfilled(gap: Gap, method: str, reason: str) -> GapOutcome:
+    """An outcome that leaves the gap missing and says why."""
+    return GapOutcome(gap, None, ORIGIN_MISSING, method, reason)
+
+
+def precheck(ctx: FillContext, gap: Gap, method: str, max_gap_s: float | None) -> GapOutcome | None:
+    """The refusals every method shares: never-measured marker, gap too long."""
+    if gap.is_leading and gap.is_trailing:
+        return unfilled(gap, method, REASON_NEVER_MEASURED)
+    if gap.length > ctx.seconds_to_frames(max_gap_s):
+        return unfilled(gap, method, REASON_TOO_LONG)
+    return None
+
+
+def fill_linear(ctx: FillContext, gap: Gap) -> GapOutcome:
+    """Linear interpolation across an interior gap no longer than ``linear_max_gap_s``."""
+    refusal = precheck(ctx, gap, "linear", ctx.parameters["linear_max_gap_s"])
+    if refusal is not None:
+        return refusal
+    if not gap.is_interior:
+        return unfilled(gap, "linear", REASON_EDGE_INTERPOLATION)
+    values = linear_fill(ctx.positions[:, gap.marker], gap)
+    return GapOutcome(gap, values, ORIGIN_LINEAR, "linear")
+
+
+def fill_spline(ctx: FillContext, gap: Gap) -> GapOutcome:
+    """Smoothing-spline interpolation across an interior gap (see ``spline_fill``)."""
+    p = ctx.parameters
+    refusal = precheck(ctx, gap, "spline", p["spline_max_gap_s"])
+    if refusal is not None:
+        return refusal
+    if not gap.is_interior:
+        return unfilled(gap, "spline", REASON_EDGE_INTERPOLATION)
+    values = spline_fill(
+        ctx.positions[:, gap.marker],
+        ctx.measured[:, gap.marker],
+        gap,
+        rate=ctx.rate,
+        context_s=p["spline_context_s"],
+        smoothing=p["spline_smoothing"],
+    )
+    if values is None:
+        return unfilled(gap, "spline", "too few measured samples around the gap")
+    return GapOutcome(gap, values, ORIGIN_SPLINE, "spline")
+
+
+def _rigid_candidates(ctx: FillContext, gap: Gap, method: str) -> np.ndarray | GapOutcome:
+    """Usable neighbours for a rigid fill, or the outcome that refuses the gap."""
+    p = ctx.parameters
+    refusal = precheck(ctx, gap, method, p["rigid_max_gap_s"])
+    if refusal is not None:
+        return refusal
+    max_std = p["rigid_max_distance_std_m"]
+    if not gap.is_interior:
+        if gap.length > ctx.seconds_to_frames(p["edge_max_gap_s"]):
+            return unfilled(gap, method, REASON_EDGE_TOO_LONG)
+        max_std = min(max_std, p["edge_max_distance_std_m"])
+    candidates = usable_neighbours(ctx.measured, ctx.rigidity, gap, max_distance_std=max_std)
+    if candidates.size < 3:
+        reason = REASON_FEW_NEIGHBOURS if gap.is_interior else REASON_EDGE_LOOSE
+        return unfilled(gap, method, reason)
+    return candidates
+
+
+def _settings(ctx: FillContext, frame_kind: str) -> RigidSettings:
+    p = ctx.parameters
+    return RigidSettings(
+        frame_kind=frame_kind, carry=p["rigid_carry"], slope_frames=p["rigid_slope_frames"]
+    )
+
+
+def fill_rigid3(ctx: FillContext, gap: Gap) -> GapOutcome:
+    """The dummy-marker fill: a local frame from the three most mutually rigid neighbours.
+
+    The marker's local coordinates are read at the measured frames on both sides of the
+    gap and carried across it, so the rebuilt path joins the measured one at both ends;
+    at a trial end the one known value is held (short gaps, tight neighbours only).
+    """
+    candidates = _rigid_candidates(ctx, gap, "rigid3")
+    if isinstance(candidates, GapOutcome):
+        return candidates
+    trio = choose_triplet(candidates, ctx.rigidity, gap.marker)
+    if trio is None:
+        return unfilled(gap, "rigid3", REASON_NO_TRIPLET)
+    neighbours = np.array(trio)
+    values = rigid_fill(
+        ctx.positions, ctx.measured, gap, neighbours, np.ones(3), _settings(ctx, "triad")
+    )
+    return GapOutcome(
+        gap, values, ORIGIN_RIGID3, "rigid3", details={"neighbours": neighbours.tolist()}
+    )
+
+
+def rigidity_weights(ctx: FillContext, marker: int, neighbours: np.ndarray) -> np.ndarray:
+    """Least-squares weights: inverse variance of each neighbour's distance to ``marker``.
+
+    A floor of 1 mm on the standard deviation keeps one near-perfect neighbour from
+    taking all the weight.
+    """
+    spread = ctx.rigidity.distance_std[marker, neighbours]
+    return 1.0 / (spread**2 + 1e-3**2)
+
+
+def fill_rigid_ls(ctx: FillContext, gap: Gap) -> GapOutcome:
+    """Weighted Kabsch fit over up to ``rigid_ls_max_neighbours`` rigid neighbours.
+
+    Carried across the gap from both edges like ``fill_rigid3``.
+    """
+    candidates = _rigid_candidates(ctx, gap, "rigid_ls")
+    if isinstance(candidates, GapOutcome):
+        return candidates
+    neighbours = candidates[: ctx.parameters["rigid_ls_max_neighbours"]]
+    weights = rigidity_weights(ctx, gap.marker, neighbours)
+    values = rigid_fill(
+        ctx.positions, ctx.measured, gap, neighbours, weights, _settings(ctx, "kabsch")
+    )
+    return GapOutcome(
+        gap, values, ORIGIN_RIGID_LS, "rigid_ls", details={"neighbours": neighbours.tolist()}
+    )

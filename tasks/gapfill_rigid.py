@@ -1,0 +1,308 @@
+"""Rigid-body gap filling from neighbouring markers.
+
+A marker that moves rigidly with some neighbours keeps (nearly) constant coordinates in a
+coordinate frame built from those neighbours. Two ways to build that frame per video
+frame are offered: from exactly three neighbours (the dummy-marker method of the
+project's founding paper) and by a weighted least-squares rigid fit (Kabsch) over more
+neighbours. The missing marker's local coordinates are taken from the measured frames
+next to the gap, carried across the gap in the local frame, and mapped back to the lab
+frame. All positions are metres in the lab frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import combinations
+
+import numpy as np
+
+from tasks.gapfill_gaps import Gap
+
+
+@dataclass(frozen=True)
+class Rigidity:
+    """How rigidly each pair of points moves together over the trial (and reference).
+
+    ``distance_std`` and ``distance_mean`` are ``(n_points, n_points)`` metres: the
+    standard deviation and mean of the distance between two points over the frames
+    where both are measured; ``inf`` / NaN where they share too few frames.
+    """
+
+    distance_std: np.ndarray
+    distance_mean: np.ndarray
+
+
+def pairwise_rigidity(
+    positions: np.ndarray,
+    reference: np.ndarray | None,
+    *,
+    max_frames: int = 400,
+    min_shared_frames: int = 10,
+) -> Rigidity:
+    """Pairwise distance statistics from the trial, pooled with the reference trial.
+
+    ``positions`` ``(n_frames, n_points, 3)`` and ``reference`` ``(n_ref_frames,
+    n_points, 3)``, metres, NaN where missing. Frames are subsampled evenly to at most
+    ``max_frames`` (and a quarter of that from the reference) to bound the cost; a static
+    reference adds one more pose, so a distance that differs between standing and
+    dancing counts against rigidity.
+    """
+    sample = _even_subsample(positions, max_frames)
+    if reference is not None and reference.shape[0] > 0:
+        sample = np.concatenate([sample, _even_subsample(reference, max_frames // 4)])
+    n_points = sample.shape[1]
+    distance_std = np.full((n_points, n_points), np.inf)
+    distance_mean = np.full((n_points, n_points), np.nan)
+    for point in range(n_points):
+        distances = np.linalg.norm(sample - sample[:, point : point + 1], axis=2)
+        shared = np.count_nonzero(~np.isnan(distances), axis=0)
+        enough = shared >= min_shared_frames
+        if not enough.any():
+            continue
+        usable = distances[:, enough]
+        distance_mean[point, enough] = np.nanmean(usable, axis=0)
+        distance_std[point, enough] = np.nanstd(usable, axis=0)
+    np.fill_diagonal(distance_std, np.inf)
+    return Rigidity(distance_std, distance_mean)
+
+
+def _even_subsample(positions: np.ndarray, max_frames: int) -> np.ndarray:
+    step = max(1, int(np.ceil(positions.shape[0] / max(max_frames, 1))))
+    return positions[::step]
+
+
+def support_frames(gap: Gap) -> slice:
+    """The gap's frames plus the measured frame on each side that exists."""
+    return slice(max(gap.start - 1, 0), min(gap.stop + 1, gap.n_frames))
+
+
+def usable_neighbours(
+    measured: np.ndarray,
+    rigidity: Rigidity,
+    gap: Gap,
+    *,
+    max_distance_std: float,
+) -> np.ndarray:
+    """Neighbours measured throughout the gap and its edge frames, most rigid first.
+
+    ``measured`` is the boolean ``(n_frames, n_points)`` mask of measured samples.
+    A neighbour whose distance to the gap's marker varies by more than
+    ``max_distance_std`` metres (standard deviation) is not usable.
+    """
+    visible = measured[support_frames(gap)].all(axis=0)
+    visible[gap.marker] = False
+    spread = rigidity.distance_std[gap.marker]
+    candidates = np.flatnonzero(visible & (spread <= max_distance_std))
+    return candidates[np.argsort(spread[candidates], kind="stable")]
+
+
+def choose_triplet(
+    candidates: np.ndarray,
+    rigidity: Rigidity,
+    marker: int,
+    *,
+    pool_size: int = 6,
+    min_triangle_height: float = 0.01,
+) -> tuple[int, int, int] | None:
+    """The three candidates that move most rigidly with ``marker`` and with each other.
+
+    Among the ``pool_size`` most rigid candidates, picks the triplet with the smallest
+    sum of distance standard deviations over all six pairs (marker-neighbour and
+    neighbour-neighbour), skipping near-collinear triplets whose triangle is lower than
+    ``min_triangle_height`` metres (their frame would be ill-defined). None when no
+    triplet qualifies.
+    """
+    spread = rigidity.distance_std
+    best: tuple[float, tuple[int, int, int]] | None = None
+    for trio in combinations(candidates[:pool_size].tolist(), 3):
+        if _triangle_height(rigidity.distance_mean, trio) < min_triangle_height:
+            continue
+        pairs = [(marker, n) for n in trio] + list(combinations(trio, 2))
+        score = float(sum(spread[a, b] for a, b in pairs))
+        if np.isfinite(score) and (best is None or score < best[0]):
+            best = (score, trio)
+    return None if best is None else best[1]
+
+
+def _triangle_height(distance_mean: np.ndarray, trio: tuple[int, int, int]) -> float:
+    a, b, c = trio
+    sides = np.array([distance_mean[a, b], distance_mean[b, c], distance_mean[a, c]])
+    if not np.isfinite(sides).all():
+        return 0.0
+    half = sides.sum() / 2.0
+    area_sq = half * np.prod(half - sides)
+    return float(2.0 * np.sqrt(max(area_sq, 0.0)) / sides.max())
+
+
+def triad_frames(neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Orthonormal frames built from three markers, one per video frame.
+
+    ``neighbours`` is ``(n, 3, 3)``: n video frames, three markers, xyz metres. The
+    origin is the first marker, x points to the second, z is normal to the plane of the
+    three. Returns rotations ``(n, 3, 3)`` (columns are the local axes in the lab
+    frame) and origins ``(n, 3)``, so that ``lab = R @ local + origin``.
+    """
+    origin = neighbours[:, 0]
+    x_axis = _unit(neighbours[:, 1] - origin)
+    z_axis = _unit(np.cross(x_axis, neighbours[:, 2] - origin))
+    y_axis = np.cross(z_axis, x_axis)
+    return np.stack([x_axis, y_axis, z_axis], axis=2), origin
+
+
+def kabsch_frames(
+    neighbours: np.ndarray, weights: np.ndarray, template: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least-squares rigid transforms taking ``template`` onto each frame.
+
+    ``neighbours`` ``(n, k, 3)`` metres, ``weights`` ``(k,)`` non-negative,
+    ``template`` ``(k, 3)`` the same markers in one pose. Returns rotations ``(n, 3, 3)``
+    and origins ``(n, 3)`` (the weighted centroid of each frame) with
+    ``lab = R @ (template_point - template_centroid) + origin`` in the least-squares
+    sense; a local coordinate is therefore relative to the template's centroid.
+    """
+    share = weights / weights.sum()
+    template_centroid = share @ template
+    centroids = np.einsum("k,nkd->nd", share, neighbours)
+    template_centred = (template - template_centroid) * share[:, None]
+    centred = neighbours - centroids[:, None, :]
+    covariance = np.einsum("ki,nkj->nij", template_centred, centred)
+    u, _, vt = np.linalg.svd(covariance)
+    rotations = np.einsum("nji,nkj->nik", vt, u)
+    reflected = np.linalg.det(rotations) < 0
+    if reflected.any():
+        vt = vt.copy()
+        vt[reflected, 2, :] *= -1.0
+        rotations = np.einsum("nji,nkj->nik", vt, u)
+    return rotations, centroids
+
+
+def _unit(vectors: np.ndarray) -> np.ndarray:
+    return vectors / np.linalg.norm(vectors, axis=-1, keepdims=True)
+
+
+def to_local(rotations: np.ndarray, origins: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Lab points ``(n, 3)`` into each frame's local coordinates ``(n, 3)``."""
+    return np.einsum("nji,nj->ni", rotations, points - origins)
+
+
+def to_lab(rotations: np.ndarray, origins: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """Local coordinates ``(n, 3)`` back into the lab frame ``(n, 3)``."""
+    return np.einsum("nij,nj->ni", rotations, local) + origins
+
+
+def carry_local(
+    local_before: np.ndarray | None,
+    local_after: np.ndarray | None,
+    slope_before: np.ndarray | None,
+    slope_after: np.ndarray | None,
+    length: int,
+) -> np.ndarray:
+    """Local coordinates ``(length, 3)`` across a gap from its edge values.
+
+    ``local_before`` / ``local_after`` are the marker's local coordinates ``(3,)`` at
+    the measured frames just before and after the gap (None at a trial end, where the
+    one known value is held). With slopes (local velocity, metres per frame, ``(3,)``)
+    the path is a cubic Hermite curve, so it meets the measured path with matching
+    velocity; without, a straight line.
+    """
+    if local_before is None or local_after is None:
+        held = local_after if local_before is None else local_before
+        return np.repeat(held[None, :], length, axis=0)
+    span = length + 1
+    fraction = (np.arange(1, length + 1) / span)[:, None]
+    line = local_before + fraction * (local_after - local_before)
+    if slope_before is None or slope_after is None:
+        return line
+    # Hermite basis for the tangent terms; the position terms reduce to the line
+    # plus the cubic's deviation from it.
+    h10 = fraction**3 - 2 * fraction**2 + fraction
+    h11 = fraction**3 - fraction**2
+    chord = (local_after - local_before) / span
+    return line + span * (h10 * (slope_before - chord) + h11 * (slope_after - chord))
+
+
+@dataclass(frozen=True)
+class RigidSettings:
+    """How a rigid fill builds its frames and carries the local coordinates.
+
+    ``frame_kind`` is ``"triad"`` (three neighbours) or ``"kabsch"`` (weighted fit);
+    ``carry`` is ``"hermite"`` (both edges, matching velocity), ``"linear"`` (both
+    edges) or ``"one_edge"`` (the coordinates at the frame before the gap held through
+    it, as a plain dummy marker); ``slope_frames`` is how many measured frames estimate
+    the local velocity at each edge.
+    """
+
+    frame_kind: str = "kabsch"
+    carry: str = "hermite"
+    slope_frames: int = 3
+
+
+def rigid_fill(
+    positions: np.ndarray,
+    measured: np.ndarray,
+    gap: Gap,
+    neighbours: np.ndarray,
+    weights: np.ndarray,
+    settings: RigidSettings,
+) -> np.ndarray:
+    """Fill one gap from neighbours that are measured throughout it and at its edges.
+
+    ``positions`` ``(n_frames, n_points, 3)`` metres; ``measured`` ``(n_frames,
+    n_points)`` bool; ``neighbours`` point indices (three for a triad); ``weights`` one
+    per neighbour for the Kabsch fit. Returns ``(gap.length, 3)`` metres, lab frame.
+    """
+    lo = max(gap.start - 1 - settings.slope_frames, 0)
+    hi = min(gap.stop + 1 + settings.slope_frames, gap.n_frames)
+    window = positions[lo:hi]
+    rotations, origins = _cluster_frames(window[:, neighbours], weights, settings, gap, lo)
+    target = window[:, gap.marker]
+    usable = measured[lo:hi][:, neighbours].all(axis=1) & measured[lo:hi, gap.marker]
+    local = np.full_like(target, np.nan)
+    local[usable] = to_local(rotations[usable], origins[usable], target[usable])
+    before_index = gap.start - 1 - lo
+    after_index = gap.stop - lo
+    local_before = local[before_index] if gap.start > 0 else None
+    local_after = local[after_index] if gap.stop < gap.n_frames else None
+    if settings.carry == "one_edge" and local_before is not None:
+        local_after = None
+    slopes = (None, None)
+    if settings.carry == "hermite":
+        slopes = (
+            _edge_slope(local, before_index, -1, settings.slope_frames),
+            _edge_slope(local, after_index, +1, settings.slope_frames),
+        )
+    carried = carry_local(local_before, local_after, slopes[0], slopes[1], gap.length)
+    inside = slice(gap.start - lo, gap.stop - lo)
+    return to_lab(rotations[inside], origins[inside], carried)
+
+
+def _cluster_frames(
+    neighbour_window: np.ndarray,
+    weights: np.ndarray,
+    settings: RigidSettings,
+    gap: Gap,
+    window_start: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    # Frames that lack a neighbour get NaN axes; they are outside the gap by
+    # construction and simply drop out of the local-coordinate estimates.
+    if settings.frame_kind == "triad":
+        return triad_frames(neighbour_window)
+    edge = gap.start - 1 if gap.start > 0 else gap.stop
+    template = neighbour_window[edge - window_start]
+    filled = np.nan_to_num(neighbour_window, nan=0.0)
+    rotations, origins = kabsch_frames(filled, weights, template)
+    missing = np.isnan(neighbour_window).any(axis=(1, 2))
+    rotations[missing] = np.nan
+    origins[missing] = np.nan
+    return rotations, origins
+
+
+def _edge_slope(local: np.ndarray, edge_index: int, outward: int, n_frames: int) -> np.ndarray | None:
+    """Local velocity (metres per frame) at a gap edge from measured frames beyond it."""
+    if edge_index < 0 or edge_index >= local.shape[0] or np.isnan(local[edge_index]).any():
+        return None
+    for reach in range(n_frames, 0, -1):
+        far = edge_index + outward * reach
+        if 0 <= far < local.shape[0] and not np.isnan(local[far]).any():
+            return (local[edge_index] - local[far]) / (-outward * reach)
+    return None

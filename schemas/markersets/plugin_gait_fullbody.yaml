@@ -1,0 +1,276 @@
+# Marker set plugin_gait_fullbody: markers, the segment each rides on, segment frames, joints.
+# Formula language: see schemas/markerset.py. Units: metres; offsets given with
+# `scale` are ratios of the distance between the two named points.
+name: plugin_gait_fullbody
+schema_version: 1
+description: 'The Plug-in Gait full-body marker labels (39 markers) as found in Vicon Nexus captures.
+  Joint centres and frames here are the project''s simplified geometric definitions (points fixed in segment
+  frames at nominal offsets from the lateral markers, thigh, tibia and upper-arm markers orienting their
+  segments), not the vendor''s model. Frames: approximately x forward, y left, z up at rest.'
+markers:
+- label: LFHD
+  segment: head
+  description: left front head, above the temple
+- label: RFHD
+  segment: head
+  description: right front head, above the temple
+- label: LBHD
+  segment: head
+  description: left back head
+- label: RBHD
+  segment: head
+  description: right back head
+- label: C7
+  segment: thorax
+  description: spinous process of C7
+- label: T10
+  segment: thorax
+  description: spinous process of T10
+- label: CLAV
+  segment: thorax
+  description: jugular notch of the sternum
+- label: STRN
+  segment: thorax
+  description: xiphoid process of the sternum
+- label: RBAK
+  segment: thorax
+  description: right right scapula (asymmetry marker)
+- label: LSHO
+  segment: thorax
+  description: left acromion
+- label: LUPA
+  segment: upperarm_l
+  description: left lateral upper arm
+- label: LELB
+  segment: upperarm_l
+  description: left lateral epicondyle of the humerus
+- label: LFRM
+  segment: forearm_l
+  description: left lateral forearm
+- label: LWRA
+  segment: forearm_l
+  description: left radial styloid (thumb side)
+- label: LWRB
+  segment: forearm_l
+  description: left ulnar styloid (little-finger side)
+- label: LFIN
+  segment: hand_l
+  description: left head of the third metacarpal
+- label: RSHO
+  segment: thorax
+  description: right acromion
+- label: RUPA
+  segment: upperarm_r
+  description: right lateral upper arm
+- label: RELB
+  segment: upperarm_r
+  description: right lateral epicondyle of the humerus
+- label: RFRM
+  segment: forearm_r
+  description: right lateral forearm
+- label: RWRA
+  segment: forearm_r
+  description: right radial styloid (thumb side)
+- label: RWRB
+  segment: forearm_r
+  description: right ulnar styloid (little-finger side)
+- label: RFIN
+  segment: hand_r
+  description: right head of the third metacarpal
+- label: LASI
+  segment: pelvis
+  description: left anterior superior iliac spine
+- label: RASI
+  segment: pelvis
+  description: right anterior superior iliac spine
+- label: LPSI
+  segment: pelvis
+  description: left posterior superior iliac spine
+- label: RPSI
+  segment: pelvis
+  description: right posterior superior iliac spine
+- label: LTHI
+  segment: thigh_l
+  description: left lateral thigh
+- label: LKNE
+  segment: thigh_l
+  description: left lateral femoral epicondyle
+- label: LTIB
+  segment: shank_l
+  description: left lateral shank
+- label: LANK
+  segment: shank_l
+  description: left lateral malleolus
+- label: LHEE
+  segment: foot_l
+  description: left heel (calcaneus)
+- label: LTOE
+  segment: foot_l
+  description: left head of the second metatarsal
+- label: RTHI
+  segment: thigh_r
+  description: right lateral thigh
+- label: RKNE
+  segment: thigh_r
+  description: right lateral femoral epicondyle
+- label: RTIB
+  segment: shank_r
+  description: right lateral shank
+- label: RANK
+  segment: shank_r
+  description: right lateral malleolus
+- label: RHEE
+  segment: foot_r
+  description: right heel (calcaneus)
+- label: RTOE
+  segment: foot_r
+  description: right head of the second metatarsal
+segments:
+  pelvis:
+    origin: root
+    primary: {axis: y, from: RASI, to: LASI}
+    secondary: {axis: x, from: {midpoint: [LPSI, RPSI]}, to: {midpoint: [LASI, RASI]}}
+  thorax:
+    origin: lumbosacral
+    primary: {axis: z, from: T10, to: C7}
+    secondary: {axis: x, from: {midpoint: [T10, C7]}, to: {midpoint: [CLAV, STRN]}}
+  head:
+    origin: cervicothoracic
+    primary: {axis: x, from: {midpoint: [LBHD, RBHD]}, to: {midpoint: [LFHD, RFHD]}}
+    secondary: {axis: y, from: {midpoint: [RFHD, RBHD]}, to: {midpoint: [LFHD, LBHD]}}
+  upperarm_l:
+    origin: shoulder_l
+    primary: {axis: z, from: LELB, to: shoulder_l}
+    secondary: {axis: y, from: shoulder_l, to: LUPA}
+  forearm_l:
+    origin: elbow_l
+    primary: {axis: z, from: {midpoint: [LWRA, LWRB]}, to: elbow_l}
+    secondary: {axis: x, from: LWRB, to: LWRA}
+  hand_l:
+    origin: wrist_l
+    primary: {axis: z, from: LFIN, to: wrist_l}
+    secondary: {axis: x, from: LWRB, to: LWRA}
+  thigh_l:
+    origin: hip_l
+    primary: {axis: z, from: LKNE, to: hip_l}
+    secondary: {axis: y, from: hip_l, to: LTHI}
+  shank_l:
+    origin: knee_l
+    primary: {axis: z, from: LANK, to: knee_l}
+    secondary: {axis: y, from: knee_l, to: LTIB}
+  foot_l:
+    origin: ankle_l
+    primary: {axis: x, from: LHEE, to: LTOE}
+    secondary: {axis: z, from: {midpoint: [LHEE, LTOE]}, to: ankle_l}
+  upperarm_r:
+    origin: shoulder_r
+    primary: {axis: z, from: RELB, to: shoulder_r}
+    secondary: {axis: y, from: RUPA, to: shoulder_r}
+  forearm_r:
+    origin: elbow_r
+    primary: {axis: z, from: {midpoint: [RWRA, RWRB]}, to: elbow_r}
+    secondary: {axis: x, from: RWRB, to: RWRA}
+  hand_r:
+    origin: wrist_r
+    primary: {axis: z, from: RFIN, to: wrist_r}
+    secondary: {axis: x, from: RWRB, to: RWRA}
+  thigh_r:
+    origin: hip_r
+    primary: {axis: z, from: RKNE, to: hip_r}
+    secondary: {axis: y, from: RTHI, to: hip_r}
+  shank_r:
+    origin: knee_r
+    primary: {axis: z, from: RANK, to: knee_r}
+    secondary: {axis: y, from: RTIB, to: knee_r}
+  foot_r:
+    origin: ankle_r
+    primary: {axis: x, from: RHEE, to: RTOE}
+    secondary: {axis: z, from: {midpoint: [RHEE, RTOE]}, to: ankle_r}
+joints:
+- name: root
+  parent: null
+  segment: pelvis
+  rotation_order: ZXY
+  centre: {mean: [LASI, RASI, LPSI, RPSI]}
+- name: lumbosacral
+  parent: root
+  segment: thorax
+  rotation_order: YXZ
+  centre: {in_frame: pelvis, offset: [-0.151, 0.0, 0.15639], scale: [LASI, RASI]}
+- name: cervicothoracic
+  parent: lumbosacral
+  segment: head
+  rotation_order: YXZ
+  centre: {in_frame: thorax, offset: [0.37306, 0.0, -0.02124], at: C7, scale: [C7, CLAV]}
+- name: shoulder_l
+  parent: lumbosacral
+  segment: upperarm_l
+  rotation_order: YXZ
+  centre: {in_frame: thorax, offset: [0.03319, -0.06143, -0.30535], at: LSHO, scale: [C7, CLAV]}
+- name: elbow_l
+  parent: shoulder_l
+  segment: forearm_l
+  rotation_order: YXZ
+  centre:
+    in_frame: upperarm_l
+    offset: [0.04198, -0.24076, 0.03991]
+    at: LELB
+    scale: [C7, CLAV]
+- name: wrist_l
+  parent: elbow_l
+  segment: hand_l
+  rotation_order: YXZ
+  centre:
+    in_frame: forearm_l
+    offset: [0.0, 0.12247, 0.0098]
+    at: {midpoint: [LWRA, LWRB]}
+    scale: [C7, CLAV]
+- name: shoulder_r
+  parent: lumbosacral
+  segment: upperarm_r
+  rotation_order: YXZ
+  centre: {in_frame: thorax, offset: [0.03319, 0.06143, -0.30535], at: RSHO, scale: [C7, CLAV]}
+- name: elbow_r
+  parent: shoulder_r
+  segment: forearm_r
+  rotation_order: YXZ
+  centre: {in_frame: upperarm_r, offset: [0.04198, 0.24076, 0.03991], at: RELB, scale: [C7, CLAV]}
+- name: wrist_r
+  parent: elbow_r
+  segment: hand_r
+  rotation_order: YXZ
+  centre:
+    in_frame: forearm_r
+    offset: [0.0, -0.12247, 0.0098]
+    at: {midpoint: [RWRA, RWRB]}
+    scale: [C7, CLAV]
+- name: hip_l
+  parent: root
+  segment: thigh_l
+  rotation_order: YXZ
+  centre: {in_frame: pelvis, offset: [0.17257, 0.36957, -0.32896], scale: [LASI, RASI]}
+- name: knee_l
+  parent: hip_l
+  segment: shank_l
+  rotation_order: YXZ
+  centre: {in_frame: thigh_l, offset: [0.22678, -0.13166, 0.11399], at: LKNE, scale: [LASI, RASI]}
+- name: ankle_l
+  parent: knee_l
+  segment: foot_l
+  rotation_order: YXZ
+  centre: {in_frame: shank_l, offset: [0.18222, -0.07401, 0.04427], at: LANK, scale: [LASI, RASI]}
+- name: hip_r
+  parent: root
+  segment: thigh_r
+  rotation_order: YXZ
+  centre: {in_frame: pelvis, offset: [0.17257, -0.36957, -0.32896], scale: [LASI, RASI]}
+- name: knee_r
+  parent: hip_r
+  segment: shank_r
+  rotation_order: YXZ
+  centre: {in_frame: thigh_r, offset: [0.22678, 0.13166, 0.11399], at: RKNE, scale: [LASI, RASI]}
+- name: ankle_r
+  parent: knee_r
+  segment: foot_r
+  rotation_order: YXZ
+  centre: {in_frame: shank_r, offset: [0.18222, 0.07401, 0.04427], at: RANK, scale: [LASI, RASI]}

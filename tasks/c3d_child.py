@@ -157,15 +157,17 @@ def run(reader: str, path: str, out_dir: Path) -> int:
             meta, arrays = _read_py_c3d(path)
         else:
             meta, arrays = _read_ezc3d(path, tolerant=reader == "ezc3d-tolerant")
-    except MemoryError:
-        (out_dir / "error.json").write_text(json.dumps({"type": "MemoryError", "message": ""}))
-        return EXIT_MEMORY
     except Exception as exc:  # the reader's refusal, reported as data to the parent
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         (out_dir / "error.json").write_text(
             json.dumps({"type": type(exc).__name__, "message": message[:2000]})
         )
-        return EXIT_REFUSED
+        # A C++ std::bad_alloc or a shared library that cannot be mapped means the
+        # memory bound was hit, not that the file was judged malformed.
+        out_of_memory = isinstance(exc, MemoryError) or any(
+            s in message for s in ("bad_alloc", "failed to map segment", "Cannot allocate memory")
+        )
+        return EXIT_MEMORY if out_of_memory else EXIT_REFUSED
     np.savez(out_dir / "arrays.npz", **arrays)
     (out_dir / "meta.json").write_text(json.dumps(meta))
     return EXIT_OK

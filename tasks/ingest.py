@@ -134,7 +134,12 @@ def parse_isolated(
             name = signal.Signals(-rc).name if -rc in signal.valid_signals() else str(-rc)
             raise C3DReaderCrash(path, f"{reader} reader process killed by signal {name}")
         if rc == 3:
-            raise C3DReaderMemory(path, f"{reader} exceeded its memory bound of {memory_bytes} bytes")
+            detail = json.loads((out / "error.json").read_text()) if (out / "error.json").exists() else {}
+            raise C3DReaderMemory(
+                path,
+                f"{reader} exceeded its memory bound of {memory_bytes} bytes"
+                + (f" ({detail['type']}: {detail['message']})" if detail else ""),
+            )
         if rc != 0:
             err_file = out / "error.json"
             if err_file.exists():
@@ -301,9 +306,12 @@ def infer_unit_scale(points: np.ndarray) -> tuple[str, float] | None:
     if not sizes:
         return None
     size = float(np.median(sizes))
-    if size > 100.0:
+    # Thresholds near the geometric means of the spans a 1-3 m body gives in each unit
+    # (m: 1-3, cm: 100-300, mm: 1000-3000). Data spanning under 0.5 m in mm (a hand
+    # alone) would be taken for cm: such files must declare POINT:UNITS.
+    if size > 500.0:
         return "mm", 1e-3
-    if size > 10.0:
+    if size > 30.0:
         return "cm", 1e-2
     return "m", 1.0
 

@@ -1,0 +1,37 @@
+"""The demo: generate a ballet session, archive it on Prefect's embedded server."""
+
+from __future__ import annotations
+
+import shutil
+import sys
+from pathlib import Path
+
+from flows.ingest import ingest_files
+
+
+def run_demo(out: Path, *, seed: int = 2003, n_trials: int = 9) -> int:
+    """Write a synthetic session into ``out/inbox`` and ingest it into ``out/archive``.
+
+    The folder is rebuilt from scratch on each run so that the demo always shows a
+    first ingest. Returns the process exit code.
+    """
+    from synthetic.session import write_session
+
+    out = out.resolve()
+    if out.exists():
+        shutil.rmtree(out)
+    inbox = out / "inbox"
+    inbox.mkdir(parents=True)
+    print(f"generating a ballet session (seed {seed}, 1 static + {n_trials} dynamic trials) ...", file=sys.stderr)
+    session = write_session(inbox, seed=seed, n_trials=n_trials)
+    results = ingest_files(paths=[str(inbox)], archive_root=str(out / "archive"))
+    from flows.cli import _print_table
+
+    _print_table(results)
+    print(f"\nsession generated:  {session}")
+    print(f"ground truth:       {session / 'truth'}")
+    print(f"archive:            {out / 'archive'}")
+    for r in results:
+        if r["status"] == "archived":
+            print(f"  {r['capture_id']}: {out / 'archive' / 'captures' / r['capture_id']}")
+    return 0 if all(r["status"] == "archived" for r in results) else 1

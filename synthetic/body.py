@@ -52,7 +52,7 @@ _JOINTS_LEFT: tuple[tuple, ...] = (
     ("shoulder_l", "sternoclavicular_l", "upperarm_l", "YXZ", (-0.01, 0.175, 1.32), 0.045, "elbow_l"),
     ("elbow_l", "shoulder_l", "forearm_l", "YXZ", (-0.01, 0.185, 1.02), 0.035, "wrist_l"),
     ("wrist_l", "elbow_l", "hand_l", "YXZ", (-0.01, 0.185, 0.77), 0.03, "hand_end_l"),
-    ("hip_l", "root", "thigh_l", "YXZ", (0.02, 0.085, 0.88), 0.065, "knee_l"),
+    ("hip_l", "root", "thigh_l", "YXZ", (0.0, 0.085, 0.88), 0.065, "knee_l"),
     ("knee_l", "hip_l", "shank_l", "YXZ", (0.0, 0.085, 0.475), 0.045, "ankle_l"),
     ("ankle_l", "knee_l", "foot_l", "YXZ", (0.0, 0.085, 0.075), 0.04, "toe_end_l"),
 )

@@ -36,6 +36,10 @@ def write_c3d(
     data = np.ones((4, n_markers, n_frames))
     data[:3] = mm.transpose(2, 1, 0)
     c3d["data"]["points"] = data
+    # Residual 0 (valid, no residual computed) or -1 (invalid); ezc3d does not derive
+    # the flag from NaN by itself, and positive residuals do not survive its encoding.
+    residuals = np.where(missing.T, -1.0, 0.0)[None, :, :]
+    c3d["data"]["meta_points"]["residuals"] = residuals
     c3d.add_parameter("SUBJECTS", "USED", [1])
     c3d.add_parameter("SUBJECTS", "NAMES", [subject])
     c3d.add_parameter("SUBJECTS", "MARKER_SETS", [markerset])

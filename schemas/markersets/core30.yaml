@@ -224,29 +224,29 @@ joints:
   parent: root
   segment: thigh_l
   rotation_order: YXZ
-  centre: {in_frame: pelvis, offset: [0.17257, 0.36957, -0.32896], scale: [LASI, RASI]}
+  centre: {in_frame: pelvis, offset: [0.08629, 0.36957, -0.33975], scale: [LASI, RASI]}
 - name: knee_l
   parent: hip_l
   segment: shank_l
   rotation_order: YXZ
-  centre: {in_frame: thigh_l, offset: [0.16294, -0.20546, 0.11399], at: LKNE, scale: [LASI, RASI]}
+  centre: {in_frame: thigh_l, offset: [0.16695, -0.2063, 0.10643], at: LKNE, scale: [LASI, RASI]}
 - name: ankle_l
   parent: knee_l
   segment: foot_l
   rotation_order: YXZ
-  centre: {in_frame: shank_l, offset: [0.12965, -0.1479, 0.04427], at: LANK, scale: [LASI, RASI]}
+  centre: {in_frame: shank_l, offset: [0.12884, -0.1486, 0.04427], at: LANK, scale: [LASI, RASI]}
 - name: hip_r
   parent: root
   segment: thigh_r
   rotation_order: YXZ
-  centre: {in_frame: pelvis, offset: [0.17257, -0.36957, -0.32896], scale: [LASI, RASI]}
+  centre: {in_frame: pelvis, offset: [0.08629, -0.36957, -0.33975], scale: [LASI, RASI]}
 - name: knee_r
   parent: hip_r
   segment: shank_r
   rotation_order: YXZ
-  centre: {in_frame: thigh_r, offset: [0.16294, 0.20546, 0.11399], at: RKNE, scale: [LASI, RASI]}
+  centre: {in_frame: thigh_r, offset: [0.16695, 0.2063, 0.10643], at: RKNE, scale: [LASI, RASI]}
 - name: ankle_r
   parent: knee_r
   segment: foot_r
   rotation_order: YXZ
-  centre: {in_frame: shank_r, offset: [0.12965, 0.1479, 0.04427], at: RANK, scale: [LASI, RASI]}
+  centre: {in_frame: shank_r, offset: [0.12884, 0.1486, 0.04427], at: RANK, scale: [LASI, RASI]}

@@ -393,7 +393,7 @@ joints:
   parent: root
   segment: thigh_l
   rotation_order: YXZ
-  centre: {in_frame: pelvis, offset: [0.17257, 0.36957, -0.32896], scale: [LASI, RASI]}
+  centre: {in_frame: pelvis, offset: [0.08629, 0.36957, -0.33975], scale: [LASI, RASI]}
 - name: knee_l
   parent: hip_l
   segment: shank_l
@@ -408,7 +408,7 @@ joints:
   parent: root
   segment: thigh_r
   rotation_order: YXZ
-  centre: {in_frame: pelvis, offset: [0.17257, -0.36957, -0.32896], scale: [LASI, RASI]}
+  centre: {in_frame: pelvis, offset: [0.08629, -0.36957, -0.33975], scale: [LASI, RASI]}
 - name: knee_r
   parent: hip_r
   segment: shank_r

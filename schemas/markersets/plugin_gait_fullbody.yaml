@@ -248,12 +248,12 @@ joints:
   parent: root
   segment: thigh_l
   rotation_order: YXZ
-  centre: {in_frame: pelvis, offset: [0.17257, 0.36957, -0.32896], scale: [LASI, RASI]}
+  centre: {in_frame: pelvis, offset: [0.08629, 0.36957, -0.33975], scale: [LASI, RASI]}
 - name: knee_l
   parent: hip_l
   segment: shank_l
   rotation_order: YXZ
-  centre: {in_frame: thigh_l, offset: [0.22678, -0.13166, 0.11399], at: LKNE, scale: [LASI, RASI]}
+  centre: {in_frame: thigh_l, offset: [0.25617, -0.06934, 0.10643], at: LKNE, scale: [LASI, RASI]}
 - name: ankle_l
   parent: knee_l
   segment: foot_l
@@ -263,12 +263,12 @@ joints:
   parent: root
   segment: thigh_r
   rotation_order: YXZ
-  centre: {in_frame: pelvis, offset: [0.17257, -0.36957, -0.32896], scale: [LASI, RASI]}
+  centre: {in_frame: pelvis, offset: [0.08629, -0.36957, -0.33975], scale: [LASI, RASI]}
 - name: knee_r
   parent: hip_r
   segment: shank_r
   rotation_order: YXZ
-  centre: {in_frame: thigh_r, offset: [0.22678, 0.13166, 0.11399], at: RKNE, scale: [LASI, RASI]}
+  centre: {in_frame: thigh_r, offset: [0.25617, 0.06934, 0.10643], at: RKNE, scale: [LASI, RASI]}
 - name: ankle_r
   parent: knee_r
   segment: foot_r

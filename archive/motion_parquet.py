@@ -1,0 +1,345 @@
+"""The Parquet motion archive: write and read ``markers``, ``joints``, ``skeleton`` and
+``quality`` tables (schemas and data contract in :mod:`schemas.tables`).
+
+Files are written with zstd (level 9), names, frames and times dictionary-encoded,
+floats plain (byte-stream-split measured larger on converted C3D coordinates), and the
+file-level key-value metadata every Parquet reader sees: ``provenance`` (JSON),
+``schema_version`` and the units, rate and first frame. Each file is written to a
+temporary name in its directory and renamed into place, so a reader never sees half a
+file. The reader returns the carriers the writer was given.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from schemas.capture import Capture
+from schemas.conventions import LENGTH_UNIT, QUATERNION_ORDER, TIME_UNIT
+from schemas.motion import MotionResult, Skeleton
+from schemas.tables import JOINTS, MARKERS, QUALITY, SCHEMA_VERSION, SKELETON, MarkerSamples
+
+FILE_NAMES = {
+    "markers": "markers.parquet",
+    "joints": "joints.parquet",
+    "skeleton": "skeleton.parquet",
+    "quality": "quality.parquet",
+}
+COMPRESSION = "zstd"
+COMPRESSION_LEVEL = 9
+_DICTIONARY_COLUMNS = ["point", "joint", "parent", "rotation_order", "frame", "time"]
+
+
+@dataclass(frozen=True)
+class MotionArchive:
+    """What one archive directory holds, as carriers.
+
+    markers and motion are None when the directory has no such tables; provenance is
+    the dict stored in the files; schema_version the version they were written with.
+    """
+
+    markers: MarkerSamples | None
+    motion: MotionResult | None
+    provenance: dict[str, Any]
+    schema_version: str
+
+
+def marker_samples_from_capture(
+    capture: Capture, positions: np.ndarray | None = None, origin: np.ndarray | None = None
+) -> MarkerSamples:
+    """The capture's markers (model outputs such as angles dropped: they are not in metres).
+
+    positions ``(F, P, 3)`` metres and origin uint8 ``(F, P)`` default to the capture's;
+    pass the gap-filled ones (``tasks.gapfill.fill_gaps``) to archive what was filled,
+    with the same point columns as the capture.
+    """
+    keep = capture.marker_indices
+    pos = capture.positions if positions is None else positions
+    org = capture.origin if origin is None else origin
+    return MarkerSamples(
+        labels=tuple(capture.labels[i] for i in keep),
+        positions=np.ascontiguousarray(pos[:, keep], dtype=np.float64),
+        origin=np.ascontiguousarray(org[:, keep], dtype=np.uint8),
+        residuals=np.ascontiguousarray(capture.residuals[:, keep], dtype=np.float32),
+        rate=float(capture.rate),
+        first_frame=int(capture.first_frame),
+    )
+
+
+# -- tables -------------------------------------------------------------------------
+def _names(labels: tuple[str, ...] | list[str], n_frames: int) -> pa.DictionaryArray:
+    """Frame-major name column: the labels repeated once per frame."""
+    indices = np.tile(np.arange(len(labels), dtype=np.int32), n_frames)
+    return pa.DictionaryArray.from_arrays(indices, pa.array(list(labels), pa.string()))
+
+
+def _frame_time(n_frames: int, n_per_frame: int, rate: float) -> tuple[np.ndarray, np.ndarray]:
+    frame = np.repeat(np.arange(n_frames, dtype=np.int32), n_per_frame)
+    return frame, frame / rate
+
+
+def _metadata(table: str, rate: float, first_frame: int, provenance: dict[str, Any], **extra: str) -> dict[str, str]:
+    meta = {
+        "provenance": json.dumps(provenance, sort_keys=True, allow_nan=False),
+        "schema_version": SCHEMA_VERSION,
+        "table": table,
+        "rate": repr(float(rate)),
+        "first_frame": str(int(first_frame)),
+        "length_unit": LENGTH_UNIT,
+        "time_unit": TIME_UNIT,
+        "frame": "lab",
+        "quaternion_order": QUATERNION_ORDER,
+    }
+    meta.update(extra)
+    return meta
+
+
+def markers_table(markers: MarkerSamples, provenance: dict[str, Any]) -> pa.Table:
+    """One row per (frame, point), frame-major, with the file metadata attached."""
+    f, p = markers.n_frames, markers.n_points
+    frame, time = _frame_time(f, p, markers.rate)
+    xyz = markers.positions.reshape(-1, 3)
+    columns = [
+        frame, time, _names(markers.labels, f),
+        xyz[:, 0], xyz[:, 1], xyz[:, 2],
+        markers.residuals.reshape(-1).astype(np.float32),
+        markers.origin.reshape(-1),
+    ]
+    meta = _metadata("markers", markers.rate, markers.first_frame, provenance, names=json.dumps(list(markers.labels)))
+    return pa.Table.from_arrays(columns, schema=MARKERS.with_metadata(meta))
+
+
+def joints_table(motion: MotionResult, provenance: dict[str, Any]) -> pa.Table:
+    """One row per (frame, joint), frame-major. The root's ``tx, ty, tz`` hold
+    ``root_translation`` (its translation relative to the lab, its parent)."""
+    f, j = motion.n_frames, motion.skeleton.n_joints
+    frame, time = _frame_time(f, j, motion.rate)
+    xyz = motion.world_positions.reshape(-1, 3)
+    quat = motion.local_rotations.reshape(-1, 4)
+    euler = motion.euler_deg.reshape(-1, 3)
+    local = np.array(motion.local_translations, dtype=np.float64)
+    local[:, 0] = motion.root_translation
+    local = local.reshape(-1, 3)
+    columns = [frame, time, _names(motion.skeleton.joint_names, f)]
+    columns += [xyz[:, k] for k in range(3)] + [quat[:, k] for k in range(4)]
+    columns += [euler[:, k] for k in range(3)] + [local[:, k] for k in range(3)]
+    columns += [motion.euler_singular.reshape(-1).astype(bool), motion.joint_origin.reshape(-1)]
+    meta = _metadata(
+        "joints", motion.rate, motion.first_frame, provenance,
+        names=json.dumps(list(motion.skeleton.joint_names)),
+        motion_parameters=json.dumps(motion.parameters, sort_keys=True),
+    )
+    return pa.Table.from_arrays(columns, schema=JOINTS.with_metadata(meta))
+
+
+def skeleton_table(skeleton: Skeleton, provenance: dict[str, Any], rate: float, first_frame: int) -> pa.Table:
+    """One row per joint in index order; the root's parent is null."""
+    names = list(skeleton.joint_names)
+    parent_idx = pa.array([int(i) if i >= 0 else None for i in skeleton.parents], pa.int32())
+    orders = sorted(set(skeleton.rotation_orders))
+    columns = [
+        pa.DictionaryArray.from_arrays(pa.array(np.arange(len(names), dtype=np.int32)), pa.array(names, pa.string())),
+        pa.DictionaryArray.from_arrays(parent_idx, pa.array(names, pa.string())),
+        skeleton.offsets[:, 0], skeleton.offsets[:, 1], skeleton.offsets[:, 2],
+        pa.DictionaryArray.from_arrays(
+            pa.array([orders.index(o) for o in skeleton.rotation_orders], pa.int32()), pa.array(orders, pa.string())
+        ),
+        np.asarray(skeleton.segment_lengths, dtype=np.float64),
+    ]
+    meta = _metadata("skeleton", rate, first_frame, provenance, markerset=skeleton.markerset)
+    return pa.Table.from_arrays(columns, schema=SKELETON.with_metadata(meta))
+
+
+def quality_table(motion: MotionResult, provenance: dict[str, Any]) -> pa.Table:
+    """One row per frame: how well the solved skeleton fits the markers."""
+    frame, time = _frame_time(motion.n_frames, 1, motion.rate)
+    hip, shoulder = motion.hip_displacement, motion.shoulder_displacement
+    columns = [
+        frame, time, motion.marker_rms, motion.bone_length_deviation,
+        hip[:, 0], hip[:, 1], shoulder[:, 0], shoulder[:, 1],
+    ]
+    meta = _metadata("quality", motion.rate, motion.first_frame, provenance)
+    return pa.Table.from_arrays([np.asarray(c) for c in columns], schema=QUALITY.with_metadata(meta))
+
+
+# -- files --------------------------------------------------------------------------
+def write_table(table: pa.Table, path: Path) -> Path:
+    """Write one archive table to ``path`` (zstd, dictionary names) through a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    names = set(table.column_names)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".parquet")
+    os.close(fd)
+    try:
+        pq.write_table(
+            table,
+            tmp,
+            compression=COMPRESSION,
+            compression_level=COMPRESSION_LEVEL,
+            use_dictionary=[c for c in _DICTIONARY_COLUMNS if c in names],
+            write_statistics=True,
+        )
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_motion_archive(
+    directory: Path,
+    *,
+    provenance: dict[str, Any],
+    markers: MarkerSamples | None = None,
+    motion: MotionResult | None = None,
+) -> dict[str, Path]:
+    """Write the tables that apply under ``directory``; returns ``{table: path}``.
+
+    ``markers`` gives ``markers.parquet``; ``motion`` gives ``joints``, ``skeleton`` and
+    ``quality``. The same provenance goes into every file.
+    """
+    directory = Path(directory)
+    out: dict[str, Path] = {}
+    if markers is not None:
+        out["markers"] = write_table(markers_table(markers, provenance), directory / FILE_NAMES["markers"])
+    if motion is not None:
+        tables = {
+            "joints": joints_table(motion, provenance),
+            "skeleton": skeleton_table(motion.skeleton, provenance, motion.rate, motion.first_frame),
+            "quality": quality_table(motion, provenance),
+        }
+        for name, table in tables.items():
+            out[name] = write_table(table, directory / FILE_NAMES[name])
+    return out
+
+
+def read_file_metadata(path: Path) -> dict[str, str]:
+    """The file-level key-value metadata of one archive file, as text."""
+    raw = pq.read_metadata(path).metadata or {}
+    return {k.decode(): v.decode() for k, v in raw.items()}
+
+
+def _name_indices(column: pa.ChunkedArray, names: list[str]) -> np.ndarray:
+    lookup = {n: i for i, n in enumerate(names)}
+    parts = []
+    for chunk in column.chunks:
+        if pa.types.is_dictionary(chunk.type):
+            mapping = np.array([lookup[s] for s in chunk.dictionary.to_pylist()], dtype=np.int64)
+            parts.append(mapping[chunk.indices.to_numpy(zero_copy_only=False)])
+        else:
+            parts.append(np.array([lookup[s] for s in chunk.to_pylist()], dtype=np.int64))
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+
+def _grid(table: pa.Table, name_column: str, names: list[str], n_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row -> (frame, name index), checking every cell of the grid appears exactly once."""
+    frame = table.column("frame").to_numpy()
+    index = _name_indices(table.column(name_column), names)
+    cells = np.zeros((n_frames, len(names)), dtype=np.int64)
+    np.add.at(cells, (frame, index), 1)
+    if not (cells == 1).all():
+        raise ValueError(f"{name_column} table does not hold exactly one row per frame and name")
+    return frame, index
+
+
+def _scatter(table: pa.Table, columns: list[str], where: tuple[np.ndarray, np.ndarray], shape: tuple[int, int], dtype: Any) -> np.ndarray:
+    out = np.empty((*shape, len(columns)), dtype=dtype)
+    for k, c in enumerate(columns):
+        out[where[0], where[1], k] = table.column(c).to_numpy()
+    return out
+
+
+def read_markers(path: Path) -> MarkerSamples:
+    """``markers.parquet`` back as :class:`~schemas.tables.MarkerSamples`."""
+    table = pq.read_table(path)
+    meta = read_file_metadata(path)
+    labels = json.loads(meta["names"])
+    n_frames = int(table.column("frame").to_numpy().max()) + 1 if table.num_rows else 0
+    where = _grid(table, "point", labels, n_frames)
+    shape = (n_frames, len(labels))
+    return MarkerSamples(
+        labels=tuple(labels),
+        positions=_scatter(table, ["x", "y", "z"], where, shape, np.float64),
+        origin=_scatter(table, ["origin"], where, shape, np.uint8)[..., 0],
+        residuals=_scatter(table, ["residual"], where, shape, np.float32)[..., 0],
+        rate=float(meta["rate"]),
+        first_frame=int(meta["first_frame"]),
+    )
+
+
+def read_skeleton(path: Path) -> Skeleton:
+    """``skeleton.parquet`` back as :class:`~schemas.motion.Skeleton`."""
+    table = pq.read_table(path)
+    meta = read_file_metadata(path)
+    names = [str(s) for s in table.column("joint").to_pylist()]
+    parents = np.array([-1 if p is None else names.index(p) for p in table.column("parent").to_pylist()], dtype=np.int64)
+    offsets = np.stack([table.column(c).to_numpy() for c in ("offset_x", "offset_y", "offset_z")], axis=1)
+    return Skeleton(
+        joint_names=tuple(names),
+        parents=parents,
+        rotation_orders=tuple(str(s) for s in table.column("rotation_order").to_pylist()),
+        offsets=np.ascontiguousarray(offsets, dtype=np.float64),
+        segment_lengths=table.column("segment_length").to_numpy().astype(np.float64),
+        markerset=meta.get("markerset", ""),
+    )
+
+
+def read_motion(directory: Path) -> MotionResult:
+    """``joints``, ``skeleton`` and ``quality`` back as :class:`~schemas.motion.MotionResult`.
+
+    ``local_translations[:, 0]`` (ignored by FK) comes back as ``root_translation``.
+    """
+    directory = Path(directory)
+    skeleton = read_skeleton(directory / FILE_NAMES["skeleton"])
+    joints_path = directory / FILE_NAMES["joints"]
+    joints = pq.read_table(joints_path)
+    meta = read_file_metadata(joints_path)
+    names = list(skeleton.joint_names)
+    quality = pq.read_table(directory / FILE_NAMES["quality"])
+    n_frames = quality.num_rows
+    where = _grid(joints, "joint", names, n_frames)
+    shape = (n_frames, len(names))
+    local_t = _scatter(joints, ["tx", "ty", "tz"], where, shape, np.float64)
+    q = {c: quality.column(c).to_numpy() for c in quality.column_names}
+    return MotionResult(
+        skeleton=skeleton,
+        rate=float(meta["rate"]),
+        first_frame=int(meta["first_frame"]),
+        root_translation=np.ascontiguousarray(local_t[:, 0]),
+        local_rotations=_scatter(joints, ["qx", "qy", "qz", "qw"], where, shape, np.float64),
+        local_translations=local_t,
+        world_positions=_scatter(joints, ["x", "y", "z"], where, shape, np.float64),
+        euler_deg=_scatter(joints, ["e1", "e2", "e3"], where, shape, np.float64),
+        euler_singular=_scatter(joints, ["euler_singular"], where, shape, bool)[..., 0],
+        joint_origin=_scatter(joints, ["origin"], where, shape, np.uint8)[..., 0],
+        hip_displacement=np.stack([q["hip_displacement_left"], q["hip_displacement_right"]], axis=1),
+        shoulder_displacement=np.stack([q["shoulder_displacement_left"], q["shoulder_displacement_right"]], axis=1),
+        marker_rms=q["marker_rms"].astype(np.float64),
+        bone_length_deviation=q["bone_length_deviation"].astype(np.float64),
+        parameters=json.loads(meta.get("motion_parameters", "{}")),
+    )
+
+
+def read_motion_archive(directory: Path) -> MotionArchive:
+    """Every table present under ``directory``, as carriers, with the stored provenance."""
+    directory = Path(directory)
+    present = {name: directory / file for name, file in FILE_NAMES.items() if (directory / file).is_file()}
+    if not present:
+        raise FileNotFoundError(f"no archive tables under {directory}")
+    meta = read_file_metadata(next(iter(present.values())))
+    markers = read_markers(present["markers"]) if "markers" in present else None
+    motion = read_motion(directory) if "joints" in present else None
+    return MotionArchive(
+        markers=markers,
+        motion=motion,
+        provenance=json.loads(meta["provenance"]),
+        schema_version=meta["schema_version"],
+    )

@@ -261,8 +261,11 @@ def developpe(
         full.set_hip(side, abduction=angle_deg - tilt, external=ext)
     full.level_support_leg(other, HIP_TURNOUT)
     full.set_knee(side, 0.0)
-    full.set_spine(flexion=-0.3 * tilt if direction == "devant" else 0.0,
-                   side_bend=-SIDE_SIGN[side] * 0.4 * tilt if direction != "devant" else 0.0)
+    # The trunk takes back most of the pelvic tilt, leaning a little away from the leg.
+    if direction == "devant":
+        full.set_spine(flexion=0.7 * tilt)
+    else:
+        full.set_spine(side_bend=SIDE_SIGN[side] * 0.7 * tilt)
     reached = tl.end + 1.2 * tempo
     tl.key(1.2 * tempo, full)
     tl.hold(1.0 * tempo)

@@ -52,23 +52,27 @@ class OcclusionOptions:
     dropout_probability: float = 0.005
 
 
+def _dot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return np.einsum("...k,...k->...", u, v)
+
+
 def _segment_distance(p1: np.ndarray, q1: np.ndarray, p2: np.ndarray, q2: np.ndarray) -> np.ndarray:
     """Shortest distance between segments p1-q1 and p2-q2 (broadcast ``(..., 3)``)."""
-    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
-    a = np.sum(d1 * d1, axis=-1)
-    e = np.sum(d2 * d2, axis=-1)
-    f = np.sum(d2 * r, axis=-1)
-    c = np.sum(d1 * r, axis=-1)
-    b = np.sum(d1 * d2, axis=-1)
+    d1, d2 = q1 - p1, q2 - p2
+    r = p1 - p2
+    a = _dot(d1, d1)
+    e = _dot(d2, d2)
+    f = _dot(d2, r)
+    c = _dot(d1, r)
+    b = _dot(d1, d2)
     denom = a * e - b * b
-    safe = np.where(denom > 1e-12, denom, 1.0)
-    s = np.where(denom > 1e-12, np.clip((b * f - c * e) / safe, 0.0, 1.0), 0.0)
+    parallel = denom <= 1e-12 * a * e
+    s = np.where(parallel, 0.0, np.clip((b * f - c * e) / np.where(parallel, 1.0, denom), 0.0, 1.0))
     t = (b * s + f) / e
-    low, high = t < 0.0, t > 1.0
-    s = np.where(low, np.clip(-c / a, 0.0, 1.0), np.where(high, np.clip((b - c) / a, 0.0, 1.0), s))
+    s = np.where(t < 0.0, np.clip(-c / a, 0.0, 1.0), np.where(t > 1.0, np.clip((b - c) / a, 0.0, 1.0), s))
     t = np.clip(t, 0.0, 1.0)
-    gap = (p1 + d1 * s[..., None]) - (p2 + d2 * t[..., None])
-    return np.linalg.norm(gap, axis=-1)
+    gap = r + d1 * s[..., None] - d2 * t[..., None]
+    return np.sqrt(_dot(gap, gap))
 
 
 def _neighbour_mask(marker_segments: np.ndarray) -> np.ndarray:
@@ -140,10 +144,23 @@ def camera_visibility(
         # Start 1 cm off the skin so the marker's own neighbourhood is no obstacle.
         p1 = m[f_idx, m_idx] + 0.01 * sight_unit[f_idx, m_idx, c_idx]
         q1 = cams[c_idx]
-        seg_a = starts[lo:hi][:, occluders][f_idx]
-        seg_b = ends[lo:hi][:, occluders][f_idx]
-        dist = _segment_distance(p1[:, None, :], q1[:, None, :], seg_a, seg_b)
-        blocked = ((dist < radii[None, :]) & may_hide[m_idx]).any(axis=-1)
+        seg_a = starts[lo:hi][:, occluders]
+        seg_b = ends[lo:hi][:, occluders]
+        # Cheap first pass: the capsule's bounding sphere against the line of sight.
+        centre = 0.5 * (seg_a + seg_b)[f_idx]
+        reach = 0.5 * np.linalg.norm(seg_b - seg_a, axis=-1)[f_idx] + radii[None, :]
+        ray = (q1 - p1)[:, None, :]
+        w = centre - p1[:, None, :]
+        along = np.clip(_dot(w, ray) / _dot(ray, ray), 0.0, 1.0)
+        off = w - ray * along[..., None]
+        near = (_dot(off, off) < reach * reach) & may_hide[m_idx]
+        pair, occ = np.nonzero(near)
+        dist = _segment_distance(
+            p1[pair], q1[pair], seg_a[f_idx[pair], occ], seg_b[f_idx[pair], occ]
+        )
+        hit = np.zeros(len(f_idx), dtype=bool)
+        np.logical_or.at(hit, pair[dist < radii[occ]], True)
+        blocked = hit
         seen = np.zeros(facing.shape, dtype=bool)
         seen[f_idx, m_idx, c_idx] = ~blocked
         counts[lo:hi] = seen.sum(axis=-1)

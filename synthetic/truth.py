@@ -83,24 +83,36 @@ def _block(
     }
 
 
+def _dictionary(values: np.ndarray, arrow_type: pa.DataType) -> pa.DictionaryArray:
+    """Dictionary-encode strings with the dictionary in order of first appearance."""
+    uniques, first, codes = np.unique(values.astype(str), return_index=True, return_inverse=True)
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return pa.DictionaryArray.from_arrays(
+        pa.array(rank[codes].astype(np.int64)).cast(arrow_type.index_type),
+        pa.array(uniques[order].tolist(), pa.string()),
+    )
+
+
 def truth_table(blocks: list[dict[str, np.ndarray]]) -> pa.Table:
     """Concatenate row blocks into a table with ``TRUTH_SCHEMA``."""
     xyz = np.concatenate([b["xyz"] for b in blocks])
     q = np.concatenate([b["q"] for b in blocks])
-    visible: list[bool | None] = []
-    for b in blocks:
-        n = len(b["frame"])
-        visible.extend([None] * n if b["visible"] is None else b["visible"].tolist())
+    visible = np.concatenate(
+        [np.zeros(len(b["frame"]), bool) if b["visible"] is None else b["visible"] for b in blocks]
+    )
+    no_visibility = np.concatenate([np.full(len(b["frame"]), b["visible"] is None) for b in blocks])
     kinds = np.concatenate([b["kind"] for b in blocks])
     names = np.concatenate([b["name"] for b in blocks])
     columns = [
         pa.array(np.concatenate([b["frame"] for b in blocks]), pa.int32()),
         pa.array(np.concatenate([b["time"] for b in blocks]), pa.float64()),
-        pa.array(kinds.tolist(), pa.string()).dictionary_encode().cast(TRUTH_SCHEMA.field("kind").type),
-        pa.array(names.tolist(), pa.string()).dictionary_encode().cast(TRUTH_SCHEMA.field("name").type),
+        _dictionary(kinds, TRUTH_SCHEMA.field("kind").type),
+        _dictionary(names, TRUTH_SCHEMA.field("name").type),
         *(pa.array(xyz[:, i]) for i in range(3)),
         *(pa.array(q[:, i]) for i in range(4)),
-        pa.array(visible, pa.bool_()),
+        pa.array(visible, pa.bool_(), mask=no_visibility),
     ]
     return pa.Table.from_arrays(columns, schema=TRUTH_SCHEMA)
 

@@ -35,6 +35,7 @@ from schemas.hashing import sha256_of_file
 ALGORITHM_VERSION = "1.0.0"
 
 DEFAULT_TIMEOUT_S = 60.0
+CHILD_MODULE = "tasks.c3d_child"
 DEFAULT_MEMORY_BYTES = 4 * 1024**3
 # A reader may need several times the file's size (float64 copies of float32 data).
 MEMORY_BYTES_PER_FILE_BYTE = 40
@@ -116,7 +117,7 @@ def parse_isolated(
         memory_bytes = DEFAULT_MEMORY_BYTES + MEMORY_BYTES_PER_FILE_BYTE * path.stat().st_size
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
     with tempfile.TemporaryDirectory(prefix="mocap-c3d-") as tmp:
-        cmd = [sys.executable, "-m", "tasks.c3d_child", reader, str(path), tmp]
+        cmd = [sys.executable, "-m", CHILD_MODULE, reader, str(path), tmp]
         try:
             proc = subprocess.run(
                 cmd,

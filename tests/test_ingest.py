@@ -122,12 +122,24 @@ def test_not_a_c3d_is_a_typed_error_naming_the_file(tmp_path):
 # --- child-process bounds --------------------------------------------------------------
 
 
-def test_reader_crash_by_signal_is_a_typed_error():
-    """ezc3d in tolerant mode dies by SIGSEGV on this file; the caller survives."""
-    bad = shared_c3d_dir() / "c3d-org" / "bad_parameter_section.c3d"
+def test_reader_killed_by_a_signal_is_a_typed_error(monkeypatch):
+    """A reader process that dies by SIGSEGV becomes a typed error; the caller survives."""
+    monkeypatch.setattr("tasks.ingest.CHILD_MODULE", "tests.crashing_child")
+    path = shared_c3d_dir() / "cmu" / "cmu_85_02.c3d"
     with pytest.raises(C3DReaderCrash, match="SIGSEGV") as info:
-        parse_isolated(bad, "ezc3d-tolerant", memory_bytes=64 * 1024**3)
+        parse_isolated(path, "ezc3d")
+    assert str(path) in str(info.value)
+
+
+def test_tolerant_ezc3d_on_a_corrupt_parameter_section_is_stopped_by_the_memory_bound():
+    """Unbounded, ezc3d's tolerant mode fills about 12 GB and dies by SIGSEGV on this
+    file; under the default bound it is refused with a typed memory error within seconds."""
+    bad = shared_c3d_dir() / "c3d-org" / "bad_parameter_section.c3d"
+    with pytest.raises(C3DReaderMemory, match="bad_alloc") as info:
+        parse_isolated(bad, "ezc3d-tolerant")
     assert str(bad) in str(info.value)
+    with pytest.raises(C3DReaderMemory):
+        read_c3d(bad, tolerant=True)
 
 
 def test_reader_timeout_is_a_typed_error():

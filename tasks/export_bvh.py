@@ -1,0 +1,250 @@
+"""BVH export: the solved skeleton and its motion as a Biovision hierarchy.
+
+What the file holds
+    * ``HIERARCHY``: one ``JOINT`` per skeleton joint, children in index order, with
+      ``OFFSET`` = the rest offset calibrated on the static trial, in the export unit
+      and axes; leaves end in an ``End Site`` a quarter of their own offset further on
+      (a nominal length so viewers draw the last bone).
+    * The root has ``OFFSET 0 0 0`` and ``Xposition Yposition Zposition`` channels
+      holding ``root_translation``: every common reader (Blender, bvhio, pybvh) takes
+      root position channels as absolute.
+    * Joints whose local translation varies over the trial (the hips in their capsule,
+      the shoulders) get position channels too. Their values are the full translation
+      in the parent's frame, i.e. they *replace* ``OFFSET`` (which still shows the rest
+      offset), as bvhio and Blender read them. This is exact; a reader that instead adds
+      the channels to ``OFFSET`` misplaces those joints by their rest offset.
+    * Rotation channels in each joint's declared order, mapped onto the export axes (a
+      rotation about lab ``z`` is a rotation about BVH ``Y``), in degrees, intrinsic
+      (the rotation is the product of the channels in the order listed). Angles are
+      made continuous: of the two Euler solutions of each rotation the one nearer the
+      previous frame is kept, then whole turns are unwrapped.
+    * ``Frame Time`` = 1 / rate; values ``%.6f``; ``\\n`` line endings.
+
+Axes and unit
+    The lab frame (Z up) is turned into BVH's Y up by :data:`LAB_TO_Y_UP`
+    (``X = x, Y = z, Z = -y``), a proper rotation. Lengths are centimetres by default
+    (``unit="m"`` or ``"mm"`` on request). Both are returned in :class:`BvhExport`
+    metadata for the archive.
+
+Samples BVH cannot carry
+    BVH has no per-sample flags. Unsolved joint samples (non-finite rotation or
+    translation) hold the last solved value (identity / rest offset before the first);
+    the metadata lists, per joint, the frame runs that were held or filled, with their
+    origin codes, so the archive says which BVH samples are not measurements.
+"""
+
+from __future__ import annotations
+
+import itertools
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from schemas.conventions import ORIGIN_MEASURED, ORIGIN_NAMES
+from schemas.motion import MotionResult
+
+ALGORITHM_VERSION: Final = "1.0.0"
+
+UNIT_SCALE: Final[dict[str, float]] = {"m": 1.0, "cm": 100.0, "mm": 1000.0}
+DEFAULT_UNIT: Final = "cm"
+# Lab (x forward, y left, z up) to Y up: X = x, Y = z, Z = -y. Rows are export axes.
+LAB_TO_Y_UP: Final = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+# A joint whose local translation leaves its rest offset by more than this (metres)
+# in any frame is given position channels.
+MOVING_JOINT_TOLERANCE: Final = 1e-9
+_AXES = "XYZ"
+
+
+@dataclass(frozen=True)
+class BvhExport:
+    """A BVH document and what the archive records about it.
+
+    text: the whole file (``\\n`` endings); metadata: unit, axes, frame time, channels
+    per joint, and the runs of samples that are not measurements.
+    """
+
+    text: str
+    metadata: dict[str, Any]
+
+    def encode(self) -> bytes:
+        return self.text.encode("ascii")
+
+
+def axis_mapping(lab_to_export: np.ndarray) -> tuple[list[int], np.ndarray]:
+    """For a signed permutation matrix: export axis index and sign of each lab axis."""
+    m = np.asarray(lab_to_export, dtype=np.float64)
+    if m.shape != (3, 3) or not np.allclose(np.abs(m).sum(axis=0), 1) or not np.isclose(np.linalg.det(m), 1):
+        raise ValueError("lab_to_export must be a rotation that maps each lab axis onto an export axis")
+    target = [int(np.argmax(np.abs(m[:, a]))) for a in range(3)]
+    sign = np.array([m[target[a], a] for a in range(3)])
+    return target, sign
+
+
+def export_rotation_order(order: str, lab_to_export: np.ndarray = LAB_TO_Y_UP) -> str:
+    """The declared lab-axis order (e.g. ``"ZXY"``) spelt with the export axes."""
+    target, _ = axis_mapping(lab_to_export)
+    return "".join(_AXES[target[_AXES.index(c)]] for c in order)
+
+
+def continuous_euler(rotations: Rotation, order: str, n_frames: int) -> np.ndarray:
+    """Intrinsic Tait-Bryan angles ``(n_frames, n, 3)`` degrees, continuous over frames.
+
+    ``rotations`` holds ``n_frames * n`` rotations, frame-major, all decomposed in
+    ``order``. Each rotation has two solutions, ``(a, b, c)`` and
+    ``(a + 180, 180 - b, c + 180)``; the branch nearer the previous frame is taken
+    (the choice does not depend on the previous branch, so it is a running parity),
+    then whole turns are unwrapped.
+    """
+    with warnings.catch_warnings():
+        # At gimbal lock scipy sets the third angle to zero: still an exact decomposition.
+        warnings.filterwarnings("ignore", "Gimbal lock detected", UserWarning)
+        first = rotations.as_euler(order, degrees=True).reshape(n_frames, -1, 3)
+    second = first * [1.0, -1.0, 1.0] + [180.0, 180.0, 180.0]
+    if n_frames < 2:
+        return first
+
+    def wrapped_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.abs((a - b + 180.0) % 360.0 - 180.0).sum(axis=-1)
+
+    same = wrapped_distance(first[1:], first[:-1])
+    cross = wrapped_distance(first[1:], second[:-1])
+    flip = np.concatenate([np.zeros((1, first.shape[1]), dtype=bool), cross < same])
+    use_second = (np.cumsum(flip, axis=0) % 2).astype(bool)
+    chosen = np.where(use_second[..., None], second, first)
+    return np.unwrap(chosen, period=360.0, axis=0)
+
+
+def _held(values: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """``values`` ``(F, k)`` with non-finite rows replaced by the last finite one."""
+    ok = np.isfinite(values).all(axis=1)
+    if ok.all():
+        return values
+    index = np.where(ok, np.arange(len(values)), -1)
+    np.maximum.accumulate(index, out=index)
+    out = np.where(index[:, None] >= 0, values[np.maximum(index, 0)], fallback)
+    return out
+
+
+def origin_runs(origin: np.ndarray) -> list[list[int]]:
+    """Runs ``[start_frame, length, code]`` of samples that are not ``ORIGIN_MEASURED``."""
+    runs = []
+    change = np.flatnonzero(np.diff(origin.astype(np.int16), prepend=-1, append=-1))
+    for start, stop in itertools.pairwise(change):
+        code = int(origin[start])
+        if code != ORIGIN_MEASURED:
+            runs.append([int(start), int(stop - start), code])
+    return runs
+
+
+def _depth_first(parents: np.ndarray) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for j in range(1, len(parents)):
+        children.setdefault(int(parents[j]), []).append(j)
+    order, stack = [], [0]
+    while stack:
+        j = stack.pop()
+        order.append(j)
+        stack.extend(reversed(children.get(j, [])))
+    return order
+
+
+def bvh_document(
+    motion: MotionResult,
+    *,
+    unit: str = DEFAULT_UNIT,
+    lab_to_export: np.ndarray = LAB_TO_Y_UP,
+) -> BvhExport:
+    """The BVH file of ``motion`` (module docstring: what it holds, axes, unit)."""
+    if unit not in UNIT_SCALE:
+        raise ValueError(f"unit must be one of {sorted(UNIT_SCALE)}, got {unit!r}")
+    if not motion.rate > 0:
+        raise ValueError("a BVH needs a positive frame rate")
+    scale = UNIT_SCALE[unit]
+    c = np.asarray(lab_to_export, dtype=np.float64)
+    axis_mapping(c)
+    sk = motion.skeleton
+    n_frames, n_joints = motion.n_frames, sk.n_joints
+    offsets = sk.offsets @ c.T * scale
+    local_t = motion.local_translations
+    deviation = np.abs(local_t - sk.offsets).max(axis=(0, 2)) if n_frames else np.zeros(n_joints)
+    moving = [j for j in range(1, n_joints) if deviation[j] > MOVING_JOINT_TOLERANCE]
+
+    columns: list[np.ndarray] = []
+    channels: dict[str, list[str]] = {}
+    lines = ["HIERARCHY"]
+    order = _depth_first(sk.parents)
+    depth = {0: 0}
+    children = {j: [k for k in range(n_joints) if sk.parents[k] == j] for j in range(n_joints)}
+    for j in order:
+        if j:
+            depth[j] = depth[int(sk.parents[j])] + 1
+        pad = "\t" * depth[j]
+        lines.append(f"{pad}{'ROOT' if j == 0 else 'JOINT'} {sk.joint_names[j]}")
+        lines.append(f"{pad}{{")
+        offset = np.zeros(3) if j == 0 else offsets[j]
+        lines.append(f"{pad}\tOFFSET {offset[0]:.6f} {offset[1]:.6f} {offset[2]:.6f}")
+        names: list[str] = []
+        if j == 0 or j in moving:
+            source = motion.root_translation if j == 0 else local_t[:, j]
+            translation = _held(np.asarray(source, dtype=np.float64), sk.offsets[j]) @ c.T * scale
+            columns.append(translation)
+            names += ["Xposition", "Yposition", "Zposition"]
+        bvh_order = export_rotation_order(sk.rotation_orders[j], c)
+        quats = _held(np.asarray(motion.local_rotations[:, j], dtype=np.float64), np.array([0.0, 0.0, 0.0, 1.0]))
+        matrices = c @ Rotation.from_quat(quats).as_matrix() @ c.T
+        columns.append(continuous_euler(Rotation.from_matrix(matrices), bvh_order, n_frames)[:, 0])
+        names += [f"{a}rotation" for a in bvh_order]
+        channels[sk.joint_names[j]] = names
+        lines.append(f"{pad}\tCHANNELS {len(names)} {' '.join(names)}")
+        if not children[j]:
+            own = offsets[j] if np.linalg.norm(offsets[j]) > 0 else np.array([0.0, 0.05 * scale, 0.0])
+            end = 0.25 * own
+            lines += [
+                f"{pad}\tEnd Site",
+                f"{pad}\t{{",
+                f"{pad}\t\tOFFSET {end[0]:.6f} {end[1]:.6f} {end[2]:.6f}",
+                f"{pad}\t}}",
+            ]
+            # Close this joint and every ancestor whose last child this branch ends.
+            k = j
+            while True:
+                lines.append("\t" * depth[k] + "}")
+                parent = int(sk.parents[k])
+                if parent < 0 or children[parent][-1] != k:
+                    break
+                k = parent
+    data = np.concatenate(columns, axis=1) if columns else np.zeros((n_frames, 0))
+    lines += ["MOTION", f"Frames: {n_frames}", f"Frame Time: {1.0 / motion.rate:.8f}"]
+    row = " ".join(["%.6f"] * data.shape[1])
+    lines += [row % tuple(values) for values in data.tolist()]
+    metadata = {
+        "format": "bvh",
+        "algorithm_version": ALGORITHM_VERSION,
+        "unit": unit,
+        "unit_per_metre": scale,
+        "axes": "Y up; X = lab x, Y = lab z, Z = -lab y",
+        "lab_to_export": c.tolist(),
+        "rotation": "intrinsic Euler angles in degrees, the channel order of each joint",
+        "frame_time": 1.0 / motion.rate,
+        "frames": n_frames,
+        "channels": channels,
+        "position_channel_joints": [sk.joint_names[j] for j in moving],
+        "position_channels_replace_offset": True,
+        "origin_codes": {str(k): v for k, v in ORIGIN_NAMES.items()},
+        "not_measured": {
+            sk.joint_names[j]: runs for j in range(n_joints) if (runs := origin_runs(motion.joint_origin[:, j]))
+        },
+    }
+    return BvhExport("\n".join(lines) + "\n", metadata)
+
+
+def write_bvh(motion: MotionResult, path: Path, **options: Any) -> dict[str, Any]:
+    """Write :func:`bvh_document` to ``path`` (bytes as written, ``\\n`` endings);
+    returns its metadata."""
+    document = bvh_document(motion, **options)
+    Path(path).write_bytes(document.encode())
+    return document.metadata

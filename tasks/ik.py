@@ -1,0 +1,404 @@
+"""Inverse kinematics for legs and arms, and the whole-body solve of one trial.
+
+Legs (arms): an analytic two-bone chain rooted at the ankle (wrist) with the hip
+(shoulder) as end effector. Bone lengths are the static trial's. The end effector is
+aimed at a target between two points: the femoral head as the thigh's marker cluster
+carries it (the point calibrated in the static trial, where it sits at the capsule) and
+the capsule point, fixed in the pelvis and following it. ``capsule_pull`` in [0, 1]
+says how far the capsule draws the target (its restoring force): 1 is the plain method
+that aims at the capsule alone, so the hip leaves it only when the leg cannot reach; 0
+trusts the thigh's markers fully. Where the thigh has fewer than three markers (sets
+without thigh or medial markers) the target is the capsule point. The distance from the
+solved hip to its capsule point is the hip displacement, per frame; the same for the
+shoulders.
+
+``solve_motion`` turns one trial's markers into a ``MotionResult``: joint centres and
+segment frames by the marker set's formulas (missing markers predicted from their
+segment's cluster), forward kinematics from the root with the calibrated offsets, each
+bone turned (by the smallest rotation, keeping the measured twist) to point at its
+child's measured or solved centre, the limbs by the IK above, Euler angles per joint,
+and per-frame quality. Metres, seconds, lab frame; pure numpy.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from schemas.capture import Capture
+from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_RIGID_LS
+from schemas.markerset import MarkerSet, load_markerset
+from schemas.motion import MotionResult
+from tasks.kinematics import ALGORITHM_VERSION as KINEMATICS_VERSION
+from tasks.kinematics import (
+    aim_segment,
+    euler_angles,
+    matrices_to_quaternions,
+    relative_rotations,
+)
+from tasks.skeleton import (
+    ALGORITHM_VERSION as SKELETON_VERSION,
+)
+from tasks.skeleton import (
+    HIP_CHAINS,
+    SHOULDER_CHAINS,
+    SOCKET_CHAINS,
+    SkeletonCalibration,
+    complete_markers,
+    measured_centres,
+    select_markers,
+    track_clusters,
+)
+
+ALGORITHM_VERSION = "1.0.0"
+
+# A child joint closer than this to its parent does not define a bone direction.
+MIN_BONE_LENGTH = 0.01
+
+
+def two_bone_ik(
+    root: np.ndarray,
+    target: np.ndarray,
+    pole: np.ndarray,
+    root_length: float,
+    end_length: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Analytic two-bone IK, frame by frame.
+
+    root ``(F, 3)`` the chain's fixed root (ankle); target ``(F, 3)`` where the end
+    effector (hip) should go; pole ``(F, 3)`` a point the middle joint (knee) bends
+    toward; root_length, end_length metres (root to middle, middle to end). Lab frame.
+    Returns middle ``(F, 3)``, end ``(F, 3)`` and the residual ``(F,)`` metres, the
+    distance by which the end effector misses the target (0 where it is reachable).
+    The bones keep their lengths exactly; the end lies on the line from the root to the
+    target, at the target's distance clamped to what the chain can reach.
+    """
+    root = np.asarray(root, dtype=np.float64)
+    to_target = np.asarray(target, dtype=np.float64) - root
+    distance = np.linalg.norm(to_target, axis=-1)
+    shortest = abs(root_length - end_length)
+    longest = root_length + end_length
+    reach = np.clip(distance, shortest, longest)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = to_target / distance[..., None]
+    end = root + u * reach[..., None]
+    # Law of cosines: the middle joint's projection on the root-end line and its height.
+    with np.errstate(invalid="ignore", divide="ignore"):
+        along = (root_length**2 - end_length**2 + reach**2) / (2.0 * reach)
+    height = np.sqrt(np.clip(root_length**2 - along**2, 0.0, None))
+    to_pole = np.asarray(pole, dtype=np.float64) - root
+    side = to_pole - np.sum(to_pole * u, axis=-1, keepdims=True) * u
+    side_norm = np.linalg.norm(side, axis=-1)
+    # A pole on the root-end line gives no bending plane: any perpendicular will do.
+    helper = np.where(np.abs(u[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    fallback = np.cross(u, helper)
+    side = np.where((side_norm < 1e-9)[..., None], fallback, side)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        side = side / np.linalg.norm(side, axis=-1, keepdims=True)
+    middle = root + u * along[..., None] + side * height[..., None]
+    residual = np.linalg.norm(end - (root + to_target), axis=-1)
+    return middle, end, residual
+
+
+def aimed_chain(
+    root: np.ndarray,
+    middle: np.ndarray,
+    target: np.ndarray,
+    root_length: float,
+    end_length: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Two-bone chain rooted at ``root``: the first bone along the measured middle
+    joint, the second aimed at the target, both at their calibrated lengths.
+
+    root, middle, target ``(F, 3)`` metres, lab frame (ankle, measured knee, where the
+    hip should go). Returns middle ``(F, 3)``, end ``(F, 3)`` and the residual ``(F,)``,
+    the distance by which the end misses the target (the target's distance from the
+    solved middle joint less the end bone's length, in absolute value). Unlike
+    ``two_bone_ik`` the knee never leaves its measured direction, which keeps a nearly
+    straight leg straight: near full extension the law-of-cosines knee swings by
+    centimetres for a millimetre of change in the root-to-target distance.
+    """
+    root = np.asarray(root, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        first = middle - root
+        first = first / np.linalg.norm(first, axis=-1, keepdims=True)
+        solved_middle = root + root_length * first
+        second = target - solved_middle
+        second = second / np.linalg.norm(second, axis=-1, keepdims=True)
+    end = solved_middle + end_length * second
+    return solved_middle, end, np.linalg.norm(end - target, axis=-1)
+
+
+def _children(parents: np.ndarray) -> list[list[int]]:
+    out: list[list[int]] = [[] for _ in parents]
+    for j, p in enumerate(parents):
+        if p >= 0:
+            out[int(p)].append(j)
+    return out
+
+
+def _joint_origin(
+    calibration: SkeletonCalibration,
+    codes: np.ndarray,
+    positions: np.ndarray,
+    extra: dict[int, set[int]],
+) -> np.ndarray:
+    """``(F, J)`` uint8: measured when every marker behind a joint (its own formulas,
+    its chain's and its ancestors') was measured, else the highest fill code used; a
+    marker still missing means the joint leaned on its segment's cluster."""
+    sk = calibration.skeleton
+    deps: list[set[int]] = []
+    for j in range(sk.n_joints):
+        own = set(calibration.joint_markers[j]) | extra.get(j, set())
+        parent = int(sk.parents[j])
+        deps.append(own | (deps[parent] if parent >= 0 else set()))
+    used = np.where(codes == ORIGIN_MISSING, ORIGIN_RIGID_LS, codes).astype(np.uint8)
+    out = np.zeros((codes.shape[0], sk.n_joints), dtype=np.uint8)
+    for j, d in enumerate(deps):
+        if d:
+            out[:, j] = used[:, sorted(d)].max(axis=1)
+    out[~np.isfinite(positions).all(axis=2)] = ORIGIN_MISSING
+    return out
+
+
+def solve_motion(
+    positions: np.ndarray,
+    labels: tuple[str, ...] | list[str],
+    calibration: SkeletonCalibration,
+    *,
+    rate: float,
+    origin: np.ndarray | None = None,
+    first_frame: int = 0,
+    capsule_pull: float = 0.0,
+    markerset: MarkerSet | None = None,
+    prefer_clusters: bool = True,
+) -> MotionResult:
+    """Solve one trial's skeleton motion.
+
+    positions ``(F, P, 3)`` metres, lab frame, NaN where missing (gap-filled or not);
+    labels ``(P,)``; origin ``(F, P)`` uint8 per-sample codes (None: NaN is missing,
+    the rest measured); rate Hz; capsule_pull in [0, 1] (see the module docstring).
+    ``markerset`` defaults to the shipped definition the calibration names.
+
+    Every field of ``MotionResult`` is filled. ``parameters`` adds: the stage versions
+    and options, ``hip_displacement_vectors`` and ``shoulder_displacement_vectors``
+    ``(F, 2, 3)`` metres (solved joint minus capsule point, lab frame),
+    ``hip_reach_residual`` ``(F, 2)`` metres (the displacement the plain capsule-aimed
+    IK would report), ``hip_target_from_capsule`` ``(2,)`` the fraction of frames whose
+    target fell back to the capsule, ``euler_paper_gap_deg`` per joint, and
+    ``markers_predicted`` the number of marker samples predicted from clusters.
+    """
+    if not 0.0 <= capsule_pull <= 1.0:
+        raise ValueError("capsule_pull must be in [0, 1]")
+    ms = markerset or load_markerset(calibration.skeleton.markerset)
+    sk = calibration.skeleton
+    n_joints = sk.n_joints
+    index = {n: j for j, n in enumerate(sk.joint_names)}
+
+    raw, raw_codes = select_markers(positions, tuple(labels), calibration.marker_labels, origin)
+    weights = np.isfinite(raw).all(axis=2).astype(np.float64)
+    cluster_rot, cluster_origin = track_clusters(calibration, raw, weights)
+    markers, codes = complete_markers(calibration, raw, raw_codes, cluster_rot, cluster_origin)
+    centres_by_name, rotations_by_segment = measured_centres(ms, markers, calibration.centre_adjust)
+    n_frames = markers.shape[0]
+
+    measured_p = np.stack([centres_by_name[n] for n in sk.joint_names], axis=1)
+    measured_r = np.stack([rotations_by_segment[s] for s in calibration.segments], axis=1)
+    # Where a formula is undefined but the segment's cluster is tracked, use the cluster.
+    bad_p = ~np.isfinite(measured_p).all(axis=2)
+    measured_p[bad_p] = cluster_origin[bad_p]
+    if prefer_clusters:
+        good_r = np.isfinite(cluster_rot).all(axis=(2, 3))
+        measured_r[good_r] = cluster_rot[good_r]
+    bad_r = ~np.isfinite(measured_r).all(axis=(2, 3))
+    measured_r[bad_r] = cluster_rot[bad_r]
+
+    children = _children(sk.parents)
+    sockets = {index[name]: chain for name, chain in SOCKET_CHAINS.items() if all(c in index for c in chain)}
+    socket_set = set(sockets)
+
+    world_p = np.full((n_frames, n_joints, 3), np.nan)
+    world_r = np.full((n_frames, n_joints, 3, 3), np.nan)
+    local_t = np.zeros((n_frames, n_joints, 3))
+    target_p = measured_p.copy()
+    capsules = np.full((n_frames, n_joints, 3), np.nan)
+    reach_residual: dict[int, np.ndarray] = {}
+    fallback_fraction: dict[int, float] = {}
+    extra_deps: dict[int, set[int]] = {}
+
+    world_p[:, 0] = measured_p[:, 0]
+    world_r[:, 0] = measured_r[:, 0]
+    for j in range(n_joints):
+        parent = int(sk.parents[j])
+        if parent >= 0:
+            parent_r = world_r[:, parent]
+            if j in sockets:
+                root_name, middle_name, _ = sockets[j]
+                r, m = index[root_name], index[middle_name]
+                capsule = world_p[:, parent] + parent_r @ sk.offsets[j]
+                head = cluster_origin[:, j]
+                no_cluster = ~np.isfinite(head).all(axis=1)
+                head = np.where(no_cluster[:, None], capsule, head)
+                target = head + capsule_pull * (capsule - head)
+                lengths = (sk.segment_lengths[r], sk.segment_lengths[m])
+                knee, hip, _ = aimed_chain(measured_p[:, r], measured_p[:, m], target, *lengths)
+                reach_knee, reach_hip, reach = two_bone_ik(measured_p[:, r], capsule, measured_p[:, m], *lengths)
+                # Without a thigh cluster nothing measures the head: the plain method
+                # (reach for the capsule) is all the data support.
+                knee = np.where(no_cluster[:, None], reach_knee, knee)
+                hip = np.where(no_cluster[:, None], reach_hip, hip)
+                capsules[:, j] = capsule
+                reach_residual[j] = reach
+                fallback_fraction[j] = float(no_cluster.mean()) if n_frames else 0.0
+                target_p[:, j] = hip
+                target_p[:, m] = knee
+                target_p[:, r] = measured_p[:, r]
+                chain_markers = set(calibration.cluster_markers(j).tolist())
+                for name in (root_name, middle_name):
+                    chain_markers |= set(calibration.joint_markers[index[name]])
+                for k in (j, m, r):
+                    extra_deps[k] = chain_markers
+                local_t[:, j] = np.einsum("fji,fj->fi", parent_r, hip - world_p[:, parent])
+            else:
+                local_t[:, j] = sk.offsets[j]
+            world_p[:, j] = world_p[:, parent] + np.einsum("fij,fj->fi", parent_r, local_t[:, j])
+        # Turn the segment so its one bone points at the child's centre: the child then
+        # sits on the measured direction and only the bone length is imposed.
+        bones = [c for c in children[j] if sk.segment_lengths[c] > MIN_BONE_LENGTH]
+        if j > 0 and len(bones) == 1 and bones[0] not in socket_set:
+            c = bones[0]
+            direction = target_p[:, c] - world_p[:, j]
+            world_r[:, j] = aim_segment(measured_r[:, j], sk.offsets[c], direction)
+        elif j > 0:
+            world_r[:, j] = measured_r[:, j]
+        # Order matters: a limb's middle and root targets are set while its socket
+        # joint (an ancestor) is solved, before the loop reaches them.
+
+    local_r = relative_rotations(world_r, sk.parents)
+    quaternions = matrices_to_quaternions(local_r)
+    euler_deg, singular, paper_gap = euler_angles(local_r, sk.rotation_orders)
+    bad = ~(np.isfinite(world_p).all(axis=2) & np.isfinite(quaternions).all(axis=2))
+    world_p[bad] = np.nan
+    local_t[:, 0] = 0.0
+
+    hip_vec = _socket_vectors(HIP_CHAINS, index, world_p, capsules)
+    shoulder_vec = _socket_vectors(SHOULDER_CHAINS, index, world_p, capsules)
+    reach = np.full((n_frames, 2), np.nan)
+    for side, name in enumerate(HIP_CHAINS):
+        if index.get(name) in reach_residual:
+            reach[:, side] = reach_residual[index[name]]
+
+    marker_rms = marker_reconstruction_rms(calibration, world_p, world_r, raw, raw_codes)
+    bone_dev = bone_length_deviation(sk.parents, sk.segment_lengths, world_p, socket_set)
+    joint_origin = _joint_origin(calibration, codes, world_p, extra_deps)
+
+    parameters: dict[str, Any] = {
+        "ik_version": ALGORITHM_VERSION,
+        "kinematics_version": KINEMATICS_VERSION,
+        "skeleton_version": SKELETON_VERSION,
+        "capsule_pull": capsule_pull,
+        "markerset": sk.markerset,
+        "markerset_sha256": calibration.markerset_sha256,
+        "hip_displacement_vectors": hip_vec,
+        "shoulder_displacement_vectors": shoulder_vec,
+        "hip_reach_residual": reach,
+        "hip_target_from_capsule": [fallback_fraction.get(index.get(n, -1), float("nan")) for n in HIP_CHAINS],
+        "euler_paper_gap_deg": {n: float(g) for n, g in zip(sk.joint_names, paper_gap, strict=True)},
+        "markers_predicted": int((codes == ORIGIN_RIGID_LS).sum() - (raw_codes == ORIGIN_RIGID_LS).sum()),
+    }
+    return MotionResult(
+        skeleton=sk,
+        rate=float(rate),
+        first_frame=int(first_frame),
+        root_translation=world_p[:, 0].copy(),
+        local_rotations=quaternions,
+        local_translations=local_t,
+        world_positions=world_p,
+        euler_deg=euler_deg,
+        euler_singular=singular,
+        joint_origin=joint_origin,
+        hip_displacement=np.linalg.norm(hip_vec, axis=2),
+        shoulder_displacement=np.linalg.norm(shoulder_vec, axis=2),
+        marker_rms=marker_rms,
+        bone_length_deviation=bone_dev,
+        parameters=parameters,
+    )
+
+
+def solve_capture(
+    capture: Capture, calibration: SkeletonCalibration, *, capsule_pull: float = 0.0
+) -> MotionResult:
+    """``solve_motion`` on an ingested capture (its own origin codes and rate)."""
+    return solve_motion(
+        np.asarray(capture.positions),
+        capture.labels,
+        calibration,
+        rate=capture.rate,
+        origin=np.asarray(capture.origin),
+        first_frame=capture.first_frame,
+        capsule_pull=capsule_pull,
+    )
+
+
+def _socket_vectors(
+    chains: dict[str, tuple[str, str, str]],
+    index: dict[str, int],
+    world_p: np.ndarray,
+    capsules: np.ndarray,
+) -> np.ndarray:
+    """``(F, 2, 3)`` solved socket joint minus its capsule point (left, right)."""
+    out = np.full((world_p.shape[0], 2, 3), np.nan)
+    for side, name in enumerate(chains):
+        if name in index:
+            out[:, side] = world_p[:, index[name]] - capsules[:, index[name]]
+    return out
+
+
+def predicted_markers(
+    calibration: SkeletonCalibration, world_p: np.ndarray, world_r: np.ndarray
+) -> np.ndarray:
+    """Markers as the solved skeleton carries them, ``(F, M, 3)`` metres, lab frame:
+    each marker's static-trial coordinates in its segment frame, moved by that segment."""
+    j = calibration.marker_joint
+    ok = j >= 0
+    out = np.full((world_p.shape[0], len(j), 3), np.nan)
+    out[:, ok] = world_p[:, j[ok]] + np.einsum("fmij,mj->fmi", world_r[:, j[ok]], calibration.marker_local[ok])
+    return out
+
+
+def marker_reconstruction_rms(
+    calibration: SkeletonCalibration,
+    world_p: np.ndarray,
+    world_r: np.ndarray,
+    markers: np.ndarray,
+    codes: np.ndarray,
+) -> np.ndarray:
+    """``(F,)`` metres: RMS distance between predicted and measured markers, over the
+    samples coded measured (filled samples are not a measurement); NaN where none."""
+    predicted = predicted_markers(calibration, world_p, world_r)
+    err2 = np.sum((predicted - markers) ** 2, axis=2)
+    use = (codes == ORIGIN_MEASURED) & np.isfinite(err2)
+    count = use.sum(axis=1)
+    total = np.where(use, err2, 0.0).sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, np.sqrt(total / np.maximum(count, 1)), np.nan)
+
+
+def bone_length_deviation(
+    parents: np.ndarray, lengths: np.ndarray, world_p: np.ndarray, sockets: set[int]
+) -> np.ndarray:
+    """``(F,)`` metres: the largest ``| |p_j - p_parent| - length_j |`` over the bones
+    (joints at a fixed distance from their parent; socket joints are excluded)."""
+    bones = [j for j, p in enumerate(parents) if p >= 0 and j not in sockets]
+    out = np.full(world_p.shape[0], np.nan)
+    if not bones:
+        return out
+    idx = np.array(bones)
+    solved = np.linalg.norm(world_p[:, idx] - world_p[:, parents[idx]], axis=2)
+    dev = np.abs(solved - lengths[idx][None, :])
+    finite = np.isfinite(dev)
+    if finite.any():
+        with np.errstate(invalid="ignore"):
+            out = np.where(finite.any(axis=1), np.nanmax(np.where(finite, dev, np.nan), axis=1), np.nan)
+    return out

@@ -1,0 +1,270 @@
+"""Rotations for forward kinematics: rigid fits, bone aiming, relative rotations and
+Euler angles.
+
+Conventions: rotation matrices ``(..., 3, 3)`` map a segment's local coordinates to the
+lab (columns are the segment's x, y, z axes in the lab frame); quaternions are
+scalar-last ``(x, y, z, w)``; angles are right-handed (counter-clockwise positive seen
+from the positive axis) unless a function says it follows the paper's left-handed,
+clockwise-positive convention. An Euler order is scipy's intrinsic upper-case sequence:
+``"YXZ"`` means ``R = R_Y(e1) @ R_X(e2) @ R_Z(e3)``. NaN in gives NaN out, frame by
+frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+ALGORITHM_VERSION = "1.0.0"
+
+# A frame is flagged singular when the middle Euler angle is this close to +-90 degrees.
+SINGULAR_MARGIN_DEG = 5.0
+
+_AXIS = {"X": 0, "Y": 1, "Z": 2}
+
+
+def _order_axes(order: str) -> tuple[int, int, int, float]:
+    """Axis indices (i, j, k) of a Tait-Bryan order and its parity (+1 cyclic, -1 not)."""
+    if len(order) != 3 or set(order.upper()) != {"X", "Y", "Z"}:
+        raise ValueError(f"not a Tait-Bryan order: {order!r}")
+    i, j, k = (_AXIS[c] for c in order.upper())
+    parity = 1.0 if (j - i) % 3 == 1 else -1.0
+    return i, j, k, parity
+
+
+def axis_rotation(axis: int, angle_rad: np.ndarray) -> np.ndarray:
+    """``(..., 3, 3)`` right-handed rotation by ``angle_rad`` ``(...)`` about lab axis ``axis``."""
+    angle_rad = np.asarray(angle_rad, dtype=np.float64)
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    out = np.zeros((*angle_rad.shape, 3, 3))
+    a, b = (axis + 1) % 3, (axis + 2) % 3
+    out[..., axis, axis] = 1.0
+    out[..., a, a] = c
+    out[..., b, b] = c
+    out[..., a, b] = -s
+    out[..., b, a] = s
+    return out
+
+
+def euler_to_matrix(angles_rad: np.ndarray, order: str) -> np.ndarray:
+    """``(..., 3, 3)`` from intrinsic angles ``(..., 3)`` radians in ``order``."""
+    i, j, k, _ = _order_axes(order)
+    a = np.asarray(angles_rad, dtype=np.float64)
+    return axis_rotation(i, a[..., 0]) @ axis_rotation(j, a[..., 1]) @ axis_rotation(k, a[..., 2])
+
+
+def euler_atan2(matrices: np.ndarray, order: str) -> tuple[np.ndarray, np.ndarray]:
+    """Intrinsic Euler angles by atan2 extraction, any Tait-Bryan order.
+
+    matrices ``(..., 3, 3)``; returns angles ``(..., 3)`` radians (e1, e3 in
+    (-pi, pi], e2 in [-pi/2, pi/2]) and ``singular`` ``(...)`` bool where
+    ``|e2|`` is within ``SINGULAR_MARGIN_DEG`` of 90 degrees. At a singular frame only
+    e1 + e3 (or e1 - e3) is defined; e3 is set to 0 there and e1 carries the rest, so
+    the angles still rebuild the matrix exactly.
+    """
+    i, j, k, p = _order_axes(order)
+    m = np.asarray(matrices, dtype=np.float64)
+    # atan2 of sine and cosine keeps e2 accurate near +-90 degrees, where asin is not.
+    e2 = np.arctan2(p * m[..., i, k], np.hypot(m[..., i, i], m[..., i, j]))
+    e1 = np.arctan2(-p * m[..., j, k], m[..., k, k])
+    e3 = np.arctan2(-p * m[..., i, j], m[..., i, i])
+    singular = np.abs(e2) > np.radians(90.0 - SINGULAR_MARGIN_DEG)
+    # Near gimbal lock the two atan2 pairs above lose precision; solve e1 from the
+    # elements that stay well conditioned, with e3 = 0.
+    locked = np.cos(e2) < 1e-6
+    if np.any(locked):
+        e1_locked = np.arctan2(p * m[..., k, j], m[..., j, j])
+        e1 = np.where(locked, e1_locked, e1)
+        e3 = np.where(locked, 0.0, e3)
+    return np.stack([e1, e2, e3], axis=-1), singular
+
+
+def euler_paper(matrices: np.ndarray, order: str = "XYZ") -> np.ndarray:
+    """Euler angles by the paper's formula, radians ``(..., 3)`` in (X, Y, Z) roles.
+
+    For order XYZ the paper writes, with R's elements xx xy xz / yx yy yz / zx zy zz::
+
+        Z = atan(xy / xx);  Y = -asin(xz);  X = asin(yz / cos Y), X = 180 deg - X if zz < 0
+
+    in its left-handed, clockwise-positive convention: these are the negatives of the
+    right-handed intrinsic XYZ angles of the same matrix. For another order (i, j, k) the
+    same formula is applied with the axes permuted and the sign of the order's parity.
+    Returned in the order's own sequence (e1, e2, e3), clockwise positive. Valid where
+    ``|e2| < 90`` and ``|e3| < 90`` degrees (the plain ``atan`` has no quadrant).
+    """
+    i, j, k, p = _order_axes(order)
+    m = np.asarray(matrices, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e3 = np.arctan(p * m[..., i, j] / m[..., i, i])
+        e2 = -np.arcsin(np.clip(p * m[..., i, k], -1.0, 1.0))
+        e1 = np.arcsin(np.clip(p * m[..., j, k] / np.cos(e2), -1.0, 1.0))
+    e1 = np.where(m[..., k, k] < 0.0, np.pi - e1, e1)
+    e1 = (e1 + np.pi) % (2.0 * np.pi) - np.pi
+    return np.stack([e1, e2, e3], axis=-1)
+
+
+def unwrap_euler(angles_rad: np.ndarray) -> np.ndarray:
+    """Angles ``(n_frames, ..., 3)`` made continuous over frames (axis 0): e1 and e3
+    unwrapped by whole turns; NaN frames are skipped and stay NaN."""
+    out = np.array(angles_rad, dtype=np.float64, copy=True)
+    flat = out.reshape(out.shape[0], -1, 3)
+    for col in range(flat.shape[1]):
+        for e in (0, 2):
+            series = flat[:, col, e]
+            ok = np.isfinite(series)
+            if ok.sum() > 1:
+                series[ok] = np.unwrap(series[ok])
+    return out
+
+
+def relative_rotations(world: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    """Each joint's rotation relative to its parent, ``(F, J, 3, 3)``.
+
+    world ``(F, J, 3, 3)`` segment-to-lab; parents ``(J,)`` (-1 for the root, whose
+    entry stays relative to the lab). ``local[j] = world[parent]^T @ world[j]``.
+    """
+    local = np.array(world, copy=True)
+    for j, parent in enumerate(parents):
+        if parent >= 0:
+            local[:, j] = np.swapaxes(world[:, parent], -1, -2) @ world[:, j]
+    return local
+
+
+def matrices_to_quaternions(matrices: np.ndarray) -> np.ndarray:
+    """``(..., 4)`` scalar-last unit quaternions, ``w >= 0``; NaN where the matrix is NaN."""
+    m = np.asarray(matrices, dtype=np.float64)
+    shape = m.shape[:-2]
+    flat = m.reshape(-1, 3, 3)
+    out = np.full((flat.shape[0], 4), np.nan)
+    ok = np.isfinite(flat).all(axis=(1, 2))
+    if ok.any():
+        q = Rotation.from_matrix(flat[ok]).as_quat()
+        q *= np.where(q[:, 3:4] < 0.0, -1.0, 1.0)
+        out[ok] = q
+    return out.reshape(*shape, 4)
+
+
+def quaternions_to_matrices(quaternions: np.ndarray) -> np.ndarray:
+    """``(..., 3, 3)`` from scalar-last quaternions ``(..., 4)``; NaN stays NaN."""
+    q = np.asarray(quaternions, dtype=np.float64)
+    flat = q.reshape(-1, 4)
+    out = np.full((flat.shape[0], 3, 3), np.nan)
+    ok = np.isfinite(flat).all(axis=1)
+    if ok.any():
+        out[ok] = Rotation.from_quat(flat[ok]).as_matrix()
+    return out.reshape(*q.shape[:-1], 3, 3)
+
+
+def rigid_fit(
+    local: np.ndarray, world: np.ndarray, weights: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least-squares rigid pose per frame (Kabsch), ``world ~ R @ local + t``.
+
+    local ``(M, 3)`` metres in the segment frame; world ``(F, M, 3)`` metres, lab frame;
+    weights ``(F, M)`` (0 where a point is missing; NaN points must have weight 0).
+    Returns R ``(F, 3, 3)`` and t ``(F, 3)``; NaN in frames with fewer than three
+    weighted points.
+    """
+    w = np.where(np.isfinite(world).all(axis=2), weights, 0.0)
+    x = np.where(w[..., None] > 0, world, 0.0)
+    total = w.sum(axis=1)
+    safe = np.where(total > 0, total, 1.0)
+    local_mean = (w @ local) / safe[:, None]
+    world_mean = np.einsum("fm,fmi->fi", w, x) / safe[:, None]
+    a = local[None, :, :] - local_mean[:, None, :]
+    b = x - world_mean[:, None, :]
+    cov = np.einsum("fm,fmi,fmj->fij", w, a, b)
+    u, _, vt = np.linalg.svd(cov)
+    det = np.linalg.det(np.swapaxes(vt, 1, 2) @ np.swapaxes(u, 1, 2))
+    d = np.ones((len(det), 3))
+    d[:, 2] = np.sign(det)
+    rot = np.swapaxes(vt, 1, 2) @ (d[:, :, None] * np.swapaxes(u, 1, 2))
+    t = world_mean - np.einsum("fij,fj->fi", rot, local_mean)
+    bad = (w > 0).sum(axis=1) < 3
+    rot[bad] = np.nan
+    t[bad] = np.nan
+    return rot, t
+
+
+def swing_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking direction ``a`` onto direction ``b``, ``(..., 3, 3)``.
+
+    a, b ``(..., 3)`` (any non-zero length). For opposite directions the rotation is a
+    half turn about an axis perpendicular to ``a``.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ua = a / np.linalg.norm(a, axis=-1, keepdims=True)
+        ub = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    axis = np.cross(ua, ub)
+    s = np.linalg.norm(axis, axis=-1)
+    c = np.sum(ua * ub, axis=-1)
+    angle = np.arctan2(s, c)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        unit_axis = axis / s[..., None]
+    # Opposite (or identical) directions: pick any axis perpendicular to a.
+    helper = np.where(np.abs(ua[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    perp = np.cross(ua, helper)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        perp = perp / np.linalg.norm(perp, axis=-1, keepdims=True)
+    unit_axis = np.where((s < 1e-12)[..., None], perp, unit_axis)
+    return _axis_angle_matrix(unit_axis, angle)
+
+
+def _axis_angle_matrix(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rodrigues: ``(..., 3, 3)`` from unit axes ``(..., 3)`` and angles ``(...)``."""
+    x, y, z = axis[..., 0], axis[..., 1], axis[..., 2]
+    c, s = np.cos(angle), np.sin(angle)
+    t = 1.0 - c
+    out = np.empty((*angle.shape, 3, 3))
+    out[..., 0, 0] = c + x * x * t
+    out[..., 0, 1] = x * y * t - z * s
+    out[..., 0, 2] = x * z * t + y * s
+    out[..., 1, 0] = y * x * t + z * s
+    out[..., 1, 1] = c + y * y * t
+    out[..., 1, 2] = y * z * t - x * s
+    out[..., 2, 0] = z * x * t - y * s
+    out[..., 2, 1] = z * y * t + x * s
+    out[..., 2, 2] = c + z * z * t
+    return out
+
+
+def aim_segment(rotation: np.ndarray, child_offset: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """Turn a measured segment frame so a child joint lies along a wanted direction.
+
+    rotation ``(F, 3, 3)`` the segment's measured frame (segment to lab); child_offset
+    ``(3,)`` metres, the child joint in the segment frame; direction ``(F, 3)`` lab
+    frame, from the segment's joint toward where the child should be. The correction is
+    the smallest rotation (a swing), so the twist about the bone stays as measured.
+    Returns ``(F, 3, 3)``.
+    """
+    current = rotation @ child_offset
+    return swing_rotation(current, direction) @ rotation
+
+
+def euler_angles(
+    local_rotations: np.ndarray, orders: tuple[str, ...]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-joint Euler angles over a trial, in each joint's declared order.
+
+    local_rotations ``(F, J, 3, 3)`` relative to the parent; orders one per joint.
+    Returns ``euler_deg`` ``(F, J, 3)`` degrees (right-handed, by atan2 extraction,
+    unwrapped over frames), ``singular`` ``(F, J)`` bool, and ``paper_gap_deg`` ``(J,)``
+    the largest difference between the atan2 angles and the paper's formula (sign
+    converted) over frames where the formula is valid (NaN when there are none).
+    """
+    n_frames, n_joints = local_rotations.shape[:2]
+    euler = np.full((n_frames, n_joints, 3), np.nan)
+    singular = np.zeros((n_frames, n_joints), dtype=bool)
+    gap = np.full(n_joints, np.nan)
+    for j, order in enumerate(orders):
+        angles, sing = euler_atan2(local_rotations[:, j], order)
+        paper = -euler_paper(local_rotations[:, j], order)
+        valid = ~sing & (np.abs(angles[:, 2]) < np.radians(89.0)) & np.isfinite(angles).all(axis=1)
+        if valid.any():
+            diff = (paper[valid] - angles[valid] + np.pi) % (2.0 * np.pi) - np.pi
+            gap[j] = float(np.degrees(np.abs(diff).max()))
+        euler[:, j] = angles
+        singular[:, j] = sing
+    return np.degrees(unwrap_euler(euler)), singular, gap

@@ -1,0 +1,541 @@
+"""Skeleton build: calibrate a marker set's joint tree on a static trial.
+
+From the static trial and a marker-set definition this stage computes, once per session:
+
+- joint centres by the definition's formulas (midpoints, the midpoint of the lateral /
+  medial midpoint and the front marker, weighted means, points fixed in a segment frame)
+  and every segment's local frame from three or more markers;
+- each joint's rest offset in its parent's frame and the segment lengths (the bones);
+- every marker's coordinates in its segment's frame, relative to the joint that moves
+  the segment: these make each segment a rigid marker cluster, so a joint centre whose
+  formula needs a marker that later comes off (a medial marker) is still tracked from
+  the cluster, and the solved skeleton can predict every marker;
+- the socket points: each hip's joint-capsule point in the pelvis frame relative to the
+  root, and each shoulder's in its parent's frame.
+
+Sets without medial markers (Plug-in Gait, CMU) carry nominal segment-frame offsets in
+their definitions. Where the C3D holds the subject's measurements (Plug-in Gait writes
+knee, ankle, elbow and wrist widths to the PROCESSING group) ``subject_measurements``
+reads them and ``calibrate_skeleton`` moves those joint centres medially from the
+lateral marker by half the width plus the marker radius; otherwise the definition's
+offsets are the documented default.
+
+Everything is metres, lab frame; pure numpy, no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_RIGID_LS
+from schemas.markerset import (
+    InFrame,
+    MarkerSet,
+    Mean,
+    Midpoint,
+    Weighted,
+    evaluate_markerset,
+    markerset_sha256,
+)
+from schemas.motion import Skeleton
+from tasks.kinematics import rigid_fit
+
+ALGORITHM_VERSION = "1.0.0"
+
+# Joints that sit in a socket rather than at a fixed distance from their parent, and the
+# two-bone chain (root, middle, end effector) that solves each of them.
+HIP_CHAINS: dict[str, tuple[str, str, str]] = {
+    "hip_l": ("ankle_l", "knee_l", "hip_l"),
+    "hip_r": ("ankle_r", "knee_r", "hip_r"),
+}
+SHOULDER_CHAINS: dict[str, tuple[str, str, str]] = {
+    "shoulder_l": ("wrist_l", "elbow_l", "shoulder_l"),
+    "shoulder_r": ("wrist_r", "elbow_r", "shoulder_r"),
+}
+SOCKET_CHAINS = {**HIP_CHAINS, **SHOULDER_CHAINS}
+
+# Fewest markers that make a segment a rigid cluster (a pose needs three points).
+MIN_CLUSTER_MARKERS = 3
+
+# Marker diameter assumed when the C3D does not state one (the paper's 14.5 mm markers).
+DEFAULT_MARKER_DIAMETER = 0.0145
+
+# Plug-in Gait PROCESSING widths (mm) and the joint each one places from its lateral marker.
+_WIDTH_PARAMETERS = {
+    "knee_l": "LKneeWidth",
+    "knee_r": "RKneeWidth",
+    "ankle_l": "LAnkleWidth",
+    "ankle_r": "RAnkleWidth",
+    "elbow_l": "LElbowWidth",
+    "elbow_r": "RElbowWidth",
+    "wrist_l": "LWristWidth",
+    "wrist_r": "RWristWidth",
+}
+
+
+@dataclass(frozen=True)
+class SkeletonCalibration:
+    """A marker set calibrated on one performer's static trial.
+
+    skeleton
+        The joint tree (parents before children), rotation orders, rest ``offsets``
+        ``(J, 3)`` metres in the parent's segment frame and ``segment_lengths`` ``(J,)``.
+        The hip rows of ``offsets`` are the capsule points in the pelvis frame; the
+        shoulder rows the shoulders' rest points in their parent's frame.
+    segments
+        ``(J,)`` the segment each joint moves.
+    marker_labels, marker_joint, marker_local
+        The set's markers (``(M,)``), the joint whose segment carries each (index into
+        the skeleton, ``(M,)`` int) and its coordinates ``(M, 3)`` metres in that
+        segment's frame relative to that joint's centre.
+    joint_markers
+        Per joint, the indices of every marker its centre and its segment frame depend
+        on, through the definition's formulas (to say which joints used filled data).
+    centre_adjust
+        Per joint name, ``(3,)`` metres in the joint's own segment frame: a shift from
+        subject measurements applied to the formula's centre (empty when none apply).
+    markerset_sha256, parameters
+        Provenance: the definition's hash and what the calibration used.
+    """
+
+    skeleton: Skeleton
+    segments: tuple[str, ...]
+    marker_labels: tuple[str, ...]
+    marker_joint: np.ndarray
+    marker_local: np.ndarray
+    joint_markers: tuple[tuple[int, ...], ...]
+    centre_adjust: dict[str, np.ndarray] = field(default_factory=dict)
+    markerset_sha256: str = ""
+    parameters: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        m = len(self.marker_labels)
+        if self.marker_joint.shape != (m,) or self.marker_local.shape != (m, 3):
+            raise ValueError("marker_joint (M,) and marker_local (M, 3) must match marker_labels")
+        if len(self.segments) != self.skeleton.n_joints or len(self.joint_markers) != self.skeleton.n_joints:
+            raise ValueError("one segment and one marker list per joint")
+        for a in (self.marker_joint, self.marker_local):
+            a.setflags(write=False)
+
+    @property
+    def hip_capsule_in_pelvis(self) -> np.ndarray:
+        """``(2, 3)`` metres: the left and right hip capsule points in the pelvis frame,
+        relative to the root (NaN for a hip the set does not define)."""
+        return self._socket_offsets(tuple(HIP_CHAINS))
+
+    @property
+    def shoulder_capsule_in_parent(self) -> np.ndarray:
+        """``(2, 3)`` metres: the shoulders' rest points in their parents' frames."""
+        return self._socket_offsets(tuple(SHOULDER_CHAINS))
+
+    def _socket_offsets(self, names: tuple[str, ...]) -> np.ndarray:
+        out = np.full((2, 3), np.nan)
+        for side, name in enumerate(names):
+            if name in self.skeleton.joint_names:
+                out[side] = self.skeleton.offsets[self.skeleton.index(name)]
+        return out
+
+    def cluster_markers(self, joint: int) -> np.ndarray:
+        """Indices of the markers on the segment ``joint`` moves, ``(k,)`` int."""
+        return np.flatnonzero(self.marker_joint == joint)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable form (lists of floats), for storing beside a session."""
+        sk = self.skeleton
+        return {
+            "algorithm_version": ALGORITHM_VERSION,
+            "markerset": sk.markerset,
+            "markerset_sha256": self.markerset_sha256,
+            "joint_names": list(sk.joint_names),
+            "parents": sk.parents.tolist(),
+            "rotation_orders": list(sk.rotation_orders),
+            "offsets": sk.offsets.tolist(),
+            "segment_lengths": sk.segment_lengths.tolist(),
+            "segments": list(self.segments),
+            "marker_labels": list(self.marker_labels),
+            "marker_joint": self.marker_joint.tolist(),
+            "marker_local": self.marker_local.tolist(),
+            "joint_markers": [list(m) for m in self.joint_markers],
+            "centre_adjust": {k: v.tolist() for k, v in self.centre_adjust.items()},
+            "parameters": self.parameters,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SkeletonCalibration:
+        """Inverse of ``to_dict``."""
+        skeleton = Skeleton(
+            joint_names=tuple(data["joint_names"]),
+            parents=np.asarray(data["parents"], dtype=np.int64),
+            rotation_orders=tuple(data["rotation_orders"]),
+            offsets=np.asarray(data["offsets"], dtype=np.float64).reshape(-1, 3),
+            segment_lengths=np.asarray(data["segment_lengths"], dtype=np.float64),
+            markerset=data["markerset"],
+        )
+        return cls(
+            skeleton=skeleton,
+            segments=tuple(data["segments"]),
+            marker_labels=tuple(data["marker_labels"]),
+            marker_joint=np.asarray(data["marker_joint"], dtype=np.int64),
+            marker_local=np.asarray(data["marker_local"], dtype=np.float64).reshape(-1, 3),
+            joint_markers=tuple(tuple(int(i) for i in m) for m in data["joint_markers"]),
+            centre_adjust={k: np.asarray(v, dtype=np.float64) for k, v in data["centre_adjust"].items()},
+            markerset_sha256=data["markerset_sha256"],
+            parameters=dict(data["parameters"]),
+        )
+
+
+# ---------------------------------------------------------------- helpers
+
+
+def select_markers(
+    positions: np.ndarray,
+    labels: tuple[str, ...] | list[str],
+    wanted: tuple[str, ...],
+    origin: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``wanted`` markers from a trial, in that order.
+
+    positions ``(F, P, 3)`` metres; labels ``(P,)``; origin ``(F, P)`` uint8 or None
+    (then NaN means missing, anything else measured). Returns ``(F, M, 3)`` with NaN
+    columns for labels the trial lacks, and ``(F, M)`` uint8 origin codes.
+    """
+    index = {label: i for i, label in enumerate(labels)}
+    n_frames = positions.shape[0]
+    out = np.full((n_frames, len(wanted), 3), np.nan)
+    codes = np.full((n_frames, len(wanted)), ORIGIN_MISSING, dtype=np.uint8)
+    for m, label in enumerate(wanted):
+        i = index.get(label)
+        if i is None:
+            continue
+        out[:, m] = positions[:, i]
+        if origin is None:
+            codes[:, m] = np.where(np.isnan(positions[:, i]).any(axis=1), ORIGIN_MISSING, ORIGIN_MEASURED)
+        else:
+            codes[:, m] = origin[:, i]
+    codes[np.isnan(out).any(axis=2)] = ORIGIN_MISSING
+    return out, codes
+
+
+def joint_order(ms: MarkerSet) -> tuple[str, ...]:
+    """The set's joints with every parent before its children (root first)."""
+    remaining = list(ms.joints)
+    placed: list[str] = []
+    while remaining:
+        progressed = False
+        for j in list(remaining):
+            if j.parent is None or j.parent in placed:
+                placed.append(j.name)
+                remaining.remove(j)
+                progressed = True
+        if not progressed:
+            raise ValueError(f"joint tree of {ms.name} has a cycle")
+    return tuple(placed)
+
+
+def _expr_refs(expr: Any) -> tuple[set[str], set[str]]:
+    """Point names and segment names an expression refers to directly."""
+    if isinstance(expr, str):
+        return {expr}, set()
+    points: set[str] = set()
+    frames: set[str] = set()
+    children: list[Any] = []
+    if isinstance(expr, Midpoint):
+        children = list(expr.midpoint)
+    elif isinstance(expr, Mean):
+        children = list(expr.mean)
+    elif isinstance(expr, Weighted):
+        children = [e for e, _ in expr.weighted]
+    elif isinstance(expr, InFrame):
+        frames.add(expr.in_frame)
+        children = ([expr.at] if expr.at is not None else []) + (list(expr.scale) if expr.scale else [])
+    for child in children:
+        p, f = _expr_refs(child)
+        points |= p
+        frames |= f
+    return points, frames
+
+
+def marker_dependencies(ms: MarkerSet) -> dict[str, set[str]]:
+    """Per joint, every marker label its centre and its segment frame depend on."""
+    joints = {j.name: j for j in ms.joints}
+    labels = set(ms.labels)
+    memo_point: dict[str, set[str]] = {}
+    memo_frame: dict[str, set[str]] = {}
+
+    def of_expr(expr: Any) -> set[str]:
+        points, frames = _expr_refs(expr)
+        out = {p for p in points if p in labels}
+        for p in points:
+            if p in joints:
+                out |= of_joint_centre(p)
+        for f in frames:
+            out |= of_frame(f)
+        return out
+
+    def of_joint_centre(name: str) -> set[str]:
+        if name not in memo_point:
+            memo_point[name] = set()
+            memo_point[name] = of_expr(joints[name].centre)
+        return memo_point[name]
+
+    def of_frame(segment: str) -> set[str]:
+        if segment not in memo_frame:
+            memo_frame[segment] = set()
+            fd = ms.segments[segment]
+            out = of_expr(fd.origin)
+            for ax in (fd.primary, fd.secondary):
+                if ax.along is not None:
+                    out |= of_frame(ax.along[0])
+                else:
+                    out |= of_expr(ax.from_) | of_expr(ax.to)
+            memo_frame[segment] = out
+        return memo_frame[segment]
+
+    return {j.name: of_joint_centre(j.name) | of_frame(j.segment) for j in ms.joints}
+
+
+def measured_centres(
+    ms: MarkerSet,
+    markers: np.ndarray,
+    centre_adjust: dict[str, np.ndarray] | None = None,
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Joint centres and segment rotations from markers, by the definition's formulas.
+
+    markers ``(F, M, 3)`` metres, lab frame, in ``ms.labels`` order (NaN propagates).
+    Returns joint name -> centre ``(F, 3)`` and segment name -> rotation ``(F, 3, 3)``
+    (columns: the segment's axes in the lab). ``centre_adjust`` shifts named joint
+    centres by a vector in the joint's own segment frame.
+    """
+    points = {label: markers[:, m] for m, label in enumerate(ms.labels)}
+    centres, frames = evaluate_markerset(ms, points)
+    rotations = {seg: rot for seg, (_, rot) in frames.items()}
+    if centre_adjust:
+        seg_of = {j.name: j.segment for j in ms.joints}
+        for name, shift in centre_adjust.items():
+            centres[name] = centres[name] + rotations[seg_of[name]] @ shift
+    return centres, rotations
+
+
+def subject_measurements(parameters: dict[str, Any]) -> dict[str, float]:
+    """Plug-in Gait subject measurements from C3D parameters, metres.
+
+    Reads the PROCESSING group (``{group: {param: {"value": [...]}}}`` as ingest keeps
+    it): the knee, ankle, elbow and wrist widths keyed by joint name, and
+    ``marker_diameter``. Absent or non-positive values are left out.
+    """
+    group = parameters.get("PROCESSING", {}) if isinstance(parameters, dict) else {}
+    out: dict[str, float] = {}
+
+    def value(name: str) -> float | None:
+        entry = group.get(name)
+        if not isinstance(entry, dict):
+            return None
+        v = entry.get("value")
+        if isinstance(v, list) and v and isinstance(v[0], int | float):
+            return float(v[0])
+        return None
+
+    for joint, name in _WIDTH_PARAMETERS.items():
+        v = value(name)
+        if v is not None and v > 0:
+            out[joint] = v * 1e-3
+    diameter = value("MarkerDiameter")
+    if diameter is not None and diameter > 0:
+        out["marker_diameter"] = diameter * 1e-3
+    return out
+
+
+def _lateral_marker(ms: MarkerSet, joint: str) -> str | None:
+    """The marker a joint centre is placed from (its formula's ``at``), if a plain label."""
+    centre = ms.joint(joint).centre
+    if isinstance(centre, InFrame) and isinstance(centre.at, str) and centre.at in ms.labels:
+        return centre.at
+    return None
+
+
+def _width_adjustments(
+    ms: MarkerSet,
+    centres: dict[str, np.ndarray],
+    rotations: dict[str, np.ndarray],
+    markers: np.ndarray,
+    measurements: dict[str, float],
+) -> dict[str, np.ndarray]:
+    """Shifts (joint frame) that put a joint centre half a measured width plus a marker
+    radius medially from its lateral marker, keeping the formula's other components."""
+    radius = 0.5 * measurements.get("marker_diameter", DEFAULT_MARKER_DIAMETER)
+    index = {label: m for m, label in enumerate(ms.labels)}
+    out: dict[str, np.ndarray] = {}
+    for joint, width in measurements.items():
+        if joint not in _WIDTH_PARAMETERS or joint not in ms.joint_names:
+            continue
+        lateral = _lateral_marker(ms, joint)
+        if lateral is None:
+            continue
+        rot = rotations[ms.joint(joint).segment]
+        rel = np.einsum("fji,fj->fi", rot, markers[:, index[lateral]] - centres[joint])
+        rel = np.nanmean(rel, axis=0)
+        if not np.isfinite(rel).all():
+            continue
+        # The y axis points left in every segment frame, so medial is toward -y on the
+        # left and +y on the right: the lateral marker's y says which way that is.
+        # The centre moves only along y: to the lateral marker's y less the half width.
+        shift_y = rel[1] - np.sign(rel[1]) * (0.5 * width + radius)
+        out[joint] = np.array([0.0, shift_y, 0.0])
+    return out
+
+
+def _frame_mean(values: np.ndarray) -> np.ndarray:
+    """Mean over frames (axis 0) of the finite entries; NaN where none are finite."""
+    finite = np.isfinite(values).all(axis=-1)
+    count = finite.sum(axis=0)
+    total = np.where(finite[..., None], values, 0.0).sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return total / count[..., None]
+
+
+# ---------------------------------------------------------------- calibration
+
+
+def calibrate_skeleton(
+    static_positions: np.ndarray,
+    labels: tuple[str, ...] | list[str],
+    ms: MarkerSet,
+    *,
+    static_origin: np.ndarray | None = None,
+    measurements: dict[str, float] | None = None,
+) -> SkeletonCalibration:
+    """Calibrate ``ms`` on a static trial.
+
+    static_positions ``(F, P, 3)`` metres, lab frame, NaN where missing; labels
+    ``(P,)``; static_origin ``(F, P)`` uint8 or None. ``measurements`` (from
+    ``subject_measurements``) move width-defined joint centres; None uses the
+    definition's offsets. Offsets and marker coordinates are averaged in the segment
+    frames over every frame where they are defined, so a little postural sway does not
+    bias them. A loose dynamic trial may stand in for the static trial (its own frames
+    are the reference pose). Raises ``ValueError`` when a joint or its frame is never
+    defined (for example, the trial lacks the set's markers).
+    """
+    markers, _ = select_markers(static_positions, tuple(labels), ms.labels, static_origin)
+    centres, rotations = measured_centres(ms, markers)
+    adjust: dict[str, np.ndarray] = {}
+    if measurements:
+        adjust = _width_adjustments(ms, centres, rotations, markers, measurements)
+        if adjust:
+            centres, rotations = measured_centres(ms, markers, adjust)
+
+    names = joint_order(ms)
+    defs = {j.name: j for j in ms.joints}
+    parents = np.array([-1 if defs[n].parent is None else names.index(defs[n].parent) for n in names])
+    segments = tuple(defs[n].segment for n in names)
+
+    offsets = np.zeros((len(names), 3))
+    for j, name in enumerate(names):
+        if parents[j] < 0:
+            continue
+        parent = names[parents[j]]
+        rot = rotations[segments[parents[j]]]
+        rel = np.einsum("fji,fj->fi", rot, centres[name] - centres[parent])
+        offsets[j] = _frame_mean(rel)
+        if not np.isfinite(offsets[j]).all():
+            raise ValueError(f"{ms.name}: joint {name} is never defined in the static trial")
+    lengths = np.linalg.norm(offsets, axis=1)
+
+    segment_joint = {seg: j for j, seg in enumerate(segments)}
+    marker_joint = np.array([segment_joint.get(m.segment, -1) for m in ms.markers], dtype=np.int64)
+    marker_local = np.full((len(ms.labels), 3), np.nan)
+    for m in range(len(ms.labels)):
+        j = marker_joint[m]
+        if j < 0:
+            continue
+        rot = rotations[segments[j]]
+        rel = np.einsum("fji,fj->fi", rot, markers[:, m] - centres[names[j]])
+        marker_local[m] = _frame_mean(rel)
+
+    deps = marker_dependencies(ms)
+    label_index = {label: m for m, label in enumerate(ms.labels)}
+    joint_markers = tuple(tuple(sorted(label_index[lab] for lab in deps[n])) for n in names)
+
+    skeleton = Skeleton(
+        joint_names=names,
+        parents=parents.astype(np.int64),
+        rotation_orders=tuple(defs[n].rotation_order for n in names),
+        offsets=offsets,
+        segment_lengths=lengths,
+        markerset=ms.name,
+    )
+    static_frames = int(np.isfinite(markers).all(axis=(1, 2)).sum())
+    return SkeletonCalibration(
+        skeleton=skeleton,
+        segments=segments,
+        marker_labels=ms.labels,
+        marker_joint=marker_joint,
+        marker_local=marker_local,
+        joint_markers=joint_markers,
+        centre_adjust=adjust,
+        markerset_sha256=markerset_sha256(ms.name),
+        parameters={
+            "static_frames": int(markers.shape[0]),
+            "static_frames_complete": static_frames,
+            "markers_absent": [lab for m, lab in enumerate(ms.labels) if np.isnan(marker_local[m]).any()],
+            "subject_measurements": dict(measurements or {}),
+        },
+    )
+
+
+# ---------------------------------------------------------------- cluster tracking
+
+
+def track_clusters(
+    calibration: SkeletonCalibration, markers: np.ndarray, weights: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid pose of every segment that carries enough markers, frame by frame.
+
+    markers ``(F, M, 3)`` metres in ``calibration.marker_labels`` order; weights ``(F, M)``
+    (0 where a marker is missing). Returns rotations ``(F, J, 3, 3)`` (segment to lab)
+    and joint centres ``(F, J, 3)`` as the cluster puts them: the calibrated local
+    coordinates are relative to the joint, so the fit's translation is the joint
+    centre. NaN for segments with fewer than ``MIN_CLUSTER_MARKERS`` calibrated markers
+    or, per frame, fewer visible.
+    """
+    n_frames, n_joints = markers.shape[0], calibration.skeleton.n_joints
+    rotations = np.full((n_frames, n_joints, 3, 3), np.nan)
+    origins = np.full((n_frames, n_joints, 3), np.nan)
+    for j in range(n_joints):
+        members = calibration.cluster_markers(j)
+        members = members[np.isfinite(calibration.marker_local[members]).all(axis=1)]
+        if len(members) < MIN_CLUSTER_MARKERS:
+            continue
+        rot, t = rigid_fit(calibration.marker_local[members], markers[:, members], weights[:, members])
+        rotations[:, j] = rot
+        origins[:, j] = t
+    return rotations, origins
+
+
+def complete_markers(
+    calibration: SkeletonCalibration,
+    markers: np.ndarray,
+    origin: np.ndarray,
+    cluster_rotations: np.ndarray,
+    cluster_origins: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Missing markers predicted from their segment's cluster pose.
+
+    markers ``(F, M, 3)``, origin ``(F, M)`` uint8; cluster poses from
+    ``track_clusters``. Returns the completed markers and origins, the predicted samples
+    coded ``ORIGIN_RIGID_LS`` (a least-squares rigid prediction, never a measurement).
+    """
+    out = markers.copy()
+    codes = origin.copy()
+    missing = np.isnan(markers).any(axis=2)
+    for m in range(markers.shape[1]):
+        j = calibration.marker_joint[m]
+        if j < 0 or not missing[:, m].any() or not np.isfinite(calibration.marker_local[m]).all():
+            continue
+        predicted = cluster_origins[:, j] + cluster_rotations[:, j] @ calibration.marker_local[m]
+        fill = missing[:, m] & np.isfinite(predicted).all(axis=1)
+        out[fill, m] = predicted[fill]
+        codes[fill, m] = ORIGIN_RIGID_LS
+    return out, codes

@@ -30,13 +30,15 @@ class CameraRig:
     heights: tuple[float, float] = (2.6, 0.9)
     # The studio wall behind the performer carries fewer cameras: the arc spans the
     # front and sides, so the back of a performer facing +x is seen by few of them.
-    arc_deg: float = 270.0
+    arc_deg: float = 300.0
 
     def positions(self) -> np.ndarray:
         """``(n_cameras, 3)`` metres, lab frame."""
         half = np.radians(self.arc_deg) / 2.0
         az = np.linspace(-half, half, self.n_cameras)
-        height = np.where(np.arange(self.n_cameras) % 2 == 0, self.heights[0], self.heights[1])
+        # mirror-image cameras share a mount height, so neither side is favoured
+        k = np.minimum(np.arange(self.n_cameras), self.n_cameras - 1 - np.arange(self.n_cameras))
+        height = np.where(k % 2 == 0, self.heights[0], self.heights[1])
         return np.stack([self.radius * np.cos(az), self.radius * np.sin(az), height], axis=1)
 
 
@@ -45,9 +47,9 @@ class OcclusionOptions:
     min_cameras: int = 2
     # cosine of the widest angle between skin normal and line of sight that still shows
     # the marker (a sphere standing off the skin is seen a little past the tangent)
-    facing_cos: float = -0.1
+    facing_cos: float = -0.03
     min_visible_run: int = 3
-    spurious_gaps_per_minute: float = 1.0
+    spurious_gaps_per_minute: float = 3.0
     spurious_gap_frames: tuple[int, int] = (2, 20)
     dropout_probability: float = 0.005
 

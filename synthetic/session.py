@@ -36,7 +36,7 @@ class SessionOptions:
     occlusion: bool = True
     occlude_static: bool = False
     dropout_probability: float = 0.005
-    spurious_gaps_per_minute: float = 1.0
+    spurious_gaps_per_minute: float = 3.0
     height: float | None = None
     max_hip_displacement: float | None = None
     date: str | None = None

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import os
 import sys
 from pathlib import Path
@@ -22,6 +21,12 @@ def _prefect_environment() -> None:
     os.environ.setdefault("DO_NOT_TRACK", "1")
     # Logs go to stderr so that --json output on stdout stays parseable.
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "INFO")
+    if not os.environ.get("PREFECT_API_URL"):
+        # The embedded server is stopped as soon as the outermost flow run ends, often
+        # while its task-run recorder is still flushing bookkeeping events; it then
+        # logs cancellation tracebacks about its own, discarded, database. Flow and
+        # task states and logs still reach the console through the client.
+        os.environ.setdefault("PREFECT_SERVER_LOGGING_LEVEL", "CRITICAL")
 
 
 def _print_table(results: list[dict[str, Any]], out=sys.stdout) -> None:
@@ -101,20 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _quiet_embedded_server_shutdown() -> None:
-    # When the process exits, Prefect stops its temporary server while the server's
-    # task-run recorder may still be flushing bookkeeping events; it then logs
-    # cancellation tracebacks. Our results are complete by then, so keep stderr readable.
-    logging.getLogger("prefect.server.services.task_run_recorder").setLevel(logging.CRITICAL)
-
-
 def main(argv: list[str] | None = None) -> int:
     _prefect_environment()
     args = build_parser().parse_args(argv)
-    try:
-        return int(args.func(args))
-    finally:
-        _quiet_embedded_server_shutdown()
+    return int(args.func(args))
 
 
 if __name__ == "__main__":

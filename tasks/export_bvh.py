@@ -118,8 +118,9 @@ def continuous_euler(rotations: Rotation, order: str, n_frames: int) -> np.ndarr
     return np.unwrap(chosen, period=360.0, axis=0)
 
 
-def _held(values: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-    """``values`` ``(F, k)`` with non-finite rows replaced by the last finite one."""
+def hold_unsolved(values: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """``values`` ``(F, k)`` with non-finite rows replaced by the last finite one
+    (``fallback`` ``(k,)`` before the first)."""
     ok = np.isfinite(values).all(axis=1)
     if ok.all():
         return values
@@ -190,11 +191,11 @@ def bvh_document(
         names: list[str] = []
         if j == 0 or j in moving:
             source = motion.root_translation if j == 0 else local_t[:, j]
-            translation = _held(np.asarray(source, dtype=np.float64), sk.offsets[j]) @ c.T * scale
+            translation = hold_unsolved(np.asarray(source, dtype=np.float64), sk.offsets[j]) @ c.T * scale
             columns.append(translation)
             names += ["Xposition", "Yposition", "Zposition"]
         bvh_order = export_rotation_order(sk.rotation_orders[j], c)
-        quats = _held(np.asarray(motion.local_rotations[:, j], dtype=np.float64), np.array([0.0, 0.0, 0.0, 1.0]))
+        quats = hold_unsolved(np.asarray(motion.local_rotations[:, j], dtype=np.float64), np.array([0.0, 0.0, 0.0, 1.0]))
         matrices = c @ Rotation.from_quat(quats).as_matrix() @ c.T
         columns.append(continuous_euler(Rotation.from_matrix(matrices), bvh_order, n_frames)[:, 0])
         names += [f"{a}rotation" for a in bvh_order]

@@ -106,8 +106,9 @@ def make_motion(
     for j, order in enumerate(skeleton.rotation_orders):
         euler[:, j] = np.unwrap(Rotation.from_quat(rotations[:, j]).as_euler(order, degrees=True), period=360.0, axis=0)
     origin = np.full((n_frames, n_joints), ORIGIN_MEASURED, dtype=np.uint8)
-    filled = rng.integers(0, n_frames * n_joints, size=max(n_frames // 10, 1))
-    origin.reshape(-1)[filled] = ORIGIN_RIGID3
+    if n_frames:
+        filled = rng.integers(0, n_frames * n_joints, size=max(n_frames // 10, 1))
+        origin.reshape(-1)[filled] = ORIGIN_RIGID3
     if unsolved:
         cells = rng.choice(n_frames * (n_joints - 1), size=unsolved, replace=False)
         f, j = np.divmod(cells, n_joints - 1)

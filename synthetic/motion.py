@@ -31,6 +31,10 @@ SIDE_SIGN = {"l": 1.0, "r": -1.0}
 SPINE_JOINTS = ("lumbosacral", "thoracolumbar", "midthoracic", "upperthoracic")
 SPINE_SHARE = (0.3, 0.3, 0.25, 0.15)
 N_JOINTS = len(JOINTS)
+# Leg segment lengths at the reference height; only their ratio matters.
+_REST = {j.name: np.asarray(j.rest_position) for j in JOINTS}
+_THIGH = float(np.linalg.norm(_REST["knee_l"] - _REST["hip_l"]))
+_SHANK = float(np.linalg.norm(_REST["ankle_l"] - _REST["knee_l"]))
 
 
 @dataclass
@@ -71,6 +75,18 @@ class State:
         s = SIDE_SIGN[side]
         self.angles[JOINT_INDEX[f"hip_{side}"]] = (s * abduction, -flexion, s * external)
         return self
+
+    def bend_leg(self, side: str, knee: float, external: float = 0.0) -> State:
+        """Bend the knee by ``knee`` degrees in the plane of the turned-out leg, with
+        the thigh flexed in that plane just enough to keep the ankle under the hip, so
+        planted feet do not slide."""
+        s = SIDE_SIGN[side]
+        k = np.radians(knee)
+        thigh_flexion = np.degrees(np.arctan2(_SHANK * np.sin(k), _THIGH + _SHANK * np.cos(k)))
+        in_plane = Rotation.from_euler("ZY", [s * external, -thigh_flexion], degrees=True)
+        ay, ax, az = in_plane.as_euler("YXZ", degrees=True)
+        self.angles[JOINT_INDEX[f"hip_{side}"]] = (ax, ay, az)
+        return self.set_knee(side, knee)
 
     def set_knee(self, side: str, flexion: float) -> State:
         self.angles[JOINT_INDEX[f"knee_{side}"]] = (0.0, flexion, 0.0)
@@ -195,10 +211,8 @@ def plie(tl: Timeline, depth_deg: float = 60.0, tempo: float = 1.0) -> None:
     tl.labels.append((tl.end, f"plie {depth_deg:.0f}"))
     base = tl.last
     st = base.copy()
-    rad = np.radians(HIP_TURNOUT)
     for side in SIDES:
-        st.set_hip(side, flexion=0.5 * depth_deg * np.cos(rad), abduction=0.5 * depth_deg * np.sin(rad), external=HIP_TURNOUT)
-        st.set_knee(side, depth_deg)
+        st.bend_leg(side, depth_deg, HIP_TURNOUT)
     if depth_deg > 90.0:
         st.foot_pitch[:] = 0.25 * (depth_deg - 90.0)
     set_arms(st, "second")
@@ -331,31 +345,38 @@ def releve(tl: Timeline, plantar_deg: float = 75.0, tempo: float = 1.0) -> None:
 
 def pirouette(tl: Timeline, side: str, turns: int = 1, tempo: float = 1.0) -> None:
     """Prepare in demi-plie, turn ``turns`` times en dehors on one leg in releve with the
-    other in passe and arms in first, spotting with the head, and close."""
+    other in passe and arms in first, spotting with the head, and close.
+
+    The weight moves between the feet only while both are flat on the floor, so the
+    pinned contact never drags the supporting foot through the floor."""
     tl.labels.append((tl.end, f"pirouette {side}"))
     base = tl.last
     other = "r" if side == "l" else "l"
-    prep = base.copy()
-    plie_state = tl.last.copy()
+    plie_state = base.copy()
     for s in SIDES:
-        plie_state.set_hip(s, flexion=15.0, abduction=8.0, external=HIP_TURNOUT).set_knee(s, 40.0)
+        plie_state.bend_leg(s, 40.0, HIP_TURNOUT)
     set_arms(plie_state, "first")
     tl.key(0.6 * tempo, plie_state)
-    up = prep.copy().stand_on(other).free_foot(side)
+    tl.key(0.2 * tempo, plie_state.copy().stand_on(other))
+    up = base.copy().stand_on(other).free_foot(side)
     set_arms(up, "first")
     up.set_hip(side, flexion=35.0, abduction=45.0, external=HIP_TURNOUT + 10.0)
     up.set_knee(side, 125.0).set_ankle(side, 50.0)
     up.foot_pitch[SIDES.index(other)] = 75.0
     tl.key(0.3 * tempo, up)
-    start_yaw = float(up.angles[JOINT_INDEX["root"], 2])
-    turned = up.copy().set_pelvis(yaw=start_yaw + SIDE_SIGN[side] * 360.0 * turns)
+    yaw = float(up.angles[JOINT_INDEX["root"], 2]) + SIDE_SIGN[side] * 360.0 * turns
+    turned = up.copy().set_pelvis(yaw=yaw)
     start = tl.end
     tl.key(0.8 * turns * tempo, turned)
     tl.spots.append((start, tl.end))
-    land = plie_state.copy().set_pelvis(yaw=float(turned.angles[JOINT_INDEX["root"], 2]))
-    tl.key(0.4 * tempo, land)
-    finish = base.copy().set_pelvis(yaw=float(turned.angles[JOINT_INDEX["root"], 2]))
-    tl.key(0.6 * tempo, finish)
+    closed = base.copy().stand_on(other).set_pelvis(yaw=yaw)
+    set_arms(closed, "first")
+    closed.foot_pitch[SIDES.index(other)] = 75.0
+    tl.key(0.3 * tempo, closed)
+    lowered = closed.copy()
+    lowered.foot_pitch[:] = 0.0
+    tl.key(0.3 * tempo, lowered)
+    tl.key(0.3 * tempo, base.copy().set_pelvis(yaw=yaw))
 
 
 def saute(tl: Timeline, height: float = 0.12, tempo: float = 1.0) -> None:
@@ -364,7 +385,7 @@ def saute(tl: Timeline, height: float = 0.12, tempo: float = 1.0) -> None:
     base = tl.last
     plie_state = base.copy()
     for s in SIDES:
-        plie_state.set_hip(s, flexion=20.0, abduction=10.0, external=HIP_TURNOUT).set_knee(s, 55.0)
+        plie_state.bend_leg(s, 55.0, HIP_TURNOUT)
     tl.key(0.6 * tempo, plie_state)
     air = base.copy()
     air.flat[:] = 0.0

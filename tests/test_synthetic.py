@@ -256,3 +256,28 @@ def test_smooth_blend_known_values() -> None:
         assert abs(slope[0]) < 1e-6
     curvature = (smoothstep5(np.array([2 * h])) - 2 * smoothstep5(np.array([h])) + smoothstep5(np.array([0.0]))) / h**2
     assert abs(curvature[0]) < 1e-2
+
+
+def test_pirouette_turns_once_on_a_pinned_foot_above_the_floor() -> None:
+    from synthetic.motion import pirouette
+
+    body = Body(1.65)
+    tl = Timeline()
+    tl.key(0.0, first_position())
+    pirouette(tl, "l")
+    tl.hold(0.2)
+    pose = realise(body, tl, 120.0).pose
+    forward = pose.segment_rotation("pelvis").apply([1.0, 0.0, 0.0])
+    heading = np.unwrap(np.arctan2(forward[:, 1], forward[:, 0]))
+    assert np.degrees(heading[-1] - heading[0]) == pytest.approx(360.0, abs=1e-6)
+    # the head spots: it turns more slowly than the body early in the turn
+    face = pose.segment_rotation("head").apply([1.0, 0.0, 0.0])
+    head_heading = np.unwrap(np.arctan2(face[:, 1], face[:, 0]))
+    quarter = int(np.argmax(np.degrees(heading - heading[0]) > 45.0))
+    assert head_heading[quarter] - head_heading[0] < 0.5 * (heading[quarter] - heading[0])
+    feet = landmark_positions(body, pose, ["LHEE", "RHEE", "LTOE", "RTOE"])
+    assert feet[..., 2].min() > 0.0
+    # Pinned exactly on one foot; on two feet the keyed angles are blended component by
+    # component, which lets each foot drift by a fraction of a millimetre.
+    support = landmark_positions(body, pose, ["RTOE"])[:, 0]
+    assert np.ptp(support, axis=0).max() < 0.0005

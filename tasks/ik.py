@@ -1,23 +1,28 @@
 """Inverse kinematics for legs and arms, and the whole-body solve of one trial.
 
-Legs (arms): an analytic two-bone chain rooted at the ankle (wrist) with the hip
-(shoulder) as end effector. Bone lengths are the static trial's. The end effector is
-aimed at a target between two points: the femoral head as the thigh's marker cluster
-carries it (the point calibrated in the static trial, where it sits at the capsule) and
-the capsule point, fixed in the pelvis and following it. ``capsule_pull`` in [0, 1]
-says how far the capsule draws the target (its restoring force): 1 is the plain method
-that aims at the capsule alone, so the hip leaves it only when the leg cannot reach; 0
-trusts the thigh's markers fully. Where the thigh has fewer than three markers (sets
-without thigh or medial markers) the target is the capsule point. The distance from the
-solved hip to its capsule point is the hip displacement, per frame; the same for the
-shoulders.
+Legs (arms): a two-bone chain rooted at the ankle (wrist) with the hip (shoulder) as
+end effector, bone lengths from the static trial. The end effector is aimed at a target
+between two points: the femoral head as the thigh's marker cluster carries it (the point
+calibrated in the static trial, where it sits at the capsule) and the capsule point,
+fixed in the pelvis and following it. ``capsule_pull`` in [0, 1] says how far the
+capsule draws the target (its restoring force); 0 (the default) trusts the thigh's
+markers fully. With a thigh cluster the chain keeps the knee on its measured direction
+from the ankle (``aimed_chain``); the hip misses its target only by the bone-length
+misfit. Where the thigh has fewer than three markers (sets without thigh or medial
+markers) nothing measures the head, and the plain method applies: the law-of-cosines
+IK (``two_bone_ik``) aimed at the capsule, so the hip leaves the capsule only when the
+leg cannot reach. The distance from the solved hip to its capsule point is the hip
+displacement, per frame; the same for the shoulders. ``hip_reach_residual`` always
+reports what the plain method would say.
 
 ``solve_motion`` turns one trial's markers into a ``MotionResult``: joint centres and
 segment frames by the marker set's formulas (missing markers predicted from their
-segment's cluster), forward kinematics from the root with the calibrated offsets, each
-bone turned (by the smallest rotation, keeping the measured twist) to point at its
-child's measured or solved centre, the limbs by the IK above, Euler angles per joint,
-and per-frame quality. Metres, seconds, lab frame; pure numpy.
+segment's cluster; each centre averaged with where its segment's own markers put it),
+forward kinematics from the root with the calibrated offsets (constant bone lengths),
+each segment's rotation a least-squares fit about its placed joint of its measured
+frame, its markers and its children's measured or IK-solved centres, the sockets by the
+IK above, Euler angles per joint, and per-frame quality. Metres, seconds, lab frame;
+pure numpy.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ from tasks.kinematics import ALGORITHM_VERSION as KINEMATICS_VERSION
 from tasks.kinematics import (
     aim_segment,
     euler_angles,
+    fit_rotation,
     matrices_to_quaternions,
     relative_rotations,
 )
@@ -55,6 +61,12 @@ ALGORITHM_VERSION = "1.0.0"
 
 # A child joint closer than this to its parent does not define a bone direction.
 MIN_BONE_LENGTH = 0.01
+# Weights of the rotation fit per segment (see ``_segment_rotation``): the measured
+# frame's axes enter as vectors of FRAME_PRIOR_LENGTH metres, markers with weight 1,
+# child joints with CHILD_WEIGHT (bones are longer and more trusted than skin markers).
+FRAME_PRIOR_LENGTH = 0.1
+FRAME_PRIOR_WEIGHT = 1.0
+CHILD_WEIGHT = 0.25
 
 
 def two_bone_ik(
@@ -173,6 +185,7 @@ def solve_motion(
     capsule_pull: float = 0.0,
     markerset: MarkerSet | None = None,
     prefer_clusters: bool = True,
+    exact_bones: bool = False,
 ) -> MotionResult:
     """Solve one trial's skeleton motion.
 
@@ -180,6 +193,11 @@ def solve_motion(
     labels ``(P,)``; origin ``(F, P)`` uint8 per-sample codes (None: NaN is missing,
     the rest measured); rate Hz; capsule_pull in [0, 1] (see the module docstring).
     ``markerset`` defaults to the shipped definition the calibration names.
+    ``prefer_clusters``: a segment with three or more visible markers takes its frame's
+    rotation from their rigid fit rather than the formula (less noise, same axes).
+    ``exact_bones``: after the fit, turn each single-bone segment so its child lies
+    exactly on the child's measured or solved direction (closer joint centres, larger
+    marker residuals on skin markers).
 
     Every field of ``MotionResult`` is filled. ``parameters`` adds: the stage versions
     and options, ``hip_displacement_vectors`` and ``shoulder_displacement_vectors``
@@ -214,6 +232,8 @@ def solve_motion(
     bad_r = ~np.isfinite(measured_r).all(axis=(2, 3))
     measured_r[bad_r] = cluster_rot[bad_r]
 
+    measured_p = _marker_implied_centres(calibration, measured_p, measured_r, markers)
+
     children = _children(sk.parents)
     sockets = {index[name]: chain for name, chain in SOCKET_CHAINS.items() if all(c in index for c in chain)}
     socket_set = set(sockets)
@@ -228,7 +248,6 @@ def solve_motion(
     extra_deps: dict[int, set[int]] = {}
 
     world_p[:, 0] = measured_p[:, 0]
-    world_r[:, 0] = measured_r[:, 0]
     for j in range(n_joints):
         parent = int(sk.parents[j])
         if parent >= 0:
@@ -263,15 +282,10 @@ def solve_motion(
             else:
                 local_t[:, j] = sk.offsets[j]
             world_p[:, j] = world_p[:, parent] + np.einsum("fij,fj->fi", parent_r, local_t[:, j])
-        # Turn the segment so its one bone points at the child's centre: the child then
-        # sits on the measured direction and only the bone length is imposed.
-        bones = [c for c in children[j] if sk.segment_lengths[c] > MIN_BONE_LENGTH]
-        if j > 0 and len(bones) == 1 and bones[0] not in socket_set:
-            c = bones[0]
-            direction = target_p[:, c] - world_p[:, j]
-            world_r[:, j] = aim_segment(measured_r[:, j], sk.offsets[c], direction)
-        elif j > 0:
-            world_r[:, j] = measured_r[:, j]
+        world_r[:, j] = _segment_rotation(
+            j, calibration, measured_r[:, j], world_p[:, j], target_p, markers, children[j], socket_set,
+            exact_bones,
+        )
         # Order matters: a limb's middle and root targets are set while its socket
         # joint (an ancestor) is solved, before the loop reaches them.
 
@@ -339,6 +353,75 @@ def solve_capture(
         first_frame=capture.first_frame,
         capsule_pull=capsule_pull,
     )
+
+
+def _marker_implied_centres(
+    calibration: SkeletonCalibration, centres: np.ndarray, rotations: np.ndarray, markers: np.ndarray
+) -> np.ndarray:
+    """Joint centres ``(F, J, 3)`` averaged with where each segment's own markers put
+    its joint, given the segment's measured rotation (one vote per marker, one for the
+    formula's centre)."""
+    out = centres.copy()
+    for j in range(centres.shape[1]):
+        members = calibration.cluster_markers(j)
+        members = members[np.isfinite(calibration.marker_local[members]).all(axis=1)]
+        if not len(members):
+            continue
+        implied = markers[:, members] - np.einsum("fij,mj->fmi", rotations[:, j], calibration.marker_local[members])
+        votes = np.concatenate([centres[:, j : j + 1], implied], axis=1)
+        ok = np.isfinite(votes).all(axis=2)
+        total = np.where(ok[..., None], votes, 0.0).sum(axis=1)
+        count = ok.sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[:, j] = np.where((count > 0)[:, None], total / count[:, None], np.nan)
+    return out
+
+
+def _segment_rotation(
+    j: int,
+    calibration: SkeletonCalibration,
+    measured_r: np.ndarray,
+    joint_p: np.ndarray,
+    target_p: np.ndarray,
+    markers: np.ndarray,
+    children: list[int],
+    sockets: set[int],
+    exact_bones: bool,
+) -> np.ndarray:
+    """World rotation ``(F, 3, 3)`` of the segment joint ``j`` moves, its joint at
+    ``joint_p`` ``(F, 3)`` already placed.
+
+    A rotation-only least-squares fit about the joint of three kinds of vectors: the
+    segment's measured frame axes (a prior, so the problem is always posed), its
+    markers (static-trial coordinates against measured positions) and its child joints
+    (calibrated offsets against their measured or solved centres, weighted most). Then,
+    when the segment has exactly one bone, the smallest turn puts that child exactly on
+    its wanted direction: only the bone length is imposed, the twist stays fitted.
+    """
+    sk = calibration.skeleton
+    members = calibration.cluster_markers(j)
+    members = members[np.isfinite(calibration.marker_local[members]).all(axis=1)]
+    n_frames = joint_p.shape[0]
+    local = [np.eye(3) * FRAME_PRIOR_LENGTH]
+    world = [np.swapaxes(measured_r, 1, 2) * FRAME_PRIOR_LENGTH]
+    weights = [np.full((n_frames, 3), FRAME_PRIOR_WEIGHT)]
+    if len(members):
+        local.append(calibration.marker_local[members])
+        world.append(markers[:, members] - joint_p[:, None, :])
+        weights.append(np.ones((n_frames, len(members))))
+    if children:
+        local.append(sk.offsets[children])
+        world.append(target_p[:, children] - joint_p[:, None, :])
+        weights.append(np.full((n_frames, len(children)), CHILD_WEIGHT))
+    n_vectors = sum(len(x) for x in local)
+    local_all = np.concatenate([np.broadcast_to(x, (n_frames, len(x), 3)) for x in local], axis=1)
+    world_all = np.concatenate(world, axis=1)
+    rot = fit_rotation(local_all.reshape(n_frames, n_vectors, 3), world_all, np.concatenate(weights, axis=1))
+    if exact_bones:
+        bones = [c for c in children if sk.segment_lengths[c] > MIN_BONE_LENGTH]
+        if len(bones) == 1 and bones[0] not in sockets:
+            rot = aim_segment(rot, sk.offsets[bones[0]], target_p[:, bones[0]] - joint_p)
+    return rot
 
 
 def _socket_vectors(

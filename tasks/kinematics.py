@@ -186,6 +186,30 @@ def rigid_fit(
     return rot, t
 
 
+def fit_rotation(local: np.ndarray, world: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Rotation-only weighted Procrustes per frame: ``world ~ R @ local``, no translation.
+
+    local ``(F, K, 3)`` or ``(K, 3)`` vectors in the segment frame; world ``(F, K, 3)``
+    the same vectors measured in the lab frame (both taken from the segment's joint);
+    weights ``(F, K)`` (0 drops a vector; NaN vectors are dropped). Returns ``(F, 3, 3)``;
+    NaN in frames where the weighted vectors span less than a plane.
+    """
+    local = np.broadcast_to(local, world.shape)
+    ok = np.isfinite(world).all(axis=2) & np.isfinite(local).all(axis=2)
+    w = np.where(ok, weights, 0.0)
+    a = np.where(ok[..., None], local, 0.0)
+    b = np.where(ok[..., None], world, 0.0)
+    cov = np.einsum("fk,fki,fkj->fij", w, b, a)
+    u, sv, vt = np.linalg.svd(cov)
+    det = np.linalg.det(u @ vt)
+    d = np.ones((len(det), 3))
+    d[:, 2] = np.sign(det)
+    rot = u @ (d[:, :, None] * vt)
+    bad = ~(sv[:, 1] > 1e-12 * np.maximum(sv[:, 0], 1e-300))
+    rot[bad] = np.nan
+    return rot
+
+
 def swing_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The smallest rotation taking direction ``a`` onto direction ``b``, ``(..., 3, 3)``.
 

@@ -381,9 +381,9 @@ def _width_adjustments(
             continue
         # The y axis points left in every segment frame, so medial is toward -y on the
         # left and +y on the right: the lateral marker's y says which way that is.
-        # The centre moves only along y: to the lateral marker's y less the half width.
-        shift_y = rel[1] - np.sign(rel[1]) * (0.5 * width + radius)
-        out[joint] = np.array([0.0, shift_y, 0.0])
+        # The centre goes straight medial of the lateral marker (the frame's y axis) by
+        # half the width plus the marker radius, as the vendor's model places it.
+        out[joint] = rel - np.array([0.0, np.sign(rel[1]) * (0.5 * width + radius), 0.0])
     return out
 
 

@@ -464,7 +464,10 @@ def _spotting(times: np.ndarray, yaw: np.ndarray, spots: list[tuple[float, float
 
 @dataclass(frozen=True)
 class Realised:
-    """A trial's truth before markers: the pose and the key channels behind it."""
+    """A trial's truth before markers: sample times (s), the pose, the keyed joint
+    angles ``(n_frames, n_joints, 3)`` degrees (the ankles of planted feet differ: their
+    true local rotations are in ``pose.local_rotations``) and the step labels with
+    their start times."""
 
     times: np.ndarray
     pose: PoseSequence
@@ -482,9 +485,11 @@ def realise(
 ) -> Realised:
     """Sample the timeline at ``rate`` Hz and pose the body.
 
-    Supporting feet are pinned: the body is translated so the weighted contact
-    landmarks stay where they were in the first frame (plus ``flight``). ``sway`` is an
-    amplitude (degrees) and frequency (Hz) of a slow postural sway of the pelvis.
+    Supporting feet are pinned: the body is translated so the support-weighted contact
+    landmarks (balls of the feet) stay where they were in the first frame, lifted by
+    ``flight`` in jumps; the first frame stands on the floor because every step starts
+    from a flat-footed position. ``sway`` is an amplitude (degrees) and frequency (Hz)
+    of a slow postural sway of the pelvis (static trials).
     """
     end = tl.end if duration is None else duration
     n_frames = max(2, round(end * rate))
@@ -529,7 +534,5 @@ def realise(
     anchor = weights @ anchors
     shift = anchor - contact
     shift[:, 2] += flight
-    # The first frame stands on the floor: the lower contact landmark at its rest height.
     pose = translate(pose, shift)
-    # Local angles actually used (feet may differ from the keyed ones).
     return Realised(times=times, pose=pose, angles_deg=angles, labels=list(tl.labels))

@@ -181,6 +181,9 @@ def write_session(
     session_id = f"synthetic_s{seed}"
     folder = Path(out_dir) / session_id
     (folder / "truth").mkdir(parents=True, exist_ok=True)
+    # A rewrite with fewer trials must not leave trials of an earlier run behind.
+    for stale in [*folder.glob(f"{session_id}_*.c3d"), *(folder / "truth").glob(f"{session_id}_*.parquet")]:
+        stale.unlink()
     body, hips = performer_body(seed, opts)
     performer = opts.performer or f"synthetic-performer-{seed}"
     descriptions = [m.description for m in ms.markers]

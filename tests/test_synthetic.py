@@ -281,3 +281,11 @@ def test_pirouette_turns_once_on_a_pinned_foot_above_the_floor() -> None:
     # component, which lets each foot drift by a fraction of a millimetre.
     support = landmark_positions(body, pose, ["RTOE"])[:, 0]
     assert np.ptp(support, axis=0).max() < 0.0005
+
+
+def test_rewriting_a_session_with_fewer_trials_leaves_no_stale_trials(tmp_path: Path) -> None:
+    options = {"trial_seconds": 2.5, "static_seconds": 0.5, "occlusion": False}
+    write_session(tmp_path, seed=4, n_trials=2, **options)
+    folder = write_session(tmp_path, seed=4, n_trials=1, **options)
+    assert sorted(p.name for p in folder.glob("*.c3d")) == ["synthetic_s4_static.c3d", "synthetic_s4_trial01.c3d"]
+    assert len(list((folder / "truth").glob("*.parquet"))) == 2

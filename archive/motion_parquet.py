@@ -118,16 +118,15 @@ def markers_table(markers: MarkerSamples, provenance: dict[str, Any]) -> pa.Tabl
 
 
 def joints_table(motion: MotionResult, provenance: dict[str, Any]) -> pa.Table:
-    """One row per (frame, joint), frame-major. The root's ``tx, ty, tz`` hold
-    ``root_translation`` (its translation relative to the lab, its parent)."""
+    """One row per (frame, joint), frame-major. ``tx, ty, tz`` are
+    ``local_translations`` as given (the root's, ignored by FK, included);
+    ``root_translation`` is the root's ``x, y, z`` (the FK contract)."""
     f, j = motion.n_frames, motion.skeleton.n_joints
     frame, time = _frame_time(f, j, motion.rate)
     xyz = motion.world_positions.reshape(-1, 3)
     quat = motion.local_rotations.reshape(-1, 4)
     euler = motion.euler_deg.reshape(-1, 3)
-    local = np.array(motion.local_translations, dtype=np.float64)
-    local[:, 0] = motion.root_translation
-    local = local.reshape(-1, 3)
+    local = motion.local_translations.reshape(-1, 3)
     columns = [frame, time, _names(motion.skeleton.joint_names, f)]
     columns += [xyz[:, k] for k in range(3)] + [quat[:, k] for k in range(4)]
     columns += [euler[:, k] for k in range(3)] + [local[:, k] for k in range(3)]
@@ -135,7 +134,7 @@ def joints_table(motion: MotionResult, provenance: dict[str, Any]) -> pa.Table:
     meta = _metadata(
         "joints", motion.rate, motion.first_frame, provenance,
         names=json.dumps(list(motion.skeleton.joint_names)),
-        motion_parameters=json.dumps(motion.parameters, sort_keys=True),
+        motion_parameters=json.dumps(jsonable(other_parameters(motion)), sort_keys=True, allow_nan=False),
     )
     return pa.Table.from_arrays(columns, schema=JOINTS.with_metadata(meta))
 
@@ -158,16 +157,67 @@ def skeleton_table(skeleton: Skeleton, provenance: dict[str, Any], rate: float, 
     return pa.Table.from_arrays(columns, schema=SKELETON.with_metadata(meta))
 
 
+def jsonable(value: Any) -> Any:
+    """``value`` as plain JSON data: arrays to lists, numpy scalars to numbers, and
+    non-finite floats to null (strict JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return jsonable(value.item())
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+def per_frame_parameters(motion: MotionResult) -> dict[str, np.ndarray]:
+    """Entries of ``motion.parameters`` that are numeric arrays with one row per frame."""
+    return {
+        k: v
+        for k, v in motion.parameters.items()
+        if isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == motion.n_frames
+        and (np.issubdtype(v.dtype, np.number) or v.dtype == bool)
+    }
+
+
+def other_parameters(motion: MotionResult) -> dict[str, Any]:
+    per_frame = per_frame_parameters(motion)
+    return {k: v for k, v in motion.parameters.items() if k not in per_frame}
+
+
+def _parameter_columns(name: str, shape: tuple[int, ...]) -> list[str]:
+    return [f"{name}[{','.join(map(str, i))}]" if i else name for i in np.ndindex(*shape)]
+
+
 def quality_table(motion: MotionResult, provenance: dict[str, Any]) -> pa.Table:
-    """One row per frame: how well the solved skeleton fits the markers."""
+    """One row per frame: how well the solved skeleton fits the markers.
+
+    Per-frame arrays among the motion's parameters (for example the hip displacement
+    vectors, ``(F, 2, 3)``) follow the contract's columns, one column per element,
+    named ``name[i,k]``; metadata ``per_frame_parameters`` gives their shapes.
+    """
     frame, time = _frame_time(motion.n_frames, 1, motion.rate)
     hip, shoulder = motion.hip_displacement, motion.shoulder_displacement
     columns = [
         frame, time, motion.marker_rms, motion.bone_length_deviation,
         hip[:, 0], hip[:, 1], shoulder[:, 0], shoulder[:, 1],
     ]
-    meta = _metadata("quality", motion.rate, motion.first_frame, provenance)
-    return pa.Table.from_arrays([np.asarray(c) for c in columns], schema=QUALITY.with_metadata(meta))
+    fields = list(QUALITY)
+    layout = {}
+    for name, values in per_frame_parameters(motion).items():
+        flat = values.reshape(motion.n_frames, -1)
+        names = _parameter_columns(name, values.shape[1:])
+        layout[name] = {"shape": list(values.shape[1:]), "dtype": values.dtype.str, "columns": names}
+        for k, column in enumerate(names):
+            array = pa.array(np.ascontiguousarray(flat[:, k]))
+            columns.append(array)
+            fields.append(pa.field(column, array.type))
+    meta = _metadata("quality", motion.rate, motion.first_frame, provenance, per_frame_parameters=json.dumps(layout))
+    schema = pa.schema(fields, metadata=meta)
+    return pa.Table.from_arrays([c if isinstance(c, pa.Array) else np.asarray(c) for c in columns], schema=schema)
 
 
 # -- files --------------------------------------------------------------------------
@@ -295,7 +345,7 @@ def read_skeleton(path: Path) -> Skeleton:
 def read_motion(directory: Path) -> MotionResult:
     """``joints``, ``skeleton`` and ``quality`` back as :class:`~schemas.motion.MotionResult`.
 
-    ``local_translations[:, 0]`` (ignored by FK) comes back as ``root_translation``.
+    ``root_translation`` comes back as the root's world position, which FK makes it.
     """
     directory = Path(directory)
     skeleton = read_skeleton(directory / FILE_NAMES["skeleton"])
@@ -308,15 +358,21 @@ def read_motion(directory: Path) -> MotionResult:
     where = _grid(joints, "joint", names, n_frames)
     shape = (n_frames, len(names))
     local_t = _scatter(joints, ["tx", "ty", "tz"], where, shape, np.float64)
+    world = _scatter(joints, ["x", "y", "z"], where, shape, np.float64)
     q = {c: quality.column(c).to_numpy() for c in quality.column_names}
+    parameters = json.loads(meta.get("motion_parameters", "{}"))
+    layout = json.loads(read_file_metadata(directory / FILE_NAMES["quality"]).get("per_frame_parameters", "{}"))
+    for name, spec in layout.items():
+        stacked = np.stack([q[c] for c in spec["columns"]], axis=1) if spec["columns"] else np.zeros((n_frames, 0))
+        parameters[name] = stacked.reshape(n_frames, *spec["shape"]).astype(np.dtype(spec["dtype"]))
     return MotionResult(
         skeleton=skeleton,
         rate=float(meta["rate"]),
         first_frame=int(meta["first_frame"]),
-        root_translation=np.ascontiguousarray(local_t[:, 0]),
+        root_translation=np.ascontiguousarray(world[:, 0]),
         local_rotations=_scatter(joints, ["qx", "qy", "qz", "qw"], where, shape, np.float64),
         local_translations=local_t,
-        world_positions=_scatter(joints, ["x", "y", "z"], where, shape, np.float64),
+        world_positions=world,
         euler_deg=_scatter(joints, ["e1", "e2", "e3"], where, shape, np.float64),
         euler_singular=_scatter(joints, ["euler_singular"], where, shape, bool)[..., 0],
         joint_origin=_scatter(joints, ["origin"], where, shape, np.uint8)[..., 0],
@@ -324,7 +380,7 @@ def read_motion(directory: Path) -> MotionResult:
         shoulder_displacement=np.stack([q["shoulder_displacement_left"], q["shoulder_displacement_right"]], axis=1),
         marker_rms=q["marker_rms"].astype(np.float64),
         bone_length_deviation=q["bone_length_deviation"].astype(np.float64),
-        parameters=json.loads(meta.get("motion_parameters", "{}")),
+        parameters=parameters,
     )
 
 

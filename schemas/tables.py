@@ -29,7 +29,8 @@ joints
     the parent (root: to the lab), ``e1, e2, e3`` float64 degrees in the joint's
     declared order (``skeleton.rotation_order``), and beyond the minimal contract:
     ``tx, ty, tz`` float64 the joint's translation in its parent's frame (equal to the
-    rest offset except for joints that move in their socket, e.g. the hips),
+    rest offset except for joints that move in their socket, e.g. the hips; the root's
+    world position is its ``x, y, z``),
     ``euler_singular`` bool (near gimbal lock: the Euler angles there are not
     meaningful), ``origin`` uint8 (measured, filled by a method, or 255 unsolved).
 skeleton

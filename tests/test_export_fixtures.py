@@ -131,7 +131,12 @@ def make_motion(
         shoulder_displacement=shoulder,
         marker_rms=rng.uniform(0.001, 0.004, n_frames),
         bone_length_deviation=rng.uniform(0.0, 0.002, n_frames),
-        parameters={"solver": "test", "iterations": 3},
+        parameters={
+            "solver": "test",
+            "iterations": 3,
+            "hip_target_from_capsule": [0.25, float("nan")],
+            "hip_displacement_vectors": socket_shift[:, [skeleton.index("hip_l"), skeleton.index("hip_r")]],
+        },
     )
 
 

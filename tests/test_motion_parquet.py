@@ -6,11 +6,14 @@ import json
 
 import duckdb
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
 from archive.motion_parquet import (
     FILE_NAMES,
+    jsonable,
+    per_frame_parameters,
     read_file_metadata,
     read_markers,
     read_motion,
@@ -23,7 +26,7 @@ from schemas.tables import METADATA_KEYS, SCHEMA_VERSION, TABLES, MarkerSamples
 from tests.test_export_fixtures import make_markers, make_motion
 
 MOTION_FIELDS = (
-    "root_translation", "local_rotations", "world_positions", "euler_deg", "euler_singular",
+    "root_translation", "local_rotations", "local_translations", "world_positions", "euler_deg", "euler_singular",
     "joint_origin", "hip_displacement", "shoulder_displacement", "marker_rms", "bone_length_deviation",
 )
 
@@ -53,12 +56,18 @@ def assert_same_motion(a, b) -> None:
     np.testing.assert_array_equal(sk_a.parents, sk_b.parents)
     np.testing.assert_array_equal(sk_a.offsets, sk_b.offsets)
     np.testing.assert_array_equal(sk_a.segment_lengths, sk_b.segment_lengths)
-    assert a.rate == b.rate and a.first_frame == b.first_frame and a.parameters == b.parameters
+    assert a.rate == b.rate and a.first_frame == b.first_frame
+    per_frame = per_frame_parameters(a)
+    assert set(a.parameters) == set(b.parameters)
+    for key, value in a.parameters.items():
+        if key in per_frame:
+            np.testing.assert_array_equal(value, b.parameters[key], err_msg=key)
+            assert value.dtype == b.parameters[key].dtype
+        else:
+            assert jsonable(value) == b.parameters[key], key
     for name in MOTION_FIELDS:
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
         assert getattr(a, name).dtype == getattr(b, name).dtype, name
-    # The root's local translation is ignored by FK; the archive keeps root_translation there.
-    np.testing.assert_array_equal(a.local_translations[:, 1:], b.local_translations[:, 1:])
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +112,7 @@ def test_duckdb_sees_the_rows_columns_and_metadata(archive_dir):
         (rows,) = con.execute(f"SELECT count(*) FROM read_parquet('{path}')").fetchone()
         assert rows == expected_rows[table]
         columns = [r[0] for r in con.execute(f"DESCRIBE SELECT * FROM read_parquet('{path}')").fetchall()]
-        assert columns == TABLES[table].names
+        assert columns[: len(TABLES[table])] == TABLES[table].names
         kv = {
             k.decode(): v.decode()
             for k, v in con.execute(f"SELECT key, value FROM parquet_kv_metadata('{path}')").fetchall()
@@ -160,7 +169,8 @@ def test_files_are_zstd_with_dictionary_names(archive_dir):
                 assert column.compression == "ZSTD"
                 if column.path_in_schema in ("point", "joint", "parent", "rotation_order"):
                     assert "RLE_DICTIONARY" in column.encodings or "PLAIN_DICTIONARY" in column.encodings, (table, column)
-        assert pq.read_schema(path).remove_metadata().equals(TABLES[table])
+        schema = pq.read_schema(path).remove_metadata()
+        assert pa.schema(list(schema)[: len(TABLES[table])]).equals(TABLES[table])
 
 
 def test_known_values_of_a_tiny_archive(tmp_path):
@@ -183,3 +193,15 @@ def test_known_values_of_a_tiny_archive(tmp_path):
 def test_a_directory_without_tables_is_an_error(tmp_path):
     with pytest.raises(FileNotFoundError):
         read_motion_archive(tmp_path)
+
+
+def test_per_frame_parameters_become_quality_columns(archive_dir):
+    _, paths, _, motion, _ = archive_dir
+    vectors = motion.parameters["hip_displacement_vectors"]
+    con = duckdb.connect()
+    rows = con.execute(
+        f'SELECT "hip_displacement_vectors[1,2]" FROM read_parquet(\'{paths["quality"]}\') ORDER BY frame'
+    ).fetchall()
+    np.testing.assert_array_equal([r[0] for r in rows], vectors[:, 1, 2])
+    meta = read_file_metadata(paths["joints"])
+    assert "hip_displacement_vectors" not in json.loads(meta["motion_parameters"])

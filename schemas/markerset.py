@@ -21,8 +21,12 @@ Segment frames
     exactly: ``{axis: z, from: p, to: q}`` (unit vector from p to q) or
     ``{axis: y, along: [SEGMENT, y]}`` (another segment's axis). ``secondary`` gives a
     second axis the same way; it is made orthogonal to the primary (Gram-Schmidt) and
-    the third axis completes a right-handed frame. Every frame is meant to be x
-    forward, y left, z up when the performer stands at rest facing +x.
+    the third axis completes a right-handed frame. Frames are built to be close to
+    x forward, y left, z up when the performer stands at rest facing +x (within about
+    30 degrees where the markers do not allow better; the skeleton stage takes the
+    rest orientation from the static trial). A segment's origin is usually the joint
+    that moves it; where that joint is itself fixed in the segment (sparse sets), the
+    origin is a marker point instead.
 Joints
     ``name``, ``parent`` (None for the root), ``segment`` (the segment the joint
     moves), ``rotation_order`` (scipy's intrinsic sequence, upper case, e.g. ``YXZ``:

@@ -1,0 +1,334 @@
+"""Capture packages as BagIt bags (RFC 8493), made and updated with the ``bagit`` library.
+
+A package under ``captures/<capture_id>/`` is a bag::
+
+    bagit.txt, bag-info.txt                     declaration and descriptive fields
+    manifest-sha256.txt, tagmanifest-sha256.txt fixity of every payload and tag file
+    capture.json                                the capture record (a tag file)
+    data/original/<file>.c3d                    the original, byte-for-byte
+    data/derived/<version_key>/...              one directory per chain of stage versions
+
+``bag-info.txt`` carries the session's performer, piece, date and licence, the
+original's file name and sha256, and one ``Derived-Version`` line per derived directory.
+
+Making a bag happens in staging, before the package is renamed into ``captures/``.
+Adding a derived version to an archived bag never edits it in place:
+
+1. under the archive lock, the bag is cloned into ``.staging/upd-*/bag`` (payload files
+   hard-linked, since bagit never rewrites them; tag files copied, since bagit
+   rewrites those in place), the new derived directory is moved into the clone, and the
+   clone's manifests are regenerated with ``bagit``;
+2. every payload file the old bag listed must hash the same in the clone, so a file
+   that rotted on disk is refused rather than blessed by the new manifest;
+3. a journal ``swap.json`` is written, then the clone and the archived bag are
+   exchanged with one ``renameat2(RENAME_EXCHANGE)`` (atomic on Linux ext4, xfs,
+   btrfs, tmpfs); where that call is unavailable, two renames are made instead and
+   :func:`recover_interrupted_updates` finishes a swap cut between them, from the
+   journal;
+4. the working directory (now holding the superseded bag) is removed.
+
+An interrupt before step 3 leaves the archived bag untouched; after it, the new bag is
+complete and valid. Either way the bag under ``captures/`` is a valid bag.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import errno
+import json
+import os
+import re
+import shutil
+import tempfile
+import threading
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import bagit
+
+from archive.catalog import archive_lock
+from archive.store import contained_path, safe_component, write_json_atomic
+from schemas.errors import ChecksumMismatch, UnsafeNameError
+
+ALGORITHMS = ("sha256",)
+BAGIT_VERSION = "1.0"
+RECORD_NAME = "capture.json"
+UPDATE_PREFIX = "upd-"
+JOURNAL_NAME = "swap.json"
+MAX_TAG_VALUE_CHARS = 1000
+_PAYLOAD_TOP = {"original", "derived"}
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]+")
+
+# bagit's make_bag and Bag.save change the process's working directory while they run;
+# flows run tasks in threads, so every such call in this process goes through one lock.
+_CWD_LOCK = threading.Lock()
+
+
+class BagUpdateError(RuntimeError):
+    """A derived version could not be added; the archived bag is unchanged."""
+
+
+def tag_value(value: Any) -> str:
+    """A bag-info value from untrusted data: one line, no control characters, bounded."""
+    if isinstance(value, dict):
+        value = value.get("id", json.dumps(value, sort_keys=True, default=str))
+    text = _CONTROL.sub(" ", str(value))
+    text = " ".join(text.split())
+    return text[:MAX_TAG_VALUE_CHARS]
+
+
+def performer_name(performer: Any) -> str | None:
+    """The performer as one string: the ``id`` of a mapping, or the value itself."""
+    if performer is None:
+        return None
+    return tag_value(performer)
+
+
+def bag_info_for(record: dict[str, Any], derived_keys: list[str]) -> dict[str, Any]:
+    """``bag-info.txt`` fields of a capture record (as written to ``capture.json``).
+
+    Values are single lines (see :func:`tag_value`); ``Derived-Version`` is repeated,
+    one per derived directory, sorted.
+    """
+    session = record.get("session") or {}
+    info: dict[str, Any] = {
+        "External-Identifier": tag_value(record.get("capture_id", "")),
+        "Original-File": tag_value(Path(str(record.get("original", ""))).name),
+        "Original-SHA256": tag_value(record.get("sha256", "")),
+        "Bagging-Date": datetime.now(UTC).strftime("%Y-%m-%d"),
+        "Bag-Software-Agent": f"mocap-archive (bagit.py {bagit.VERSION})",
+    }
+    fields = {
+        "Bag-Group-Identifier": session.get("session_id"),
+        "Performer": performer_name(session.get("performer")),
+        "Piece": session.get("piece"),
+        "Capture-Date": session.get("date"),
+        "Licence": session.get("licence", session.get("license")),
+        "Marker-Set": session.get("marker_set"),
+    }
+    info.update({k: tag_value(v) for k, v in fields.items() if v is not None})
+    description = "Optical motion capture"
+    if "Piece" in info:
+        description += f": {info['Piece']}"
+    if "Performer" in info:
+        description += f", performed by {info['Performer']}"
+    info["External-Description"] = tag_value(description)
+    if derived_keys:
+        info["Derived-Version"] = sorted(derived_keys)
+    return info
+
+
+def _derived_keys(payload_dir: Path) -> list[str]:
+    derived = payload_dir / "derived"
+    return sorted(p.name for p in derived.iterdir() if p.is_dir()) if derived.is_dir() else []
+
+
+def _declare_version(bag_dir: Path) -> None:
+    # bagit.py declares BagIt 0.97; RFC 8493 is 1.0 and bagit.py reads 1.0 bags alike.
+    text = f"BagIt-Version: {BAGIT_VERSION}\nTag-File-Character-Encoding: UTF-8\n"
+    (bag_dir / "bagit.txt").write_text(text, encoding="utf-8")
+
+
+def _check_original(bag: bagit.Bag, record: dict[str, Any]) -> None:
+    """The manifest's hash of the original must be the record's sha256."""
+    name = Path(str(record.get("original", ""))).name
+    entry = bag.entries.get(f"data/original/{name}")
+    if entry is None:
+        raise FileNotFoundError(f"{bag.path}: the original data/original/{name} is not in the bag")
+    if entry["sha256"] != record.get("sha256"):
+        raise ChecksumMismatch(f"{bag.path}/data/original/{name}", str(record.get("sha256")), entry["sha256"])
+
+
+def make_package_bag(package_dir: str | Path, record: dict[str, Any], *, processes: int = 1) -> bagit.Bag:
+    """Make a staged package (``data/original``, ``data/derived``) a bag, in place.
+
+    ``record`` is the capture record; it is written as the tag file ``capture.json``
+    (the same bytes ``ArchiveStore.commit`` writes, so a later commit leaves the
+    tagmanifest valid). Refuses a directory that is already a bag or holds anything but
+    ``data/{original,derived}`` and ``capture.json``. Only for a package still in
+    staging: the directory is rearranged while bagit works. Returns the valid bag.
+    """
+    package_dir = Path(package_dir).resolve()
+    if (package_dir / "bagit.txt").exists():
+        raise ValueError(f"{package_dir} is already a bag")
+    payload = package_dir / "data"
+    top = {p.name for p in package_dir.iterdir()}
+    inner = {p.name for p in payload.iterdir()} if payload.is_dir() else set()
+    if not payload.is_dir() or top - {"data", RECORD_NAME} or inner - _PAYLOAD_TOP or "original" not in inner:
+        raise ValueError(f"{package_dir}: expected data/original, data/derived and capture.json only, found {sorted(top)}")
+    derived_keys = _derived_keys(payload)
+    (package_dir / RECORD_NAME).unlink(missing_ok=True)
+    # bagit makes a bag by moving a directory's contents into data/: lift the payload
+    # folders up one level first so they land back where they were.
+    for name in sorted(inner):
+        os.rename(payload / name, package_dir / name)
+    payload.rmdir()
+    with _CWD_LOCK:
+        bag = bagit.make_bag(str(package_dir), bag_info=bag_info_for(record, derived_keys),
+                             processes=processes, checksums=list(ALGORITHMS))
+        _declare_version(package_dir)
+        write_json_atomic(package_dir / RECORD_NAME, record)
+        bag = bagit.Bag(str(package_dir))
+        bag.save(processes=processes)
+    bag = bagit.Bag(str(package_dir))
+    _check_original(bag, record)
+    bag.validate(processes=processes)
+    return bag
+
+
+def validate_bag(package_dir: str | Path, *, processes: int = 1) -> None:
+    """Re-hash every file of a bag; raises ``bagit.BagError`` (or its
+    ``BagValidationError``, with per-file details) when anything differs."""
+    bagit.Bag(str(Path(package_dir).resolve())).validate(processes=processes)
+
+
+def is_valid_bag(package_dir: str | Path, *, processes: int = 1) -> bool:
+    """True when :func:`validate_bag` passes."""
+    try:
+        validate_bag(package_dir, processes=processes)
+    except bagit.BagError:
+        return False
+    return True
+
+
+# -- adding a derived version to an archived bag ------------------------------------
+
+def _clone_bag(source: Path, target: Path) -> None:
+    """Copy a bag's tree: payload files hard-linked (copied across filesystems), tag
+    files copied, so that rewriting the clone's tag files never touches the source."""
+    for dirpath, dirnames, filenames in os.walk(source):
+        rel = Path(dirpath).relative_to(source)
+        (target / rel).mkdir(parents=True, exist_ok=True)
+        dirnames.sort()
+        for name in filenames:
+            src, dst = Path(dirpath) / name, target / rel / name
+            if rel.parts[:1] == ("data",):
+                try:
+                    os.link(src, dst)
+                    continue
+                except OSError:
+                    pass
+            shutil.copy2(src, dst)
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two directories atomically with renameat2(RENAME_EXCHANGE); False when the
+    system or filesystem cannot."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(code, os.strerror(code), str(a))
+
+
+def _swap_in(work: Path, target: Path, root: Path) -> None:
+    """Put ``work/bag`` at ``target`` (an existing bag), old bag into ``work``."""
+    new, old = work / "bag", work / "old"
+    write_json_atomic(work / JOURNAL_NAME, {"target": str(target.relative_to(root)), "new": "bag", "old": "old"})
+    if not _exchange(new, target):
+        os.rename(target, old)
+        try:
+            os.rename(new, target)
+        except OSError:
+            os.rename(old, target)
+            raise
+
+
+def recover_interrupted_updates(root: str | Path) -> list[str]:
+    """Finish or discard bag updates cut short, from their journals in ``.staging``.
+
+    Call with the archive lock held, or before writers start; returns one line per
+    working directory handled. A swap cut between its two renames is completed; an
+    update interrupted before its swap is discarded (the archived bag never changed).
+    """
+    root = Path(root).resolve()
+    staging = root / ".staging"
+    done: list[str] = []
+    with archive_lock(root):
+        for work in sorted(staging.glob(f"{UPDATE_PREFIX}*")) if staging.is_dir() else []:
+            journal = work / JOURNAL_NAME
+            if journal.is_file():
+                plan = json.loads(journal.read_text())
+                target = contained_path(root, *Path(plan["target"]).parts)
+                if not target.exists():
+                    for candidate in (work / plan["new"], work / plan["old"]):
+                        if candidate.is_dir():
+                            os.rename(candidate, target)
+                            done.append(f"completed the swap of {plan['target']}")
+                            break
+            shutil.rmtree(work, ignore_errors=True)
+            done.append(f"removed {work.name}")
+    return done
+
+
+def add_derived_version(
+    root: str | Path,
+    capture_id: str,
+    source_dir: str | Path,
+    version_key: str,
+    entry: dict[str, Any] | None = None,
+    *,
+    processes: int = 1,
+) -> Path:
+    """Add ``source_dir`` to the archived bag of ``capture_id`` as ``data/derived/<version_key>``.
+
+    ``source_dir`` (on the archive's filesystem, e.g. under ``.staging``) is moved into
+    the bag; ``entry`` (chain, created_utc, ...) is recorded under
+    ``capture.json["derived"][version_key]``. Earlier derived versions stay. Built
+    beside the bag and swapped in by rename under the archive lock (see the module
+    docstring). Raises ``FileExistsError`` when the version exists (outputs are never
+    overwritten), ``UnsafeNameError`` for a key that is not a plain safe name,
+    ``BagUpdateError`` when the existing bag does not hash as its manifest says.
+    Returns the new derived directory's path in the archive.
+    """
+    root = Path(root).resolve()
+    source_dir = Path(source_dir).resolve()
+    if safe_component(version_key) != version_key:
+        raise UnsafeNameError(version_key, "a version key must be a plain safe name")
+    with archive_lock(root):
+        recover_interrupted_updates(root)
+        package = contained_path(root / "captures", safe_component(capture_id))
+        old_bag = bagit.Bag(str(package))
+        if (package / "data" / "derived" / version_key).exists():
+            raise FileExistsError(f"{capture_id}: derived version {version_key} already archived")
+        (root / ".staging").mkdir(exist_ok=True)
+        work = Path(tempfile.mkdtemp(dir=root / ".staging", prefix=UPDATE_PREFIX))
+        new = work / "bag"
+        try:
+            _clone_bag(package, new)
+            (new / "data" / "derived").mkdir(exist_ok=True)
+            os.rename(source_dir, new / "data" / "derived" / version_key)
+            record = json.loads((new / RECORD_NAME).read_text())
+            record.setdefault("derived", {})[version_key] = entry or {}
+            write_json_atomic(new / RECORD_NAME, record)
+            with _CWD_LOCK:
+                bag = bagit.Bag(str(new))
+                bag.info.update(bag_info_for(record, _derived_keys(new / "data")))
+                bag.info["Bagging-Date"] = old_bag.info.get("Bagging-Date", bag.info["Bagging-Date"])
+                bag.save(processes=processes, manifests=True)
+            bag = bagit.Bag(str(new))
+            changed = [p for p, h in old_bag.payload_entries().items() if bag.entries.get(p) != h]
+            if changed:
+                raise BagUpdateError(f"{capture_id}: files differ from the archived manifest: {', '.join(sorted(changed))}")
+            bag.validate(processes=processes, completeness_only=True)
+            _swap_in(work, package, root)
+        except BaseException:
+            staged_version = new / "data" / "derived" / version_key
+            if staged_version.is_dir() and package.is_dir() and not (package / "data" / "derived" / version_key).exists():
+                # The swap did not happen: give the caller its outputs back.
+                os.rename(staged_version, source_dir)
+            raise
+        finally:
+            # A bag missing from captures/ means a swap was cut short: keep the working
+            # directory for recover_interrupted_updates rather than lose the bag.
+            if package.is_dir():
+                shutil.rmtree(work, ignore_errors=True)
+    return package / "data" / "derived" / version_key

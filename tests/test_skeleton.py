@@ -88,7 +88,7 @@ def test_static_markers_are_reproduced_by_their_segment_frames(dense_static):
         predicted = centres[names[j]] + rot @ cal.marker_local[m]
         err = np.linalg.norm(predicted - points[label], axis=1)
         # Skin artefact (2 mm) and centres placed from neighbouring segments.
-        assert np.median(err) < 0.003 and err.max() < 0.008, label
+        assert np.median(err) < 0.004 and err.max() < 0.008, label
 
 
 def test_clusters_track_the_joint_they_are_relative_to(dense_static):

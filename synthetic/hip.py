@@ -12,6 +12,8 @@ from synthetic.smooth import smoothstep5
 # head starts to move, and where it reaches the performer's maximum.
 ONSET_ELEVATION_DEG = 70.0
 FULL_ELEVATION_DEG = 170.0
+# Flexion or abduction (degrees) at which that component fully sets the direction.
+_WEIGHT_SPAN_DEG = 30.0
 
 
 def thigh_elevation_deg(hip_angles_deg: np.ndarray, rotation_order: str) -> np.ndarray:
@@ -33,8 +35,9 @@ def hip_displacement(
     """
     elevation = thigh_elevation_deg(hip_angles_deg, rotation_order)
     ramp = smoothstep5((elevation - ONSET_ELEVATION_DEG) / (FULL_ELEVATION_DEG - ONSET_ELEVATION_DEG))
-    flexion = np.maximum(-hip_angles_deg[:, 1], 0.0)
-    abduction = np.maximum(side * hip_angles_deg[:, 0], 0.0)
+    # Smooth (C2) weights, so the direction never kinks as an angle crosses zero.
+    flexion = smoothstep5(-hip_angles_deg[:, 1] / _WEIGHT_SPAN_DEG)
+    abduction = smoothstep5(side * hip_angles_deg[:, 0] / _WEIGHT_SPAN_DEG)
     posterior = np.array([-1.0, 0.0, -1.0]) / np.sqrt(2.0)
     lateral = np.array([0.0, side * 1.0, -0.5]) / np.sqrt(1.25)
     direction = (

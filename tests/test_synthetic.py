@@ -289,3 +289,18 @@ def test_rewriting_a_session_with_fewer_trials_leaves_no_stale_trials(tmp_path: 
     folder = write_session(tmp_path, seed=4, n_trials=1, **options)
     assert sorted(p.name for p in folder.glob("*.c3d")) == ["synthetic_s4_static.c3d", "synthetic_s4_trial01.c3d"]
     assert len(list((folder / "truth").glob("*.parquet"))) == 2
+
+
+def test_enchainement_is_c2() -> None:
+    """Jerk estimated by third differences stays put when the sampling is refined; a
+    jump in acceleration anywhere would make it grow with the rate."""
+    from synthetic.motion import enchainement
+
+    body = Body(1.65)
+    peaks = []
+    for rate in (120.0, 960.0):
+        tl = enchainement(np.random.default_rng(8), 20.0, first_step=0)
+        positions = realise(body, tl, rate).pose.joint_positions
+        jerk = np.diff(positions, n=3, axis=0) * rate**3
+        peaks.append(np.abs(jerk).max())
+    assert peaks[1] < 1.5 * peaks[0]

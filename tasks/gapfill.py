@@ -40,9 +40,10 @@ from typing import Any
 import numpy as np
 
 from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_NAMES
+from tasks.gapfill_auto import fill_auto, fill_auto_trial
 from tasks.gapfill_context import DEFAULT_PARAMETERS, FillContext, GapOutcome, merged_parameters
 from tasks.gapfill_gaps import Gap, find_gaps, missing_mask
-from tasks.gapfill_methods import fill_linear, fill_rigid3, fill_rigid_ls, fill_spline
+from tasks.gapfill_methods import fill_linear, fill_pca, fill_rigid3, fill_rigid_ls, fill_spline
 
 ALGORITHM_VERSION = "1.0.0"
 
@@ -53,6 +54,8 @@ METHODS: dict[str, GapFiller] = {
     "spline": fill_spline,
     "rigid3": fill_rigid3,
     "rigid_ls": fill_rigid_ls,
+    "pca": fill_pca,
+    "auto": fill_auto,
 }
 
 
@@ -109,7 +112,11 @@ def fill_gaps_with_report(
     filled = ctx.positions.copy()
     origin = np.where(ctx.measured, ORIGIN_MEASURED, ORIGIN_MISSING).astype(np.uint8)
     filled[~ctx.measured] = np.nan
-    outcomes = [filler(ctx, gap) for gap in find_gaps(~ctx.measured)]
+    gaps = find_gaps(~ctx.measured)
+    if method == "auto":
+        outcomes = fill_auto_trial(ctx, gaps)
+    else:
+        outcomes = [filler(ctx, gap) for gap in gaps]
     for outcome in outcomes:
         if outcome.values is not None:
             filled[outcome.gap.frames, outcome.gap.marker] = outcome.values

@@ -17,28 +17,36 @@ DEFAULT_PARAMETERS: dict[str, Any] = {
     "linear_max_gap_s": 0.25,
     "spline_max_gap_s": 0.5,
     "spline_context_s": 0.25,
-    "spline_smoothing": None,
+    # Roughness penalty (scipy's lam, s^3); None chooses it by generalised
+    # cross-validation as Woltring's GCVSPL does, at about forty times the cost.
+    "spline_smoothing": 1e-8,
     # Rigid fills: a neighbour whose distance to the marker varies more than this
     # (standard deviation over the trial) is not treated as rigidly attached.
     "rigid_max_distance_std_m": 0.03,
     "rigid_ls_max_neighbours": 6,
     "rigid_carry": "hermite",
     "rigid_slope_frames": 3,
+    "rigid_slope_decay_s": 0.6,
     "rigid_max_gap_s": None,
     # Gaps touching a trial end: only rigid fills, short, from tight neighbours.
     "edge_max_gap_s": 0.5,
     "edge_max_distance_std_m": 0.01,
     # PCA (Gløersen and Federolf 2016 style).
-    "pca_variance_kept": 0.99,
+    "pca_variance_kept": 0.99999,
     "pca_target_weight": 0.02,
-    "pca_distance_scale": None,
+    "pca_distance_scale": 0.2,
     "pca_window_s": None,
     "pca_join_edges": True,
     "pca_max_gap_s": None,
     # Combined filler.
     "auto_max_expected_error_m": 0.1,
+    "auto_short_gap_s": 0.05,
+    "auto_long_gap_s": 0.2,
+    "auto_spline_max_gap_s": 0.5,
     "auto_validation_windows": 2,
-    "auto_pca_window_s": 4.0,
+    "auto_pca_window_s": 2.0,
+    "auto_pca_max_predictors": 16,
+    "auto_blend_within": 1.5,
 }
 
 

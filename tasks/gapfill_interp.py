@@ -7,7 +7,7 @@ extrapolates: a gap at either end of the trial is never filled here.
 from __future__ import annotations
 
 import numpy as np
-from scipy.interpolate import make_smoothing_spline
+from scipy.interpolate import CubicSpline, make_smoothing_spline
 
 from tasks.gapfill_gaps import Gap
 
@@ -25,6 +25,49 @@ def linear_fill(trajectory: np.ndarray, gap: Gap) -> np.ndarray:
     after = trajectory[gap.stop]
     fraction = np.arange(1, gap.length + 1) / (gap.length + 1)
     return before + fraction[:, None] * (after - before)
+
+
+def hermite_fill(trajectory: np.ndarray, measured: np.ndarray, gap: Gap) -> np.ndarray:
+    """Cubic Hermite segment matching position and velocity at both gap edges.
+
+    The velocity at each edge is the one-frame difference into the measured side
+    (where that frame is not measured, the segment falls back to a straight line).
+    A cheap stand-in for an interpolating cubic spline over short gaps: near the gap
+    the two agree closely. ``trajectory`` ``(n_frames, 3)`` metres, ``measured``
+    ``(n_frames,)`` bool; interior gaps only. Returns ``(gap.length, 3)`` metres.
+    """
+    before, after = trajectory[gap.start - 1], trajectory[gap.stop]
+    slope_before = slope_after = None
+    if gap.start >= 2 and gap.stop + 1 < gap.n_frames and measured[gap.start - 2] and measured[gap.stop + 1]:
+        slope_before = before - trajectory[gap.start - 2]
+        slope_after = trajectory[gap.stop + 1] - after
+    return hermite_segment(before, after, slope_before, slope_after, gap.length)
+
+
+def hermite_segment(
+    before: np.ndarray,
+    after: np.ndarray,
+    slope_before: np.ndarray | None,
+    slope_after: np.ndarray | None,
+    length: int,
+) -> np.ndarray:
+    """``length`` interior samples ``(length, 3)`` of a curve from ``before`` to ``after``.
+
+    ``before`` / ``after`` ``(3,)`` are the samples just outside the gap. With slopes
+    (change per frame, ``(3,)``) the curve is a cubic Hermite segment that meets both
+    with matching velocity; without, a straight line.
+    """
+    span = length + 1
+    fraction = (np.arange(1, length + 1) / span)[:, None]
+    line = before + fraction * (after - before)
+    if slope_before is None or slope_after is None:
+        return line
+    # Hermite basis for the tangent terms; the position terms reduce to the line
+    # plus the cubic's deviation from it.
+    h10 = fraction**3 - 2 * fraction**2 + fraction
+    h11 = fraction**3 - fraction**2
+    chord = (after - before) / span
+    return line + span * (h10 * (slope_before - chord) + h11 * (slope_after - chord))
 
 
 def edge_join_correction(
@@ -70,7 +113,9 @@ def spline_fill(
 
     In the manner of Woltring's generalised cross-validated spline: the roughness
     penalty is chosen by generalised cross-validation unless ``smoothing`` (scipy's
-    ``lam``, in s^3) is given. The spline is fitted to the measured samples within
+    ``lam``, in s^3) is given; 0 means an interpolating cubic spline through the
+    samples, much cheaper and nearly the same at the near-zero penalties that suit
+    marker data. The spline is fitted to the measured samples within
     ``max(context_s, gap duration)`` either side, evaluated inside the gap, and joined
     to the measured path at both ends. ``trajectory`` is ``(n_frames, 3)`` metres,
     ``measured`` ``(n_frames,)`` bool. Returns ``(gap.length, 3)`` metres, or None
@@ -84,13 +129,64 @@ def spline_fill(
     times = frames / rate
     gap_times = np.arange(gap.start, gap.stop) / rate
     edge_times = np.array([gap.start - 1, gap.stop]) / rate
-    estimate = np.empty((gap.length, 3))
-    at_edges = np.empty((2, 3))
-    for axis in range(3):
-        spline = make_smoothing_spline(times, trajectory[frames, axis], lam=smoothing)
-        estimate[:, axis] = spline(gap_times)
-        at_edges[:, axis] = spline(edge_times)
+    if smoothing == 0:
+        curve = CubicSpline(times, trajectory[frames], axis=0)
+        estimate, at_edges = curve(gap_times), curve(edge_times)
+    else:
+        estimate, at_edges = np.empty((gap.length, 3)), np.empty((2, 3))
+        for axis in range(3):
+            spline = make_smoothing_spline(times, trajectory[frames, axis], lam=smoothing)
+            estimate[:, axis] = spline(gap_times)
+            at_edges[:, axis] = spline(edge_times)
     correction = edge_join_correction(
         at_edges[0], at_edges[1], trajectory[gap.start - 1], trajectory[gap.stop], gap.length
     )
     return estimate + correction
+
+
+def short_gap_cubic(positions: np.ndarray, measured: np.ndarray, gaps: list[Gap]) -> list[np.ndarray | None]:
+    """Cubic through two measured samples either side of each short interior gap.
+
+    The polynomial fill of optical systems' editors, vectorised over many gaps at once
+    because flicker of one or two frames is by far the most common gap. Where the
+    second sample on a side is not measured the fill is linear between the edge
+    samples. ``positions`` ``(n_frames, n_points, 3)`` metres, ``measured``
+    ``(n_frames, n_points)``. Returns one ``(gap.length, 3)`` array per gap (None for a
+    gap that is not interior).
+    """
+    interior = [g for g in gaps if g.is_interior]
+    if not interior:
+        return [None] * len(gaps)
+    marker = np.array([g.marker for g in interior])
+    start = np.array([g.start for g in interior])
+    stop = np.array([g.stop for g in interior])
+    n_frames = positions.shape[0]
+    nodes = np.stack([start - 2, start - 1, stop, stop + 1], axis=1)
+    inside = (nodes[:, 0] >= 0) & (nodes[:, 3] < n_frames)
+    clipped = np.clip(nodes, 0, n_frames - 1)
+    cubic_ok = inside & measured[clipped[:, 0], marker] & measured[clipped[:, 3], marker]
+    lengths = stop - start
+    owner = np.repeat(np.arange(len(interior)), lengths)
+    frame = start[owner] + np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    weights = _lagrange_weights(nodes[owner].astype(float), frame.astype(float))
+    linear = ~cubic_ok[owner]
+    span = (stop - start + 1)[owner][linear]
+    fraction = (frame[linear] - start[owner][linear] + 1) / span
+    weights[linear] = np.stack(
+        [np.zeros_like(fraction), 1 - fraction, fraction, np.zeros_like(fraction)], axis=1
+    )
+    samples = positions[clipped[owner], marker[owner, None]]
+    values = np.einsum("sk,skd->sd", weights, np.nan_to_num(samples))
+    pieces = np.split(values, np.cumsum(lengths)[:-1])
+    by_gap = {id(g): piece for g, piece in zip(interior, pieces, strict=True)}
+    return [by_gap.get(id(g)) for g in gaps]
+
+
+def _lagrange_weights(nodes: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Weights ``(n, 4)`` of the cubic through four nodes ``(n, 4)`` evaluated at ``(n,)``."""
+    weights = np.ones_like(nodes)
+    for j in range(4):
+        for m in range(4):
+            if m != j:
+                weights[:, j] *= (at - nodes[:, m]) / (nodes[:, j] - nodes[:, m])
+    return weights

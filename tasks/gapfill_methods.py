@@ -7,6 +7,7 @@ import numpy as np
 from schemas.conventions import (
     ORIGIN_LINEAR,
     ORIGIN_MISSING,
+    ORIGIN_PCA,
     ORIGIN_RIGID3,
     ORIGIN_RIGID_LS,
     ORIGIN_SPLINE,
@@ -14,6 +15,7 @@ from schemas.conventions import (
 from tasks.gapfill_context import FillContext, GapOutcome
 from tasks.gapfill_gaps import Gap
 from tasks.gapfill_interp import linear_fill, spline_fill
+from tasks.gapfill_pca import PcaSettings, pca_fill
 from tasks.gapfill_rigid import RigidSettings, choose_triplet, rigid_fill, usable_neighbours
 
 REASON_EDGE_INTERPOLATION = "gap touches a trial end: interpolation would extrapolate"
@@ -92,7 +94,10 @@ def _rigid_candidates(ctx: FillContext, gap: Gap, method: str) -> np.ndarray | G
 def _settings(ctx: FillContext, frame_kind: str) -> RigidSettings:
     p = ctx.parameters
     return RigidSettings(
-        frame_kind=frame_kind, carry=p["rigid_carry"], slope_frames=p["rigid_slope_frames"]
+        frame_kind=frame_kind,
+        carry=p["rigid_carry"],
+        slope_frames=p["rigid_slope_frames"],
+        slope_decay_frames=ctx.seconds_to_frames(p["rigid_slope_decay_s"]),
     )
 
 
@@ -128,15 +133,16 @@ def rigidity_weights(ctx: FillContext, marker: int, neighbours: np.ndarray) -> n
     return 1.0 / (spread**2 + 1e-3**2)
 
 
-def fill_rigid_ls(ctx: FillContext, gap: Gap) -> GapOutcome:
+def fill_rigid_ls(ctx: FillContext, gap: Gap, max_neighbours: int | None = None) -> GapOutcome:
     """Weighted Kabsch fit over up to ``rigid_ls_max_neighbours`` rigid neighbours.
 
-    Carried across the gap from both edges like ``fill_rigid3``.
+    Carried across the gap from both edges like ``fill_rigid3``; ``max_neighbours``
+    overrides the parameter.
     """
     candidates = _rigid_candidates(ctx, gap, "rigid_ls")
     if isinstance(candidates, GapOutcome):
         return candidates
-    neighbours = candidates[: ctx.parameters["rigid_ls_max_neighbours"]]
+    neighbours = candidates[: max_neighbours or ctx.parameters["rigid_ls_max_neighbours"]]
     weights = rigidity_weights(ctx, gap.marker, neighbours)
     values = rigid_fill(
         ctx.positions, ctx.measured, gap, neighbours, weights, _settings(ctx, "kabsch")
@@ -144,3 +150,42 @@ def fill_rigid_ls(ctx: FillContext, gap: Gap) -> GapOutcome:
     return GapOutcome(
         gap, values, ORIGIN_RIGID_LS, "rigid_ls", details={"neighbours": neighbours.tolist()}
     )
+
+
+def pca_settings(
+    ctx: FillContext, window_s: float | None, max_predictors: int | None = None
+) -> PcaSettings:
+    """The PCA settings from the parameters, training on ``window_s`` either side."""
+    p = ctx.parameters
+    window = None if window_s is None else round(window_s * ctx.rate)
+    return PcaSettings(
+        variance_kept=p["pca_variance_kept"],
+        target_weight=p["pca_target_weight"],
+        distance_scale=p["pca_distance_scale"],
+        window_frames=window,
+        join_edges=p["pca_join_edges"],
+        max_predictors=max_predictors,
+    )
+
+
+def fill_pca(ctx: FillContext, gap: Gap) -> GapOutcome:
+    """Principal-component fill (see ``tasks.gapfill_pca``), trained on the trial.
+
+    A gap at a trial end is filled only up to ``edge_max_gap_s`` and without joining.
+    """
+    p = ctx.parameters
+    refusal = precheck(ctx, gap, "pca", p["pca_max_gap_s"])
+    if refusal is not None:
+        return refusal
+    if not gap.is_interior and gap.length > ctx.seconds_to_frames(p["edge_max_gap_s"]):
+        return unfilled(gap, "pca", REASON_EDGE_TOO_LONG)
+    return run_pca(ctx, gap, pca_settings(ctx, p["pca_window_s"]))
+
+
+def run_pca(ctx: FillContext, gap: Gap, settings: PcaSettings) -> GapOutcome:
+    """One PCA fill with the given settings, predictors ranked by distance."""
+    nearness = ctx.rigidity.distance_mean[gap.marker]
+    values = pca_fill(ctx.positions, ctx.measured, gap, settings, nearness)
+    if values is None:
+        return unfilled(gap, "pca", "no marker measured throughout the gap, or too few training frames")
+    return GapOutcome(gap, values, ORIGIN_PCA, "pca")

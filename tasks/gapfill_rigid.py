@@ -17,6 +17,7 @@ from itertools import combinations
 import numpy as np
 
 from tasks.gapfill_gaps import Gap
+from tasks.gapfill_interp import hermite_segment
 
 
 @dataclass(frozen=True)
@@ -208,17 +209,7 @@ def carry_local(
     if local_before is None or local_after is None:
         held = local_after if local_before is None else local_before
         return np.repeat(held[None, :], length, axis=0)
-    span = length + 1
-    fraction = (np.arange(1, length + 1) / span)[:, None]
-    line = local_before + fraction * (local_after - local_before)
-    if slope_before is None or slope_after is None:
-        return line
-    # Hermite basis for the tangent terms; the position terms reduce to the line
-    # plus the cubic's deviation from it.
-    h10 = fraction**3 - 2 * fraction**2 + fraction
-    h11 = fraction**3 - fraction**2
-    chord = (local_after - local_before) / span
-    return line + span * (h10 * (slope_before - chord) + h11 * (slope_after - chord))
+    return hermite_segment(local_before, local_after, slope_before, slope_after, length)
 
 
 @dataclass(frozen=True)
@@ -229,12 +220,15 @@ class RigidSettings:
     ``carry`` is ``"hermite"`` (both edges, matching velocity), ``"linear"`` (both
     edges) or ``"one_edge"`` (the coordinates at the frame before the gap held through
     it, as a plain dummy marker); ``slope_frames`` is how many measured frames estimate
-    the local velocity at each edge.
+    the local velocity at each edge; ``slope_decay_frames`` fades the velocity terms
+    for long gaps (weight ``exp(-length / slope_decay_frames)``), where a velocity seen
+    at the edge says little about the middle of the gap.
     """
 
     frame_kind: str = "kabsch"
     carry: str = "hermite"
     slope_frames: int = 3
+    slope_decay_frames: float = np.inf
 
 
 def rigid_fill(
@@ -267,9 +261,10 @@ def rigid_fill(
         local_after = None
     slopes = (None, None)
     if settings.carry == "hermite":
+        fade = np.exp(-gap.length / settings.slope_decay_frames)
         slopes = (
-            _edge_slope(local, before_index, -1, settings.slope_frames),
-            _edge_slope(local, after_index, +1, settings.slope_frames),
+            _faded(_edge_slope(local, before_index, -1, settings.slope_frames), fade),
+            _faded(_edge_slope(local, after_index, +1, settings.slope_frames), fade),
         )
     carried = carry_local(local_before, local_after, slopes[0], slopes[1], gap.length)
     inside = slice(gap.start - lo, gap.stop - lo)
@@ -295,6 +290,10 @@ def _cluster_frames(
     rotations[missing] = np.nan
     origins[missing] = np.nan
     return rotations, origins
+
+
+def _faded(slope: np.ndarray | None, fade: float) -> np.ndarray | None:
+    return None if slope is None else slope * fade
 
 
 def _edge_slope(local: np.ndarray, edge_index: int, outward: int, n_frames: int) -> np.ndarray | None:

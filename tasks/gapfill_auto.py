@@ -1,0 +1,224 @@
+"""The combined filler: per gap, the method that does best on the marker's own data.
+
+For an interior gap every applicable method is tried twice over: on the real gap, and
+on artificial gaps of the same length cut from the same marker's measured frames just
+before and just after it, with the same neighbours withheld that are missing during the
+real gap. The artificial gaps have a known answer, so each method gets an expected error
+for this marker, this gap length and this stretch of motion. The best method is used,
+or an inverse-variance blend of those close to the best; the gap is left missing when
+the best expected error is above ``auto_max_expected_error_m`` or no method applies.
+A gap at a trial end cannot be validated this way (there is no far edge to join); it
+is filled only by the rigid fit from tight neighbours, under the edge limits.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from schemas.conventions import ORIGIN_COMBINED, ORIGIN_MISSING, ORIGIN_SPLINE
+from tasks.gapfill_context import FillContext, GapOutcome
+from tasks.gapfill_gaps import Gap
+from tasks.gapfill_interp import hermite_fill, short_gap_cubic
+from tasks.gapfill_methods import (
+    REASON_NEVER_MEASURED,
+    fill_rigid3,
+    fill_rigid_ls,
+    pca_settings,
+    run_pca,
+    unfilled,
+)
+from tasks.gapfill_rigid import support_frames
+
+Candidate = Callable[[FillContext, Gap], GapOutcome]
+
+# Measured frames required either side of an artificial gap, so every method sees the
+# same kind of edge it sees at the real gap.
+_VALIDATION_MARGIN = 4
+
+
+def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
+    """The methods the combined filler weighs for a gap of this length, by name.
+
+    Short gaps get only the two cheap candidates that are good at that length (the
+    spline and the rigid fit); longer gaps get every method.
+    """
+    p = ctx.parameters
+
+    def local_pca(c: FillContext, g: Gap) -> GapOutcome:
+        settings = pca_settings(c, p["auto_pca_window_s"], p["auto_pca_max_predictors"])
+        return run_pca(c, g, settings)
+
+    def rigid_ls_few(c: FillContext, g: Gap) -> GapOutcome:
+        return fill_rigid_ls(c, g, max_neighbours=4)
+
+    def fast_spline(c: FillContext, g: Gap) -> GapOutcome:
+        values = hermite_fill(c.positions[:, g.marker], c.measured[:, g.marker], g)
+        return GapOutcome(g, values, ORIGIN_SPLINE, "spline")
+
+    chosen: dict[str, Candidate] = {}
+    if gap.length <= ctx.seconds_to_frames(p["auto_spline_max_gap_s"]):
+        chosen["spline"] = fast_spline
+    chosen["rigid_ls"] = fill_rigid_ls
+    if gap.length >= ctx.seconds_to_frames(p["auto_long_gap_s"]):
+        chosen.update({"rigid3": fill_rigid3, "rigid_ls4": rigid_ls_few, "pca": local_pca})
+    return chosen
+
+
+def fill_auto_trial(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
+    """Fill every gap of a trial: flicker first, in bulk, then each longer gap.
+
+    Gaps up to ``auto_short_gap_s`` get the cubic through two samples either side.
+    Those fills then count as measured for choosing neighbours and predictors of the
+    longer gaps (their own origin codes are kept), so that a neighbour that flickers
+    for a frame during a long gap still helps to fill it.
+    """
+    short_max = ctx.seconds_to_frames(ctx.parameters["auto_short_gap_s"])
+    short = [g for g in gaps if g.is_interior and g.length <= short_max]
+    outcomes: dict[int, GapOutcome] = {}
+    positions, measured = ctx.positions.copy(), ctx.measured.copy()
+    for gap, values in zip(short, short_gap_cubic(ctx.positions, ctx.measured, short), strict=True):
+        outcomes[id(gap)] = GapOutcome(
+            gap, values, ORIGIN_SPLINE, "spline", details={"selection": "short gap: cubic"}
+        )
+        positions[gap.frames, gap.marker] = values
+        measured[gap.frames, gap.marker] = True
+    second = FillContext(positions, measured, ctx.rate, ctx.reference, ctx.parameters)
+    second.__dict__["rigidity"] = ctx.rigidity
+    for gap in gaps:
+        if id(gap) not in outcomes:
+            outcomes[id(gap)] = fill_auto(second, gap)
+    return [outcomes[id(g)] for g in gaps]
+
+
+def fill_auto(ctx: FillContext, gap: Gap) -> GapOutcome:
+    """Fill one gap with the best-validated method or blend (see the module text)."""
+    if gap.is_leading and gap.is_trailing:
+        return unfilled(gap, "auto", REASON_NEVER_MEASURED)
+    if not gap.is_interior:
+        return _fill_edge(ctx, gap)
+    outcomes = {name: fill(ctx, gap) for name, fill in candidates(ctx, gap).items()}
+    outcomes = {name: o for name, o in outcomes.items() if o.values is not None}
+    if not outcomes:
+        return unfilled(gap, "auto", "no method applies to this gap")
+    expected = _validated_errors(ctx, gap, outcomes)
+    return _decide(ctx, gap, outcomes, expected)
+
+
+def _fill_edge(ctx: FillContext, gap: Gap) -> GapOutcome:
+    outcome = fill_rigid_ls(ctx, gap)
+    if outcome.values is None:
+        return unfilled(gap, "auto", outcome.reason or "edge gap")
+    outcome.method = "rigid_ls"
+    outcome.details["edge"] = "local coordinates held from the one measured side"
+    return outcome
+
+
+def _decide(
+    ctx: FillContext,
+    gap: Gap,
+    outcomes: dict[str, GapOutcome],
+    expected: dict[str, float],
+) -> GapOutcome:
+    """Pick or blend by expected error; refuse when nothing is trustworthy."""
+    p = ctx.parameters
+    if not expected:
+        # No artificial gap fits (the marker is rarely measured): a fixed order, most
+        # constrained method first.
+        name = next(n for n in ("rigid_ls", "rigid3", "pca", "rigid_ls4", "spline") if n in outcomes)
+        chosen = outcomes[name]
+        chosen.details["selection"] = "rule: no validation window"
+        return _named(chosen, name)
+    ranked = sorted(expected, key=expected.__getitem__)
+    best = expected[ranked[0]]
+    details = {"expected_error_m": {n: round(expected[n], 6) for n in ranked}}
+    if best > p["auto_max_expected_error_m"]:
+        reason = f"no method expected within {p['auto_max_expected_error_m']} m"
+        return GapOutcome(gap, None, ORIGIN_MISSING, "auto", reason, details)
+    close = [n for n in ranked if expected[n] <= best * p["auto_blend_within"]][:3]
+    if len(close) == 1:
+        chosen = outcomes[close[0]]
+        chosen.details.update(details)
+        return _named(chosen, close[0])
+    weights = np.array([1.0 / max(expected[n], 1e-5) ** 2 for n in close])
+    weights /= weights.sum()
+    blend = sum(w * outcomes[n].values for w, n in zip(weights, close, strict=True))
+    details["blend"] = {n: round(float(w), 4) for n, w in zip(close, weights, strict=True)}
+    return GapOutcome(gap, blend, ORIGIN_COMBINED, "combined", None, details)
+
+
+def _named(outcome: GapOutcome, name: str) -> GapOutcome:
+    # Variants of one method (rigid_ls with fewer neighbours) report the method's name.
+    outcome.method = "rigid_ls" if name.startswith("rigid_ls") else name
+    return outcome
+
+
+def _validated_errors(
+    ctx: FillContext, gap: Gap, outcomes: dict[str, GapOutcome]
+) -> dict[str, float]:
+    """Mean 3-D error (metres) of each method over artificial gaps near the real one."""
+    withheld = ~ctx.measured[support_frames(gap)].all(axis=0)
+    withheld[gap.marker] = False
+    errors: dict[str, list[float]] = {name: [] for name in outcomes}
+    fillers = candidates(ctx, gap)
+    for start in _validation_starts(ctx, gap):
+        trial_ctx, trial_gap, truth = _artificial_gap(ctx, gap, start, withheld)
+        for name in outcomes:
+            attempt = fillers[name](trial_ctx, trial_gap)
+            if attempt.values is None:
+                errors[name].append(np.inf)
+            else:
+                errors[name].append(float(np.linalg.norm(attempt.values - truth, axis=1).mean()))
+    return {name: float(np.mean(e)) for name, e in errors.items() if e and np.isfinite(e).all()}
+
+
+def _validation_starts(ctx: FillContext, gap: Gap) -> list[int]:
+    """Start frames of artificial gaps: the nearest fits before and after the real gap."""
+    wanted = ctx.parameters["auto_validation_windows"]
+    marker_measured = ctx.measured[:, gap.marker]
+    span = gap.length + 2 * _VALIDATION_MARGIN
+    # A run of ``span`` measured frames starting at s: all ones in a rolling sum.
+    cumulative = np.r_[0, np.cumsum(marker_measured)]
+    fits = np.flatnonzero(cumulative[span:] - cumulative[:-span] == span) + _VALIDATION_MARGIN
+    before = fits[fits + gap.length + _VALIDATION_MARGIN <= gap.start - 1]
+    after = fits[fits - _VALIDATION_MARGIN >= gap.stop + 1]
+    starts: list[int] = []
+    if before.size:
+        starts.append(int(before[-1]))
+    if after.size:
+        starts.append(int(after[0]))
+    # Farther ones only when one side has none.
+    pool = np.r_[before[::-1][1:], after[1:]]
+    for start in pool:
+        if len(starts) >= wanted:
+            break
+        if all(abs(int(start) - s) >= span for s in starts):
+            starts.append(int(start))
+    return starts[:wanted]
+
+
+def _artificial_gap(
+    ctx: FillContext, gap: Gap, start: int, withheld: np.ndarray
+) -> tuple[FillContext, Gap, np.ndarray]:
+    """A cropped copy of the trial with a known stretch of the marker removed."""
+    p = ctx.parameters
+    reach = gap.length + round(max(p["auto_pca_window_s"], p["spline_context_s"]) * ctx.rate)
+    lo = max(start - reach, 0)
+    hi = min(start + gap.length + reach, gap.n_frames)
+    positions = ctx.positions[lo:hi].copy()
+    measured = ctx.measured[lo:hi].copy()
+    measured[:, withheld] = False
+    positions[:, withheld] = np.nan
+    truth = positions[start - lo : start - lo + gap.length, gap.marker].copy()
+    positions[start - lo : start - lo + gap.length, gap.marker] = np.nan
+    measured[start - lo : start - lo + gap.length, gap.marker] = False
+    cropped = FillContext(positions, measured, ctx.rate, None, ctx.parameters)
+    # Rigidity is a property of the whole trial; judging it on the crop would differ
+    # from what the real gap gets.
+    cropped.__dict__["rigidity"] = ctx.rigidity
+    trial_gap = Gap(gap.marker, start - lo, start - lo + gap.length, hi - lo)
+    return cropped, trial_gap, truth
+
+
+__all__ = ["candidates", "fill_auto", "fill_auto_trial"]

@@ -1,16 +1,46 @@
 """The archive catalog: Parquet tables indexing the bags, queried with DuckDB.
 
-Also the archive-wide writer lock that every writer of one archive root takes.
+Files under the archive root::
+
+    catalog.parquet                 one row per original: archived (``captures``) or quarantined
+    catalog/derived.parquet         one row per derived version of a capture
+    catalog/sessions.parquet        sessions (a loose C3D is a session of one capture)
+    catalog/performers.parquet      performers, with session and capture counts
+    catalog/pieces.parquet          pieces, likewise
+    catalog/audits.parquet          fixity audits: when, how much was checked, how many failed
+    catalog/fixity_problems.parquet each file an audit found changed, missing or extra
+    audits/<audit_id>.json          the audit records themselves (what was checked, what failed)
+    .archive.lock                   the writers' lock
+
+Everything in the catalog is derived from the bags, the quarantine folders and the
+audit records, so :func:`rebuild` restores it, equal, from those alone. Each table is
+written through a temporary file and a rename, and all tables of one write carry the
+same ``catalog_generation`` tag: a reader that finds tags from different writes (a
+writer killed half-way) rebuilds instead of reading a mixed catalog. Writers hold the
+archive lock exclusive, readers shared.
 """
 
 from __future__ import annotations
 
 import fcntl
+import json
 import os
+import re
+import tempfile
 import threading
-from collections.abc import Iterator
+import uuid
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
+
+import bagit
+import duckdb
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from archive.store import contained_path, safe_component, write_json_atomic
+from schemas.hashing import sha256_of_file
 
 LOCK_NAME = ".archive.lock"
 
@@ -54,3 +84,449 @@ def archive_lock(root: str | Path, *, shared: bool = False) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_UN)
     finally:
         os.close(fd)
+
+
+# -- layout and schemas -------------------------------------------------------------
+
+CATALOG_FILE = "catalog.parquet"
+TABLES_DIR = "catalog"
+AUDITS_DIR = "audits"
+SCHEMA_VERSION = "1"
+_GENERATION_KEY = b"catalog_generation"
+
+_S, _I32, _I64, _B = pa.string(), pa.int32(), pa.int64(), pa.bool_()
+
+SCHEMAS: dict[str, pa.Schema] = {
+    # One row per original in the archive, archived or quarantined (catalog.parquet).
+    "captures": pa.schema([
+        ("sha256", _S), ("status", _S), ("capture_id", _S), ("location", _S),
+        ("original_file", _S), ("source_path", _S), ("session_id", _S), ("performer", _S),
+        ("piece", _S), ("capture_date", _S), ("licence", _S), ("marker_set", _S),
+        ("validation_status", _S), ("n_derived", _I32), ("latest_version_key", _S),
+        ("latest_created_utc", _S), ("bagging_date", _S), ("payload_bytes", _I64),
+        ("payload_files", _I32), ("tagmanifest_sha256", _S), ("quarantine_reason", _S), ("fixity_status", _S),
+        ("fixity_checked_utc", _S),
+    ]),
+    "derived": pa.schema([
+        ("capture_id", _S), ("version_key", _S), ("created_utc", _S), ("stages", _S),
+        ("chain_json", _S), ("validation_status", _S), ("has_qc", _B), ("files", _I32),
+        ("bytes", _I64),
+    ]),
+    "sessions": pa.schema([
+        ("session_id", _S), ("performer", _S), ("piece", _S), ("capture_date", _S),
+        ("licence", _S), ("marker_set", _S), ("n_captures", _I32),
+    ]),
+    "performers": pa.schema([("performer", _S), ("n_sessions", _I32), ("n_captures", _I32)]),
+    "pieces": pa.schema([("piece", _S), ("n_sessions", _I32), ("n_captures", _I32)]),
+    "audits": pa.schema([
+        ("audit_id", _S), ("started_utc", _S), ("finished_utc", _S), ("n_checked", _I32),
+        ("n_files", _I64), ("n_bytes", _I64), ("n_problems", _I32), ("ok", _B),
+    ]),
+    "fixity_problems": pa.schema([
+        ("audit_id", _S), ("location", _S), ("path", _S), ("problem", _S),
+        ("expected", _S), ("found", _S),
+    ]),
+}
+SORT_KEYS: dict[str, list[str]] = {
+    "captures": ["status", "capture_id", "sha256"],
+    "derived": ["capture_id", "version_key"],
+    "sessions": ["session_id"],
+    "performers": ["performer"],
+    "pieces": ["piece"],
+    "audits": ["started_utc", "audit_id"],
+    "fixity_problems": ["audit_id", "location", "path", "problem"],
+}
+
+
+class CatalogError(RuntimeError):
+    """The catalog cannot be read or written."""
+
+
+def table_path(root: Path, name: str) -> Path:
+    """Where table ``name`` lives: ``catalog.parquet`` at the root for captures, else
+    ``catalog/<name>.parquet``."""
+    return root / CATALOG_FILE if name == "captures" else root / TABLES_DIR / f"{name}.parquet"
+
+
+# -- rows from the archive on disk --------------------------------------------------
+
+def _text(value: Any) -> str | None:
+    if value is None:
+        return None
+    if isinstance(value, dict) and "id" in value:
+        value = value["id"]
+    if not isinstance(value, str):
+        value = json.dumps(value, sort_keys=True, default=str)
+    return value
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def _bag_info(package: Path) -> dict[str, Any]:
+    try:
+        return dict(bagit.Bag(str(package)).info)
+    except bagit.BagError:
+        return {}
+
+
+def _first(value: Any) -> Any:
+    return value[0] if isinstance(value, list) else value
+
+
+def _tree_size(directory: Path) -> tuple[int, int]:
+    files = [p for p in directory.rglob("*") if p.is_file()] if directory.is_dir() else []
+    return len(files), sum(p.stat().st_size for p in files)
+
+
+def _stages(chain: Any) -> str | None:
+    if not isinstance(chain, list):
+        return None
+    return " > ".join(f"{s.get('stage')}@{s.get('algorithm_version')}" for s in chain if isinstance(s, dict))
+
+
+def derived_rows(package: Path, record: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per ``data/derived/<version_key>/`` of a package."""
+    rows = []
+    entries = record.get("derived") if isinstance(record.get("derived"), dict) else {}
+    derived = package / "data" / "derived"
+    for version in sorted(p for p in derived.iterdir() if p.is_dir()) if derived.is_dir() else []:
+        entry = entries.get(version.name) or {}
+        provenance = _read_json(version / "provenance.json")
+        chain = entry.get("chain", provenance.get("chain"))
+        n_files, n_bytes = _tree_size(version)
+        rows.append({
+            "capture_id": package.name,
+            "version_key": version.name,
+            "created_utc": _text(entry.get("created_utc", provenance.get("created_utc"))),
+            "stages": _stages(chain),
+            "chain_json": json.dumps(chain, sort_keys=True) if chain is not None else None,
+            "validation_status": _text(_read_json(version / "validation.json").get("status")),
+            "has_qc": (version / "qc.html").is_file(),
+            "files": n_files,
+            "bytes": n_bytes,
+        })
+    return rows
+
+
+def capture_rows(package: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """The catalog rows of one archived package: its captures row and derived rows.
+
+    Read from ``capture.json`` with ``bag-info.txt`` filling what the record lacks.
+    """
+    record = _read_json(package / "capture.json")
+    info = _bag_info(package)
+    session = record.get("session") if isinstance(record.get("session"), dict) else {}
+    derived = derived_rows(package, record)
+    latest = max(derived, key=lambda r: (r["created_utc"] or "", r["version_key"]), default=None)
+    oxum = str(_first(info.get("Payload-Oxum", "")) or "")
+    if re.fullmatch(r"\d+\.\d+", oxum):
+        n_bytes, n_files = (int(x) for x in oxum.split("."))
+    else:
+        n_files, n_bytes = _tree_size(package / "data")
+    session_id = session.get("session_id", _first(info.get("Bag-Group-Identifier")))
+    row = {
+        "sha256": _text(record.get("sha256", _first(info.get("Original-SHA256")))),
+        "status": "archived",
+        "capture_id": package.name,
+        "location": f"captures/{package.name}",
+        "original_file": _text(Path(str(record.get("original", ""))).name or _first(info.get("Original-File"))),
+        "source_path": _text(record.get("source_path")),
+        # A loose C3D is a session of one trial: its capture names the session.
+        "session_id": _text(session_id) or package.name,
+        "performer": _text(session.get("performer", _first(info.get("Performer")))),
+        "piece": _text(session.get("piece", _first(info.get("Piece")))),
+        "capture_date": _text(session.get("date", _first(info.get("Capture-Date")))),
+        "licence": _text(session.get("licence", session.get("license", _first(info.get("Licence"))))),
+        "marker_set": _text(session.get("marker_set", _first(info.get("Marker-Set")))),
+        "validation_status": _text(record.get("validation_status", latest and latest["validation_status"])),
+        "n_derived": len(derived),
+        "latest_version_key": latest and latest["version_key"],
+        "latest_created_utc": latest and latest["created_utc"],
+        "bagging_date": _text(_first(info.get("Bagging-Date"))),
+        "payload_bytes": n_bytes,
+        "payload_files": n_files,
+        # The catalog keeps the hash of each bag's tagmanifest, the one file no manifest
+        # inside the bag covers, so a fixity audit can name it when it changes.
+        "tagmanifest_sha256": sha256_of_file(tagmanifest) if (tagmanifest := package / "tagmanifest-sha256.txt").is_file() else None,
+        "quarantine_reason": None,
+    }
+    return row, derived
+
+
+def _reason(report: dict[str, Any]) -> str | None:
+    errors = report.get("errors") or []
+    messages = [e.get("message", str(e)) if isinstance(e, dict) else str(e) for e in errors]
+    return "; ".join(messages)[:2000] or None
+
+
+def quarantine_row(folder: Path) -> dict[str, Any]:
+    """The captures row of one ``quarantine/<sha256>/`` folder."""
+    report = _read_json(folder / "report.json")
+    originals = sorted(p.name for p in folder.iterdir() if p.is_file() and p.name != "report.json")
+    n_files, n_bytes = _tree_size(folder)
+    row = dict.fromkeys(SCHEMAS["captures"].names)
+    row.update({
+        "sha256": folder.name,
+        "status": "quarantined",
+        "location": f"quarantine/{folder.name}",
+        "original_file": originals[0] if originals else None,
+        "source_path": _text(report.get("path")),
+        "validation_status": _text(report.get("status")),
+        "n_derived": 0,
+        "payload_bytes": n_bytes,
+        "payload_files": n_files,
+        "quarantine_reason": _reason(report),
+    })
+    return row
+
+
+def read_audits(root: Path) -> list[dict[str, Any]]:
+    """Every fixity audit recorded under ``<root>/audits/``, oldest first."""
+    folder = root / AUDITS_DIR
+    audits = [_read_json(p) for p in sorted(folder.glob("*.json"))] if folder.is_dir() else []
+    return sorted((a for a in audits if a.get("audit_id")), key=lambda a: (a.get("started_utc", ""), a["audit_id"]))
+
+
+# -- assembling and writing the tables ----------------------------------------------
+
+def _apply_fixity(captures: list[dict[str, Any]], audits: list[dict[str, Any]]) -> None:
+    """Fixity status of each row from the latest audit that checked its location."""
+    latest: dict[str, tuple[str, str]] = {}
+    for audit in audits:
+        failed = {p.get("location") for p in audit.get("problems", [])}
+        for location in audit.get("checked", []):
+            latest[location] = ("failed" if location in failed else "ok", audit.get("finished_utc"))
+        for location in failed - set(audit.get("checked", [])):
+            latest[location] = ("failed", audit.get("finished_utc"))
+    for row in captures:
+        row["fixity_status"], row["fixity_checked_utc"] = latest.get(row["location"], ("unverified", None))
+
+
+def _group(captures: list[dict[str, Any]], key: str) -> list[dict[str, Any]]:
+    groups: dict[str, dict[str, set[str]]] = {}
+    for row in captures:
+        if row["status"] == "archived" and row[key] is not None:
+            g = groups.setdefault(row[key], {"sessions": set(), "captures": set()})
+            g["sessions"].add(row["session_id"])
+            g["captures"].add(row["capture_id"])
+    return [{key: k, "n_sessions": len(v["sessions"]), "n_captures": len(v["captures"])} for k, v in groups.items()]
+
+
+def _sessions(captures: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    sessions: dict[str, dict[str, Any]] = {}
+    fields = ("performer", "piece", "capture_date", "licence", "marker_set")
+    for row in sorted((r for r in captures if r["status"] == "archived"), key=lambda r: r["capture_id"]):
+        s = sessions.setdefault(row["session_id"], {"session_id": row["session_id"], "n_captures": 0,
+                                                    **{f: row[f] for f in fields}})
+        s["n_captures"] += 1
+    return list(sessions.values())
+
+
+def _audit_tables(audits: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    rows, problems = [], []
+    for a in audits:
+        rows.append({
+            "audit_id": a["audit_id"], "started_utc": a.get("started_utc"), "finished_utc": a.get("finished_utc"),
+            "n_checked": len(a.get("checked", [])), "n_files": a.get("n_files", 0), "n_bytes": a.get("n_bytes", 0),
+            "n_problems": len(a.get("problems", [])), "ok": not a.get("problems"),
+        })
+        for p in a.get("problems", []):
+            problems.append({"audit_id": a["audit_id"], **{k: _text(p.get(k)) for k in SCHEMAS["fixity_problems"].names[1:]}})
+    return rows, problems
+
+
+def assemble(captures: list[dict[str, Any]], derived: list[dict[str, Any]], audits: list[dict[str, Any]]) -> dict[str, pa.Table]:
+    """Every catalog table from captures rows, derived rows and audit records, sorted."""
+    _apply_fixity(captures, audits)
+    audit_rows, problem_rows = _audit_tables(audits)
+    rows = {
+        "captures": captures, "derived": derived, "sessions": _sessions(captures),
+        "performers": _group(captures, "performer"), "pieces": _group(captures, "piece"),
+        "audits": audit_rows, "fixity_problems": problem_rows,
+    }
+    tables = {}
+    for name, schema in SCHEMAS.items():
+        table = pa.Table.from_pylist([{k: r.get(k) for k in schema.names} for r in rows[name]], schema=schema)
+        tables[name] = table.sort_by([(k, "ascending") for k in SORT_KEYS[name]])
+    return tables
+
+
+def _write_tables(root: Path, tables: dict[str, pa.Table]) -> None:
+    """Write every table atomically (temporary file, rename), one generation tag each."""
+    generation = uuid.uuid4().hex
+    for name, table in tables.items():
+        path = table_path(root, name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = {_GENERATION_KEY: generation.encode(), b"schema_version": SCHEMA_VERSION.encode(),
+                b"table": name.encode()}
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".parquet")
+        os.close(fd)
+        try:
+            pq.write_table(table.replace_schema_metadata(meta), tmp, compression="zstd")
+            with open(tmp, "rb") as handle:
+                os.fsync(handle.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+
+def _scan(root: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    captures: list[dict[str, Any]] = []
+    derived: list[dict[str, Any]] = []
+    for package in sorted((root / "captures").iterdir()) if (root / "captures").is_dir() else []:
+        if package.is_dir():
+            row, rows = capture_rows(package)
+            captures.append(row)
+            derived.extend(rows)
+    for folder in sorted((root / "quarantine").iterdir()) if (root / "quarantine").is_dir() else []:
+        if folder.is_dir():
+            captures.append(quarantine_row(folder))
+    return captures, derived
+
+
+def build(root: str | Path) -> dict[str, pa.Table]:
+    """The catalog tables as the archive on disk says (bags, quarantine, audit records),
+    without writing them."""
+    root = Path(root).resolve()
+    captures, derived = _scan(root)
+    return assemble(captures, derived, read_audits(root))
+
+
+def rebuild(root: str | Path) -> dict[str, pa.Table]:
+    """Rebuild the whole catalog from the bags, the quarantine and the audit records;
+    write it atomically under the archive lock and return its tables."""
+    root = Path(root).resolve()
+    with archive_lock(root):
+        tables = build(root)
+        _write_tables(root, tables)
+    return tables
+
+
+def _read_tables(root: Path) -> dict[str, pa.Table] | None:
+    """The stored tables, or None when any is missing, unreadable or of another write."""
+    tables, generations = {}, set()
+    for name in SCHEMAS:
+        try:
+            table = pq.read_table(table_path(root, name))
+        except (OSError, pa.ArrowException):
+            return None
+        generations.add((table.schema.metadata or {}).get(_GENERATION_KEY))
+        tables[name] = table.replace_schema_metadata(None)
+    return tables if len(generations) == 1 and None not in generations else None
+
+
+def load(root: str | Path) -> dict[str, pa.Table]:
+    """The catalog's tables, consistent with one another.
+
+    A catalog that is missing, or whose tables come from different writes (a writer
+    killed between two renames), is rebuilt from the archive first.
+    """
+    root = Path(root).resolve()
+    with archive_lock(root, shared=True):
+        tables = _read_tables(root)
+    if tables is None:
+        with archive_lock(root):
+            tables = _read_tables(root) or rebuild(root)
+    return tables
+
+
+def _update(root: Path, drop: Callable[[dict[str, Any]], bool], add_captures: list[dict[str, Any]],
+            add_derived: list[dict[str, Any]], drop_derived: Callable[[dict[str, Any]], bool]) -> None:
+    with archive_lock(root):
+        current = _read_tables(root)
+        if current is None:
+            rebuild(root)
+            return
+        captures = [r for r in current["captures"].to_pylist() if not drop(r)] + add_captures
+        derived = [r for r in current["derived"].to_pylist() if not drop_derived(r)] + add_derived
+        _write_tables(root, assemble(captures, derived, read_audits(root)))
+
+
+def record_capture(root: str | Path, capture_id: str) -> None:
+    """Update the catalog for ``captures/<capture_id>`` after a commit or a new derived
+    version (re-reads that package; other rows are kept)."""
+    root = Path(root).resolve()
+    package = contained_path(root / "captures", safe_component(capture_id))
+    row, derived = capture_rows(package)
+    _update(root, lambda r: r["capture_id"] == package.name or r["sha256"] == row["sha256"], [row], derived,
+            lambda r: r["capture_id"] == package.name)
+
+
+def record_quarantine(root: str | Path, sha256: str) -> None:
+    """Update the catalog for ``quarantine/<sha256>`` after a refused original is filed."""
+    root = Path(root).resolve()
+    folder = contained_path(root / "quarantine", safe_component(sha256))
+    row = quarantine_row(folder)
+    _update(root, lambda r: r["status"] == "quarantined" and r["sha256"] == row["sha256"], [row], [],
+            lambda r: False)
+
+
+def record_audit(root: str | Path, audit: dict[str, Any]) -> Path:
+    """File a fixity audit (``audit_id``, ``started_utc``, ``finished_utc``, ``checked``
+    locations, ``n_files``, ``n_bytes``, ``problems``) as ``audits/<audit_id>.json`` and
+    refresh the catalog's fixity tables and statuses. Returns the record's path."""
+    root = Path(root).resolve()
+    path = contained_path(root / AUDITS_DIR, safe_component(str(audit["audit_id"])) + ".json")
+    with archive_lock(root):
+        write_json_atomic(path, audit)
+        _update(root, lambda r: False, [], [], lambda r: False)
+    return path
+
+
+# -- queries --------------------------------------------------------------------------
+
+def query(root: str | Path, sql: str) -> tuple[list[str], list[tuple[Any, ...]]]:
+    """Run ``sql`` (DuckDB dialect) over the catalog; returns (column names, rows).
+
+    Tables: ``captures`` (also as ``catalog``), ``derived``, ``sessions``,
+    ``performers``, ``pieces``, ``audits``, ``fixity_problems``. The tables are copied
+    into an in-memory database whose access to files is then switched off, so a query
+    can neither read nor write anything outside it. A bad query raises
+    :class:`CatalogError` with DuckDB's message.
+    """
+    tables = load(root)
+    con = duckdb.connect(":memory:")
+    try:
+        for name, table in tables.items():
+            con.register("incoming", table)
+            con.execute(f"CREATE TABLE {name} AS SELECT * FROM incoming")
+            con.unregister("incoming")
+        con.execute("CREATE VIEW catalog AS SELECT * FROM captures")
+        con.execute("SET enable_external_access = false")
+        con.execute("SET lock_configuration = true")
+        try:
+            cursor = con.execute(sql)
+        except duckdb.Error as exc:
+            raise CatalogError(f"query failed: {exc}") from exc
+        if cursor.description is None:
+            return [], []
+        return [d[0] for d in cursor.description], [tuple(r) for r in cursor.fetchall()]
+    finally:
+        con.close()
+
+
+def _cell(value: Any) -> str:
+    return "" if value is None else str(value)
+
+
+def format_table(columns: list[str], rows: list[tuple[Any, ...]], *, max_width: int = 48) -> str:
+    """Rows as an aligned plain-text table (cells cut to ``max_width`` characters)."""
+    cells = [[_cell(v) if len(_cell(v)) <= max_width else _cell(v)[: max_width - 3] + "..." for v in row] for row in rows]
+    widths = [max([len(c), *(len(r[i]) for r in cells)]) for i, c in enumerate(columns)]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(columns, widths, strict=True)).rstrip(),
+             "  ".join("-" * w for w in widths)]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in cells]
+    lines.append(f"({len(rows)} row{'s' if len(rows) != 1 else ''})")
+    return "\n".join(lines)
+
+
+def format_json(columns: list[str], rows: list[tuple[Any, ...]]) -> str:
+    """Rows as a JSON array of objects (values JSON cannot hold become strings)."""
+    return json.dumps([dict(zip(columns, row, strict=True)) for row in rows], indent=2, default=str)

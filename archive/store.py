@@ -73,6 +73,8 @@ def write_json_atomic(path: Path, data: Any) -> None:
         handle.write("\n")
         handle.flush()
         os.fsync(handle.fileno())
+    # mkstemp makes the file private; archive files are meant to be read by others.
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)
 
 

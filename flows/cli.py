@@ -47,7 +47,8 @@ def _print_table(results: list[dict[str, Any]], out=sys.stdout) -> None:
 
 
 def cmd_ingest(args: argparse.Namespace) -> int:
-    from flows.ingest import find_c3d_files, ingest_files
+    from flows.ingest import find_c3d_files
+    from flows.pipeline import archive_paths
 
     missing = [p for p in args.paths if not Path(p).exists()]
     if missing:
@@ -56,7 +57,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     files = find_c3d_files(args.paths)
     if not files:
         print("mocap-archive ingest: no .c3d files found", file=sys.stderr)
-    results = ingest_files(paths=[str(p) for p in args.paths], archive_root=str(args.archive))
+    results = archive_paths(paths=[str(p) for p in args.paths], archive_root=str(args.archive))
     if args.json:
         keys = ("path", "sha256", "status", "capture_id", "reader", "frames", "points", "rate", "errors", "warnings")
         json.dump([{k: r.get(k) for k in keys} for r in results], sys.stdout, indent=2)

@@ -6,7 +6,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from flows.ingest import ingest_files
+from flows.pipeline import archive_paths
 
 
 def run_demo(out: Path, *, seed: int = 2003, n_trials: int = 9) -> int:
@@ -24,7 +24,7 @@ def run_demo(out: Path, *, seed: int = 2003, n_trials: int = 9) -> int:
     inbox.mkdir(parents=True)
     print(f"generating a ballet session (seed {seed}, 1 static + {n_trials} dynamic trials) ...", file=sys.stderr)
     session = write_session(inbox, seed=seed, n_trials=n_trials)
-    results = ingest_files(paths=[str(inbox)], archive_root=str(out / "archive"))
+    results = archive_paths(paths=[str(inbox)], archive_root=str(out / "archive"))
     from flows.cli import _print_table
 
     _print_table(results)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from archive.carriers import load_capture
-from flows.ingest import ingest_files
+from flows.pipeline import archive_paths
 from tests.c3d_files import body_like, write_c3d
 from tests.conftest import manifest_entries, shared_c3d_dir
 
@@ -32,7 +32,7 @@ def corpus_copy(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def corpus_ingested(prefect_harness, corpus_copy, tmp_path_factory):
     archive = tmp_path_factory.mktemp("archive")
-    results = ingest_files(paths=[str(corpus_copy)], archive_root=str(archive))
+    results = archive_paths(paths=[str(corpus_copy)], archive_root=str(archive))
     return archive, results
 
 
@@ -79,7 +79,7 @@ def test_archived_packages_hold_the_original_and_derived_carrier(corpus_ingested
 def test_second_ingest_reports_duplicates_and_writes_nothing(corpus_ingested, corpus_copy):
     archive, _ = corpus_ingested
     before = sorted(p.relative_to(archive) for p in archive.rglob("*"))
-    results = ingest_files(paths=[str(corpus_copy / "cmu"), str(corpus_copy / "c3d-org" / "giant.c3d")],
+    results = archive_paths(paths=[str(corpus_copy / "cmu"), str(corpus_copy / "c3d-org" / "giant.c3d")],
                            archive_root=str(archive))
     assert [r["status"] for r in results] == ["duplicate", "duplicate"]
     assert sorted(p.relative_to(archive) for p in archive.rglob("*")) == before
@@ -91,7 +91,7 @@ def test_session_yaml_travels_with_its_trials(prefect_harness, tmp_path):
     (session / "session.yaml").write_text("performer: P01\npiece: Giselle, Act II\nstatic: static.c3d\n")
     write_c3d(session / "static.c3d", body_like(seed=1), list("ABCDEF"))
     write_c3d(session / "trial1.C3D", body_like(seed=2), list("ABCDEF"))
-    results = ingest_files(paths=[str(tmp_path / "inbox")], archive_root=str(tmp_path / "arch"))
+    results = archive_paths(paths=[str(tmp_path / "inbox")], archive_root=str(tmp_path / "arch"))
     assert [r["status"] for r in results] == ["archived", "archived"]
     for r in results:
         record = json.loads((tmp_path / "arch" / "captures" / r["capture_id"] / "capture.json").read_text())
@@ -120,7 +120,7 @@ def test_fuzzed_real_files_are_always_accounted_for(prefect_harness, tmp_path):
     for i in range(24):
         data = (shared_c3d_dir() / sources[i % len(sources)]).read_bytes()
         (inbox / f"fuzz_{i:02d}.c3d").write_bytes(_fuzzed(data, rng))
-    results = ingest_files(paths=[str(inbox)], archive_root=str(tmp_path / "arch"))
+    results = archive_paths(paths=[str(inbox)], archive_root=str(tmp_path / "arch"))
     assert len(results) == 24
     for r in results:
         assert r["status"] in {"archived", "quarantined", "duplicate"}, r

@@ -1,0 +1,330 @@
+"""Prefect flows: one capture through every stage, a session, a batch of paths.
+
+Per capture: archive the original (sha256 checked after the copy, before anything
+else) -> ingest -> validate -> gap fill -> skeleton -> motion (FK/IK) -> export ->
+package. Everything is built in a staging package beside the archive and moved into
+``captures/`` by one rename at the end; a refused capture goes to ``quarantine/``.
+A session's static trial runs first, to calibrate the skeleton; its dynamic trials then
+run in parallel. Tasks pass small dicts of paths and hashes, never arrays.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+from prefect import flow, get_run_logger, task
+from prefect.context import get_run_context
+from prefect.futures import wait
+
+from archive.carriers import load_capture
+from archive.store import ArchiveStore, Staged, write_json_atomic
+from flows import stages
+from flows.ingest import find_c3d_files, group_by_session, retry_on_io
+from schemas.errors import InputFileError
+from schemas.hashing import sha256_of_file
+from schemas.markerset import markerset_sha256
+from schemas.provenance import build_provenance, version_key
+
+INGEST_TIMEOUT_S = 60.0
+GAPFILL_PARAMETERS = {"method": "auto"}
+MOTION_PARAMETERS = {"capsule_pull": 0.0}
+
+
+def _passing(job: dict[str, Any]) -> bool:
+    """True when a job has nothing more to do (duplicate, refused or failed)."""
+    return "duplicate_of" in job or "error" in job
+
+
+def _record(job: dict[str, Any], stage: str, outcome: stages.StageOutcome) -> dict[str, Any]:
+    record = {"status": outcome.status, "seconds": round(outcome.seconds, 4), "note": outcome.note}
+    if outcome.summary:
+        record["summary"] = outcome.summary
+    return {**job, "stages": {**job.get("stages", {}), stage: record}}
+
+
+@task(name="archive-original", retries=2, retry_delay_seconds=1, retry_condition_fn=retry_on_io)
+def archive_original(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
+    """Hash the source, recognise a duplicate, copy it into a staging package verified."""
+    store = ArchiveStore(archive_root)
+    sha = sha256_of_file(job["path"])
+    earlier = store.find_sha256(sha)
+    if earlier is not None:
+        return {**job, "sha256": sha, "duplicate_of": list(earlier)}
+    staged = store.stage_original(job["path"], sha)
+    work = staged.staging_dir / "work"
+    work.mkdir()
+    return {**job, "sha256": sha, "staging_dir": str(staged.staging_dir), "original": str(staged.original),
+            "capture_id": staged.capture_id, "work": str(work)}
+
+
+@task(name="ingest")
+def ingest(job: dict[str, Any]) -> dict[str, Any]:
+    """Parse the archived copy in a child process and fix the derivation chain."""
+    if _passing(job):
+        return job
+    try:
+        capture, outcome = stages.run_ingest(Path(job["original"]), Path(job["work"]), INGEST_TIMEOUT_S)
+    except InputFileError as exc:
+        return {**job, "error": {**exc.to_dict(), "path": job["path"], "message": f"{job['path']}: {exc.reason}"}}
+    markerset = stages.detect_markerset(capture.labels, job.get("session", {}).get("marker_set"))
+    parameters = {
+        "ingest": {"timeout_s": INGEST_TIMEOUT_S, "readers": ["ezc3d", "c3d"]},
+        "gapfill": {**GAPFILL_PARAMETERS, "reference_sha256": job.get("static_sha256")},
+        "skeleton": {"markerset": markerset, "markerset_sha256": markerset_sha256(markerset) if markerset else None,
+                     "calibrated_on_sha256": job.get("static_sha256") or job["sha256"]},
+        "motion": MOTION_PARAMETERS,
+    }
+    job = {**job, "reader": capture.reader, "markerset": markerset, "parameters": parameters,
+           "frames": capture.n_frames, "points": capture.n_points, "rate": capture.rate}
+    return _record(job, "ingest", outcome)
+
+
+@task(name="validate")
+def validate_capture(job: dict[str, Any], expected_labels: list[str] | None = None) -> dict[str, Any]:
+    if _passing(job):
+        return job
+    started = time.perf_counter()
+    capture = load_capture(Path(job["work"]))
+    report = stages.validate.validate_capture(capture, expected_labels=expected_labels)
+    report["path"] = job["path"]
+    write_json_atomic(Path(job["work"]) / "validation.json", report)
+    job["parameters"]["validate"] = report["parameters"]
+    outcome = stages.StageOutcome("done", time.perf_counter() - started,
+                                  f"{len(report['errors'])} errors, {len(report['warnings'])} warnings")
+    job = _record({**job, "validation_status": report["status"],
+                   "warnings": [w["message"] for w in report["warnings"]]}, "validate", outcome)
+    if report["errors"]:
+        return {**job, "error": {"kind": "validation", "path": job["path"],
+                                 "message": "; ".join(f"{job['path']}: {e['message']}" for e in report["errors"]),
+                                 "report": report}}
+    return job
+
+
+@task(name="gap-fill")
+def gap_fill(job: dict[str, Any]) -> dict[str, Any]:
+    if _passing(job):
+        return job
+    static_work = job.get("static_work")
+    reference = load_capture(Path(static_work)) if static_work else None
+    return _record(job, "gapfill", stages.run_gapfill(Path(job["work"]), reference, job["parameters"]["gapfill"]))
+
+
+@task(name="skeleton")
+def build_skeleton(job: dict[str, Any]) -> dict[str, Any]:
+    if _passing(job):
+        return job
+    static_work = Path(job["static_work"]) if job.get("static_work") else None
+    return _record(job, "skeleton", stages.run_skeleton(Path(job["work"]), static_work, job["markerset"]))
+
+
+@task(name="motion")
+def solve_motion(job: dict[str, Any]) -> dict[str, Any]:
+    if _passing(job):
+        return job
+    outcome = stages.run_motion(Path(job["work"]), job["markerset"], job["parameters"]["motion"])
+    return _record(job, "motion", outcome)
+
+
+def _chain_and_provenance(job: dict[str, Any], flow_run_id: str | None) -> tuple[list, str, dict]:
+    chain = stages.stage_chain(job["parameters"])
+    key = version_key(job["sha256"], chain)
+    provenance = build_provenance(
+        source_sha256=job["sha256"], source_name=Path(job["original"]).name, chain=chain,
+        reader=job.get("reader"), flow_run_id=flow_run_id, session=job.get("session"),
+        markerset={"name": job["markerset"], "sha256": job["parameters"]["skeleton"]["markerset_sha256"]}
+        if job.get("markerset") else None,
+    )
+    provenance["stage_keys"] = stages.prefix_keys(job["sha256"], chain)
+    return chain, key, provenance
+
+
+@task(name="export")
+def export(job: dict[str, Any], flow_run_id: str | None) -> dict[str, Any]:
+    if _passing(job):
+        return job
+    _, _, provenance = _chain_and_provenance(job, flow_run_id)
+    return _record(job, "export", stages.run_export(Path(job["work"]), provenance))
+
+
+@task(name="package", retries=2, retry_delay_seconds=1, retry_condition_fn=retry_on_io)
+def package(job: dict[str, Any], archive_root: str, flow_run_id: str | None) -> dict[str, Any]:
+    """Move the finished package into ``captures/`` (or the original into quarantine)."""
+    store = ArchiveStore(archive_root)
+    result = {k: job.get(k) for k in ("path", "sha256", "capture_id", "reader", "frames", "points", "rate")}
+    result.update(errors=[], warnings=list(job.get("warnings", [])), stages=job.get("stages", {}))
+    if job.get("session", {}).get("warning"):
+        result["warnings"].append(job["session"]["warning"])
+    if "duplicate_of" in job:
+        status, earlier = job["duplicate_of"]
+        return {**result, "status": "duplicate", "capture_id": earlier if status == "archived" else None,
+                "warnings": [f"same sha256 as the {status} {earlier}"]}
+    staged = Staged(Path(job["staging_dir"]), Path(job["original"]), job["sha256"], job["capture_id"])
+    if "error" in job:
+        report = job["error"].get("report") or {"status": "error", "path": job["path"], "sha256": job["sha256"],
+                                                "errors": [job["error"]], "warnings": result["warnings"]}
+        where = store.quarantine_staged(staged, report)
+        return {**result, "status": "quarantined", "errors": [job["error"]["message"]], "quarantine": str(where)}
+    chain, key, provenance = _chain_and_provenance(job, flow_run_id)
+    provenance["stages"] = job.get("stages", {})
+    work = Path(job["work"])
+    write_json_atomic(work / "provenance.json", provenance)
+    derived = staged.staging_dir / "data" / "derived" / key
+    derived.parent.mkdir(parents=True, exist_ok=True)
+    work.rename(derived)
+    record = {
+        "capture_id": job["capture_id"], "sha256": job["sha256"],
+        "original": f"data/original/{Path(job['original']).name}", "source_path": job["path"],
+        "session": job.get("session", {}), "role": job.get("role"), "markerset": job.get("markerset"),
+        "validation_status": job.get("validation_status"),
+        "derived": {key: {"chain": chain, "created_utc": provenance["created_utc"], "stages": job.get("stages", {})}},
+        "latest": key,
+    }
+    try:
+        target = store.commit(staged, record)
+    except FileExistsError:
+        store.discard(staged)
+        return {**result, "status": "duplicate", "warnings": [*result["warnings"], "archived meanwhile by another writer"]}
+    return {**result, "status": "archived", "package": str(target), "version_key": key,
+            "derived_dir": str(target / "data" / "derived" / key)}
+
+
+def _failure_result(job: dict[str, Any], staged_job: dict[str, Any] | None, archive_root: str,
+                    exc: BaseException) -> dict[str, Any]:
+    """A capture whose tasks failed unexpectedly: its original goes to quarantine, reported."""
+    message = f"{job['path']}: internal error: {type(exc).__name__}: {exc}"
+    result = {"path": job["path"], "sha256": (staged_job or {}).get("sha256"), "status": "quarantined",
+              "capture_id": None, "reader": None, "frames": None, "points": None, "rate": None,
+              "errors": [message], "warnings": [], "stages": {}}
+    if staged_job and staged_job.get("staging_dir") and Path(staged_job["original"]).exists():
+        staged = Staged(Path(staged_job["staging_dir"]), Path(staged_job["original"]),
+                        staged_job["sha256"], staged_job["capture_id"])
+        report = {"status": "error", "path": job["path"], "sha256": staged.sha256,
+                  "errors": [{"kind": "internal", "path": job["path"], "message": message,
+                              "traceback": "".join(traceback.format_exception(exc))[-4000:]}], "warnings": []}
+        result["quarantine"] = str(ArchiveStore(archive_root).quarantine_staged(staged, report))
+    return result
+
+
+def _submit_capture(job: dict[str, Any], archive_root: str, run_id: str | None):
+    staged = archive_original.submit(job, archive_root)
+    parsed = ingest.submit(staged)
+    checked = validate_capture.submit(parsed)
+    filled = gap_fill.submit(checked)
+    calibrated = build_skeleton.submit(filled)
+    solved = solve_motion.submit(calibrated)
+    exported = export.submit(solved, run_id)
+    return staged, package.submit(exported, archive_root, run_id)
+
+
+def _collect(submitted, archive_root: str) -> list[dict[str, Any]]:
+    wait([fut for _, _, fut in submitted])
+    results = []
+    for job, staged, fut in submitted:
+        try:
+            results.append(fut.result())
+        except Exception as exc:  # one capture's failure must not lose the others
+            try:
+                staged_job = staged.result(raise_on_failure=False)
+            except Exception:
+                staged_job = None
+            results.append(_failure_result(job, staged_job if isinstance(staged_job, dict) else None,
+                                           archive_root, exc))
+    return results
+
+
+def _static_work(result: dict[str, Any]) -> str | None:
+    """The derived directory of an archived static trial, whose calibration others use."""
+    if result.get("status") == "archived" and result["stages"].get("skeleton", {}).get("status") == "done":
+        return result["derived_dir"]
+    return None
+
+
+@flow(name="archive-session", flow_run_name="session-{session_id}", log_prints=True)
+def archive_session(session_id: str, files: list[str], static: str | None, session: dict[str, Any],
+                    archive_root: str, file_sessions: dict[str, dict[str, Any]] | None = None,
+                    ) -> list[dict[str, Any]]:
+    """One session: the static trial first (it calibrates the skeleton), then every
+    dynamic trial in parallel with that calibration."""
+    logger = get_run_logger()
+    run_id = str(get_run_context().flow_run.id)
+    results: list[dict[str, Any]] = []
+    static_work = static_sha = None
+    if static is not None:
+        job = {"path": static, "session": session, "role": "static"}
+        staged, fut = _submit_capture(job, archive_root, run_id)
+        results += _collect([(job, staged, fut)], archive_root)
+        static_result = results[-1]
+        static_work = _static_work(static_result)
+        if static_result["status"] == "duplicate" and static_result.get("capture_id"):
+            static_work = _archived_static_work(archive_root, static_result["capture_id"])
+        static_sha = static_result.get("sha256") if static_work else None
+        logger.info("static trial %s: %s%s", Path(static).name, static_result["status"],
+                    "" if static_work else " (no calibration: dynamic trials calibrate on their own frames)")
+    submitted = []
+    for path in files:
+        if path == static:
+            continue
+        job = {"path": path, "session": (file_sessions or {}).get(path, session),
+               "role": "dynamic" if static else "loose",
+               "static_work": static_work, "static_sha256": static_sha}
+        staged, fut = _submit_capture(job, archive_root, run_id)
+        submitted.append((job, staged, fut))
+    results += _collect(submitted, archive_root)
+    _log_summary(logger, session_id, results)
+    return results
+
+
+def _archived_static_work(archive_root: str, capture_id: str) -> str | None:
+    import json
+
+    package = ArchiveStore(archive_root).capture_dir(capture_id)
+    record = json.loads((package / "capture.json").read_text())
+    key = record.get("latest")
+    derived = package / "data" / "derived" / key if key else None
+    if derived and (derived / "calibration.json").exists():
+        return str(derived)
+    return None
+
+
+def _log_summary(logger, name: str, results: list[dict[str, Any]]) -> None:
+    counts = {s: sum(r["status"] == s for r in results) for s in ("archived", "quarantined", "duplicate")}
+    per_stage: dict[str, float] = {}
+    for r in results:
+        for stage, rec in r.get("stages", {}).items():
+            per_stage[stage] = per_stage.get(stage, 0.0) + rec.get("seconds", 0.0)
+    logger.info("%s: %d captures: %d archived, %d quarantined, %d duplicates", name, len(results),
+                counts["archived"], counts["quarantined"], counts["duplicate"])
+    if per_stage:
+        logger.info("time per stage (s): %s", ", ".join(f"{k} {v:.2f}" for k, v in per_stage.items()))
+    worst = max((r for r in results if r.get("stages", {}).get("gapfill")),
+                key=lambda r: r["stages"]["gapfill"].get("summary", {}).get("missing_after", 0), default=None)
+    if worst is not None:
+        logger.info("most samples left missing after gap filling: %s (%s)", Path(worst["path"]).name,
+                    worst["stages"]["gapfill"]["note"])
+    for r in results:
+        if r["status"] == "quarantined":
+            logger.warning("quarantined %s: %s", r["path"], "; ".join(r["errors"])[:300])
+        for stage, rec in r.get("stages", {}).items():
+            if rec["status"] == "failed":
+                logger.warning("%s: stage %s failed: %s", Path(r["path"]).name, stage, rec["note"][:300])
+
+
+@flow(name="archive-paths", log_prints=True)
+def archive_paths(paths: list[str], archive_root: str) -> list[dict[str, Any]]:
+    """Every C3D under ``paths`` through the pipeline, session by session.
+
+    Returns one result per input file: archived, quarantined or duplicate.
+    """
+    logger = get_run_logger()
+    files = find_c3d_files(paths)
+    groups = group_by_session(files, [Path(p) for p in paths])
+    logger.info("found %d C3D files in %d sessions", len(files), len(groups))
+    results: list[dict[str, Any]] = []
+    for group in groups:
+        results += archive_session(session_id=group["session_id"], files=group["files"], static=group["static"],
+                                   session=group["session"], archive_root=archive_root,
+                                   file_sessions=group.get("file_sessions"))
+    return results

@@ -1,0 +1,222 @@
+"""The pipeline's stages as file-to-file steps: read inputs from a derived directory,
+call the pure stage functions in ``tasks/``, write outputs beside them.
+
+Each stage declares its name, ALGORITHM_VERSION, parameters and the files it writes,
+so a derived directory says exactly which stage made which file, and re-processing can
+reuse the files of every stage whose chain is unchanged. Prefect wraps these in
+``flows/pipeline.py``; nothing here imports Prefect.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from archive.carriers import load_capture, load_carrier, save_capture, save_carrier
+from archive.motion_parquet import marker_samples_from_capture, write_motion_archive
+from archive.store import write_json_atomic
+from schemas.capture import Capture
+from schemas.conventions import ORIGIN_MISSING
+from schemas.markerset import available_markersets, load_markerset
+from schemas.provenance import stage_record, version_key
+from tasks import export_bvh, export_exr, export_gltf, gapfill, ik, skeleton, validate
+from tasks import ingest as ingest_stage
+
+# A marker set applies to a capture when this share of its labels is present.
+MARKERSET_MIN_COVERAGE = 0.9
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    name: str
+    version: str
+    outputs: tuple[str, ...]
+
+
+STAGES: tuple[StageSpec, ...] = (
+    StageSpec("ingest", ingest_stage.ALGORITHM_VERSION, ("capture.npz", "capture.json")),
+    StageSpec("validate", validate.ALGORITHM_VERSION, ("validation.json",)),
+    StageSpec("gapfill", gapfill.ALGORITHM_VERSION, ("gapfill.npz", "gapfill.json")),
+    StageSpec("skeleton", skeleton.ALGORITHM_VERSION, ("calibration.npz", "calibration.json")),
+    StageSpec("motion", ik.ALGORITHM_VERSION, ("motion.npz", "motion.json")),
+    StageSpec(
+        "export",
+        "+".join((export_bvh.ALGORITHM_VERSION, export_gltf.ALGORITHM_VERSION, export_exr.ALGORITHM_VERSION)),
+        ("markers.parquet", "joints.parquet", "skeleton.parquet", "quality.parquet",
+         "motion.bvh", "motion.glb", "motion.exr", "exports.json"),
+    ),
+)
+STAGE_NAMES = tuple(s.name for s in STAGES)
+STAGE_BY_NAME = {s.name: s for s in STAGES}
+
+
+def detect_markerset(labels: tuple[str, ...] | list[str], declared: str | None = None) -> str | None:
+    """The marker set a capture uses: the declared one, else the fullest match.
+
+    A set matches when at least ``MARKERSET_MIN_COVERAGE`` of its labels are present;
+    among matches the largest set wins (dense72 over its core30 subset).
+    """
+    if declared:
+        return declared if declared in available_markersets() else None
+    present = set(labels)
+    best: tuple[int, str] | None = None
+    for name in available_markersets():
+        wanted = load_markerset(name).labels
+        coverage = sum(label in present for label in wanted) / len(wanted)
+        if coverage >= MARKERSET_MIN_COVERAGE and (best is None or len(wanted) > best[0]):
+            best = (len(wanted), name)
+    return best[1] if best else None
+
+
+def stage_chain(parameters: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """The derivation chain: each stage's version and its parameters, in order."""
+    return [stage_record(s.name, s.version, parameters.get(s.name, {})) for s in STAGES]
+
+
+def prefix_keys(source_sha256: str, chain: list[dict[str, Any]]) -> dict[str, str]:
+    """Per stage, the key of the chain up to and including it (what its outputs depend on)."""
+    return {rec["stage"]: version_key(source_sha256, chain[: i + 1]) for i, rec in enumerate(chain)}
+
+
+@dataclass
+class StageOutcome:
+    status: str  # "done", "skipped", "failed"
+    seconds: float
+    note: str = ""
+    summary: dict[str, Any] | None = None
+
+
+def _timed(fn: Callable[[], tuple[str, str, dict[str, Any] | None]]) -> StageOutcome:
+    started = time.perf_counter()
+    status, note, summary = fn()
+    return StageOutcome(status, time.perf_counter() - started, note, summary)
+
+
+def _masked_nan_consistent(positions: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Samples without coordinates are missing whatever a filler said; counts them."""
+    hollow = np.isnan(positions).any(axis=2) & (origin != ORIGIN_MISSING)
+    if hollow.any():
+        origin = origin.copy()
+        origin[hollow] = ORIGIN_MISSING
+        positions = positions.copy()
+        positions[hollow] = np.nan
+    return positions, origin, int(hollow.sum())
+
+
+def run_gapfill(work: Path, reference: Capture | None, parameters: dict[str, Any]) -> StageOutcome:
+    def go():
+        capture = load_capture(work)
+        markers = capture.marker_indices
+        positions = np.asarray(capture.positions)[:, markers]
+        ref = None
+        if reference is not None and reference.labels == capture.labels:
+            ref = np.asarray(reference.positions)[:, markers]
+        filled, origin, report = gapfill.fill_gaps_with_report(
+            positions, rate=capture.rate, reference=ref, method=parameters.get("method", "auto")
+        )
+        filled, origin, hollow = _masked_nan_consistent(filled, origin)
+        report["reference"] = "static trial" if ref is not None else "the trial's own frames"
+        report["samples_without_coordinates_set_missing"] = hollow
+        save_carrier(
+            {"labels": tuple(capture.labels[i] for i in markers), "positions": filled, "origin": origin,
+             "report": report},
+            work, "gapfill",
+        )
+        before = int((np.asarray(capture.origin)[:, markers] == ORIGIN_MISSING).sum())
+        after = int((origin == ORIGIN_MISSING).sum())
+        return "done", f"{before - after} of {before} missing samples filled", {
+            "missing_before": before, "missing_after": after, "reference": report["reference"]}
+
+    return _timed(go)
+
+
+def run_skeleton(work: Path, static_work: Path | None, markerset: str | None) -> StageOutcome:
+    """Calibrate on the static trial (``static_work``: its derived directory) or on the
+    capture's own frames when there is none."""
+
+    def go():
+        if markerset is None:
+            return "skipped", "labels match no known marker set", None
+        source = static_work or work
+        capture = load_capture(source)
+        filled = load_carrier(source, "gapfill")
+        ms = load_markerset(markerset)
+        calibration = skeleton.calibrate_skeleton(
+            filled["positions"], filled["labels"], ms, static_origin=filled["origin"],
+            measurements=skeleton.subject_measurements(capture.parameters) or None,
+        )
+        save_carrier(calibration, work, "calibration")
+        where = "static trial" if static_work is not None else "the trial's own frames"
+        return "done", f"{markerset} calibrated on {where}", {
+            "markerset": markerset, "joints": calibration.skeleton.n_joints, "calibrated_on": where}
+
+    return _guarded(go)
+
+
+def run_motion(work: Path, markerset: str | None, parameters: dict[str, Any]) -> StageOutcome:
+    def go():
+        if not (work / "calibration.json").exists():
+            return "skipped", "no skeleton calibration", None
+        capture = load_capture(work)
+        filled = load_carrier(work, "gapfill")
+        calibration = load_carrier(work, "calibration")
+        motion = ik.solve_motion(
+            filled["positions"], filled["labels"], calibration, rate=capture.rate, origin=filled["origin"],
+            first_frame=capture.first_frame, capsule_pull=parameters.get("capsule_pull", 0.0),
+            markerset=load_markerset(markerset) if markerset else None,
+        )
+        save_carrier(motion, work, "motion")
+        hip = np.nanmax(motion.hip_displacement, axis=0) if motion.n_frames else np.zeros(2)
+        return "done", f"{motion.skeleton.n_joints} joints over {motion.n_frames} frames", {
+            "marker_rms_median_m": float(np.nanmedian(motion.marker_rms)) if motion.n_frames else None,
+            "hip_displacement_max_m": [float(v) for v in hip],
+        }
+
+    return _guarded(go)
+
+
+def run_export(work: Path, provenance: dict[str, Any]) -> StageOutcome:
+    def go():
+        capture = load_capture(work)
+        filled = load_carrier(work, "gapfill")
+        markers = marker_samples_from_capture(capture)
+        markers = type(markers)(
+            labels=markers.labels, positions=filled["positions"], origin=filled["origin"],
+            residuals=markers.residuals, rate=markers.rate, first_frame=markers.first_frame,
+        )
+        motion = load_carrier(work, "motion") if (work / "motion.json").exists() else None
+        written = write_motion_archive(work, provenance=provenance, markers=markers, motion=motion)
+        meta: dict[str, Any] = {"parquet": sorted(p.name for p in written.values())}
+        meta["exr"] = export_exr.write_exr(motion, work / "motion.exr", markers=markers, provenance=provenance)
+        if motion is not None:
+            meta["bvh"] = export_bvh.write_bvh(motion, work / "motion.bvh")
+            meta["gltf"] = export_gltf.write_gltf(motion, work / "motion.glb", markers=markers,
+                                                  provenance=provenance)
+        write_json_atomic(work / "exports.json", meta)
+        files = meta["parquet"] + ["motion.exr"] + (["motion.bvh", "motion.glb"] if motion else [])
+        return "done", ", ".join(files), {"files": files}
+
+    return _guarded(go)
+
+
+def _guarded(fn) -> StageOutcome:
+    """A stage that fails on the data (not on I/O) is recorded, not raised: the
+    capture is still archived with what came before."""
+    started = time.perf_counter()
+    try:
+        status, note, summary = fn()
+    except (ValueError, np.linalg.LinAlgError, KeyError, IndexError) as exc:
+        return StageOutcome("failed", time.perf_counter() - started, f"{type(exc).__name__}: {exc}")
+    return StageOutcome(status, time.perf_counter() - started, note, summary)
+
+
+def run_ingest(original: Path, work: Path, timeout_s: float) -> tuple[Capture, StageOutcome]:
+    started = time.perf_counter()
+    capture = ingest_stage.read_c3d(original, timeout_s=timeout_s)
+    save_capture(capture, work)
+    return capture, StageOutcome("done", time.perf_counter() - started, capture.reader)

@@ -395,3 +395,8 @@ def evaluate_markerset(
         ev.frame(seg)
     centres = {j.name: ev.point(j.name) for j in ms.joints}
     return centres, dict(ev.frames)
+
+
+def evaluate_expression(ms: MarkerSet, points: dict[str, np.ndarray], expr: Expr) -> np.ndarray:
+    """One point expression of ``ms``, ``(n_frames, 3)`` metres, lab frame."""
+    return _Evaluator(ms, points).point(expr)

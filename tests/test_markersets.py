@@ -141,3 +141,12 @@ def test_formulas_known_values() -> None:
 def test_invalid_definitions_are_refused(changes: dict) -> None:
     with pytest.raises(ValidationError):
         MarkerSet.model_validate(_tiny(**changes))
+
+
+@pytest.mark.parametrize("name", ["cmu41", "core30", "dense72", "plugin_gait_fullbody"])
+def test_shipped_offsets_match_the_body_model(name: str) -> None:
+    from synthetic.markerset_offsets import offset_drift
+
+    drift = offset_drift(name)
+    assert drift  # every set has joints fixed in a segment frame
+    assert max(drift.values()) < 1e-4, drift

@@ -414,7 +414,8 @@ def _read_tables(root: Path) -> dict[str, pa.Table] | None:
     tables, generations = {}, set()
     for name in SCHEMAS:
         try:
-            table = pq.read_table(table_path(root, name))
+            # ParquetFile, not read_table: the dataset layer it pulls in costs a second.
+            table = pq.ParquetFile(table_path(root, name)).read()
         except (OSError, pa.ArrowException):
             return None
         generations.add((table.schema.metadata or {}).get(_GENERATION_KEY))
@@ -454,6 +455,8 @@ def record_capture(root: str | Path, capture_id: str) -> None:
     version (re-reads that package; other rows are kept)."""
     root = Path(root).resolve()
     package = contained_path(root / "captures", safe_component(capture_id))
+    if not package.is_dir():
+        raise FileNotFoundError(f"no archived capture {package.name} under {root}")
     row, derived = capture_rows(package)
     _update(root, lambda r: r["capture_id"] == package.name or r["sha256"] == row["sha256"], [row], derived,
             lambda r: r["capture_id"] == package.name)
@@ -463,6 +466,8 @@ def record_quarantine(root: str | Path, sha256: str) -> None:
     """Update the catalog for ``quarantine/<sha256>`` after a refused original is filed."""
     root = Path(root).resolve()
     folder = contained_path(root / "quarantine", safe_component(sha256))
+    if not folder.is_dir():
+        raise FileNotFoundError(f"no quarantined original {folder.name} under {root}")
     row = quarantine_row(folder)
     _update(root, lambda r: r["status"] == "quarantined" and r["sha256"] == row["sha256"], [row], [],
             lambda r: False)

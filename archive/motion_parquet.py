@@ -1,8 +1,9 @@
 """The Parquet motion archive: write and read ``markers``, ``joints``, ``skeleton`` and
 ``quality`` tables (schemas and data contract in :mod:`schemas.tables`).
 
-Files are written with zstd (level 9), names, frames and times dictionary-encoded,
-floats plain (byte-stream-split measured larger on converted C3D coordinates), and the
+Files are written with zstd (level 6: level 9 saves 2 % more for twice the time), names
+dictionary-encoded, floats plain (byte-stream-split measured larger on coordinates
+converted from C3D), and the
 file-level key-value metadata every Parquet reader sees: ``provenance`` (JSON),
 ``schema_version`` and the units, rate and first frame. Each file is written to a
 temporary name in its directory and renamed into place, so a reader never sees half a
@@ -34,8 +35,8 @@ FILE_NAMES = {
     "quality": "quality.parquet",
 }
 COMPRESSION = "zstd"
-COMPRESSION_LEVEL = 9
-_DICTIONARY_COLUMNS = ["point", "joint", "parent", "rotation_order", "frame", "time"]
+COMPRESSION_LEVEL = 6
+_DICTIONARY_COLUMNS = ["point", "joint", "parent", "rotation_order"]
 
 
 @dataclass(frozen=True)

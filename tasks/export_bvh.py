@@ -119,15 +119,16 @@ def continuous_euler(rotations: Rotation, order: str, n_frames: int) -> np.ndarr
 
 
 def hold_unsolved(values: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-    """``values`` ``(F, k)`` with non-finite rows replaced by the last finite one
-    (``fallback`` ``(k,)`` before the first)."""
-    ok = np.isfinite(values).all(axis=1)
+    """``values`` ``(F, ..., k)`` with every non-finite sample (a row of its last axis)
+    replaced by the same column's last finite one, ``fallback`` ``(k,)`` before the
+    first."""
+    ok = np.isfinite(values).all(axis=-1)
     if ok.all():
         return values
-    index = np.where(ok, np.arange(len(values)), -1)
-    np.maximum.accumulate(index, out=index)
-    out = np.where(index[:, None] >= 0, values[np.maximum(index, 0)], fallback)
-    return out
+    frames = np.arange(len(values)).reshape((-1,) + (1,) * (ok.ndim - 1))
+    last = np.maximum.accumulate(np.where(ok, frames, -1), axis=0)
+    held = np.take_along_axis(values, np.maximum(last, 0)[..., None], axis=0)
+    return np.where((last >= 0)[..., None], held, fallback)
 
 
 def origin_runs(origin: np.ndarray) -> list[list[int]]:
@@ -166,7 +167,7 @@ def bvh_document(
         raise ValueError("a BVH needs a positive frame rate")
     scale = UNIT_SCALE[unit]
     c = np.asarray(lab_to_export, dtype=np.float64)
-    axis_mapping(c)
+    target, _ = axis_mapping(c)
     sk = motion.skeleton
     n_frames, n_joints = motion.n_frames, sk.n_joints
     offsets = sk.offsets @ c.T * scale
@@ -194,10 +195,11 @@ def bvh_document(
             translation = hold_unsolved(np.asarray(source, dtype=np.float64), sk.offsets[j]) @ c.T * scale
             columns.append(translation)
             names += ["Xposition", "Yposition", "Zposition"]
-        bvh_order = export_rotation_order(sk.rotation_orders[j], c)
+        bvh_order = "".join(_AXES[target[_AXES.index(a)]] for a in sk.rotation_orders[j])
         quats = hold_unsolved(np.asarray(motion.local_rotations[:, j], dtype=np.float64), np.array([0.0, 0.0, 0.0, 1.0]))
-        matrices = c @ Rotation.from_quat(quats).as_matrix() @ c.T
-        columns.append(continuous_euler(Rotation.from_matrix(matrices), bvh_order, n_frames)[:, 0])
+        # C R C^T for a proper rotation C: the same angle about the turned axis.
+        turned = np.concatenate([quats[:, :3] @ c.T, quats[:, 3:]], axis=1)
+        columns.append(continuous_euler(Rotation.from_quat(turned), bvh_order, n_frames)[:, 0])
         names += [f"{a}rotation" for a in bvh_order]
         channels[sk.joint_names[j]] = names
         lines.append(f"{pad}\tCHANNELS {len(names)} {' '.join(names)}")

@@ -315,6 +315,7 @@ def gltf_asset(
                 ],
             }
         )
+        tracks = hold_unsolved(markers.positions, np.zeros(3)) @ c.T
         for p, label in enumerate(markers.labels):
             node_index = len(nodes)
             node = {"name": f"marker:{label}", "mesh": 1}
@@ -323,8 +324,7 @@ def gltf_asset(
                 node["extras"] = {"not_measured": runs}
             nodes.append(node)
             scene_nodes.append(node_index)
-            track = markers.positions[:, p]
-            animate(node_index, "translation", hold_unsolved(track, np.zeros(3)) @ c.T)
+            animate(node_index, "translation", tracks[:, p])
             present = (markers.origin[:, p] != ORIGIN_MISSING).astype(np.float64)
             if not present.all():
                 animate(node_index, "scale", np.repeat(present[:, None], 3, axis=1), "STEP")

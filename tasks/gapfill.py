@@ -117,11 +117,20 @@ def fill_gaps_with_report(
         outcomes = fill_auto_trial(ctx, gaps)
     else:
         outcomes = [filler(ctx, gap) for gap in gaps]
+    outcomes = [_finite_or_refused(outcome) for outcome in outcomes]
     for outcome in outcomes:
         if outcome.values is not None:
             filled[outcome.gap.frames, outcome.gap.marker] = outcome.values
             origin[outcome.gap.frames, outcome.gap.marker] = outcome.origin
     return filled, origin, gapfill_record(method, ctx, outcomes)
+
+
+def _finite_or_refused(outcome: GapOutcome) -> GapOutcome:
+    """A fill with any non-finite value is not a fill (degenerate geometry, say)."""
+    if outcome.values is None or np.isfinite(outcome.values).all():
+        return outcome
+    reason = "the method gave non-finite values (degenerate neighbour geometry)"
+    return GapOutcome(outcome.gap, None, ORIGIN_MISSING, outcome.method, reason)
 
 
 def gapfill_record(method: str, ctx: FillContext, outcomes: list[GapOutcome]) -> dict[str, Any]:

@@ -99,7 +99,11 @@ def fill_auto(ctx: FillContext, gap: Gap) -> GapOutcome:
     if not gap.is_interior:
         return _fill_edge(ctx, gap)
     outcomes = {name: fill(ctx, gap) for name, fill in candidates(ctx, gap).items()}
-    outcomes = {name: o for name, o in outcomes.items() if o.values is not None}
+    outcomes = {
+        name: o
+        for name, o in outcomes.items()
+        if o.values is not None and np.isfinite(o.values).all()
+    }
     if not outcomes:
         return unfilled(gap, "auto", "no method applies to this gap")
     expected = _validated_errors(ctx, gap, outcomes)

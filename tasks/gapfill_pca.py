@@ -88,8 +88,11 @@ def _window(gap: Gap, window_frames: int | None) -> tuple[int, int]:
 
 
 def _predictors(window_measured: np.ndarray, gap: Gap, lo: int) -> np.ndarray:
-    """Markers measured throughout the gap and in most frames where the marker is."""
-    in_gap = window_measured[gap.start - lo : gap.stop - lo].all(axis=0)
+    """Markers measured throughout the gap and its edge frames, and in most frames
+    where the marker is."""
+    first = max(gap.start - 1, 0) - lo
+    last = min(gap.stop + 1, gap.n_frames) - lo
+    in_gap = window_measured[first:last].all(axis=0)
     with_marker = window_measured[window_measured[:, gap.marker]]
     # A predictor missing often would shrink the training set for every other one.
     mostly_there = with_marker.mean(axis=0) >= 0.9 if with_marker.size else in_gap

@@ -76,7 +76,8 @@ def _now() -> datetime:
 
 
 def _iso(moment: datetime) -> str:
-    return moment.isoformat(timespec="seconds").replace("+00:00", "Z")
+    # Microseconds: audits are ordered by start time, and two may start in one second.
+    return moment.isoformat(timespec="microseconds").replace("+00:00", "Z")
 
 
 def _diagnose_bag(bag: bagit.Bag, location: str) -> list[FixityProblem]:
@@ -215,7 +216,7 @@ def verify_archive(root: str | Path, *, processes: int = 1, record: bool = True)
     root = Path(root).resolve()
     started = _now()
     clock = time.perf_counter()
-    report = FixityReport(audit_id=f"{started:%Y%m%dT%H%M%SZ}-{uuid.uuid4().hex[:8]}", started_utc=_iso(started))
+    report = FixityReport(audit_id=f"{started:%Y%m%dT%H%M%S.%fZ}-{uuid.uuid4().hex[:6]}", started_utc=_iso(started))
     catalogued = _catalogued(root)
     for kind in ("captures", "quarantine"):
         folder = root / kind

@@ -10,6 +10,8 @@ import pytest
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("DO_NOT_TRACK", "1")
+# The harness's server logs cancelled bookkeeping flushes when it stops; not ours.
+os.environ.setdefault("PREFECT_SERVER_LOGGING_LEVEL", "CRITICAL")
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_C3D = REPO.parent / "shared" / "data" / "c3d"

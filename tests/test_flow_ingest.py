@@ -12,6 +12,7 @@ import pytest
 
 from archive.carriers import load_capture
 from flows.pipeline import archive_paths
+from flows.stages import STAGE_BY_NAME, STAGE_NAMES
 from tests.c3d_files import body_like, write_c3d
 from tests.conftest import manifest_entries, shared_c3d_dir
 
@@ -68,12 +69,24 @@ def test_archived_packages_hold_the_original_and_derived_carrier(corpus_ingested
         assert provenance["source"]["sha256"] == r["sha256"]
         assert provenance["version_key"] == r["version_key"]
         assert provenance["flow_run_id"]
-        assert {s["stage"] for s in provenance["chain"]} == {"ingest", "validate"}
+        assert [s["stage"] for s in provenance["chain"]] == list(STAGE_NAMES)
+        assert set(provenance["stages"]) <= set(STAGE_NAMES)
         validation = json.loads((derived / "validation.json").read_text())
         assert validation["frames"] == r["frames"]
+        for stage, outcome in r["stages"].items():
+            if outcome["status"] == "done":
+                for name in STAGE_BY_NAME[stage].outputs:
+                    optional = name in {"motion.bvh", "motion.glb", "joints.parquet", "skeleton.parquet",
+                                        "quality.parquet"}
+                    assert optional or (derived / name).is_file(), (r["path"], stage, name)
     cmu = next(r for r in results if r["path"].endswith("cmu_85_02.c3d"))
-    capture = load_capture(archive / "captures" / cmu["capture_id"] / "data" / "derived" / cmu["version_key"])
+    derived = archive / "captures" / cmu["capture_id"] / "data" / "derived" / cmu["version_key"]
+    capture = load_capture(derived)
     assert capture.positions.shape == (810, 41, 3)
+    # The CMU file is recognised as the cmu41 set and goes through every stage.
+    assert {k: v["status"] for k, v in cmu["stages"].items()} == dict.fromkeys(STAGE_NAMES, "done")
+    for name in ("motion.bvh", "motion.glb", "motion.exr", "joints.parquet", "markers.parquet"):
+        assert (derived / name).stat().st_size > 0
 
 
 def test_second_ingest_reports_duplicates_and_writes_nothing(corpus_ingested, corpus_copy):

@@ -209,7 +209,7 @@ def quality_table(motion: MotionResult, provenance: dict[str, Any]) -> pa.Table:
     fields = list(QUALITY)
     layout = {}
     for name, values in per_frame_parameters(motion).items():
-        flat = values.reshape(motion.n_frames, -1)
+        flat = values.reshape(motion.n_frames, int(np.prod(values.shape[1:], dtype=np.int64)))
         names = _parameter_columns(name, values.shape[1:])
         layout[name] = {"shape": list(values.shape[1:]), "dtype": values.dtype.str, "columns": names}
         for k, column in enumerate(names):

@@ -199,7 +199,10 @@ def bvh_document(
         quats = hold_unsolved(np.asarray(motion.local_rotations[:, j], dtype=np.float64), np.array([0.0, 0.0, 0.0, 1.0]))
         # C R C^T for a proper rotation C: the same angle about the turned axis.
         turned = np.concatenate([quats[:, :3] @ c.T, quats[:, 3:]], axis=1)
-        columns.append(continuous_euler(Rotation.from_quat(turned), bvh_order, n_frames)[:, 0])
+        if n_frames:
+            columns.append(continuous_euler(Rotation.from_quat(turned), bvh_order, n_frames)[:, 0])
+        else:
+            columns.append(np.zeros((0, 3)))
         names += [f"{a}rotation" for a in bvh_order]
         channels[sk.joint_names[j]] = names
         lines.append(f"{pad}\tCHANNELS {len(names)} {' '.join(names)}")

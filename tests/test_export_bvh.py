@@ -46,6 +46,15 @@ def test_bvhio_world_positions_equal_our_fk_in_every_frame(tmp_path, seed):
     assert error < TOLERANCE_M, f"max deviation {error * 1000:.4f} mm"
 
 
+@pytest.mark.parametrize("unit,per_metre", [("m", 1.0), ("mm", 1000.0)])
+def test_other_units_pose_the_same_in_bvhio(tmp_path, unit, per_metre):
+    motion = make_motion(seed=8, n_frames=30)
+    path = tmp_path / "motion.bvh"
+    assert write_bvh(motion, path, unit=unit)["unit_per_metre"] == per_metre
+    positions = bvhio_world_positions(path, motion.skeleton.joint_names, motion.n_frames, per_metre)
+    assert np.abs(positions - motion.world_positions).max() < TOLERANCE_M
+
+
 def test_unsolved_samples_are_held_and_listed(tmp_path):
     motion = make_motion(seed=5, n_frames=60, unsolved=30)
     rotations = np.array(motion.local_rotations)
@@ -157,3 +166,10 @@ def test_origin_runs_known_values():
     origin = np.array([0, 0, 3, 3, 0, 255, 255, 255, 0], dtype=np.uint8)
     assert origin_runs(origin) == [[2, 2, ORIGIN_RIGID3], [5, 3, ORIGIN_MISSING]]
     assert origin_runs(np.zeros(4, dtype=np.uint8)) == []
+
+
+def test_a_motion_without_frames_is_a_hierarchy_with_an_empty_motion_section():
+    doc = bvh_document(make_motion(seed=1, n_frames=0))
+    lines = doc.text.split("\n")
+    assert lines[lines.index("MOTION") + 1] == "Frames: 0"
+    assert lines[-1] == "" and lines[-2].startswith("Frame Time:")

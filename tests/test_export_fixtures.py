@@ -150,7 +150,7 @@ def make_markers(seed: int = 0, n_frames: int = 240, n_points: int = 72, rate: f
     for code in (ORIGIN_LINEAR, ORIGIN_RIGID3, ORIGIN_MISSING):
         for _ in range(max(n_points // 8, 1)):
             p = int(rng.integers(n_points))
-            start = int(rng.integers(n_frames))
+            start = int(rng.integers(max(n_frames, 1)))
             origin[start : start + int(rng.integers(1, 30)), p] = code
     positions[origin == ORIGIN_MISSING] = np.nan
     residuals = rng.uniform(0.2, 2.0, (n_frames, n_points)).astype(np.float32)

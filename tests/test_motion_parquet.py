@@ -205,3 +205,12 @@ def test_per_frame_parameters_become_quality_columns(archive_dir):
     np.testing.assert_array_equal([r[0] for r in rows], vectors[:, 1, 2])
     meta = read_file_metadata(paths["joints"])
     assert "hip_displacement_vectors" not in json.loads(meta["motion_parameters"])
+
+
+def test_zero_frames_round_trip(tmp_path):
+    markers = make_markers(seed=9, n_frames=0, n_points=5)
+    motion = make_motion(seed=9, n_frames=0)
+    write_motion_archive(tmp_path, provenance={}, markers=markers, motion=motion)
+    back = read_motion_archive(tmp_path)
+    assert back.markers.positions.shape == (0, 5, 3) and back.markers.labels == markers.labels
+    assert_same_motion(motion, back.motion)

@@ -367,7 +367,8 @@ def _marker_implied_centres(
         members = members[np.isfinite(calibration.marker_local[members]).all(axis=1)]
         if not len(members):
             continue
-        implied = markers[:, members] - np.einsum("fij,mj->fmi", rotations[:, j], calibration.marker_local[members])
+        carried = np.swapaxes(np.matmul(rotations[:, j], calibration.marker_local[members].T), 1, 2)
+        implied = markers[:, members] - carried
         votes = np.concatenate([centres[:, j : j + 1], implied], axis=1)
         ok = np.isfinite(votes).all(axis=2)
         total = np.where(ok[..., None], votes, 0.0).sum(axis=1)
@@ -443,10 +444,11 @@ def predicted_markers(
 ) -> np.ndarray:
     """Markers as the solved skeleton carries them, ``(F, M, 3)`` metres, lab frame:
     each marker's static-trial coordinates in its segment frame, moved by that segment."""
-    j = calibration.marker_joint
-    ok = j >= 0
-    out = np.full((world_p.shape[0], len(j), 3), np.nan)
-    out[:, ok] = world_p[:, j[ok]] + np.einsum("fmij,mj->fmi", world_r[:, j[ok]], calibration.marker_local[ok])
+    out = np.full((world_p.shape[0], len(calibration.marker_joint), 3), np.nan)
+    for j in np.unique(calibration.marker_joint[calibration.marker_joint >= 0]):
+        members = calibration.cluster_markers(int(j))
+        carried = np.matmul(world_r[:, j], calibration.marker_local[members].T)
+        out[:, members] = world_p[:, j, None, :] + np.swapaxes(carried, 1, 2)
     return out
 
 

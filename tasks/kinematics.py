@@ -131,17 +131,38 @@ def relative_rotations(world: np.ndarray, parents: np.ndarray) -> np.ndarray:
 
 
 def matrices_to_quaternions(matrices: np.ndarray) -> np.ndarray:
-    """``(..., 4)`` scalar-last unit quaternions, ``w >= 0``; NaN where the matrix is NaN."""
+    """``(..., 4)`` scalar-last unit quaternions, ``w >= 0``; NaN where the matrix is NaN.
+
+    Each frame uses the largest of the four diagonal combinations (w, x, y or z) as the
+    pivot, so no square root of a small number is taken.
+    """
     m = np.asarray(matrices, dtype=np.float64)
     shape = m.shape[:-2]
-    flat = m.reshape(-1, 3, 3)
-    out = np.full((flat.shape[0], 4), np.nan)
-    ok = np.isfinite(flat).all(axis=(1, 2))
-    if ok.any():
-        q = Rotation.from_matrix(flat[ok]).as_quat()
-        q *= np.where(q[:, 3:4] < 0.0, -1.0, 1.0)
-        out[ok] = q
-    return out.reshape(*shape, 4)
+    r = m.reshape(-1, 3, 3)
+    trace = r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2]
+    pivots = np.stack([r[:, 0, 0], r[:, 1, 1], r[:, 2, 2], trace], axis=1)
+    choice = np.argmax(np.where(np.isfinite(pivots), pivots, -np.inf), axis=1)
+    q = np.empty((r.shape[0], 4))
+    for k in range(3):
+        i, j, n = k, (k + 1) % 3, (k + 2) % 3
+        sel = choice == k
+        rs = r[sel]
+        t = np.sqrt(np.maximum(1.0 + 2.0 * rs[:, i, i] - trace[sel], 1e-300)) * 2.0
+        q[sel, i] = 0.25 * t
+        q[sel, j] = (rs[:, j, i] + rs[:, i, j]) / t
+        q[sel, n] = (rs[:, n, i] + rs[:, i, n]) / t
+        q[sel, 3] = (rs[:, n, j] - rs[:, j, n]) / t
+    sel = choice == 3
+    rs = r[sel]
+    t = np.sqrt(np.maximum(1.0 + trace[sel], 1e-300)) * 2.0
+    q[sel, 3] = 0.25 * t
+    q[sel, 0] = (rs[:, 2, 1] - rs[:, 1, 2]) / t
+    q[sel, 1] = (rs[:, 0, 2] - rs[:, 2, 0]) / t
+    q[sel, 2] = (rs[:, 1, 0] - rs[:, 0, 1]) / t
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= np.where(q[:, 3:4] < 0.0, -1.0, 1.0)
+    q[~np.isfinite(r).all(axis=(1, 2))] = np.nan
+    return q.reshape(*shape, 4)
 
 
 def quaternions_to_matrices(quaternions: np.ndarray) -> np.ndarray:
@@ -153,6 +174,75 @@ def quaternions_to_matrices(quaternions: np.ndarray) -> np.ndarray:
     if ok.any():
         out[ok] = Rotation.from_quat(flat[ok]).as_matrix()
     return out.reshape(*q.shape[:-1], 3, 3)
+
+
+def _cofactor(m: np.ndarray) -> np.ndarray:
+    """Cofactor matrices ``(F, 3, 3)`` (``det(m) * inv(m).T``), element by element."""
+    a, b, c = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
+    d, e, f = m[:, 1, 0], m[:, 1, 1], m[:, 1, 2]
+    g, h, i = m[:, 2, 0], m[:, 2, 1], m[:, 2, 2]
+    out = np.empty_like(m)
+    out[:, 0, 0] = e * i - f * h
+    out[:, 0, 1] = f * g - d * i
+    out[:, 0, 2] = d * h - e * g
+    out[:, 1, 0] = c * h - b * i
+    out[:, 1, 1] = a * i - c * g
+    out[:, 1, 2] = b * g - a * h
+    out[:, 2, 0] = b * f - c * e
+    out[:, 2, 1] = c * d - a * f
+    out[:, 2, 2] = a * e - b * d
+    return out
+
+
+def nearest_rotation(m: np.ndarray) -> np.ndarray:
+    """The rotation ``R`` maximising ``trace(R^T m)`` per frame, ``(F, 3, 3)`` (the
+    Kabsch solution, reflections excluded).
+
+    m ``(F, 3, 3)`` a weighted sum of outer products ``world_k local_k^T``. With
+    ``m = U S V^T`` the answer is ``U diag(1, 1, det(U V^T)) V^T``. Adding the cofactor
+    matrix to (scaled) ``m`` leaves that answer as the augmented matrix's polar factor
+    and makes it invertible even when the vectors lie in a plane (three markers), so a
+    determinant-scaled Newton iteration in plain array arithmetic finds it (batched
+    LAPACK calls cost microseconds per 3 x 3 matrix). Frames where that cannot hold
+    (a genuine reflection) go through the SVD. Frames whose vectors span less than a
+    plane, or that are NaN or zero, come back NaN.
+    """
+    m = np.asarray(m, dtype=np.float64)
+    out = np.full(m.shape, np.nan)
+    finite = np.isfinite(m).all(axis=(1, 2))
+    safe = np.where(finite[:, None, None], m, 0.0)
+    scale = np.sqrt(np.sum(safe**2, axis=(1, 2)))
+    ok_scale = scale > 0
+    x = safe / np.where(ok_scale, scale, 1.0)[:, None, None]
+    y = x + _cofactor(x)
+    cof = _cofactor(y)
+    det = np.sum(y[:, 0, :] * cof[:, 0, :], axis=1)
+    newton = ok_scale & (det > 1e-9)
+    idx = np.flatnonzero(newton)
+    y, cof, det = y[idx], cof[idx], det[idx]
+    for _ in range(40):
+        gamma = det ** (-1.0 / 3.0)
+        y_next = 0.5 * (gamma[:, None, None] * y + cof / (gamma * det)[:, None, None])
+        change = np.abs(y_next - y).max() if len(y) else 0.0
+        y = y_next
+        cof = _cofactor(y)
+        det = np.sum(y[:, 0, :] * cof[:, 0, :], axis=1)
+        if change < 1e-13:
+            break
+    proper = det > 0.5
+    out[idx[proper]] = y[proper]
+    rest = ok_scale & np.isnan(out[:, 0, 0])
+    if rest.any():
+        u, sv, vt = np.linalg.svd(x[rest])
+        d = np.ones((int(rest.sum()), 3))
+        d[:, 2] = np.sign(np.linalg.det(u @ vt))
+        rot = u @ (d[:, :, None] * vt)
+        rot[~(sv[:, 1] > 1e-9 * sv[:, 0])] = np.nan
+        out[rest] = rot
+    # A line (rank one) has no defined rotation about itself.
+    line = ok_scale & ~(np.sum(_cofactor(x) ** 2, axis=(1, 2)) > 1e-18)
+    out[line] = np.nan
+    return out
 
 
 def rigid_fit(
@@ -170,16 +260,12 @@ def rigid_fit(
     total = w.sum(axis=1)
     safe = np.where(total > 0, total, 1.0)
     local_mean = (w @ local) / safe[:, None]
-    world_mean = np.einsum("fm,fmi->fi", w, x) / safe[:, None]
+    world_mean = np.matmul(w[:, None, :], x)[:, 0] / safe[:, None]
     a = local[None, :, :] - local_mean[:, None, :]
     b = x - world_mean[:, None, :]
-    cov = np.einsum("fm,fmi,fmj->fij", w, a, b)
-    u, _, vt = np.linalg.svd(cov)
-    det = np.linalg.det(np.swapaxes(vt, 1, 2) @ np.swapaxes(u, 1, 2))
-    d = np.ones((len(det), 3))
-    d[:, 2] = np.sign(det)
-    rot = np.swapaxes(vt, 1, 2) @ (d[:, :, None] * np.swapaxes(u, 1, 2))
-    t = world_mean - np.einsum("fij,fj->fi", rot, local_mean)
+    cov = np.matmul(np.swapaxes(b * w[..., None], 1, 2), a)
+    rot = nearest_rotation(cov)
+    t = world_mean - np.matmul(rot, local_mean[..., None])[..., 0]
     bad = (w > 0).sum(axis=1) < 3
     rot[bad] = np.nan
     t[bad] = np.nan
@@ -199,15 +285,7 @@ def fit_rotation(local: np.ndarray, world: np.ndarray, weights: np.ndarray) -> n
     w = np.where(ok, weights, 0.0)
     a = np.where(ok[..., None], local, 0.0)
     b = np.where(ok[..., None], world, 0.0)
-    cov = np.einsum("fk,fki,fkj->fij", w, b, a)
-    u, sv, vt = np.linalg.svd(cov)
-    det = np.linalg.det(u @ vt)
-    d = np.ones((len(det), 3))
-    d[:, 2] = np.sign(det)
-    rot = u @ (d[:, :, None] * vt)
-    bad = ~(sv[:, 1] > 1e-12 * np.maximum(sv[:, 0], 1e-300))
-    rot[bad] = np.nan
-    return rot
+    return nearest_rotation(np.matmul(np.swapaxes(b * w[..., None], 1, 2), a))
 
 
 def swing_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:

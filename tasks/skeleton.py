@@ -534,8 +534,9 @@ def complete_markers(
         j = calibration.marker_joint[m]
         if j < 0 or not missing[:, m].any() or not np.isfinite(calibration.marker_local[m]).all():
             continue
-        predicted = cluster_origins[:, j] + cluster_rotations[:, j] @ calibration.marker_local[m]
-        fill = missing[:, m] & np.isfinite(predicted).all(axis=1)
-        out[fill, m] = predicted[fill]
-        codes[fill, m] = ORIGIN_RIGID_LS
+        frames = np.flatnonzero(missing[:, m])
+        predicted = cluster_origins[frames, j] + cluster_rotations[frames, j] @ calibration.marker_local[m]
+        ok = np.isfinite(predicted).all(axis=1)
+        out[frames[ok], m] = predicted[ok]
+        codes[frames[ok], m] = ORIGIN_RIGID_LS
     return out, codes

@@ -18,6 +18,7 @@ from tasks.kinematics import (
     euler_to_matrix,
     fit_rotation,
     matrices_to_quaternions,
+    nearest_rotation,
     quaternions_to_matrices,
     relative_rotations,
     rigid_fit,
@@ -194,3 +195,38 @@ def test_euler_angles_per_joint_report_paper_gap():
     assert deg.shape == (60, 2, 3) and singular.shape == (60, 2)
     assert (gap < 1e-8).all()
     np.testing.assert_allclose(euler_to_matrix(np.radians(deg[:, 1]), "YXZ"), local[:, 1], atol=1e-10)
+
+
+def kabsch_by_svd(m: np.ndarray) -> np.ndarray:
+    u, _, vt = np.linalg.svd(m)
+    d = np.ones((len(m), 3))
+    d[:, 2] = np.sign(np.linalg.det(u @ vt))
+    return u @ (d[:, :, None] * vt)
+
+
+def test_nearest_rotation_equals_kabsch_including_reflections_and_planes():
+    rng = np.random.default_rng(16)
+    m = rng.normal(size=(2000, 3, 3))
+    got = nearest_rotation(m)
+    np.testing.assert_allclose(got, kabsch_by_svd(m), atol=1e-9)
+    # Rank two: vectors in a plane (three markers about their centroid).
+    a = rng.normal(size=(500, 2, 3))
+    b = rng.normal(size=(500, 2, 3))
+    planar = np.einsum("fki,fkj->fij", b, a)
+    np.testing.assert_allclose(nearest_rotation(planar), kabsch_by_svd(planar), atol=1e-9)
+    dets = np.linalg.det(got)
+    np.testing.assert_allclose(dets, 1.0, atol=1e-12)
+    line = np.einsum("fi,fj->fij", rng.normal(size=(5, 3)), rng.normal(size=(5, 3)))
+    assert np.isnan(nearest_rotation(line)).all()
+    assert np.isnan(nearest_rotation(np.zeros((2, 3, 3)))).all()
+
+
+def test_rigid_fit_with_exactly_three_points():
+    rng = np.random.default_rng(17)
+    local = rng.normal(size=(3, 3)) * 0.1
+    rot = Rotation.random(100, random_state=18).as_matrix()
+    t = rng.normal(size=(100, 3))
+    world = np.einsum("fij,mj->fmi", rot, local) + t[:, None, :]
+    r_fit, t_fit = rigid_fit(local, world, np.ones((100, 3)))
+    np.testing.assert_allclose(r_fit, rot, atol=1e-10)
+    np.testing.assert_allclose(t_fit, t, atol=1e-10)

@@ -16,6 +16,7 @@ from tasks.export_bvh import (
     bvh_document,
     continuous_euler,
     export_rotation_order,
+    hold_unsolved,
     origin_runs,
     write_bvh,
 )
@@ -173,3 +174,13 @@ def test_a_motion_without_frames_is_a_hierarchy_with_an_empty_motion_section():
     lines = doc.text.split("\n")
     assert lines[lines.index("MOTION") + 1] == "Frames: 0"
     assert lines[-1] == "" and lines[-2].startswith("Frame Time:")
+
+
+def test_hold_unsolved_known_values():
+    nan = [np.nan] * 3
+    track = np.array([nan, [1.0, 2, 3], nan, [4.0, 5, 6]])
+    np.testing.assert_array_equal(
+        hold_unsolved(track, np.array([9.0, 9, 9])), [[9, 9, 9], [1, 2, 3], [1, 2, 3], [4, 5, 6]]
+    )
+    two = np.stack([track, track[::-1]], axis=1)
+    np.testing.assert_array_equal(hold_unsolved(two, np.zeros(3))[:, 1], [[4, 5, 6], [4, 5, 6], [1, 2, 3], [1, 2, 3]])

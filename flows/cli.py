@@ -69,6 +69,29 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     return 0 if accounted else 1
 
 
+def cmd_reprocess(args: argparse.Namespace) -> int:
+    from flows.reprocess import reprocess
+
+    if not (Path(args.archive) / "captures").is_dir():
+        print(f"mocap-archive reprocess: {args.archive} is not an archive (no captures/)", file=sys.stderr)
+        return 2
+    results = reprocess(archive_root=str(args.archive), dry_run=args.dry_run)
+    if args.json:
+        json.dump(results, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    elif args.dry_run:
+        stale = [r for r in results if r["stale"]]
+        for r in stale:
+            print(f"{r['capture_id']}: redo {', '.join(r['rerun'])}; reuse {', '.join(r['reuse']) or 'nothing'}")
+        print(f"{len(stale)} of {len(results)} captures stale")
+    else:
+        for r in results:
+            redone = [k for k, v in r["stages"].items() if v["status"] != "reused"]
+            print(f"{r['capture_id']}: {r['previous']} -> {r['version_key']} (redone: {', '.join(redone)})")
+        print(f"{len(results)} captures re-processed")
+    return 0
+
+
 def cmd_generate(args: argparse.Namespace) -> int:
     from synthetic.session import write_session
 
@@ -92,6 +115,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--archive", required=True, type=Path, help="archive root folder")
     p.add_argument("--json", action="store_true", help="print one JSON array, one object per file")
     p.set_defaults(func=cmd_ingest)
+
+    p = sub.add_parser("reprocess", help="redo the stages whose version or parameters changed")
+    p.add_argument("--archive", required=True, type=Path)
+    p.add_argument("--dry-run", action="store_true", help="only list what is stale")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_reprocess)
 
     p = sub.add_parser("generate", help="write a synthetic ballet session (C3D + truth)")
     p.add_argument("--out", required=True, type=Path)

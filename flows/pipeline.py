@@ -178,6 +178,7 @@ def package(job: dict[str, Any], archive_root: str, flow_run_id: str | None) -> 
         "capture_id": job["capture_id"], "sha256": job["sha256"],
         "original": f"data/original/{Path(job['original']).name}", "source_path": job["path"],
         "session": job.get("session", {}), "role": job.get("role"), "markerset": job.get("markerset"),
+        "static_capture_id": job.get("static_capture_id"), "parameters": job["parameters"],
         "validation_status": job.get("validation_status"),
         "derived": {key: {"chain": chain, "created_utc": provenance["created_utc"], "stages": job.get("stages", {})}},
         "latest": key,
@@ -252,6 +253,7 @@ def archive_session(session_id: str, files: list[str], static: str | None, sessi
     run_id = str(get_run_context().flow_run.id)
     results: list[dict[str, Any]] = []
     static_work = static_sha = None
+    static_result: dict[str, Any] = {}
     if static is not None:
         job = {"path": static, "session": session, "role": "static"}
         staged, fut = _submit_capture(job, archive_root, run_id)
@@ -269,7 +271,8 @@ def archive_session(session_id: str, files: list[str], static: str | None, sessi
             continue
         job = {"path": path, "session": (file_sessions or {}).get(path, session),
                "role": "dynamic" if static else "loose",
-               "static_work": static_work, "static_sha256": static_sha}
+               "static_work": static_work, "static_sha256": static_sha,
+               "static_capture_id": static_result.get("capture_id") if static_work else None}
         staged, fut = _submit_capture(job, archive_root, run_id)
         submitted.append((job, staged, fut))
     results += _collect(submitted, archive_root)

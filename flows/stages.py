@@ -220,3 +220,33 @@ def run_ingest(original: Path, work: Path, timeout_s: float) -> tuple[Capture, S
     capture = ingest_stage.read_c3d(original, timeout_s=timeout_s)
     save_capture(capture, work)
     return capture, StageOutcome("done", time.perf_counter() - started, capture.reader)
+
+
+def run_validate(work: Path) -> tuple[dict[str, Any], StageOutcome]:
+    started = time.perf_counter()
+    capture = load_capture(work)
+    report = validate.validate_capture(capture)
+    write_json_atomic(work / "validation.json", report)
+    return report, StageOutcome("done", time.perf_counter() - started,
+                                f"{len(report['errors'])} errors, {len(report['warnings'])} warnings")
+
+
+def run_named_stage(name: str, work: Path, context: dict[str, Any]) -> StageOutcome:
+    """Run one stage by name; ``context`` holds what the stage needs beyond ``work``:
+    ``original`` (the archived C3D), ``static_work`` (the static trial's derived
+    directory or None), ``markerset``, ``parameters`` (per stage) and ``provenance``."""
+    static_work = Path(context["static_work"]) if context.get("static_work") else None
+    if name == "ingest":
+        return run_ingest(Path(context["original"]), work, context["parameters"]["ingest"]["timeout_s"])[1]
+    if name == "validate":
+        return run_validate(work)[1]
+    if name == "gapfill":
+        reference = load_capture(static_work) if static_work else None
+        return run_gapfill(work, reference, context["parameters"]["gapfill"])
+    if name == "skeleton":
+        return run_skeleton(work, static_work, context["markerset"])
+    if name == "motion":
+        return run_motion(work, context["markerset"], context["parameters"]["motion"])
+    if name == "export":
+        return run_export(work, context["provenance"])
+    raise KeyError(f"unknown stage {name!r}")

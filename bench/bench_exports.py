@@ -153,7 +153,22 @@ def main() -> None:
         f"({markers_bytes / c3d_bytes:.2f} of the C3D); all four Parquet tables "
         f"{sizes['parquet archive (4 tables)']} B ({sizes['parquet archive (4 tables)'] / c3d_bytes:.2f}).",
     ]
-    text = "\n".join(lines)
+    header = [
+        "# Export benchmark",
+        "",
+        f"`.venv/bin/python bench/bench_exports.py --repeat {args.repeat} --seconds {args.seconds:g}`, "
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, load average "
+        f"{os.getloadavg()[0]:.1f} (shared machine: compare ratios, not seconds).",
+        "",
+    ]
+    notes = [
+        "",
+        "markers.parquet is lossless against the ingested capture (float64 metres from the",
+        "C3D's float32 millimetres). The joints table holds solved, derived float64 values",
+        "(positions, quaternions, Euler angles) that no lossless coder shrinks much, so the",
+        "four tables together exceed the C3D; the original is archived beside them anyway.",
+    ]
+    text = "\n".join(header + lines + notes)
     print(text)
     if args.out:
         args.out.write_text(text + "\n")

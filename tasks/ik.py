@@ -10,8 +10,9 @@ markers fully. With a thigh cluster the chain keeps the knee on its measured dir
 from the ankle (``aimed_chain``); the hip misses its target only by the bone-length
 misfit. Where the thigh has fewer than three markers (sets without thigh or medial
 markers) nothing measures the head, and the plain method applies: the law-of-cosines
-IK (``two_bone_ik``) aimed at the capsule, so the hip leaves the capsule only when the
-leg cannot reach. The distance from the solved hip to its capsule point is the hip
+IK (``two_bone_ik``) aimed at the set's own joint centre, which for a hip is the
+capsule point (so the hip leaves it only when the leg cannot reach) and for a shoulder
+defined from the acromion marker follows the shoulder girdle. The distance from the solved hip to its capsule point is the hip
 displacement, per frame; the same for the shoulders. ``hip_reach_residual`` always
 reports what the plain method would say.
 
@@ -258,15 +259,20 @@ def solve_motion(
                 capsule = world_p[:, parent] + parent_r @ sk.offsets[j]
                 head = cluster_origin[:, j]
                 no_cluster = ~np.isfinite(head).all(axis=1)
-                head = np.where(no_cluster[:, None], capsule, head)
+                # No cluster: the set's own centre (the capsule for a hip, a point
+                # carried by the acromion marker for most shoulders).
+                fallback = np.where(np.isfinite(measured_p[:, j]), measured_p[:, j], capsule)
+                head = np.where(no_cluster[:, None], fallback, head)
                 target = head + capsule_pull * (capsule - head)
                 lengths = (sk.segment_lengths[r], sk.segment_lengths[m])
                 knee, hip, _ = aimed_chain(measured_p[:, r], measured_p[:, m], target, *lengths)
-                reach_knee, reach_hip, reach = two_bone_ik(measured_p[:, r], capsule, measured_p[:, m], *lengths)
-                # Without a thigh cluster nothing measures the head: the plain method
-                # (reach for the capsule) is all the data support.
-                knee = np.where(no_cluster[:, None], reach_knee, knee)
-                hip = np.where(no_cluster[:, None], reach_hip, hip)
+                # Without a cluster on the limb's upper segment the law-of-cosines IK
+                # takes the target (the capsule, or the set's own formula where that
+                # follows a marker on the joint, as an acromion marker does).
+                plain_knee, plain_hip, _ = two_bone_ik(measured_p[:, r], target, measured_p[:, m], *lengths)
+                knee = np.where(no_cluster[:, None], plain_knee, knee)
+                hip = np.where(no_cluster[:, None], plain_hip, hip)
+                _, _, reach = two_bone_ik(measured_p[:, r], capsule, measured_p[:, m], *lengths)
                 capsules[:, j] = capsule
                 reach_residual[j] = reach
                 fallback_fraction[j] = float(no_cluster.mean()) if n_frames else 0.0

@@ -221,6 +221,13 @@ def octahedron(size: float) -> tuple[np.ndarray, np.ndarray]:
     return vertices, np.array(faces, dtype=np.uint16).reshape(-1)
 
 
+def axes_description(lab_to_export: np.ndarray) -> str:
+    """Words for the export frame recorded in the file and the archive metadata."""
+    if np.array_equal(lab_to_export, LAB_TO_Y_UP):
+        return "+Y up, metres; X = lab x, Y = lab z, Z = -lab y"
+    return "metres; export = lab_to_export @ lab (a rotation given by the caller)"
+
+
 def gltf_asset(
     motion: MotionResult,
     *,
@@ -234,6 +241,8 @@ def gltf_asset(
     if motion.n_frames < 1:
         raise ValueError("an animation needs at least one frame")
     c = np.asarray(lab_to_export, dtype=np.float64)
+    if c.shape != (3, 3) or not np.allclose(c @ c.T, np.eye(3)) or not np.isclose(np.linalg.det(c), 1.0):
+        raise ValueError("lab_to_export must be a proper rotation (glTF frames are right-handed)")
     sk = motion.skeleton
     n_frames, n_joints = motion.n_frames, sk.n_joints
     builder = _Builder()
@@ -336,7 +345,8 @@ def gltf_asset(
             "extras": {
                 "provenance": provenance or {},
                 "origin_codes": {str(k): v for k, v in ORIGIN_NAMES.items()},
-                "axes": "+Y up, metres; X = lab x, Y = lab z, Z = -lab y",
+                "axes": axes_description(c),
+                "lab_to_export": c.tolist(),
                 "rate": motion.rate,
                 "first_frame": motion.first_frame,
             },
@@ -377,7 +387,7 @@ def write_gltf(
         "format": "glb" if binary else "gltf",
         "algorithm_version": ALGORITHM_VERSION,
         "unit": "m",
-        "axes": "+Y up; X = lab x, Y = lab z, Z = -lab y",
+        "axes": axes_description(np.asarray(lab_to_export, dtype=float)),
         "lab_to_export": np.asarray(lab_to_export, dtype=float).tolist(),
         "frames": motion.n_frames,
         "rate": motion.rate,

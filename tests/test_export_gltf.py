@@ -273,7 +273,22 @@ def test_continuous_quaternions_known_values():
     np.testing.assert_allclose(out, [[0, 0, 0, 1], [0, 0, 0, 1], [0, 0, -0.6, 0.8], [0, 0, 0, 1]])
 
 
-def test_an_empty_motion_is_refused():
-    motion = make_motion(seed=0, n_frames=0)
+def test_an_empty_motion_or_a_mirroring_frame_is_refused():
     with pytest.raises(ValueError):
-        gltf_asset(motion)
+        gltf_asset(make_motion(seed=0, n_frames=0))
+    with pytest.raises(ValueError):
+        gltf_asset(make_motion(seed=0, n_frames=3), lab_to_export=np.diag([1.0, 1.0, -1.0]))
+
+
+def test_any_proper_rotation_to_the_export_frame_keeps_the_poses(tmp_path):
+    motion = make_motion(seed=10, n_frames=20)
+    turn = Rotation.from_euler("xyz", [-90.0, 30.0, 10.0], degrees=True).as_matrix()
+    path = tmp_path / "turned.glb"
+    write_gltf(motion, path, lab_to_export=turn)
+    assert_valid(path)
+    gltf = load(path)
+    tracks = node_tracks(gltf)
+    names = [n.name for n in gltf.nodes]
+    world = np.array([[world_matrices(gltf, f, tracks)[names.index(j)][:3, 3] for j in motion.skeleton.joint_names] for f in range(20)])
+    assert np.abs(world @ turn - motion.world_positions).max() < TOLERANCE_M
+    assert np.allclose(gltf.asset.extras["lab_to_export"], turn)

@@ -232,7 +232,7 @@ def bvh_document(
         "algorithm_version": ALGORITHM_VERSION,
         "unit": unit,
         "unit_per_metre": scale,
-        "axes": "Y up; X = lab x, Y = lab z, Z = -lab y",
+        "axes": "Y up; X = lab x, Y = lab z, Z = -lab y" if np.array_equal(c, LAB_TO_Y_UP) else "lab_to_export applied",
         "lab_to_export": c.tolist(),
         "rotation": "intrinsic Euler angles in degrees, the channel order of each joint",
         "frame_time": 1.0 / motion.rate,

@@ -1,0 +1,520 @@
+"""The QC report of one capture: a self-contained HTML page with embedded plots.
+
+Sections (each says ``not available: <why>`` when its inputs are absent, so the page
+works on an ingest-only capture and on a fully processed one alike):
+
+``gap-map``            every marker over time: measured, filled (colour per method), missing
+``filled-vs-measured`` the longest filled gaps: x, y, z of the filled samples against the
+                       measured ones around them
+``bone-lengths``       each solved bone's deviation from its calibrated length, the worst
+                       bone per frame and the marker reconstruction RMS
+``hip-displacement``   each hip's (and shoulder's) distance from its capsule point over time
+``joint-angles``       Euler angles of the main joints, in each joint's declared order
+``skeleton-poses``     a few frames of the solved skeleton drawn in the lab frame
+
+Images are PNG made with matplotlib's Agg canvas (no pyplot, so no global state shared
+between threads) and embedded as base64 ``data:`` URIs: the page needs nothing but
+itself, offline, decades later. Every name shown (C3D labels, session fields) is
+escaped. Units: metres and seconds in, millimetres, degrees and seconds on the plots.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+import os
+import tempfile
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import BoundaryNorm, ListedColormap
+from matplotlib.figure import Figure
+from matplotlib.patches import Patch
+
+from archive.carriers import load_capture
+from archive.motion_parquet import read_motion_archive
+from archive.store import contained_path, safe_component
+from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_NAMES
+from schemas.motion import MotionResult
+
+QC_FILE = "qc.html"
+DPI = 96
+# One colour per origin code; measured is quiet so that fills and holes stand out.
+ORIGIN_COLOURS: dict[int, str] = {
+    0: "#d5dbe0", 1: "#1f77b4", 2: "#17becf", 3: "#2ca02c", 4: "#bcbd22", 5: "#9467bd",
+    6: "#ff7f0e", 255: "#d62728",
+}
+UNKNOWN_COLOUR = "#000000"
+MAIN_JOINTS = ("hip", "knee", "ankle", "shoulder", "elbow")
+STABLE_BONE_MM = 0.01
+
+
+class Unavailable(Exception):
+    """A section's inputs are absent; the message says which."""
+
+
+@dataclass(frozen=True)
+class QCInputs:
+    """What the report draws from; any of the arrays may be None.
+
+    labels ``(P,)`` marker names; rate Hz; positions ``(F, P, 3)`` metres as ingested
+    (NaN missing) with origin ``(F, P)`` uint8; filled ``(F, P, 3)`` metres after gap
+    filling with filled_origin ``(F, P)`` uint8 (codes of ``schemas.conventions``);
+    motion a solved :class:`~schemas.motion.MotionResult`.
+    """
+
+    labels: tuple[str, ...]
+    rate: float
+    positions: np.ndarray | None = None
+    origin: np.ndarray | None = None
+    filled: np.ndarray | None = None
+    filled_origin: np.ndarray | None = None
+    motion: MotionResult | None = None
+
+
+@dataclass(frozen=True)
+class Plot:
+    """One embedded image: base64 PNG, alternative text, caption."""
+
+    png_base64: str
+    alt: str
+    caption: str
+
+
+def _label(text: Any) -> str:
+    # Plain text for matplotlib: a "$" in a C3D label would start mathtext.
+    return str(text).replace("\x00", "").replace("$", r"\$")
+
+
+def _png(fig: Figure) -> str:
+    FigureCanvasAgg(fig)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=DPI, bbox_inches="tight")
+    return base64.b64encode(buffer.getvalue()).decode("ascii")
+
+
+def _times(n_frames: int, rate: float) -> np.ndarray:
+    return np.arange(n_frames) / rate
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(start, stop) of each run of True in a 1-D mask."""
+    edges = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
+    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist(), strict=True))
+
+
+def _final_origin(q: QCInputs) -> np.ndarray:
+    origin = q.filled_origin if q.filled_origin is not None else q.origin
+    if origin is None:
+        raise Unavailable("no per-sample origin codes (neither ingested nor gap-filled positions)")
+    return origin
+
+
+# -- sections ---------------------------------------------------------------------------
+
+def gap_map(q: QCInputs) -> Plot:
+    """Marker x time image coloured by origin code, with a legend of the codes shown."""
+    origin = _final_origin(q)
+    n_frames, n_points = origin.shape
+    codes = sorted(ORIGIN_COLOURS)
+    index = np.full(origin.shape, len(codes), dtype=np.int16)
+    for i, code in enumerate(codes):
+        index[origin == code] = i
+    cmap = ListedColormap([ORIGIN_COLOURS[c] for c in codes] + [UNKNOWN_COLOUR])
+    fig = Figure(figsize=(11, max(3.0, 0.14 * n_points + 1.2)))
+    ax = fig.add_subplot()
+    duration = n_frames / q.rate
+    ax.imshow(index.T, aspect="auto", interpolation="nearest", cmap=cmap,
+              norm=BoundaryNorm(np.arange(len(codes) + 2) - 0.5, cmap.N),
+              extent=(0, duration, n_points - 0.5, -0.5))
+    ax.set_xlabel("time (s)")
+    ax.set_yticks(range(n_points))
+    ax.set_yticklabels([_label(s) for s in q.labels], fontsize=6 if n_points > 40 else 8)
+    present = set(np.unique(origin).tolist())
+    handles = [Patch(color=ORIGIN_COLOURS.get(c, UNKNOWN_COLOUR), label=f"{c} {ORIGIN_NAMES.get(c, 'unknown')}")
+               for c in sorted(present | {ORIGIN_MEASURED, ORIGIN_MISSING})]
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1), fontsize=8, title="origin")
+    stage = "after gap filling" if q.filled_origin is not None else "as ingested (not gap-filled)"
+    ax.set_title(f"Samples per marker over time, {stage}")
+    counts = {ORIGIN_NAMES.get(c, str(c)): int((origin == c).sum()) for c in sorted(present)}
+    caption = "; ".join(f"{k}: {v} samples ({100 * v / origin.size:.2f} %)" for k, v in counts.items())
+    return Plot(_png(fig), f"Gap map of {n_points} markers over {duration:.1f} s", caption)
+
+
+def worst_gaps(q: QCInputs, limit: int) -> list[tuple[int, int, int]]:
+    """The longest gaps that gap filling filled at least in part: (marker, start, stop)
+    frames, longest first."""
+    if q.filled is None or q.filled_origin is None:
+        raise Unavailable("no gap-filled positions in this derived version")
+    was_missing = q.origin == ORIGIN_MISSING if q.origin is not None else q.filled_origin != ORIGIN_MEASURED
+    found = []
+    for marker in range(was_missing.shape[1]):
+        for start, stop in _runs(was_missing[:, marker]):
+            codes = q.filled_origin[start:stop, marker]
+            if ((codes != ORIGIN_MEASURED) & (codes != ORIGIN_MISSING)).any():
+                found.append((stop - start, marker, start, stop))
+    found.sort(key=lambda g: (-g[0], g[1], g[2]))
+    return [(m, a, b) for _, m, a, b in found[:limit]]
+
+
+def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
+    """For each worst gap: x, y, z over a window around it, measured against filled."""
+    gaps = worst_gaps(q, limit)
+    if not gaps or q.filled is None or q.filled_origin is None:
+        raise Unavailable("gap filling filled no samples (no gaps, or none fillable)")
+    measured_pos = q.positions if q.positions is not None else np.where(
+        (q.filled_origin == ORIGIN_MEASURED)[..., None], q.filled, np.nan)
+    n_frames = q.filled.shape[0]
+    t = _times(n_frames, q.rate)
+    fig = Figure(figsize=(11, 2.4 * len(gaps)))
+    axes = fig.subplots(len(gaps), 3, squeeze=False)
+    for row, (marker, start, stop) in enumerate(gaps):
+        pad = max(stop - start, int(0.5 * q.rate))
+        lo, hi = max(0, start - pad), min(n_frames, stop + pad)
+        codes = q.filled_origin[lo:hi, marker]
+        methods = sorted(set(codes[(codes != ORIGIN_MEASURED) & (codes != ORIGIN_MISSING)].tolist()))
+        for k, axis in enumerate("xyz"):
+            ax = axes[row, k]
+            measured = measured_pos[lo:hi, marker, k] * 1000
+            ax.plot(t[lo:hi], measured, color="black", lw=1.2, label="measured")
+            for code in methods:
+                values = np.where(codes == code, q.filled[lo:hi, marker, k] * 1000, np.nan)
+                ax.plot(t[lo:hi], values, color=ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR), lw=1.6,
+                        ls="--", label=f"filled: {ORIGIN_NAMES.get(code, code)}")
+            ax.axvspan(t[start], t[stop - 1], color="#f3e5ab", alpha=0.5, lw=0)
+            ax.set_ylabel(f"{axis} (mm)")
+            if row == len(gaps) - 1:
+                ax.set_xlabel("time (s)")
+        axes[row, 0].set_title(f"{_label(q.labels[marker])}: gap of {(stop - start) / q.rate:.2f} s "
+                               f"at {t[start]:.2f} s", loc="left", fontsize=9)
+        axes[row, 2].legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    caption = ", ".join(f"{q.labels[m]} ({(b - a) / q.rate:.2f} s)" for m, a, b in gaps)
+    return Plot(_png(fig), f"Filled against measured trajectories around the {len(gaps)} longest gaps",
+                f"Longest filled gaps: {caption}. Shaded: the gap; black: measured; dashed: filled.")
+
+
+def _motion(q: QCInputs) -> MotionResult:
+    if q.motion is None:
+        raise Unavailable("no solved skeleton motion in this derived version")
+    return q.motion
+
+
+def bone_lengths(q: QCInputs) -> Plot:
+    """Per-bone deviation from the calibrated length over time, the worst bone per frame,
+    and the marker reconstruction RMS."""
+    m = _motion(q)
+    sk = m.skeleton
+    t = m.times
+    fig = Figure(figsize=(11, 7.5))
+    ax_bones, ax_worst, ax_rms = fig.subplots(3, 1, sharex=True)
+    held = []
+    for j in (j for j in range(1, sk.n_joints) if sk.segment_lengths[j] > 0):
+        length = np.linalg.norm(m.world_positions[:, j] - m.world_positions[:, sk.parents[j]], axis=1)
+        deviation = (length - sk.segment_lengths[j]) * 1000
+        # Bones the solver holds at their calibrated length would only draw a flat line
+        # over the ones that vary (joints in a socket); they are listed instead.
+        if not np.isfinite(deviation).any() or np.nanmax(np.abs(deviation)) < STABLE_BONE_MM:
+            held.append(sk.joint_names[j])
+            continue
+        ax_bones.plot(t, deviation, lw=0.8, label=_label(sk.joint_names[j]))
+    ax_bones.axhline(0, color="#999999", lw=0.6)
+    ax_bones.set_ylabel("length - calibrated (mm)")
+    ax_bones.set_title("Bone-length stability: bones that vary, against their calibrated length")
+    if ax_bones.lines[:-1]:
+        ax_bones.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
+    ax_worst.plot(t, m.bone_length_deviation * 1000, color="#d62728", lw=1)
+    ax_worst.ticklabel_format(axis="y", useOffset=False)
+    ax_worst.set_ylabel("solver's largest\ndeviation (mm)")
+    ax_rms.plot(t, m.marker_rms * 1000, color="#1f77b4", lw=1)
+    ax_rms.set_ylabel("marker RMS (mm)")
+    ax_rms.set_xlabel("time (s)")
+    fig.tight_layout()
+    finite = m.bone_length_deviation[np.isfinite(m.bone_length_deviation)]
+    worst = float(finite.max()) * 1000 if finite.size else float("nan")
+    rms = m.marker_rms[np.isfinite(m.marker_rms)]
+    caption = ("Top: bones whose length varies (joints that move in a socket, such as the hips, do so "
+               "by design); middle: the solver's largest bone-length deviation per frame; bottom: "
+               "markers predicted from the solved skeleton against the measured ones. "
+               f"Largest deviation {worst:.3g} mm; median marker RMS "
+               f"{float(np.median(rms)) * 1000 if rms.size else float('nan'):.2f} mm.")
+    if held:
+        caption += f" Held within {STABLE_BONE_MM} mm of their calibrated length throughout: {', '.join(held)}."
+    return Plot(_png(fig), "Bone-length deviation and marker RMS over time", caption)
+
+
+def hip_displacement(q: QCInputs) -> Plot:
+    """Each hip's and shoulder's distance from its capsule point over time (mm)."""
+    m = _motion(q)
+    t = m.times
+    fig = Figure(figsize=(11, 4.5))
+    ax_hip, ax_sh = fig.subplots(2, 1, sharex=True)
+    for side, colour, k in (("left", "#1f77b4", 0), ("right", "#d62728", 1)):
+        ax_hip.plot(t, m.hip_displacement[:, k] * 1000, color=colour, lw=1, label=side)
+        ax_sh.plot(t, m.shoulder_displacement[:, k] * 1000, color=colour, lw=1, label=side)
+    ax_hip.set_ylabel("hip (mm)")
+    ax_hip.set_title("Hip and shoulder displacement from the capsule point")
+    ax_hip.legend(fontsize=8)
+    ax_sh.set_ylabel("shoulder (mm)")
+    ax_sh.set_xlabel("time (s)")
+    fig.tight_layout()
+    peak = np.nanmax(m.hip_displacement, axis=0) * 1000 if np.isfinite(m.hip_displacement).any() else [np.nan] * 2
+    return Plot(_png(fig), "Hip displacement over time",
+                f"Peak hip displacement: left {peak[0]:.1f} mm, right {peak[1]:.1f} mm.")
+
+
+def main_joints(names: Sequence[str]) -> list[str]:
+    """The main joints present (hips, knees, ankles, shoulders, elbows), else the first
+    eight non-root joints."""
+    found = [n for base in MAIN_JOINTS for n in names if n.split("_")[0] == base]
+    return found or list(names[1:9])
+
+
+def joint_angles(q: QCInputs) -> Plot:
+    """Euler angles (degrees, declared order) of the main joints over time."""
+    m = _motion(q)
+    sk = m.skeleton
+    joints = main_joints(sk.joint_names)
+    if not joints:
+        raise Unavailable("the skeleton has no joint besides the root")
+    cols = 2
+    rows = (len(joints) + cols - 1) // cols
+    fig = Figure(figsize=(11, 2.2 * rows))
+    axes = fig.subplots(rows, cols, squeeze=False, sharex=True)
+    t = m.times
+    for ax, name in zip(axes.flat, joints, strict=False):
+        j = sk.index(name)
+        order = sk.rotation_orders[j]
+        for k in range(3):
+            ax.plot(t, m.euler_deg[:, j, k], lw=1, label=f"e{k + 1} ({order[k]})")
+        ax.set_title(f"{_label(name)} ({order})", fontsize=9, loc="left")
+        ax.set_ylabel("deg")
+        ax.legend(fontsize=7, loc="upper right")
+    for ax in axes.flat[len(joints):]:
+        ax.set_visible(False)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    fig.tight_layout()
+    return Plot(_png(fig), f"Joint angles of {len(joints)} joints",
+                "Euler angles relative to the parent segment, in each joint's declared order: " + ", ".join(joints))
+
+
+def pose_frames(motion: MotionResult, n: int) -> list[int]:
+    """Up to ``n`` frames spread over the trial where most joints are solved."""
+    solved = np.isfinite(motion.world_positions).all(axis=2).mean(axis=1)
+    good = np.flatnonzero(solved >= 0.8)
+    if good.size == 0:
+        return []
+    picks = good[np.round(np.linspace(0.1, 0.9, n) * (good.size - 1)).astype(int)]
+    return np.unique(picks).tolist()
+
+
+def skeleton_poses(q: QCInputs, n: int = 4) -> Plot:
+    """A few frames of the solved skeleton in 3-D, lab frame (left blue, right red)."""
+    m = _motion(q)
+    frames = pose_frames(m, n)
+    if not frames:
+        raise Unavailable("no frame has most joints solved")
+    sk = m.skeleton
+    fig = Figure(figsize=(2.8 * len(frames), 4.6))
+    for i, f in enumerate(frames):
+        ax = fig.add_subplot(1, len(frames), i + 1, projection="3d")
+        p = m.world_positions[f]
+        for j in range(1, sk.n_joints):
+            name = sk.joint_names[j]
+            colour = "#1f77b4" if name.endswith("_l") else "#d62728" if name.endswith("_r") else "#333333"
+            seg = p[[sk.parents[j], j]]
+            if np.isfinite(seg).all():
+                ax.plot(seg[:, 0], seg[:, 1], seg[:, 2], color=colour, lw=2)
+        ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=6, color="black")
+        # Equal scale on the three axes, box shaped to the pose (a standing dancer is tall).
+        low, high = np.nanmin(p, axis=0), np.nanmax(p, axis=0)
+        span = np.maximum(high - low, 0.3) + 0.1
+        centre = (low + high) / 2
+        ax.set_xlim(centre[0] - span[0] / 2, centre[0] + span[0] / 2)
+        ax.set_ylim(centre[1] - span[1] / 2, centre[1] + span[1] / 2)
+        ax.set_zlim(centre[2] - span[2] / 2, centre[2] + span[2] / 2)
+        ax.set_box_aspect(tuple(span))
+        ax.locator_params(nbins=3)
+        ax.view_init(elev=12, azim=-60)
+        ax.set_title(f"t = {f / m.rate:.2f} s", fontsize=9)
+        ax.tick_params(labelsize=6)
+    fig.tight_layout()
+    return Plot(_png(fig), f"Skeleton poses at {len(frames)} frames",
+                "Solved joint positions (metres, lab frame); left side blue, right side red.")
+
+
+SECTIONS: tuple[tuple[str, str, Callable[[QCInputs], Plot]], ...] = (
+    ("gap-map", "Gap map", gap_map),
+    ("filled-vs-measured", "Filled against measured around the worst gaps", filled_vs_measured),
+    ("bone-lengths", "Bone-length stability", bone_lengths),
+    ("hip-displacement", "Hip displacement", hip_displacement),
+    ("joint-angles", "Joint angles", joint_angles),
+    ("skeleton-poses", "Skeleton poses", skeleton_poses),
+)
+
+
+# -- the page ---------------------------------------------------------------------------
+
+_STYLE = """
+body { font-family: sans-serif; margin: 2em; max-width: 1100px; color: #222; }
+table { border-collapse: collapse; } td, th { padding: 2px 10px; text-align: left; border-bottom: 1px solid #ddd; }
+img { max-width: 100%; border: 1px solid #eee; } .na { color: #8a5300; background: #fff6e5; padding: .5em; }
+.swatch { display: inline-block; width: 1em; height: 1em; vertical-align: middle; margin-right: .4em; }
+"""
+
+
+def _facts_table(facts: Mapping[str, Any]) -> str:
+    rows = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>" for k, v in facts.items())
+    return f"<table class='facts'>{rows}</table>"
+
+
+def _legend_table() -> str:
+    rows = "".join(f"<tr><td><span class='swatch' style='background:{c}'></span>{code}</td>"
+                   f"<td>{html.escape(ORIGIN_NAMES.get(code, str(code)))}</td></tr>" for code, c in ORIGIN_COLOURS.items())
+    return f"<table class='legend'><tr><th>origin code</th><th>meaning</th></tr>{rows}</table>"
+
+
+def _section(anchor: str, heading: str, draw: Callable[[QCInputs], Plot], q: QCInputs) -> str:
+    try:
+        plot = draw(q)
+        body = (f"<figure><img src='data:image/png;base64,{plot.png_base64}' alt='{html.escape(plot.alt)}'>"
+                f"<figcaption>{html.escape(plot.caption)}</figcaption></figure>")
+    except Unavailable as why:
+        body = f"<p class='na'>not available: {html.escape(str(why))}</p>"
+    except Exception as exc:  # a bad input must cost one section, never the report
+        body = f"<p class='na'>not available: the plot failed ({html.escape(type(exc).__name__)}: {html.escape(str(exc))})</p>"
+    return f"<section id='{anchor}'><h2>{html.escape(heading)}</h2>{body}</section>"
+
+
+def _summary(q: QCInputs) -> dict[str, Any]:
+    arrays = [a for a in (q.filled_origin, q.origin) if a is not None]
+    facts: dict[str, Any] = {"markers": len(q.labels), "rate (Hz)": f"{q.rate:g}"}
+    if arrays:
+        n_frames = arrays[0].shape[0]
+        facts["frames"] = n_frames
+        facts["duration (s)"] = f"{n_frames / q.rate:.3f}" if q.rate > 0 else "-"
+    if q.origin is not None:
+        facts["missing as ingested"] = f"{100 * float((q.origin == ORIGIN_MISSING).mean()):.2f} %"
+    if q.filled_origin is not None:
+        facts["missing after gap filling"] = f"{100 * float((q.filled_origin == ORIGIN_MISSING).mean()):.2f} %"
+    if q.motion is not None:
+        facts["joints"] = q.motion.skeleton.n_joints
+    return facts
+
+
+def render_qc_html(q: QCInputs, *, title: str = "QC report", facts: Mapping[str, Any] | None = None) -> str:
+    """The QC page for ``q`` as one self-contained HTML string.
+
+    ``facts`` (capture id, sha256, version key, session fields ...) are shown in a
+    table at the top, escaped. Every section of :data:`SECTIONS` appears, with its
+    image or a ``not available: ...`` note.
+    """
+    if q.rate <= 0:
+        raise ValueError("rate must be positive (Hz)")
+    head = {**(facts or {}), **_summary(q)}
+    sections = "".join(_section(anchor, heading, draw, q) for anchor, heading, draw in SECTIONS)
+    return ("<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
+            f"<title>{html.escape(title)}</title><style>{_STYLE}</style></head><body>"
+            f"<h1>{html.escape(title)}</h1>{_facts_table(head)}<h2>Origin codes</h2>{_legend_table()}"
+            f"{sections}</body></html>\n")
+
+
+def write_qc_html(path: str | Path, text: str) -> Path:
+    """Write a rendered page atomically (temporary file, rename). Write it into a
+    derived directory *before* that directory is bagged: a bag's payload never changes."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".html")
+    with os.fdopen(fd, "w", encoding="utf-8") as handle:
+        handle.write(text)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+# -- from files on disk -------------------------------------------------------------------
+
+def _align(labels: Sequence[str], other: Sequence[str], array: np.ndarray) -> np.ndarray | None:
+    """``array``'s point columns (ordered as ``other``) reordered to ``labels``."""
+    lookup = {name: i for i, name in enumerate(other)}
+    if not all(name in lookup for name in labels):
+        return None
+    return array[:, [lookup[name] for name in labels]]
+
+
+def inputs_from_derived(directory: str | Path) -> tuple[QCInputs, dict[str, str]]:
+    """QC inputs from a derived directory: the capture carrier (``capture.npz/json``),
+    and where present the Parquet motion archive (``markers.parquet`` gap-filled,
+    ``joints/skeleton/quality.parquet``). Returns the inputs and notes on what could not
+    be read (each section then says it is not available)."""
+    directory = Path(directory)
+    notes: dict[str, str] = {}
+    labels: tuple[str, ...] = ()
+    rate = 0.0
+    positions = origin = filled = filled_origin = None
+    motion = None
+    if (directory / "capture.npz").is_file():
+        try:
+            capture = load_capture(directory)
+            keep = capture.marker_indices
+            labels = tuple(capture.labels[i] for i in keep)
+            rate = capture.rate
+            positions, origin = capture.positions[:, keep], capture.origin[:, keep]
+        except Exception as exc:
+            notes["capture carrier"] = f"unreadable: {type(exc).__name__}: {exc}"
+    if any((directory / f).is_file() for f in ("markers.parquet", "joints.parquet")):
+        try:
+            archived = read_motion_archive(directory)
+            if archived.markers is not None:
+                mk = archived.markers
+                if not labels:
+                    labels, rate = tuple(mk.labels), mk.rate
+                filled = _align(labels, mk.labels, mk.positions)
+                filled_origin = _align(labels, mk.labels, mk.origin)
+            motion = archived.motion
+            rate = rate or (motion.rate if motion is not None else 0.0)
+        except Exception as exc:
+            notes["motion archive"] = f"unreadable: {type(exc).__name__}: {exc}"
+    if rate <= 0:
+        raise FileNotFoundError(f"{directory}: no capture carrier or motion archive to report on")
+    return QCInputs(labels, rate, positions, origin, filled, filled_origin, motion), notes
+
+
+def write_qc_report(directory: str | Path, *, title: str | None = None, facts: Mapping[str, Any] | None = None) -> Path:
+    """Render ``<directory>/qc.html`` from the files in a derived directory (see
+    :func:`inputs_from_derived`); returns its path. Call it on a directory still in
+    staging, before bagging."""
+    directory = Path(directory)
+    q, notes = inputs_from_derived(directory)
+    provenance = {}
+    if (directory / "provenance.json").is_file():
+        provenance = json.loads((directory / "provenance.json").read_text())
+    head = {"version key": directory.name, "source sha256": provenance.get("source_sha256", "-"),
+            **(facts or {}), **notes}
+    page = render_qc_html(q, title=title or f"QC report: {directory.name}", facts=head)
+    return write_qc_html(directory / QC_FILE, page)
+
+
+def qc_report_path(root: str | Path, capture_id: str, version_key: str | None = None) -> Path:
+    """The ``qc.html`` of an archived capture: of ``version_key``, or of the newest
+    derived version that has one. Raises ``FileNotFoundError`` when there is none."""
+    package = contained_path(Path(root).resolve() / "captures", safe_component(capture_id))
+    derived = package / "data" / "derived"
+    if version_key is not None:
+        path = contained_path(derived, safe_component(version_key), QC_FILE)
+        if not path.is_file():
+            raise FileNotFoundError(f"no QC report for {capture_id} version {version_key}")
+        return path
+    record = json.loads((package / "capture.json").read_text()) if (package / "capture.json").is_file() else {}
+    created = {k: str(v.get("created_utc", "")) for k, v in (record.get("derived") or {}).items() if isinstance(v, dict)}
+    candidates = sorted((p for p in derived.glob(f"*/{QC_FILE}")), key=lambda p: (created.get(p.parent.name, ""), p.parent.name))
+    if not candidates:
+        raise FileNotFoundError(f"no QC report for {capture_id} under {derived}")
+    return candidates[-1]

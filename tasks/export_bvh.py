@@ -12,7 +12,10 @@ What the file holds
       the shoulders) get position channels too. Their values are the full translation
       in the parent's frame, i.e. they *replace* ``OFFSET`` (which still shows the rest
       offset), as bvhio and Blender read them. This is exact; a reader that instead adds
-      the channels to ``OFFSET`` misplaces those joints by their rest offset.
+      the channels to ``OFFSET`` misplaces those joints by their rest offset. Some
+      readers (pybvh) refuse position channels below the root: for them,
+      ``socket_translation="rest"`` holds those joints at their rest offset, an
+      approximation whose largest error the metadata states.
     * Rotation channels in each joint's declared order, mapped onto the export axes (a
       rotation about lab ``z`` is a rotation about BVH ``Y``), in degrees, intrinsic
       (the rotation is the product of the channels in the order listed). Angles are
@@ -45,7 +48,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from schemas.conventions import ORIGIN_MEASURED, ORIGIN_NAMES
-from schemas.motion import MotionResult
+from schemas.motion import MotionResult, forward_kinematics
 
 ALGORITHM_VERSION: Final = "1.0.0"
 
@@ -56,6 +59,8 @@ LAB_TO_Y_UP: Final = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0
 # A joint whose local translation leaves its rest offset by more than this (metres)
 # in any frame is given position channels.
 MOVING_JOINT_TOLERANCE: Final = 1e-9
+SOCKET_CHANNELS: Final = "channels"
+SOCKET_REST: Final = "rest"
 _AXES = "XYZ"
 
 
@@ -159,10 +164,19 @@ def bvh_document(
     *,
     unit: str = DEFAULT_UNIT,
     lab_to_export: np.ndarray = LAB_TO_Y_UP,
+    socket_translation: str = SOCKET_CHANNELS,
 ) -> BvhExport:
-    """The BVH file of ``motion`` (module docstring: what it holds, axes, unit)."""
+    """The BVH file of ``motion`` (module docstring: what it holds, axes, unit).
+
+    ``socket_translation``: ``"channels"`` (exact: position channels on joints that
+    move in their socket) or ``"rest"`` (those joints held at their rest offset, for
+    readers that take position channels on the root only; the metadata then gives the
+    largest resulting joint position error, ``rest_approximation_max_error_m``).
+    """
     if unit not in UNIT_SCALE:
         raise ValueError(f"unit must be one of {sorted(UNIT_SCALE)}, got {unit!r}")
+    if socket_translation not in (SOCKET_CHANNELS, SOCKET_REST):
+        raise ValueError(f"socket_translation must be {SOCKET_CHANNELS!r} or {SOCKET_REST!r}")
     if not motion.rate > 0:
         raise ValueError("a BVH needs a positive frame rate")
     scale = UNIT_SCALE[unit]
@@ -173,7 +187,8 @@ def bvh_document(
     offsets = sk.offsets @ c.T * scale
     local_t = motion.local_translations
     deviation = np.abs(local_t - sk.offsets).max(axis=(0, 2)) if n_frames else np.zeros(n_joints)
-    moving = [j for j in range(1, n_joints) if deviation[j] > MOVING_JOINT_TOLERANCE]
+    sockets = [j for j in range(1, n_joints) if deviation[j] > MOVING_JOINT_TOLERANCE]
+    moving = sockets if socket_translation == SOCKET_CHANNELS else []
 
     columns: list[np.ndarray] = []
     channels: dict[str, list[str]] = {}
@@ -240,12 +255,27 @@ def bvh_document(
         "channels": channels,
         "position_channel_joints": [sk.joint_names[j] for j in moving],
         "position_channels_replace_offset": True,
+        "socket_translation": socket_translation,
+        "socket_joints": [sk.joint_names[j] for j in sockets],
         "origin_codes": {str(k): v for k, v in ORIGIN_NAMES.items()},
         "not_measured": {
             sk.joint_names[j]: runs for j in range(n_joints) if (runs := origin_runs(motion.joint_origin[:, j]))
         },
     }
+    if socket_translation == SOCKET_REST:
+        metadata["rest_approximation_max_error_m"] = rest_approximation_error(motion)
     return BvhExport("\n".join(lines) + "\n", metadata)
+
+
+def rest_approximation_error(motion: MotionResult) -> float:
+    """Largest joint position error (metres) when every joint keeps its rest offset."""
+    if not motion.n_frames:
+        return 0.0
+    rest = np.broadcast_to(motion.skeleton.offsets, motion.local_translations.shape)
+    quats = np.where(np.isfinite(motion.local_rotations), motion.local_rotations, [0.0, 0.0, 0.0, 1.0])
+    positions, _ = forward_kinematics(motion.skeleton.parents, motion.root_translation, quats, rest)
+    error = np.linalg.norm(positions - motion.world_positions, axis=2)
+    return float(np.nanmax(error)) if np.isfinite(error).any() else 0.0
 
 
 def write_bvh(motion: MotionResult, path: Path, **options: Any) -> dict[str, Any]:

@@ -6,11 +6,12 @@ import re
 
 import bvhio
 import numpy as np
+import pybvh
 import pytest
 from scipy.spatial.transform import Rotation
 
 from schemas.conventions import ORIGIN_MISSING, ORIGIN_RIGID3
-from schemas.motion import MotionResult, Skeleton
+from schemas.motion import MotionResult, Skeleton, forward_kinematics
 from tasks.export_bvh import (
     LAB_TO_Y_UP,
     bvh_document,
@@ -184,3 +185,26 @@ def test_hold_unsolved_known_values():
     )
     two = np.stack([track, track[::-1]], axis=1)
     np.testing.assert_array_equal(hold_unsolved(two, np.zeros(3))[:, 1], [[4, 5, 6], [4, 5, 6], [1, 2, 3], [1, 2, 3]])
+
+
+def test_rest_sockets_for_root_only_readers_pose_as_stated_in_pybvh(tmp_path):
+    # pybvh takes position channels on the root only; socket_translation="rest" serves it.
+    motion = make_motion(seed=12, n_frames=60)
+    path = tmp_path / "motion.bvh"
+    meta = write_bvh(motion, path, socket_translation="rest")
+    assert meta["position_channel_joints"] == [] and len(meta["socket_joints"]) == 4
+    bvh = pybvh.read_bvh_file(str(path), world_up="+y")
+    nodes = [node.name for node in bvh.nodes]
+    posed = pybvh.frames_to_node_positions(bvh) / 100.0 @ LAB_TO_Y_UP
+    positions = posed[:, [nodes.index(name) for name in motion.skeleton.joint_names]]
+    rest = np.broadcast_to(motion.skeleton.offsets, motion.local_translations.shape)
+    expected, _ = forward_kinematics(motion.skeleton.parents, motion.root_translation, motion.local_rotations, rest)
+    assert np.abs(positions - expected).max() < TOLERANCE_M
+    error = np.linalg.norm(positions - motion.world_positions, axis=2).max()
+    assert meta["rest_approximation_max_error_m"] == pytest.approx(error, abs=TOLERANCE_M)
+    assert 0.001 < error < 0.05  # the sockets move by up to about a centimetre
+
+
+def test_socket_translation_must_be_known():
+    with pytest.raises(ValueError):
+        bvh_document(make_motion(seed=1, n_frames=3), socket_translation="ignore")

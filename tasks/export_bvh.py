@@ -11,8 +11,10 @@ What the file holds
     * Joints whose local translation varies over the trial (the hips in their capsule,
       the shoulders) get position channels too. Their values are the full translation
       in the parent's frame, i.e. they *replace* ``OFFSET`` (which still shows the rest
-      offset), as bvhio and Blender read them. This is exact; a reader that instead adds
-      the channels to ``OFFSET`` misplaces those joints by their rest offset. Some
+      offset), as bvhio reads them (the tests check it). This is exact; a reader that
+      instead adds the channels to ``OFFSET`` misplaces those joints by their rest
+      offset (readers differ here; only the root's position channels are read the same
+      way everywhere). Some
       readers (pybvh) refuse position channels below the root: for them,
       ``socket_translation="rest"`` holds those joints at their rest offset, an
       approximation whose largest error the metadata states.

@@ -14,10 +14,9 @@ What the file holds
       offset), as bvhio reads them (the tests check it). This is exact; a reader that
       instead adds the channels to ``OFFSET`` misplaces those joints by their rest
       offset (readers differ here; only the root's position channels are read the same
-      way everywhere). Some
-      readers (pybvh) refuse position channels below the root: for them,
-      ``socket_translation="rest"`` holds those joints at their rest offset, an
-      approximation whose largest error the metadata states.
+      way everywhere). Some readers (pybvh) refuse position channels below the root:
+      for them, ``socket_translation="rest"`` holds those joints at their rest offset,
+      an approximation whose largest error the metadata states.
     * Rotation channels in each joint's declared order, mapped onto the export axes (a
       rotation about lab ``z`` is a rotation about BVH ``Y``), in degrees, intrinsic
       (the rotation is the product of the channels in the order listed). Angles are

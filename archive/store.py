@@ -6,6 +6,8 @@ Layout under the archive root::
     captures/<capture_id>/data/original/<file>.c3d  the original, byte-for-byte
     captures/<capture_id>/data/derived/<version_key>/...
     quarantine/<sha256>/<file>.c3d + report.json    a refused original and why
+    failed/<sha256>/<file>.c3d + report.json        an original whose processing failed on our
+                                                    side; retried by the next ingest
     .staging/                                       work in progress, never read as archive
 
 Every package is assembled under ``.staging`` on the same filesystem and moved into
@@ -19,6 +21,7 @@ import json
 import os
 import re
 import shutil
+import socket
 import tempfile
 import unicodedata
 from dataclasses import dataclass
@@ -29,6 +32,7 @@ from schemas.errors import ChecksumMismatch, UnsafeNameError
 from schemas.hashing import sha256_of_file
 
 MAX_NAME_CHARS = 80
+OWNER_FILE = ".owner"
 _UNSAFE_CHARS = re.compile(r"[^A-Za-z0-9._-]+")
 
 
@@ -78,6 +82,16 @@ def write_json_atomic(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 @dataclass(frozen=True)
 class Staged:
     """An original copied into a staging package, its copy's hash checked."""
@@ -96,7 +110,8 @@ class ArchiveStore:
         self.captures = self.root / "captures"
         self.quarantine = self.root / "quarantine"
         self.staging = self.root / ".staging"
-        for d in (self.captures, self.quarantine, self.staging):
+        self.failed = self.root / "failed"
+        for d in (self.captures, self.quarantine, self.staging, self.failed):
             d.mkdir(parents=True, exist_ok=True)
 
     # -- lookup -----------------------------------------------------------------
@@ -124,6 +139,7 @@ class ArchiveStore:
         source = Path(source)
         sha = expected_sha256 or sha256_of_file(source)
         staging_dir = Path(tempfile.mkdtemp(dir=self.staging, prefix="pkg-"))
+        (staging_dir / OWNER_FILE).write_text(f"{socket.gethostname()} {os.getpid()}\n")
         original_dir = staging_dir / "data" / "original"
         original_dir.mkdir(parents=True)
         stem = safe_component(Path(source.name).stem)
@@ -142,6 +158,7 @@ class ArchiveStore:
         writer won) raises ``FileExistsError`` and leaves the staged copy for cleanup.
         """
         write_json_atomic(staged.staging_dir / "capture.json", record)
+        (staged.staging_dir / OWNER_FILE).unlink(missing_ok=True)
         target = self.capture_dir(staged.capture_id)
         try:
             os.rename(staged.staging_dir, target)
@@ -151,9 +168,15 @@ class ArchiveStore:
             raise
         return target
 
-    def quarantine_staged(self, staged: Staged, report: dict[str, Any]) -> Path:
-        """Move a refused original and its report to ``quarantine/<sha256>``."""
-        target = contained_path(self.quarantine, staged.sha256)
+    def quarantine_staged(self, staged: Staged, report: dict[str, Any], *, failed: bool = False) -> Path:
+        """Move a refused original and its report to ``quarantine/<sha256>``.
+
+        With ``failed`` the original goes to ``failed/<sha256>`` instead: processing broke
+        on our side, the file itself was not judged, and the next ingest retries it.
+        """
+        target = contained_path(self.failed if failed else self.quarantine, staged.sha256)
+        if failed and target.exists():
+            shutil.rmtree(target)
         write_json_atomic(staged.staging_dir / "report.json", report)
         holding = staged.staging_dir / "quarantine"
         holding.mkdir()
@@ -169,6 +192,29 @@ class ArchiveStore:
 
     def discard(self, staged: Staged) -> None:
         shutil.rmtree(staged.staging_dir, ignore_errors=True)
+
+    def clear_failed(self, sha256: str) -> None:
+        """Forget an earlier failure of this content once it has been archived."""
+        shutil.rmtree(contained_path(self.failed, sha256), ignore_errors=True)
+
+    def sweep_staging(self) -> list[str]:
+        """Remove staging packages left by processes on this host that no longer run.
+
+        Returns the names removed. Packages of live processes (a concurrent writer)
+        and of other hosts are left alone.
+        """
+        removed = []
+        host = socket.gethostname()
+        for d in self.staging.iterdir():
+            owner = d / OWNER_FILE
+            try:
+                owner_host, pid = owner.read_text().split()
+            except (OSError, ValueError):
+                continue
+            if owner_host == host and not _process_alive(int(pid)):
+                shutil.rmtree(d, ignore_errors=True)
+                removed.append(d.name)
+        return removed
 
     def derived_dir(self, package: Path, key: str) -> Path:
         return contained_path(package, "data", "derived", safe_component(key))

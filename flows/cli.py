@@ -41,9 +41,10 @@ def _print_table(results: list[dict[str, Any]], out=sys.stdout) -> None:
               f"{r.get('points') if r.get('points') is not None else '-':>6}  {rate:>7}", file=out)
         for e in r.get("errors", []):
             print(f"    error: {e}", file=out)
-    counts = {s: sum(r["status"] == s for r in results) for s in ("archived", "quarantined", "duplicate")}
+    counts = {s: sum(r["status"] == s for r in results) for s in ("archived", "quarantined", "duplicate", "failed")}
     print(f"{len(results)} files: {counts['archived']} archived, {counts['quarantined']} quarantined, "
-          f"{counts['duplicate']} duplicates", file=out)
+          f"{counts['duplicate']} duplicates, {counts['failed']} failed (kept under failed/, retried next time)",
+          file=out)
 
 
 def cmd_ingest(args: argparse.Namespace) -> int:
@@ -65,7 +66,9 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     else:
         _print_table(results)
         print(f"archive: {Path(args.archive).resolve()}")
-    accounted = len(results) == len(files)
+    # Exit 0 when every file is accounted for (even quarantined); a failure on our side
+    # (the original kept under failed/) is the tool failing, so it is non-zero.
+    accounted = len(results) == len(files) and not any(r["status"] == "failed" for r in results)
     return 0 if accounted else 1
 
 

@@ -188,15 +188,17 @@ def package(job: dict[str, Any], archive_root: str, flow_run_id: str | None) -> 
     except FileExistsError:
         store.discard(staged)
         return {**result, "status": "duplicate", "warnings": [*result["warnings"], "archived meanwhile by another writer"]}
+    store.clear_failed(job["sha256"])
     return {**result, "status": "archived", "package": str(target), "version_key": key,
             "derived_dir": str(target / "data" / "derived" / key)}
 
 
 def _failure_result(job: dict[str, Any], staged_job: dict[str, Any] | None, archive_root: str,
                     exc: BaseException) -> dict[str, Any]:
-    """A capture whose tasks failed unexpectedly: its original goes to quarantine, reported."""
+    """A capture whose tasks failed unexpectedly: reported, its original kept under
+    ``failed/`` for the next ingest to retry, never dropped."""
     message = f"{job['path']}: internal error: {type(exc).__name__}: {exc}"
-    result = {"path": job["path"], "sha256": (staged_job or {}).get("sha256"), "status": "quarantined",
+    result = {"path": job["path"], "sha256": (staged_job or {}).get("sha256"), "status": "failed",
               "capture_id": None, "reader": None, "frames": None, "points": None, "rate": None,
               "errors": [message], "warnings": [], "stages": {}}
     if staged_job and staged_job.get("staging_dir") and Path(staged_job["original"]).exists():
@@ -205,34 +207,47 @@ def _failure_result(job: dict[str, Any], staged_job: dict[str, Any] | None, arch
         report = {"status": "error", "path": job["path"], "sha256": staged.sha256,
                   "errors": [{"kind": "internal", "path": job["path"], "message": message,
                               "traceback": "".join(traceback.format_exception(exc))[-4000:]}], "warnings": []}
-        result["quarantine"] = str(ArchiveStore(archive_root).quarantine_staged(staged, report))
-    return result
+        result["failed"] = str(ArchiveStore(archive_root).quarantine_staged(staged, report, failed=True))
+    return {**result, "status": "failed"}
 
 
-def _submit_capture(job: dict[str, Any], archive_root: str, run_id: str | None):
-    staged = archive_original.submit(job, archive_root)
-    parsed = ingest.submit(staged)
-    checked = validate_capture.submit(parsed)
-    filled = gap_fill.submit(checked)
-    calibrated = build_skeleton.submit(filled)
-    solved = solve_motion.submit(calibrated)
-    exported = export.submit(solved, run_id)
-    return staged, package.submit(exported, archive_root, run_id)
+def _submit_capture(job: dict[str, Any], archive_root: str, run_id: str | None) -> list:
+    """Submit one capture's chain of tasks; returns their futures in order."""
+    futures = [archive_original.submit(job, archive_root)]
+    futures.append(ingest.submit(futures[-1]))
+    futures.append(validate_capture.submit(futures[-1]))
+    futures.append(gap_fill.submit(futures[-1]))
+    futures.append(build_skeleton.submit(futures[-1]))
+    futures.append(solve_motion.submit(futures[-1]))
+    futures.append(export.submit(futures[-1], run_id))
+    futures.append(package.submit(futures[-1], archive_root, run_id))
+    return futures
 
 
-def _collect(submitted, archive_root: str) -> list[dict[str, Any]]:
-    wait([fut for _, _, fut in submitted])
+def _first_failure(futures: list) -> BaseException | None:
+    """The exception of the first task in a chain that failed (later ones never ran)."""
+    for fut in futures:
+        if fut.state.is_failed() or fut.state.is_crashed():
+            outcome = fut.result(raise_on_failure=False)
+            if isinstance(outcome, BaseException):
+                return outcome
+    return None
+
+
+def _collect(submitted: list[tuple[dict[str, Any], list]], archive_root: str) -> list[dict[str, Any]]:
+    wait([futures[-1] for _, futures in submitted])
     results = []
-    for job, staged, fut in submitted:
+    for job, futures in submitted:
         try:
-            results.append(fut.result())
+            results.append(futures[-1].result())
         except Exception as exc:  # one capture's failure must not lose the others
+            cause = _first_failure(futures) or exc
             try:
-                staged_job = staged.result(raise_on_failure=False)
+                staged_job = futures[0].result(raise_on_failure=False)
             except Exception:
                 staged_job = None
             results.append(_failure_result(job, staged_job if isinstance(staged_job, dict) else None,
-                                           archive_root, exc))
+                                           archive_root, cause))
     return results
 
 
@@ -256,8 +271,7 @@ def archive_session(session_id: str, files: list[str], static: str | None, sessi
     static_result: dict[str, Any] = {}
     if static is not None:
         job = {"path": static, "session": session, "role": "static"}
-        staged, fut = _submit_capture(job, archive_root, run_id)
-        results += _collect([(job, staged, fut)], archive_root)
+        results += _collect([(job, _submit_capture(job, archive_root, run_id))], archive_root)
         static_result = results[-1]
         static_work = _static_work(static_result)
         if static_result["status"] == "duplicate" and static_result.get("capture_id"):
@@ -273,8 +287,7 @@ def archive_session(session_id: str, files: list[str], static: str | None, sessi
                "role": "dynamic" if static else "loose",
                "static_work": static_work, "static_sha256": static_sha,
                "static_capture_id": static_result.get("capture_id") if static_work else None}
-        staged, fut = _submit_capture(job, archive_root, run_id)
-        submitted.append((job, staged, fut))
+        submitted.append((job, _submit_capture(job, archive_root, run_id)))
     results += _collect(submitted, archive_root)
     _log_summary(logger, session_id, results)
     return results
@@ -293,13 +306,13 @@ def _archived_static_work(archive_root: str, capture_id: str) -> str | None:
 
 
 def _log_summary(logger, name: str, results: list[dict[str, Any]]) -> None:
-    counts = {s: sum(r["status"] == s for r in results) for s in ("archived", "quarantined", "duplicate")}
+    counts = {s: sum(r["status"] == s for r in results) for s in ("archived", "quarantined", "duplicate", "failed")}
     per_stage: dict[str, float] = {}
     for r in results:
         for stage, rec in r.get("stages", {}).items():
             per_stage[stage] = per_stage.get(stage, 0.0) + rec.get("seconds", 0.0)
-    logger.info("%s: %d captures: %d archived, %d quarantined, %d duplicates", name, len(results),
-                counts["archived"], counts["quarantined"], counts["duplicate"])
+    logger.info("%s: %d captures: %d archived, %d quarantined, %d duplicates, %d failed", name, len(results),
+                counts["archived"], counts["quarantined"], counts["duplicate"], counts["failed"])
     if per_stage:
         logger.info("time per stage (s): %s", ", ".join(f"{k} {v:.2f}" for k, v in per_stage.items()))
     worst = max((r for r in results if r.get("stages", {}).get("gapfill")),
@@ -308,8 +321,8 @@ def _log_summary(logger, name: str, results: list[dict[str, Any]]) -> None:
         logger.info("most samples left missing after gap filling: %s (%s)", Path(worst["path"]).name,
                     worst["stages"]["gapfill"]["note"])
     for r in results:
-        if r["status"] == "quarantined":
-            logger.warning("quarantined %s: %s", r["path"], "; ".join(r["errors"])[:300])
+        if r["status"] in ("quarantined", "failed"):
+            logger.warning("%s %s: %s", r["status"], r["path"], "; ".join(r["errors"])[:300])
         for stage, rec in r.get("stages", {}).items():
             if rec["status"] == "failed":
                 logger.warning("%s: stage %s failed: %s", Path(r["path"]).name, stage, rec["note"][:300])
@@ -322,6 +335,9 @@ def archive_paths(paths: list[str], archive_root: str) -> list[dict[str, Any]]:
     Returns one result per input file: archived, quarantined or duplicate.
     """
     logger = get_run_logger()
+    swept = ArchiveStore(archive_root).sweep_staging()
+    if swept:
+        logger.warning("removed %d staging packages left by interrupted runs", len(swept))
     files = find_c3d_files(paths)
     groups = group_by_session(files, [Path(p) for p in paths])
     logger.info("found %d C3D files in %d sessions", len(files), len(groups))

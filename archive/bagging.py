@@ -146,31 +146,38 @@ def make_package_bag(package_dir: str | Path, record: dict[str, Any], *, process
     ``record`` is the capture record; it is written as the tag file ``capture.json``
     (the same bytes ``ArchiveStore.commit`` writes, so a later commit leaves the
     tagmanifest valid). Refuses a directory that is already a bag or holds anything but
-    ``data/{original,derived}`` and ``capture.json``. Only for a package still in
-    staging: the directory is rearranged while bagit works. Returns the valid bag.
+    ``data/{original,derived}``, ``capture.json`` and the store's dot files (left out
+    of the bag and kept). Only for a package still in staging: the directory is
+    rearranged while bagit works. Returns the valid bag.
     """
     package_dir = Path(package_dir).resolve()
     if (package_dir / "bagit.txt").exists():
         raise ValueError(f"{package_dir} is already a bag")
     payload = package_dir / "data"
-    top = {p.name for p in package_dir.iterdir()}
+    # Dot files at the top of a staging package are the store's bookkeeping (which
+    # process owns it): kept out of the bag, put back afterwards, removed by commit.
+    bookkeeping = {p.name: p.read_bytes() for p in package_dir.iterdir() if p.name.startswith(".") and p.is_file()}
+    top = {p.name for p in package_dir.iterdir()} - set(bookkeeping)
     inner = {p.name for p in payload.iterdir()} if payload.is_dir() else set()
     if not payload.is_dir() or top - {"data", RECORD_NAME} or inner - _PAYLOAD_TOP or "original" not in inner:
         raise ValueError(f"{package_dir}: expected data/original, data/derived and capture.json only, found {sorted(top)}")
     derived_keys = _derived_keys(payload)
     (package_dir / RECORD_NAME).unlink(missing_ok=True)
+    for name in bookkeeping:
+        (package_dir / name).unlink()
     # bagit makes a bag by moving a directory's contents into data/: lift the payload
     # folders up one level first so they land back where they were.
     for name in sorted(inner):
         os.rename(payload / name, package_dir / name)
     payload.rmdir()
     with _CWD_LOCK:
-        bag = bagit.make_bag(str(package_dir), bag_info=bag_info_for(record, derived_keys),
-                             processes=processes, checksums=list(ALGORITHMS))
+        bagit.make_bag(str(package_dir), bag_info=bag_info_for(record, derived_keys),
+                       processes=processes, checksums=list(ALGORITHMS))
         _declare_version(package_dir)
         write_json_atomic(package_dir / RECORD_NAME, record)
-        bag = bagit.Bag(str(package_dir))
-        bag.save(processes=processes)
+        bagit.Bag(str(package_dir)).save(processes=processes)
+    for name, content in bookkeeping.items():
+        (package_dir / name).write_bytes(content)
     bag = bagit.Bag(str(package_dir))
     _check_original(bag, record)
     bag.validate(processes=processes)

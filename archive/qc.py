@@ -44,7 +44,7 @@ from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_NAMES
 from schemas.motion import MotionResult
 
 QC_FILE = "qc.html"
-DPI = 96
+DPI = 80
 # One colour per origin code; measured is quiet so that fills and holes stand out.
 ORIGIN_COLOURS: dict[int, str] = {
     0: "#d5dbe0", 1: "#1f77b4", 2: "#17becf", 3: "#2ca02c", 4: "#bcbd22", 5: "#9467bd",
@@ -95,7 +95,7 @@ def _label(text: Any) -> str:
 def _png(fig: Figure) -> str:
     FigureCanvasAgg(fig)
     buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=DPI, bbox_inches="tight")
+    fig.savefig(buffer, format="png", dpi=DPI)
     return base64.b64encode(buffer.getvalue()).decode("ascii")
 
 
@@ -142,6 +142,7 @@ def gap_map(q: QCInputs) -> Plot:
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1), fontsize=8, title="origin")
     stage = "after gap filling" if q.filled_origin is not None else "as ingested (not gap-filled)"
     ax.set_title(f"Samples per marker over time, {stage}")
+    fig.tight_layout()
     counts = {ORIGIN_NAMES.get(c, str(c)): int((origin == c).sum()) for c in sorted(present)}
     caption = "; ".join(f"{k}: {v} samples ({100 * v / origin.size:.2f} %)" for k, v in counts.items())
     return Plot(_png(fig), f"Gap map of {n_points} markers over {duration:.1f} s", caption)

@@ -283,3 +283,16 @@ def test_only_a_staged_package_can_be_bagged(tmp_path):
     (odd / "stray.txt").write_text("x")
     with pytest.raises(ValueError, match="expected data/original"):
         make_package_bag(odd, {})
+
+
+def test_the_stores_dot_files_stay_out_of_the_bag(tmp_path):
+    staging = tmp_path / "pkg"
+    (staging / "data" / "original").mkdir(parents=True)
+    (staging / "data" / "original" / "t.c3d").write_bytes(b"bytes")
+    (staging / ".owner").write_text("host 123\n")
+    record = {"capture_id": "t", "sha256": hashlib.sha256(b"bytes").hexdigest(), "original": "data/original/t.c3d"}
+    bag = make_package_bag(staging, record)
+    assert (staging / ".owner").read_text() == "host 123\n"
+    assert ".owner" not in bag.entries
+    (staging / ".owner").unlink()  # as commit does before the rename
+    assert is_valid_bag(staging)

@@ -1,0 +1,191 @@
+"""QC report: every plot present and non-empty on a generated capture, offline, degrading
+section by section, escaping names, and found from the archive."""
+
+from __future__ import annotations
+
+import base64
+import io
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from matplotlib.image import imread
+
+from archive import qc
+from archive.bagging import make_package_bag
+from archive.carriers import save_capture
+from archive.motion_parquet import marker_samples_from_capture, write_motion_archive
+from archive.qc import QCInputs, qc_report_path, render_qc_html, write_qc_report
+from archive.store import ArchiveStore, write_json_atomic
+from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING
+from schemas.markerset import load_markerset
+from synthetic.session import write_session
+from tasks.gapfill import fill_gaps
+from tasks.ik import solve_motion
+from tasks.ingest import read_c3d
+from tasks.skeleton import calibrate_skeleton
+
+SECTION_IDS = [anchor for anchor, _, _ in qc.SECTIONS]
+
+
+@pytest.fixture(scope="module")
+def processed(tmp_path_factory):
+    """A generated trial taken through ingest, gap filling and the skeleton solve."""
+    folder = write_session(tmp_path_factory.mktemp("session"), seed=7, n_trials=1,
+                           trial_seconds=4.0, static_seconds=1.0)
+    static = read_c3d(folder / "synthetic_s7_static.c3d")
+    trial = read_c3d(folder / "synthetic_s7_trial01.c3d")
+    filled, origin = fill_gaps(trial.positions, rate=trial.rate, reference=static.positions)
+    calibration = calibrate_skeleton(static.positions, static.labels, load_markerset("dense72"),
+                                     static_origin=static.origin)
+    motion = solve_motion(filled, trial.labels, calibration, rate=trial.rate, origin=origin)
+    return trial, filled, origin, motion
+
+
+@pytest.fixture(scope="module")
+def full_page(processed) -> str:
+    trial, filled, origin, motion = processed
+    q = QCInputs(tuple(trial.labels), trial.rate, trial.positions, trial.origin, filled, origin, motion)
+    return render_qc_html(q, title="synthetic_s7_trial01", facts={"capture id": "synthetic_s7_trial01"})
+
+
+def sections(page: str) -> dict[str, str]:
+    found = dict(re.findall(r"<section id='([a-z-]+)'>(.*?)</section>", page, flags=re.S))
+    assert list(found) == SECTION_IDS
+    return found
+
+
+def images(fragment: str) -> list[bytes]:
+    return [base64.b64decode(b) for b in re.findall(r"src='data:image/png;base64,([A-Za-z0-9+/=]+)'", fragment)]
+
+
+def test_the_page_of_a_generated_capture_has_every_plot(full_page, tmp_path):
+    for anchor, body in sections(full_page).items():
+        pngs = images(body)
+        assert len(pngs) == 1, f"{anchor}: {body[:200]}"
+        png = pngs[0]
+        assert png.startswith(b"\x89PNG\r\n\x1a\n") and len(png) > 10_000, anchor
+        pixels = imread(io.BytesIO(png))
+        assert pixels.shape[0] > 200 and pixels.shape[1] > 400, anchor
+        # Not a blank canvas: many distinct colours.
+        assert len(np.unique(pixels.reshape(-1, pixels.shape[2]), axis=0)) > 50, anchor
+        (tmp_path / f"{anchor}.png").write_bytes(png)
+        assert "not available" not in body
+    assert "interpolated-spline" in full_page or "combined" in full_page
+
+
+def test_the_page_needs_nothing_but_itself(full_page):
+    assert not re.search(r"(?:src|href)\s*=\s*['\"](?!data:)", full_page)
+    assert "http://" not in full_page and "https://" not in full_page
+    assert full_page.startswith("<!DOCTYPE html>")
+
+
+def test_an_ingest_only_capture_gets_a_gap_map_and_clear_notes(processed):
+    trial, *_ = processed
+    page = render_qc_html(QCInputs(tuple(trial.labels), trial.rate, trial.positions, trial.origin))
+    found = sections(page)
+    assert len(images(found["gap-map"])) == 1
+    assert "as ingested" in page
+    assert "not available: no gap-filled positions" in found["filled-vs-measured"]
+    for anchor in ("bone-lengths", "hip-displacement", "joint-angles", "skeleton-poses"):
+        assert images(found[anchor]) == []
+        assert "not available: no solved skeleton motion" in found[anchor]
+
+
+def test_a_capture_without_arrays_still_renders_every_section():
+    page = render_qc_html(QCInputs(("a", "b"), 100.0))
+    for body in sections(page).values():
+        assert "not available:" in body and images(body) == []
+
+
+def test_a_failing_plot_costs_its_section_only(processed, monkeypatch):
+    trial, filled, origin, motion = processed
+
+    def broken(q):
+        raise ValueError("boom")
+
+    monkeypatch.setattr(qc, "SECTIONS", (("gap-map", "Gap map", broken), qc.SECTIONS[2]))
+    page = render_qc_html(QCInputs(tuple(trial.labels), trial.rate, trial.positions, trial.origin, filled, origin, motion))
+    found = dict(re.findall(r"<section id='([a-z-]+)'>(.*?)</section>", page, flags=re.S))
+    assert "not available: the plot failed (ValueError: boom)" in found["gap-map"]
+    assert len(images(found["bone-lengths"])) == 1
+
+
+def test_hostile_labels_and_facts_are_escaped():
+    n_frames, labels = 240, ("<script>alert(1)</script>", "$\\frac{a}{", "a\x00b")
+    positions = np.random.default_rng(0).normal(size=(n_frames, 3, 3))
+    origin = np.zeros((n_frames, 3), dtype=np.uint8)
+    positions[50:90, 0] = np.nan
+    origin[50:90, 0] = ORIGIN_MISSING
+    filled = np.nan_to_num(positions, nan=0.5)
+    filled_origin = np.where(origin == ORIGIN_MISSING, 1, ORIGIN_MEASURED).astype(np.uint8)
+    page = render_qc_html(QCInputs(labels, 120.0, positions, origin, filled, filled_origin),
+                          title="<b>t</b>", facts={"<i>k</i>": "<img src=x onerror=alert(1)>"})
+    assert "<script>" not in page and "<b>t</b>" not in page and "<img src=x" not in page
+    found = sections(page)
+    assert len(images(found["gap-map"])) == 1
+    assert len(images(found["filled-vs-measured"])) == 1
+
+
+def test_worst_gaps_are_the_longest_filled_ones():
+    n_frames = 200
+    origin = np.zeros((n_frames, 3), dtype=np.uint8)
+    filled_origin = origin.copy()
+    for marker, (a, b), code in ((0, (10, 20), 1), (1, (50, 120), 3), (2, (5, 60), ORIGIN_MISSING)):
+        origin[a:b, marker] = ORIGIN_MISSING
+        filled_origin[a:b, marker] = code
+    q = QCInputs(("a", "b", "c"), 100.0, None, origin, np.zeros((n_frames, 3, 3)), filled_origin)
+    # The unfilled gap of marker c is not a filled gap, however long.
+    assert qc.worst_gaps(q, 5) == [(1, 50, 120), (0, 10, 20)]
+
+
+def test_qc_html_from_a_derived_directory_and_found_in_the_archive(processed, tmp_path, monkeypatch):
+    trial, filled, origin, motion = processed
+    root = tmp_path / "arch"
+    store = ArchiveStore(root)
+    source = tmp_path / "trial01.c3d"
+    source.write_bytes(b"stand-in for the original")
+    staged = store.stage_original(source)
+    derived = staged.staging_dir / "data" / "derived" / "v-00000000000000aa"
+    save_capture(trial, derived)
+    write_json_atomic(derived / "provenance.json", {"source_sha256": staged.sha256})
+    # Ingest only: the gap map, and notes for the rest.
+    page = write_qc_report(derived).read_text()
+    assert len(images(sections(page)["gap-map"])) == 1
+    assert "not available: no solved skeleton motion" in page
+    # With the motion archive beside it, the inputs of every plot come from the files.
+    write_motion_archive(derived, provenance={"source_sha256": staged.sha256},
+                         markers=marker_samples_from_capture(trial, filled, origin), motion=motion)
+    q, notes = qc.inputs_from_derived(derived)
+    assert notes == {}
+    keep = trial.marker_indices
+    np.testing.assert_array_equal(q.origin, trial.origin[:, keep])
+    np.testing.assert_array_equal(q.filled_origin, origin[:, keep])
+    np.testing.assert_allclose(q.filled, filled[:, keep])
+    assert q.motion is not None
+    np.testing.assert_allclose(q.motion.world_positions, motion.world_positions)
+    # (Every plot is drawn in the test above; here two suffice to show the files are read.)
+    monkeypatch.setattr(qc, "SECTIONS", (qc.SECTIONS[1], qc.SECTIONS[5]))
+    path = write_qc_report(derived, facts={"performer": "dancer-7"})
+    assert path.name == "qc.html"
+    drawn = dict(re.findall(r"<section id='([a-z-]+)'>(.*?)</section>", path.read_text(), flags=re.S))
+    assert [len(images(body)) for body in drawn.values()] == [1, 1]
+    assert "dancer-7" in path.read_text()
+    record = {"capture_id": staged.capture_id, "sha256": staged.sha256,
+              "original": f"data/original/{staged.original.name}", "session": {},
+              "derived": {"v-00000000000000aa": {"created_utc": "2026-01-01T00:00:00Z"}}}
+    make_package_bag(staged.staging_dir, record)
+    package = store.commit(staged, record)
+    assert qc_report_path(root, staged.capture_id) == package / "data" / "derived" / "v-00000000000000aa" / "qc.html"
+    for bad in ("../../etc", "/etc/passwd", "a\x00b"):
+        with pytest.raises(FileNotFoundError):
+            qc_report_path(root, bad)
+    with pytest.raises(FileNotFoundError):
+        qc_report_path(root, staged.capture_id, "../../../etc/passwd")
+
+
+def test_an_empty_directory_is_refused(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        write_qc_report(tmp_path)
+    assert not (Path(tmp_path) / "qc.html").exists()

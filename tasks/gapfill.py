@@ -21,10 +21,14 @@ Methods
         Marker intercorrelations from a principal component analysis of the trial
         (after Gløersen and Federolf 2016), joined to the measured path at both ends.
     ``auto``
-        Per gap, every applicable method is tried on artificial gaps of the same length
-        cut from the marker's own measured frames next to the real gap; the best (or a
-        blend of the best two) is used, and the gap is left missing when even the best
-        is expected to be worse than ``auto_max_expected_error_m``.
+        Flicker (gaps up to ``auto_short_gap_s``) is bridged by a cubic through two
+        samples either side, in bulk. For a longer gap the spline and the rigid fit are
+        computed; where the gap is short and the two agree within ``auto_agreement_m``
+        their mean is used. Otherwise every applicable method is also run on
+        artificial gaps of the same length cut from the marker's own measured frames
+        next to the real gap; the best, or an inverse-variance blend of those close to
+        the best, is used, and the gap is left missing when even the best is expected
+        to be worse than ``auto_max_expected_error_m``.
 
 Gaps that touch either end of the trial cannot be interpolated; they are filled only by
 rigid methods from tightly rigid neighbours, and only up to ``edge_max_gap_s``.

@@ -25,6 +25,7 @@ from tasks.gapfill_methods import (
     REASON_NEVER_MEASURED,
     fill_rigid3,
     fill_rigid_ls,
+    fill_rigid_pca,
     pca_settings,
     run_pca,
     unfilled,
@@ -50,6 +51,10 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
         settings = pca_settings(c, p["auto_pca_window_s"], p["auto_pca_max_predictors"])
         return run_pca(c, g, settings)
 
+    def rigid_pca(c: FillContext, g: Gap) -> GapOutcome:
+        settings = pca_settings(c, p["auto_pca_window_s"], p["auto_pca_max_predictors"])
+        return fill_rigid_pca(c, g, settings)
+
     def rigid_ls_few(c: FillContext, g: Gap) -> GapOutcome:
         return fill_rigid_ls(c, g, max_neighbours=4)
 
@@ -62,7 +67,9 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
         chosen["spline"] = fast_spline
     chosen["rigid_ls"] = fill_rigid_ls
     if gap.length >= ctx.seconds_to_frames(p["auto_long_gap_s"]):
-        chosen.update({"rigid3": fill_rigid3, "rigid_ls4": rigid_ls_few, "pca": local_pca})
+        chosen.update(
+            {"rigid3": fill_rigid3, "rigid_ls4": rigid_ls_few, "pca": local_pca, "rigid_pca": rigid_pca}
+        )
     return chosen
 
 
@@ -106,8 +113,33 @@ def fill_auto(ctx: FillContext, gap: Gap) -> GapOutcome:
     }
     if not outcomes:
         return unfilled(gap, "auto", "no method applies to this gap")
+    agreed = _agreed_blend(ctx, gap, outcomes)
+    if agreed is not None:
+        return agreed
     expected = _validated_errors(ctx, gap, outcomes)
     return _decide(ctx, gap, outcomes, expected)
+
+
+def _agreed_blend(
+    ctx: FillContext, gap: Gap, outcomes: dict[str, GapOutcome]
+) -> GapOutcome | None:
+    """For a short gap where the spline and the rigid fit agree, their mean.
+
+    Two methods built on different evidence (the marker's own path, its neighbours)
+    that agree within ``auto_agreement_m`` everywhere in the gap leave little to
+    validate; this saves the validation for the gaps that need it.
+    """
+    p = ctx.parameters
+    if gap.length >= ctx.seconds_to_frames(p["auto_long_gap_s"]):
+        return None
+    if "spline" not in outcomes or "rigid_ls" not in outcomes:
+        return None
+    spline, rigid = outcomes["spline"].values, outcomes["rigid_ls"].values
+    spread = float(np.linalg.norm(spline - rigid, axis=1).max())
+    if spread > p["auto_agreement_m"]:
+        return None
+    details = {"selection": "spline and rigid_ls agree", "spread_m": round(spread, 6)}
+    return GapOutcome(gap, 0.5 * (spline + rigid), ORIGIN_COMBINED, "combined", None, details)
 
 
 def _fill_edge(ctx: FillContext, gap: Gap) -> GapOutcome:

@@ -25,7 +25,7 @@ DEFAULT_PARAMETERS: dict[str, Any] = {
     "rigid_max_distance_std_m": 0.03,
     "rigid_ls_max_neighbours": 6,
     "rigid_carry": "hermite",
-    "rigid_slope_frames": 3,
+    "rigid_slope_frames": 1,
     "rigid_slope_decay_s": 0.6,
     "rigid_max_gap_s": None,
     # Gaps touching a trial end: only rigid fills, short, from tight neighbours.
@@ -43,6 +43,7 @@ DEFAULT_PARAMETERS: dict[str, Any] = {
     "auto_short_gap_s": 0.05,
     "auto_long_gap_s": 0.2,
     "auto_spline_max_gap_s": 0.5,
+    "auto_agreement_m": 0.002,
     "auto_validation_windows": 2,
     "auto_pca_window_s": 2.0,
     "auto_pca_max_predictors": 16,

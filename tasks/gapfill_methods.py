@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from schemas.conventions import (
+    ORIGIN_COMBINED,
     ORIGIN_LINEAR,
     ORIGIN_MISSING,
     ORIGIN_PCA,
@@ -15,6 +16,7 @@ from schemas.conventions import (
 from tasks.gapfill_context import FillContext, GapOutcome
 from tasks.gapfill_gaps import Gap
 from tasks.gapfill_interp import linear_fill, spline_fill
+from tasks.gapfill_local_pca import local_pca_fill
 from tasks.gapfill_pca import PcaSettings, pca_fill
 from tasks.gapfill_rigid import RigidSettings, choose_triplet, rigid_fill, usable_neighbours
 
@@ -189,3 +191,27 @@ def run_pca(ctx: FillContext, gap: Gap, settings: PcaSettings) -> GapOutcome:
     if values is None:
         return unfilled(gap, "pca", "no marker measured throughout the gap, or too few training frames")
     return GapOutcome(gap, values, ORIGIN_PCA, "pca")
+
+
+def fill_rigid_pca(ctx: FillContext, gap: Gap, settings: PcaSettings) -> GapOutcome:
+    """PCA of local coordinates in the rigid neighbours' frame (``gapfill_local_pca``).
+
+    Interior gaps only; it combines two methods, so its samples carry the combined
+    origin code.
+    """
+    candidates = _rigid_candidates(ctx, gap, "rigid_pca")
+    if isinstance(candidates, GapOutcome):
+        return candidates
+    if not gap.is_interior:
+        return unfilled(gap, "rigid_pca", REASON_EDGE_INTERPOLATION)
+    neighbours = candidates[: ctx.parameters["rigid_ls_max_neighbours"]]
+    weights = rigidity_weights(ctx, gap.marker, neighbours)
+    nearness = ctx.rigidity.distance_mean[gap.marker]
+    values = local_pca_fill(
+        ctx.positions, ctx.measured, gap, neighbours, weights, settings, nearness
+    )
+    if values is None:
+        return unfilled(gap, "rigid_pca", "too few training frames in the local frame")
+    return GapOutcome(
+        gap, values, ORIGIN_COMBINED, "rigid_pca", details={"neighbours": neighbours.tolist()}
+    )

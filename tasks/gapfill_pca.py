@@ -110,9 +110,12 @@ def _project_rows(
     weights = _marker_weights(train, settings)
     column_weights = np.repeat(weights, 3)
     weighted = (train - mean).reshape(train.shape[0], -1) * column_weights
-    _, singular, vt = np.linalg.svd(weighted, full_matrices=False)
-    kept = _components_kept(singular, settings.variance_kept, train.shape[0])
-    basis = vt[:kept].T
+    # Eigenvectors of the small column covariance are the principal axes, at a
+    # fraction of the cost of an SVD of the tall training matrix.
+    variances, axes = np.linalg.eigh(weighted.T @ weighted)
+    variances, axes = np.clip(variances[::-1], 0.0, None), axes[:, ::-1]
+    kept = _components_kept(np.sqrt(variances), settings.variance_kept, train.shape[0])
+    basis = axes[:, :kept]
     query = (window[rows] - mean).reshape(rows.size, -1) * column_weights
     query[:, :3] = 0.0  # the marker is unknown here: its mean is the neutral value
     rebuilt = (query @ basis) @ basis.T

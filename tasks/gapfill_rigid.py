@@ -113,26 +113,33 @@ def choose_triplet(
     ``min_triangle_height`` metres (their frame would be ill-defined). None when no
     triplet qualifies.
     """
+    pool = candidates[:pool_size]
+    if pool.size < 3:
+        return None
+    trios = np.array(list(combinations(range(pool.size), 3)))
+    a, b, c = (pool[trios[:, k]] for k in range(3))
     spread = rigidity.distance_std
-    best: tuple[float, tuple[int, int, int]] | None = None
-    for trio in combinations(candidates[:pool_size].tolist(), 3):
-        if _triangle_height(rigidity.distance_mean, trio) < min_triangle_height:
-            continue
-        pairs = [(marker, n) for n in trio] + list(combinations(trio, 2))
-        score = float(sum(spread[a, b] for a, b in pairs))
-        if np.isfinite(score) and (best is None or score < best[0]):
-            best = (score, trio)
-    return None if best is None else best[1]
+    score = (
+        spread[marker, a] + spread[marker, b] + spread[marker, c]
+        + spread[a, b] + spread[b, c] + spread[a, c]
+    )
+    mean = rigidity.distance_mean
+    height = _triangle_heights(mean[a, b], mean[b, c], mean[a, c])
+    score = np.where((height >= min_triangle_height) & np.isfinite(score), score, np.inf)
+    best = int(np.argmin(score))
+    if not np.isfinite(score[best]):
+        return None
+    return int(a[best]), int(b[best]), int(c[best])
 
 
-def _triangle_height(distance_mean: np.ndarray, trio: tuple[int, int, int]) -> float:
-    a, b, c = trio
-    sides = np.array([distance_mean[a, b], distance_mean[b, c], distance_mean[a, c]])
-    if not np.isfinite(sides).all():
-        return 0.0
-    half = sides.sum() / 2.0
-    area_sq = half * np.prod(half - sides)
-    return float(2.0 * np.sqrt(max(area_sq, 0.0)) / sides.max())
+def _triangle_heights(ab: np.ndarray, bc: np.ndarray, ac: np.ndarray) -> np.ndarray:
+    """Smallest height (metres) of triangles given their side lengths (Heron)."""
+    sides = np.stack([ab, bc, ac], axis=1)
+    half = sides.sum(axis=1) / 2.0
+    area_sq = half * np.prod(half[:, None] - sides, axis=1)
+    with np.errstate(invalid="ignore"):
+        heights = 2.0 * np.sqrt(np.clip(area_sq, 0.0, None)) / sides.max(axis=1)
+    return np.nan_to_num(heights, nan=0.0)
 
 
 def triad_frames(neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -227,7 +234,7 @@ class RigidSettings:
 
     frame_kind: str = "kabsch"
     carry: str = "hermite"
-    slope_frames: int = 3
+    slope_frames: int = 1
     slope_decay_frames: float = np.inf
 
 

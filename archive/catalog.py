@@ -2,7 +2,7 @@
 
 Files under the archive root::
 
-    catalog.parquet                 one row per original: archived (``captures``) or quarantined
+    catalog.parquet                 one row per original: archived, quarantined or failed
     catalog/derived.parquet         one row per derived version of a capture
     catalog/sessions.parquet        sessions (a loose C3D is a session of one capture)
     catalog/performers.parquet      performers, with session and capture counts
@@ -265,16 +265,17 @@ def _reason(report: dict[str, Any]) -> str | None:
     return "; ".join(messages)[:2000] or None
 
 
-def quarantine_row(folder: Path) -> dict[str, Any]:
-    """The captures row of one ``quarantine/<sha256>/`` folder."""
+def quarantine_row(folder: Path, status: str = "quarantined") -> dict[str, Any]:
+    """The captures row of one ``quarantine/<sha256>/`` folder (or, with status
+    ``failed``, of a ``failed/<sha256>/`` one: kept for the next ingest to retry)."""
     report = _read_json(folder / "report.json")
     originals = sorted(p.name for p in folder.iterdir() if p.is_file() and p.name != "report.json")
     n_files, n_bytes = _tree_size(folder)
     row = dict.fromkeys(SCHEMAS["captures"].names)
     row.update({
         "sha256": folder.name,
-        "status": "quarantined",
-        "location": f"quarantine/{folder.name}",
+        "status": status,
+        "location": f"{folder.parent.name}/{folder.name}",
         "original_file": originals[0] if originals else None,
         "source_path": _text(report.get("path")),
         "validation_status": _text(report.get("status")),
@@ -385,9 +386,10 @@ def _scan(root: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
             row, rows = capture_rows(package)
             captures.append(row)
             derived.extend(rows)
-    for folder in sorted((root / "quarantine").iterdir()) if (root / "quarantine").is_dir() else []:
-        if folder.is_dir():
-            captures.append(quarantine_row(folder))
+    for kind, status in (("quarantine", "quarantined"), ("failed", "failed")):
+        for folder in sorted((root / kind).iterdir()) if (root / kind).is_dir() else []:
+            if folder.is_dir():
+                captures.append(quarantine_row(folder, status))
     return captures, derived
 
 
@@ -458,19 +460,28 @@ def record_capture(root: str | Path, capture_id: str) -> None:
     if not package.is_dir():
         raise FileNotFoundError(f"no archived capture {package.name} under {root}")
     row, derived = capture_rows(package)
-    _update(root, lambda r: r["capture_id"] == package.name or r["sha256"] == row["sha256"], [row], derived,
+    # A row of the same content elsewhere (failed/, retried and now archived) goes too.
+    _update(root, lambda r: r["capture_id"] == package.name or (row["sha256"] is not None and r["sha256"] == row["sha256"]), [row], derived,
             lambda r: r["capture_id"] == package.name)
 
 
-def record_quarantine(root: str | Path, sha256: str) -> None:
-    """Update the catalog for ``quarantine/<sha256>`` after a refused original is filed."""
+def record_quarantine(root: str | Path, sha256: str, *, failed: bool = False) -> None:
+    """Update the catalog for ``quarantine/<sha256>`` after a refused original is filed
+    (with ``failed``: for ``failed/<sha256>``, an original whose processing broke)."""
     root = Path(root).resolve()
-    folder = contained_path(root / "quarantine", safe_component(sha256))
+    kind, status = ("failed", "failed") if failed else ("quarantine", "quarantined")
+    folder = contained_path(root / kind, safe_component(sha256))
     if not folder.is_dir():
-        raise FileNotFoundError(f"no quarantined original {folder.name} under {root}")
-    row = quarantine_row(folder)
-    _update(root, lambda r: r["status"] == "quarantined" and r["sha256"] == row["sha256"], [row], [],
-            lambda r: False)
+        raise FileNotFoundError(f"no {status} original {folder.name} under {root}")
+    row = quarantine_row(folder, status)
+    _update(root, lambda r: r["location"] == row["location"], [row], [], lambda r: False)
+
+
+def forget_location(root: str | Path, location: str) -> None:
+    """Drop the row of a location that no longer exists (e.g. ``failed/<sha256>``
+    cleared after a successful retry)."""
+    root = Path(root).resolve()
+    _update(root, lambda r: r["location"] == location, [], [], lambda r: False)
 
 
 def record_audit(root: str | Path, audit: dict[str, Any]) -> Path:

@@ -3,7 +3,8 @@
 A bag is checked with ``bagit`` (every payload and tag file against its manifest);
 when it fails, each file is diagnosed on its own so the report names it: ``changed``
 (hash differs), ``missing`` (listed, not on disk) or ``extra`` (on disk, not listed).
-A quarantined original is checked against the sha256 its folder is named after.
+A quarantined (or failed, awaiting retry) original is checked against the sha256 its
+folder is named after.
 Packages the catalog lists but the disk lacks are ``missing`` too. The audit (when,
 what was checked, what failed) is filed in the catalog.
 """
@@ -205,7 +206,8 @@ def _catalogued(root: Path) -> dict[str, str | None]:
 
 
 def verify_archive(root: str | Path, *, processes: int = 1, record: bool = True) -> FixityReport:
-    """Re-hash every bag under ``captures/`` and every original under ``quarantine/``.
+    """Re-hash every bag under ``captures/`` and every original kept under
+    ``quarantine/`` and ``failed/``.
 
     Each item is checked under the archive's shared lock (writers wait for one item at
     most, never for the whole audit). With ``record`` the audit is filed in the catalog
@@ -218,7 +220,7 @@ def verify_archive(root: str | Path, *, processes: int = 1, record: bool = True)
     clock = time.perf_counter()
     report = FixityReport(audit_id=f"{started:%Y%m%dT%H%M%S.%fZ}-{uuid.uuid4().hex[:6]}", started_utc=_iso(started))
     catalogued = _catalogued(root)
-    for kind in ("captures", "quarantine"):
+    for kind in ("captures", "quarantine", "failed"):
         folder = root / kind
         for item in sorted(folder.iterdir()) if folder.is_dir() else []:
             location = f"{kind}/{item.name}"

@@ -226,3 +226,25 @@ def test_the_lock_is_reentrant_and_refuses_an_upgrade(tmp_path):
     with archive_lock(tmp_path, shared=True), pytest.raises(RuntimeError, match="upgrade"):
         with archive_lock(tmp_path):
             pass
+
+
+def test_a_failed_original_is_listed_until_its_retry_is_archived(tmp_path):
+    from archive.store import ArchiveStore
+
+    root = tmp_path / "arch"
+    store = ArchiveStore(root)
+    content = b"retried capture" * 20
+    source = tmp_path / "in-retry" / "retry.c3d"
+    source.parent.mkdir()
+    source.write_bytes(content)
+    folder = store.quarantine_staged(store.stage_original(source), {"status": "error", "errors": ["internal"]},
+                                     failed=True)
+    catalog.record_quarantine(root, folder.name, failed=True)
+    _, rows = query(root, "SELECT status, location FROM captures")
+    assert rows == [("failed", f"failed/{folder.name}")]
+    store.clear_failed(folder.name)
+    package = archive_capture(root, "retry", content=content)
+    catalog.record_capture(root, package.name)
+    _, rows = query(root, "SELECT status, capture_id FROM captures")
+    assert rows == [("archived", package.name)]
+    assert catalog.load(root)["captures"].equals(catalog.build(root)["captures"])

@@ -132,3 +132,17 @@ def test_a_real_c3d_is_bagged_and_its_corruption_named(tmp_path, shared_c3d):
     flip_byte(package / "data" / "original" / staged.original.name, offset=4096)
     report = verify_archive(root, record=False)
     assert named(report) == {f"captures/{package.name}/data/original/{staged.original.name}"}
+
+
+def test_originals_kept_for_a_retry_are_checked_too(tmp_path):
+    root = tmp_path / "arch"
+    store = ArchiveStore(root)
+    source = tmp_path / "retry.c3d"
+    source.write_bytes(b"processing broke on this one" * 5)
+    staged = store.stage_original(source)
+    folder = store.quarantine_staged(staged, {"status": "error", "errors": ["internal"]}, failed=True)
+    assert folder.parent.name == "failed"
+    assert verify_archive(root, record=False).checked == [f"failed/{folder.name}"]
+    flip_byte(folder / "retry.c3d")
+    report = verify_archive(root, record=False)
+    assert [(p.path, p.problem) for p in report.problems] == [(f"failed/{folder.name}/retry.c3d", "changed")]

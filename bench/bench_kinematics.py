@@ -5,7 +5,7 @@
 Generates a dense72 session in memory (static trial and one dynamic trial, with the
 generator's occlusion), then times ``calibrate_skeleton`` on the static trial and
 ``solve_motion`` on the dynamic one. The machine is shared and noisy, so each is also
-given as a ratio to two baselines timed in the same run on the same data:
+given as a ratio to two baselines (times are CPU seconds of the process) timed in the same run on the same data:
 ``evaluate_markerset`` (the definition's formulas alone, once over the trial) and the
 reference ``schemas.motion.forward_kinematics`` of the solved result. BLAS threads are
 limited to one before numpy loads, so everything runs on one core.
@@ -37,11 +37,13 @@ from tasks.skeleton import calibrate_skeleton  # noqa: E402
 
 
 def median_seconds(fn, repeat: int) -> float:
+    """Median CPU seconds of this process: on a shared, loaded machine the wall clock
+    mostly measures the neighbours, and the work here is single-threaded."""
     times = []
     for _ in range(repeat):
-        t = time.perf_counter()
+        t = time.process_time()
         fn()
-        times.append(time.perf_counter() - t)
+        times.append(time.process_time() - t)
     return statistics.median(times)
 
 

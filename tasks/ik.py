@@ -43,6 +43,7 @@ from tasks.kinematics import (
     fit_rotation,
     matrices_to_quaternions,
     relative_rotations,
+    rows_times,
 )
 from tasks.skeleton import (
     ALGORITHM_VERSION as SKELETON_VERSION,
@@ -187,6 +188,7 @@ def solve_motion(
     markerset: MarkerSet | None = None,
     prefer_clusters: bool = True,
     exact_bones: bool = False,
+    refine_sweeps: int = 0,
 ) -> MotionResult:
     """Solve one trial's skeleton motion.
 
@@ -198,7 +200,10 @@ def solve_motion(
     rotation from their rigid fit rather than the formula (less noise, same axes).
     ``exact_bones``: after the fit, turn each single-bone segment so its child lies
     exactly on the child's measured or solved direction (closer joint centres, larger
-    marker residuals on skin markers).
+    marker residuals on skin markers). ``refine_sweeps``: rounds of block coordinate
+    descent on the marker residual (each joint's rotation re-fitted to every marker of
+    its subtree); each round costs about as much as the rest of the solve and lowers
+    the marker error on real captures by a tenth or so (see ``bench/results_kinematics.md``).
 
     Every field of ``MotionResult`` is filled. ``parameters`` adds: the stage versions
     and options, ``hip_displacement_vectors`` and ``shoulder_displacement_vectors``
@@ -294,6 +299,9 @@ def solve_motion(
         )
         # Order matters: a limb's middle and root targets are set while its socket
         # joint (an ancestor) is solved, before the loop reaches them.
+
+    for _ in range(refine_sweeps):
+        _refine_subtrees(calibration, world_p, world_r, markers, target_p, children)
 
     local_r = relative_rotations(world_r, sk.parents)
     quaternions = matrices_to_quaternions(local_r)
@@ -429,6 +437,67 @@ def _segment_rotation(
         if len(bones) == 1 and bones[0] not in sockets:
             rot = aim_segment(rot, sk.offsets[bones[0]], target_p[:, bones[0]] - joint_p)
     return rot
+
+
+def _descendants(children: list[list[int]]) -> list[list[int]]:
+    out: list[list[int]] = [[] for _ in children]
+    for j in reversed(range(len(children))):
+        for c in children[j]:
+            out[j] += [c, *out[c]]
+    return out
+
+
+def _refine_subtrees(
+    calibration: SkeletonCalibration,
+    world_p: np.ndarray,
+    world_r: np.ndarray,
+    markers: np.ndarray,
+    target_p: np.ndarray,
+    children: list[list[int]],
+) -> None:
+    """One sweep of block coordinate descent on the marker fit, in place.
+
+    For each joint below the root, in tree order, the rotation about the joint that
+    best carries every marker of its subtree (as the skeleton now predicts them) onto
+    the measured ones, with its children's targets and its current rotation as weaker
+    terms, is applied to the joint's segment and everything below it. Offsets (bone
+    lengths) and socket translations are untouched.
+    """
+    below = _descendants(children)
+    n_frames = world_p.shape[0]
+    usable = np.isfinite(calibration.marker_local).all(axis=1)
+    carried = predicted_markers(calibration, world_p, world_r)
+    for j in range(1, len(children)):
+        subtree = np.array([j, *below[j]])
+        members = np.flatnonzero(np.isin(calibration.marker_joint, subtree) & usable)
+        if not len(members):
+            continue
+        pivot = world_p[:, j].copy()
+        rot = world_r[:, j]
+        # Row vectors times R give coordinates in joint j's frame.
+        local = [rows_times(carried[:, members] - pivot[:, None, :], rot)]
+        world = [markers[:, members] - pivot[:, None, :]]
+        weights = [np.ones((n_frames, len(members)))]
+        kids = children[j]
+        if kids:
+            local.append(rows_times(world_p[:, kids] - pivot[:, None, :], rot))
+            world.append(target_p[:, kids] - pivot[:, None, :])
+            weights.append(np.full((n_frames, len(kids)), CHILD_WEIGHT))
+        local.append(np.broadcast_to(np.eye(3) * FRAME_PRIOR_LENGTH, (n_frames, 3, 3)))
+        world.append(np.swapaxes(rot, 1, 2) * FRAME_PRIOR_LENGTH)
+        weights.append(np.full((n_frames, 3), FRAME_PRIOR_WEIGHT))
+        new_r = fit_rotation(np.concatenate(local, axis=1), np.concatenate(world, axis=1), np.concatenate(weights, axis=1))
+        ok = np.isfinite(new_r).all(axis=(1, 2)) & np.isfinite(rot).all(axis=(1, 2))
+        safe_rot = np.where(ok[:, None, None], rot, np.eye(3))
+        delta = np.where(ok[:, None, None], new_r @ np.swapaxes(safe_rot, 1, 2), np.eye(3))
+        delta_t = np.swapaxes(delta, 1, 2)
+        # R_new = delta @ R_old, i.e. the rows of R_new^T are the rows of R_old^T times delta^T.
+        old_t = np.swapaxes(world_r[:, subtree], 2, 3).reshape(n_frames, -1, 3)
+        world_r[:, subtree] = np.swapaxes(rows_times(old_t, delta_t).reshape(n_frames, len(subtree), 3, 3), 2, 3)
+        lower = subtree[1:]
+        if len(lower):
+            world_p[:, lower] = pivot[:, None, :] + rows_times(world_p[:, lower] - pivot[:, None, :], delta_t)
+        carried[:, members] = pivot[:, None, :] + rows_times(carried[:, members] - pivot[:, None, :], delta_t)
 
 
 def _socket_vectors(

@@ -176,6 +176,27 @@ def quaternions_to_matrices(quaternions: np.ndarray) -> np.ndarray:
     return out.reshape(*q.shape[:-1], 3, 3)
 
 
+def rows_times(vectors: np.ndarray, matrices: np.ndarray) -> np.ndarray:
+    """``vectors @ matrices`` per frame: vectors ``(F, K, 3)`` as rows, matrices
+    ``(F, 3, 3)``; ``(F, K, 3)``. Written out because numpy's stacked ``matmul`` on 3 x 3
+    blocks is several times slower than nine multiply-adds over whole arrays."""
+    v0, v1, v2 = vectors[..., 0], vectors[..., 1], vectors[..., 2]
+    m = matrices[:, None, :, :]
+    return np.stack([v0 * m[..., 0, k] + v1 * m[..., 1, k] + v2 * m[..., 2, k] for k in range(3)], axis=-1)
+
+
+def weighted_cross_covariance(world: np.ndarray, local: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """``sum_k w_k world_k local_k^T`` per frame, ``(F, 3, 3)``; world, local ``(F, K, 3)``
+    (local may also be ``(K, 3)``), weights ``(F, K)``, all finite."""
+    wb = world * weights[..., None]
+    local = np.broadcast_to(local, world.shape)
+    out = np.empty((world.shape[0], 3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[:, i, j] = np.sum(wb[..., i] * local[..., j], axis=1)
+    return out
+
+
 def _cofactor(m: np.ndarray) -> np.ndarray:
     """Cofactor matrices ``(F, 3, 3)`` (``det(m) * inv(m).T``), element by element."""
     a, b, c = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
@@ -263,7 +284,7 @@ def rigid_fit(
     world_mean = np.matmul(w[:, None, :], x)[:, 0] / safe[:, None]
     a = local[None, :, :] - local_mean[:, None, :]
     b = x - world_mean[:, None, :]
-    cov = np.matmul(np.swapaxes(b * w[..., None], 1, 2), a)
+    cov = weighted_cross_covariance(b, a, w)
     rot = nearest_rotation(cov)
     t = world_mean - np.matmul(rot, local_mean[..., None])[..., 0]
     bad = (w > 0).sum(axis=1) < 3
@@ -285,7 +306,7 @@ def fit_rotation(local: np.ndarray, world: np.ndarray, weights: np.ndarray) -> n
     w = np.where(ok, weights, 0.0)
     a = np.where(ok[..., None], local, 0.0)
     b = np.where(ok[..., None], world, 0.0)
-    return nearest_rotation(np.matmul(np.swapaxes(b * w[..., None], 1, 2), a))
+    return nearest_rotation(weighted_cross_covariance(b, a, w))
 
 
 def swing_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:

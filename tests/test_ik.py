@@ -239,3 +239,21 @@ def test_cmu_trial_as_its_own_reference(shared_c3d):
     # Measured 15 mm RMS on this acrobatic trial.
     assert np.sqrt(np.nanmean(result.marker_rms**2)) < 0.018
     assert np.nanmax(result.bone_length_deviation) < 1e-9
+
+
+def test_refinement_sweeps_lower_the_marker_error_and_keep_the_bones(shared_c3d):
+    capture = read_c3d(shared_c3d / "cmu" / "cmu_85_02.c3d")
+    ms = load_markerset("cmu41")
+    calibration = calibrate_skeleton(np.asarray(capture.positions), capture.labels, ms)
+    plain = solve_motion(np.asarray(capture.positions), capture.labels, calibration, rate=capture.rate)
+    refined = solve_motion(
+        np.asarray(capture.positions), capture.labels, calibration, rate=capture.rate, refine_sweeps=2
+    )
+    rms = [float(np.sqrt(np.nanmean(r.marker_rms**2))) for r in (plain, refined)]
+    assert rms[1] < rms[0] - 0.001  # measured 15.0 -> 13.3 mm
+    assert np.nanmax(refined.bone_length_deviation) < 1e-9
+    np.testing.assert_allclose(refined.hip_displacement, plain.hip_displacement, atol=1e-9)
+    world, _ = forward_kinematics(
+        refined.skeleton.parents, refined.root_translation, refined.local_rotations, refined.local_translations
+    )
+    np.testing.assert_allclose(world, refined.world_positions, atol=1e-12)

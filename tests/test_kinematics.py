@@ -22,8 +22,10 @@ from tasks.kinematics import (
     quaternions_to_matrices,
     relative_rotations,
     rigid_fit,
+    rows_times,
     swing_rotation,
     unwrap_euler,
+    weighted_cross_covariance,
 )
 
 ORDERS = ["XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX"]
@@ -230,3 +232,15 @@ def test_rigid_fit_with_exactly_three_points():
     r_fit, t_fit = rigid_fit(local, world, np.ones((100, 3)))
     np.testing.assert_allclose(r_fit, rot, atol=1e-10)
     np.testing.assert_allclose(t_fit, t, atol=1e-10)
+
+
+def test_written_out_products_match_numpy():
+    rng = np.random.default_rng(19)
+    v = rng.normal(size=(40, 7, 3))
+    m = rng.normal(size=(40, 3, 3))
+    np.testing.assert_allclose(rows_times(v, m), v @ m, atol=1e-12)
+    a = rng.normal(size=(40, 7, 3))
+    w = rng.uniform(size=(40, 7))
+    np.testing.assert_allclose(
+        weighted_cross_covariance(v, a, w), np.einsum("fk,fki,fkj->fij", w, v, a), atol=1e-12
+    )

@@ -107,6 +107,8 @@ def unwrap_euler(angles_rad: np.ndarray) -> np.ndarray:
     """Angles ``(n_frames, ..., 3)`` made continuous over frames (axis 0): e1 and e3
     unwrapped by whole turns; NaN frames are skipped and stay NaN."""
     out = np.array(angles_rad, dtype=np.float64, copy=True)
+    if out.shape[0] < 2:
+        return out
     flat = out.reshape(out.shape[0], -1, 3)
     for col in range(flat.shape[1]):
         for e in (0, 2):

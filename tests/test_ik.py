@@ -257,3 +257,12 @@ def test_refinement_sweeps_lower_the_marker_error_and_keep_the_bones(shared_c3d)
         refined.skeleton.parents, refined.root_translation, refined.local_rotations, refined.local_translations
     )
     np.testing.assert_allclose(world, refined.world_positions, atol=1e-12)
+
+
+def test_empty_and_markerless_trials_give_well_formed_results(dense_clean):
+    calibration, dynamic, _ = dense_clean
+    empty = solve_motion(dynamic.markers_measured[:0], dynamic.labels, calibration, rate=120.0)
+    assert empty.n_frames == 0 and empty.euler_deg.shape == (0, calibration.skeleton.n_joints, 3)
+    blank = solve_motion(np.full_like(dynamic.markers_measured[:5], np.nan), dynamic.labels, calibration, rate=120.0)
+    assert (blank.joint_origin == ORIGIN_MISSING).all()
+    assert np.isnan(blank.world_positions).all() and np.isnan(blank.marker_rms).all()

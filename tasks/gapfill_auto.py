@@ -1,12 +1,18 @@
 """The combined filler: per gap, the method that does best on the marker's own data.
 
-For an interior gap every applicable method is tried twice over: on the real gap, and
-on artificial gaps of the same length cut from the same marker's measured frames just
-before and just after it, with the same neighbours withheld that are missing during the
-real gap. The artificial gaps have a known answer, so each method gets an expected error
-for this marker, this gap length and this stretch of motion. The best method is used,
-or an inverse-variance blend of those close to the best; the gap is left missing when
-the best expected error is above ``auto_max_expected_error_m`` or no method applies.
+Flicker (gaps up to ``auto_short_gap_s``) is bridged in bulk by a cubic through two
+samples either side; those fills then count as measured when the longer gaps choose
+their neighbours. For a longer gap the candidates are the spline (up to
+``auto_spline_max_gap_s``) and the rigid fit, and from ``auto_long_gap_s`` on also the
+rigid fit over four neighbours, the PCA in the rigid neighbours' frame, and the plain
+PCA where no rigid fit applies. A short gap where the spline and the rigid fit agree
+within ``auto_agreement_m`` takes their mean. Otherwise each candidate also fills
+artificial gaps of the same length cut from the same marker's measured frames just
+before and just after the real gap, with the same neighbours withheld that are missing
+during it. Those have a known answer, so each candidate gets an expected error for this
+marker, this gap length and this stretch of motion. The best is used, or an
+inverse-variance blend of those close to the best; the gap is left missing when the
+best expected error is above ``auto_max_expected_error_m`` or nothing applies.
 A gap at a trial end cannot be validated this way (there is no far edge to join); it
 is filled only by the rigid fit from tight neighbours, under the edge limits.
 """
@@ -23,7 +29,6 @@ from tasks.gapfill_gaps import Gap
 from tasks.gapfill_interp import hermite_fill, short_gap_cubic
 from tasks.gapfill_methods import (
     REASON_NEVER_MEASURED,
-    fill_rigid3,
     fill_rigid_ls,
     fill_rigid_pca,
     pca_settings,
@@ -67,10 +72,25 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
         chosen["spline"] = fast_spline
     chosen["rigid_ls"] = fill_rigid_ls
     if gap.length >= ctx.seconds_to_frames(p["auto_long_gap_s"]):
-        chosen.update(
-            {"rigid3": fill_rigid3, "rigid_ls4": rigid_ls_few, "pca": local_pca, "rigid_pca": rigid_pca}
-        )
+        chosen.update({"rigid_ls4": rigid_ls_few, "rigid_pca": rigid_pca, "pca": local_pca})
     return chosen
+
+
+def applicable(ctx: FillContext, gap: Gap) -> dict[str, GapOutcome]:
+    """Each candidate's fill of the real gap, keeping those that gave finite values.
+
+    The plain PCA is a fallback: where the rigid fits apply, the PCA in their local
+    frame (``rigid_pca``) carries the same information with the cluster's motion
+    removed, and does better.
+    """
+    outcomes: dict[str, GapOutcome] = {}
+    for name, fill in candidates(ctx, gap).items():
+        if name == "pca" and "rigid_ls" in outcomes:
+            continue
+        outcome = fill(ctx, gap)
+        if outcome.values is not None and np.isfinite(outcome.values).all():
+            outcomes[name] = outcome
+    return outcomes
 
 
 def fill_auto_trial(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
@@ -105,12 +125,7 @@ def fill_auto(ctx: FillContext, gap: Gap) -> GapOutcome:
         return unfilled(gap, "auto", REASON_NEVER_MEASURED)
     if not gap.is_interior:
         return _fill_edge(ctx, gap)
-    outcomes = {name: fill(ctx, gap) for name, fill in candidates(ctx, gap).items()}
-    outcomes = {
-        name: o
-        for name, o in outcomes.items()
-        if o.values is not None and np.isfinite(o.values).all()
-    }
+    outcomes = applicable(ctx, gap)
     if not outcomes:
         return unfilled(gap, "auto", "no method applies to this gap")
     agreed = _agreed_blend(ctx, gap, outcomes)
@@ -162,7 +177,7 @@ def _decide(
     if not expected:
         # No artificial gap fits (the marker is rarely measured): a fixed order, most
         # constrained method first.
-        name = next(n for n in ("rigid_ls", "rigid3", "pca", "rigid_ls4", "spline") if n in outcomes)
+        name = next(n for n in ("rigid_ls", "rigid_pca", "pca", "rigid_ls4", "spline") if n in outcomes)
         chosen = outcomes[name]
         chosen.details["selection"] = "rule: no validation window"
         return _named(chosen, name)

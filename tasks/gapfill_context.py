@@ -37,6 +37,7 @@ DEFAULT_PARAMETERS: dict[str, Any] = {
     "pca_distance_scale": 0.2,
     "pca_window_s": None,
     "pca_join_edges": True,
+    "pca_solve_missing": True,
     "pca_max_gap_s": None,
     # Combined filler.
     "auto_max_expected_error_m": 0.1,

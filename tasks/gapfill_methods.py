@@ -167,6 +167,7 @@ def pca_settings(
         window_frames=window,
         join_edges=p["pca_join_edges"],
         max_predictors=max_predictors,
+        solve_missing=p["pca_solve_missing"],
     )
 
 

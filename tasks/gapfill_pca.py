@@ -32,7 +32,10 @@ class PcaSettings:
     distance); ``window_frames``: frames either side of the gap used for training
     (None: the whole trial); ``join_edges``: fade the estimate's miss at the gap's
     measured edges across the gap so the path has no step; ``max_predictors``: keep
-    only that many predictors, nearest first (None: all), to bound the cost."""
+    only that many predictors, nearest first (None: all), to bound the cost;
+    ``solve_missing``: solve for the marker's coordinates that bring the frame closest
+    to the retained subspace, rather than reading them off one projection (which
+    shrinks them towards the mean)."""
 
     variance_kept: float = 0.99999
     target_weight: float = 0.02
@@ -40,6 +43,7 @@ class PcaSettings:
     window_frames: int | None = None
     join_edges: bool = True
     max_predictors: int | None = None
+    solve_missing: bool = True
 
 
 def pca_fill(
@@ -118,8 +122,15 @@ def _project_rows(
     basis = axes[:, :kept]
     query = (window[rows] - mean).reshape(rows.size, -1) * column_weights
     query[:, :3] = 0.0  # the marker is unknown here: its mean is the neutral value
-    rebuilt = (query @ basis) @ basis.T
-    return rebuilt[:, :3] / column_weights[:3] + mean[0]
+    scores = query @ basis
+    estimate = scores @ basis[:3].T
+    if settings.solve_missing:
+        # The marker's coordinates that put the whole frame closest to the retained
+        # subspace: the one-step projection above, undone of its shrinkage.
+        target_rows = basis[:3]
+        shrink = np.eye(3) - target_rows @ target_rows.T + 1e-12 * np.eye(3)
+        estimate = np.linalg.solve(shrink, estimate.T).T
+    return estimate / column_weights[:3] + mean[0]
 
 
 def _marker_weights(train: np.ndarray, settings: PcaSettings) -> np.ndarray:

@@ -11,12 +11,15 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from schemas.conventions import (
+    ORIGIN_COMBINED,
     ORIGIN_LINEAR,
     ORIGIN_MEASURED,
     ORIGIN_MISSING,
     ORIGIN_NAMES,
+    ORIGIN_PCA,
     ORIGIN_RIGID3,
     ORIGIN_RIGID_LS,
+    ORIGIN_SPLINE,
 )
 from tasks.gapfill import ALGORITHM_VERSION, METHODS, fill_gaps, fill_gaps_with_report
 from tasks.gapfill_gaps import find_gaps
@@ -270,3 +273,64 @@ def test_rotation_helper_is_a_proper_rotation() -> None:
     rotations, _ = smooth_rigid_motion(rng, 10)
     assert isinstance(rotations, Rotation)
     np.testing.assert_allclose(np.linalg.det(rotations.as_matrix()), 1.0)
+
+
+def test_pca_recovers_a_marker_that_is_a_combination_of_others() -> None:
+    rng = np.random.default_rng(15)
+    body = two_segment_body(rng, 400)
+    midpoint = 0.5 * (body[:, 0] + body[:, 6])  # correlated with both segments, exactly
+    positions = np.concatenate([body, midpoint[:, None, :]], axis=1)
+    holed = positions.copy()
+    holed[150:250, 10] = np.nan
+    filled, origin = fill_gaps(holed, rate=RATE_HZ, method="pca")
+    linear, _ = fill_gaps(holed, rate=RATE_HZ, method="linear", linear_max_gap_s=None)
+    assert (origin[150:250, 10] == ORIGIN_PCA).all()
+    error = np.linalg.norm(filled[150:250, 10] - positions[150:250, 10], axis=1)
+    linear_error = np.linalg.norm(linear[150:250, 10] - positions[150:250, 10], axis=1)
+    assert error.mean() < 0.01 and error.mean() < 0.1 * linear_error.mean()
+    # Keeping every component makes the linear relation exact.
+    exact, _ = fill_gaps(holed, rate=RATE_HZ, method="pca", pca_variance_kept=1.0 - 1e-9)
+    assert np.linalg.norm(exact[150:250, 10] - positions[150:250, 10], axis=1).max() < 3e-3
+
+
+def test_auto_fills_flicker_by_cubic_and_long_gaps_from_neighbours() -> None:
+    rng = np.random.default_rng(16)
+    positions, *_ = rigid_cluster(rng, 400, 6)
+    holed = positions.copy()
+    holed[100:102, 0] = np.nan  # flicker
+    holed[200:320, 1] = np.nan  # 1.2 s
+    filled, origin, report = fill_gaps_with_report(holed, rate=RATE_HZ, method="auto")
+    assert_contract(holed, filled, origin)
+    assert (origin[100:102, 0] == ORIGIN_SPLINE).all()
+    assert set(np.unique(origin[200:320, 1]).tolist()) <= {ORIGIN_RIGID_LS, ORIGIN_COMBINED}
+    np.testing.assert_allclose(filled[200:320, 1], positions[200:320, 1], atol=1e-6)
+    long_gap = next(g for g in report["gaps"] if g["marker"] == 1)
+    assert long_gap["method"] in {"rigid_ls", "rigid_pca", "combined"}
+
+
+def test_auto_leaves_a_gap_unfilled_when_no_method_can_be_trusted() -> None:
+    rng = np.random.default_rng(17)
+    positions, *_ = rigid_cluster(rng, 400, 6)
+    # Skin that slides a few millimetres at random: no method can be exact.
+    positions[:, 1] += np.cumsum(rng.normal(0.0, 5e-4, size=(400, 3)), axis=0)
+    holed = positions.copy()
+    holed[200:260, 1] = np.nan
+    filled, origin, report = fill_gaps_with_report(
+        holed, rate=RATE_HZ, method="auto", auto_max_expected_error_m=1e-4
+    )
+    assert (origin[200:260, 1] == ORIGIN_MISSING).all()
+    entry = report["gaps"][0]
+    assert entry["filled"] is False and entry["reason"].startswith("no method expected within")
+    assert entry["expected_error_m"]  # the evidence for refusing is in the record
+    assert_contract(holed, filled, origin)
+
+
+def test_auto_without_neighbours_falls_back_to_the_marker_s_own_path() -> None:
+    t = np.arange(300) / RATE_HZ
+    single = np.stack([np.sin(t), np.cos(t), 0.1 * t], axis=1)[:, None, :]
+    holed = single.copy()
+    holed[100:120] = np.nan
+    filled, origin, report = fill_gaps_with_report(holed, rate=RATE_HZ, method="auto")
+    assert (origin[100:120, 0] == ORIGIN_SPLINE).all()
+    np.testing.assert_allclose(filled[100:120, 0], single[100:120, 0], atol=1e-3)
+    assert report["gaps"][0]["method"] == "spline"

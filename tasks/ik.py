@@ -209,8 +209,8 @@ def solve_motion(
     and options, ``hip_displacement_vectors`` and ``shoulder_displacement_vectors``
     ``(F, 2, 3)`` metres (solved joint minus capsule point, lab frame),
     ``hip_reach_residual`` ``(F, 2)`` metres (the displacement the plain capsule-aimed
-    IK would report), ``hip_target_from_capsule`` ``(2,)`` the fraction of frames whose
-    target fell back to the capsule, ``euler_paper_gap_deg`` per joint, and
+    IK would report), ``hip_target_from_capsule`` ``(2,)`` the fraction of frames without
+    a thigh cluster, whose target is the set's own hip centre (the capsule point), ``euler_paper_gap_deg`` per joint, and
     ``markers_predicted`` the number of marker samples predicted from clusters.
     """
     if not 0.0 <= capsule_pull <= 1.0:
@@ -270,26 +270,26 @@ def solve_motion(
                 head = np.where(no_cluster[:, None], fallback, head)
                 target = head + capsule_pull * (capsule - head)
                 lengths = (sk.segment_lengths[r], sk.segment_lengths[m])
-                knee, hip, _ = aimed_chain(measured_p[:, r], measured_p[:, m], target, *lengths)
+                middle, end, _ = aimed_chain(measured_p[:, r], measured_p[:, m], target, *lengths)
                 # Without a cluster on the limb's upper segment the law-of-cosines IK
                 # takes the target (the capsule, or the set's own formula where that
                 # follows a marker on the joint, as an acromion marker does).
-                plain_knee, plain_hip, _ = two_bone_ik(measured_p[:, r], target, measured_p[:, m], *lengths)
-                knee = np.where(no_cluster[:, None], plain_knee, knee)
-                hip = np.where(no_cluster[:, None], plain_hip, hip)
+                plain_middle, plain_end, _ = two_bone_ik(measured_p[:, r], target, measured_p[:, m], *lengths)
+                middle = np.where(no_cluster[:, None], plain_middle, middle)
+                end = np.where(no_cluster[:, None], plain_end, end)
                 _, _, reach = two_bone_ik(measured_p[:, r], capsule, measured_p[:, m], *lengths)
                 capsules[:, j] = capsule
                 reach_residual[j] = reach
                 fallback_fraction[j] = float(no_cluster.mean()) if n_frames else 0.0
-                target_p[:, j] = hip
-                target_p[:, m] = knee
+                target_p[:, j] = end
+                target_p[:, m] = middle
                 target_p[:, r] = measured_p[:, r]
                 chain_markers = set(calibration.cluster_markers(j).tolist())
                 for name in (root_name, middle_name):
                     chain_markers |= set(calibration.joint_markers[index[name]])
                 for k in (j, m, r):
                     extra_deps[k] = chain_markers
-                local_t[:, j] = np.einsum("fji,fj->fi", parent_r, hip - world_p[:, parent])
+                local_t[:, j] = np.einsum("fji,fj->fi", parent_r, end - world_p[:, parent])
             else:
                 local_t[:, j] = sk.offsets[j]
             world_p[:, j] = world_p[:, parent] + np.einsum("fij,fj->fi", parent_r, local_t[:, j])

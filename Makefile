@@ -5,6 +5,7 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+VALIDATOR := tools/gltf-validator/node_modules/.installed
 DEMO_DIR ?= out/demo
 
 .PHONY: demo test lint bench clean
@@ -21,7 +22,12 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check flows tasks schemas archive tests bench $(wildcard synthetic)
 
-test: $(STAMP) lint
+# The Khronos glTF validator (npm), pinned by tools/gltf-validator/package-lock.json.
+$(VALIDATOR): tools/gltf-validator/package.json tools/gltf-validator/package-lock.json
+	npm ci --prefix tools/gltf-validator --no-audit --no-fund
+	touch $(VALIDATOR)
+
+test: $(STAMP) $(VALIDATOR) lint
 	PREFECT_HOME=$(CURDIR)/out/prefect-test-home $(BIN)/python -m pytest -q
 
 bench: $(STAMP)

@@ -82,6 +82,12 @@ def write_json_atomic(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
+def latest_version_key(record: dict[str, Any]) -> str:
+    """The newest derived version of a capture record (``derived[key]["sequence"]``)."""
+    derived = record["derived"]
+    return max(derived, key=lambda k: (derived[k].get("sequence", 0), derived[k].get("created_utc", "")))
+
+
 def _process_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)

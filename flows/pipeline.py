@@ -19,8 +19,9 @@ from prefect import flow, get_run_logger, task
 from prefect.context import get_run_context
 from prefect.futures import wait
 
+from archive import bagging, catalog
 from archive.carriers import load_capture
-from archive.store import ArchiveStore, Staged, write_json_atomic
+from archive.store import ArchiveStore, Staged, latest_version_key, write_json_atomic
 from flows import stages
 from flows.ingest import find_c3d_files, group_by_session, retry_on_io
 from schemas.errors import InputFileError
@@ -149,6 +150,13 @@ def export(job: dict[str, Any], flow_run_id: str | None) -> dict[str, Any]:
     return _record(job, "export", stages.run_export(Path(job["work"]), provenance))
 
 
+@task(name="qc-report")
+def qc_report(job: dict[str, Any]) -> dict[str, Any]:
+    if _passing(job):
+        return job
+    return _record(job, "report", stages.run_report(Path(job["work"]), f"QC report: {Path(job['path']).name}"))
+
+
 @task(name="package", retries=2, retry_delay_seconds=1, retry_condition_fn=retry_on_io)
 def package(job: dict[str, Any], archive_root: str, flow_run_id: str | None) -> dict[str, Any]:
     """Move the finished package into ``captures/`` (or the original into quarantine)."""
@@ -166,6 +174,7 @@ def package(job: dict[str, Any], archive_root: str, flow_run_id: str | None) -> 
         report = job["error"].get("report") or {"status": "error", "path": job["path"], "sha256": job["sha256"],
                                                 "errors": [job["error"]], "warnings": result["warnings"]}
         where = store.quarantine_staged(staged, report)
+        catalog.record_quarantine(archive_root, job["sha256"])
         return {**result, "status": "quarantined", "errors": [job["error"]["message"]], "quarantine": str(where)}
     chain, key, provenance = _chain_and_provenance(job, flow_run_id)
     provenance["stages"] = job.get("stages", {})
@@ -178,17 +187,19 @@ def package(job: dict[str, Any], archive_root: str, flow_run_id: str | None) -> 
         "capture_id": job["capture_id"], "sha256": job["sha256"],
         "original": f"data/original/{Path(job['original']).name}", "source_path": job["path"],
         "session": job.get("session", {}), "role": job.get("role"), "markerset": job.get("markerset"),
-        "static_capture_id": job.get("static_capture_id"), "parameters": job["parameters"],
+        "static_capture_id": job.get("static_capture_id"), "reader": job.get("reader"),
         "validation_status": job.get("validation_status"),
-        "derived": {key: {"chain": chain, "created_utc": provenance["created_utc"], "stages": job.get("stages", {})}},
-        "latest": key,
+        "derived": {key: {"chain": chain, "parameters": job["parameters"], "created_utc": provenance["created_utc"],
+                          "stages": job.get("stages", {}), "sequence": 0}},
     }
+    bagging.make_package_bag(staged.staging_dir, record)
     try:
         target = store.commit(staged, record)
     except FileExistsError:
         store.discard(staged)
         return {**result, "status": "duplicate", "warnings": [*result["warnings"], "archived meanwhile by another writer"]}
     store.clear_failed(job["sha256"])
+    catalog.record_capture(archive_root, job["capture_id"])
     return {**result, "status": "archived", "package": str(target), "version_key": key,
             "derived_dir": str(target / "data" / "derived" / key)}
 
@@ -220,6 +231,7 @@ def _submit_capture(job: dict[str, Any], archive_root: str, run_id: str | None) 
     futures.append(build_skeleton.submit(futures[-1]))
     futures.append(solve_motion.submit(futures[-1]))
     futures.append(export.submit(futures[-1], run_id))
+    futures.append(qc_report.submit(futures[-1]))
     futures.append(package.submit(futures[-1], archive_root, run_id))
     return futures
 
@@ -298,9 +310,8 @@ def _archived_static_work(archive_root: str, capture_id: str) -> str | None:
 
     package = ArchiveStore(archive_root).capture_dir(capture_id)
     record = json.loads((package / "capture.json").read_text())
-    key = record.get("latest")
-    derived = package / "data" / "derived" / key if key else None
-    if derived and (derived / "calibration.json").exists():
+    derived = package / "data" / "derived" / latest_version_key(record)
+    if (derived / "calibration.json").exists():
         return str(derived)
     return None
 

@@ -4,8 +4,9 @@ or parameters, and redo exactly the stale stages, keeping earlier outputs in pla
 A capture's derivation chain is the list of (stage, ALGORITHM_VERSION, parameters). The
 first stage whose record differs from the current one is stale, and so is every stage
 after it; the files of the stages before it are reused (hard links into the new derived
-directory), not recomputed. The new directory is built under ``.staging`` and moved in
-by one rename; ``capture.json`` then names it the latest.
+directory), not recomputed. The new directory is built under ``.staging`` and added to the
+capture's bag by ``archive.bagging.add_derived_version`` (built beside the bag, swapped in
+by rename); ``capture.json`` records it with the next ``sequence`` number.
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ from typing import Any
 from prefect import flow, get_run_logger, task
 from prefect.context import get_run_context
 
-from archive.store import ArchiveStore, write_json_atomic
+from archive import bagging, catalog
+from archive.store import ArchiveStore, latest_version_key, write_json_atomic
 from flows import stages
 from flows.pipeline import GAPFILL_PARAMETERS, INGEST_TIMEOUT_S, MOTION_PARAMETERS
 from schemas.markerset import markerset_sha256
@@ -44,9 +46,9 @@ def current_parameters(stored: dict[str, Any], markerset: str | None) -> dict[st
 def plan_capture(package: Path) -> dict[str, Any]:
     """What re-processing one archived capture would do (nothing when up to date)."""
     record = json.loads((package / "capture.json").read_text())
-    latest = record["latest"]
+    latest = latest_version_key(record)
     stored_chain = record["derived"][latest]["chain"]
-    parameters = current_parameters(record.get("parameters", {}), record.get("markerset"))
+    parameters = current_parameters(record["derived"][latest].get("parameters", {}), record.get("markerset"))
     chain = stages.stage_chain(parameters)
     new_key = version_key(record["sha256"], chain)
     names = [rec["stage"] for rec in chain]
@@ -73,7 +75,7 @@ def _link_or_copy(src: Path, dst: Path) -> None:
 
 def _latest_dir(package: Path) -> Path:
     record = json.loads((package / "capture.json").read_text())
-    return package / "data" / "derived" / record["latest"]
+    return package / "data" / "derived" / latest_version_key(record)
 
 
 @task(name="reprocess-capture", retries=1, retry_delay_seconds=1)
@@ -111,14 +113,11 @@ def reprocess_capture(plan: dict[str, Any], archive_root: str, flow_run_id: str 
         stage_log[name] = {"status": outcome.status, "seconds": round(outcome.seconds, 4), "note": outcome.note}
     provenance["stages"] = stage_log
     write_json_atomic(work / "provenance.json", provenance)
-    target = package / "data" / "derived" / plan["new_key"]
-    os.rename(work, target)
+    entry = {"chain": plan["chain"], "parameters": plan["parameters"], "created_utc": provenance["created_utc"],
+             "stages": stage_log, "previous": plan["latest"], "sequence": len(record["derived"])}
+    bagging.add_derived_version(archive_root, plan["capture_id"], work, plan["new_key"], entry)
     shutil.rmtree(holding, ignore_errors=True)
-    record["derived"][plan["new_key"]] = {"chain": plan["chain"], "created_utc": provenance["created_utc"],
-                                          "stages": stage_log, "previous": plan["latest"]}
-    record["latest"] = plan["new_key"]
-    record["parameters"] = plan["parameters"]
-    write_json_atomic(package / "capture.json", record)
+    catalog.record_capture(archive_root, plan["capture_id"])
     return {"capture_id": plan["capture_id"], "version_key": plan["new_key"], "previous": plan["latest"],
             "stages": stage_log}
 

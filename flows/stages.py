@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from archive import qc
 from archive.carriers import load_capture, load_carrier, save_capture, save_carrier
 from archive.motion_parquet import marker_samples_from_capture, write_motion_archive
 from archive.store import write_json_atomic
@@ -27,6 +28,8 @@ from schemas.provenance import stage_record, version_key
 from tasks import export_bvh, export_exr, export_gltf, gapfill, ik, skeleton, validate
 from tasks import ingest as ingest_stage
 
+# The QC page is derived like any output: a change in its rendering is a new version.
+QC_VERSION = "1.0.0"
 # A marker set applies to a capture when this share of its labels is present.
 MARKERSET_MIN_COVERAGE = 0.9
 
@@ -50,6 +53,7 @@ STAGES: tuple[StageSpec, ...] = (
         ("markers.parquet", "joints.parquet", "skeleton.parquet", "quality.parquet",
          "motion.bvh", "motion.glb", "motion.exr", "exports.json"),
     ),
+    StageSpec("report", QC_VERSION, (qc.QC_FILE,)),
 )
 STAGE_NAMES = tuple(s.name for s in STAGES)
 STAGE_BY_NAME = {s.name: s for s in STAGES}
@@ -116,9 +120,18 @@ def run_gapfill(work: Path, reference: Capture | None, parameters: dict[str, Any
         ref = None
         if reference is not None and reference.labels == capture.labels:
             ref = np.asarray(reference.positions)[:, markers]
-        filled, origin, report = gapfill.fill_gaps_with_report(
-            positions, rate=capture.rate, reference=ref, method=parameters.get("method", "auto")
-        )
+        status, failure = "done", ""
+        try:
+            filled, origin, report = gapfill.fill_gaps_with_report(
+                positions, rate=capture.rate, reference=ref, method=parameters.get("method", "auto")
+            )
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            # A filler that breaks on this data leaves every gap open rather than
+            # stopping the capture: later stages work on the measured samples alone.
+            status, failure = "failed", f"{type(exc).__name__}: {exc}; every gap left unfilled"
+            origin = np.asarray(capture.origin)[:, markers].copy()
+            filled = positions.copy()
+            report = {"method": parameters.get("method", "auto"), "error": failure}
         filled, origin, hollow = _masked_nan_consistent(filled, origin)
         report["reference"] = "static trial" if ref is not None else "the trial's own frames"
         report["samples_without_coordinates_set_missing"] = hollow
@@ -129,7 +142,8 @@ def run_gapfill(work: Path, reference: Capture | None, parameters: dict[str, Any
         )
         before = int((np.asarray(capture.origin)[:, markers] == ORIGIN_MISSING).sum())
         after = int((origin == ORIGIN_MISSING).sum())
-        return "done", f"{before - after} of {before} missing samples filled", {
+        note = failure or f"{before - after} of {before} missing samples filled"
+        return status, note, {
             "missing_before": before, "missing_after": after, "reference": report["reference"]}
 
     return _timed(go)
@@ -222,6 +236,11 @@ def run_ingest(original: Path, work: Path, timeout_s: float) -> tuple[Capture, S
     return capture, StageOutcome("done", time.perf_counter() - started, capture.reader)
 
 
+def run_report(work: Path, title: str | None = None) -> StageOutcome:
+    """The QC page, from the files already in the derived directory."""
+    return _guarded(lambda: ("done", str(qc.write_qc_report(work, title=title).name), None))
+
+
 def run_validate(work: Path) -> tuple[dict[str, Any], StageOutcome]:
     started = time.perf_counter()
     capture = load_capture(work)
@@ -249,4 +268,6 @@ def run_named_stage(name: str, work: Path, context: dict[str, Any]) -> StageOutc
         return run_motion(work, context["markerset"], context["parameters"]["motion"])
     if name == "export":
         return run_export(work, context["provenance"])
+    if name == "report":
+        return run_report(work, context.get("title"))
     raise KeyError(f"unknown stage {name!r}")

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from archive.bagging import is_valid_bag
+from archive.store import latest_version_key
 from flows import stages
 from flows.pipeline import archive_paths
 from synthetic.session import write_session
@@ -39,7 +41,8 @@ def _packages_are_whole(archive: Path) -> list[str]:
     for package in (archive / "captures").iterdir():
         record = json.loads((package / "capture.json").read_text())
         assert (package / record["original"]).is_file()
-        assert (package / "data" / "derived" / record["latest"] / "provenance.json").is_file()
+        assert (package / "data" / "derived" / latest_version_key(record) / "provenance.json").is_file()
+        assert is_valid_bag(package)
         ids.append(package.name)
     return ids
 
@@ -77,7 +80,8 @@ def test_a_killed_run_leaves_no_partial_package_and_the_rerun_finishes(session_d
         if (archive / "captures").is_dir() and any((archive / "captures").iterdir()):
             break
         time.sleep(0.02)
-    assert proc.poll() is None, "the run ended before it could be interrupted"
+    if proc.poll() is not None:
+        pytest.fail(f"the run ended before it could be interrupted: {proc.stderr.read()[-3000:]}")
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
     archived_before = _packages_are_whole(archive)

@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from archive.bagging import is_valid_bag
+from archive.store import latest_version_key
 from flows import stages
 from flows.pipeline import archive_paths
 from flows.reprocess import plan_archive, reprocess
@@ -37,8 +39,9 @@ def test_generated_session_is_archived_end_to_end(archived, session_dir):
         assert {k: v["status"] for k, v in r["stages"].items()} == dict.fromkeys(stages.STAGE_NAMES, "done"), r
         derived = Path(r["derived_dir"])
         for name in ("markers.parquet", "joints.parquet", "motion.bvh", "motion.glb", "motion.exr",
-                     "provenance.json", "validation.json"):
+                     "provenance.json", "validation.json", "qc.html"):
             assert (derived / name).stat().st_size > 0, name
+        assert is_valid_bag(archive / "captures" / r["capture_id"])
         record = json.loads((archive / "captures" / r["capture_id"] / "capture.json").read_text())
         assert record["session"]["session_id"] == session_dir.name
         assert record["markerset"] == "dense72"
@@ -86,7 +89,7 @@ def test_a_new_stage_version_redoes_that_stage_and_later_ones_only(archived, mon
     monkeypatch.setattr(stages, "STAGES", bumped)
     monkeypatch.setattr(stages, "STAGE_BY_NAME", {s.name: s for s in bumped})
     plans = plan_archive(str(archive))
-    assert all(p["stale"] and p["rerun"] == ["motion", "export"] for p in plans)
+    assert all(p["stale"] and p["rerun"] == ["motion", "export", "report"] for p in plans)
     listed = reprocess(archive_root=str(archive), dry_run=True)
     assert {r["capture_id"] for r in listed if r["stale"]} == {r["capture_id"] for r in results}
     assert all((Path(r["derived_dir"])).is_dir() for r in results)  # a dry run changes nothing
@@ -95,7 +98,7 @@ def test_a_new_stage_version_redoes_that_stage_and_later_ones_only(archived, mon
     for entry in done:
         assert {k: v["status"] for k, v in entry["stages"].items()} == {
             "ingest": "reused", "validate": "reused", "gapfill": "reused", "skeleton": "reused",
-            "motion": "done", "export": "done"}
+            "motion": "done", "export": "done", "report": "done"}
         package = archive / "captures" / entry["capture_id"]
         old, new = package / "data/derived" / entry["previous"], package / "data/derived" / entry["version_key"]
         assert old.is_dir() and new.is_dir() and old != new
@@ -106,6 +109,7 @@ def test_a_new_stage_version_redoes_that_stage_and_later_ones_only(archived, mon
         motion = next(c for c in provenance["chain"] if c["stage"] == "motion")
         assert motion["algorithm_version"].endswith("+test")
         record = json.loads((package / "capture.json").read_text())
-        assert record["latest"] == entry["version_key"] and entry["previous"] in record["derived"]
+        assert latest_version_key(record) == entry["version_key"] and entry["previous"] in record["derived"]
+        assert is_valid_bag(package)
     assert not any(p["stale"] for p in plan_archive(str(archive)))
     assert not any((archive / ".staging").iterdir())

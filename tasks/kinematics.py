@@ -103,19 +103,36 @@ def euler_paper(matrices: np.ndarray, order: str = "XYZ") -> np.ndarray:
     return np.stack([e1, e2, e3], axis=-1)
 
 
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
 def unwrap_euler(angles_rad: np.ndarray) -> np.ndarray:
-    """Angles ``(n_frames, ..., 3)`` made continuous over frames (axis 0): e1 and e3
-    unwrapped by whole turns; NaN frames are skipped and stay NaN."""
+    """Angles ``(n_frames, ..., 3)`` made continuous over frames (axis 0).
+
+    Every Tait-Bryan rotation has two angle triplets, ``(e1, e2, e3)`` and
+    ``(e1 + pi, pi - e2, e3 + pi)``; extraction always returns the one with
+    ``|e2| <= 90`` degrees, so a motion through the middle axis's 90 degrees (a leg
+    abducted past the horizontal in YXZ order) makes e1 and e3 jump by half a turn.
+    Where both jump by more than a quarter turn in one frame the other triplet is taken
+    from there on (until the next such jump), then each angle is unwrapped by whole
+    turns; e2 may then leave [-90, 90] degrees. NaN frames are skipped and stay NaN.
+    """
     out = np.array(angles_rad, dtype=np.float64, copy=True)
     if out.shape[0] < 2:
         return out
     flat = out.reshape(out.shape[0], -1, 3)
     for col in range(flat.shape[1]):
-        for e in (0, 2):
-            series = flat[:, col, e]
-            ok = np.isfinite(series)
-            if ok.sum() > 1:
-                series[ok] = np.unwrap(series[ok])
+        ok = np.isfinite(flat[:, col]).all(axis=1)
+        if ok.sum() < 2:
+            continue
+        series = flat[ok, col]
+        step = np.abs(_wrap(np.diff(series, axis=0)))
+        flips = (step[:, 0] > np.pi / 2) & (step[:, 2] > np.pi / 2)
+        other = np.concatenate([[False], np.cumsum(flips) % 2 == 1])
+        alternative = np.stack([series[:, 0] + np.pi, np.pi - series[:, 1], series[:, 2] + np.pi], axis=1)
+        series = np.where(other[:, None], alternative, series)
+        flat[ok, col] = np.unwrap(series, axis=0)
     return out
 
 

@@ -244,3 +244,25 @@ def test_written_out_products_match_numpy():
     np.testing.assert_allclose(
         weighted_cross_covariance(v, a, w), np.einsum("fk,fki,fkj->fij", w, v, a), atol=1e-12
     )
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_the_other_angle_triplet_is_the_same_rotation(order):
+    a = random_angles(np.random.default_rng(20), 50)
+    other = np.stack([a[:, 0] + np.pi, np.pi - a[:, 1], a[:, 2] + np.pi], axis=1)
+    np.testing.assert_allclose(euler_to_matrix(other, order), euler_to_matrix(a, order), atol=1e-12)
+
+
+def test_abduction_past_ninety_degrees_stays_continuous():
+    # A hip in YXZ order abducted (X, the middle axis) from 0 to 150 degrees with a
+    # little flexion and turnout: extraction alone flips e1 and e3 by half a turn.
+    t = np.linspace(0.0, 1.0, 240)
+    truth = np.stack([np.radians(10 * t), np.radians(150 * t), np.radians(30 + 5 * t)], axis=1)
+    m = euler_to_matrix(truth, "YXZ")
+    raw, _ = euler_atan2(m, "YXZ")
+    assert np.abs(np.diff(raw, axis=0)).max() > 3.0
+    continuous = unwrap_euler(raw[:, None, :])[:, 0]
+    assert np.abs(np.diff(continuous, axis=0)).max() < np.radians(5.0)
+    np.testing.assert_allclose(euler_to_matrix(continuous, "YXZ"), m, atol=1e-9)
+    locked = np.abs(np.abs(truth[:, 1]) - np.pi / 2) < np.radians(2.0)
+    np.testing.assert_allclose(continuous[~locked], truth[~locked], atol=1e-6)

@@ -58,7 +58,11 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     files = find_c3d_files(args.paths)
     if not files:
         print("mocap-archive ingest: no .c3d files found", file=sys.stderr)
-    results = archive_paths(paths=[str(p) for p in args.paths], archive_root=str(args.archive))
+    from flows.progress import ProgressBar
+
+    with ProgressBar(len(files)):
+        results = archive_paths(paths=[str(p) for p in args.paths], archive_root=str(args.archive),
+                                dask_workers=args.dask_workers)
     if args.json:
         keys = ("path", "sha256", "status", "capture_id", "reader", "frames", "points", "rate", "errors", "warnings")
         json.dump([{k: r.get(k) for k in keys} for r in results], sys.stdout, indent=2)
@@ -75,8 +79,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
 def cmd_reprocess(args: argparse.Namespace) -> int:
     from flows.reprocess import reprocess
 
-    if not (Path(args.archive) / "captures").is_dir():
-        print(f"mocap-archive reprocess: {args.archive} is not an archive (no captures/)", file=sys.stderr)
+    if not _require_archive("reprocess", args.archive):
         return 2
     results = reprocess(archive_root=str(args.archive), dry_run=args.dry_run)
     if args.json:
@@ -92,6 +95,84 @@ def cmd_reprocess(args: argparse.Namespace) -> int:
             redone = [k for k, v in r["stages"].items() if v["status"] != "reused"]
             print(f"{r['capture_id']}: {r['previous']} -> {r['version_key']} (redone: {', '.join(redone)})")
         print(f"{len(results)} captures re-processed")
+    return 0
+
+
+def _require_archive(command: str, archive: Path) -> bool:
+    if not (archive / "captures").is_dir():
+        print(f"mocap-archive {command}: {archive} is not an archive (no captures/)", file=sys.stderr)
+        return False
+    return True
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    from archive.fixity import format_report, verify_archive
+
+    if not _require_archive("verify", args.archive):
+        return 2
+    report = verify_archive(args.archive)
+    if args.json:
+        json.dump(report.to_dict(), sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    else:
+        print(format_report(report))
+    return 0 if report.ok else 1
+
+
+def cmd_query(args: argparse.Namespace) -> int:
+    from archive import catalog
+
+    if not _require_archive("query", args.archive):
+        return 2
+    try:
+        columns, rows = catalog.query(args.archive, args.sql)
+    except Exception as exc:  # DuckDB's parser and binder errors, shown as they are
+        print(f"mocap-archive query: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2
+    print(catalog.format_json(columns, rows) if args.json else catalog.format_table(columns, rows))
+    return 0
+
+
+def cmd_catalog(args: argparse.Namespace) -> int:
+    from archive import catalog
+
+    if not _require_archive("catalog", args.archive):
+        return 2
+    tables = catalog.rebuild(args.archive)
+    for name, table in sorted(tables.items()):
+        print(f"{name}: {table.num_rows} rows")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from archive.qc import qc_report_path
+
+    try:
+        path = qc_report_path(args.archive, args.capture_id)
+    except FileNotFoundError as exc:
+        print(f"mocap-archive report: {exc}", file=sys.stderr)
+        return 2
+    print(path)
+    if args.open:
+        import webbrowser
+
+        webbrowser.open(path.as_uri())
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from flows.compare import compare_markersets, markdown_report
+
+    numbers = compare_markersets(args.static, args.dynamic, args.out, full=args.full, subset=args.subset)
+    print(markdown_report(numbers))
+    print(f"report: {Path(args.out).resolve() / 'compare.html'}")
+    return 0
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from flows.deployments import serve
+
+    serve(str(args.inbox.resolve()), str(args.archive.resolve()))
     return 0
 
 
@@ -117,7 +198,44 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("paths", nargs="+", help="C3D files or folders (searched recursively)")
     p.add_argument("--archive", required=True, type=Path, help="archive root folder")
     p.add_argument("--json", action="store_true", help="print one JSON array, one object per file")
+    p.add_argument("--dask-workers", type=int, default=0, metavar="N",
+                   help="run each session's captures on a local Dask cluster of N worker processes")
     p.set_defaults(func=cmd_ingest)
+
+    p = sub.add_parser("verify", help="re-hash every package; non-zero exit when anything changed")
+    p.add_argument("--archive", required=True, type=Path)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_verify)
+
+    p = sub.add_parser("query", help="run SQL on the catalog (DuckDB)")
+    p.add_argument("--archive", required=True, type=Path)
+    p.add_argument("sql", help="e.g. \"SELECT capture_id, performer FROM captures\"")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_query)
+
+    p = sub.add_parser("catalog", help="rebuild the catalog from the bags alone")
+    p.add_argument("--archive", required=True, type=Path)
+    p.add_argument("--rebuild", action="store_true", required=True)
+    p.set_defaults(func=cmd_catalog)
+
+    p = sub.add_parser("report", help="print the path of a capture's QC report")
+    p.add_argument("--archive", required=True, type=Path)
+    p.add_argument("capture_id")
+    p.add_argument("--open", action="store_true", help="also open it in a browser")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("compare", help="compare the dense72 skeleton with its core30 subset on one take")
+    p.add_argument("static", type=Path, help="static trial C3D")
+    p.add_argument("dynamic", type=Path, help="dynamic trial C3D (same take, dense72 labels)")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--full", default="dense72")
+    p.add_argument("--subset", default="core30")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("serve", help="run the nightly ingest and weekly fixity schedules on this machine")
+    p.add_argument("--inbox", required=True, type=Path)
+    p.add_argument("--archive", required=True, type=Path)
+    p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("reprocess", help="redo the stages whose version or parameters changed")
     p.add_argument("--archive", required=True, type=Path)

@@ -44,7 +44,7 @@ def fixity_audit(archive_root: str) -> dict[str, Any]:
 
     report = verify_archive(archive_root)
     get_run_logger().info("%s", format_report(report))
-    return report.to_dict() if hasattr(report, "to_dict") else dict(vars(report))
+    return report.to_dict()
 
 
 def serve(inbox: str, archive_root: str) -> None:

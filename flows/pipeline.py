@@ -22,7 +22,7 @@ from prefect.futures import wait
 from archive import bagging, catalog
 from archive.carriers import load_capture
 from archive.store import ArchiveStore, Staged, latest_version_key, write_json_atomic
-from flows import stages
+from flows import progress, stages
 from flows.ingest import find_c3d_files, group_by_session, retry_on_io
 from schemas.errors import InputFileError
 from schemas.hashing import sha256_of_file
@@ -160,6 +160,13 @@ def qc_report(job: dict[str, Any]) -> dict[str, Any]:
 @task(name="package", retries=2, retry_delay_seconds=1, retry_condition_fn=retry_on_io)
 def package(job: dict[str, Any], archive_root: str, flow_run_id: str | None) -> dict[str, Any]:
     """Move the finished package into ``captures/`` (or the original into quarantine)."""
+    result = _package(job, archive_root, flow_run_id)
+    progress.capture_finished(result["status"])
+    get_run_logger().info("%s: %s", Path(job["path"]).name, result["status"])
+    return result
+
+
+def _package(job: dict[str, Any], archive_root: str, flow_run_id: str | None) -> dict[str, Any]:
     store = ArchiveStore(archive_root)
     result = {k: job.get(k) for k in ("path", "sha256", "capture_id", "reader", "frames", "points", "rate")}
     result.update(errors=[], warnings=list(job.get("warnings", [])), stages=job.get("stages", {}))
@@ -260,6 +267,7 @@ def _collect(submitted: list[tuple[dict[str, Any], list]], archive_root: str) ->
                 staged_job = None
             results.append(_failure_result(job, staged_job if isinstance(staged_job, dict) else None,
                                            archive_root, cause))
+            progress.capture_finished("failed")
     return results
 
 
@@ -339,11 +347,24 @@ def _log_summary(logger, name: str, results: list[dict[str, Any]]) -> None:
                 logger.warning("%s: stage %s failed: %s", Path(r["path"]).name, stage, rec["note"][:300])
 
 
+def dask_session_flow(n_workers: int = 2):
+    """``archive_session`` on a local dask.distributed cluster of ``n_workers`` worker
+    processes (one thread each), through prefect-dask's DaskTaskRunner."""
+    from prefect_dask import DaskTaskRunner
+
+    runner = DaskTaskRunner(cluster_kwargs={"n_workers": n_workers, "threads_per_worker": 1,
+                                            "processes": True, "dashboard_address": None})
+    return archive_session.with_options(task_runner=runner)
+
+
 @flow(name="archive-paths", log_prints=True)
-def archive_paths(paths: list[str], archive_root: str) -> list[dict[str, Any]]:
+def archive_paths(paths: list[str], archive_root: str, dask_workers: int = 0) -> list[dict[str, Any]]:
     """Every C3D under ``paths`` through the pipeline, session by session.
 
-    Returns one result per input file: archived, quarantined or duplicate.
+    Returns one result per input file: archived, quarantined, duplicate, or failed (our
+    side broke; the original is kept under ``failed/`` and retried next time). With
+    ``dask_workers`` > 0 each session's captures run on a local Dask cluster of that
+    many worker processes; otherwise on Prefect's default thread pool.
     """
     logger = get_run_logger()
     swept = ArchiveStore(archive_root).sweep_staging()
@@ -353,8 +374,9 @@ def archive_paths(paths: list[str], archive_root: str) -> list[dict[str, Any]]:
     groups = group_by_session(files, [Path(p) for p in paths])
     logger.info("found %d C3D files in %d sessions", len(files), len(groups))
     results: list[dict[str, Any]] = []
+    session_flow = dask_session_flow(dask_workers) if dask_workers > 0 else archive_session
     for group in groups:
-        results += archive_session(session_id=group["session_id"], files=group["files"], static=group["static"],
+        results += session_flow(session_id=group["session_id"], files=group["files"], static=group["static"],
                                    session=group["session"], archive_root=archive_root,
                                    file_sessions=group.get("file_sessions"))
     return results

@@ -39,8 +39,9 @@ import json
 import os
 import re
 import shutil
+import subprocess
+import sys
 import tempfile
-import threading
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -60,9 +61,31 @@ MAX_TAG_VALUE_CHARS = 1000
 _PAYLOAD_TOP = {"original", "derived"}
 _CONTROL = re.compile(r"[\x00-\x1f\x7f]+")
 
-# bagit's make_bag and Bag.save change the process's working directory while they run;
-# flows run tasks in threads, so every such call in this process goes through one lock.
-_CWD_LOCK = threading.Lock()
+# bagit's make_bag and Bag.save change the process's working directory while they run.
+# Flows run tasks in threads that open relative paths, so those two calls run in a short
+# child process of their own (bagit alone, no project import), never in this one.
+_BAGIT_CHILD = """
+import json, sys, bagit
+job = json.load(sys.stdin)
+if job["op"] == "make":
+    bagit.make_bag(job["dir"], bag_info=job["info"], processes=job["processes"], checksums=job["checksums"])
+else:
+    bag = bagit.Bag(job["dir"])
+    bag.info.update(job["info"])
+    bag.save(processes=job["processes"], manifests=job["manifests"])
+"""
+BAGIT_CHILD_TIMEOUT_S = 24 * 3600.0
+
+
+def _run_bagit(op: str, directory: Path, *, info: dict[str, Any], processes: int, manifests: bool = False) -> None:
+    """``make_bag`` (op ``make``) or ``Bag.save`` (op ``save``, ``info`` merged into
+    bag-info) on ``directory`` in a child process; raises ``bagit.BagError`` on failure."""
+    job = {"op": op, "dir": str(directory), "info": info, "processes": processes,
+           "checksums": list(ALGORITHMS), "manifests": manifests}
+    done = subprocess.run([sys.executable, "-c", _BAGIT_CHILD], input=json.dumps(job), text=True,
+                          capture_output=True, timeout=BAGIT_CHILD_TIMEOUT_S, check=False)
+    if done.returncode != 0:
+        raise bagit.BagError(f"bagit {op} failed on {directory}: {done.stderr.strip()[-2000:]}")
 
 
 class BagUpdateError(RuntimeError):
@@ -170,12 +193,11 @@ def make_package_bag(package_dir: str | Path, record: dict[str, Any], *, process
     for name in sorted(inner):
         os.rename(payload / name, package_dir / name)
     payload.rmdir()
-    with _CWD_LOCK:
-        bagit.make_bag(str(package_dir), bag_info=bag_info_for(record, derived_keys),
-                       processes=processes, checksums=list(ALGORITHMS))
-        _declare_version(package_dir)
-        write_json_atomic(package_dir / RECORD_NAME, record)
-        bagit.Bag(str(package_dir)).save(processes=processes)
+    _run_bagit("make", package_dir, info=bag_info_for(record, derived_keys), processes=processes)
+    _declare_version(package_dir)
+    write_json_atomic(package_dir / RECORD_NAME, record)
+    # Saving again puts the new bagit.txt and capture.json under the tagmanifest.
+    _run_bagit("save", package_dir, info={}, processes=processes)
     for name, content in bookkeeping.items():
         (package_dir / name).write_bytes(content)
     bag = bagit.Bag(str(package_dir))
@@ -316,11 +338,9 @@ def add_derived_version(
             record = json.loads((new / RECORD_NAME).read_text())
             record.setdefault("derived", {})[version_key] = entry or {}
             write_json_atomic(new / RECORD_NAME, record)
-            with _CWD_LOCK:
-                bag = bagit.Bag(str(new))
-                bag.info.update(bag_info_for(record, _derived_keys(new / "data")))
-                bag.info["Bagging-Date"] = old_bag.info.get("Bagging-Date", bag.info["Bagging-Date"])
-                bag.save(processes=processes, manifests=True)
+            info = bag_info_for(record, _derived_keys(new / "data"))
+            info["Bagging-Date"] = old_bag.info.get("Bagging-Date", info["Bagging-Date"])
+            _run_bagit("save", new, info=info, processes=processes, manifests=True)
             bag = bagit.Bag(str(new))
             changed = [p for p, h in old_bag.payload_entries().items() if bag.entries.get(p) != h]
             if changed:

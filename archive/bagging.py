@@ -27,8 +27,10 @@ Adding a derived version to an archived bag never edits it in place:
    journal;
 4. the working directory (now holding the superseded bag) is removed.
 
-An interrupt before step 3 leaves the archived bag untouched; after it, the new bag is
-complete and valid. Either way the bag under ``captures/`` is a valid bag.
+An interrupt before step 3 leaves the archived bag untouched (the new outputs, moved
+into the clone, are discarded by the recovery and made again by the next run); after
+it, the new bag is complete and valid. Either way the bag under ``captures/`` is a
+valid bag. A writer killed by a signal releases the lock with its life (``flock``).
 """
 
 from __future__ import annotations

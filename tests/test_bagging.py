@@ -296,3 +296,49 @@ def test_the_stores_dot_files_stay_out_of_the_bag(tmp_path):
     assert ".owner" not in bag.entries
     (staging / ".owner").unlink()  # as commit does before the rename
     assert is_valid_bag(staging)
+
+
+KILLED_UPDATE = """
+import sys, time
+from pathlib import Path
+from archive import bagging
+root, capture_id, outputs, ready = sys.argv[1:5]
+
+def hang(*args):
+    Path(ready).write_text("built")
+    time.sleep(120)
+
+bagging._swap_in = hang
+bagging.add_derived_version(root, capture_id, outputs, "v-0000000000000002")
+"""
+
+
+def test_an_update_killed_by_a_signal_leaves_the_archive_as_it_was(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    root = tmp_path / "arch"
+    package = archive_capture(root)
+    before = {p: p.read_bytes() for p in all_files(package)}
+    outputs = root / ".staging" / "work-new"
+    derived_files(outputs)
+    ready = tmp_path / "ready"
+    child = subprocess.Popen([sys.executable, "-c", KILLED_UPDATE, str(root), package.name, str(outputs), str(ready)])
+    deadline = time.monotonic() + 60
+    while not ready.exists() and child.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert ready.exists(), "the update never reached its swap"
+    child.send_signal(signal.SIGKILL)
+    child.wait(10)
+    assert {p: p.read_bytes() for p in all_files(package)} == before
+    assert is_valid_bag(package)
+    assert [p.name[:4] for p in (root / ".staging").iterdir()] == ["upd-"]
+    # The killed writer's lock died with it; recovery clears its work and a new update runs.
+    recover_interrupted_updates(root)
+    assert list((root / ".staging").iterdir()) == []
+    again = root / ".staging" / "again"
+    derived_files(again)
+    add_derived_version(root, package.name, again, "v-0000000000000002")
+    assert is_valid_bag(package)

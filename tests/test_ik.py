@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_RIGID_LS
 from schemas.markerset import load_markerset
@@ -266,3 +267,28 @@ def test_empty_and_markerless_trials_give_well_formed_results(dense_clean):
     blank = solve_motion(np.full_like(dynamic.markers_measured[:5], np.nan), dynamic.labels, calibration, rate=120.0)
     assert (blank.joint_origin == ORIGIN_MISSING).all()
     assert np.isnan(blank.world_positions).all() and np.isnan(blank.marker_rms).all()
+
+
+def test_a_rigidly_moved_lab_moves_the_solution_and_leaves_the_joint_angles():
+    ms = load_markerset("dense72")
+    options = SessionOptions(occlusion=False, trial_seconds=2.0, static_seconds=1.0)
+    static = generate_trial(ms, seed=3, index=0, options=options)
+    dynamic = generate_trial(ms, seed=3, index=2, options=options)
+    turn = Rotation.from_euler("zyx", [117.0, 11.0, -7.0], degrees=True).as_matrix()
+    shift = np.array([2.0, -1.0, 0.3])
+
+    def moved(p: np.ndarray) -> np.ndarray:
+        return p @ turn.T + shift
+
+    results = []
+    for transform in (lambda p: p, moved):
+        cal = calibrate_skeleton(transform(static.markers_measured), static.labels, ms)
+        results.append(solve_motion(transform(dynamic.markers_measured), dynamic.labels, cal, rate=120.0))
+    base, other = results
+    np.testing.assert_allclose(other.world_positions, moved(base.world_positions), atol=1e-9)
+    np.testing.assert_allclose(other.skeleton.offsets, base.skeleton.offsets, atol=1e-9)
+    np.testing.assert_allclose(other.local_rotations[:, 1:], base.local_rotations[:, 1:], atol=1e-9)
+    np.testing.assert_allclose(other.euler_deg[:, 1:], base.euler_deg[:, 1:], atol=1e-6)
+    np.testing.assert_allclose(other.hip_displacement, base.hip_displacement, atol=1e-9)
+    np.testing.assert_allclose(other.marker_rms, base.marker_rms, atol=1e-9)
+    assert np.isfinite(base.shoulder_displacement).all()

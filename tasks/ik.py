@@ -105,8 +105,8 @@ def two_bone_ik(
     side = to_pole - np.sum(to_pole * u, axis=-1, keepdims=True) * u
     side_norm = np.linalg.norm(side, axis=-1)
     # A pole on the root-end line gives no bending plane: any perpendicular will do.
-    helper = np.where(np.abs(u[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-    fallback = np.cross(u, helper)
+    not_parallel = np.where(np.abs(u[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    fallback = np.cross(u, not_parallel)
     side = np.where((side_norm < 1e-9)[..., None], fallback, side)
     with np.errstate(invalid="ignore", divide="ignore"):
         side = side / np.linalg.norm(side, axis=-1, keepdims=True)

@@ -346,8 +346,8 @@ def swing_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         unit_axis = axis / s[..., None]
     # Opposite (or identical) directions: pick any axis perpendicular to a.
-    helper = np.where(np.abs(ua[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-    perp = np.cross(ua, helper)
+    not_parallel = np.where(np.abs(ua[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    perp = np.cross(ua, not_parallel)
     with np.errstate(invalid="ignore", divide="ignore"):
         perp = perp / np.linalg.norm(perp, axis=-1, keepdims=True)
     unit_axis = np.where((s < 1e-12)[..., None], perp, unit_axis)

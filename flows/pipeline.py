@@ -10,6 +10,7 @@ run in parallel. Tasks pass small dicts of paths and hashes, never arrays.
 
 from __future__ import annotations
 
+import os
 import time
 import traceback
 from pathlib import Path
@@ -40,7 +41,8 @@ def _passing(job: dict[str, Any]) -> bool:
 
 
 def _record(job: dict[str, Any], stage: str, outcome: stages.StageOutcome) -> dict[str, Any]:
-    record = {"status": outcome.status, "seconds": round(outcome.seconds, 4), "note": outcome.note}
+    record = {"status": outcome.status, "seconds": round(outcome.seconds, 4), "note": outcome.note,
+              "worker_pid": os.getpid()}
     if outcome.summary:
         record["summary"] = outcome.summary
     return {**job, "stages": {**job.get("stages", {}), stage: record}}

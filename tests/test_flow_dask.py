@@ -1,0 +1,22 @@
+"""A session on a local Dask cluster of real worker processes."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from flows.pipeline import archive_paths
+from synthetic.session import write_session
+
+pytestmark = pytest.mark.flow
+
+
+def test_session_runs_on_dask_worker_processes(prefect_harness, tmp_path):
+    session = write_session(tmp_path / "inbox", seed=8, n_trials=2, trial_seconds=3.0, static_seconds=1.5)
+    results = archive_paths(paths=[str(session)], archive_root=str(tmp_path / "arch"), dask_workers=2)
+    assert [r["status"] for r in results] == ["archived"] * 3
+    for r in results:
+        assert all(stage["status"] == "done" for stage in r["stages"].values()), r["stages"]
+    pids = {r["stages"]["ingest"].get("worker_pid") for r in results}
+    assert os.getpid() not in pids and len(pids - {None}) >= 1

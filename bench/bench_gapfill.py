@@ -122,7 +122,8 @@ def generated_trials() -> list[Trial]:
         return []
     positions, labels = truth_markers(truth[0])
     reference = truth_markers(static[0], labels)[0] if static else None
-    return [Trial("generated_dense72", positions, 120.0, labels, reference)]
+    # The first 8 s: enough for 2 s gaps, and it keeps the benchmark within minutes.
+    return [Trial("generated_dense72", positions[:960], 120.0, labels, reference)]
 
 
 def truth_markers(path: Path, labels: tuple[str, ...] | None = None) -> tuple[np.ndarray, tuple[str, ...]]:
@@ -437,7 +438,7 @@ def speed_case(trial: Trial, patterns: list[tuple[np.ndarray, float]], rng: np.r
     timings = {}
     for method in ("linear", "auto"):
         best = np.inf
-        for _ in range(3):
+        for _ in range(2):
             began = time.perf_counter()
             fill_gaps(holed, rate=120.0, method=method)
             best = min(best, time.perf_counter() - began)

@@ -53,11 +53,11 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
     p = ctx.parameters
 
     def local_pca(c: FillContext, g: Gap) -> GapOutcome:
-        settings = pca_settings(c, p["auto_pca_window_s"], p["auto_pca_max_predictors"])
+        settings = pca_settings(c, pca_window_s(c, g), p["auto_pca_max_predictors"])
         return run_pca(c, g, settings)
 
     def rigid_pca(c: FillContext, g: Gap) -> GapOutcome:
-        settings = pca_settings(c, p["auto_pca_window_s"], p["auto_pca_max_predictors"])
+        settings = pca_settings(c, pca_window_s(c, g), p["auto_pca_max_predictors"])
         return fill_rigid_pca(c, g, settings)
 
     def rigid_ls_few(c: FillContext, g: Gap) -> GapOutcome:
@@ -91,6 +91,12 @@ def applicable(ctx: FillContext, gap: Gap) -> dict[str, GapOutcome]:
         if outcome.values is not None and np.isfinite(outcome.values).all():
             outcomes[name] = outcome
     return outcomes
+
+
+def pca_window_s(ctx: FillContext, gap: Gap) -> float:
+    """Training reach either side of a gap: ``auto_pca_window_s``, or twice the gap
+    when that is longer (a long gap needs postures from a longer stretch of motion)."""
+    return max(ctx.parameters["auto_pca_window_s"], 2.0 * gap.length / ctx.rate)
 
 
 def fill_auto_trial(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
@@ -254,7 +260,7 @@ def _artificial_gap(
 ) -> tuple[FillContext, Gap, np.ndarray]:
     """A cropped copy of the trial with a known stretch of the marker removed."""
     p = ctx.parameters
-    reach = gap.length + round(max(p["auto_pca_window_s"], p["spline_context_s"]) * ctx.rate)
+    reach = gap.length + round(max(pca_window_s(ctx, gap), p["spline_context_s"]) * ctx.rate)
     lo = max(start - reach, 0)
     hi = min(start + gap.length + reach, gap.n_frames)
     positions = ctx.positions[lo:hi].copy()

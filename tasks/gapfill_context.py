@@ -46,7 +46,7 @@ DEFAULT_PARAMETERS: dict[str, Any] = {
     "auto_spline_max_gap_s": 0.5,
     "auto_agreement_m": 0.002,
     "auto_validation_windows": 2,
-    "auto_pca_window_s": 2.0,
+    "auto_pca_window_s": 1.0,
     "auto_pca_max_predictors": 16,
     "auto_blend_within": 1.5,
 }

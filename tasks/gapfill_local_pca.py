@@ -39,21 +39,42 @@ def local_pca_fill(
     """
     reach = settings.window_frames if settings.window_frames is not None else gap.n_frames
     lo, hi = max(gap.start - reach, 0), min(gap.stop + reach, gap.n_frames)
-    window = positions[lo:hi]
-    window_measured = measured[lo:hi]
-    cluster_seen = window_measured[:, neighbours].all(axis=1)
-    template = window[gap.start - 1 - lo, neighbours]
-    rotations, origins = kabsch_frames(
-        np.nan_to_num(window[:, neighbours]), weights, template
-    )
-    local = np.einsum("nji,npj->npi", rotations, window - origins[:, None, :])
+    columns = _columns(measured, gap, neighbours, nearness, settings.max_predictors)
+    window = positions[lo:hi][:, columns]
+    window_measured = measured[lo:hi][:, columns]
+    cluster = np.arange(1, 1 + neighbours.size)
+    cluster_seen = window_measured[:, cluster].all(axis=1)
+    template = window[gap.start - 1 - lo, cluster]
+    rotations, origins = kabsch_frames(np.nan_to_num(window[:, cluster]), weights, template)
+    # local[n, p, :] = R[n].T @ (x[n, p] - o[n]), as one batched product
+    local = (window - origins[:, None, :]) @ rotations
     local_measured = window_measured & cluster_seen[:, None]
     local[~local_measured] = np.nan
-    local_gap = Gap(gap.marker, gap.start - lo, gap.stop - lo, hi - lo)
+    local_gap = Gap(0, gap.start - lo, gap.stop - lo, hi - lo)
     estimate = pca_fill(
-        local, local_measured, local_gap, replace(settings, window_frames=None), nearness
+        local, local_measured, local_gap, replace(settings, window_frames=None, max_predictors=None)
     )
     if estimate is None:
         return None
     inside = slice(gap.start - lo, gap.stop - lo)
     return to_lab(rotations[inside], origins[inside], estimate)
+
+
+def _columns(
+    measured: np.ndarray,
+    gap: Gap,
+    neighbours: np.ndarray,
+    nearness: np.ndarray,
+    max_predictors: int | None,
+) -> np.ndarray:
+    """The gap's marker, its rigid neighbours, then the nearest others measured across
+    the gap, up to ``max_predictors`` points besides the marker."""
+    first, last = max(gap.start - 1, 0), min(gap.stop + 1, gap.n_frames)
+    spanning = measured[first:last].all(axis=0)
+    spanning[gap.marker] = False
+    spanning[neighbours] = False
+    others = np.flatnonzero(spanning)
+    order = np.argsort(np.nan_to_num(nearness[others], nan=np.inf), kind="stable")
+    if max_predictors is not None:
+        order = order[: max(max_predictors - neighbours.size, 0)]
+    return np.r_[gap.marker, neighbours, others[order]]

@@ -170,18 +170,24 @@ def kabsch_frames(
     """
     share = weights / weights.sum()
     template_centroid = share @ template
-    centroids = np.einsum("k,nkd->nd", share, neighbours)
+    centroids = share @ neighbours
     template_centred = (template - template_centroid) * share[:, None]
     centred = neighbours - centroids[:, None, :]
-    covariance = np.einsum("ki,nkj->nij", template_centred, centred)
+    covariance = template_centred.T @ centred
+    return best_rotations(covariance), centroids
+
+
+def best_rotations(covariance: np.ndarray) -> np.ndarray:
+    """Rotations ``(n, 3, 3)`` maximising ``trace(R @ H)`` for each ``H`` in ``(n, 3, 3)``.
+
+    From the SVD ``H = U S V^T``: ``R = V U^T``, with the last axis of ``V`` flipped where
+    that would otherwise be a reflection.
+    """
     u, _, vt = np.linalg.svd(covariance)
-    rotations = np.einsum("nji,nkj->nik", vt, u)
-    reflected = np.linalg.det(rotations) < 0
-    if reflected.any():
-        vt = vt.copy()
-        vt[reflected, 2, :] *= -1.0
-        rotations = np.einsum("nji,nkj->nik", vt, u)
-    return rotations, centroids
+    v = np.swapaxes(vt, 1, 2)
+    flip = np.linalg.det(v @ np.swapaxes(u, 1, 2)) < 0
+    v[flip, :, 2] *= -1.0
+    return v @ np.swapaxes(u, 1, 2)
 
 
 def _unit(vectors: np.ndarray) -> np.ndarray:
@@ -190,12 +196,12 @@ def _unit(vectors: np.ndarray) -> np.ndarray:
 
 def to_local(rotations: np.ndarray, origins: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Lab points ``(n, 3)`` into each frame's local coordinates ``(n, 3)``."""
-    return np.einsum("nji,nj->ni", rotations, points - origins)
+    return ((points - origins)[:, None, :] @ rotations)[:, 0]
 
 
 def to_lab(rotations: np.ndarray, origins: np.ndarray, local: np.ndarray) -> np.ndarray:
     """Local coordinates ``(n, 3)`` back into the lab frame ``(n, 3)``."""
-    return np.einsum("nij,nj->ni", rotations, local) + origins
+    return (rotations @ local[:, :, None])[:, :, 0] + origins
 
 
 def carry_local(

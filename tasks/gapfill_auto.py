@@ -23,10 +23,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from schemas.conventions import ORIGIN_COMBINED, ORIGIN_MISSING, ORIGIN_SPLINE
+from schemas.conventions import ORIGIN_COMBINED, ORIGIN_LINEAR, ORIGIN_MISSING, ORIGIN_SPLINE
 from tasks.gapfill_context import FillContext, GapOutcome
 from tasks.gapfill_gaps import Gap
-from tasks.gapfill_interp import hermite_fill, short_gap_cubic
+from tasks.gapfill_interp import has_cubic_support, hermite_fill, short_gap_cubic
 from tasks.gapfill_methods import (
     REASON_NEVER_MEASURED,
     fill_rigid_ls,
@@ -112,9 +112,13 @@ def fill_auto_trial(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
     outcomes: dict[int, GapOutcome] = {}
     positions, measured = ctx.positions.copy(), ctx.measured.copy()
     for gap, values in zip(short, short_gap_cubic(ctx.positions, ctx.measured, short), strict=True):
-        outcomes[id(gap)] = GapOutcome(
-            gap, values, ORIGIN_SPLINE, "spline", details={"selection": "short gap: cubic"}
-        )
+        if has_cubic_support(ctx.measured, gap):
+            outcome = GapOutcome(gap, values, ORIGIN_SPLINE, "spline")
+            outcome.details["selection"] = "short gap: cubic through two samples either side"
+        else:
+            outcome = GapOutcome(gap, values, ORIGIN_LINEAR, "linear")
+            outcome.details["selection"] = "short gap: too few samples for a cubic"
+        outcomes[id(gap)] = outcome
         positions[gap.frames, gap.marker] = values
         measured[gap.frames, gap.marker] = True
     second = FillContext(positions, measured, ctx.rate, ctx.reference, ctx.parameters)

@@ -182,6 +182,15 @@ def short_gap_cubic(positions: np.ndarray, measured: np.ndarray, gaps: list[Gap]
     return [by_gap.get(id(g)) for g in gaps]
 
 
+def has_cubic_support(measured: np.ndarray, gap: Gap) -> bool:
+    """True when two measured samples lie on each side of an interior gap (else the
+    short-gap fill is a straight line). ``measured`` is ``(n_frames, n_points)``."""
+    if gap.start < 2 or gap.stop + 1 >= gap.n_frames:
+        return False
+    column = measured[:, gap.marker]
+    return bool(column[gap.start - 2] and column[gap.stop + 1])
+
+
 def _lagrange_weights(nodes: np.ndarray, at: np.ndarray) -> np.ndarray:
     """Weights ``(n, 4)`` of the cubic through four nodes ``(n, 4)`` evaluated at ``(n,)``."""
     weights = np.ones_like(nodes)

@@ -334,3 +334,13 @@ def test_auto_without_neighbours_falls_back_to_the_marker_s_own_path() -> None:
     assert (origin[100:120, 0] == ORIGIN_SPLINE).all()
     np.testing.assert_allclose(filled[100:120, 0], single[100:120, 0], atol=1e-3)
     assert report["gaps"][0]["method"] == "spline"
+
+
+def test_auto_flicker_next_to_the_trial_start_is_a_straight_line() -> None:
+    rng = np.random.default_rng(18)
+    holed = two_segment_body(rng, 100)
+    holed[1, 2] = np.nan  # one sample before it: no cubic
+    holed[50, 2] = np.nan
+    filled, origin = fill_gaps(holed, rate=RATE_HZ, method="auto")
+    assert origin[1, 2] == ORIGIN_LINEAR and origin[50, 2] == ORIGIN_SPLINE
+    np.testing.assert_allclose(filled[1, 2], 0.5 * (holed[0, 2] + holed[2, 2]))

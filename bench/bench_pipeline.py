@@ -13,6 +13,7 @@ Dask cluster with 1 and 2 worker processes.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import shutil
 import sys
@@ -27,6 +28,7 @@ os.environ.setdefault("PREFECT_SERVER_LOGGING_LEVEL", "CRITICAL")
 os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
 
 import ezc3d  # noqa: E402
+from distributed import LocalCluster  # noqa: E402
 from prefect import flow  # noqa: E402
 from prefect.task_runners import ThreadPoolTaskRunner  # noqa: E402
 
@@ -41,6 +43,12 @@ def run_session(session_flow, session: Path, archive: Path) -> tuple[float, list
     results = session_flow(session_id=group["session_id"], files=group["files"], static=group["static"],
                            session=group["session"], archive_root=str(archive))
     return time.perf_counter() - started, results
+
+
+@flow(name="bench-warm-up")
+def warm_up() -> int:
+    """Starts the embedded server, so that its start-up is not counted below."""
+    return 0
 
 
 @flow(name="bench-batch")
@@ -70,6 +78,7 @@ def main() -> None:
             ezc3d.c3d(str(f))
         read_s = time.perf_counter() - started
 
+        warm_up()
         sequential = archive_session.with_options(task_runner=ThreadPoolTaskRunner(max_workers=1))
         wall, results = run_session(sequential, session, work / "archive-seq")
         per_stage: dict[str, float] = {}
@@ -85,9 +94,13 @@ def main() -> None:
                                             trial_seconds=args.trial_seconds)) for i in range(args.batch_sessions)]
         throughput = {}
         for n_workers in (1, 2):
-            started = time.perf_counter()
-            n = batch(dask_session_flow(n_workers), batch_sessions, str(work / f"archive-dask{n_workers}"))
-            throughput[n_workers] = (n, time.perf_counter() - started)
+            # One cluster for the whole batch: its start-up is not the pipeline's cost.
+            with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
+                              dashboard_address=None, silence_logs=logging.WARNING) as cluster:
+                session_flow = dask_session_flow(address=cluster.scheduler_address)
+                started = time.perf_counter()
+                n = batch(session_flow, batch_sessions, str(work / f"archive-dask{n_workers}"))
+                throughput[n_workers] = (n, time.perf_counter() - started)
 
         lines = [
             f"# Pipeline benchmark: {len(files)} generated trials ({args.trials} dynamic of ~{args.trial_seconds:g} s "
@@ -105,7 +118,8 @@ def main() -> None:
             "|---|---|---|",
             *[f"| {k} | {v:.2f} | {v / stage_sum:.0%} |" for k, v in per_stage.items()],
             "",
-            f"Batch of {args.batch_sessions} sessions x {args.batch_trials + 1} trials on a local Dask cluster:",
+            f"Batch of {args.batch_sessions} sessions x {args.batch_trials + 1} trials on a local Dask cluster "
+            "(started before timing):",
             "",
             "| Dask workers | captures | seconds | captures per minute |",
             "|---|---|---|---|",

@@ -349,11 +349,14 @@ def _log_summary(logger, name: str, results: list[dict[str, Any]]) -> None:
                 logger.warning("%s: stage %s failed: %s", Path(r["path"]).name, stage, rec["note"][:300])
 
 
-def dask_session_flow(n_workers: int = 2):
-    """``archive_session`` on a local dask.distributed cluster of ``n_workers`` worker
-    processes (one thread each), through prefect-dask's DaskTaskRunner."""
+def dask_session_flow(n_workers: int = 2, address: str | None = None):
+    """``archive_session`` on Dask through prefect-dask's DaskTaskRunner: on the
+    scheduler at ``address``, or on a local cluster of ``n_workers`` worker processes
+    (one thread each) started for the run."""
     from prefect_dask import DaskTaskRunner
 
+    if address:
+        return archive_session.with_options(task_runner=DaskTaskRunner(address=address))
     runner = DaskTaskRunner(cluster_kwargs={"n_workers": n_workers, "threads_per_worker": 1,
                                             "processes": True, "dashboard_address": None})
     return archive_session.with_options(task_runner=runner)

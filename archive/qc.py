@@ -488,17 +488,32 @@ def inputs_from_derived(directory: str | Path) -> tuple[QCInputs, dict[str, str]
     return QCInputs(labels, rate, positions, origin, filled, filled_origin, motion), notes
 
 
+def _json_fields(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
 def write_qc_report(directory: str | Path, *, title: str | None = None, facts: Mapping[str, Any] | None = None) -> Path:
     """Render ``<directory>/qc.html`` from the files in a derived directory (see
-    :func:`inputs_from_derived`); returns its path. Call it on a directory still in
-    staging, before bagging."""
+    :func:`inputs_from_derived`); returns its path. ``facts`` (capture id, version key,
+    session fields ...) head the page; the source sha256 and reader come from the
+    files. Call it on a directory still in staging, before bagging."""
     directory = Path(directory)
     q, notes = inputs_from_derived(directory)
-    provenance = {}
-    if (directory / "provenance.json").is_file():
-        provenance = json.loads((directory / "provenance.json").read_text())
-    head = {"version key": directory.name, "source sha256": provenance.get("source_sha256", "-"),
-            **(facts or {}), **notes}
+    provenance, carrier = _json_fields(directory / "provenance.json"), _json_fields(directory / "capture.json")
+    head: dict[str, Any] = {}
+    # The directory may still carry a working name in staging; only a key names a version.
+    if directory.name.startswith("v-"):
+        head["version key"] = directory.name
+    sha = provenance.get("source_sha256") or carrier.get("source_sha256")
+    if sha:
+        head["source sha256"] = sha
+    if carrier.get("reader"):
+        head["reader"] = carrier["reader"]
+    head.update({**(facts or {}), **notes})
     page = render_qc_html(q, title=title or f"QC report: {directory.name}", facts=head)
     return write_qc_html(directory / QC_FILE, page)
 

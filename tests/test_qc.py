@@ -172,6 +172,7 @@ def test_qc_html_from_a_derived_directory_and_found_in_the_archive(processed, tm
     drawn = dict(re.findall(r"<section id='([a-z-]+)'>(.*?)</section>", path.read_text(), flags=re.S))
     assert [len(images(body)) for body in drawn.values()] == [1, 1]
     assert "dancer-7" in path.read_text()
+    assert staged.sha256 in path.read_text() and "v-00000000000000aa" in path.read_text()
     record = {"capture_id": staged.capture_id, "sha256": staged.sha256,
               "original": f"data/original/{staged.original.name}", "session": {},
               "derived": {"v-00000000000000aa": {"created_utc": "2026-01-01T00:00:00Z"}}}

@@ -161,9 +161,11 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from flows.compare import compare_markersets, markdown_report
+    from flows.compare import markdown_report
+    from flows.deployments import compare_markersets_flow
 
-    numbers = compare_markersets(args.static, args.dynamic, args.out, full=args.full, subset=args.subset)
+    numbers = compare_markersets_flow(static=str(args.static), dynamic=str(args.dynamic), out_dir=str(args.out),
+                                      full=args.full, subset=args.subset)
     print(markdown_report(numbers))
     print(f"report: {Path(args.out).resolve() / 'compare.html'}")
     return 0

@@ -47,6 +47,17 @@ def fixity_audit(archive_root: str) -> dict[str, Any]:
     return report.to_dict()
 
 
+@flow(name="compare-markersets", flow_run_name="compare-{full}-{subset}", log_prints=True)
+def compare_markersets_flow(static: str, dynamic: str, out_dir: str, full: str = "dense72",
+                            subset: str = "core30") -> dict[str, Any]:
+    """The dense marker set against its subset on one take (``flows.compare``)."""
+    from flows.compare import compare_markersets
+
+    numbers = compare_markersets(static, dynamic, out_dir, full=full, subset=subset)
+    get_run_logger().info("comparison written to %s", Path(out_dir).resolve() / "compare.html")
+    return numbers
+
+
 def serve(inbox: str, archive_root: str) -> None:
     """Run both deployments on this machine until interrupted (embedded server)."""
     from prefect import serve as prefect_serve

@@ -11,12 +11,14 @@ run in parallel. Tasks pass small dicts of paths and hashes, never arrays.
 from __future__ import annotations
 
 import os
+import re
 import time
 import traceback
 from pathlib import Path
 from typing import Any
 
 from prefect import flow, get_run_logger, task
+from prefect.artifacts import create_markdown_artifact
 from prefect.context import get_run_context
 from prefect.futures import wait
 
@@ -156,7 +158,10 @@ def export(job: dict[str, Any], flow_run_id: str | None) -> dict[str, Any]:
 def qc_report(job: dict[str, Any]) -> dict[str, Any]:
     if _passing(job):
         return job
-    return _record(job, "report", stages.run_report(Path(job["work"]), f"QC report: {Path(job['path']).name}"))
+    _, key, _ = _chain_and_provenance(job, None)
+    facts = {"capture id": job["capture_id"], "version key": key}
+    return _record(job, "report", stages.run_report(Path(job["work"]), f"QC report: {Path(job['path']).name}",
+                                                   facts))
 
 
 @task(name="package", retries=2, retry_delay_seconds=1, retry_condition_fn=retry_on_io)
@@ -209,8 +214,22 @@ def _package(job: dict[str, Any], archive_root: str, flow_run_id: str | None) ->
         return {**result, "status": "duplicate", "warnings": [*result["warnings"], "archived meanwhile by another writer"]}
     store.clear_failed(job["sha256"])
     catalog.record_capture(archive_root, job["capture_id"])
+    _link_qc_report(job, target / "data" / "derived" / key)
     return {**result, "status": "archived", "package": str(target), "version_key": key,
             "derived_dir": str(target / "data" / "derived" / key)}
+
+
+def _link_qc_report(job: dict[str, Any], derived: Path) -> None:
+    """A Prefect markdown artifact per capture that links its QC page and sums it up."""
+    page = derived / "qc.html"
+    if not page.is_file():
+        return
+    rows = "\n".join(f"| {name} | {rec['status']} | {rec['note'][:80]} |" for name, rec in job.get("stages", {}).items())
+    create_markdown_artifact(
+        key=re.sub(r"[^a-z0-9-]", "-", f"qc-{job['capture_id']}".lower())[:100],
+        markdown=f"# {job['capture_id']}\n\n[QC report]({page.as_uri()})\n\n| stage | status | note |\n|---|---|---|\n{rows}\n",
+        description=f"QC report of {Path(job['path']).name}",
+    )
 
 
 def _failure_result(job: dict[str, Any], staged_job: dict[str, Any] | None, archive_root: str,
@@ -228,6 +247,7 @@ def _failure_result(job: dict[str, Any], staged_job: dict[str, Any] | None, arch
                   "errors": [{"kind": "internal", "path": job["path"], "message": message,
                               "traceback": "".join(traceback.format_exception(exc))[-4000:]}], "warnings": []}
         result["failed"] = str(ArchiveStore(archive_root).quarantine_staged(staged, report, failed=True))
+        catalog.record_quarantine(archive_root, staged.sha256, failed=True)
     return {**result, "status": "failed"}
 
 
@@ -375,6 +395,8 @@ def archive_paths(paths: list[str], archive_root: str, dask_workers: int = 0) ->
     swept = ArchiveStore(archive_root).sweep_staging()
     if swept:
         logger.warning("removed %d staging packages left by interrupted runs", len(swept))
+    for line in bagging.recover_interrupted_updates(archive_root):
+        logger.warning("interrupted bag update: %s", line)
     files = find_c3d_files(paths)
     groups = group_by_session(files, [Path(p) for p in paths])
     logger.info("found %d C3D files in %d sessions", len(files), len(groups))

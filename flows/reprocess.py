@@ -107,7 +107,9 @@ def reprocess_capture(plan: dict[str, Any], archive_root: str, flow_run_id: str 
     )
     provenance["stage_keys"] = stages.prefix_keys(record["sha256"], plan["chain"])
     context = {"original": str(package / record["original"]), "static_work": static_work,
-               "markerset": record.get("markerset"), "parameters": plan["parameters"], "provenance": provenance}
+               "markerset": record.get("markerset"), "parameters": plan["parameters"], "provenance": provenance,
+               "title": f"QC report: {Path(record['original']).name}",
+               "facts": {"capture id": plan["capture_id"], "version key": plan["new_key"]}}
     for name in plan["rerun"]:
         outcome = stages.run_named_stage(name, work, context)
         stage_log[name] = {"status": outcome.status, "seconds": round(outcome.seconds, 4), "note": outcome.note}

@@ -236,9 +236,9 @@ def run_ingest(original: Path, work: Path, timeout_s: float) -> tuple[Capture, S
     return capture, StageOutcome("done", time.perf_counter() - started, capture.reader)
 
 
-def run_report(work: Path, title: str | None = None) -> StageOutcome:
+def run_report(work: Path, title: str | None = None, facts: dict[str, Any] | None = None) -> StageOutcome:
     """The QC page, from the files already in the derived directory."""
-    return _guarded(lambda: ("done", str(qc.write_qc_report(work, title=title).name), None))
+    return _guarded(lambda: ("done", str(qc.write_qc_report(work, title=title, facts=facts).name), None))
 
 
 def run_validate(work: Path) -> tuple[dict[str, Any], StageOutcome]:
@@ -269,5 +269,5 @@ def run_named_stage(name: str, work: Path, context: dict[str, Any]) -> StageOutc
     if name == "export":
         return run_export(work, context["provenance"])
     if name == "report":
-        return run_report(work, context.get("title"))
+        return run_report(work, context.get("title"), context.get("facts"))
     raise KeyError(f"unknown stage {name!r}")

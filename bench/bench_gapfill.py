@@ -481,18 +481,25 @@ def write_outputs(summary: dict, speed: dict, out_dir: Path, results_md: Path, e
         for (t, k, s), cell in summary.items()
         for m, v in cell.items()
     ]
-    (out_dir / "results.json").write_text(json.dumps({"cells": records, "speed": speed}, indent=1))
+    (out_dir / "results.json").write_text(
+        json.dumps({"cells": records, "speed": speed, "elapsed_s": elapsed, "command": command}, indent=1)
+    )
     plot_path = out_dir / "gapfill_errors.png"
     _plot(summary, plot_path)
     results_md.write_text(_markdown(summary, speed, plot_path, elapsed, command))
 
 
-def best_peer(cell: dict) -> tuple[str, float]:
-    """The peer with the lowest mean error among those that filled nearly everything."""
+def best_peer(cell: dict) -> tuple[str, float] | None:
+    """The peer with the lowest mean error among those that filled at least as much as
+    the combined filler did (a peer that skips the hard gaps is not ahead); None when no
+    peer filled that much."""
+    least = min(cell["auto"]["coverage"], 0.95)
     usable = {
         n: v["mean_mm"] for n, v in cell.items()
-        if n.startswith("peer_") and v["coverage"] >= 0.95 and np.isfinite(v["mean_mm"])
+        if n.startswith("peer_") and v["coverage"] >= least and np.isfinite(v["mean_mm"])
     }
+    if not usable:
+        return None
     name = min(usable, key=usable.__getitem__)
     return name, usable[name]
 
@@ -540,9 +547,12 @@ def _markdown_block(trial: str, kind: str, cells: list, summary: dict) -> list[s
         lines.append(f"| {method} | " + " | ".join(row) + " |")
     verdict = []
     for k in cells:
-        name, value = best_peer(summary[k])
-        ratio = summary[k]["auto"]["mean_mm"] / value
-        verdict.append(f"{ratio:.2f} x {name.removeprefix('peer_')}")
+        best = best_peer(summary[k])
+        if best is None:
+            verdict.append("no peer filled as much")
+            continue
+        ratio = summary[k]["auto"]["mean_mm"] / best[1]
+        verdict.append(f"{ratio:.2f} x {best[0].removeprefix('peer_')}")
     lines.append("| **auto / best peer** | " + " | ".join(verdict) + " |")
     return [*lines, ""]
 
@@ -571,6 +581,23 @@ def _plot(summary: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def rerender(results_json: Path, out_dir: Path, results_md: Path) -> int:
+    """Rebuild the markdown and plot of an earlier run from its results.json."""
+    saved = json.loads(results_json.read_text())
+    summary: dict = {}
+    for record in saved["cells"]:
+        key = (record["trial"], record["kind"], record["seconds"])
+        summary.setdefault(key, {})[record["method"]] = {
+            k: record[k] for k in ("mean_mm", "p95_mm", "coverage")
+        }
+    write_outputs(
+        summary, saved["speed"], out_dir, results_md, saved.get("elapsed_s", float("nan")),
+        saved.get("command", "python bench/bench_gapfill.py"),
+    )
+    print(results_md.read_text())
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=20261212)
@@ -578,7 +605,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "bench_gapfill")
     parser.add_argument("--results-md", type=Path, default=ROOT / "bench" / "results_gapfill.md")
+    parser.add_argument(
+        "--from-json", type=Path, help="only re-render the table and plot from a results.json"
+    )
     args = parser.parse_args(argv)
+    if args.from_json is not None:
+        return rerender(args.from_json, args.out, args.results_md)
     began = time.perf_counter()
     rng = np.random.default_rng(args.seed)
     generated = generated_trials()

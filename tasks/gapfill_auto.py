@@ -79,14 +79,9 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
 def applicable(ctx: FillContext, gap: Gap) -> dict[str, GapOutcome]:
     """Each candidate's fill of the real gap, keeping those that gave finite values.
 
-    The plain PCA is a fallback: where the rigid fits apply, the PCA in their local
-    frame (``rigid_pca``) carries the same information with the cluster's motion
-    removed, and does better.
     """
     outcomes: dict[str, GapOutcome] = {}
     for name, fill in candidates(ctx, gap).items():
-        if name == "pca" and "rigid_ls" in outcomes:
-            continue
         outcome = fill(ctx, gap)
         if outcome.values is not None and np.isfinite(outcome.values).all():
             outcomes[name] = outcome

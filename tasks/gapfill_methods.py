@@ -145,6 +145,8 @@ def fill_rigid_ls(ctx: FillContext, gap: Gap, max_neighbours: int | None = None)
     if isinstance(candidates, GapOutcome):
         return candidates
     neighbours = candidates[: max_neighbours or ctx.parameters["rigid_ls_max_neighbours"]]
+    if choose_triplet(neighbours, ctx.rigidity, gap.marker) is None:
+        return unfilled(gap, "rigid_ls", REASON_NO_TRIPLET)
     weights = rigidity_weights(ctx, gap.marker, neighbours)
     values = rigid_fill(
         ctx.positions, ctx.measured, gap, neighbours, weights, _settings(ctx, "kabsch")
@@ -206,6 +208,8 @@ def fill_rigid_pca(ctx: FillContext, gap: Gap, settings: PcaSettings) -> GapOutc
     if not gap.is_interior:
         return unfilled(gap, "rigid_pca", REASON_EDGE_INTERPOLATION)
     neighbours = candidates[: ctx.parameters["rigid_ls_max_neighbours"]]
+    if choose_triplet(neighbours, ctx.rigidity, gap.marker) is None:
+        return unfilled(gap, "rigid_pca", REASON_NO_TRIPLET)
     weights = rigidity_weights(ctx, gap.marker, neighbours)
     nearness = ctx.rigidity.distance_mean[gap.marker]
     values = local_pca_fill(

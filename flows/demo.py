@@ -28,10 +28,27 @@ def run_demo(out: Path, *, seed: int = 2003, n_trials: int = 9) -> int:
     from flows.cli import _print_table
 
     _print_table(results)
+    archive = out / "archive"
     print(f"\nsession generated:  {session}")
     print(f"ground truth:       {session / 'truth'}")
-    print(f"archive:            {out / 'archive'}")
+    print(f"archive:            {archive}")
     for r in results:
         if r["status"] == "archived":
-            print(f"  {r['capture_id']}: {out / 'archive' / 'captures' / r['capture_id']}")
-    return 0 if all(r["status"] == "archived" for r in results) else 1
+            print(f"  {r['capture_id']}: {Path(r['derived_dir']) / 'qc.html'}")
+
+    from archive import catalog
+    from archive.fixity import format_report, verify_archive
+
+    print("\nfixity audit of the new archive:")
+    audit = verify_archive(archive)
+    print("  " + format_report(audit).replace("\n", "\n  "))
+    columns, rows = catalog.query(
+        archive, "SELECT capture_id, marker_set, validation_status, n_derived FROM captures ORDER BY capture_id")
+    print("\ncatalog (mocap-archive query):")
+    print(catalog.format_table(columns, rows))
+    print("\ntry:")
+    print(f"  .venv/bin/mocap-archive query --archive {archive} \"SELECT performer, piece, COUNT(*) FROM captures GROUP BY ALL\"")
+    print(f"  .venv/bin/mocap-archive verify --archive {archive}")
+    print(f"  .venv/bin/mocap-archive reprocess --archive {archive} --dry-run")
+    ok = all(r["status"] == "archived" for r in results) and audit.ok
+    return 0 if ok else 1

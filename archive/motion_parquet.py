@@ -238,6 +238,8 @@ def write_table(table: pa.Table, path: Path) -> Path:
             use_dictionary=[c for c in _DICTIONARY_COLUMNS if c in names],
             write_statistics=True,
         )
+        # mkstemp makes the file private; archive files are meant to be read by others.
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

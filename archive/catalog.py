@@ -26,7 +26,6 @@ import fcntl
 import json
 import os
 import re
-import tempfile
 import threading
 import uuid
 from collections.abc import Callable, Iterator
@@ -39,7 +38,7 @@ import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from archive.store import contained_path, safe_component, write_json_atomic
+from archive.store import atomic_path, contained_path, safe_component, write_json_atomic
 from schemas.hashing import sha256_of_file
 
 LOCK_NAME = ".archive.lock"
@@ -366,16 +365,8 @@ def _write_tables(root: Path, tables: dict[str, pa.Table]) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         meta = {_GENERATION_KEY: generation.encode(), b"schema_version": SCHEMA_VERSION.encode(),
                 b"table": name.encode()}
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".parquet")
-        os.close(fd)
-        try:
+        with atomic_path(path, ".parquet") as tmp:
             pq.write_table(table.replace_schema_metadata(meta), tmp, compression="zstd")
-            with open(tmp, "rb") as handle:
-                os.fsync(handle.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
 
 
 def _scan(root: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:

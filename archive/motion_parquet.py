@@ -13,8 +13,6 @@ file. The reader returns the carriers the writer was given.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,6 +21,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from archive.store import atomic_path
 from schemas.capture import Capture
 from schemas.conventions import LENGTH_UNIT, QUATERNION_ORDER, TIME_UNIT
 from schemas.motion import MotionResult, Skeleton
@@ -227,9 +226,7 @@ def write_table(table: pa.Table, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     names = set(table.column_names)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".parquet")
-    os.close(fd)
-    try:
+    with atomic_path(path, ".parquet") as tmp:
         pq.write_table(
             table,
             tmp,
@@ -238,12 +235,6 @@ def write_table(table: pa.Table, path: Path) -> Path:
             use_dictionary=[c for c in _DICTIONARY_COLUMNS if c in names],
             write_statistics=True,
         )
-        # mkstemp makes the file private; archive files are meant to be read by others.
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

@@ -24,8 +24,6 @@ import base64
 import html
 import io
 import json
-import os
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,7 +37,7 @@ from matplotlib.patches import Patch
 
 from archive.carriers import load_capture
 from archive.motion_parquet import read_motion_archive
-from archive.store import contained_path, safe_component
+from archive.store import atomic_path, contained_path, safe_component
 from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_NAMES
 from schemas.motion import MotionResult
 
@@ -431,12 +429,8 @@ def write_qc_html(path: str | Path, text: str) -> Path:
     """Write a rendered page atomically (temporary file, rename). Write it into a
     derived directory *before* that directory is bagged: a bag's payload never changes."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".html")
-    with os.fdopen(fd, "w", encoding="utf-8") as handle:
-        handle.write(text)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
+    with atomic_path(path, ".html") as tmp:
+        tmp.write_text(text, encoding="utf-8")
     return path
 
 

@@ -218,8 +218,9 @@ def _validated_errors(
     withheld[gap.marker] = False
     errors: dict[str, list[float]] = {name: [] for name in outcomes}
     fillers = candidates(ctx, gap)
-    for start in _validation_starts(ctx, gap):
-        trial_ctx, trial_gap, truth = _artificial_gap(ctx, gap, start, withheld)
+    length, starts = _validation_plan(ctx, gap)
+    for start in starts:
+        trial_ctx, trial_gap, truth = _artificial_gap(ctx, gap, start, length, withheld)
         for name in outcomes:
             attempt = fillers[name](trial_ctx, trial_gap)
             if attempt.values is None:
@@ -229,15 +230,32 @@ def _validated_errors(
     return {name: float(np.mean(e)) for name, e in errors.items() if e and np.isfinite(e).all()}
 
 
-def _validation_starts(ctx: FillContext, gap: Gap) -> list[int]:
-    """Start frames of artificial gaps: the nearest fits before and after the real gap."""
+def _validation_plan(ctx: FillContext, gap: Gap) -> tuple[int, list[int]]:
+    """Length and start frames of the artificial gaps for a real one.
+
+    The real gap's length when such a stretch of measured frames exists near it; in a
+    trial too short for that, a half or a quarter of it, which still shows which method
+    follows this marker best.
+    """
+    for length in (gap.length, gap.length // 2, gap.length // 4):
+        if length < 2:
+            break
+        starts = _validation_starts(ctx, gap, length)
+        if starts:
+            return length, starts
+    return gap.length, []
+
+
+def _validation_starts(ctx: FillContext, gap: Gap, length: int) -> list[int]:
+    """Start frames of artificial gaps of ``length`` frames: the nearest fits before
+    and after the real gap."""
     wanted = ctx.parameters["auto_validation_windows"]
     marker_measured = ctx.measured[:, gap.marker]
-    span = gap.length + 2 * _VALIDATION_MARGIN
+    span = length + 2 * _VALIDATION_MARGIN
     # A run of ``span`` measured frames starting at s: all ones in a rolling sum.
     cumulative = np.r_[0, np.cumsum(marker_measured)]
     fits = np.flatnonzero(cumulative[span:] - cumulative[:-span] == span) + _VALIDATION_MARGIN
-    before = fits[fits + gap.length + _VALIDATION_MARGIN <= gap.start - 1]
+    before = fits[fits + length + _VALIDATION_MARGIN <= gap.start - 1]
     after = fits[fits - _VALIDATION_MARGIN >= gap.stop + 1]
     starts: list[int] = []
     if before.size:
@@ -255,25 +273,25 @@ def _validation_starts(ctx: FillContext, gap: Gap) -> list[int]:
 
 
 def _artificial_gap(
-    ctx: FillContext, gap: Gap, start: int, withheld: np.ndarray
+    ctx: FillContext, gap: Gap, start: int, length: int, withheld: np.ndarray
 ) -> tuple[FillContext, Gap, np.ndarray]:
-    """A cropped copy of the trial with a known stretch of the marker removed."""
+    """A cropped copy of the trial with ``length`` known frames of the marker removed."""
     p = ctx.parameters
-    reach = gap.length + round(max(pca_window_s(ctx, gap), p["spline_context_s"]) * ctx.rate)
+    reach = length + round(max(pca_window_s(ctx, gap), p["spline_context_s"]) * ctx.rate)
     lo = max(start - reach, 0)
-    hi = min(start + gap.length + reach, gap.n_frames)
+    hi = min(start + length + reach, gap.n_frames)
     positions = ctx.positions[lo:hi].copy()
     measured = ctx.measured[lo:hi].copy()
     measured[:, withheld] = False
     positions[:, withheld] = np.nan
-    truth = positions[start - lo : start - lo + gap.length, gap.marker].copy()
-    positions[start - lo : start - lo + gap.length, gap.marker] = np.nan
-    measured[start - lo : start - lo + gap.length, gap.marker] = False
+    truth = positions[start - lo : start - lo + length, gap.marker].copy()
+    positions[start - lo : start - lo + length, gap.marker] = np.nan
+    measured[start - lo : start - lo + length, gap.marker] = False
     cropped = FillContext(positions, measured, ctx.rate, None, ctx.parameters)
     # Rigidity is a property of the whole trial; judging it on the crop would differ
     # from what the real gap gets.
     cropped.__dict__["rigidity"] = ctx.rigidity
-    trial_gap = Gap(gap.marker, start - lo, start - lo + gap.length, hi - lo)
+    trial_gap = Gap(gap.marker, start - lo, start - lo + length, hi - lo)
     return cropped, trial_gap, truth
 
 

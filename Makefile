@@ -31,7 +31,9 @@ test: $(STAMP) $(VALIDATOR) lint
 	PREFECT_HOME=$(CURDIR)/out/prefect-test-home $(BIN)/python -m pytest -q
 
 bench: $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[bench]'
 	$(BIN)/python bench/bench_ingest.py
+	$(BIN)/python bench/bench_pipeline.py --out bench/results_pipeline.md
 
 clean:
 	rm -rf $(VENV) out

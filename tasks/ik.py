@@ -8,11 +8,12 @@ fixed in the pelvis and following it. ``capsule_pull`` in [0, 1] says how far th
 capsule draws the target (its restoring force); 0 (the default) trusts the thigh's
 markers fully. With a thigh cluster the chain keeps the knee on its measured direction
 from the ankle (``aimed_chain``); the hip misses its target only by the bone-length
-misfit. Where the thigh has fewer than three markers (sets without thigh or medial
-markers) nothing measures the head, and the plain method applies: the law-of-cosines
-IK (``two_bone_ik``) aimed at the set's own joint centre, which for a hip is the
-capsule point (so the hip leaves it only when the leg cannot reach) and for a shoulder
-defined from the acromion marker follows the shoulder girdle. The distance from the solved hip to its capsule point is the hip
+misfit. Where the thigh has fewer than three measured markers (sets without thigh or
+medial markers, markers lost or only gap-filled) nothing measures the head, and the
+plain method applies: the law-of-cosines IK (``two_bone_ik``) aimed at the set's own
+joint centre, which for a hip is the capsule point (so the hip leaves it only when the
+leg cannot reach) and for a shoulder defined from the acromion marker follows the
+shoulder girdle. The distance from the solved hip to its capsule point is the hip
 displacement, per frame; the same for the shoulders. ``hip_reach_residual`` always
 reports what the plain method would say.
 
@@ -24,6 +25,18 @@ each segment's rotation a least-squares fit about its placed joint of its measur
 frame, its markers and its children's measured or IK-solved centres, the sockets by the
 IK above, Euler angles per joint, and per-frame quality. Metres, seconds, lab frame;
 pure numpy.
+
+Gap-filled samples (origin 1-6) are guesses and never outweigh a measurement. A
+segment whose measured markers pose it (three or more, not on a line) ignores its
+filled samples: its cluster is fitted to the measured ones and predicts the rest, which
+the formulas then read. Elsewhere filled samples enter every fit at ``FILLED_WEIGHT``
+(they settle only what the measurements leave free); a formula's trust is the product
+of its samples' (each guess lowers it), and a joint centre is placed by its most
+trusted votes alone. Only a cluster posed by measured markers measures a femoral head
+(or humeral head): otherwise the plain method applies, as when the markers are
+missing. A joint that read a filled sample keeps its code in ``joint_origin`` (the
+highest, if several), or rigid-ls where the sample was replaced by its cluster's
+prediction.
 """
 
 from __future__ import annotations
@@ -49,17 +62,22 @@ from tasks.skeleton import (
     ALGORITHM_VERSION as SKELETON_VERSION,
 )
 from tasks.skeleton import (
+    FILLED_WEIGHT,
     HIP_CHAINS,
     SHOULDER_CHAINS,
     SOCKET_CHAINS,
     SkeletonCalibration,
     complete_markers,
+    formula_dependencies,
     measured_centres,
+    measured_clusters,
+    per_marker,
+    sample_weights,
     select_markers,
     track_clusters,
 )
 
-ALGORITHM_VERSION = "1.0.0"
+ALGORITHM_VERSION = "1.1.0"
 
 # A child joint closer than this to its parent does not define a bone direction.
 MIN_BONE_LENGTH = 0.01
@@ -194,7 +212,8 @@ def solve_motion(
 
     positions ``(F, P, 3)`` metres, lab frame, NaN where missing (gap-filled or not);
     labels ``(P,)``; origin ``(F, P)`` uint8 per-sample codes (None: NaN is missing,
-    the rest measured); rate Hz; capsule_pull in [0, 1] (see the module docstring).
+    the rest measured; filled samples are trusted as the module docstring says); rate
+    Hz; capsule_pull in [0, 1] (see the module docstring).
     ``markerset`` defaults to the shipped definition the calibration names.
     ``prefer_clusters``: a segment with three or more visible markers takes its frame's
     rotation from their rigid fit rather than the formula (less noise, same axes).
@@ -210,7 +229,8 @@ def solve_motion(
     ``(F, 2, 3)`` metres (solved joint minus capsule point, lab frame),
     ``hip_reach_residual`` ``(F, 2)`` metres (the displacement the plain capsule-aimed
     IK would report), ``hip_target_from_capsule`` ``(2,)`` the fraction of frames without
-    a thigh cluster, whose target is the set's own hip centre (the capsule point), ``euler_paper_gap_deg`` per joint, and
+    a thigh cluster posed by measured markers, whose target is the set's own hip centre
+    (the capsule point), ``euler_paper_gap_deg`` per joint, and
     ``markers_predicted`` the number of marker samples predicted from clusters.
     """
     if not 0.0 <= capsule_pull <= 1.0:
@@ -221,24 +241,43 @@ def solve_motion(
     index = {n: j for j, n in enumerate(sk.joint_names)}
 
     raw, raw_codes = select_markers(positions, tuple(labels), calibration.marker_labels, origin)
-    weights = np.isfinite(raw).all(axis=2).astype(np.float64)
-    cluster_rot, cluster_origin = track_clusters(calibration, raw, weights)
-    markers, codes = complete_markers(calibration, raw, raw_codes, cluster_rot, cluster_origin)
+    # A segment its measured markers pose ignores its filled samples and has them
+    # predicted instead; elsewhere filled samples settle only what the measured leave
+    # free, and a pose that needs them is trusted no more than they are.
+    pose_measured = measured_clusters(calibration, raw, raw_codes)
+    on_measured = per_marker(calibration, pose_measured)
+    filled = (raw_codes != ORIGIN_MEASURED) & (raw_codes != ORIGIN_MISSING)
+    fit_weights = np.where(filled & on_measured, 0.0, sample_weights(raw_codes))
+    cluster_rot, cluster_origin = track_clusters(calibration, raw, fit_weights)
+    cluster_trust = np.where(pose_measured, 1.0, FILLED_WEIGHT)
+    markers, codes = complete_markers(
+        calibration, raw, raw_codes, cluster_rot, cluster_origin, measured=pose_measured
+    )
+    predicted = (codes == ORIGIN_RIGID_LS) & ((raw_codes == ORIGIN_MISSING) | (filled & on_measured))
+    trust = _marker_trust(markers, codes, predicted & on_measured)
     centres_by_name, rotations_by_segment = measured_centres(ms, markers, calibration.centre_adjust)
+    centre_trust, frame_trust = _formula_trust(ms, calibration, trust)
     n_frames = markers.shape[0]
 
     measured_p = np.stack([centres_by_name[n] for n in sk.joint_names], axis=1)
     measured_r = np.stack([rotations_by_segment[s] for s in calibration.segments], axis=1)
-    # Where a formula is undefined but the segment's cluster is tracked, use the cluster.
-    bad_p = ~np.isfinite(measured_p).all(axis=2)
-    measured_p[bad_p] = cluster_origin[bad_p]
-    if prefer_clusters:
-        good_r = np.isfinite(cluster_rot).all(axis=(2, 3))
-        measured_r[good_r] = cluster_rot[good_r]
+    # Where a formula is undefined, or rests on filled markers while the segment's
+    # cluster is posed by measured ones, use the cluster.
+    has_cluster_p = np.isfinite(cluster_origin).all(axis=2)
+    use_p = has_cluster_p & (~np.isfinite(measured_p).all(axis=2) | (cluster_trust > centre_trust))
+    measured_p[use_p] = cluster_origin[use_p]
+    centre_trust = np.where(use_p, cluster_trust, centre_trust)
+    has_cluster_r = np.isfinite(cluster_rot).all(axis=(2, 3))
     bad_r = ~np.isfinite(measured_r).all(axis=(2, 3))
-    measured_r[bad_r] = cluster_rot[bad_r]
+    use_r = has_cluster_r & (bad_r | (cluster_trust > frame_trust))
+    if prefer_clusters:
+        use_r |= has_cluster_r & (cluster_trust >= frame_trust)
+    measured_r[use_r] = cluster_rot[use_r]
+    rotation_trust = np.where(use_r, cluster_trust, frame_trust)
 
-    measured_p = _marker_implied_centres(calibration, measured_p, measured_r, markers)
+    measured_p, centre_trust = _marker_implied_centres(
+        calibration, measured_p, measured_r, markers, centre_trust, rotation_trust, trust
+    )
 
     children = _children(sk.parents)
     sockets = {index[name]: chain for name, chain in SOCKET_CHAINS.items() if all(c in index for c in chain)}
@@ -262,8 +301,10 @@ def solve_motion(
                 root_name, middle_name, _ = sockets[j]
                 r, m = index[root_name], index[middle_name]
                 capsule = world_p[:, parent] + parent_r @ sk.offsets[j]
-                head = cluster_origin[:, j]
-                no_cluster = ~np.isfinite(head).all(axis=1)
+                # Only measured markers measure the head: a cluster that needs filled
+                # samples to be posed counts as none.
+                no_cluster = ~(pose_measured[:, j] & np.isfinite(cluster_origin[:, j]).all(axis=1))
+                head = np.where(no_cluster[:, None], np.nan, cluster_origin[:, j])
                 # No cluster: the set's own centre (the capsule for a hip, a point
                 # carried by the acromion marker for most shoulders).
                 fallback = np.where(np.isfinite(measured_p[:, j]), measured_p[:, j], capsule)
@@ -295,13 +336,13 @@ def solve_motion(
             world_p[:, j] = world_p[:, parent] + np.einsum("fij,fj->fi", parent_r, local_t[:, j])
         world_r[:, j] = _segment_rotation(
             j, calibration, measured_r[:, j], world_p[:, j], target_p, markers, children[j], socket_set,
-            exact_bones,
+            exact_bones, trust, rotation_trust[:, j], centre_trust,
         )
         # Order matters: a limb's middle and root targets are set while its socket
         # joint (an ancestor) is solved, before the loop reaches them.
 
     for _ in range(refine_sweeps):
-        _refine_subtrees(calibration, world_p, world_r, markers, target_p, children)
+        _refine_subtrees(calibration, world_p, world_r, markers, target_p, children, trust, centre_trust)
 
     local_r = relative_rotations(world_r, sk.parents)
     quaternions = matrices_to_quaternions(local_r)
@@ -333,7 +374,7 @@ def solve_motion(
         "hip_reach_residual": reach,
         "hip_target_from_capsule": [fallback_fraction.get(index.get(n, -1), float("nan")) for n in HIP_CHAINS],
         "euler_paper_gap_deg": {n: float(g) for n, g in zip(sk.joint_names, paper_gap, strict=True)},
-        "markers_predicted": int((codes == ORIGIN_RIGID_LS).sum() - (raw_codes == ORIGIN_RIGID_LS).sum()),
+        "markers_predicted": int(predicted.sum()),
     }
     return MotionResult(
         skeleton=sk,
@@ -369,13 +410,60 @@ def solve_capture(
     )
 
 
+def _marker_trust(markers: np.ndarray, codes: np.ndarray, from_measured: np.ndarray) -> np.ndarray:
+    """``(F, M)`` weight of each completed marker sample in the fits: 1 measured or
+    predicted from a cluster its measured markers pose (``from_measured``),
+    ``FILLED_WEIGHT`` for a filled sample or a prediction that leaned on one, 0 missing."""
+    trust = np.where((codes == ORIGIN_MEASURED) | from_measured, 1.0, FILLED_WEIGHT)
+    return np.where(np.isfinite(markers).all(axis=2), trust, 0.0)
+
+
+def _formula_trust(
+    ms: MarkerSet, calibration: SkeletonCalibration, trust: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(F, J)`` trust of each joint's centre formula and of its segment's frame
+    formula: the product of the trusts of the marker samples each reads (1 when it
+    reads none), so every guess a formula takes in lowers its say further."""
+    centre_deps, frame_deps = formula_dependencies(ms)
+    label_index = {label: m for m, label in enumerate(calibration.marker_labels)}
+    n_frames, n_joints = trust.shape[0], calibration.skeleton.n_joints
+
+    def product_of(labels: set[str]) -> np.ndarray:
+        idx = sorted(label_index[lab] for lab in labels if lab in label_index)
+        if not idx:
+            return np.ones(n_frames)
+        # Floored so that many guesses never read as a missing sample (trust 0).
+        product = trust[:, idx].prod(axis=1)
+        return np.where(product > 0, np.maximum(product, np.finfo(np.float64).tiny), 0.0)
+
+    centre = np.ones((n_frames, n_joints))
+    frame = np.ones((n_frames, n_joints))
+    for j, name in enumerate(calibration.skeleton.joint_names):
+        centre[:, j] = product_of(centre_deps.get(name, set()))
+        frame[:, j] = product_of(frame_deps.get(calibration.segments[j], set()))
+    return centre, frame
+
+
 def _marker_implied_centres(
-    calibration: SkeletonCalibration, centres: np.ndarray, rotations: np.ndarray, markers: np.ndarray
-) -> np.ndarray:
+    calibration: SkeletonCalibration,
+    centres: np.ndarray,
+    rotations: np.ndarray,
+    markers: np.ndarray,
+    centre_trust: np.ndarray,
+    rotation_trust: np.ndarray,
+    trust: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """Joint centres ``(F, J, 3)`` averaged with where each segment's own markers put
-    its joint, given the segment's measured rotation (one vote per marker, one for the
-    formula's centre)."""
+    its joint, given the segment's measured rotation, and their trust ``(F, J)``.
+
+    One vote per marker and one for the formula's centre, each with a trust (a
+    marker's vote is no more trusted than the rotation that carries it). Only the most
+    trusted votes count, equally: where any measurement places a joint, guesses do not
+    move it at all, and they place it only where nothing better does. The trust
+    returned is that of the votes counted.
+    """
     out = centres.copy()
+    out_trust = centre_trust.copy()
     for j in range(centres.shape[1]):
         members = calibration.cluster_markers(j)
         members = members[np.isfinite(calibration.marker_local[members]).all(axis=1)]
@@ -384,12 +472,19 @@ def _marker_implied_centres(
         carried = np.swapaxes(np.matmul(rotations[:, j], calibration.marker_local[members].T), 1, 2)
         implied = markers[:, members] - carried
         votes = np.concatenate([centres[:, j : j + 1], implied], axis=1)
-        ok = np.isfinite(votes).all(axis=2)
-        total = np.where(ok[..., None], votes, 0.0).sum(axis=1)
-        count = ok.sum(axis=1)
+        weights = np.concatenate(
+            [centre_trust[:, j : j + 1], np.minimum(trust[:, members], rotation_trust[:, j : j + 1])], axis=1
+        )
+        weights = np.where(np.isfinite(votes).all(axis=2), weights, 0.0)
+        best = weights.max(axis=1)
+        # Trusts are powers of FILLED_WEIGHT, so half the best separates the tiers.
+        counted = (weights > 0) & (weights >= 0.5 * best[:, None])
+        total = np.where(counted[..., None], votes, 0.0).sum(axis=1)
+        count = counted.sum(axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
             out[:, j] = np.where((count > 0)[:, None], total / count[:, None], np.nan)
-    return out
+        out_trust[:, j] = best
+    return out, out_trust
 
 
 def _segment_rotation(
@@ -402,6 +497,9 @@ def _segment_rotation(
     children: list[int],
     sockets: set[int],
     exact_bones: bool,
+    trust: np.ndarray,
+    frame_trust: np.ndarray,
+    centre_trust: np.ndarray,
 ) -> np.ndarray:
     """World rotation ``(F, 3, 3)`` of the segment joint ``j`` moves, its joint at
     ``joint_p`` ``(F, 3)`` already placed.
@@ -409,7 +507,9 @@ def _segment_rotation(
     A rotation-only least-squares fit about the joint of three kinds of vectors: the
     segment's measured frame axes (a prior, so the problem is always posed), its
     markers (static-trial coordinates against measured positions) and its child joints
-    (calibrated offsets against their measured or solved centres, weighted most). Then,
+    (calibrated offsets against their measured or solved centres, weighted most), each
+    scaled by its trust ``(F,)`` / ``(F, M)`` / ``(F, J)``, so filled samples only
+    settle what measurements leave free. Then,
     when the segment has exactly one bone, the smallest turn puts that child exactly on
     its wanted direction: only the bone length is imposed, the twist stays fitted.
     """
@@ -419,15 +519,15 @@ def _segment_rotation(
     n_frames = joint_p.shape[0]
     local = [np.eye(3) * FRAME_PRIOR_LENGTH]
     world = [np.swapaxes(measured_r, 1, 2) * FRAME_PRIOR_LENGTH]
-    weights = [np.full((n_frames, 3), FRAME_PRIOR_WEIGHT)]
+    weights = [np.repeat(FRAME_PRIOR_WEIGHT * frame_trust[:, None], 3, axis=1)]
     if len(members):
         local.append(calibration.marker_local[members])
         world.append(markers[:, members] - joint_p[:, None, :])
-        weights.append(np.ones((n_frames, len(members))))
+        weights.append(trust[:, members])
     if children:
         local.append(sk.offsets[children])
         world.append(target_p[:, children] - joint_p[:, None, :])
-        weights.append(np.full((n_frames, len(children)), CHILD_WEIGHT))
+        weights.append(CHILD_WEIGHT * centre_trust[:, children])
     n_vectors = sum(len(x) for x in local)
     local_all = np.concatenate([np.broadcast_to(x, (n_frames, len(x), 3)) for x in local], axis=1)
     world_all = np.concatenate(world, axis=1)
@@ -454,13 +554,16 @@ def _refine_subtrees(
     markers: np.ndarray,
     target_p: np.ndarray,
     children: list[list[int]],
+    trust: np.ndarray,
+    centre_trust: np.ndarray,
 ) -> None:
     """One sweep of block coordinate descent on the marker fit, in place.
 
     For each joint below the root, in tree order, the rotation about the joint that
     best carries every marker of its subtree (as the skeleton now predicts them) onto
-    the measured ones, with its children's targets and its current rotation as weaker
-    terms, is applied to the joint's segment and everything below it. Offsets (bone
+    the measured ones (weighted by their trust ``(F, M)``), with its children's targets
+    (by ``centre_trust`` ``(F, J)``) and its current rotation as weaker terms, is
+    applied to the joint's segment and everything below it. Offsets (bone
     lengths) and socket translations are untouched.
     """
     below = _descendants(children)
@@ -477,12 +580,12 @@ def _refine_subtrees(
         # Row vectors times R give coordinates in joint j's frame.
         local = [rows_times(carried[:, members] - pivot[:, None, :], rot)]
         world = [markers[:, members] - pivot[:, None, :]]
-        weights = [np.ones((n_frames, len(members)))]
+        weights = [trust[:, members]]
         kids = children[j]
         if kids:
             local.append(rows_times(world_p[:, kids] - pivot[:, None, :], rot))
             world.append(target_p[:, kids] - pivot[:, None, :])
-            weights.append(np.full((n_frames, len(kids)), CHILD_WEIGHT))
+            weights.append(CHILD_WEIGHT * centre_trust[:, kids])
         local.append(np.broadcast_to(np.eye(3) * FRAME_PRIOR_LENGTH, (n_frames, 3, 3)))
         world.append(np.swapaxes(rot, 1, 2) * FRAME_PRIOR_LENGTH)
         weights.append(np.full((n_frames, 3), FRAME_PRIOR_WEIGHT))

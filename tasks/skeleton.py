@@ -13,6 +13,11 @@ From the static trial and a marker-set definition this stage computes, once per 
 - the socket points: each hip's joint-capsule point in the pelvis frame relative to the
   root, and each shoulder's in its parent's frame.
 
+Per trial, ``track_clusters`` poses the clusters (gap-filled samples weighted far below
+measured ones, ``sample_weights``), ``measured_clusters`` says where measured markers
+alone pose a segment, and ``complete_markers`` predicts the missing markers, and there
+the filled ones too, from the cluster.
+
 Sets without medial markers (Plug-in Gait, CMU) carry nominal segment-frame offsets in
 their definitions. Where the C3D holds the subject's measurements (Plug-in Gait writes
 knee, ankle, elbow and wrist widths to the PROCESSING group) ``subject_measurements``
@@ -43,7 +48,7 @@ from schemas.markerset import (
 from schemas.motion import Skeleton
 from tasks.kinematics import rigid_fit
 
-ALGORITHM_VERSION = "1.0.0"
+ALGORITHM_VERSION = "1.1.0"
 
 # Joints that sit in a socket rather than at a fixed distance from their parent, and the
 # two-bone chain (root, middle, end effector) that solves each of them.
@@ -59,6 +64,16 @@ SOCKET_CHAINS = {**HIP_CHAINS, **SHOULDER_CHAINS}
 
 # Fewest markers that make a segment a rigid cluster (a pose needs three points).
 MIN_CLUSTER_MARKERS = 3
+
+# Metres: the RMS distance from their best-fit line that a frame's measured markers on a
+# segment need before they fix its pose alone (about a 1 cm high triangle); nearer a
+# line they leave the turn about it free, and the filled samples stay in the fit.
+MIN_CLUSTER_SPREAD = 0.005
+
+# Weight of a gap-filled sample (origin 1-6) against a measured one in a fit: a filler's
+# error of centimetres moves what the measured samples fix by hundredths of a
+# millimetre, yet the fit is still posed where they leave a direction free.
+FILLED_WEIGHT = 1e-3
 
 # Marker diameter assumed when the C3D does not state one (the paper's 14.5 mm markers).
 DEFAULT_MARKER_DIAMETER = 0.0145
@@ -219,6 +234,14 @@ def select_markers(
     return out, codes
 
 
+def sample_weights(codes: np.ndarray) -> np.ndarray:
+    """``(F, M)`` fit weights from origin codes: 1 measured, ``FILLED_WEIGHT`` filled or
+    predicted, 0 missing."""
+    return np.where(
+        codes == ORIGIN_MEASURED, 1.0, np.where(codes == ORIGIN_MISSING, 0.0, FILLED_WEIGHT)
+    )
+
+
 def joint_order(ms: MarkerSet) -> tuple[str, ...]:
     """The set's joints with every parent before its children (root first)."""
     remaining = list(ms.joints)
@@ -258,8 +281,9 @@ def _expr_refs(expr: Any) -> tuple[set[str], set[str]]:
     return points, frames
 
 
-def marker_dependencies(ms: MarkerSet) -> dict[str, set[str]]:
-    """Per joint, every marker label its centre and its segment frame depend on."""
+def formula_dependencies(ms: MarkerSet) -> tuple[dict[str, set[str]], dict[str, set[str]]]:
+    """Marker labels behind each joint's centre formula (joint name -> labels) and
+    behind each segment's frame (segment name -> labels), through nested formulas."""
     joints = {j.name: j for j in ms.joints}
     labels = set(ms.labels)
     memo_point: dict[str, set[str]] = {}
@@ -294,7 +318,15 @@ def marker_dependencies(ms: MarkerSet) -> dict[str, set[str]]:
             memo_frame[segment] = out
         return memo_frame[segment]
 
-    return {j.name: of_joint_centre(j.name) | of_frame(j.segment) for j in ms.joints}
+    centres = {j.name: of_joint_centre(j.name) for j in ms.joints}
+    frames = {seg: of_frame(seg) for seg in ms.segments}
+    return centres, frames
+
+
+def marker_dependencies(ms: MarkerSet) -> dict[str, set[str]]:
+    """Per joint, every marker label its centre and its segment frame depend on."""
+    centres, frames = formula_dependencies(ms)
+    return {j.name: centres[j.name] | frames[j.segment] for j in ms.joints}
 
 
 def measured_centres(
@@ -494,11 +526,12 @@ def track_clusters(
     """Rigid pose of every segment that carries enough markers, frame by frame.
 
     markers ``(F, M, 3)`` metres in ``calibration.marker_labels`` order; weights ``(F, M)``
-    (0 where a marker is missing). Returns rotations ``(F, J, 3, 3)`` (segment to lab)
-    and joint centres ``(F, J, 3)`` as the cluster puts them: the calibrated local
-    coordinates are relative to the joint, so the fit's translation is the joint
-    centre. NaN for segments with fewer than ``MIN_CLUSTER_MARKERS`` calibrated markers
-    or, per frame, fewer visible.
+    (0 where a marker is missing; ``sample_weights`` gives filled samples a small one, so
+    they only settle what the measured markers leave free). Returns rotations
+    ``(F, J, 3, 3)`` (segment to lab) and joint centres ``(F, J, 3)`` as the cluster puts
+    them: the calibrated local coordinates are relative to the joint, so the fit's
+    translation is the joint centre. NaN for segments with fewer than
+    ``MIN_CLUSTER_MARKERS`` calibrated markers or, per frame, fewer weighted.
     """
     n_frames, n_joints = markers.shape[0], calibration.skeleton.n_joints
     rotations = np.full((n_frames, n_joints, 3, 3), np.nan)
@@ -514,27 +547,77 @@ def track_clusters(
     return rotations, origins
 
 
+def measured_clusters(calibration: SkeletonCalibration, markers: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """``(F, J)`` bool: segments whose measured markers alone fix their pose in a frame.
+
+    markers ``(F, M, 3)``, origin ``(F, M)`` uint8, in ``calibration.marker_labels``
+    order. True where at least ``MIN_CLUSTER_MARKERS`` calibrated markers of the segment
+    are measured and their static-trial coordinates lie at least ``MIN_CLUSTER_SPREAD``
+    (RMS) off their best-fit line; filled samples never count.
+    """
+    n_frames, n_joints = markers.shape[0], calibration.skeleton.n_joints
+    out = np.zeros((n_frames, n_joints), dtype=bool)
+    measured = (origin == ORIGIN_MEASURED) & np.isfinite(markers).all(axis=2)
+    for j in range(n_joints):
+        members = calibration.cluster_markers(j)
+        members = members[np.isfinite(calibration.marker_local[members]).all(axis=1)]
+        if len(members) < MIN_CLUSTER_MARKERS:
+            continue
+        w = measured[:, members].astype(np.float64)
+        count = w.sum(axis=1)
+        local = calibration.marker_local[members]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = (w @ local) / count[:, None]
+        centred = local[None, :, :] - mean[:, None, :]
+        cov = np.einsum("fm,fmi,fmj->fij", w, centred, centred)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cov = cov / count[:, None, None]
+        ok = count >= MIN_CLUSTER_MARKERS
+        # The two smaller principal variances are the mean square distance off the line.
+        spread = np.zeros(n_frames)
+        if ok.any():
+            spread[ok] = np.sqrt(np.clip(np.linalg.eigvalsh(cov[ok])[:, :2].sum(axis=1), 0.0, None))
+        out[:, j] = ok & (spread >= MIN_CLUSTER_SPREAD)
+    return out
+
+
+def per_marker(calibration: SkeletonCalibration, per_joint: np.ndarray) -> np.ndarray:
+    """``(F, M)`` bool: ``per_joint`` ``(F, J)`` bool read at each marker's segment
+    (False for markers on no segment)."""
+    joint = np.maximum(calibration.marker_joint, 0)
+    return (calibration.marker_joint >= 0)[None, :] & per_joint[:, joint]
+
+
 def complete_markers(
     calibration: SkeletonCalibration,
     markers: np.ndarray,
     origin: np.ndarray,
     cluster_rotations: np.ndarray,
     cluster_origins: np.ndarray,
+    *,
+    measured: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Missing markers predicted from their segment's cluster pose.
 
     markers ``(F, M, 3)``, origin ``(F, M)`` uint8; cluster poses from
-    ``track_clusters``. Returns the completed markers and origins, the predicted samples
-    coded ``ORIGIN_RIGID_LS`` (a least-squares rigid prediction, never a measurement).
+    ``track_clusters``. ``measured`` ``(F, J)`` bool (from ``measured_clusters``): where
+    a segment's pose rests on measured markers alone, its gap-filled samples are
+    replaced by the prediction as well, so no formula reads a filler's guess where
+    measurements place the marker. Returns the completed markers and origins, the
+    predicted samples coded ``ORIGIN_RIGID_LS`` (a least-squares rigid prediction, never
+    a measurement).
     """
     out = markers.copy()
     codes = origin.copy()
-    missing = np.isnan(markers).any(axis=2)
+    replace = np.isnan(markers).any(axis=2)
+    if measured is not None:
+        filled = (origin != ORIGIN_MEASURED) & (origin != ORIGIN_MISSING)
+        replace |= filled & per_marker(calibration, measured)
     for m in range(markers.shape[1]):
         j = calibration.marker_joint[m]
-        if j < 0 or not missing[:, m].any() or not np.isfinite(calibration.marker_local[m]).all():
+        if j < 0 or not replace[:, m].any() or not np.isfinite(calibration.marker_local[m]).all():
             continue
-        frames = np.flatnonzero(missing[:, m])
+        frames = np.flatnonzero(replace[:, m])
         predicted = cluster_origins[frames, j] + cluster_rotations[frames, j] @ calibration.marker_local[m]
         ok = np.isfinite(predicted).all(axis=1)
         out[frames[ok], m] = predicted[ok]

@@ -88,7 +88,8 @@ def main() -> None:
         stage_sum = sum(per_stage.values())
         statuses = {r["status"] for r in results}
 
-        parallel_wall, _ = run_session(archive_session, session, work / "archive-par")
+        threads = archive_session.with_options(task_runner=ThreadPoolTaskRunner())
+        parallel_wall, _ = run_session(threads, session, work / "archive-par")
 
         batch_sessions = [str(write_session(work / f"batch{i}", seed=100 + i, n_trials=args.batch_trials,
                                             trial_seconds=args.trial_seconds)) for i in range(args.batch_sessions)]

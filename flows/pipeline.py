@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import re
-import time
 import traceback
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_markdown_artifact
 from prefect.context import get_run_context
 from prefect.futures import wait
+from prefect.task_runners import ThreadPoolTaskRunner
 
 from archive import bagging, catalog
 from archive.carriers import load_capture
@@ -91,14 +91,9 @@ def ingest(job: dict[str, Any]) -> dict[str, Any]:
 def validate_capture(job: dict[str, Any], expected_labels: list[str] | None = None) -> dict[str, Any]:
     if _passing(job):
         return job
-    started = time.perf_counter()
-    capture = load_capture(Path(job["work"]))
-    report = stages.validate.validate_capture(capture, expected_labels=expected_labels)
-    report["path"] = job["path"]
-    write_json_atomic(Path(job["work"]) / "validation.json", report)
+    report, outcome = stages.run_validate(Path(job["work"]), source_path=job["path"],
+                                          expected_labels=expected_labels)
     job["parameters"]["validate"] = report["parameters"]
-    outcome = stages.StageOutcome("done", time.perf_counter() - started,
-                                  f"{len(report['errors'])} errors, {len(report['warnings'])} warnings")
     job = _record({**job, "validation_status": report["status"],
                    "warnings": [w["message"] for w in report["warnings"]]}, "validate", outcome)
     if report["errors"]:
@@ -300,7 +295,11 @@ def _static_work(result: dict[str, Any]) -> str | None:
     return None
 
 
-@flow(name="archive-session", flow_run_name="session-{session_id}", log_prints=True)
+# The stages are CPU-bound Python and numpy: threads only contend for the GIL (measured
+# in bench/bench_pipeline.py: a nine-trial session takes 58 s on one worker thread and
+# 94 s on Prefect's default pool). Parallelism comes from processes (Dask) instead.
+@flow(name="archive-session", flow_run_name="session-{session_id}", log_prints=True,
+      task_runner=ThreadPoolTaskRunner(max_workers=1))
 def archive_session(session_id: str, files: list[str], static: str | None, session: dict[str, Any],
                     archive_root: str, file_sessions: dict[str, dict[str, Any]] | None = None,
                     ) -> list[dict[str, Any]]:

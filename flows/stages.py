@@ -241,10 +241,15 @@ def run_report(work: Path, title: str | None = None, facts: dict[str, Any] | Non
     return _guarded(lambda: ("done", str(qc.write_qc_report(work, title=title, facts=facts).name), None))
 
 
-def run_validate(work: Path) -> tuple[dict[str, Any], StageOutcome]:
+def run_validate(work: Path, source_path: str | None = None,
+                 expected_labels: list[str] | None = None) -> tuple[dict[str, Any], StageOutcome]:
+    """The validation report into ``validation.json``; ``source_path`` names the file
+    the user gave (the carrier knows only the archived copy)."""
     started = time.perf_counter()
     capture = load_capture(work)
-    report = validate.validate_capture(capture)
+    report = validate.validate_capture(capture, expected_labels=expected_labels)
+    if source_path is not None:
+        report["path"] = source_path
     write_json_atomic(work / "validation.json", report)
     return report, StageOutcome("done", time.perf_counter() - started,
                                 f"{len(report['errors'])} errors, {len(report['warnings'])} warnings")

@@ -134,27 +134,31 @@ def parse_isolated(
         if rc < 0:
             name = signal.Signals(-rc).name if -rc in signal.valid_signals() else str(-rc)
             raise C3DReaderCrash(path, f"{reader} reader process killed by signal {name}")
+        detail = _child_json(out / "error.json")
         if rc == 3:
-            detail = json.loads((out / "error.json").read_text()) if (out / "error.json").exists() else {}
             raise C3DReaderMemory(
                 path,
                 f"{reader} exceeded its memory bound of {memory_bytes} bytes"
-                + (f" ({detail['type']}: {detail['message']})" if detail else ""),
+                + (f" ({detail.get('type')}: {detail.get('message')})" if detail else ""),
             )
         if rc != 0:
-            err_file = out / "error.json"
-            if err_file.exists():
-                err = json.loads(err_file.read_text())
-                raise C3DReadError(path, f"{reader} refused the file: {err['type']}: {err['message']}")
+            if detail:
+                raise C3DReadError(path, f"{reader} refused the file: {detail.get('type')}: {detail.get('message')}")
             tail = proc.stderr.decode("utf-8", "replace").strip().splitlines()[-1:] or [""]
-            if "MemoryError" in tail[0] or "bad_alloc" in tail[0]:
+            if any(s in tail[0] for s in ("MemoryError", "bad_alloc", "failed to map segment")):
                 raise C3DReaderMemory(path, f"{reader} exceeded its memory bound: {tail[0]}")
             raise C3DReadError(path, f"{reader} reader process failed (exit {rc}): {tail[0]}")
-        meta = json.loads((out / "meta.json").read_text())
-        with np.load(out / "arrays.npz") as arrays:
-            points = arrays["points"]
-            residuals = arrays["residuals"]
-            analog = arrays["analog"]
+        meta = _child_json(out / "meta.json")
+        unreadable = f"{reader} reader process reported success but its output is unreadable"
+        if meta is None:
+            raise C3DReadError(path, unreadable)
+        try:
+            with np.load(out / "arrays.npz") as arrays:
+                points = arrays["points"]
+                residuals = arrays["residuals"]
+                analog = arrays["analog"]
+        except (OSError, ValueError, KeyError) as exc:
+            raise C3DReadError(path, f"{unreadable} ({exc})") from exc
     return RawRead(
         reader=meta["reader"],
         points=points,
@@ -165,6 +169,16 @@ def parse_isolated(
         analog_rate=meta["analog_rate"],
         parameters=meta["parameters"],
     )
+
+
+def _child_json(path: Path) -> dict[str, Any] | None:
+    """A JSON file the reader process wrote, or None when absent or cut short (a child
+    out of memory may leave a half-written file)."""
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return value if isinstance(value, dict) else None
 
 
 def read_with_fallback(

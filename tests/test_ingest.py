@@ -255,3 +255,15 @@ def test_corpus_is_present_and_complete():
     corpus = shared_c3d_dir()
     files = sorted(str(p.relative_to(corpus)) for p in Path(corpus).rglob("*.c3d"))
     assert files == sorted(e["path"] for e in manifest_entries())
+
+
+@pytest.mark.parametrize(("half_write", "error"), [("error:3", C3DReaderMemory), ("error:2", C3DReadError),
+                                                   ("meta:0", C3DReadError)])
+def test_half_written_reader_output_is_a_typed_error(monkeypatch, half_write, error):
+    """A reader that runs out of memory can leave its report cut short: still typed."""
+    monkeypatch.setattr("tasks.ingest.CHILD_MODULE", "tests.half_writing_child")
+    monkeypatch.setenv("HALF_WRITE", half_write)
+    path = shared_c3d_dir() / "cmu" / "cmu_85_02.c3d"
+    with pytest.raises(error) as info:
+        parse_isolated(path, "ezc3d")
+    assert str(path) in str(info.value)

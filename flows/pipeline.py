@@ -4,8 +4,9 @@ Per capture: archive the original (sha256 checked after the copy, before anythin
 else) -> ingest -> validate -> gap fill -> skeleton -> motion (FK/IK) -> export ->
 package. Everything is built in a staging package beside the archive and moved into
 ``captures/`` by one rename at the end; a refused capture goes to ``quarantine/``.
-A session's static trial runs first, to calibrate the skeleton; its dynamic trials then
-run in parallel. Tasks pass small dicts of paths and hashes, never arrays.
+A session's static trial runs first, to calibrate the skeleton; its dynamic trials
+follow, in parallel when the session runs on Dask worker processes. Tasks pass small
+dicts of paths and hashes, never arrays.
 """
 
 from __future__ import annotations
@@ -304,7 +305,7 @@ def archive_session(session_id: str, files: list[str], static: str | None, sessi
                     archive_root: str, file_sessions: dict[str, dict[str, Any]] | None = None,
                     ) -> list[dict[str, Any]]:
     """One session: the static trial first (it calibrates the skeleton), then every
-    dynamic trial in parallel with that calibration."""
+    dynamic trial with that calibration (in parallel under a Dask task runner)."""
     logger = get_run_logger()
     run_id = str(get_run_context().flow_run.id)
     results: list[dict[str, Any]] = []

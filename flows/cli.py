@@ -29,7 +29,7 @@ def _prefect_environment() -> None:
         os.environ.setdefault("PREFECT_SERVER_LOGGING_LEVEL", "CRITICAL")
 
 
-def _print_table(results: list[dict[str, Any]], out=sys.stdout) -> None:
+def print_results_table(results: list[dict[str, Any]], out=sys.stdout) -> None:
     width = max((len(r["path"]) for r in results), default=4)
     width = min(width, 70)
     print(f"{'file':{width}}  {'status':11}  {'reader':12}  {'frames':>6}  {'points':>6}  {'rate':>7}", file=out)
@@ -68,7 +68,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
         json.dump([{k: r.get(k) for k in keys} for r in results], sys.stdout, indent=2)
         sys.stdout.write("\n")
     else:
-        _print_table(results)
+        print_results_table(results)
         print(f"archive: {Path(args.archive).resolve()}")
     # Exit 0 when every file is accounted for (even quarantined); a failure on our side
     # (the original kept under failed/) is the tool failing, so it is non-zero.

@@ -25,9 +25,9 @@ def run_demo(out: Path, *, seed: int = 2003, n_trials: int = 9) -> int:
     print(f"generating a ballet session (seed {seed}, 1 static + {n_trials} dynamic trials) ...", file=sys.stderr)
     session = write_session(inbox, seed=seed, n_trials=n_trials)
     results = archive_paths(paths=[str(inbox)], archive_root=str(out / "archive"))
-    from flows.cli import _print_table
+    from flows.cli import print_results_table
 
-    _print_table(results)
+    print_results_table(results)
     archive = out / "archive"
     print(f"\nsession generated:  {session}")
     print(f"ground truth:       {session / 'truth'}")

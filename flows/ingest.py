@@ -97,5 +97,5 @@ def group_by_session(files: list[Path], roots: list[Path]) -> list[dict[str, Any
     if loose:
         groups.append({"session_id": "loose-trials", "session": {"kind": "loose"}, "static": None,
                        "files": [str(f) for f in loose],
-                       "file_sessions": {k: v for k, v in loose_sessions.items()}})
+                       "file_sessions": loose_sessions})
     return groups

@@ -30,12 +30,6 @@ from flows import progress, stages
 from flows.ingest import find_c3d_files, group_by_session, retry_on_io
 from schemas.errors import InputFileError
 from schemas.hashing import sha256_of_file
-from schemas.markerset import markerset_sha256
-from schemas.provenance import build_provenance, version_key
-
-INGEST_TIMEOUT_S = 60.0
-GAPFILL_PARAMETERS = {"method": "auto"}
-MOTION_PARAMETERS = {"capsule_pull": 0.0}
 
 
 def _passing(job: dict[str, Any]) -> bool:
@@ -72,17 +66,12 @@ def ingest(job: dict[str, Any]) -> dict[str, Any]:
     if _passing(job):
         return job
     try:
-        capture, outcome = stages.run_ingest(Path(job["original"]), Path(job["work"]), INGEST_TIMEOUT_S)
+        capture, outcome = stages.run_ingest(Path(job["original"]), Path(job["work"]), stages.INGEST_TIMEOUT_S)
     except InputFileError as exc:
         return {**job, "error": {**exc.to_dict(), "path": job["path"], "message": f"{job['path']}: {exc.reason}"}}
     markerset = stages.detect_markerset(capture.labels, job.get("session", {}).get("marker_set"))
-    parameters = {
-        "ingest": {"timeout_s": INGEST_TIMEOUT_S, "readers": ["ezc3d", "c3d"]},
-        "gapfill": {**GAPFILL_PARAMETERS, "reference_sha256": job.get("static_sha256")},
-        "skeleton": {"markerset": markerset, "markerset_sha256": markerset_sha256(markerset) if markerset else None,
-                     "calibrated_on_sha256": job.get("static_sha256") or job["sha256"]},
-        "motion": MOTION_PARAMETERS,
-    }
+    parameters = stages.stage_parameters(markerset=markerset, sha256=job["sha256"],
+                                         static_sha256=job.get("static_sha256"))
     job = {**job, "reader": capture.reader, "markerset": markerset, "parameters": parameters,
            "frames": capture.n_frames, "points": capture.n_points, "rate": capture.rate}
     return _record(job, "ingest", outcome)
@@ -94,7 +83,6 @@ def validate_capture(job: dict[str, Any], expected_labels: list[str] | None = No
         return job
     report, outcome = stages.run_validate(Path(job["work"]), source_path=job["path"],
                                           expected_labels=expected_labels)
-    job["parameters"]["validate"] = report["parameters"]
     job = _record({**job, "validation_status": report["status"],
                    "warnings": [w["message"] for w in report["warnings"]]}, "validate", outcome)
     if report["errors"]:
@@ -129,24 +117,17 @@ def solve_motion(job: dict[str, Any]) -> dict[str, Any]:
     return _record(job, "motion", outcome)
 
 
-def _chain_and_provenance(job: dict[str, Any], flow_run_id: str | None) -> tuple[list, str, dict]:
-    chain = stages.stage_chain(job["parameters"])
-    key = version_key(job["sha256"], chain)
-    provenance = build_provenance(
-        source_sha256=job["sha256"], source_name=Path(job["original"]).name, chain=chain,
-        reader=job.get("reader"), flow_run_id=flow_run_id, session=job.get("session"),
-        markerset={"name": job["markerset"], "sha256": job["parameters"]["skeleton"]["markerset_sha256"]}
-        if job.get("markerset") else None,
-    )
-    provenance["stage_keys"] = stages.prefix_keys(job["sha256"], chain)
-    return chain, key, provenance
-
-
 @task(name="export")
 def export(job: dict[str, Any], flow_run_id: str | None) -> dict[str, Any]:
     if _passing(job):
         return job
-    _, _, provenance = _chain_and_provenance(job, flow_run_id)
+    # Made once per capture: the files written here, the QC page and provenance.json
+    # all carry this same record.
+    provenance = stages.capture_provenance(
+        sha256=job["sha256"], original_name=Path(job["original"]).name, parameters=job["parameters"],
+        markerset=job.get("markerset"), reader=job.get("reader"), session=job.get("session"),
+        flow_run_id=flow_run_id)
+    job = {**job, "provenance": provenance}
     return _record(job, "export", stages.run_export(Path(job["work"]), provenance))
 
 
@@ -154,8 +135,7 @@ def export(job: dict[str, Any], flow_run_id: str | None) -> dict[str, Any]:
 def qc_report(job: dict[str, Any]) -> dict[str, Any]:
     if _passing(job):
         return job
-    _, key, _ = _chain_and_provenance(job, None)
-    facts = {"capture id": job["capture_id"], "version key": key}
+    facts = {"capture id": job["capture_id"], "version key": job["provenance"]["version_key"]}
     return _record(job, "report", stages.run_report(Path(job["work"]), f"QC report: {Path(job['path']).name}",
                                                    facts))
 
@@ -186,8 +166,8 @@ def _package(job: dict[str, Any], archive_root: str, flow_run_id: str | None) ->
         where = store.quarantine_staged(staged, report)
         catalog.record_quarantine(archive_root, job["sha256"])
         return {**result, "status": "quarantined", "errors": [job["error"]["message"]], "quarantine": str(where)}
-    chain, key, provenance = _chain_and_provenance(job, flow_run_id)
-    provenance["stages"] = job.get("stages", {})
+    provenance = {**job["provenance"], "stages": job.get("stages", {})}
+    chain, key = provenance["chain"], provenance["version_key"]
     work = Path(job["work"])
     write_json_atomic(work / "provenance.json", provenance)
     derived = staged.staging_dir / "data" / "derived" / key

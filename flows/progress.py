@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import sys
 import threading
-import time
 from collections import Counter
 from typing import TextIO
 
@@ -74,4 +73,3 @@ class ProgressBar:
         self._draw()
         if self._tty:
             self.out.write("\n")
-        time.sleep(0)

@@ -11,7 +11,6 @@ by rename); ``capture.json`` records it with the next ``sequence`` number.
 
 from __future__ import annotations
 
-import copy
 import json
 import os
 import shutil
@@ -25,22 +24,7 @@ from prefect.context import get_run_context
 from archive import bagging, catalog
 from archive.store import ArchiveStore, latest_version_key, write_json_atomic
 from flows import stages
-from flows.pipeline import GAPFILL_PARAMETERS, INGEST_TIMEOUT_S, MOTION_PARAMETERS
-from schemas.markerset import markerset_sha256
-from schemas.provenance import build_provenance, version_key
-from tasks import validate
-
-
-def current_parameters(stored: dict[str, Any], markerset: str | None) -> dict[str, Any]:
-    """The parameters today's pipeline would use for a capture archived with ``stored``."""
-    p = copy.deepcopy(stored)
-    p.setdefault("ingest", {}).update({"timeout_s": INGEST_TIMEOUT_S, "readers": ["ezc3d", "c3d"]})
-    p["validate"] = {"max_speed_m_s": validate.DEFAULT_MAX_SPEED_M_S,
-                     "frozen_seconds": validate.DEFAULT_FROZEN_SECONDS}
-    p.setdefault("gapfill", {}).update(GAPFILL_PARAMETERS)
-    p.setdefault("skeleton", {})["markerset_sha256"] = markerset_sha256(markerset) if markerset else None
-    p.setdefault("motion", {}).update(MOTION_PARAMETERS)
-    return p
+from schemas.provenance import version_key
 
 
 def plan_capture(package: Path) -> dict[str, Any]:
@@ -48,7 +32,9 @@ def plan_capture(package: Path) -> dict[str, Any]:
     record = json.loads((package / "capture.json").read_text())
     latest = latest_version_key(record)
     stored_chain = record["derived"][latest]["chain"]
-    parameters = current_parameters(record["derived"][latest].get("parameters", {}), record.get("markerset"))
+    stored = record["derived"][latest].get("parameters", {})
+    parameters = stages.stage_parameters(markerset=record.get("markerset"), sha256=record["sha256"],
+                                         static_sha256=stored.get("gapfill", {}).get("reference_sha256"))
     chain = stages.stage_chain(parameters)
     new_key = version_key(record["sha256"], chain)
     names = [rec["stage"] for rec in chain]
@@ -99,13 +85,10 @@ def reprocess_capture(plan: dict[str, Any], archive_root: str, flow_run_id: str 
             if (old_dir / file_name).exists():
                 _link_or_copy(old_dir / file_name, work / file_name)
         stage_log[name] = {"status": "reused", "from": plan["latest"]}
-    provenance = build_provenance(
-        source_sha256=record["sha256"], source_name=Path(record["original"]).name, chain=plan["chain"],
-        reader=record.get("reader"), flow_run_id=flow_run_id, session=record.get("session"),
-        markerset={"name": record.get("markerset"), "sha256": plan["parameters"]["skeleton"]["markerset_sha256"]}
-        if record.get("markerset") else None,
-    )
-    provenance["stage_keys"] = stages.prefix_keys(record["sha256"], plan["chain"])
+    provenance = stages.capture_provenance(
+        sha256=record["sha256"], original_name=Path(record["original"]).name, parameters=plan["parameters"],
+        markerset=record.get("markerset"), reader=record.get("reader"), session=record.get("session"),
+        flow_run_id=flow_run_id)
     context = {"original": str(package / record["original"]), "static_work": static_work,
                "markerset": record.get("markerset"), "parameters": plan["parameters"], "provenance": provenance,
                "title": f"QC report: {Path(record['original']).name}",

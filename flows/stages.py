@@ -23,8 +23,8 @@ from archive.motion_parquet import marker_samples_from_capture, write_motion_arc
 from archive.store import write_json_atomic
 from schemas.capture import Capture
 from schemas.conventions import ORIGIN_MISSING
-from schemas.markerset import available_markersets, load_markerset
-from schemas.provenance import stage_record, version_key
+from schemas.markerset import available_markersets, load_markerset, markerset_sha256
+from schemas.provenance import build_provenance, stage_record, version_key
 from tasks import export_bvh, export_exr, export_gltf, gapfill, ik, skeleton, validate
 from tasks import ingest as ingest_stage
 
@@ -77,6 +77,43 @@ def detect_markerset(labels: tuple[str, ...] | list[str], declared: str | None =
     return best[1] if best else None
 
 
+INGEST_TIMEOUT_S = 60.0
+GAPFILL_PARAMETERS = {"method": "auto"}
+MOTION_PARAMETERS = {"capsule_pull": 0.0}
+
+
+def stage_parameters(*, markerset: str | None, sha256: str, static_sha256: str | None) -> dict[str, dict[str, Any]]:
+    """Every stage's parameters for one capture, as today's pipeline sets them.
+
+    ``static_sha256`` names the session's static trial (the gap filler's reference and
+    the skeleton's calibration), None when the capture is its own reference. The one
+    definition both the first run and re-processing use, so "stale" means a real change.
+    """
+    return {
+        "ingest": {"timeout_s": INGEST_TIMEOUT_S, "readers": ["ezc3d", "c3d"]},
+        "validate": {"max_speed_m_s": validate.DEFAULT_MAX_SPEED_M_S,
+                     "frozen_seconds": validate.DEFAULT_FROZEN_SECONDS},
+        "gapfill": {**GAPFILL_PARAMETERS, "reference_sha256": static_sha256},
+        "skeleton": {"markerset": markerset, "markerset_sha256": markerset_sha256(markerset) if markerset else None,
+                     "calibrated_on_sha256": static_sha256 or sha256},
+        "motion": dict(MOTION_PARAMETERS),
+    }
+
+
+def capture_provenance(*, sha256: str, original_name: str, parameters: dict[str, dict[str, Any]],
+                       markerset: str | None, reader: str | None, session: dict[str, Any] | None,
+                       flow_run_id: str | None) -> dict[str, Any]:
+    """The provenance of one derived version: chain, its key, per-stage keys, software."""
+    chain = stage_chain(parameters)
+    provenance = build_provenance(
+        source_sha256=sha256, source_name=original_name, chain=chain, reader=reader, flow_run_id=flow_run_id,
+        session=session,
+        markerset={"name": markerset, "sha256": parameters["skeleton"]["markerset_sha256"]} if markerset else None,
+    )
+    provenance["stage_keys"] = prefix_keys(sha256, chain)
+    return provenance
+
+
 def stage_chain(parameters: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
     """The derivation chain: each stage's version and its parameters, in order."""
     return [stage_record(s.name, s.version, parameters.get(s.name, {})) for s in STAGES]
@@ -101,17 +138,6 @@ def _timed(fn: Callable[[], tuple[str, str, dict[str, Any] | None]]) -> StageOut
     return StageOutcome(status, time.perf_counter() - started, note, summary)
 
 
-def _masked_nan_consistent(positions: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """Samples without coordinates are missing whatever a filler said; counts them."""
-    hollow = np.isnan(positions).any(axis=2) & (origin != ORIGIN_MISSING)
-    if hollow.any():
-        origin = origin.copy()
-        origin[hollow] = ORIGIN_MISSING
-        positions = positions.copy()
-        positions[hollow] = np.nan
-    return positions, origin, int(hollow.sum())
-
-
 def run_gapfill(work: Path, reference: Capture | None, parameters: dict[str, Any]) -> StageOutcome:
     def go():
         capture = load_capture(work)
@@ -132,9 +158,7 @@ def run_gapfill(work: Path, reference: Capture | None, parameters: dict[str, Any
             origin = np.asarray(capture.origin)[:, markers].copy()
             filled = positions.copy()
             report = {"method": parameters.get("method", "auto"), "error": failure}
-        filled, origin, hollow = _masked_nan_consistent(filled, origin)
         report["reference"] = "static trial" if ref is not None else "the trial's own frames"
-        report["samples_without_coordinates_set_missing"] = hollow
         save_carrier(
             {"labels": tuple(capture.labels[i] for i in markers), "positions": filled, "origin": origin,
              "report": report},

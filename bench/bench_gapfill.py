@@ -421,8 +421,45 @@ def summarise(results: list[dict]) -> dict:
     return summary
 
 
-def speed_case(trial: Trial, patterns: list[tuple[np.ndarray, float]], rng: np.random.Generator) -> dict:
-    """72 markers, 60 s, 120 Hz, 5 % missing: combined filler timed against linear."""
+def speed_case(
+    trial: Trial, patterns: list[tuple[np.ndarray, float]], rng: np.random.Generator, repeats: int = 3
+) -> dict:
+    """72 markers, 60 s, 120 Hz, 5 % missing: combined filler timed against linear.
+
+    Best of ``repeats`` runs each, interleaved, in the same process; on a shared machine
+    the ratio to linear interpolation is the steadier figure.
+    """
+    positions, holes = speed_capture(trial, patterns, rng)
+    holed = positions.copy()
+    holed[holes] = np.nan
+    timings = {"linear": np.inf, "auto": np.inf}
+    filled = {}
+    for _ in range(max(repeats, 1)):
+        for method in timings:
+            began = time.perf_counter()
+            filled[method] = fill_gaps(holed, rate=120.0, method=method)[0]
+            timings[method] = min(timings[method], time.perf_counter() - began)
+    # The speed must not come from leaving gaps out or filling them badly.
+    error_mm = np.linalg.norm(filled["auto"][holes] - positions[holes], axis=1) * 1000.0
+    n_gaps = sum(len(gap_runs(holes[:, m])) for m in range(holes.shape[1]))
+    return {
+        "source": trial.name,
+        "shape": list(positions.shape),
+        "missing_fraction": float(holes.mean()),
+        "gaps": n_gaps,
+        "seconds": timings,
+        "ratio_auto_to_linear": timings["auto"] / timings["linear"],
+        "repeats": max(repeats, 1),
+        "auto_coverage": float(np.isfinite(error_mm).mean()),
+        "auto_mean_error_mm": float(np.nanmean(error_mm)),
+    }
+
+
+def speed_capture(
+    trial: Trial, patterns: list[tuple[np.ndarray, float]], rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The speed case's complete positions ``(7200, 72, 3)`` m and its holes
+    ``(7200, 72)`` bool: 5 % of samples, in gaps as long as real occlusions."""
     positions = _speed_positions(trial, rng)
     holes = np.zeros(positions.shape[:2], dtype=bool)
     lengths = [b - a for column, rate in patterns for a, b in gap_runs(column) if a > 0 and b < column.size]
@@ -433,25 +470,7 @@ def speed_case(trial: Trial, patterns: list[tuple[np.ndarray, float]], rng: np.r
         length = max(1, round(float(rng.choice(lengths_s)) * 120.0))
         start = int(rng.integers(1, positions.shape[0] - length - 1))
         holes[start : start + length, int(rng.integers(positions.shape[1]))] = True
-    holed = positions.copy()
-    holed[holes] = np.nan
-    timings = {}
-    for method in ("linear", "auto"):
-        best = np.inf
-        for _ in range(2):
-            began = time.perf_counter()
-            fill_gaps(holed, rate=120.0, method=method)
-            best = min(best, time.perf_counter() - began)
-        timings[method] = best
-    n_gaps = sum(len(gap_runs(holes[:, m])) for m in range(holes.shape[1]))
-    return {
-        "source": trial.name,
-        "shape": list(positions.shape),
-        "missing_fraction": float(holes.mean()),
-        "gaps": n_gaps,
-        "seconds": timings,
-        "ratio_auto_to_linear": timings["auto"] / timings["linear"],
-    }
+    return positions, holes
 
 
 def _speed_positions(trial: Trial, rng: np.random.Generator) -> np.ndarray:
@@ -519,17 +538,22 @@ def _markdown(summary: dict, speed: dict, plot_path: Path, elapsed: float, comma
         for kind in dict.fromkeys(k[1] for k in keys if k[0] == trial):
             cells = [k for k in keys if k[0] == trial and k[1] == kind]
             lines += _markdown_block(trial, kind, cells, summary)
-    lines += [
-        "## Speed",
-        "",
+    lines += ["## Speed", "", speed_line(speed), ""]
+    return "\n".join(lines)
+
+
+def speed_line(speed: dict) -> str:
+    """The speed case in one sentence."""
+    return (
         f"{speed['shape'][1]} markers ({speed['source']}, played forwards and back), "
         f"{speed['shape'][0]} frames at 120 Hz, "
-        f"{100 * speed['missing_fraction']:.1f} % missing in {speed['gaps']} gaps, one core: "
+        f"{100 * speed['missing_fraction']:.1f} % missing in {speed['gaps']} gaps, one core, "
+        f"best of {speed.get('repeats', 2)}: "
         f"auto {speed['seconds']['auto']:.3f} s, linear {speed['seconds']['linear']:.4f} s, "
-        f"ratio auto/linear {speed['ratio_auto_to_linear']:.0f}.",
-        "",
-    ]
-    return "\n".join(lines)
+        f"ratio auto/linear {speed['ratio_auto_to_linear']:.1f}; auto filled "
+        f"{speed.get('auto_coverage', float('nan')):.3f} of the holes, mean error "
+        f"{speed.get('auto_mean_error_mm', float('nan')):.2f} mm."
+    )
 
 
 def _shown(path: Path) -> str:
@@ -608,6 +632,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--from-json", type=Path, help="only re-render the table and plot from a results.json"
     )
+    parser.add_argument(
+        "--speed-only", action="store_true",
+        help="only the speed case (same capture and gaps as a full run); writes nothing",
+    )
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs per method (best kept)")
     args = parser.parse_args(argv)
     if args.from_json is not None:
         return rerender(args.from_json, args.out, args.results_md)
@@ -622,14 +651,20 @@ def main(argv: list[str] | None = None) -> int:
     ]
     patterns = real_gap_patterns()
     scenarios = []
+    # Scenarios are drawn even for the speed case alone: they advance the random state,
+    # so the speed case's gaps are the same as in a full run.
     for trial in trials:
         scenarios += single_gap_scenarios(trial, rng, args.gaps)
         scenarios += multi_gap_scenarios(trial, rng, args.gaps // 3)
         scenarios += pattern_scenarios(trial, patterns, rng, 2 * args.gaps // 3)
+    if args.speed_only:
+        speed = speed_case(generated[0] if generated else trials[0], patterns, rng, args.repeats)
+        print(speed_line(speed))
+        return 0
     by_name = {t.name: t for t in trials}
     with Pool(args.workers, initializer=_init_worker, initargs=(by_name,)) as pool:
         results = pool.map(run_scenario, scenarios, chunksize=4)
-    speed = speed_case(generated[0] if generated else trials[0], patterns, rng)
+    speed = speed_case(generated[0] if generated else trials[0], patterns, rng, args.repeats)
     summary = summarise(results)
     elapsed = time.perf_counter() - began
     command = "python bench/bench_gapfill.py " + " ".join(argv if argv is not None else sys.argv[1:])

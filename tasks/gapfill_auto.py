@@ -53,11 +53,15 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
     p = ctx.parameters
 
     def local_pca(c: FillContext, g: Gap) -> GapOutcome:
-        settings = pca_settings(c, pca_window_s(c, g), p["auto_pca_max_predictors"])
+        settings = pca_settings(
+            c, pca_window_s(c, g), p["auto_pca_max_predictors"], p["auto_pca_training_rate_hz"]
+        )
         return run_pca(c, g, settings)
 
     def rigid_pca(c: FillContext, g: Gap) -> GapOutcome:
-        settings = pca_settings(c, pca_window_s(c, g), p["auto_pca_max_predictors"])
+        settings = pca_settings(
+            c, pca_window_s(c, g), p["auto_pca_max_predictors"], p["auto_pca_training_rate_hz"]
+        )
         return fill_rigid_pca(c, g, settings)
 
     def rigid_ls_few(c: FillContext, g: Gap) -> GapOutcome:
@@ -77,15 +81,34 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
 
 
 def applicable(ctx: FillContext, gap: Gap) -> dict[str, GapOutcome]:
-    """Each candidate's fill of the real gap, keeping those that gave finite values.
-
-    """
+    """Each candidate's fill of the real gap, keeping those that gave finite values."""
     outcomes: dict[str, GapOutcome] = {}
     for name, fill in candidates(ctx, gap).items():
-        outcome = fill(ctx, gap)
-        if outcome.values is not None and np.isfinite(outcome.values).all():
+        outcome = _finite(fill(ctx, gap))
+        if outcome is not None:
             outcomes[name] = outcome
     return outcomes
+
+
+def _finite(outcome: GapOutcome) -> GapOutcome | None:
+    if outcome.values is not None and np.isfinite(outcome.values).all():
+        return outcome
+    return None
+
+
+class _RealFills:
+    """The candidates' fills of the real gap, each computed when first asked for:
+    most candidates lose the validation, and their real fill is never needed."""
+
+    def __init__(self, ctx: FillContext, gap: Gap, fillers: dict[str, Candidate]) -> None:
+        self.ctx, self.gap, self.fillers = ctx, gap, fillers
+        self.done: dict[str, GapOutcome | None] = {}
+
+    def get(self, name: str) -> GapOutcome | None:
+        """The named candidate's finite fill, or None where it does not apply."""
+        if name not in self.done:
+            self.done[name] = _finite(self.fillers[name](self.ctx, self.gap))
+        return self.done[name]
 
 
 def pca_window_s(ctx: FillContext, gap: Gap) -> float:
@@ -130,19 +153,16 @@ def fill_auto(ctx: FillContext, gap: Gap) -> GapOutcome:
         return unfilled(gap, "auto", REASON_NEVER_MEASURED)
     if not gap.is_interior:
         return _fill_edge(ctx, gap)
-    outcomes = applicable(ctx, gap)
-    if not outcomes:
-        return unfilled(gap, "auto", "no method applies to this gap")
-    agreed = _agreed_blend(ctx, gap, outcomes)
+    fillers = candidates(ctx, gap)
+    real = _RealFills(ctx, gap, fillers)
+    agreed = _agreed_blend(ctx, gap, real)
     if agreed is not None:
         return agreed
-    expected = _validated_errors(ctx, gap, outcomes)
-    return _decide(ctx, gap, outcomes, expected)
+    expected = _validated_errors(ctx, gap, fillers)
+    return _decide(ctx, gap, real, expected)
 
 
-def _agreed_blend(
-    ctx: FillContext, gap: Gap, outcomes: dict[str, GapOutcome]
-) -> GapOutcome | None:
+def _agreed_blend(ctx: FillContext, gap: Gap, real: _RealFills) -> GapOutcome | None:
     """For a short gap where the spline and the rigid fit agree, their mean.
 
     Two methods built on different evidence (the marker's own path, its neighbours)
@@ -152,14 +172,18 @@ def _agreed_blend(
     p = ctx.parameters
     if gap.length >= ctx.seconds_to_frames(p["auto_long_gap_s"]):
         return None
-    if "spline" not in outcomes or "rigid_ls" not in outcomes:
+    if "spline" not in real.fillers or "rigid_ls" not in real.fillers:
         return None
-    spline, rigid = outcomes["spline"].values, outcomes["rigid_ls"].values
-    spread = float(np.linalg.norm(spline - rigid, axis=1).max())
+    spline, rigid = real.get("spline"), real.get("rigid_ls")
+    if spline is None or rigid is None:
+        return None
+    spread = float(np.linalg.norm(spline.values - rigid.values, axis=1).max())
     if spread > p["auto_agreement_m"]:
         return None
     details = {"selection": "spline and rigid_ls agree", "spread_m": round(spread, 6)}
-    return GapOutcome(gap, 0.5 * (spline + rigid), ORIGIN_COMBINED, "combined", None, details)
+    return GapOutcome(
+        gap, 0.5 * (spline.values + rigid.values), ORIGIN_COMBINED, "combined", None, details
+    )
 
 
 def _fill_edge(ctx: FillContext, gap: Gap) -> GapOutcome:
@@ -172,34 +196,42 @@ def _fill_edge(ctx: FillContext, gap: Gap) -> GapOutcome:
 
 
 def _decide(
-    ctx: FillContext,
-    gap: Gap,
-    outcomes: dict[str, GapOutcome],
-    expected: dict[str, float],
+    ctx: FillContext, gap: Gap, real: _RealFills, expected: dict[str, float]
 ) -> GapOutcome:
-    """Pick or blend by expected error; refuse when nothing is trustworthy."""
+    """Pick or blend by expected error; refuse when nothing is trustworthy.
+
+    Only candidates that also fill the real gap count; their real fills are computed
+    in the order of their expected errors, so losers are never run on it.
+    """
     p = ctx.parameters
-    if not expected:
-        # No artificial gap fits (the marker is rarely measured): a fixed order, most
-        # constrained method first.
-        name = next(n for n in ("rigid_ls", "rigid_pca", "pca", "rigid_ls4", "spline") if n in outcomes)
-        chosen = outcomes[name]
+    ranked = sorted(expected, key=expected.__getitem__)
+    # The best that fills the real gap, then the few close to it that do.
+    best_name = next((n for n in ranked if real.get(n) is not None), None)
+    if best_name is None:
+        # No artificial gap fits (the marker is rarely measured), or no validated
+        # candidate applies here: a fixed order, most constrained method first.
+        order = ("rigid_ls", "rigid_pca", "pca", "rigid_ls4", "spline")
+        name = next((n for n in order if n in real.fillers and real.get(n) is not None), None)
+        if name is None:
+            return unfilled(gap, "auto", "no method applies to this gap")
+        chosen = real.get(name)
         chosen.details["selection"] = "rule: no validation window"
         return _named(chosen, name)
-    ranked = sorted(expected, key=expected.__getitem__)
-    best = expected[ranked[0]]
+    ranked = ranked[ranked.index(best_name) :]
+    best = expected[best_name]
     details = {"expected_error_m": {n: round(expected[n], 6) for n in ranked}}
     if best > p["auto_max_expected_error_m"]:
         reason = f"no method expected within {p['auto_max_expected_error_m']} m"
         return GapOutcome(gap, None, ORIGIN_MISSING, "auto", reason, details)
-    close = [n for n in ranked if expected[n] <= best * p["auto_blend_within"]][:3]
+    near = (n for n in ranked if expected[n] <= best * p["auto_blend_within"])
+    close = [n for n in near if real.get(n) is not None][:3]
     if len(close) == 1:
-        chosen = outcomes[close[0]]
+        chosen = real.get(close[0])
         chosen.details.update(details)
         return _named(chosen, close[0])
     weights = np.array([1.0 / max(expected[n], 1e-5) ** 2 for n in close])
     weights /= weights.sum()
-    blend = sum(w * outcomes[n].values for w, n in zip(weights, close, strict=True))
+    blend = sum(w * real.get(n).values for w, n in zip(weights, close, strict=True))
     details["blend"] = {n: round(float(w), 4) for n, w in zip(close, weights, strict=True)}
     return GapOutcome(gap, blend, ORIGIN_COMBINED, "combined", None, details)
 
@@ -211,18 +243,17 @@ def _named(outcome: GapOutcome, name: str) -> GapOutcome:
 
 
 def _validated_errors(
-    ctx: FillContext, gap: Gap, outcomes: dict[str, GapOutcome]
+    ctx: FillContext, gap: Gap, fillers: dict[str, Candidate]
 ) -> dict[str, float]:
     """Mean 3-D error (metres) of each method over artificial gaps near the real one."""
     withheld = ~ctx.measured[support_frames(gap)].all(axis=0)
     withheld[gap.marker] = False
-    errors: dict[str, list[float]] = {name: [] for name in outcomes}
-    fillers = candidates(ctx, gap)
+    errors: dict[str, list[float]] = {name: [] for name in fillers}
     length, starts = _validation_plan(ctx, gap)
     for start in starts:
         trial_ctx, trial_gap, truth = _artificial_gap(ctx, gap, start, length, withheld)
-        for name in outcomes:
-            attempt = fillers[name](trial_ctx, trial_gap)
+        for name, fill in fillers.items():
+            attempt = fill(trial_ctx, trial_gap)
             if attempt.values is None:
                 errors[name].append(np.inf)
             else:

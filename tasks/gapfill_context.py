@@ -48,6 +48,9 @@ DEFAULT_PARAMETERS: dict[str, Any] = {
     "auto_validation_windows": 2,
     "auto_pca_window_s": 1.0,
     "auto_pca_max_predictors": 16,
+    # Postures a tenth of a second apart differ little; training on frames thinned to
+    # this rate costs a fraction and loses almost nothing (None: every frame).
+    "auto_pca_training_rate_hz": 40.0,
     "auto_blend_within": 1.5,
 }
 
@@ -72,7 +75,8 @@ class FillContext:
     ``measured`` the boolean ``(n_frames, n_points)`` mask of measured samples;
     ``reference`` an optional ``(n_ref_frames, n_points, 3)`` static trial.
     Fillers read only measured samples, never another gap's fill, so the order in which
-    gaps are filled does not matter.
+    gaps are filled does not matter. ``neighbours`` remembers each gap's usable rigid
+    neighbours, which several candidate methods of one gap ask for.
     """
 
     positions: np.ndarray
@@ -80,6 +84,7 @@ class FillContext:
     rate: float
     reference: np.ndarray | None
     parameters: dict[str, Any]
+    neighbours: dict[tuple, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
 
     @cached_property
     def rigidity(self) -> Rigidity:

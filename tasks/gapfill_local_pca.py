@@ -39,24 +39,35 @@ def local_pca_fill(
     """
     reach = settings.window_frames if settings.window_frames is not None else gap.n_frames
     lo, hi = max(gap.start - reach, 0), min(gap.stop + reach, gap.n_frames)
+    # Only the training frames and the gap with its edge frames are needed in the local
+    # frame; the gap's run stays contiguous so it is still one gap there.
+    frames = np.arange(lo, hi)
+    keep = (frames % max(settings.training_stride, 1) == 0) | (
+        (frames >= gap.start - 1) & (frames <= gap.stop)
+    )
+    frames = frames[keep]
     columns = _columns(measured, gap, neighbours, nearness, settings.max_predictors)
-    window = positions[lo:hi][:, columns]
-    window_measured = measured[lo:hi][:, columns]
+    window = positions[frames][:, columns]
+    window_measured = measured[frames][:, columns]
     cluster = np.arange(1, 1 + neighbours.size)
     cluster_seen = window_measured[:, cluster].all(axis=1)
-    template = window[gap.start - 1 - lo, cluster]
+    first = int(np.searchsorted(frames, gap.start))
+    template = window[first - 1, cluster]
     rotations, origins = kabsch_frames(np.nan_to_num(window[:, cluster]), weights, template)
     # local[n, p, :] = R[n].T @ (x[n, p] - o[n]), as one batched product
     local = (window - origins[:, None, :]) @ rotations
     local_measured = window_measured & cluster_seen[:, None]
     local[~local_measured] = np.nan
-    local_gap = Gap(0, gap.start - lo, gap.stop - lo, hi - lo)
+    local_gap = Gap(0, first, first + gap.length, frames.size)
     estimate = pca_fill(
-        local, local_measured, local_gap, replace(settings, window_frames=None, max_predictors=None)
+        local,
+        local_measured,
+        local_gap,
+        replace(settings, window_frames=None, max_predictors=None, training_stride=1),
     )
     if estimate is None:
         return None
-    inside = slice(gap.start - lo, gap.stop - lo)
+    inside = slice(first, first + gap.length)
     return to_lab(rotations[inside], origins[inside], estimate)
 
 

@@ -86,7 +86,12 @@ def _rigid_candidates(ctx: FillContext, gap: Gap, method: str) -> np.ndarray | G
         if gap.length > ctx.seconds_to_frames(p["edge_max_gap_s"]):
             return unfilled(gap, method, REASON_EDGE_TOO_LONG)
         max_std = min(max_std, p["edge_max_distance_std_m"])
-    candidates = usable_neighbours(ctx.measured, ctx.rigidity, gap, max_distance_std=max_std)
+    key = (gap.marker, gap.start, gap.stop, max_std)
+    if key not in ctx.neighbours:
+        ctx.neighbours[key] = usable_neighbours(
+            ctx.measured, ctx.rigidity, gap, max_distance_std=max_std
+        )
+    candidates = ctx.neighbours[key]
     if candidates.size < 3:
         reason = REASON_FEW_NEIGHBOURS if gap.is_interior else REASON_EDGE_LOOSE
         return unfilled(gap, method, reason)
@@ -157,10 +162,15 @@ def fill_rigid_ls(ctx: FillContext, gap: Gap, max_neighbours: int | None = None)
 
 
 def pca_settings(
-    ctx: FillContext, window_s: float | None, max_predictors: int | None = None
+    ctx: FillContext,
+    window_s: float | None,
+    max_predictors: int | None = None,
+    training_rate_hz: float | None = None,
 ) -> PcaSettings:
-    """The PCA settings from the parameters, training on ``window_s`` either side."""
+    """The PCA settings from the parameters, training on ``window_s`` either side,
+    on frames thinned to about ``training_rate_hz`` (None: every frame)."""
     p = ctx.parameters
+    stride = 1 if training_rate_hz is None else max(1, int(ctx.rate // training_rate_hz))
     window = None if window_s is None else round(window_s * ctx.rate)
     return PcaSettings(
         variance_kept=p["pca_variance_kept"],
@@ -170,6 +180,7 @@ def pca_settings(
         join_edges=p["pca_join_edges"],
         max_predictors=max_predictors,
         solve_missing=p["pca_solve_missing"],
+        training_stride=stride,
     )
 
 

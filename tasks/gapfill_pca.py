@@ -35,7 +35,9 @@ class PcaSettings:
     only that many predictors, nearest first (None: all), to bound the cost;
     ``solve_missing``: solve for the marker's coordinates that bring the frame closest
     to the retained subspace, rather than reading them off one projection (which
-    shrinks them towards the mean)."""
+    shrinks them towards the mean); ``training_stride``: train on every that-many-th
+    frame only (by absolute frame index), since neighbouring frames of a smooth motion
+    add cost but almost no new postures."""
 
     variance_kept: float = 0.99999
     target_weight: float = 0.02
@@ -44,6 +46,7 @@ class PcaSettings:
     join_edges: bool = True
     max_predictors: int | None = None
     solve_missing: bool = True
+    training_stride: int = 1
 
 
 def pca_fill(
@@ -70,6 +73,8 @@ def pca_fill(
         return None
     columns = np.r_[gap.marker, predictors]
     training = window_measured[:, columns].all(axis=1)
+    if settings.training_stride > 1:
+        training &= np.arange(lo, hi) % settings.training_stride == 0
     if np.count_nonzero(training) < _MIN_TRAINING_FRAMES:
         return None
     window = positions[lo:hi][:, columns]

@@ -11,7 +11,7 @@ frame. All positions are metres in the lab frame.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import combinations
 
 import numpy as np
@@ -27,10 +27,13 @@ class Rigidity:
     ``distance_std`` and ``distance_mean`` are ``(n_points, n_points)`` metres: the
     standard deviation and mean of the distance between two points over the frames
     where both are measured; ``inf`` / NaN where they share too few frames.
+    ``triplets`` remembers ``choose_triplet`` answers, which depend only on these
+    statistics and are asked for again and again by a trial's gaps.
     """
 
     distance_std: np.ndarray
     distance_mean: np.ndarray
+    triplets: dict = field(default_factory=dict, compare=False, repr=False)
 
 
 def pairwise_rigidity(
@@ -116,6 +119,15 @@ def choose_triplet(
     pool = candidates[:pool_size]
     if pool.size < 3:
         return None
+    key = (marker, np.asarray(pool, dtype=np.int64).tobytes(), min_triangle_height)
+    if key not in rigidity.triplets:
+        rigidity.triplets[key] = _best_triplet(pool, rigidity, marker, min_triangle_height)
+    return rigidity.triplets[key]
+
+
+def _best_triplet(
+    pool: np.ndarray, rigidity: Rigidity, marker: int, min_triangle_height: float
+) -> tuple[int, int, int] | None:
     trios = np.array(list(combinations(range(pool.size), 3)))
     a, b, c = (pool[trios[:, k]] for k in range(3))
     spread = rigidity.distance_std

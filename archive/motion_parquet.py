@@ -1,13 +1,17 @@
 """The Parquet motion archive: write and read ``markers``, ``joints``, ``skeleton`` and
-``quality`` tables (schemas and data contract in :mod:`schemas.tables`).
+``quality`` tables (schemas, resolution and data contract in :mod:`schemas.tables`).
 
-Files are written with zstd (level 6: level 9 saves 2 % more for twice the time), names
-dictionary-encoded, floats plain (byte-stream-split measured larger on coordinates
-converted from C3D), and the
-file-level key-value metadata every Parquet reader sees: ``provenance`` (JSON),
-``schema_version`` and the units, rate and first frame. Each file is written to a
-temporary name in its directory and renamed into place, so a reader never sees half a
-file. The reader returns the carriers the writer was given.
+Values are float32 (derived ones rounded to the power-of-two grids of
+``schemas.tables.RESOLUTION``), rows run one point or joint at a time so that each
+column holds smooth time series, floats are written byte-stream-split and ``frame``
+delta-coded, then zstd level 6; names are dictionary-encoded. That makes the four
+tables of a capture smaller than its C3D where float64 frame-major rows were 2.4
+times it (``bench/results_exports.md``). Every file carries the file-level key-value
+metadata every Parquet reader sees: ``provenance`` (JSON), ``schema_version``, the
+units, rate, first frame and resolution. Each file is written to a temporary name in
+its directory and renamed into place, so a reader never sees half a file. The reader
+returns the carriers the writer was given (values as stored: float32 widened to
+float64) and reads every version in ``READABLE_SCHEMA_VERSIONS``.
 """
 
 from __future__ import annotations
@@ -25,7 +29,16 @@ from archive.store import atomic_path
 from schemas.capture import Capture
 from schemas.conventions import LENGTH_UNIT, QUATERNION_ORDER, TIME_UNIT
 from schemas.motion import MotionResult, Skeleton
-from schemas.tables import JOINTS, MARKERS, QUALITY, SCHEMA_VERSION, SKELETON, MarkerSamples
+from schemas.tables import (
+    JOINTS,
+    MARKERS,
+    QUALITY,
+    READABLE_SCHEMA_VERSIONS,
+    RESOLUTION,
+    SCHEMA_VERSION,
+    SKELETON,
+    MarkerSamples,
+)
 
 FILE_NAMES = {
     "markers": "markers.parquet",
@@ -34,8 +47,13 @@ FILE_NAMES = {
     "quality": "quality.parquet",
 }
 COMPRESSION = "zstd"
+# Level 6: level 19 saves 3 % more for several times the time (bench/bench_exports.py).
 COMPRESSION_LEVEL = 6
 _DICTIONARY_COLUMNS = ["point", "joint", "parent", "rotation_order"]
+# Per-frame solver arrays that ``tasks.ik.solve_motion`` documents in metres: they go on
+# the position grid like the contract's quality columns; other arrays, of units not
+# known here, keep the nearest float32.
+METRE_PARAMETERS = frozenset({"hip_displacement_vectors", "shoulder_displacement_vectors", "hip_reach_residual"})
 
 
 @dataclass(frozen=True)
@@ -76,14 +94,32 @@ def marker_samples_from_capture(
 
 # -- tables -------------------------------------------------------------------------
 def _names(labels: tuple[str, ...] | list[str], n_frames: int) -> pa.DictionaryArray:
-    """Frame-major name column: the labels repeated once per frame."""
-    indices = np.tile(np.arange(len(labels), dtype=np.int32), n_frames)
+    """Name-major name column: each label repeated once per frame."""
+    indices = np.repeat(np.arange(len(labels), dtype=np.int32), n_frames)
     return pa.DictionaryArray.from_arrays(indices, pa.array(list(labels), pa.string()))
 
 
-def _frame_time(n_frames: int, n_per_frame: int, rate: float) -> tuple[np.ndarray, np.ndarray]:
-    frame = np.repeat(np.arange(n_frames, dtype=np.int32), n_per_frame)
+def _frame_time(n_frames: int, n_names: int, rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """Name-major ``frame`` int32 and ``time`` float64 seconds, ``(n_frames * n_names,)``."""
+    frame = np.tile(np.arange(n_frames, dtype=np.int32), n_names)
     return frame, frame / rate
+
+
+def _name_major(values: np.ndarray) -> np.ndarray:
+    """``(F, N, K)`` to ``(N * F, K)`` rows: all frames of name 0, then name 1, ..."""
+    values = np.asarray(values)
+    width = int(np.prod(values.shape[2:], dtype=np.int64))
+    return values.transpose(1, 0, *range(2, values.ndim)).reshape(values.shape[0] * values.shape[1], width)
+
+
+def on_grid(values: np.ndarray, step: float) -> np.ndarray:
+    """``values`` rounded to multiples of ``step`` (a power of two), as float32; NaN stays NaN.
+
+    Errs by at most ``step / 2`` while the multiple fits float32's 24-bit significand,
+    beyond that by float32's own half step.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    return (np.round(values / step) * step).astype(np.float32)
 
 
 def _metadata(table: str, rate: float, first_frame: int, provenance: dict[str, Any], **extra: str) -> dict[str, str]:
@@ -97,40 +133,46 @@ def _metadata(table: str, rate: float, first_frame: int, provenance: dict[str, A
         "time_unit": TIME_UNIT,
         "frame": "lab",
         "quaternion_order": QUATERNION_ORDER,
+        "resolution": json.dumps(RESOLUTION, sort_keys=True),
     }
     meta.update(extra)
     return meta
 
 
 def markers_table(markers: MarkerSamples, provenance: dict[str, Any]) -> pa.Table:
-    """One row per (frame, point), frame-major, with the file metadata attached."""
+    """One row per (frame, point), point-major, with the file metadata attached.
+
+    x, y, z are the nearest float32 to the given metres (no grid: they are measured).
+    """
     f, p = markers.n_frames, markers.n_points
     frame, time = _frame_time(f, p, markers.rate)
-    xyz = markers.positions.reshape(-1, 3)
+    xyz = _name_major(markers.positions).astype(np.float32)
     columns = [
         frame, time, _names(markers.labels, f),
         xyz[:, 0], xyz[:, 1], xyz[:, 2],
-        markers.residuals.reshape(-1).astype(np.float32),
-        markers.origin.reshape(-1),
+        _name_major(markers.residuals)[:, 0].astype(np.float32),
+        _name_major(markers.origin)[:, 0],
     ]
     meta = _metadata("markers", markers.rate, markers.first_frame, provenance, names=json.dumps(list(markers.labels)))
     return pa.Table.from_arrays(columns, schema=MARKERS.with_metadata(meta))
 
 
 def joints_table(motion: MotionResult, provenance: dict[str, Any]) -> pa.Table:
-    """One row per (frame, joint), frame-major. ``tx, ty, tz`` are
-    ``local_translations`` as given (the root's, ignored by FK, included);
-    ``root_translation`` is the root's ``x, y, z`` (the FK contract)."""
+    """One row per (frame, joint), joint-major, values on the ``RESOLUTION`` grids.
+
+    ``tx, ty, tz`` are ``local_translations`` as given (the root's, ignored by FK,
+    included); ``root_translation`` is the root's ``x, y, z`` (the FK contract).
+    """
     f, j = motion.n_frames, motion.skeleton.n_joints
     frame, time = _frame_time(f, j, motion.rate)
-    xyz = motion.world_positions.reshape(-1, 3)
-    quat = motion.local_rotations.reshape(-1, 4)
-    euler = motion.euler_deg.reshape(-1, 3)
-    local = motion.local_translations.reshape(-1, 3)
+    xyz = on_grid(_name_major(motion.world_positions), RESOLUTION["position_m"])
+    quat = on_grid(_name_major(motion.local_rotations), RESOLUTION["quaternion"])
+    euler = on_grid(_name_major(motion.euler_deg), RESOLUTION["euler_deg"])
+    local = on_grid(_name_major(motion.local_translations), RESOLUTION["position_m"])
     columns = [frame, time, _names(motion.skeleton.joint_names, f)]
     columns += [xyz[:, k] for k in range(3)] + [quat[:, k] for k in range(4)]
     columns += [euler[:, k] for k in range(3)] + [local[:, k] for k in range(3)]
-    columns += [motion.euler_singular.reshape(-1).astype(bool), motion.joint_origin.reshape(-1)]
+    columns += [_name_major(motion.euler_singular)[:, 0].astype(bool), _name_major(motion.joint_origin)[:, 0]]
     meta = _metadata(
         "joints", motion.rate, motion.first_frame, provenance,
         names=json.dumps(list(motion.skeleton.joint_names)),
@@ -195,20 +237,25 @@ def _parameter_columns(name: str, shape: tuple[int, ...]) -> list[str]:
 def quality_table(motion: MotionResult, provenance: dict[str, Any]) -> pa.Table:
     """One row per frame: how well the solved skeleton fits the markers.
 
-    Per-frame arrays among the motion's parameters (for example the hip displacement
-    vectors, ``(F, 2, 3)``) follow the contract's columns, one column per element,
-    named ``name[i,k]``; metadata ``per_frame_parameters`` gives their shapes.
+    The contract's columns are metres on the position grid. Per-frame arrays among the
+    motion's parameters (for example the hip displacement vectors, ``(F, 2, 3)``)
+    follow, one column per element, named ``name[i,k]``, floats as float32 (on the
+    position grid when :data:`METRE_PARAMETERS` says they are metres, else the nearest
+    float32); metadata ``per_frame_parameters`` gives their shapes and original dtypes.
     """
     frame, time = _frame_time(motion.n_frames, 1, motion.rate)
     hip, shoulder = motion.hip_displacement, motion.shoulder_displacement
-    columns = [
-        frame, time, motion.marker_rms, motion.bone_length_deviation,
-        hip[:, 0], hip[:, 1], shoulder[:, 0], shoulder[:, 1],
+    step = RESOLUTION["position_m"]
+    columns = [frame, time] + [
+        on_grid(c, step)
+        for c in (motion.marker_rms, motion.bone_length_deviation, hip[:, 0], hip[:, 1], shoulder[:, 0], shoulder[:, 1])
     ]
     fields = list(QUALITY)
     layout = {}
     for name, values in per_frame_parameters(motion).items():
         flat = values.reshape(motion.n_frames, int(np.prod(values.shape[1:], dtype=np.int64)))
+        if np.issubdtype(flat.dtype, np.floating):
+            flat = on_grid(flat, step) if name in METRE_PARAMETERS else flat.astype(np.float32)
         names = _parameter_columns(name, values.shape[1:])
         layout[name] = {"shape": list(values.shape[1:]), "dtype": values.dtype.str, "columns": names}
         for k, column in enumerate(names):
@@ -222,19 +269,33 @@ def quality_table(motion: MotionResult, provenance: dict[str, Any]) -> pa.Table:
 
 # -- files --------------------------------------------------------------------------
 def write_table(table: pa.Table, path: Path) -> Path:
-    """Write one archive table to ``path`` (zstd, dictionary names) through a rename."""
+    """Write one archive table to ``path`` through a rename: zstd, dictionary names,
+    byte-stream-split floats and delta-coded ``frame``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     names = set(table.column_names)
+    # Byte-stream-split puts each float's exponent bytes side by side, where the smooth
+    # series of a point or joint repeat them; frame counts up, which deltas code in bits.
+    encodings = {f.name: "BYTE_STREAM_SPLIT" for f in table.schema if pa.types.is_floating(f.type)}
+    if "frame" in names:
+        encodings["frame"] = "DELTA_BINARY_PACKED"
+    # The key-value metadata goes into the footer once: left on the Arrow schema it would
+    # be stored a second time inside the serialised schema (ARROW:schema), doubling the
+    # provenance in every file.
+    metadata = table.schema.metadata or {}
+    table = table.replace_schema_metadata(None)
     with atomic_path(path, ".parquet") as tmp:
-        pq.write_table(
-            table,
+        with pq.ParquetWriter(
             tmp,
+            table.schema,
             compression=COMPRESSION,
             compression_level=COMPRESSION_LEVEL,
             use_dictionary=[c for c in _DICTIONARY_COLUMNS if c in names],
+            column_encoding=encodings,
             write_statistics=True,
-        )
+        ) as writer:
+            writer.write_table(table)
+            writer.add_key_value_metadata(metadata)
     return path
 
 
@@ -271,6 +332,16 @@ def read_file_metadata(path: Path) -> dict[str, str]:
     return {k.decode(): v.decode() for k, v in raw.items()}
 
 
+def check_schema_version(meta: dict[str, str], path: Path) -> str:
+    """The file's schema version; a ValueError when its major version is not one this
+    reader knows (a newer minor only adds what this reader ignores)."""
+    version = meta.get("schema_version", "")
+    known = {v.split(".")[0] for v in READABLE_SCHEMA_VERSIONS}
+    if version.split(".")[0] not in known:
+        raise ValueError(f"{path}: schema version {version!r} is not readable (reads {', '.join(READABLE_SCHEMA_VERSIONS)})")
+    return version
+
+
 def _name_indices(column: pa.ChunkedArray, names: list[str]) -> np.ndarray:
     lookup = {n: i for i, n in enumerate(names)}
     parts = []
@@ -302,9 +373,11 @@ def _scatter(table: pa.Table, columns: list[str], where: tuple[np.ndarray, np.nd
 
 
 def read_markers(path: Path) -> MarkerSamples:
-    """``markers.parquet`` back as :class:`~schemas.tables.MarkerSamples`."""
+    """``markers.parquet`` (any row order, float32 or 1.0.0's float64) back as
+    :class:`~schemas.tables.MarkerSamples`, positions widened to float64."""
     table = pq.read_table(path)
     meta = read_file_metadata(path)
+    check_schema_version(meta, path)
     labels = json.loads(meta["names"])
     n_frames = int(table.column("frame").to_numpy().max()) + 1 if table.num_rows else 0
     where = _grid(table, "point", labels, n_frames)
@@ -346,6 +419,7 @@ def read_motion(directory: Path) -> MotionResult:
     joints_path = directory / FILE_NAMES["joints"]
     joints = pq.read_table(joints_path)
     meta = read_file_metadata(joints_path)
+    check_schema_version(meta, joints_path)
     names = list(skeleton.joint_names)
     quality = pq.read_table(directory / FILE_NAMES["quality"])
     n_frames = quality.num_rows
@@ -370,8 +444,10 @@ def read_motion(directory: Path) -> MotionResult:
         euler_deg=_scatter(joints, ["e1", "e2", "e3"], where, shape, np.float64),
         euler_singular=_scatter(joints, ["euler_singular"], where, shape, bool)[..., 0],
         joint_origin=_scatter(joints, ["origin"], where, shape, np.uint8)[..., 0],
-        hip_displacement=np.stack([q["hip_displacement_left"], q["hip_displacement_right"]], axis=1),
-        shoulder_displacement=np.stack([q["shoulder_displacement_left"], q["shoulder_displacement_right"]], axis=1),
+        hip_displacement=np.stack([q["hip_displacement_left"], q["hip_displacement_right"]], axis=1).astype(np.float64),
+        shoulder_displacement=np.stack(
+            [q["shoulder_displacement_left"], q["shoulder_displacement_right"]], axis=1
+        ).astype(np.float64),
         marker_rms=q["marker_rms"].astype(np.float64),
         bone_length_deviation=q["bone_length_deviation"].astype(np.float64),
         parameters=parameters,

@@ -13,26 +13,32 @@ key-value metadata (visible to any Parquet reader, unlike Arrow field metadata):
 ``table``
     which of the four tables the file holds;
 ``rate``, ``first_frame``, ``length_unit``, ``time_unit``, ``frame``, ``quaternion_order``
-    as text; ``rate`` is ``repr`` of the float so it reads back exactly.
+    as text; ``rate`` is ``repr`` of the float so it reads back exactly;
+``resolution``
+    (2.0.0 on) JSON of the grid steps of :data:`RESOLUTION` the file's values lie on.
 
 Tables
 ------
 markers
-    one row per (frame, point), frame-major: ``frame`` int32, ``time`` float64,
-    ``point`` string (cleaned C3D label), ``x, y, z`` float64 (NaN where missing),
+    one row per (frame, point), point-major (all frames of the first point, then the
+    next): ``frame`` int32, ``time`` float64, ``point`` string (cleaned C3D label),
+    ``x, y, z`` float32 (NaN where missing; the nearest float32 to the ingested
+    value, within half a float32 step: 6e-8 relative, 0.12 um below 2 m, the same
+    relative resolution as the C3D's own float32 millimetres),
     ``residual`` float32 (as stored in the C3D; NaN when the reader gave none),
     ``origin`` uint8 (``schemas.conventions`` codes: 0 measured, 1-6 filled by a
     method, 255 missing).
 joints
-    one row per (frame, joint), frame-major: ``frame``, ``time``, ``joint`` string,
-    ``x, y, z`` float64 world position, ``qx, qy, qz, qw`` float64 rotation relative to
-    the parent (root: to the lab), ``e1, e2, e3`` float64 degrees in the joint's
+    one row per (frame, joint), joint-major: ``frame``, ``time``, ``joint`` string,
+    ``x, y, z`` float32 world position, ``qx, qy, qz, qw`` float32 rotation relative to
+    the parent (root: to the lab), ``e1, e2, e3`` float32 degrees in the joint's
     declared order (``skeleton.rotation_order``), and beyond the minimal contract:
-    ``tx, ty, tz`` float64 the joint's translation in its parent's frame (equal to the
-    rest offset except for joints that move in their socket, e.g. the hips; the root's
-    world position is its ``x, y, z``),
+    ``tx, ty, tz`` float32 the joint's translation in its parent's frame (equal to the
+    rest offset, within the position step, except for joints that move in their
+    socket, e.g. the hips; the root's world position is its ``x, y, z``),
     ``euler_singular`` bool (near gimbal lock: the Euler angles there are not
     meaningful), ``origin`` uint8 (measured, filled by a method, or 255 unsolved).
+    Values are the solver's float64 rounded to the grids of :data:`RESOLUTION`.
 skeleton
     one row per joint in index order (parents before children): ``joint``,
     ``parent`` (null for the root), ``offset_x, offset_y, offset_z`` float64 metres in
@@ -41,7 +47,24 @@ skeleton
 quality
     one row per frame: ``frame``, ``time``, ``marker_rms``, ``bone_length_deviation``,
     ``hip_displacement_left``, ``hip_displacement_right``,
-    ``shoulder_displacement_left``, ``shoulder_displacement_right``, all float64 metres.
+    ``shoulder_displacement_left``, ``shoulder_displacement_right``, all float32
+    metres on the position grid; per-frame solver arrays follow as float32 columns
+    (their original dtype in the ``per_frame_parameters`` metadata).
+
+Versions
+--------
+The version is semantic for readers of the files: a major step when a column a reader
+may rely on changes type, meaning or disappears; minor for added columns or metadata;
+patch for a change in how the same values are written.
+
+1.0.0
+    frame-major rows; every coordinate, rotation, angle and quality value float64.
+2.0.0
+    markers, joints and quality values float32 (derived values on the grids of
+    :data:`RESOLUTION`), markers point-major and joints joint-major, ``resolution``
+    metadata. Major: a column's type narrows (a reader comparing Arrow schemas or
+    expecting doubles breaks) and the values are no longer the float64 bits. Files
+    are smaller than the C3D they came from; ``archive.motion_parquet`` reads both.
 """
 
 from __future__ import annotations
@@ -54,7 +77,22 @@ import pyarrow as pa
 
 from schemas.conventions import ORIGIN_MISSING
 
-SCHEMA_VERSION: Final = "1.0.0"
+SCHEMA_VERSION: Final = "2.0.0"
+# Versions ``archive.motion_parquet`` reads; older archives stay readable.
+READABLE_SCHEMA_VERSIONS: Final = ("1.0.0", "2.0.0")
+
+# Grid steps of the derived values. Powers of two, so that a float32 holds each grid
+# point exactly (positions below 16 m, angles below 4096 degrees; beyond, float32's own
+# rounding is the bound) and the mantissa bits below the step are zeros, which zstd
+# removes. Rounding to a grid errs by at most half its step:
+#   position_m  2**-20 m   = 0.95 um   (error <= 0.48 um; marker noise is 0.1-1 mm)
+#   quaternion  2**-21     = 4.8e-7    per component (rotation error about 1e-6 rad)
+#   euler_deg   2**-12 deg = 2.4e-4 deg (error <= 1.2e-4 deg = 2.1e-6 rad)
+RESOLUTION: Final[dict[str, float]] = {
+    "position_m": 2.0**-20,
+    "quaternion": 2.0**-21,
+    "euler_deg": 2.0**-12,
+}
 
 _NAME = pa.dictionary(pa.int32(), pa.string())
 
@@ -63,9 +101,9 @@ MARKERS: Final = pa.schema(
         ("frame", pa.int32()),
         ("time", pa.float64()),
         ("point", _NAME),
-        ("x", pa.float64()),
-        ("y", pa.float64()),
-        ("z", pa.float64()),
+        ("x", pa.float32()),
+        ("y", pa.float32()),
+        ("z", pa.float32()),
         ("residual", pa.float32()),
         ("origin", pa.uint8()),
     ]
@@ -76,19 +114,19 @@ JOINTS: Final = pa.schema(
         ("frame", pa.int32()),
         ("time", pa.float64()),
         ("joint", _NAME),
-        ("x", pa.float64()),
-        ("y", pa.float64()),
-        ("z", pa.float64()),
-        ("qx", pa.float64()),
-        ("qy", pa.float64()),
-        ("qz", pa.float64()),
-        ("qw", pa.float64()),
-        ("e1", pa.float64()),
-        ("e2", pa.float64()),
-        ("e3", pa.float64()),
-        ("tx", pa.float64()),
-        ("ty", pa.float64()),
-        ("tz", pa.float64()),
+        ("x", pa.float32()),
+        ("y", pa.float32()),
+        ("z", pa.float32()),
+        ("qx", pa.float32()),
+        ("qy", pa.float32()),
+        ("qz", pa.float32()),
+        ("qw", pa.float32()),
+        ("e1", pa.float32()),
+        ("e2", pa.float32()),
+        ("e3", pa.float32()),
+        ("tx", pa.float32()),
+        ("ty", pa.float32()),
+        ("tz", pa.float32()),
         ("euler_singular", pa.bool_()),
         ("origin", pa.uint8()),
     ]
@@ -110,12 +148,12 @@ QUALITY: Final = pa.schema(
     [
         ("frame", pa.int32()),
         ("time", pa.float64()),
-        ("marker_rms", pa.float64()),
-        ("bone_length_deviation", pa.float64()),
-        ("hip_displacement_left", pa.float64()),
-        ("hip_displacement_right", pa.float64()),
-        ("shoulder_displacement_left", pa.float64()),
-        ("shoulder_displacement_right", pa.float64()),
+        ("marker_rms", pa.float32()),
+        ("bone_length_deviation", pa.float32()),
+        ("hip_displacement_left", pa.float32()),
+        ("hip_displacement_right", pa.float32()),
+        ("shoulder_displacement_left", pa.float32()),
+        ("shoulder_displacement_right", pa.float32()),
     ]
 )
 

@@ -12,7 +12,10 @@ import pytest
 
 from archive.motion_parquet import (
     FILE_NAMES,
+    METRE_PARAMETERS,
     jsonable,
+    on_grid,
+    other_parameters,
     per_frame_parameters,
     read_file_metadata,
     read_markers,
@@ -21,8 +24,9 @@ from archive.motion_parquet import (
     write_motion_archive,
 )
 from schemas.conventions import ORIGIN_MISSING
+from schemas.motion import forward_kinematics
 from schemas.provenance import build_provenance, stage_record
-from schemas.tables import METADATA_KEYS, SCHEMA_VERSION, TABLES, MarkerSamples
+from schemas.tables import METADATA_KEYS, RESOLUTION, SCHEMA_VERSION, TABLES, MarkerSamples
 from tests.test_export_fixtures import make_markers, make_motion
 
 MOTION_FIELDS = (
@@ -41,15 +45,36 @@ def provenance() -> dict:
     )
 
 
+def grid_bound(values: np.ndarray, step: float) -> np.ndarray:
+    """How far a value on a ``step`` grid stored as float32 may be from ``values``."""
+    return np.maximum(step / 2, np.spacing(np.abs(values).astype(np.float32)).astype(np.float64) / 2)
+
+
+def assert_within(actual: np.ndarray, expected: np.ndarray, bound: np.ndarray | float, what: str) -> None:
+    actual, expected = np.asarray(actual), np.asarray(expected)
+    assert actual.shape == expected.shape and actual.dtype == expected.dtype, what
+    np.testing.assert_array_equal(np.isnan(actual), np.isnan(expected), err_msg=what)
+    finite = ~np.isnan(expected)
+    error = np.abs(actual - expected)
+    assert (error[finite] <= np.broadcast_to(bound, expected.shape)[finite]).all(), (
+        f"{what}: max error {error[finite].max() if finite.any() else 0:.3g}"
+    )
+
+
 def assert_same_markers(a: MarkerSamples, b: MarkerSamples) -> None:
+    """``b`` is ``a`` as archived: positions the nearest float32 (half a float32 step,
+    6e-8 relative), everything else bit for bit."""
     assert a.labels == b.labels and a.rate == b.rate and a.first_frame == b.first_frame
-    np.testing.assert_array_equal(a.positions, b.positions)  # NaN where NaN, bit for bit otherwise
+    np.testing.assert_array_equal(b.positions, a.positions.astype(np.float32).astype(np.float64))
+    assert_within(b.positions, a.positions, np.abs(a.positions) * 2.0**-24, "positions")
     np.testing.assert_array_equal(a.origin, b.origin)
     np.testing.assert_array_equal(a.residuals, b.residuals)
-    assert a.residuals.dtype == np.float32 and a.origin.dtype == np.uint8
+    assert b.positions.dtype == np.float64 and b.residuals.dtype == np.float32 and b.origin.dtype == np.uint8
 
 
 def assert_same_motion(a, b) -> None:
+    """``b`` is ``a`` as archived: the skeleton, flags and origins bit for bit; positions,
+    rotations, angles and quality within half a step of their ``RESOLUTION`` grid."""
     sk_a, sk_b = a.skeleton, b.skeleton
     assert sk_a.joint_names == sk_b.joint_names and sk_a.rotation_orders == sk_b.rotation_orders
     assert sk_a.markerset == sk_b.markerset
@@ -59,15 +84,30 @@ def assert_same_motion(a, b) -> None:
     assert a.rate == b.rate and a.first_frame == b.first_frame
     per_frame = per_frame_parameters(a)
     assert set(a.parameters) == set(b.parameters)
+    position = RESOLUTION["position_m"]
     for key, value in a.parameters.items():
         if key in per_frame:
-            np.testing.assert_array_equal(value, b.parameters[key], err_msg=key)
+            if np.issubdtype(value.dtype, np.floating):
+                bound = grid_bound(value, position) if key in METRE_PARAMETERS else np.abs(value) * 2.0**-24
+                assert_within(b.parameters[key], value, bound, key)
+            else:
+                np.testing.assert_array_equal(value, b.parameters[key], err_msg=key)
             assert value.dtype == b.parameters[key].dtype
         else:
             assert jsonable(value) == b.parameters[key], key
+    steps = {
+        "root_translation": position, "local_translations": position, "world_positions": position,
+        "hip_displacement": position, "shoulder_displacement": position, "marker_rms": position,
+        "bone_length_deviation": position, "local_rotations": RESOLUTION["quaternion"],
+        "euler_deg": RESOLUTION["euler_deg"],
+    }
     for name in MOTION_FIELDS:
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
-        assert getattr(a, name).dtype == getattr(b, name).dtype, name
+        expected, actual = getattr(a, name), getattr(b, name)
+        if name in steps:
+            assert_within(actual, expected, grid_bound(expected, steps[name]), name)
+        else:
+            np.testing.assert_array_equal(actual, expected, err_msg=name)
+            assert actual.dtype == expected.dtype, name
 
 
 @pytest.fixture(scope="module")
@@ -137,18 +177,20 @@ def test_duckdb_values_equal_the_carriers(archive_dir):
     x, y, z, residual, time = con.execute(
         f"SELECT x, y, z, residual, time FROM read_parquet('{paths['markers']}') WHERE point = 'M{p:02d}' AND frame = {f}"
     ).fetchone()
-    expected = markers.positions[f, p]
+    expected = markers.positions[f, p].astype(np.float32)
     if np.isnan(expected).any():
         assert x is None or np.isnan(x)
     else:
-        assert (x, y, z) == tuple(expected.tolist())
+        assert (x, y, z) == tuple(expected.astype(np.float64).tolist())
     assert np.float32(residual) == markers.residuals[f, p]
     assert time == f / markers.rate
     hip = motion.skeleton.index("hip_r")
     rows = con.execute(
         f"SELECT frame, tx, ty, tz FROM read_parquet('{paths['joints']}') WHERE joint = 'hip_r' ORDER BY frame"
     ).fetchall()
-    np.testing.assert_array_equal(np.array([r[1:] for r in rows]), motion.local_translations[:, hip])
+    expected = on_grid(motion.local_translations[:, hip], RESOLUTION["position_m"]).astype(np.float64)
+    np.testing.assert_array_equal(np.array([r[1:] for r in rows]), expected)
+    assert [r[0] for r in rows] == list(range(motion.n_frames))
     (unsolved,) = con.execute(
         f"SELECT count(*) FROM read_parquet('{paths['joints']}') WHERE origin = {ORIGIN_MISSING}"
     ).fetchone()
@@ -180,11 +222,14 @@ def test_known_values_of_a_tiny_archive(tmp_path):
     markers = MarkerSamples(("LKNE", "LANK"), positions, origin, residuals, rate=100.0, first_frame=11)
     paths = write_motion_archive(tmp_path, provenance={"k": "v"}, markers=markers)
     table = pq.read_table(paths["markers"])
-    assert table.column("frame").to_pylist() == [0, 0, 1, 1]
-    assert table.column("time").to_pylist() == [0.0, 0.0, 0.01, 0.01]
-    assert table.column("point").to_pylist() == ["LKNE", "LANK", "LKNE", "LANK"]
-    assert table.column("origin").to_pylist() == [0, 255, 0, 2]
-    assert table.column("z").to_pylist()[2:] == [3.5, 0.3]
+    # Point-major: both frames of LKNE, then both of LANK.
+    assert table.column("frame").to_pylist() == [0, 1, 0, 1]
+    assert table.column("time").to_pylist() == [0.0, 0.01, 0.0, 0.01]
+    assert table.column("point").to_pylist() == ["LKNE", "LKNE", "LANK", "LANK"]
+    assert table.column("origin").to_pylist() == [0, 0, 255, 2]
+    assert table.column("z").type == pa.float32()
+    z = table.column("z").to_pylist()
+    assert z[:2] == [3.0, 3.5] and np.isnan(z[2]) and z[3] == float(np.float32(0.3))
     meta = read_file_metadata(paths["markers"])
     assert meta["first_frame"] == "11" and json.loads(meta["provenance"]) == {"k": "v"}
     assert list(tmp_path.iterdir()) == [paths["markers"]]  # no temporary file left behind
@@ -202,7 +247,8 @@ def test_per_frame_parameters_become_quality_columns(archive_dir):
     rows = con.execute(
         f'SELECT "hip_displacement_vectors[1,2]" FROM read_parquet(\'{paths["quality"]}\') ORDER BY frame'
     ).fetchall()
-    np.testing.assert_array_equal([r[0] for r in rows], vectors[:, 1, 2])
+    expected = on_grid(vectors[:, 1, 2], RESOLUTION["position_m"]).astype(np.float64)
+    np.testing.assert_array_equal([r[0] for r in rows], expected)
     meta = read_file_metadata(paths["joints"])
     assert "hip_displacement_vectors" not in json.loads(meta["motion_parameters"])
 
@@ -214,3 +260,154 @@ def test_zero_frames_round_trip(tmp_path):
     back = read_motion_archive(tmp_path)
     assert back.markers.positions.shape == (0, 5, 3) and back.markers.labels == markers.labels
     assert_same_motion(motion, back.motion)
+
+
+def test_floats_are_byte_stream_split_and_frame_delta_coded(archive_dir):
+    _, paths, _, _, _ = archive_dir
+    for table, path in paths.items():
+        meta = pq.ParquetFile(path).metadata
+        schema = pq.read_schema(path)
+        for c in range(meta.num_columns):
+            column = meta.row_group(0).column(c)
+            if pa.types.is_floating(schema.field(column.path_in_schema).type):
+                assert "BYTE_STREAM_SPLIT" in column.encodings, (table, column.path_in_schema)
+            if column.path_in_schema == "frame":
+                assert "DELTA_BINARY_PACKED" in column.encodings, table
+
+
+def test_rows_run_one_point_or_joint_at_a_time(archive_dir):
+    _, paths, markers, motion, _ = archive_dir
+    for table, name, n in (("markers", "point", markers.n_frames), ("joints", "joint", motion.n_frames)):
+        t = pq.read_table(paths[table], columns=["frame", name])
+        assert t.column("frame").to_pylist()[: n + 1] == [*range(n), 0]
+        assert len(set(t.column(name).to_pylist()[:n])) == 1
+
+
+def test_provenance_is_stored_once_per_file(archive_dir):
+    _, paths, _, _, prov = archive_dir
+    text = json.dumps(prov, sort_keys=True, allow_nan=False).encode()
+    for path in paths.values():
+        assert path.read_bytes().count(text) == 1, path.name
+
+
+def test_archiving_what_was_read_back_changes_nothing(archive_dir, tmp_path):
+    directory, paths, _, _, prov = archive_dir
+    back = read_motion_archive(directory)
+    again = write_motion_archive(tmp_path, provenance=prov, markers=back.markers, motion=back.motion)
+    for table, path in paths.items():
+        first, second = pq.read_table(path), pq.read_table(again[table])
+        assert first.schema.equals(second.schema), table
+        for name in first.column_names:  # NaN equal to NaN, values bit for bit
+            np.testing.assert_array_equal(first.column(name).to_numpy(), second.column(name).to_numpy(), err_msg=name)
+
+
+def test_fk_of_the_archived_local_values_stays_within_microns(archive_dir):
+    directory, _, _, motion, _ = archive_dir
+    back = read_motion_archive(directory).motion
+    world, _ = forward_kinematics(back.skeleton.parents, back.root_translation, back.local_rotations,
+                                  back.local_translations)
+    solved = np.isfinite(motion.world_positions).all(axis=2)
+    # Stored world positions: the float64 FK rounded to the 0.95 um grid.
+    assert np.abs(back.world_positions - motion.world_positions)[solved].max() <= RESOLUTION["position_m"] / 2
+    # FK of the stored rotations and translations: the rounding summed down each chain.
+    assert np.abs(world - motion.world_positions)[solved].max() < 5e-6
+
+
+# -- the 1.0.0 archives written before float32 -----------------------------------------
+V1_NAME = pa.dictionary(pa.int32(), pa.string())
+V1_COLUMNS = {
+    "markers": [("frame", pa.int32()), ("time", pa.float64()), ("point", V1_NAME)]
+    + [(c, pa.float64()) for c in "xyz"] + [("residual", pa.float32()), ("origin", pa.uint8())],
+    "joints": [("frame", pa.int32()), ("time", pa.float64()), ("joint", V1_NAME)]
+    + [(c, pa.float64()) for c in ("x", "y", "z", "qx", "qy", "qz", "qw", "e1", "e2", "e3", "tx", "ty", "tz")]
+    + [("euler_singular", pa.bool_()), ("origin", pa.uint8())],
+}
+
+
+def write_v1_archive(directory, markers: MarkerSamples, motion, prov: dict) -> None:
+    """The four tables as the 1.0.0 writer laid them out: frame-major float64 rows,
+    metadata on the Arrow schema; built here with pyarrow alone."""
+
+    def meta(table: str, rate: float, first_frame: int, **extra: str) -> dict[str, str]:
+        return {"provenance": json.dumps(prov, sort_keys=True), "schema_version": "1.0.0", "table": table,
+                "rate": repr(float(rate)), "first_frame": str(first_frame), "length_unit": "m",
+                "time_unit": "s", "frame": "lab", "quaternion_order": "xyzw", **extra}
+
+    def names(labels, n_frames):
+        return pa.DictionaryArray.from_arrays(
+            np.tile(np.arange(len(labels), dtype=np.int32), n_frames), pa.array(list(labels)))
+
+    def write(table: str, columns: list, fields: list, metadata: dict[str, str]) -> None:
+        pq.write_table(pa.Table.from_arrays(columns, schema=pa.schema(fields, metadata=metadata)),
+                       directory / FILE_NAMES[table], compression="zstd")
+
+    f, p = markers.n_frames, markers.n_points
+    frame = np.repeat(np.arange(f, dtype=np.int32), p)
+    xyz = markers.positions.reshape(-1, 3)
+    write("markers", [frame, frame / markers.rate, names(markers.labels, f), xyz[:, 0], xyz[:, 1], xyz[:, 2],
+                      markers.residuals.reshape(-1), markers.origin.reshape(-1)], V1_COLUMNS["markers"],
+          meta("markers", markers.rate, markers.first_frame, names=json.dumps(list(markers.labels))))
+    f, j = motion.n_frames, motion.skeleton.n_joints
+    frame = np.repeat(np.arange(f, dtype=np.int32), j)
+    values = np.concatenate([motion.world_positions, motion.local_rotations, motion.euler_deg,
+                             motion.local_translations], axis=2).reshape(f * j, 13)
+    write("joints", [frame, frame / motion.rate, names(motion.skeleton.joint_names, f)]
+          + [values[:, k] for k in range(13)] + [motion.euler_singular.reshape(-1), motion.joint_origin.reshape(-1)],
+          V1_COLUMNS["joints"], meta("joints", motion.rate, motion.first_frame,
+                                     names=json.dumps(list(motion.skeleton.joint_names)),
+                                     motion_parameters=json.dumps(jsonable(other_parameters(motion)))))
+    sk = motion.skeleton
+    joint_names = pa.array(list(sk.joint_names))
+    write("skeleton", [
+        pa.DictionaryArray.from_arrays(pa.array(np.arange(sk.n_joints, dtype=np.int32)), joint_names),
+        pa.DictionaryArray.from_arrays(pa.array([int(i) if i >= 0 else None for i in sk.parents], pa.int32()),
+                                       joint_names),
+        sk.offsets[:, 0], sk.offsets[:, 1], sk.offsets[:, 2],
+        pa.array(list(sk.rotation_orders)).dictionary_encode(), np.asarray(sk.segment_lengths)],
+        [("joint", V1_NAME), ("parent", V1_NAME), ("offset_x", pa.float64()), ("offset_y", pa.float64()),
+         ("offset_z", pa.float64()), ("rotation_order", V1_NAME), ("segment_length", pa.float64())],
+        meta("skeleton", motion.rate, motion.first_frame, markerset=sk.markerset))
+    frame = np.arange(f, dtype=np.int32)
+    hip, shoulder = motion.hip_displacement, motion.shoulder_displacement
+    columns = [frame, frame / motion.rate, motion.marker_rms, motion.bone_length_deviation,
+               hip[:, 0], hip[:, 1], shoulder[:, 0], shoulder[:, 1]]
+    fields = [("frame", pa.int32()), ("time", pa.float64())] + [(c, pa.float64()) for c in (
+        "marker_rms", "bone_length_deviation", "hip_displacement_left", "hip_displacement_right",
+        "shoulder_displacement_left", "shoulder_displacement_right")]
+    layout = {}
+    for name, array in per_frame_parameters(motion).items():
+        flat = array.reshape(f, -1)
+        cols = [f"{name}[{','.join(map(str, i))}]" for i in np.ndindex(*array.shape[1:])]
+        layout[name] = {"shape": list(array.shape[1:]), "dtype": array.dtype.str, "columns": cols}
+        columns += [np.ascontiguousarray(flat[:, k]) for k in range(len(cols))]
+        fields += [(c, pa.from_numpy_dtype(array.dtype)) for c in cols]
+    write("quality", columns, fields, meta("quality", motion.rate, motion.first_frame,
+                                           per_frame_parameters=json.dumps(layout)))
+
+
+def test_a_1_0_0_archive_reads_back_bit_for_bit(tmp_path):
+    markers = make_markers(seed=5, n_frames=50, n_points=9)
+    motion = make_motion(seed=6, n_frames=50, unsolved=6)
+    write_v1_archive(tmp_path, markers, motion, {"old": True})
+    back = read_motion_archive(tmp_path)
+    assert back.schema_version == "1.0.0" and back.provenance == {"old": True}
+    assert markers.labels == back.markers.labels and markers.first_frame == back.markers.first_frame
+    np.testing.assert_array_equal(back.markers.positions, markers.positions)  # float64 stays float64
+    np.testing.assert_array_equal(back.markers.origin, markers.origin)
+    np.testing.assert_array_equal(back.markers.residuals, markers.residuals)
+    for name in MOTION_FIELDS:
+        np.testing.assert_array_equal(getattr(back.motion, name), getattr(motion, name), err_msg=name)
+        assert getattr(back.motion, name).dtype == getattr(motion, name).dtype, name
+    for key, value in per_frame_parameters(motion).items():
+        np.testing.assert_array_equal(back.motion.parameters[key], value, err_msg=key)
+    assert back.motion.skeleton.joint_names == motion.skeleton.joint_names
+
+
+def test_an_unknown_major_version_is_refused(tmp_path):
+    markers = make_markers(seed=1, n_frames=5, n_points=2)
+    path = write_motion_archive(tmp_path, provenance={}, markers=markers)["markers"]
+    table = pq.read_table(path)
+    meta = read_file_metadata(path) | {"schema_version": "3.0.0"}
+    pq.write_table(table.replace_schema_metadata(meta), path)
+    with pytest.raises(ValueError, match=r"3\.0\.0"):
+        read_markers(path)

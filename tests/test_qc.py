@@ -20,6 +20,7 @@ from archive.qc import QCInputs, qc_report_path, render_qc_html, write_qc_report
 from archive.store import ArchiveStore, write_json_atomic
 from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING
 from schemas.markerset import load_markerset
+from schemas.tables import RESOLUTION
 from synthetic.session import write_session
 from tasks.gapfill import fill_gaps
 from tasks.ik import solve_motion
@@ -162,9 +163,11 @@ def test_qc_html_from_a_derived_directory_and_found_in_the_archive(processed, tm
     keep = trial.marker_indices
     np.testing.assert_array_equal(q.origin, trial.origin[:, keep])
     np.testing.assert_array_equal(q.filled_origin, origin[:, keep])
-    np.testing.assert_allclose(q.filled, filled[:, keep])
+    # As archived: float32 markers, world positions on the 2**-20 m grid.
+    np.testing.assert_allclose(q.filled, filled[:, keep], rtol=2.0**-24, atol=0)
     assert q.motion is not None
-    np.testing.assert_allclose(q.motion.world_positions, motion.world_positions)
+    np.testing.assert_allclose(q.motion.world_positions, motion.world_positions, rtol=0,
+                               atol=RESOLUTION["position_m"] / 2)
     # (Every plot is drawn in the test above; here two suffice to show the files are read.)
     monkeypatch.setattr(qc, "SECTIONS", (qc.SECTIONS[1], qc.SECTIONS[5]))
     path = write_qc_report(derived, facts={"performer": "dancer-7"})

@@ -122,9 +122,14 @@ class SegmentFrame(_Strict):
 
 
 class MarkerDef(_Strict):
+    """A marker and the segment it rides on. ``follows`` names a joint whose centre
+    carries the marker while ``segment`` turns it: an acromion marker sits on the
+    shoulder girdle, which moves with the shoulder but not with the upper arm's turns."""
+
     label: str
     segment: str
     description: str = ""
+    follows: str | None = None
 
 
 class JointDef(_Strict):
@@ -190,6 +195,13 @@ class MarkerSet(_Strict):
         for m in self.markers:
             if m.segment not in self.segments:
                 raise ValueError(f"marker {m.label}: unknown segment {m.segment}")
+            if m.follows is not None:
+                mover = {j.segment: j.name for j in self.joints}.get(m.segment)
+                follows = next((j for j in self.joints if j.name == m.follows), None)
+                # The marker's joint must hang from the joint that turns it, so that one
+                # pass from the root poses both before the marker is predicted.
+                if follows is None or follows.parent != mover:
+                    raise ValueError(f"marker {m.label}: follows {m.follows!r}, not a child joint of {mover}")
         points = set(labels) | set(names)
         for owner, expr in self._expressions():
             for ref in _point_refs(expr):

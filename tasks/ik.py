@@ -17,7 +17,11 @@ shoulder girdle. The distance from the solved hip to its capsule point is the hi
 displacement, per frame; the same for the shoulders. ``hip_reach_residual`` always
 reports what the plain method would say.
 
-``solve_motion`` turns one trial's markers into a ``MotionResult``: joint centres and
+``solve_motion`` turns one trial's markers into a ``MotionResult``. It first refits the
+static calibration's constants to the trial (``calibrate_on_trial``: bone offsets and
+marker coordinates by least squares to the measured markers, alternating with the
+solve, sockets and pelvis held), because nominal joint-centre offsets and a static pose
+do not fit a performer in motion by 1-2 cm. Then: joint centres and
 segment frames by the marker set's formulas (missing markers predicted from their
 segment's cluster; each centre averaged with where its segment's own markers put it),
 forward kinematics from the root with the calibrated offsets (constant bone lengths),
@@ -52,9 +56,11 @@ from schemas.motion import MotionResult
 from tasks.kinematics import ALGORITHM_VERSION as KINEMATICS_VERSION
 from tasks.kinematics import (
     aim_segment,
+    compose_rotations,
     euler_angles,
     fit_rotation,
     matrices_to_quaternions,
+    quaternions_to_matrices,
     relative_rotations,
     rows_times,
 )
@@ -68,6 +74,7 @@ from tasks.skeleton import (
     SOCKET_CHAINS,
     SkeletonCalibration,
     complete_markers,
+    fit_calibration,
     formula_dependencies,
     measured_centres,
     measured_clusters,
@@ -77,7 +84,17 @@ from tasks.skeleton import (
     track_clusters,
 )
 
-ALGORITHM_VERSION = "1.1.0"
+ALGORITHM_VERSION = "1.2.0"
+
+# Rounds of calibration on the trial itself before the solve (``calibrate_on_trial``),
+# and the most frames each round solves: the constants need the trial's range of
+# motion, not every frame of it.
+TRIAL_ROUNDS = 8
+TRIAL_FRAMES = 300
+# Metres: the rounds stop once no offset and no marker coordinate moved by more than
+# this in the last one (the constants have settled; on a set whose static trial already
+# measures its joint centres that is the second round).
+TRIAL_SETTLED = 0.0005
 
 # A child joint closer than this to its parent does not define a bone direction.
 MIN_BONE_LENGTH = 0.01
@@ -207,6 +224,8 @@ def solve_motion(
     prefer_clusters: bool = True,
     exact_bones: bool = False,
     refine_sweeps: int = 0,
+    trial_rounds: int = TRIAL_ROUNDS,
+    trial_frames: int = TRIAL_FRAMES,
 ) -> MotionResult:
     """Solve one trial's skeleton motion.
 
@@ -223,6 +242,11 @@ def solve_motion(
     descent on the marker residual (each joint's rotation re-fitted to every marker of
     its subtree); each round costs about as much as the rest of the solve and lowers
     the marker error on real captures by a tenth or so (see ``bench/results_kinematics.md``).
+    ``trial_rounds``, ``trial_frames``: first refit the calibration's bones and marker
+    coordinates to this trial's own measured motion (``calibrate_on_trial``; 0 solves
+    with the static calibration as given). The result's ``skeleton`` is then the
+    refitted one, constant over the trial, and every predicted marker (``marker_rms``)
+    comes from it; ``parameters["trial_calibration"]`` records what was derived.
 
     Every field of ``MotionResult`` is filled. ``parameters`` adds: the stage versions
     and options, ``hip_displacement_vectors`` and ``shoulder_displacement_vectors``
@@ -236,6 +260,12 @@ def solve_motion(
     if not 0.0 <= capsule_pull <= 1.0:
         raise ValueError("capsule_pull must be in [0, 1]")
     ms = markerset or load_markerset(calibration.skeleton.markerset)
+    static_calibration = calibration
+    if trial_rounds > 0:
+        calibration = calibrate_on_trial(
+            positions, labels, calibration, rounds=trial_rounds, max_frames=trial_frames, origin=origin,
+            markerset=ms, capsule_pull=capsule_pull, prefer_clusters=prefer_clusters,
+        )
     sk = calibration.skeleton
     n_joints = sk.n_joints
     index = {n: j for j, n in enumerate(sk.joint_names)}
@@ -375,6 +405,7 @@ def solve_motion(
         "hip_target_from_capsule": [fallback_fraction.get(index.get(n, -1), float("nan")) for n in HIP_CHAINS],
         "euler_paper_gap_deg": {n: float(g) for n, g in zip(sk.joint_names, paper_gap, strict=True)},
         "markers_predicted": int(predicted.sum()),
+        "trial_calibration": _trial_provenance(static_calibration, calibration, trial_rounds),
     }
     return MotionResult(
         skeleton=sk,
@@ -393,6 +424,81 @@ def solve_motion(
         bone_length_deviation=bone_dev,
         parameters=parameters,
     )
+
+
+def calibrate_on_trial(
+    positions: np.ndarray,
+    labels: tuple[str, ...] | list[str],
+    calibration: SkeletonCalibration,
+    *,
+    rounds: int = TRIAL_ROUNDS,
+    max_frames: int = TRIAL_FRAMES,
+    origin: np.ndarray | None = None,
+    markerset: MarkerSet | None = None,
+    capsule_pull: float = 0.0,
+    prefer_clusters: bool = True,
+) -> SkeletonCalibration:
+    """The static calibration refitted to one trial's own motion.
+
+    positions ``(F, P, 3)`` metres, lab frame; labels ``(P,)``; origin ``(F, P)`` uint8
+    or None, as for ``solve_motion``. On at most ``max_frames`` frames spread evenly over
+    the trial, ``rounds`` times: solve the motion with the current calibration, then
+    refit its constants (bone offsets, marker coordinates in their segments) by least
+    squares to the measured markers with the solved rotations
+    held (``fit_calibration``). This is a functional calibration: a joint centre
+    settles where the trial's motion of the two segments about it best explains their
+    markers, and a marker where it sat on the skin during this trial rather than during
+    the static one. The sockets (hips, shoulders) keep the static trial's capsule
+    points, so displacements stay measured from the rest pose, and the root's markers
+    keep theirs, so the pelvis stays the reference the static trial measured. Only
+    measured samples count (filled ones are dropped before the rounds). The bones stay
+    constant over the trial. The rounds end after ``rounds`` or once the constants
+    settle (``TRIAL_SETTLED``); the returned calibration records the last round in
+    ``parameters["trial_fit"]``.
+    """
+    ms = markerset or load_markerset(calibration.skeleton.markerset)
+    n_frames = positions.shape[0]
+    frames = np.unique(np.linspace(0, n_frames - 1, min(n_frames, max_frames)).round().astype(np.int64))
+    sub_positions = np.array(positions, dtype=np.float64)[frames]
+    if origin is not None:
+        # Measured samples alone: a filler's guesses never shape the skeleton, and the
+        # calibration comes out the same whether or not a trial was gap-filled.
+        sub_positions[np.asarray(origin)[frames] != ORIGIN_MEASURED] = np.nan
+    raw, codes = select_markers(sub_positions, tuple(labels), calibration.marker_labels)
+    weights = (codes == ORIGIN_MEASURED).astype(np.float64)
+    index = {n: j for j, n in enumerate(calibration.skeleton.joint_names)}
+    fixed = frozenset({0} | {index[name] for name in SOCKET_CHAINS if name in index})
+    done = 0
+    while done < rounds:
+        done += 1
+        result = solve_motion(
+            sub_positions, labels, calibration, rate=1.0, markerset=ms,
+            capsule_pull=capsule_pull, prefer_clusters=prefer_clusters, trial_rounds=0,
+        )
+        world_r = compose_rotations(quaternions_to_matrices(result.local_rotations), result.skeleton.parents)
+        calibration = fit_calibration(calibration, np.asarray(result.world_positions), world_r, raw, weights,
+                                      fixed=fixed)
+        fit = calibration.parameters["trial_fit"]
+        if fit["offset_change_max_m"] < TRIAL_SETTLED and fit["marker_change_max_m"] < TRIAL_SETTLED:
+            break
+    if done:
+        calibration.parameters["trial_fit"].update(rounds=int(done), frames_of_trial=int(n_frames))
+    return calibration
+
+def _trial_provenance(
+    static: SkeletonCalibration, fitted: SkeletonCalibration, rounds: int
+) -> dict[str, Any]:
+    """What the calibration on the trial derived, against the static calibration."""
+    if rounds <= 0:
+        return {"rounds": 0}
+    offsets = np.asarray(fitted.skeleton.offsets) - np.asarray(static.skeleton.offsets)
+    markers = fitted.marker_local - static.marker_local
+    return {
+        **fitted.parameters.get("trial_fit", {}),
+        "offset_change_m": {n: [float(v) for v in d] for n, d in zip(fitted.skeleton.joint_names, offsets, strict=True)},
+        "marker_change_rms_m": float(np.sqrt(np.nanmean(np.sum(markers**2, axis=1)))),
+        "static_segment_lengths_m": [float(v) for v in static.skeleton.segment_lengths],
+    }
 
 
 def solve_capture(
@@ -621,12 +727,15 @@ def predicted_markers(
     calibration: SkeletonCalibration, world_p: np.ndarray, world_r: np.ndarray
 ) -> np.ndarray:
     """Markers as the solved skeleton carries them, ``(F, M, 3)`` metres, lab frame:
-    each marker's static-trial coordinates in its segment frame, moved by that segment."""
+    each marker's calibrated coordinates in its segment frame, turned by that segment
+    and placed from its anchor joint's solved centre (the segment's own joint, or the
+    child joint a girdle marker follows)."""
     out = np.full((world_p.shape[0], len(calibration.marker_joint), 3), np.nan)
-    for j in np.unique(calibration.marker_joint[calibration.marker_joint >= 0]):
-        members = calibration.cluster_markers(int(j))
+    joint, anchor = calibration.marker_joint, calibration.marker_anchor
+    for j, a in {(int(j), int(a)) for j, a in zip(joint, anchor, strict=True) if j >= 0}:
+        members = np.flatnonzero((joint == j) & (anchor == a))
         carried = np.matmul(world_r[:, j], calibration.marker_local[members].T)
-        out[:, members] = world_p[:, j, None, :] + np.swapaxes(carried, 1, 2)
+        out[:, members] = world_p[:, a, None, :] + np.swapaxes(carried, 1, 2)
     return out
 
 

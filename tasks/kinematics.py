@@ -149,6 +149,16 @@ def relative_rotations(world: np.ndarray, parents: np.ndarray) -> np.ndarray:
     return local
 
 
+def compose_rotations(local: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    """Segment-to-lab rotations ``(F, J, 3, 3)`` from each joint's rotation relative to
+    its parent ``local`` ``(F, J, 3, 3)`` (the root's relative to the lab); parents
+    ``(J,)``, each before its children. The inverse of ``relative_rotations``."""
+    world = np.array(local, copy=True)
+    for j in range(1, len(parents)):
+        world[:, j] = world[:, int(parents[j])] @ local[:, j]
+    return world
+
+
 def matrices_to_quaternions(matrices: np.ndarray) -> np.ndarray:
     """``(..., 4)`` scalar-last unit quaternions, ``w >= 0``; NaN where the matrix is NaN.
 

@@ -48,7 +48,7 @@ from schemas.markerset import (
 from schemas.motion import Skeleton
 from tasks.kinematics import rigid_fit
 
-ALGORITHM_VERSION = "1.1.0"
+ALGORITHM_VERSION = "1.2.0"
 
 # Joints that sit in a socket rather than at a fixed distance from their parent, and the
 # two-bone chain (root, middle, end effector) that solves each of them.
@@ -102,10 +102,13 @@ class SkeletonCalibration:
         shoulder rows the shoulders' rest points in their parent's frame.
     segments
         ``(J,)`` the segment each joint moves.
-    marker_labels, marker_joint, marker_local
+    marker_labels, marker_joint, marker_local, marker_anchor
         The set's markers (``(M,)``), the joint whose segment carries each (index into
         the skeleton, ``(M,)`` int) and its coordinates ``(M, 3)`` metres in that
-        segment's frame relative to that joint's centre.
+        segment's frame relative to the centre of its anchor joint ``(M,)`` int: the
+        segment's own joint, or for a marker that ``follows`` a child joint (an
+        acromion marker on the shoulder girdle) that child, so the marker is carried by
+        the child's centre and turned by the segment.
     joint_markers
         Per joint, the indices of every marker its centre and its segment frame depend
         on, through the definition's formulas (to say which joints used filled data).
@@ -125,6 +128,7 @@ class SkeletonCalibration:
     centre_adjust: dict[str, np.ndarray] = field(default_factory=dict)
     markerset_sha256: str = ""
     parameters: dict[str, Any] = field(default_factory=dict)
+    marker_anchor: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         m = len(self.marker_labels)
@@ -132,7 +136,11 @@ class SkeletonCalibration:
             raise ValueError("marker_joint (M,) and marker_local (M, 3) must match marker_labels")
         if len(self.segments) != self.skeleton.n_joints or len(self.joint_markers) != self.skeleton.n_joints:
             raise ValueError("one segment and one marker list per joint")
-        for a in (self.marker_joint, self.marker_local):
+        if self.marker_anchor is None:
+            object.__setattr__(self, "marker_anchor", self.marker_joint.copy())
+        if self.marker_anchor.shape != (m,):
+            raise ValueError("marker_anchor (M,) must match marker_labels")
+        for a in (self.marker_joint, self.marker_local, self.marker_anchor):
             a.setflags(write=False)
 
     @property
@@ -154,8 +162,9 @@ class SkeletonCalibration:
         return out
 
     def cluster_markers(self, joint: int) -> np.ndarray:
-        """Indices of the markers on the segment ``joint`` moves, ``(k,)`` int."""
-        return np.flatnonzero(self.marker_joint == joint)
+        """Indices of the markers riding rigidly on the segment ``joint`` moves, ``(k,)``
+        int (markers that follow a child joint's centre are not among them)."""
+        return np.flatnonzero((self.marker_joint == joint) & (self.marker_anchor == joint))
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable form (lists of floats), for storing beside a session."""
@@ -173,6 +182,7 @@ class SkeletonCalibration:
             "marker_labels": list(self.marker_labels),
             "marker_joint": self.marker_joint.tolist(),
             "marker_local": self.marker_local.tolist(),
+            "marker_anchor": self.marker_anchor.tolist(),
             "joint_markers": [list(m) for m in self.joint_markers],
             "centre_adjust": {k: v.tolist() for k, v in self.centre_adjust.items()},
             "parameters": self.parameters,
@@ -199,6 +209,9 @@ class SkeletonCalibration:
             centre_adjust={k: np.asarray(v, dtype=np.float64) for k, v in data["centre_adjust"].items()},
             markerset_sha256=data["markerset_sha256"],
             parameters=dict(data["parameters"]),
+            marker_anchor=(
+                np.asarray(data["marker_anchor"], dtype=np.int64) if "marker_anchor" in data else None
+            ),
         )
 
 
@@ -477,13 +490,17 @@ def calibrate_skeleton(
 
     segment_joint = {seg: j for j, seg in enumerate(segments)}
     marker_joint = np.array([segment_joint.get(m.segment, -1) for m in ms.markers], dtype=np.int64)
+    marker_anchor = np.array(
+        [names.index(m.follows) if m.follows is not None else marker_joint[k] for k, m in enumerate(ms.markers)],
+        dtype=np.int64,
+    )
     marker_local = np.full((len(ms.labels), 3), np.nan)
     for m in range(len(ms.labels)):
         j = marker_joint[m]
         if j < 0:
             continue
         rot = rotations[segments[j]]
-        rel = np.einsum("fji,fj->fi", rot, markers[:, m] - centres[names[j]])
+        rel = np.einsum("fji,fj->fi", rot, markers[:, m] - centres[names[marker_anchor[m]]])
         marker_local[m] = _frame_mean(rel)
 
     deps = marker_dependencies(ms)
@@ -507,6 +524,7 @@ def calibrate_skeleton(
         marker_local=marker_local,
         joint_markers=joint_markers,
         centre_adjust=adjust,
+        marker_anchor=marker_anchor,
         markerset_sha256=markerset_sha256(ms.name),
         parameters={
             "static_frames": int(markers.shape[0]),
@@ -615,7 +633,9 @@ def complete_markers(
         replace |= filled & per_marker(calibration, measured)
     for m in range(markers.shape[1]):
         j = calibration.marker_joint[m]
-        if j < 0 or not replace[:, m].any() or not np.isfinite(calibration.marker_local[m]).all():
+        if j < 0 or calibration.marker_anchor[m] != j:
+            continue
+        if not replace[:, m].any() or not np.isfinite(calibration.marker_local[m]).all():
             continue
         frames = np.flatnonzero(replace[:, m])
         predicted = cluster_origins[frames, j] + cluster_rotations[frames, j] @ calibration.marker_local[m]
@@ -623,3 +643,141 @@ def complete_markers(
         out[frames[ok], m] = predicted[ok]
         codes[frames[ok], m] = ORIGIN_RIGID_LS
     return out, codes
+
+
+# ---------------------------------------------------------------- calibration on a trial
+
+# Weight of the static calibration as a prior when a trial refits it, in marker samples
+# per parameter (one second of one marker at 120 Hz): the trial's thousands of samples
+# decide wherever its motion shows a parameter, and the static value stays where the
+# motion leaves one unseen (a joint centre along a hinge that never turns about anything
+# else, the slide of a joint centre that its segment's markers would follow).
+TRIAL_PRIOR_SAMPLES = 120.0
+
+# Coordinate-descent passes over the parameters per call of ``fit_calibration``.
+TRIAL_FIT_PASSES = 3
+
+
+def fit_calibration(
+    calibration: SkeletonCalibration,
+    world_p: np.ndarray,
+    world_r: np.ndarray,
+    markers: np.ndarray,
+    weights: np.ndarray,
+    *,
+    fixed: set[int] | frozenset[int] = frozenset(),
+    prior_samples: float = TRIAL_PRIOR_SAMPLES,
+    passes: int = TRIAL_FIT_PASSES,
+) -> SkeletonCalibration:
+    """The calibration's constants refitted to a solved trial by least squares.
+
+    Given the solved segment rotations ``world_r`` ``(F, J, 3, 3)`` (segment to lab)
+    and joint centres ``world_p`` ``(F, J, 3)`` metres, lab frame, this minimises the
+    squared distance between the measured markers ``markers`` ``(F, M, 3)`` (in
+    ``calibration.marker_labels`` order; weights ``(F, M)``, 0 drops a sample) and the
+    markers the skeleton predicts, over three blocks in turn (``passes`` rounds of
+    block coordinate descent, each block solved exactly with the others held):
+
+    - every marker's coordinates in its segment frame (about its anchor joint), except
+      on the segment of a joint in ``fixed``;
+    - every bone's offset in its parent's frame, which moves the joint's whole subtree,
+      except for the joints in ``fixed`` (the sockets, whose rest point is the static
+      trial's capsule point and whose per-frame translation is the solver's; the root
+      has no offset, and fixing it keeps its markers, the reference frame);
+    - the root's position in each frame (a nuisance: only the constants are kept).
+
+    Each constant is pulled toward its current value with the weight of
+    ``prior_samples`` marker samples, so what the motion does not show stays as it was.
+    The rotations stay as solved (the caller alternates this with the solve), and only
+    frames where every joint is solved take part. Returns a new calibration whose
+    ``parameters["trial_fit"]`` records the fit and the largest changes it made.
+    """
+    sk = calibration.skeleton
+    n_joints = world_p.shape[1]
+    joint = np.maximum(calibration.marker_joint, 0)
+    anchor = np.maximum(calibration.marker_anchor, 0)
+    solved = np.isfinite(world_p).all(axis=(1, 2)) & np.isfinite(world_r).all(axis=(1, 2, 3))
+    usable = np.isfinite(markers).all(axis=2) & solved[:, None] & (calibration.marker_joint >= 0)[None, :]
+    usable &= np.isfinite(calibration.marker_local).all(axis=1)[None, :]
+    w = np.where(usable, weights, 0.0)
+    x = np.where(w[..., None] > 0, markers, 0.0)
+    p = np.where(solved[:, None, None], world_p, 0.0)
+    r = np.where(solved[:, None, None, None], world_r, 0.0)
+    r_marker = r[:, joint]
+    local0 = np.where(np.isfinite(calibration.marker_local), calibration.marker_local, 0.0)
+    local = local0.copy()
+    offsets0 = np.array(sk.offsets, dtype=np.float64)
+    offsets = offsets0.copy()
+    parents = sk.parents
+    subtree = _subtrees(parents)
+    # Markers on a fixed joint's segment keep their coordinates: no samples and no pull.
+    keep = np.isin(calibration.marker_joint, sorted(fixed)) & (calibration.marker_anchor == calibration.marker_joint)
+    w_local = np.where(keep[None, :], 0.0, w)
+    count = w.sum(axis=0)
+    movable = [k for k in range(1, n_joints) if k not in fixed]
+    # Markers a bone's offset moves: on its subtree's segments and placed from it.
+    moved_by = {
+        k: np.flatnonzero(np.isin(joint, subtree[k]) & np.isin(anchor, subtree[k]) & (count > 0)) for k in movable
+    }
+    for _ in range(passes):
+        # Markers: each one's weighted mean position in its segment frame.
+        rel = np.einsum("fmji,fmj->fmi", r_marker, x - p[:, anchor])
+        count_local = w_local.sum(axis=0)
+        local = (np.einsum("fm,fmi->mi", w_local, rel) + prior_samples * local0) / (count_local + prior_samples)[:, None]
+        resid = (x - p[:, anchor] - np.einsum("fmij,mj->fmi", r_marker, local)) * w[..., None]
+        for k in movable:
+            members = moved_by[k]
+            total = w[:, members].sum()
+            if not len(members) or total <= 0:
+                continue
+            parent_r = r[:, parents[k]]
+            pull = np.einsum("fji,fj->i", parent_r, resid[:, members].sum(axis=1))
+            step = (pull + prior_samples * (offsets0[k] - offsets[k])) / (total + prior_samples)
+            offsets[k] += step
+            shift = parent_r @ step
+            p[:, subtree[k]] += shift[:, None, :]
+            resid[:, members] -= shift[:, None, :] * w[:, members, None]
+        # The root: each frame's weighted mean residual.
+        frame_total = w.sum(axis=1)
+        root_shift = resid.sum(axis=1) / np.maximum(frame_total, 1e-12)[:, None]
+        p += np.where(frame_total[:, None] > 0, root_shift, 0.0)[:, None, :]
+
+    marker_local = np.where(np.isfinite(calibration.marker_local), local, np.nan)
+    skeleton = Skeleton(
+        joint_names=sk.joint_names,
+        parents=sk.parents,
+        rotation_orders=sk.rotation_orders,
+        offsets=offsets,
+        segment_lengths=np.linalg.norm(offsets, axis=1),
+        markerset=sk.markerset,
+    )
+    moved = np.linalg.norm(offsets - offsets0, axis=1)
+    marker_moved = np.linalg.norm(np.nan_to_num(marker_local - calibration.marker_local), axis=1)
+    parameters = dict(calibration.parameters)
+    parameters["trial_fit"] = {
+        "frames": int(solved.sum()),
+        "prior_samples": float(prior_samples),
+        "passes": int(passes),
+        "offset_change_max_m": float(moved.max()) if len(moved) else 0.0,
+        "marker_change_max_m": float(marker_moved.max()) if len(marker_moved) else 0.0,
+    }
+    return SkeletonCalibration(
+        skeleton=skeleton,
+        segments=calibration.segments,
+        marker_labels=calibration.marker_labels,
+        marker_joint=calibration.marker_joint,
+        marker_local=marker_local,
+        joint_markers=calibration.joint_markers,
+        centre_adjust=calibration.centre_adjust,
+        markerset_sha256=calibration.markerset_sha256,
+        parameters=parameters,
+        marker_anchor=calibration.marker_anchor,
+    )
+
+
+def _subtrees(parents: np.ndarray) -> list[list[int]]:
+    """Per joint, itself and every joint below it."""
+    out: list[list[int]] = [[j] for j in range(len(parents))]
+    for j in reversed(range(1, len(parents))):
+        out[int(parents[j])] += out[j]
+    return out

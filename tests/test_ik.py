@@ -124,7 +124,10 @@ def test_bone_lengths_are_constant(dense_clean):
         if j in sockets:
             continue
         length = np.linalg.norm(result.world_positions[:, j] - result.world_positions[:, sk.parents[j]], axis=1)
-        np.testing.assert_allclose(length, calibration.skeleton.segment_lengths[j], atol=1e-9)
+        np.testing.assert_allclose(length, sk.segment_lengths[j], atol=1e-9)
+    # The trial's own calibration keeps a skeleton its static trial already measured.
+    assert result.parameters["trial_calibration"]["rounds"] >= 1
+    assert np.abs(sk.segment_lengths - calibration.skeleton.segment_lengths).max() < 0.002
 
 
 def test_hip_displacement_follows_the_truth(dense_clean):
@@ -246,12 +249,13 @@ def test_refinement_sweeps_lower_the_marker_error_and_keep_the_bones(shared_c3d)
     capture = read_c3d(shared_c3d / "cmu" / "cmu_85_02.c3d")
     ms = load_markerset("cmu41")
     calibration = calibrate_skeleton(np.asarray(capture.positions), capture.labels, ms)
-    plain = solve_motion(np.asarray(capture.positions), capture.labels, calibration, rate=capture.rate)
+    plain = solve_motion(np.asarray(capture.positions), capture.labels, calibration, rate=capture.rate, trial_rounds=0)
     refined = solve_motion(
-        np.asarray(capture.positions), capture.labels, calibration, rate=capture.rate, refine_sweeps=2
+        np.asarray(capture.positions), capture.labels, calibration, rate=capture.rate, refine_sweeps=2,
+        trial_rounds=0,
     )
     rms = [float(np.sqrt(np.nanmean(r.marker_rms**2))) for r in (plain, refined)]
-    assert rms[1] < rms[0] - 0.001  # measured 15.0 -> 13.3 mm
+    assert rms[1] < rms[0] - 0.001  # measured 13.3 -> 11.5 mm
     assert np.nanmax(refined.bone_length_deviation) < 1e-9
     np.testing.assert_allclose(refined.hip_displacement, plain.hip_displacement, atol=1e-9)
     world, _ = forward_kinematics(

@@ -90,6 +90,7 @@ markers:
   description: right back head
 - label: LSHO
   segment: thorax
+  follows: shoulder_l
   description: left acromion
 - label: LUPA
   segment: upperarm_l
@@ -111,6 +112,7 @@ markers:
   description: left head of the third metacarpal
 - label: RSHO
   segment: thorax
+  follows: shoulder_r
   description: right acromion
 - label: RUPA
   segment: upperarm_r

@@ -37,9 +37,11 @@ markers:
   description: xiphoid process of the sternum
 - label: LSHO
   segment: thorax
+  follows: shoulder_l
   description: left acromion
 - label: RSHO
   segment: thorax
+  follows: shoulder_r
   description: right acromion
 - label: LELB
   segment: upperarm_l

@@ -37,6 +37,7 @@ markers:
   description: right right scapula (asymmetry marker)
 - label: LSHO
   segment: thorax
+  follows: shoulder_l
   description: left acromion
 - label: LUPA
   segment: upperarm_l
@@ -58,6 +59,7 @@ markers:
   description: left head of the third metacarpal
 - label: RSHO
   segment: thorax
+  follows: shoulder_r
   description: right acromion
 - label: RUPA
   segment: upperarm_r

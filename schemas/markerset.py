@@ -27,6 +27,12 @@ Segment frames
     rest orientation from the static trial). A segment's origin is usually the joint
     that moves it; where that joint is itself fixed in the segment (sparse sets), the
     origin is a marker point instead.
+Markers
+    ``label``, ``segment`` (the segment whose frame turns the marker) and, for a marker
+    on the shoulder girdle, ``follows``: the child joint whose centre carries it.
+Calibration on the trial
+    ``trial_calibration: true`` asks the motion stage to refit the static calibration's
+    bones and marker coordinates to each trial's own motion (``tasks.ik.calibrate_on_trial``).
 Joints
     ``name``, ``parent`` (None for the root), ``segment`` (the segment the joint
     moves), ``rotation_order`` (scipy's intrinsic sequence, upper case, e.g. ``YXZ``:
@@ -156,6 +162,10 @@ class MarkerSet(_Strict):
     markers: list[MarkerDef]
     segments: dict[str, SegmentFrame]
     joints: list[JointDef]
+    # Whether the motion stage refits the static calibration to each trial by default:
+    # for sets whose joint centres are nominal offsets from lateral markers and whose
+    # limb segments carry a second (wand) marker that lets the trial's motion refit them.
+    trial_calibration: bool = False
 
     @property
     def labels(self) -> tuple[str, ...]:

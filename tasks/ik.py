@@ -17,11 +17,12 @@ shoulder girdle. The distance from the solved hip to its capsule point is the hi
 displacement, per frame; the same for the shoulders. ``hip_reach_residual`` always
 reports what the plain method would say.
 
-``solve_motion`` turns one trial's markers into a ``MotionResult``. It first refits the
-static calibration's constants to the trial (``calibrate_on_trial``: bone offsets and
-marker coordinates by least squares to the measured markers, alternating with the
-solve, sockets and pelvis held), because nominal joint-centre offsets and a static pose
-do not fit a performer in motion by 1-2 cm. Then: joint centres and
+``solve_motion`` turns one trial's markers into a ``MotionResult``. For sets that ask for
+it (``trial_calibration``: Plug-in Gait, CMU) it first refits the static calibration's
+constants to the trial (``calibrate_on_trial``: bone offsets and marker coordinates by
+least squares to the measured markers, alternating with the solve, sockets and pelvis
+held), because nominal joint-centre offsets and a static pose miss a performer in
+motion by 1-2 cm. Then: joint centres and
 segment frames by the marker set's formulas (missing markers predicted from their
 segment's cluster; each centre averaged with where its segment's own markers put it),
 forward kinematics from the root with the calibrated offsets (constant bone lengths),
@@ -72,6 +73,7 @@ from tasks.skeleton import (
     HIP_CHAINS,
     SHOULDER_CHAINS,
     SOCKET_CHAINS,
+    TRIAL_PRIOR_SAMPLES,
     SkeletonCalibration,
     complete_markers,
     fit_calibration,
@@ -224,7 +226,7 @@ def solve_motion(
     prefer_clusters: bool = True,
     exact_bones: bool = False,
     refine_sweeps: int = 0,
-    trial_rounds: int = TRIAL_ROUNDS,
+    trial_rounds: int | None = None,
     trial_frames: int = TRIAL_FRAMES,
 ) -> MotionResult:
     """Solve one trial's skeleton motion.
@@ -244,7 +246,8 @@ def solve_motion(
     the marker error on real captures by a tenth or so (see ``bench/results_kinematics.md``).
     ``trial_rounds``, ``trial_frames``: first refit the calibration's bones and marker
     coordinates to this trial's own measured motion (``calibrate_on_trial``; 0 solves
-    with the static calibration as given). The result's ``skeleton`` is then the
+    with the static calibration as given; None, the default, refits with
+    ``TRIAL_ROUNDS`` where the marker set asks for it, ``trial_calibration: true``). The result's ``skeleton`` is then the
     refitted one, constant over the trial, and every predicted marker (``marker_rms``)
     comes from it; ``parameters["trial_calibration"]`` records what was derived.
 
@@ -261,6 +264,8 @@ def solve_motion(
         raise ValueError("capsule_pull must be in [0, 1]")
     ms = markerset or load_markerset(calibration.skeleton.markerset)
     static_calibration = calibration
+    if trial_rounds is None:
+        trial_rounds = TRIAL_ROUNDS if ms.trial_calibration else 0
     if trial_rounds > 0:
         calibration = calibrate_on_trial(
             positions, labels, calibration, rounds=trial_rounds, max_frames=trial_frames, origin=origin,
@@ -437,6 +442,7 @@ def calibrate_on_trial(
     markerset: MarkerSet | None = None,
     capsule_pull: float = 0.0,
     prefer_clusters: bool = True,
+    prior_samples: float = TRIAL_PRIOR_SAMPLES,
 ) -> SkeletonCalibration:
     """The static calibration refitted to one trial's own motion.
 
@@ -476,8 +482,10 @@ def calibrate_on_trial(
             capsule_pull=capsule_pull, prefer_clusters=prefer_clusters, trial_rounds=0,
         )
         world_r = compose_rotations(quaternions_to_matrices(result.local_rotations), result.skeleton.parents)
-        calibration = fit_calibration(calibration, np.asarray(result.world_positions), world_r, raw, weights,
-                                      fixed=fixed)
+        calibration = fit_calibration(
+            calibration, np.asarray(result.world_positions), world_r, raw, weights, fixed=fixed,
+            prior_samples=prior_samples,
+        )
         fit = calibration.parameters["trial_fit"]
         if fit["offset_change_max_m"] < TRIAL_SETTLED and fit["marker_change_max_m"] < TRIAL_SETTLED:
             break

@@ -66,9 +66,13 @@ SOCKET_CHAINS = {**HIP_CHAINS, **SHOULDER_CHAINS}
 MIN_CLUSTER_MARKERS = 3
 
 # Metres: the RMS distance from their best-fit line that a frame's measured markers on a
-# segment need before they fix its pose alone (about a 1 cm high triangle); nearer a
-# line they leave the turn about it free, and the filled samples stay in the fit.
-MIN_CLUSTER_SPREAD = 0.005
+# segment need before they fix its pose alone; nearer a line they leave the turn about
+# it free, and the filled samples stay in the fit. The femoral head sits 8-10 cm off
+# the line of the lateral thigh markers (trochanter, thigh, knee: 7 mm spread in
+# dense72), so at 5 mm such a triple posed the thigh and a millimetre of skin motion
+# turned the head by a centimetre; every other triple of a dense72 limb spreads 15 mm
+# or more.
+MIN_CLUSTER_SPREAD = 0.010
 
 # Weight of a gap-filled sample (origin 1-6) against a measured one in a fit: a filler's
 # error of centimetres moves what the measured samples fix by hundredths of a

@@ -47,8 +47,10 @@ def test_joint_counts_and_shared_structure(compared):
     # Both sets place the root and the lumbosacral joint from the same pelvis markers.
     assert numbers["joint_centre_difference"]["root"]["p95"] < 0.002
     assert numbers["joint_centre_difference"]["lumbosacral"]["p95"] < 0.003
-    # Without medial markers the subset's knees sit centimetres off under turnout.
-    assert numbers["joint_centre_difference"]["knee_l"]["median"] > 0.02
+    # Without thigh or medial markers the subset turns its thigh with the foot and the
+    # pelvis (two thirds of a turnout comes from the hip): the knees follow turnout to
+    # within a centimetre, where a thigh turned with the pelvis alone put them 4-5 cm off.
+    assert numbers["joint_centre_difference"]["knee_l"]["median"] < 0.01
 
 
 def test_the_dense_set_reconstructs_markers_better(compared):

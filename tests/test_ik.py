@@ -125,9 +125,9 @@ def test_bone_lengths_are_constant(dense_clean):
             continue
         length = np.linalg.norm(result.world_positions[:, j] - result.world_positions[:, sk.parents[j]], axis=1)
         np.testing.assert_allclose(length, sk.segment_lengths[j], atol=1e-9)
-    # The trial's own calibration keeps a skeleton its static trial already measured.
-    assert result.parameters["trial_calibration"]["rounds"] >= 1
-    assert np.abs(sk.segment_lengths - calibration.skeleton.segment_lengths).max() < 0.002
+    # dense72's static trial measures its joint centres: no refit on the trial.
+    assert result.parameters["trial_calibration"]["rounds"] == 0
+    np.testing.assert_array_equal(sk.segment_lengths, calibration.skeleton.segment_lengths)
 
 
 def test_hip_displacement_follows_the_truth(dense_clean):

@@ -3,6 +3,10 @@
 # `scale` are ratios of the distance between the two named points.
 name: cmu41
 schema_version: 1
+# Nominal joint-centre offsets from lateral markers do not fit a performer in motion
+# (1-2 cm on the real captures); the thigh, shank, upper-arm and forearm markers let
+# the trial's own motion refit the bones and marker coordinates (tasks.ik.calibrate_on_trial).
+trial_calibration: true
 description: 'The 41-marker set of the CMU Graphics Lab motion capture database (waist markers instead
   of iliac spines, a lateral shin marker, a fifth-metatarsal marker). Joint centres and frames are the
   project''s simplified geometric definitions. Frames: approximately x forward, y left, z up at rest.'

@@ -131,7 +131,10 @@ segments:
   thigh_l:
     origin: hip_l
     primary: {axis: z, from: LKNE, to: hip_l}
-    secondary: {axis: y, along: [pelvis, y]}
+    secondary:
+      axis: x
+      from: LHEE
+      to: {weighted: [[LTOE, 0.6667], [{in_frame: pelvis, offset: [0.2, 0.0, 0.0], at: LHEE}, 0.3333]]}
   shank_l:
     origin: knee_l
     primary: {axis: z, from: LANK, to: knee_l}
@@ -155,7 +158,10 @@ segments:
   thigh_r:
     origin: hip_r
     primary: {axis: z, from: RKNE, to: hip_r}
-    secondary: {axis: y, along: [pelvis, y]}
+    secondary:
+      axis: x
+      from: RHEE
+      to: {weighted: [[RTOE, 0.6667], [{in_frame: pelvis, offset: [0.2, 0.0, 0.0], at: RHEE}, 0.3333]]}
   shank_r:
     origin: knee_r
     primary: {axis: z, from: RANK, to: knee_r}
@@ -231,12 +237,12 @@ joints:
   parent: hip_l
   segment: shank_l
   rotation_order: YXZ
-  centre: {in_frame: thigh_l, offset: [0.16695, -0.2063, 0.10643], at: LKNE, scale: [LASI, RASI]}
+  centre: {in_frame: thigh_l, offset: [0.15953, -0.21209, 0.10643], at: LKNE, scale: [LASI, RASI]}
 - name: ankle_l
   parent: knee_l
   segment: foot_l
   rotation_order: YXZ
-  centre: {in_frame: shank_l, offset: [0.12884, -0.1486, 0.04427], at: LANK, scale: [LASI, RASI]}
+  centre: {in_frame: shank_l, offset: [0.12349, -0.15308, 0.04427], at: LANK, scale: [LASI, RASI]}
 - name: hip_r
   parent: root
   segment: thigh_r
@@ -246,9 +252,9 @@ joints:
   parent: hip_r
   segment: shank_r
   rotation_order: YXZ
-  centre: {in_frame: thigh_r, offset: [0.16695, 0.2063, 0.10643], at: RKNE, scale: [LASI, RASI]}
+  centre: {in_frame: thigh_r, offset: [0.15953, 0.21209, 0.10643], at: RKNE, scale: [LASI, RASI]}
 - name: ankle_r
   parent: knee_r
   segment: foot_r
   rotation_order: YXZ
-  centre: {in_frame: shank_r, offset: [0.12884, 0.1486, 0.04427], at: RANK, scale: [LASI, RASI]}
+  centre: {in_frame: shank_r, offset: [0.12349, 0.15308, 0.04427], at: RANK, scale: [LASI, RASI]}

@@ -3,6 +3,10 @@
 # `scale` are ratios of the distance between the two named points.
 name: plugin_gait_fullbody
 schema_version: 1
+# Nominal joint-centre offsets from lateral markers do not fit a performer in motion
+# (1-2 cm on the real captures); the thigh, shank, upper-arm and forearm markers let
+# the trial's own motion refit the bones and marker coordinates (tasks.ik.calibrate_on_trial).
+trial_calibration: true
 description: 'The Plug-in Gait full-body marker labels (39 markers) as found in Vicon Nexus captures.
   Joint centres and frames here are the project''s simplified geometric definitions (points fixed in segment
   frames at nominal offsets from the lateral markers, thigh, tibia and upper-arm markers orienting their

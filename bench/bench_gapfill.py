@@ -369,10 +369,12 @@ FILLERS: dict[str, Callable] = {
 # Running -----------------------------------------------------------------------------
 
 _TRIALS: dict[str, Trial] = {}
+_METHODS: list[str] = []
 
 
-def _init_worker(trials: dict[str, Trial]) -> None:
+def _init_worker(trials: dict[str, Trial], methods: tuple[str, ...]) -> None:
     _TRIALS.update(trials)
+    _METHODS[:] = methods
     import warnings
 
     warnings.filterwarnings("ignore")
@@ -385,7 +387,8 @@ def run_scenario(scenario: Scenario) -> dict:
     holed[scenario.holes] = np.nan
     truth = trial.positions[scenario.holes]
     result = {"trial": scenario.trial, "kind": scenario.kind, "seconds": scenario.seconds, "errors": {}, "filled": {}}
-    for name, filler in FILLERS.items():
+    for name in _METHODS or FILLERS:
+        filler = FILLERS[name]
         try:
             estimate = filler(holed, trial.rate, trial.reference)[scenario.holes]
         except Exception as error:  # a peer that fails on a case is reported, not fatal
@@ -504,7 +507,8 @@ def write_outputs(summary: dict, speed: dict, out_dir: Path, results_md: Path, e
         json.dumps({"cells": records, "speed": speed, "elapsed_s": elapsed, "command": command}, indent=1)
     )
     plot_path = out_dir / "gapfill_errors.png"
-    _plot(summary, plot_path)
+    if all(len(cell) == len(FILLERS) for cell in summary.values()):
+        _plot(summary, plot_path)
     results_md.write_text(_markdown(summary, speed, plot_path, elapsed, command))
 
 
@@ -512,6 +516,8 @@ def best_peer(cell: dict) -> tuple[str, float] | None:
     """The peer with the lowest mean error among those that filled at least as much as
     the combined filler did (a peer that skips the hard gaps is not ahead); None when no
     peer filled that much."""
+    if "auto" not in cell:
+        return None
     least = min(cell["auto"]["coverage"], 0.95)
     usable = {
         n: v["mean_mm"] for n, v in cell.items()
@@ -627,8 +633,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=20261212)
     parser.add_argument("--gaps", type=int, default=30, help="cases per length and kind")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=ROOT / "out" / "bench_gapfill")
-    parser.add_argument("--results-md", type=Path, default=ROOT / "bench" / "results_gapfill.md")
+    parser.add_argument("--out", type=Path, help="default out/bench_gapfill (with --methods: …_partial)")
+    parser.add_argument("--results-md", type=Path, help="default bench/results_gapfill.md (with --methods: in --out)")
     parser.add_argument(
         "--from-json", type=Path, help="only re-render the table and plot from a results.json"
     )
@@ -637,7 +643,16 @@ def main(argv: list[str] | None = None) -> int:
         help="only the speed case (same capture and gaps as a full run); writes nothing",
     )
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per method (best kept)")
+    parser.add_argument(
+        "--methods", nargs="+", choices=sorted(FILLERS),
+        help="run only these fillers (a quick look; the table then lacks the others)",
+    )
     args = parser.parse_args(argv)
+    partial = args.methods is not None
+    if args.out is None:
+        args.out = ROOT / "out" / ("bench_gapfill_partial" if partial else "bench_gapfill")
+    if args.results_md is None:
+        args.results_md = args.out / "results.md" if partial else ROOT / "bench" / "results_gapfill.md"
     if args.from_json is not None:
         return rerender(args.from_json, args.out, args.results_md)
     began = time.perf_counter()
@@ -662,7 +677,8 @@ def main(argv: list[str] | None = None) -> int:
         print(speed_line(speed))
         return 0
     by_name = {t.name: t for t in trials}
-    with Pool(args.workers, initializer=_init_worker, initargs=(by_name,)) as pool:
+    methods = tuple(args.methods or FILLERS)
+    with Pool(args.workers, initializer=_init_worker, initargs=(by_name, methods)) as pool:
         results = pool.map(run_scenario, scenarios, chunksize=4)
     speed = speed_case(generated[0] if generated else trials[0], patterns, rng, args.repeats)
     summary = summarise(results)

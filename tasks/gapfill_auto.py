@@ -29,13 +29,14 @@ from tasks.gapfill_gaps import Gap
 from tasks.gapfill_interp import has_cubic_support, hermite_fill, short_gap_cubic
 from tasks.gapfill_methods import (
     REASON_NEVER_MEASURED,
+    fill_rigid3,
     fill_rigid_ls,
     fill_rigid_pca,
     pca_settings,
     run_pca,
     unfilled,
 )
-from tasks.gapfill_rigid import support_frames
+from tasks.gapfill_rigid import support_frames, usable_neighbours
 
 Candidate = Callable[[FillContext, Gap], GapOutcome]
 
@@ -48,7 +49,10 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
     """The methods the combined filler weighs for a gap of this length, by name.
 
     Short gaps get only the two cheap candidates that are good at that length (the
-    spline and the rigid fit); longer gaps get every method.
+    spline and the rigid fit); longer gaps get every method: the three-marker dummy
+    marker as well as the least-squares fits, because over a long gap one neighbour on
+    the next segment can pull a six-marker fit where the three most mutually rigid
+    neighbours stay true.
     """
     p = ctx.parameters
 
@@ -76,7 +80,9 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
         chosen["spline"] = fast_spline
     chosen["rigid_ls"] = fill_rigid_ls
     if gap.length >= ctx.seconds_to_frames(p["auto_long_gap_s"]):
-        chosen.update({"rigid_ls4": rigid_ls_few, "rigid_pca": rigid_pca, "pca": local_pca})
+        chosen.update(
+            {"rigid3": fill_rigid3, "rigid_ls4": rigid_ls_few, "rigid_pca": rigid_pca, "pca": local_pca}
+        )
     return chosen
 
 
@@ -163,14 +169,16 @@ def fill_auto(ctx: FillContext, gap: Gap) -> GapOutcome:
 
 
 def _agreed_blend(ctx: FillContext, gap: Gap, real: _RealFills) -> GapOutcome | None:
-    """For a short gap where the spline and the rigid fit agree, their mean.
+    """For a gap up to ``auto_agreement_max_gap_s`` where the spline and the rigid fit
+    agree, their mean.
 
-    Two methods built on different evidence (the marker's own path, its neighbours)
+    Two methods built on independent evidence (the marker's own path, its neighbours)
     that agree within ``auto_agreement_m`` everywhere in the gap leave little to
-    validate; this saves the validation for the gaps that need it.
+    validate: each would have to be wrong in the same way. This saves the validation
+    for the gaps that need it.
     """
     p = ctx.parameters
-    if gap.length >= ctx.seconds_to_frames(p["auto_long_gap_s"]):
+    if gap.length > ctx.seconds_to_frames(p["auto_agreement_max_gap_s"]):
         return None
     if "spline" not in real.fillers or "rigid_ls" not in real.fillers:
         return None
@@ -200,40 +208,138 @@ def _decide(
 ) -> GapOutcome:
     """Pick or blend by expected error; refuse when nothing is trustworthy.
 
-    Only candidates that also fill the real gap count; their real fills are computed
-    in the order of their expected errors, so losers are never run on it.
+    A candidate's expected error is the larger of its validated error and the error
+    its real fill must at least have, judged by the marker's distances to its rigid
+    neighbours (``rigid_error_floor``): validation near the gap cannot see a posture
+    that occurs only inside it, but a fill that breaks the body's rigid distances
+    shows it. Real fills are computed best-validated first, and only until no
+    remaining candidate could rank higher, so losers are never run on the real gap.
     """
     p = ctx.parameters
-    ranked = sorted(expected, key=expected.__getitem__)
-    # The best that fills the real gap, then the few close to it that do.
-    best_name = next((n for n in ranked if real.get(n) is not None), None)
-    if best_name is None:
+    adjusted, floors = _adjusted_errors(ctx, gap, real, expected)
+    if not adjusted:
         # No artificial gap fits (the marker is rarely measured), or no validated
         # candidate applies here: a fixed order, most constrained method first.
-        order = ("rigid_ls", "rigid_pca", "pca", "rigid_ls4", "spline")
-        name = next((n for n in order if n in real.fillers and real.get(n) is not None), None)
-        if name is None:
-            return unfilled(gap, "auto", "no method applies to this gap")
-        chosen = real.get(name)
-        chosen.details["selection"] = "rule: no validation window"
-        return _named(chosen, name)
-    ranked = ranked[ranked.index(best_name) :]
-    best = expected[best_name]
-    details = {"expected_error_m": {n: round(expected[n], 6) for n in ranked}}
-    if best > p["auto_max_expected_error_m"]:
-        reason = f"no method expected within {p['auto_max_expected_error_m']} m"
-        return GapOutcome(gap, None, ORIGIN_MISSING, "auto", reason, details)
-    near = (n for n in ranked if expected[n] <= best * p["auto_blend_within"])
-    close = [n for n in near if real.get(n) is not None][:3]
+        return _by_rule(ctx, gap, real)
+    ranked = sorted(adjusted, key=adjusted.__getitem__)
+    best = adjusted[ranked[0]]
+    details: dict = {"expected_error_m": {n: round(v, 6) for n, v in sorted(expected.items(), key=lambda kv: kv[1])}}
+    if any(floors.values()):
+        details["rigid_error_floor_m"] = {n: round(v, 6) for n, v in floors.items()}
+    limit = trust_limit_m(ctx, gap)
+    if best > limit:
+        return GapOutcome(gap, None, ORIGIN_MISSING, "auto", _refusal(best, limit, ranked[0], expected, floors), details)
+    close = [n for n in ranked if adjusted[n] <= best * p["auto_blend_within"]][:3]
     if len(close) == 1:
         chosen = real.get(close[0])
         chosen.details.update(details)
         return _named(chosen, close[0])
-    weights = np.array([1.0 / max(expected[n], 1e-5) ** 2 for n in close])
+    weights = np.array([1.0 / max(adjusted[n], 1e-5) ** 2 for n in close])
     weights /= weights.sum()
     blend = sum(w * real.get(n).values for w, n in zip(weights, close, strict=True))
     details["blend"] = {n: round(float(w), 4) for n, w in zip(close, weights, strict=True)}
     return GapOutcome(gap, blend, ORIGIN_COMBINED, "combined", None, details)
+
+
+def _adjusted_errors(
+    ctx: FillContext, gap: Gap, real: _RealFills, expected: dict[str, float]
+) -> tuple[dict[str, float], dict[str, float]]:
+    """Expected errors (metres) raised to each real fill's rigid-distance floor, for
+    every candidate that could be the best or blend with it; and those floors."""
+    blend_within = ctx.parameters["auto_blend_within"]
+    adjusted: dict[str, float] = {}
+    floors: dict[str, float] = {}
+    for name in sorted(expected, key=expected.__getitem__):
+        # Adjusting only raises errors, so a candidate validated worse than the blend
+        # range of the best adjusted one so far cannot take part.
+        if adjusted and expected[name] > blend_within * min(adjusted.values()):
+            break
+        outcome = real.get(name)
+        if outcome is None:
+            continue
+        floors[name] = rigid_error_floor(ctx, gap, outcome.values)
+        adjusted[name] = max(expected[name], floors[name])
+    return adjusted, floors
+
+
+def _refusal(
+    best: float, limit: float, name: str, expected: dict[str, float], floors: dict[str, float]
+) -> str:
+    if floors.get(name, 0.0) > expected[name]:
+        return (
+            f"every fill breaks the marker's distances to its rigid neighbours: the best "
+            f"({name}) must be at least {1000 * best:.0f} mm off, above the {1000 * limit:.0f} mm "
+            "allowed for a gap of this length"
+        )
+    return (
+        f"no method expected within {1000 * limit:.0f} mm (allowed for a gap of this "
+        f"length): the best, {name}, is expected {1000 * best:.0f} mm off"
+    )
+
+
+def _by_rule(ctx: FillContext, gap: Gap, real: _RealFills) -> GapOutcome:
+    order = ("rigid_ls", "rigid3", "rigid_pca", "pca", "rigid_ls4", "spline")
+    name = next((n for n in order if n in real.fillers and real.get(n) is not None), None)
+    if name is None:
+        return unfilled(gap, "auto", "no method applies to this gap")
+    chosen = real.get(name)
+    floor = rigid_error_floor(ctx, gap, chosen.values)
+    limit = trust_limit_m(ctx, gap)
+    if floor > limit:
+        reason = (
+            f"no artificial gap fits to validate a method, and the {name} fill breaks the "
+            f"marker's distances to its rigid neighbours by {1000 * floor:.0f} mm"
+        )
+        return GapOutcome(gap, None, ORIGIN_MISSING, "auto", reason, {"rigid_error_floor_m": floor})
+    chosen.details["selection"] = "rule: no validation window"
+    return _named(chosen, name)
+
+
+def trust_limit_m(ctx: FillContext, gap: Gap) -> float:
+    """The largest expected error (metres) at which a gap of this length is filled.
+
+    ``auto_max_expected_error_per_s_m`` per second of gap, at least
+    ``auto_min_expected_error_m`` and at most ``auto_max_expected_error_m``: a long gap
+    is allowed more error than a short one, where every good method is close, but
+    never so much that a fill would mislead more than the gap would.
+    """
+    p = ctx.parameters
+    by_length = p["auto_max_expected_error_per_s_m"] * gap.length / ctx.rate
+    return float(min(max(by_length, p["auto_min_expected_error_m"]), p["auto_max_expected_error_m"]))
+
+
+def rigid_error_floor(ctx: FillContext, gap: Gap, values: np.ndarray) -> float:
+    """The mean error (metres) a fill ``(gap.length, 3)`` must at least have.
+
+    For the marker's tightest neighbours measured through the gap (distance standard
+    deviation at most ``auto_floor_max_std_m``, as on one segment), a fill at
+    distance ``d`` from one whose distance to the marker is ``mean`` with standard
+    deviation ``std`` over the trial is at least ``|d - mean| - 3 std`` from the truth
+    (the true distance stays within three deviations of its mean). The per-frame
+    largest such excess over ``auto_floor_neighbours`` neighbours, averaged over the
+    gap; 0 where no rigid neighbour is seen.
+    """
+    p = ctx.parameters
+    rigidity = ctx.rigidity
+    neighbours = _visible_rigid(ctx, gap)[: p["auto_floor_neighbours"]]
+    # Only neighbours on the marker's own segment: a pair that merely varies little over
+    # the trial may still part in a posture seen only inside the gap.
+    neighbours = neighbours[rigidity.distance_std[gap.marker, neighbours] <= p["auto_floor_max_std_m"]]
+    if neighbours.size == 0:
+        return 0.0
+    mean = rigidity.distance_mean[gap.marker, neighbours]
+    band = 3.0 * rigidity.distance_std[gap.marker, neighbours]
+    distance = np.linalg.norm(ctx.positions[gap.frames][:, neighbours] - values[:, None, :], axis=2)
+    excess = np.clip(np.abs(distance - mean) - band, 0.0, None)
+    return float(excess.max(axis=1).mean())
+
+
+def _visible_rigid(ctx: FillContext, gap: Gap) -> np.ndarray:
+    max_std = ctx.parameters["rigid_max_distance_std_m"]
+    key = (gap.marker, gap.start, gap.stop, max_std)
+    if key not in ctx.neighbours:
+        ctx.neighbours[key] = usable_neighbours(ctx.measured, ctx.rigidity, gap, max_distance_std=max_std)
+    return ctx.neighbours[key]
 
 
 def _named(outcome: GapOutcome, name: str) -> GapOutcome:
@@ -245,11 +351,17 @@ def _named(outcome: GapOutcome, name: str) -> GapOutcome:
 def _validated_errors(
     ctx: FillContext, gap: Gap, fillers: dict[str, Candidate]
 ) -> dict[str, float]:
-    """Mean 3-D error (metres) of each method over artificial gaps near the real one."""
+    """Mean 3-D error (metres) of each method over artificial gaps near the real one.
+
+    Where only shorter artificial gaps fit, their errors are scaled up in proportion
+    to the real gap's length: errors grow with gap length, and an estimate from a
+    short stretch must not make a long gap look safe.
+    """
     withheld = ~ctx.measured[support_frames(gap)].all(axis=0)
     withheld[gap.marker] = False
     errors: dict[str, list[float]] = {name: [] for name in fillers}
     length, starts = _validation_plan(ctx, gap)
+    scale = gap.length / length
     for start in starts:
         trial_ctx, trial_gap, truth = _artificial_gap(ctx, gap, start, length, withheld)
         for name, fill in fillers.items():
@@ -258,7 +370,9 @@ def _validated_errors(
                 errors[name].append(np.inf)
             else:
                 errors[name].append(float(np.linalg.norm(attempt.values - truth, axis=1).mean()))
-    return {name: float(np.mean(e)) for name, e in errors.items() if e and np.isfinite(e).all()}
+    return {
+        name: scale * float(np.mean(e)) for name, e in errors.items() if e and np.isfinite(e).all()
+    }
 
 
 def _validation_plan(ctx: FillContext, gap: Gap) -> tuple[int, list[int]]:

@@ -39,12 +39,19 @@ DEFAULT_PARAMETERS: dict[str, Any] = {
     "pca_join_edges": True,
     "pca_solve_missing": True,
     "pca_max_gap_s": None,
-    # Combined filler.
-    "auto_max_expected_error_m": 0.1,
+    # Combined filler. A gap is filled only when its best fill is expected within
+    # per_s x its duration, clamped to [min, max].
+    "auto_max_expected_error_m": 0.04,
+    "auto_min_expected_error_m": 0.015,
+    "auto_max_expected_error_per_s_m": 0.025,
+    # Rigid neighbours that bound a fill's error from below (see rigid_error_floor).
+    "auto_floor_neighbours": 3,
+    "auto_floor_max_std_m": 0.004,
     "auto_short_gap_s": 0.05,
     "auto_long_gap_s": 0.2,
     "auto_spline_max_gap_s": 0.5,
     "auto_agreement_m": 0.002,
+    "auto_agreement_max_gap_s": 0.5,
     "auto_validation_windows": 2,
     "auto_pca_window_s": 1.0,
     "auto_pca_max_predictors": 16,

@@ -47,7 +47,7 @@ FILE_NAMES = {
     "quality": "quality.parquet",
 }
 COMPRESSION = "zstd"
-# Level 6: level 19 saves 3 % more for several times the time (bench/bench_exports.py).
+# Level 6: 15 saves 4 % more for 5 times the time, 19 5 % for 14 times (bench/results_exports.md).
 COMPRESSION_LEVEL = 6
 _DICTIONARY_COLUMNS = ["point", "joint", "parent", "rotation_order"]
 # Per-frame solver arrays that ``tasks.ik.solve_motion`` documents in metres: they go on
@@ -268,15 +268,19 @@ def quality_table(motion: MotionResult, provenance: dict[str, Any]) -> pa.Table:
 
 
 # -- files --------------------------------------------------------------------------
-def write_table(table: pa.Table, path: Path) -> Path:
-    """Write one archive table to ``path`` through a rename: zstd, dictionary names,
-    byte-stream-split floats and delta-coded ``frame``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+def write_parquet(
+    table: pa.Table, sink: Any, *, compression_level: int = COMPRESSION_LEVEL, byte_stream_split: bool = True
+) -> None:
+    """Write ``table`` to ``sink`` (a path or a writable binary file) as the archive does:
+    zstd, dictionary names, byte-stream-split floats, delta-coded ``frame``, and the
+    schema's metadata as the file's key-value metadata. The keywords exist to measure
+    the alternatives (``bench/bench_exports.py``)."""
     names = set(table.column_names)
     # Byte-stream-split puts each float's exponent bytes side by side, where the smooth
     # series of a point or joint repeat them; frame counts up, which deltas code in bits.
-    encodings = {f.name: "BYTE_STREAM_SPLIT" for f in table.schema if pa.types.is_floating(f.type)}
+    encodings = {
+        f.name: "BYTE_STREAM_SPLIT" for f in table.schema if byte_stream_split and pa.types.is_floating(f.type)
+    }
     if "frame" in names:
         encodings["frame"] = "DELTA_BINARY_PACKED"
     # The key-value metadata goes into the footer once: left on the Arrow schema it would
@@ -284,18 +288,25 @@ def write_table(table: pa.Table, path: Path) -> Path:
     # provenance in every file.
     metadata = table.schema.metadata or {}
     table = table.replace_schema_metadata(None)
+    with pq.ParquetWriter(
+        sink,
+        table.schema,
+        compression=COMPRESSION,
+        compression_level=compression_level,
+        use_dictionary=[c for c in _DICTIONARY_COLUMNS if c in names],
+        column_encoding=encodings,
+        write_statistics=True,
+    ) as writer:
+        writer.write_table(table)
+        writer.add_key_value_metadata(metadata)
+
+
+def write_table(table: pa.Table, path: Path) -> Path:
+    """Write one archive table to ``path`` (:func:`write_parquet`) through a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path, ".parquet") as tmp:
-        with pq.ParquetWriter(
-            tmp,
-            table.schema,
-            compression=COMPRESSION,
-            compression_level=COMPRESSION_LEVEL,
-            use_dictionary=[c for c in _DICTIONARY_COLUMNS if c in names],
-            column_encoding=encodings,
-            write_statistics=True,
-        ) as writer:
-            writer.write_table(table)
-            writer.add_key_value_metadata(metadata)
+        write_parquet(table, tmp)
     return path
 
 

@@ -506,6 +506,9 @@ def _trial_provenance(
         "offset_change_m": {n: [float(v) for v in d] for n, d in zip(fitted.skeleton.joint_names, offsets, strict=True)},
         "marker_change_rms_m": float(np.sqrt(np.nanmean(np.sum(markers**2, axis=1)))),
         "static_segment_lengths_m": [float(v) for v in static.skeleton.segment_lengths],
+        # The refitted calibration itself: what predicts this result's markers
+        # (``SkeletonCalibration.from_dict``), where the static one no longer does.
+        "calibration": fitted.to_dict(),
     }
 
 

@@ -227,9 +227,10 @@ def test_pycgm_static_and_movement_marker_reconstruction(pycgm_pair):
     on_static = solve_capture(static, calibration)
     on_movement = solve_capture(movement, calibration)
     assert np.sqrt(np.nanmean(on_static.marker_rms**2)) < 0.004
-    # Measured 22 mm RMS: the set's joint centres (nominal offsets, thorax-borne
-    # acromion markers) are not rigid in their segments on a real performer.
-    assert np.sqrt(np.nanmean(on_movement.marker_rms**2)) < 0.025
+    # Measured 6.5 mm RMS (22 mm with the static calibration as given): the set's
+    # nominal joint centres are refitted to the trial's motion.
+    assert on_movement.parameters["trial_calibration"]["rounds"] >= 1
+    assert np.sqrt(np.nanmean(on_movement.marker_rms**2)) < 0.010
     assert np.nanmax(on_movement.bone_length_deviation) < 1e-9
     assert (on_movement.joint_origin != ORIGIN_MISSING).mean() > 0.99
 
@@ -240,8 +241,8 @@ def test_cmu_trial_as_its_own_reference(shared_c3d):
     calibration = calibrate_skeleton(np.asarray(capture.positions), capture.labels, ms)
     result = solve_capture(capture, calibration)
     assert calibration.parameters["markers_absent"] == []
-    # Measured 15 mm RMS on this acrobatic trial.
-    assert np.sqrt(np.nanmean(result.marker_rms**2)) < 0.018
+    # Measured 9.6 mm RMS on this acrobatic trial (13.3 mm without the refit).
+    assert np.sqrt(np.nanmean(result.marker_rms**2)) < 0.010
     assert np.nanmax(result.bone_length_deviation) < 1e-9
 
 

@@ -12,6 +12,7 @@ from schemas.motion import forward_kinematics
 from tasks.kinematics import (
     SINGULAR_MARGIN_DEG,
     aim_segment,
+    compose_rotations,
     euler_angles,
     euler_atan2,
     euler_paper,
@@ -266,3 +267,10 @@ def test_abduction_past_ninety_degrees_stays_continuous():
     np.testing.assert_allclose(euler_to_matrix(continuous, "YXZ"), m, atol=1e-9)
     locked = np.abs(np.abs(truth[:, 1]) - np.pi / 2) < np.radians(2.0)
     np.testing.assert_allclose(continuous[~locked], truth[~locked], atol=1e-6)
+
+
+def test_compose_rotations_inverts_relative_rotations():
+    rng = np.random.default_rng(3)
+    parents = np.array([-1, 0, 1, 1, 0])
+    world = Rotation.random(4 * 5, random_state=rng).as_matrix().reshape(4, 5, 3, 3)
+    np.testing.assert_allclose(compose_rotations(relative_rotations(world, parents), parents), world, atol=1e-12)

@@ -30,11 +30,13 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from scipy.signal import butter, filtfilt  # noqa: E402
+
 from schemas.markerset import evaluate_markerset, load_markerset  # noqa: E402
 from schemas.motion import forward_kinematics  # noqa: E402
 from synthetic.body import JOINT_NAMES  # noqa: E402
 from synthetic.session import SessionOptions, generate_trial  # noqa: E402
-from tasks.ik import solve_capture, solve_motion  # noqa: E402
+from tasks.ik import TRIAL_ROUNDS, calibrate_on_trial, solve_motion  # noqa: E402
 from tasks.ingest import read_c3d  # noqa: E402
 from tasks.skeleton import calibrate_skeleton, subject_measurements  # noqa: E402
 
@@ -86,6 +88,12 @@ def main() -> None:
         ),
         args.repeat,
     )
+    t_trial = median_seconds(
+        lambda: solve_motion(
+            dynamic.markers_measured, dynamic.labels, calibration, rate=dynamic.rate, trial_rounds=TRIAL_ROUNDS
+        ),
+        args.repeat,
+    )
     total = t_calibrate + t_solve
     print(f"dense72: {len(ms.labels)} markers, dynamic {n_frames} frames ({n_frames / dynamic.rate:.0f} s at "
           f"{dynamic.rate:g} Hz), static {static.markers_measured.shape[0]} frames, "
@@ -99,11 +107,13 @@ def main() -> None:
         ("solve_motion (dynamic trial)", t_solve),
         ("skeleton build + FK/IK", total),
         ("solve_motion, refine_sweeps=1", t_refined),
+        (f"solve_motion, trial_rounds={TRIAL_ROUNDS} (not dense72's default)", t_trial),
     ):
         print(f"| {name} | {t * 1000:.0f} | {t / t_formulas:.1f} | {t / t_fk:.1f} |")
     print(f"\nskeleton build + FK/IK: {total:.2f} s for {n_frames / dynamic.rate:.0f} s of capture "
           f"(target < 2 s); {total / t_formulas:.1f} x the formulas alone, {total / t_fk:.1f} x the reference FK")
     accuracy(args.seeds)
+    hip_smoothing(args.seeds)
     real_captures()
 
 
@@ -115,8 +125,8 @@ def accuracy(n_seeds: int) -> None:
           "Peak: the true largest displacement and the solved one at that frame.\n")
     print("| set | seed / trial | occlusion | joint-centre error median / p95 mm | bone dev max m | "
           "hip error median / p95 / max mm | hip error while moving median / p95 mm | peak true / solved mm | "
-          "marker RMS mm |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "marker RMS mm | trial refit rounds |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for markerset in ("dense72", "core30", "plugin_gait_fullbody", "cmu41"):
         ms = load_markerset(markerset)
         for seed in range(1, n_seeds + 1):
@@ -140,14 +150,54 @@ def accuracy(n_seeds: int) -> None:
                       f"{1e3 * np.nanmedian(hip):.2f} / {1e3 * np.nanpercentile(hip, 95):.2f} / {1e3 * np.nanmax(hip):.2f} | "
                       f"{1e3 * np.nanmedian(moving):.2f} / {1e3 * np.nanpercentile(moving, 95):.2f} | "
                       f"{1e3 * true_norm[peak]:.1f} / {1e3 * res.hip_displacement[peak]:.1f} | "
-                      f"{1e3 * np.sqrt(np.nanmean(res.marker_rms**2)):.2f} |")
+                      f"{1e3 * np.sqrt(np.nanmean(res.marker_rms**2)):.2f} | "
+                      f"{res.parameters['trial_calibration']['rounds']} |")
+
+
+def hip_smoothing(n_seeds: int) -> None:
+    """Would a low-pass of the solved hip displacement help? dense72, occlusion off."""
+    print("\n## Hip displacement after a zero-phase low-pass (dense72, occlusion off, experiment only)\n")
+    print("Not applied by the solver. Vector error median / p95 mm, and the peak true / solved mm.\n")
+    cutoffs = (None, 5.0, 1.0, 0.3)
+    print("| seed / trial | " + " | ".join("unfiltered" if c is None else f"{c:g} Hz" for c in cutoffs) + " |")
+    print("|---|" + "---|" * len(cutoffs))
+    ms = load_markerset("dense72")
+    for seed in range(1, n_seeds + 1):
+        options = SessionOptions(occlusion=False, trial_seconds=12.0, static_seconds=2.0)
+        static = generate_trial(ms, seed=seed, index=0, options=options)
+        dynamic = generate_trial(ms, seed=seed, index=3, options=options)
+        cal = calibrate_skeleton(static.markers_measured, static.labels, ms)
+        res = solve_motion(dynamic.markers_measured, dynamic.labels, cal, rate=dynamic.rate)
+        solved, truth = res.parameters["hip_displacement_vectors"], dynamic.pose.hip_displacements
+        peak = np.unravel_index(np.argmax(np.linalg.norm(truth, axis=2)), truth.shape[:2])
+        cells = []
+        for cutoff in cutoffs:
+            v = solved if cutoff is None else filtfilt(*butter(2, cutoff / (0.5 * dynamic.rate)), solved, axis=0)
+            err = np.linalg.norm(v - truth, axis=2)
+            cells.append(f"{1e3 * np.median(err):.2f} / {1e3 * np.percentile(err, 95):.2f}, "
+                         f"{1e3 * np.linalg.norm(truth[peak]):.1f} / {1e3 * np.linalg.norm(v[peak]):.1f}")
+        print(f"| {seed} / 3 | " + " | ".join(cells) + " |")
+
+
+def _rms(result) -> float:
+    return float(np.sqrt(np.nanmean(result.marker_rms**2)))
+
+
+def _solve_part(capture, calibration, frames: slice = slice(None), **options):
+    return solve_motion(np.asarray(capture.positions)[frames], capture.labels, calibration, rate=capture.rate,
+                        origin=np.asarray(capture.origin)[frames], **options)
 
 
 def real_captures() -> None:
-    """Marker reconstruction RMS on the real captures (read in place)."""
+    """Marker reconstruction RMS on the real captures (read in place), the refit measured
+    in-sample and on the half of the trial it did not see."""
     print("\n## Real captures: marker reconstruction RMS over the trial (mm)\n")
-    print("| capture | set | refine_sweeps=0 | refine_sweeps=1 | refine_sweeps=2 |")
-    print("|---|---|---|---|---|")
+    print("Static calibration as given (`trial_rounds=0`), with the refinement sweeps; the default "
+          "(refitted on the trial, the set's `trial_calibration`); refitted on one half of the trial "
+          "and measured on the other (first half -> second, second -> first).\n")
+    print("| capture | set | static only | static, refine_sweeps=2 | refitted (default) | refitted, refine_sweeps=2 | "
+          "held out: 1st -> 2nd / 2nd -> 1st | rounds | bone length change max mm |")
+    print("|---|---|---|---|---|---|---|---|---|")
     static = read_c3d(CORPUS / "pycgm" / "Static_trial.c3d")
     movement = read_c3d(CORPUS / "pycgm" / "Movement_trial.c3d")
     cmu = read_c3d(CORPUS / "cmu" / "cmu_85_02.c3d")
@@ -159,15 +209,21 @@ def real_captures() -> None:
         ("pycgm Movement_trial (static-calibrated)", movement, pig),
         ("cmu_85_02 (its own reference)", cmu, cmu_cal),
     ):
-        cells = []
-        for sweeps in (0, 1, 2):
-            res = solve_capture(capture, cal) if sweeps == 0 else solve_motion(
-                np.asarray(capture.positions), capture.labels, cal, rate=capture.rate,
-                origin=np.asarray(capture.origin), refine_sweeps=sweeps,
-            )
-            cells.append(f"{1e3 * np.sqrt(np.nanmean(res.marker_rms**2)):.1f}")
-        print(f"| {name} | {cal.skeleton.markerset} | " + " | ".join(cells) + " |")
-
+        positions, origin = np.asarray(capture.positions), np.asarray(capture.origin)
+        default = _solve_part(capture, cal)
+        cells = [_rms(_solve_part(capture, cal, trial_rounds=0)),
+                 _rms(_solve_part(capture, cal, trial_rounds=0, refine_sweeps=2)),
+                 _rms(default), _rms(_solve_part(capture, cal, refine_sweeps=2))]
+        half = positions.shape[0] // 2
+        held = []
+        for fit, test in ((slice(0, half), slice(half, None)), (slice(half, None), slice(0, half))):
+            fitted = calibrate_on_trial(positions[fit], capture.labels, cal, origin=origin[fit])
+            held.append(_rms(_solve_part(capture, fitted, test, trial_rounds=0)))
+        trial = default.parameters["trial_calibration"]
+        lengths = np.asarray(default.skeleton.segment_lengths) - np.asarray(cal.skeleton.segment_lengths)
+        print(f"| {name} | {cal.skeleton.markerset} | " + " | ".join(f"{1e3 * c:.1f}" for c in cells)
+              + f" | {1e3 * held[0]:.1f} / {1e3 * held[1]:.1f} | {trial['rounds']} | "
+              f"{1e3 * np.abs(lengths).max():.0f} |")
 
 if __name__ == "__main__":
     main()

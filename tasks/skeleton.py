@@ -13,6 +13,14 @@ From the static trial and a marker-set definition this stage computes, once per 
 - the socket points: each hip's joint-capsule point in the pelvis frame relative to the
   root, and each shoulder's in its parent's frame.
 
+A marker that ``follows`` a joint (the acromion markers of Plug-in Gait and CMU, on the
+shoulder girdle) is carried by that joint's centre and turned by its own segment, so it
+is neither part of the thorax cluster nor of the upper arm's.
+
+``fit_calibration`` refits the constants (bone offsets, marker coordinates) to a solved
+trial by least squares; ``tasks.ik.calibrate_on_trial`` alternates it with the solve
+(the calibration on the trial itself, for sets with nominal joint centres).
+
 Per trial, ``track_clusters`` poses the clusters (gap-filled samples weighted far below
 measured ones, ``sample_weights``), ``measured_clusters`` says where measured markers
 alone pose a segment, and ``complete_markers`` predicts the missing markers, and there

@@ -21,6 +21,7 @@ from archive import qc
 from archive.carriers import load_capture, load_carrier, save_capture, save_carrier
 from archive.motion_parquet import marker_samples_from_capture, write_motion_archive
 from archive.store import write_json_atomic
+from schemas import tables
 from schemas.capture import Capture
 from schemas.conventions import ORIGIN_MISSING
 from schemas.markerset import available_markersets, load_markerset, markerset_sha256
@@ -49,7 +50,10 @@ STAGES: tuple[StageSpec, ...] = (
     StageSpec("motion", ik.ALGORITHM_VERSION, ("motion.npz", "motion.json")),
     StageSpec(
         "export",
-        "+".join((export_bvh.ALGORITHM_VERSION, export_gltf.ALGORITHM_VERSION, export_exr.ALGORITHM_VERSION)),
+        # The Parquet schema is part of what the export stage makes: a new schema version
+        # makes archived exports stale just as a new writer version does.
+        "+".join((export_bvh.ALGORITHM_VERSION, export_gltf.ALGORITHM_VERSION, export_exr.ALGORITHM_VERSION,
+                  f"parquet-{tables.SCHEMA_VERSION}")),
         ("markers.parquet", "joints.parquet", "skeleton.parquet", "quality.parquet",
          "motion.bvh", "motion.glb", "motion.exr", "exports.json"),
     ),

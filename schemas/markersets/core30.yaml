@@ -128,6 +128,11 @@ segments:
     origin: wrist_l
     primary: {axis: z, from: LFIN, to: wrist_l}
     secondary: {axis: x, from: LWRB, to: LWRA}
+  # Without a thigh marker the thigh's turn about its long axis comes from the foot and
+  # the pelvis: two thirds of the foot's direction and one third of the pelvis's forward
+  # axis, as a dancer's hip gives about two thirds of a turnout (the rest below the knee).
+  # Known limit: with the leg raised and the foot pointed along it (developpe), both
+  # directions lie near the thigh's axis and the frame, so the knee, is poorly fixed.
   thigh_l:
     origin: hip_l
     primary: {axis: z, from: LKNE, to: hip_l}

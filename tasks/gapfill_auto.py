@@ -31,6 +31,7 @@ from tasks.gapfill_methods import (
     REASON_NEVER_MEASURED,
     fill_rigid3,
     fill_rigid_ls,
+    fill_rigid_ls_many,
     fill_rigid_pca,
     pca_settings,
     run_pca,
@@ -80,9 +81,8 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
         chosen["spline"] = fast_spline
     chosen["rigid_ls"] = fill_rigid_ls
     if gap.length >= ctx.seconds_to_frames(p["auto_long_gap_s"]):
-        chosen.update(
-            {"rigid3": fill_rigid3, "rigid_ls4": rigid_ls_few, "rigid_pca": rigid_pca, "pca": local_pca}
-        )
+        extra = {"rigid3": fill_rigid3, "rigid_ls4": rigid_ls_few, "rigid_pca": rigid_pca, "pca": local_pca}
+        chosen.update({n: extra[n] for n in p["auto_long_candidates"]})
     return chosen
 
 
@@ -147,20 +147,31 @@ def fill_auto_trial(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
         measured[gap.frames, gap.marker] = True
     second = FillContext(positions, measured, ctx.rate, ctx.reference, ctx.parameters)
     second.__dict__["rigidity"] = ctx.rigidity
-    for gap in gaps:
-        if id(gap) not in outcomes:
-            outcomes[id(gap)] = fill_auto(second, gap)
+    longer = [g for g in gaps if id(g) not in outcomes]
+    # Every longer interior gap has the rigid fit as a candidate: one batch for all.
+    interior = [g for g in longer if g.is_interior]
+    rigid = dict(zip(map(id, interior), fill_rigid_ls_many(second, interior), strict=True))
+    for gap in longer:
+        preset = {"rigid_ls": rigid[id(gap)]} if id(gap) in rigid else None
+        outcomes[id(gap)] = fill_auto(second, gap, preset)
     return [outcomes[id(g)] for g in gaps]
 
 
-def fill_auto(ctx: FillContext, gap: Gap) -> GapOutcome:
-    """Fill one gap with the best-validated method or blend (see the module text)."""
+def fill_auto(
+    ctx: FillContext, gap: Gap, preset: dict[str, GapOutcome] | None = None
+) -> GapOutcome:
+    """Fill one gap with the best-validated method or blend (see the module text).
+
+    ``preset`` holds candidates' fills of this gap already computed (by name).
+    """
     if gap.is_leading and gap.is_trailing:
         return unfilled(gap, "auto", REASON_NEVER_MEASURED)
     if not gap.is_interior:
         return _fill_edge(ctx, gap)
     fillers = candidates(ctx, gap)
     real = _RealFills(ctx, gap, fillers)
+    for name, outcome in (preset or {}).items():
+        real.done[name] = _finite(outcome)
     agreed = _agreed_blend(ctx, gap, real)
     if agreed is not None:
         return agreed

@@ -49,6 +49,9 @@ DEFAULT_PARAMETERS: dict[str, Any] = {
     "auto_floor_max_std_m": 0.004,
     "auto_short_gap_s": 0.05,
     "auto_long_gap_s": 0.2,
+    # Candidates added from auto_long_gap_s on, besides the spline and rigid_ls: any of
+    # rigid3, rigid_ls4 (rigid_ls over four neighbours), rigid_pca, pca.
+    "auto_long_candidates": ("rigid3", "rigid_pca", "pca"),
     "auto_spline_max_gap_s": 0.5,
     "auto_agreement_m": 0.002,
     "auto_agreement_max_gap_s": 0.5,

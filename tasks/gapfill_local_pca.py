@@ -55,7 +55,7 @@ def local_pca_fill(
     template = window[first - 1, cluster]
     rotations, origins = kabsch_frames(np.nan_to_num(window[:, cluster]), weights, template)
     # local[n, p, :] = R[n].T @ (x[n, p] - o[n]), as one batched product
-    local = (window - origins[:, None, :]) @ rotations
+    local = np.einsum("npi,nij->npj", window - origins[:, None, :], rotations)
     local_measured = window_measured & cluster_seen[:, None]
     local[~local_measured] = np.nan
     local_gap = Gap(0, first, first + gap.length, frames.size)

@@ -18,7 +18,13 @@ from tasks.gapfill_gaps import Gap
 from tasks.gapfill_interp import linear_fill, spline_fill
 from tasks.gapfill_local_pca import local_pca_fill
 from tasks.gapfill_pca import PcaSettings, pca_fill
-from tasks.gapfill_rigid import RigidSettings, choose_triplet, rigid_fill, usable_neighbours
+from tasks.gapfill_rigid import (
+    RigidSettings,
+    choose_triplet,
+    rigid_fill,
+    rigid_fill_many,
+    usable_neighbours,
+)
 
 REASON_EDGE_INTERPOLATION = "gap touches a trial end: interpolation would extrapolate"
 REASON_TOO_LONG = "gap longer than the method's maximum"
@@ -159,6 +165,38 @@ def fill_rigid_ls(ctx: FillContext, gap: Gap, max_neighbours: int | None = None)
     return GapOutcome(
         gap, values, ORIGIN_RIGID_LS, "rigid_ls", details={"neighbours": neighbours.tolist()}
     )
+
+
+def fill_rigid_ls_many(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
+    """``fill_rigid_ls`` for many gaps, the interior ones fitted in one batch."""
+    settings = _settings(ctx, "kabsch")
+    outcomes: list[GapOutcome | None] = [None] * len(gaps)
+    batch: list[tuple[int, np.ndarray]] = []
+    for i, gap in enumerate(gaps):
+        candidates = _rigid_candidates(ctx, gap, "rigid_ls")
+        if isinstance(candidates, GapOutcome):
+            outcomes[i] = candidates
+            continue
+        neighbours = candidates[: ctx.parameters["rigid_ls_max_neighbours"]]
+        if not gap.is_interior or settings.carry not in ("hermite", "linear"):
+            outcomes[i] = fill_rigid_ls(ctx, gap)
+        elif choose_triplet(neighbours, ctx.rigidity, gap.marker) is None:
+            outcomes[i] = unfilled(gap, "rigid_ls", REASON_NO_TRIPLET)
+        else:
+            batch.append((i, neighbours))
+    values = rigid_fill_many(
+        ctx.positions,
+        ctx.measured,
+        [gaps[i] for i, _ in batch],
+        [n for _, n in batch],
+        [rigidity_weights(ctx, gaps[i].marker, n) for i, n in batch],
+        settings,
+    )
+    for (i, neighbours), fill in zip(batch, values, strict=True):
+        outcomes[i] = GapOutcome(
+            gaps[i], fill, ORIGIN_RIGID_LS, "rigid_ls", details={"neighbours": neighbours.tolist()}
+        )
+    return outcomes
 
 
 def pca_settings(

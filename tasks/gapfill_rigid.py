@@ -128,8 +128,8 @@ def choose_triplet(
 def _best_triplet(
     pool: np.ndarray, rigidity: Rigidity, marker: int, min_triangle_height: float
 ) -> tuple[int, int, int] | None:
-    trios = np.array(list(combinations(range(pool.size), 3)))
-    a, b, c = (pool[trios[:, k]] for k in range(3))
+    trios = _trios(pool.size)
+    a, b, c = pool[trios[:, 0]], pool[trios[:, 1]], pool[trios[:, 2]]
     spread = rigidity.distance_std
     score = (
         spread[marker, a] + spread[marker, b] + spread[marker, c]
@@ -144,14 +144,23 @@ def _best_triplet(
     return int(a[best]), int(b[best]), int(c[best])
 
 
+_TRIOS: dict[int, np.ndarray] = {}
+
+
+def _trios(size: int) -> np.ndarray:
+    """Every choice of three of ``size`` indices, ``(n, 3)``."""
+    if size not in _TRIOS:
+        _TRIOS[size] = np.array(list(combinations(range(size), 3)))
+    return _TRIOS[size]
+
+
 def _triangle_heights(ab: np.ndarray, bc: np.ndarray, ac: np.ndarray) -> np.ndarray:
     """Smallest height (metres) of triangles given their side lengths (Heron)."""
-    sides = np.stack([ab, bc, ac], axis=1)
-    half = sides.sum(axis=1) / 2.0
-    area_sq = half * np.prod(half[:, None] - sides, axis=1)
+    half = (ab + bc + ac) / 2.0
+    area_sq = half * (half - ab) * (half - bc) * (half - ac)
     with np.errstate(invalid="ignore"):
-        heights = 2.0 * np.sqrt(np.clip(area_sq, 0.0, None)) / sides.max(axis=1)
-    return np.nan_to_num(heights, nan=0.0)
+        heights = 2.0 * np.sqrt(np.clip(area_sq, 0.0, None)) / np.maximum(np.maximum(ab, bc), ac)
+    return np.where(np.isnan(heights), 0.0, heights)
 
 
 def triad_frames(neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -208,12 +217,13 @@ def _unit(vectors: np.ndarray) -> np.ndarray:
 
 def to_local(rotations: np.ndarray, origins: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Lab points ``(n, 3)`` into each frame's local coordinates ``(n, 3)``."""
-    return ((points - origins)[:, None, :] @ rotations)[:, 0]
+    # einsum, not a stacked matmul: numpy's matmul over many 3x3 stacks is far slower.
+    return np.einsum("ni,nij->nj", points - origins, rotations)
 
 
 def to_lab(rotations: np.ndarray, origins: np.ndarray, local: np.ndarray) -> np.ndarray:
     """Local coordinates ``(n, 3)`` back into the lab frame ``(n, 3)``."""
-    return (rotations @ local[:, :, None])[:, :, 0] + origins
+    return np.einsum("nij,nj->ni", rotations, local) + origins
 
 
 def carry_local(
@@ -330,3 +340,108 @@ def _edge_slope(local: np.ndarray, edge_index: int, outward: int, n_frames: int)
         if 0 <= far < local.shape[0] and not np.isnan(local[far]).any():
             return (local[edge_index] - local[far]) / (-outward * reach)
     return None
+
+
+def rigid_fill_many(
+    positions: np.ndarray,
+    measured: np.ndarray,
+    gaps: list[Gap],
+    neighbours: list[np.ndarray],
+    weights: list[np.ndarray],
+    settings: RigidSettings,
+) -> list[np.ndarray]:
+    """``rigid_fill`` with a Kabsch frame for many interior gaps at once.
+
+    The same result as one ``rigid_fill`` per gap, in one batch of rigid fits over
+    every gap's frames: a trial has hundreds of gaps of a few dozen frames, where
+    per-gap array overheads would cost more than the arithmetic. ``neighbours[i]`` and
+    ``weights[i]`` are gap ``i``'s (at most six, at least three). Interior gaps and
+    the ``"hermite"`` or ``"linear"`` carry only. Returns one ``(gap.length, 3)``
+    array per gap, metres, lab frame.
+    """
+    if not gaps:
+        return []
+    n_frames = positions.shape[0]
+    width = max(len(n) for n in neighbours)
+    reach = settings.slope_frames
+    lo = np.array([max(g.start - 1 - reach, 0) for g in gaps])
+    hi = np.array([min(g.stop + 1 + reach, n_frames) for g in gaps])
+    sizes = hi - lo
+    owner = np.repeat(np.arange(len(gaps)), sizes)
+    offsets = np.r_[0, np.cumsum(sizes)[:-1]]
+    frame = lo[owner] + np.arange(sizes.sum()) - offsets[owner]
+    # Pad every cluster to the same width with copies of its first neighbour at zero
+    # weight: they change neither the centroid nor the fit.
+    index = np.empty((len(gaps), width), dtype=np.int64)
+    share = np.zeros((len(gaps), width))
+    for i, (n, w) in enumerate(zip(neighbours, weights, strict=True)):
+        index[i] = n[0]
+        index[i, : len(n)] = n
+        share[i, : len(w)] = w / w.sum()
+    marker = np.array([g.marker for g in gaps])
+    edge = np.array([g.start - 1 for g in gaps])
+    cluster = positions[frame[:, None], index[owner]]
+    seen = measured[frame[:, None], index[owner]].all(axis=1)
+    cluster = np.nan_to_num(cluster, nan=0.0)
+    template = positions[edge[:, None], index]
+    frame_share = share[owner]
+    centroids = np.einsum("nk,nkd->nd", frame_share, cluster)
+    template_centred = (template - np.einsum("gk,gkd->gd", share, template)[:, None, :]) * share[:, :, None]
+    covariance = np.einsum("nki,nkj->nij", template_centred[owner], cluster - centroids[:, None, :])
+    rotations = best_rotations(covariance)
+    target = positions[frame, marker[owner]]
+    usable = seen & measured[frame, marker[owner]]
+    local = np.full((frame.size, 3), np.nan)
+    local[usable] = to_local(rotations[usable], centroids[usable], target[usable])
+    lengths = np.array([g.length for g in gaps])
+    before = offsets + edge - lo
+    after = offsets + np.array([g.stop for g in gaps]) - lo
+    local_before, local_after = local[before], local[after]
+    slope_before = slope_after = None
+    if settings.carry == "hermite":
+        fade = np.exp(-lengths / settings.slope_decay_frames)[:, None]
+        slope_before = _edge_slopes(local, before, offsets, sizes, -1, reach) * fade
+        slope_after = _edge_slopes(local, after, offsets, sizes, +1, reach) * fade
+    carried = _hermite_many(local_before, local_after, slope_before, slope_after, lengths)
+    inside = np.repeat(before + 1 - np.r_[0, np.cumsum(lengths)[:-1]], lengths) + np.arange(lengths.sum())
+    values = to_lab(rotations[inside], centroids[inside], carried)
+    return np.split(values, np.cumsum(lengths)[:-1])
+
+
+def _edge_slopes(
+    local: np.ndarray, edge: np.ndarray, offsets: np.ndarray, sizes: np.ndarray, outward: int, reach: int
+) -> np.ndarray:
+    """``_edge_slope`` for many edges at once: ``(n_gaps, 3)``, NaN where none."""
+    slopes = np.full((edge.size, 3), np.nan)
+    for step in range(1, reach + 1):
+        far = edge + outward * step
+        inside = (far >= offsets) & (far < offsets + sizes)
+        candidate = np.full((edge.size, 3), np.nan)
+        candidate[inside] = (local[edge[inside]] - local[far[inside]]) / (-outward * step)
+        # _edge_slope takes the farthest measured frame within reach.
+        slopes = np.where(np.isnan(candidate).any(axis=1)[:, None], slopes, candidate)
+    return slopes
+
+
+def _hermite_many(
+    before: np.ndarray,
+    after: np.ndarray,
+    slope_before: np.ndarray | None,
+    slope_after: np.ndarray | None,
+    lengths: np.ndarray,
+) -> np.ndarray:
+    """``hermite_segment`` for many gaps: ``(sum(lengths), 3)``, gap after gap; a gap
+    with a NaN slope gets the straight line."""
+    owner = np.repeat(np.arange(lengths.size), lengths)
+    position = np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths) + 1
+    span = (lengths + 1)[owner][:, None].astype(float)
+    fraction = position[:, None] / span
+    line = before[owner] + fraction * (after - before)[owner]
+    if slope_before is None or slope_after is None:
+        return line
+    h10 = fraction**3 - 2 * fraction**2 + fraction
+    h11 = fraction**3 - fraction**2
+    chord = (after - before)[owner] / span
+    curve = line + span * (h10 * (slope_before[owner] - chord) + h11 * (slope_after[owner] - chord))
+    straight = np.isnan(slope_before).any(axis=1) | np.isnan(slope_after).any(axis=1)
+    return np.where(straight[owner][:, None], line, curve)

@@ -14,7 +14,10 @@ works on an ingest-only capture and on a fully processed one alike):
 
 Images are PNG made with matplotlib's Agg canvas (no pyplot, so no global state shared
 between threads) and embedded as base64 ``data:`` URIs: the page needs nothing but
-itself, offline, decades later. Every name shown (C3D labels, session fields) is
+itself, offline, decades later. Each figure is drawn once: margins are set in inches
+rather than measured by ``tight_layout`` (which draws every text to measure it),
+legends have fixed places (``loc="best"`` searches the data), and the poses are
+projected onto plain axes rather than drawn by mplot3d (``bench/bench_qc.py``). Every name shown (C3D labels, session fields) is
 escaped. Units: metres and seconds in, millimetres, degrees and seconds on the plots.
 """
 
@@ -33,6 +36,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import BoundaryNorm, ListedColormap
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
 from archive.carriers import load_capture
@@ -93,8 +97,28 @@ def _label(text: Any) -> str:
 def _png(fig: Figure) -> str:
     FigureCanvasAgg(fig)
     buffer = io.BytesIO()
+    # PNG's default zlib level stays: level 1 would save 0.02 s a page for 10 % larger images.
     fig.savefig(buffer, format="png", dpi=DPI)
     return base64.b64encode(buffer.getvalue()).decode("ascii")
+
+
+def _margins(fig: Figure, left: float, right: float, top: float, bottom: float,
+             hspace: float = 0.0, wspace: float = 0.0) -> None:
+    """Fixed margins in inches (space between axes in inches too), in place of
+    ``tight_layout``, which draws the figure once more to measure its texts."""
+    width, height = fig.get_size_inches()
+    rows, cols = _grid_shape(fig)
+    axes_h = max(height - top - bottom - hspace * (rows - 1), 0.1) / rows
+    axes_w = max(width - left - right - wspace * (cols - 1), 0.1) / cols
+    fig.subplots_adjust(left=left / width, right=1 - right / width, top=1 - top / height,
+                        bottom=bottom / height, hspace=hspace / axes_h, wspace=wspace / axes_w)
+
+
+def _grid_shape(fig: Figure) -> tuple[int, int]:
+    specs = [ax.get_subplotspec() for ax in fig.axes if ax.get_subplotspec() is not None]
+    if not specs:
+        return 1, 1
+    return specs[0].get_gridspec().get_geometry()
 
 
 def _times(n_frames: int, rate: float) -> np.ndarray:
@@ -127,20 +151,24 @@ def gap_map(q: QCInputs) -> Plot:
     cmap = ListedColormap([ORIGIN_COLOURS[c] for c in codes] + [UNKNOWN_COLOUR])
     fig = Figure(figsize=(11, max(3.0, 0.14 * n_points + 1.2)))
     ax = fig.add_subplot()
+    label_size = 6 if n_points > 40 else 8
+    names = [_label(s) for s in q.labels]
+    # Room for the longest label at its font size (about 0.6 em a character).
+    longest = max((len(n) for n in names), default=1)
+    _margins(fig, left=min(0.3 + longest * label_size * 0.6 / 72, 3.5), right=2.0, top=0.45, bottom=0.55)
     duration = n_frames / q.rate
     ax.imshow(index.T, aspect="auto", interpolation="nearest", cmap=cmap,
               norm=BoundaryNorm(np.arange(len(codes) + 2) - 0.5, cmap.N),
               extent=(0, duration, n_points - 0.5, -0.5))
     ax.set_xlabel("time (s)")
     ax.set_yticks(range(n_points))
-    ax.set_yticklabels([_label(s) for s in q.labels], fontsize=6 if n_points > 40 else 8)
+    ax.set_yticklabels(names, fontsize=label_size)
     present = set(np.unique(origin).tolist())
     handles = [Patch(color=ORIGIN_COLOURS.get(c, UNKNOWN_COLOUR), label=f"{c} {ORIGIN_NAMES.get(c, 'unknown')}")
                for c in sorted(present | {ORIGIN_MEASURED, ORIGIN_MISSING})]
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1), fontsize=8, title="origin")
     stage = "after gap filling" if q.filled_origin is not None else "as ingested (not gap-filled)"
     ax.set_title(f"Samples per marker over time, {stage}")
-    fig.tight_layout()
     counts = {ORIGIN_NAMES.get(c, str(c)): int((origin == c).sum()) for c in sorted(present)}
     caption = "; ".join(f"{k}: {v} samples ({100 * v / origin.size:.2f} %)" for k, v in counts.items())
     return Plot(_png(fig), f"Gap map of {n_points} markers over {duration:.1f} s", caption)
@@ -173,6 +201,7 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
     t = _times(n_frames, q.rate)
     fig = Figure(figsize=(11, 2.4 * len(gaps)))
     axes = fig.subplots(len(gaps), 3, squeeze=False)
+    _margins(fig, left=0.75, right=0.15, top=0.35, bottom=0.55, hspace=0.65, wspace=0.7)
     for row, (marker, start, stop) in enumerate(gaps):
         pad = max(stop - start, int(0.5 * q.rate))
         lo, hi = max(0, start - pad), min(n_frames, stop + pad)
@@ -188,12 +217,12 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
                         ls="--", label=f"filled: {ORIGIN_NAMES.get(code, code)}")
             ax.axvspan(t[start], t[stop - 1], color="#f3e5ab", alpha=0.5, lw=0)
             ax.set_ylabel(f"{axis} (mm)")
+            ax.locator_params(nbins=5)
             if row == len(gaps) - 1:
                 ax.set_xlabel("time (s)")
         axes[row, 0].set_title(f"{_label(q.labels[marker])}: gap of {(stop - start) / q.rate:.2f} s "
                                f"at {t[start]:.2f} s", loc="left", fontsize=9)
-        axes[row, 2].legend(fontsize=7, loc="best")
-    fig.tight_layout()
+        axes[row, 2].legend(fontsize=7, loc="upper right")
     caption = ", ".join(f"{q.labels[m]} ({(b - a) / q.rate:.2f} s)" for m, a, b in gaps)
     return Plot(_png(fig), f"Filled against measured trajectories around the {len(gaps)} longest gaps",
                 f"Longest filled gaps: {caption}. Shaded: the gap; black: measured; dashed: filled.")
@@ -213,6 +242,7 @@ def bone_lengths(q: QCInputs) -> Plot:
     t = m.times
     fig = Figure(figsize=(11, 7.5))
     ax_bones, ax_worst, ax_rms = fig.subplots(3, 1, sharex=True)
+    _margins(fig, left=1.0, right=1.6, top=0.35, bottom=0.55, hspace=0.3)
     held = []
     for j in (j for j in range(1, sk.n_joints) if sk.segment_lengths[j] > 0):
         length = np.linalg.norm(m.world_positions[:, j] - m.world_positions[:, sk.parents[j]], axis=1)
@@ -234,7 +264,6 @@ def bone_lengths(q: QCInputs) -> Plot:
     ax_rms.plot(t, m.marker_rms * 1000, color="#1f77b4", lw=1)
     ax_rms.set_ylabel("marker RMS (mm)")
     ax_rms.set_xlabel("time (s)")
-    fig.tight_layout()
     finite = m.bone_length_deviation[np.isfinite(m.bone_length_deviation)]
     worst = float(finite.max()) * 1000 if finite.size else float("nan")
     rms = m.marker_rms[np.isfinite(m.marker_rms)]
@@ -254,15 +283,15 @@ def hip_displacement(q: QCInputs) -> Plot:
     t = m.times
     fig = Figure(figsize=(11, 4.5))
     ax_hip, ax_sh = fig.subplots(2, 1, sharex=True)
+    _margins(fig, left=0.85, right=0.2, top=0.35, bottom=0.55, hspace=0.2)
     for side, colour, k in (("left", "#1f77b4", 0), ("right", "#d62728", 1)):
         ax_hip.plot(t, m.hip_displacement[:, k] * 1000, color=colour, lw=1, label=side)
         ax_sh.plot(t, m.shoulder_displacement[:, k] * 1000, color=colour, lw=1, label=side)
     ax_hip.set_ylabel("hip (mm)")
     ax_hip.set_title("Hip and shoulder displacement from the capsule point")
-    ax_hip.legend(fontsize=8)
+    ax_hip.legend(fontsize=8, loc="upper right")
     ax_sh.set_ylabel("shoulder (mm)")
     ax_sh.set_xlabel("time (s)")
-    fig.tight_layout()
     peak = np.nanmax(m.hip_displacement, axis=0) * 1000 if np.isfinite(m.hip_displacement).any() else [np.nan] * 2
     return Plot(_png(fig), "Hip displacement over time",
                 f"Peak hip displacement: left {peak[0]:.1f} mm, right {peak[1]:.1f} mm.")
@@ -284,22 +313,28 @@ def joint_angles(q: QCInputs) -> Plot:
         raise Unavailable("the skeleton has no joint besides the root")
     cols = 2
     rows = (len(joints) + cols - 1) // cols
-    fig = Figure(figsize=(11, 2.2 * rows))
+    fig = Figure(figsize=(11, 2.2 * rows + 0.4))
     axes = fig.subplots(rows, cols, squeeze=False, sharex=True)
+    _margins(fig, left=0.7, right=0.15, top=0.75, bottom=0.55, hspace=0.4, wspace=0.55)
     t = m.times
+    colours = ("#1f77b4", "#ff7f0e", "#2ca02c")
     for ax, name in zip(axes.flat, joints, strict=False):
         j = sk.index(name)
         order = sk.rotation_orders[j]
         for k in range(3):
-            ax.plot(t, m.euler_deg[:, j, k], lw=1, label=f"e{k + 1} ({order[k]})")
-        ax.set_title(f"{_label(name)} ({order})", fontsize=9, loc="left")
+            ax.plot(t, m.euler_deg[:, j, k], lw=1, color=colours[k])
+        # The axis of each angle in the title, one legend for the figure: the same
+        # content as a legend per panel at a fraction of the text to lay out.
+        ax.set_title(f"{_label(name)} ({order}): e1 {order[0]}, e2 {order[1]}, e3 {order[2]}", fontsize=9, loc="left")
         ax.set_ylabel("deg")
-        ax.legend(fontsize=7, loc="upper right")
+        ax.locator_params(axis="y", nbins=4)
     for ax in axes.flat[len(joints):]:
         ax.set_visible(False)
     for ax in axes[-1]:
         ax.set_xlabel("time (s)")
-    fig.tight_layout()
+    fig.legend(handles=[Line2D([], [], color=c, lw=1.5, label=f"e{k + 1}: {('first', 'second', 'third')[k]} axis "
+                               "of the joint's order") for k, c in enumerate(colours)],
+               loc="upper center", ncols=3, fontsize=8, frameon=False)
     return Plot(_png(fig), f"Joint angles of {len(joints)} joints",
                 "Euler angles relative to the parent segment, in each joint's declared order: " + ", ".join(joints))
 
@@ -314,39 +349,71 @@ def pose_frames(motion: MotionResult, n: int) -> list[int]:
     return np.unique(picks).tolist()
 
 
+# The view of the pose panels: matplotlib's mplot3d angles, degrees.
+POSE_ELEVATION, POSE_AZIMUTH = 12.0, -60.0
+FLOOR_STEP = 0.25  # m, the squares of the floor drawn under a pose
+
+
+def view_basis(elevation_deg: float, azimuth_deg: float) -> np.ndarray:
+    """``(2, 3)`` rows: the screen's right and up directions in the lab frame for an
+    orthographic camera at that elevation and azimuth (mplot3d's convention, z up)."""
+    e, a = np.radians(elevation_deg), np.radians(azimuth_deg)
+    right = np.array([-np.sin(a), np.cos(a), 0.0])
+    up = np.array([-np.sin(e) * np.cos(a), -np.sin(e) * np.sin(a), np.cos(e)])
+    return np.stack([right, up])
+
+
 def skeleton_poses(q: QCInputs, n: int = 4) -> Plot:
-    """A few frames of the solved skeleton in 3-D, lab frame (left blue, right red)."""
+    """A few frames of the solved skeleton in the lab frame (left blue, right red), seen
+    from one oblique view at equal scale, with the floor under it and the lab axes."""
     m = _motion(q)
     frames = pose_frames(m, n)
     if not frames:
         raise Unavailable("no frame has most joints solved")
     sk = m.skeleton
+    basis = view_basis(POSE_ELEVATION, POSE_AZIMUTH)
     fig = Figure(figsize=(2.8 * len(frames), 4.6))
-    for i, f in enumerate(frames):
-        ax = fig.add_subplot(1, len(frames), i + 1, projection="3d")
+    axes = fig.subplots(1, len(frames), squeeze=False)[0]
+    _margins(fig, left=0.1, right=0.1, top=0.35, bottom=0.1, wspace=0.2)
+    colours = ["#1f77b4" if s.endswith("_l") else "#d62728" if s.endswith("_r") else "#333333"
+               for s in sk.joint_names]
+    for ax, f in zip(axes, frames, strict=True):
         p = m.world_positions[f]
+        low, high = np.nanmin(p, axis=0), np.nanmax(p, axis=0)
+        # The floor (z = 0) in 0.25 m squares under the pose's footprint, then the lab axes
+        # from its corner.
+        lo = np.floor(low[:2] / FLOOR_STEP) * FLOOR_STEP - FLOOR_STEP
+        hi = np.ceil(high[:2] / FLOOR_STEP) * FLOOR_STEP + FLOOR_STEP
+        for axis in (0, 1):
+            for value in np.arange(lo[axis], hi[axis] + FLOOR_STEP / 2, FLOOR_STEP):
+                line = np.zeros((2, 3))
+                line[:, axis] = value
+                line[:, 1 - axis] = (lo[1 - axis], hi[1 - axis])
+                xy = line @ basis.T
+                ax.plot(xy[:, 0], xy[:, 1], color="#dddddd", lw=0.6)
+        corner = np.array([lo[0], lo[1], 0.0])
+        for axis, colour in enumerate(("#d62728", "#2ca02c", "#1f77b4")):
+            tip = corner.copy()
+            tip[axis] += 2 * FLOOR_STEP
+            xy = np.stack([corner, tip]) @ basis.T
+            ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=1.2)
+            ax.text(*(tip @ basis.T), "xyz"[axis], fontsize=7, color=colour)
         for j in range(1, sk.n_joints):
-            name = sk.joint_names[j]
-            colour = "#1f77b4" if name.endswith("_l") else "#d62728" if name.endswith("_r") else "#333333"
             seg = p[[sk.parents[j], j]]
             if np.isfinite(seg).all():
-                ax.plot(seg[:, 0], seg[:, 1], seg[:, 2], color=colour, lw=2)
-        ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=6, color="black")
-        # Equal scale on the three axes, box shaped to the pose (a standing dancer is tall).
-        low, high = np.nanmin(p, axis=0), np.nanmax(p, axis=0)
-        span = np.maximum(high - low, 0.3) + 0.1
-        centre = (low + high) / 2
-        ax.set_xlim(centre[0] - span[0] / 2, centre[0] + span[0] / 2)
-        ax.set_ylim(centre[1] - span[1] / 2, centre[1] + span[1] / 2)
-        ax.set_zlim(centre[2] - span[2] / 2, centre[2] + span[2] / 2)
-        ax.set_box_aspect(tuple(span))
-        ax.locator_params(nbins=3)
-        ax.view_init(elev=12, azim=-60)
+                xy = seg @ basis.T
+                ax.plot(xy[:, 0], xy[:, 1], color=colours[j], lw=2)
+        solved = np.isfinite(p).all(axis=1)
+        xy = p[solved] @ basis.T
+        ax.scatter(xy[:, 0], xy[:, 1], s=6, color="black", zorder=3)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_axis_off()
         ax.set_title(f"t = {f / m.rate:.2f} s", fontsize=9)
-        ax.tick_params(labelsize=6)
-    fig.tight_layout()
     return Plot(_png(fig), f"Skeleton poses at {len(frames)} frames",
-                "Solved joint positions (metres, lab frame); left side blue, right side red.")
+                "Solved joint positions in the lab frame at equal scale, seen from above the floor "
+                f"(elevation {POSE_ELEVATION:g} deg, azimuth {POSE_AZIMUTH:g} deg); left side blue, right side "
+                f"red; grey: the floor in {FLOOR_STEP:g} m squares; the lab x, y, z axes {2 * FLOOR_STEP:g} m long in red, "
+                "green, blue.")
 
 
 SECTIONS: tuple[tuple[str, str, Callable[[QCInputs], Plot]], ...] = (

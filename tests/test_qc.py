@@ -193,3 +193,24 @@ def test_an_empty_directory_is_refused(tmp_path):
     with pytest.raises(FileNotFoundError):
         write_qc_report(tmp_path)
     assert not (Path(tmp_path) / "qc.html").exists()
+
+
+def test_the_pose_panel_is_mplot3d_s_orthographic_view_at_equal_scale():
+    from matplotlib.figure import Figure
+    from mpl_toolkits.mplot3d import proj3d
+
+    ax = Figure().add_subplot(projection="3d")
+    ax.set_proj_type("ortho")
+    ax.view_init(elev=qc.POSE_ELEVATION, azim=qc.POSE_AZIMUTH)
+    for set_lim in (ax.set_xlim, ax.set_ylim, ax.set_zlim):
+        set_lim(-1, 1)
+    ax.set_box_aspect((1, 1, 1))
+    points = np.random.default_rng(0).uniform(-1, 1, (50, 3))
+    theirs = np.stack(proj3d.proj_transform(*points.T, ax.get_proj())[:2], axis=1)
+    ours = points @ qc.view_basis(qc.POSE_ELEVATION, qc.POSE_AZIMUTH).T
+    # The same picture up to one scale and a shift: no skew, no mirror, equal axes.
+    fit, *_ = np.linalg.lstsq(np.c_[ours, np.ones(len(ours))], theirs, rcond=None)
+    scale = fit[0, 0]
+    assert scale > 0
+    np.testing.assert_allclose(fit[:2], scale * np.eye(2), atol=1e-12)
+    np.testing.assert_allclose(np.c_[ours, np.ones(len(ours))] @ fit, theirs, atol=1e-12)

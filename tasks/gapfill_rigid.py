@@ -202,13 +202,66 @@ def best_rotations(covariance: np.ndarray) -> np.ndarray:
     """Rotations ``(n, 3, 3)`` maximising ``trace(R @ H)`` for each ``H`` in ``(n, 3, 3)``.
 
     From the SVD ``H = U S V^T``: ``R = V U^T``, with the last axis of ``V`` flipped where
-    that would otherwise be a reflection.
+    that would otherwise be a reflection. For many matrices at once the same rotation
+    is found as the polar factor of ``H^T`` by Newton's iteration, several times faster
+    than numpy's one-matrix-at-a-time SVD; matrices where that does not apply (a
+    reflection would fit better, or the fit is degenerate) or does not converge get
+    the SVD.
     """
+    if covariance.shape[0] < _POLAR_MIN_BATCH:
+        return _svd_rotations(covariance)
+    rotations, converged = _polar_rotations(covariance)
+    if not converged.all():
+        rotations[~converged] = _svd_rotations(covariance[~converged])
+    return rotations
+
+
+# Below this many matrices the per-call cost of the elementwise iteration exceeds the SVD's.
+_POLAR_MIN_BATCH = 200
+
+
+def _svd_rotations(covariance: np.ndarray) -> np.ndarray:
     u, _, vt = np.linalg.svd(covariance)
     v = np.swapaxes(vt, 1, 2)
     flip = np.linalg.det(v @ np.swapaxes(u, 1, 2)) < 0
     v[flip, :, 2] *= -1.0
     return v @ np.swapaxes(u, 1, 2)
+
+
+def _polar_rotations(covariance: np.ndarray, max_iterations: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """Orthogonal polar factors of ``H^T`` ``(n, 3, 3)`` and where they are the answer.
+
+    Newton's iteration ``X <- (g X + X^-T / g) / 2`` with determinant scaling ``g``
+    (Higham 1986); it keeps the sign of ``det X``, so only ``det H > 0`` yields the
+    proper rotation the SVD would give.
+    """
+    norm = np.sqrt(np.einsum("nij,nij->n", covariance, covariance))
+    x = np.swapaxes(covariance, 1, 2) / np.where(norm > 0, norm, 1.0)[:, None, None]
+    usable = _determinants(x) > 1e-9
+    x[~usable] = np.eye(3)
+    change = np.full(x.shape[0], np.inf)
+    for _ in range(max_iterations):
+        cofactors = _cofactors(x)
+        det = np.einsum("ij,ij->i", x[:, 0], cofactors[:, 0])
+        scale = np.abs(det) ** (-1.0 / 3.0)
+        step = 0.5 * (scale[:, None, None] * x + cofactors / (scale * det)[:, None, None])
+        change = np.abs(step - x).max(axis=(1, 2))
+        x = step
+        if change.max() < 1e-14:
+            break
+    return x, usable & (change < 1e-12)
+
+
+def _cofactors(x: np.ndarray) -> np.ndarray:
+    """Cofactor matrices ``(n, 3, 3)``: row ``i`` is the cross product of the other two
+    rows, so that ``X^-T = C / det X``."""
+    a = x[:, [1, 2, 0], :]
+    b = x[:, [2, 0, 1], :]
+    return a[:, :, [1, 2, 0]] * b[:, :, [2, 0, 1]] - a[:, :, [2, 0, 1]] * b[:, :, [1, 2, 0]]
+
+
+def _determinants(x: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,ij->i", x[:, 0], _cofactors(x)[:, 0])
 
 
 def _unit(vectors: np.ndarray) -> np.ndarray:

@@ -1,0 +1,128 @@
+"""The combined filler's machinery: batched rigid fits, fast rotations, trust and floors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from schemas.conventions import ORIGIN_MISSING
+from tasks.gapfill import fill_gaps_with_report
+from tasks.gapfill_auto import rigid_error_floor, trust_limit_m
+from tasks.gapfill_context import FillContext, merged_parameters
+from tasks.gapfill_gaps import Gap, find_gaps
+from tasks.gapfill_methods import fill_rigid_ls, fill_rigid_ls_many
+from tasks.gapfill_rigid import _svd_rotations, best_rotations
+from tests.test_gapfill import RATE_HZ, assert_contract, punch_gaps, rigid_cluster, two_segment_body
+
+
+def context(holed: np.ndarray, **params) -> FillContext:
+    measured = ~np.isnan(holed).any(axis=2)
+    return FillContext(holed, measured, RATE_HZ, None, merged_parameters(params))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_rigid_fits_in_one_batch_equal_one_gap_at_a_time(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    positions = two_segment_body(rng, 400)
+    positions += rng.normal(0.0, 5e-4, positions.shape)  # not exactly rigid
+    holed = punch_gaps(rng, positions, 25, 40)
+    ctx = context(holed)
+    gaps = find_gaps(~ctx.measured)
+    batched = fill_rigid_ls_many(ctx, gaps)
+    assert len(batched) == len(gaps)
+    filled = 0
+    for gap, outcome in zip(gaps, batched, strict=True):
+        single = fill_rigid_ls(ctx, gap)
+        assert (single.values is None) == (outcome.values is None)
+        assert single.reason == outcome.reason
+        if single.values is not None:
+            np.testing.assert_allclose(outcome.values, single.values, rtol=0, atol=1e-12)
+            assert outcome.details == single.details
+            filled += 1
+    assert filled > 10
+
+
+def test_fast_rotations_equal_the_svd_and_are_proper() -> None:
+    rng = np.random.default_rng(3)
+    truth = Rotation.random(600, random_state=4).as_matrix()
+    template = rng.normal(0.0, 0.1, size=(5, 3))
+    frames = np.einsum("nij,kj->nki", truth, template) + rng.normal(0.0, 1e-3, (600, 5, 3))
+    centred = frames - frames.mean(axis=1, keepdims=True)
+    covariance = np.einsum("ki,nkj->nij", template - template.mean(axis=0), centred)
+    # Matrices the iteration must hand to the SVD: a reflection fits best, and a
+    # rank-one (collinear) cluster.
+    covariance[0] = np.diag([1.0, 0.5, -0.2])
+    covariance[1] = np.outer([1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    fast = best_rotations(covariance)
+    np.testing.assert_allclose(fast, _svd_rotations(covariance), atol=1e-10)
+    np.testing.assert_allclose(np.linalg.det(fast), 1.0, atol=1e-10)
+    np.testing.assert_allclose(fast[2:] @ np.swapaxes(fast[2:], 1, 2), np.broadcast_to(np.eye(3), (598, 3, 3)), atol=1e-10)
+    # With little noise the fit finds the applied rotations.
+    assert np.abs(fast[2:] - truth[2:]).max() < 0.05
+
+
+def test_trust_limit_grows_with_gap_length_between_its_bounds() -> None:
+    ctx = context(np.zeros((1000, 4, 3)))
+    p = ctx.parameters
+    limits = [trust_limit_m(ctx, Gap(0, 100, 100 + n, 1000)) for n in (5, 50, 100, 200, 600)]
+    assert limits == sorted(limits)
+    assert limits[0] == pytest.approx(p["auto_min_expected_error_m"])
+    assert limits[-1] == pytest.approx(p["auto_max_expected_error_m"])
+    assert limits[2] == pytest.approx(p["auto_max_expected_error_per_s_m"] * 100 / RATE_HZ)
+
+
+def test_rigid_error_floor_is_zero_for_the_truth_and_bounds_a_wrong_fill() -> None:
+    rng = np.random.default_rng(5)
+    positions, *_ = rigid_cluster(rng, 300, 6)
+    holed = positions.copy()
+    holed[100:160, 0] = np.nan
+    ctx = context(holed)
+    gap = Gap(0, 100, 160, 300)
+    truth = positions[100:160, 0]
+    assert rigid_error_floor(ctx, gap, truth) < 1e-9
+    wrong = truth + np.array([0.05, 0.0, 0.0])
+    floor = rigid_error_floor(ctx, gap, wrong)
+    # A lower bound: never above the fill's real error, and most of it here.
+    assert 0.02 < floor <= 0.05 + 1e-9
+
+
+def test_a_gap_no_method_can_be_trusted_with_says_by_how_much() -> None:
+    rng = np.random.default_rng(6)
+    positions, *_ = rigid_cluster(rng, 600, 6)
+    # The marker slides on the skin by centimetres: validation sees large errors.
+    positions[:, 1] += np.cumsum(rng.normal(0.0, 3e-3, size=(600, 3)), axis=0)
+    holed = positions.copy()
+    holed[300:420, 1] = np.nan
+    filled, origin, report = fill_gaps_with_report(holed, rate=RATE_HZ, method="auto")
+    assert_contract(holed, filled, origin)
+    entry = next(g for g in report["gaps"] if g["marker"] == 1)
+    assert entry["filled"] is False and (origin[300:420, 1] == ORIGIN_MISSING).all()
+    limit = trust_limit_m(context(holed), Gap(1, 300, 420, 600))
+    assert f"{1000 * limit:.0f} mm (allowed for a gap of this length)" in entry["reason"]
+    assert min(entry["expected_error_m"].values()) > limit
+
+
+def test_generated_developpe_knee_markers_are_filled_close_or_left_with_a_reason() -> None:
+    # Trial 1 of seed 20261212 ends in a developpe a la seconde to 176 degrees; the
+    # simulated cameras lose LKNM and LKNF for about 1.8 s around its peak.
+    from schemas.markerset import load_markerset
+    from synthetic.session import generate_trial
+
+    ms = load_markerset("dense72")
+    static = generate_trial(ms, seed=20261212, index=0)
+    trial = generate_trial(ms, seed=20261212, index=1)
+    filled, origin, report = fill_gaps_with_report(
+        trial.markers_measured, rate=trial.rate, reference=static.markers_measured, method="auto"
+    )
+    assert_contract(trial.markers_measured, filled, origin)
+    knee = {ms.labels.index("LKNM"), ms.labels.index("LKNF")}
+    long_gaps = [g for g in report["gaps"] if g["marker"] in knee and g["length"] > trial.rate]
+    assert long_gaps
+    for entry in long_gaps:
+        span = slice(entry["start"], entry["start"] + entry["length"])
+        if entry["filled"]:
+            error = np.linalg.norm(filled[span, entry["marker"]] - trial.markers_true[span, entry["marker"]], axis=1)
+            assert error.mean() < 0.02 and error.max() < 0.04
+        else:
+            assert entry["reason"]

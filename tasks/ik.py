@@ -6,9 +6,9 @@ between two points: the femoral head as the thigh's marker cluster carries it (t
 calibrated in the static trial, where it sits at the capsule) and the capsule point,
 fixed in the pelvis and following it. ``capsule_pull`` in [0, 1] says how far the
 capsule draws the target (its restoring force); 0 (the default) trusts the thigh's
-markers fully. With a thigh cluster the chain keeps the knee on its measured direction
-from the ankle (``aimed_chain``); the hip misses its target only by the bone-length
-misfit. Where the thigh has fewer than three measured markers (sets without thigh or
+markers fully. With a thigh cluster posed by measured markers the hip is that target
+(the head as the cluster carries it), and the chain (``aimed_chain``) only gives the knee
+its target on its measured direction from the ankle. Where the thigh has fewer than three measured markers (sets without thigh or
 medial markers, markers lost or only gap-filled) nothing measures the head, and the
 plain method applies: the law-of-cosines IK (``two_bone_ik``) aimed at the set's own
 joint centre, which for a hip is the capsule point (so the hip leaves it only when the
@@ -346,7 +346,12 @@ def solve_motion(
                 head = np.where(no_cluster[:, None], fallback, head)
                 target = head + capsule_pull * (capsule - head)
                 lengths = (sk.segment_lengths[r], sk.segment_lengths[m])
-                middle, end, _ = aimed_chain(measured_p[:, r], measured_p[:, m], target, *lengths)
+                # A measured head is the hip itself: aiming the chain from the ankle at
+                # it would add the shank's and the knee's errors along the thigh (the
+                # bench measured the head taken as it is better on every figure); the
+                # chain still gives the knee its target.
+                middle, _, _ = aimed_chain(measured_p[:, r], measured_p[:, m], target, *lengths)
+                end = target
                 # Without a cluster on the limb's upper segment the law-of-cosines IK
                 # takes the target (the capsule, or the set's own formula where that
                 # follows a marker on the joint, as an acromion marker does).

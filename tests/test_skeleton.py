@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from schemas.conventions import ORIGIN_MISSING
 from schemas.markerset import evaluate_markerset, load_markerset
 from synthetic.body import JOINT_NAMES
 from synthetic.session import SessionOptions, generate_trial, performer_body
@@ -18,6 +19,7 @@ from tasks.skeleton import (
     joint_order,
     marker_dependencies,
     measured_centres,
+    measured_clusters,
     select_markers,
     subject_measurements,
     track_clusters,
@@ -165,3 +167,16 @@ def test_subject_measurements_ignore_what_is_not_there():
     assert subject_measurements({"PROCESSING": {"LKneeWidth": {"value": [0.0]}}}) == {}
     got = subject_measurements({"PROCESSING": {"MarkerDiameter": {"value": [14.0]}, "RKneeWidth": {"value": [100]}}})
     assert got == {"marker_diameter": pytest.approx(0.014), "knee_r": pytest.approx(0.1)}
+
+
+def test_a_thigh_triple_near_a_line_does_not_pose_the_thigh(dense_static):
+    _, static, cal = dense_static
+    markers, codes = select_markers(static.markers_measured, static.labels, cal.marker_labels)
+    thigh = cal.skeleton.index("hip_l")
+    for kept, poses in ((("LKNE", "LTRO", "LTHI"), False), (("LKNE", "LKNM", "LTHI"), True)):
+        origin = codes.copy()
+        for m in cal.cluster_markers(thigh):
+            if cal.marker_labels[m] not in kept:
+                origin[:, m] = ORIGIN_MISSING
+        # The lateral triple lies within 7.3 mm (RMS) of a line, the head 8 cm off it.
+        assert measured_clusters(cal, markers, origin)[:, thigh].all() == poses

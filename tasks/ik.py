@@ -8,8 +8,9 @@ fixed in the pelvis and following it. ``capsule_pull`` in [0, 1] says how far th
 capsule draws the target (its restoring force); 0 (the default) trusts the thigh's
 markers fully. With a thigh cluster posed by measured markers the hip is that target
 (the head as the cluster carries it), and the chain (``aimed_chain``) only gives the knee
-its target on its measured direction from the ankle. Where the thigh has fewer than three measured markers (sets without thigh or
-medial markers, markers lost or only gap-filled) nothing measures the head, and the
+its target on its measured direction from the ankle. Where the thigh has fewer than
+three measured markers (sets without thigh or medial markers, markers lost or only
+gap-filled) nothing measures the head, and the
 plain method applies: the law-of-cosines IK (``two_bone_ik``) aimed at the set's own
 joint centre, which for a hip is the capsule point (so the hip leaves it only when the
 leg cannot reach) and for a shoulder defined from the acromion marker follows the
@@ -247,9 +248,10 @@ def solve_motion(
     ``trial_rounds``, ``trial_frames``: first refit the calibration's bones and marker
     coordinates to this trial's own measured motion (``calibrate_on_trial``; 0 solves
     with the static calibration as given; None, the default, refits with
-    ``TRIAL_ROUNDS`` where the marker set asks for it, ``trial_calibration: true``). The result's ``skeleton`` is then the
-    refitted one, constant over the trial, and every predicted marker (``marker_rms``)
-    comes from it; ``parameters["trial_calibration"]`` records what was derived.
+    ``TRIAL_ROUNDS`` where the marker set asks for it, ``trial_calibration: true``). The
+    result's ``skeleton`` is then the refitted one, constant over the trial, and every
+    predicted marker (``marker_rms``) comes from it; ``parameters["trial_calibration"]``
+    records what was derived, the refitted calibration included.
 
     Every field of ``MotionResult`` is filled. ``parameters`` adds: the stage versions
     and options, ``hip_displacement_vectors`` and ``shoulder_displacement_vectors``
@@ -455,8 +457,8 @@ def calibrate_on_trial(
     or None, as for ``solve_motion``. On at most ``max_frames`` frames spread evenly over
     the trial, ``rounds`` times: solve the motion with the current calibration, then
     refit its constants (bone offsets, marker coordinates in their segments) by least
-    squares to the measured markers with the solved rotations
-    held (``fit_calibration``). This is a functional calibration: a joint centre
+    squares to the measured markers with the solved rotations held
+    (``fit_calibration``). This is a functional calibration: a joint centre
     settles where the trial's motion of the two segments about it best explains their
     markers, and a marker where it sat on the skin during this trial rather than during
     the static one. The sockets (hips, shoulders) keep the static trial's capsule
@@ -497,6 +499,7 @@ def calibrate_on_trial(
     if done:
         calibration.parameters["trial_fit"].update(rounds=int(done), frames_of_trial=int(n_frames))
     return calibration
+
 
 def _trial_provenance(
     static: SkeletonCalibration, fitted: SkeletonCalibration, rounds: int

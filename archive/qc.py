@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.colors import BoundaryNorm, ListedColormap
+from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
@@ -55,6 +55,9 @@ ORIGIN_COLOURS: dict[int, str] = {
 UNKNOWN_COLOUR = "#000000"
 MAIN_JOINTS = ("hip", "knee", "ankle", "shoulder", "elbow")
 STABLE_BONE_MM = 0.01
+# Titles placed at the top of their axes: left to itself matplotlib lays out every tick
+# of the axes at each draw to find whether one rises above it (none does here).
+TITLE_Y = 1.0
 
 
 class Unavailable(Exception):
@@ -144,11 +147,11 @@ def gap_map(q: QCInputs) -> Plot:
     """Marker x time image coloured by origin code, with a legend of the codes shown."""
     origin = _final_origin(q)
     n_frames, n_points = origin.shape
-    codes = sorted(ORIGIN_COLOURS)
-    index = np.full(origin.shape, len(codes), dtype=np.int16)
-    for i, code in enumerate(codes):
-        index[origin == code] = i
-    cmap = ListedColormap([ORIGIN_COLOURS[c] for c in codes] + [UNKNOWN_COLOUR])
+    # The colours looked up here, one per code (codes beyond uint8 as unknown), and the
+    # image given as RGB: a colour map and norm cost matplotlib a float pass per sample.
+    palette = np.array([to_rgb(ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR)) for code in range(257)])
+    codes = np.asarray(origin, dtype=np.int64)
+    rgb = (palette[np.where((codes >= 0) & (codes < 256), codes, 256).T] * 255).round().astype(np.uint8)
     fig = Figure(figsize=(11, max(3.0, 0.14 * n_points + 1.2)))
     ax = fig.add_subplot()
     label_size = 6 if n_points > 40 else 8
@@ -157,9 +160,7 @@ def gap_map(q: QCInputs) -> Plot:
     longest = max((len(n) for n in names), default=1)
     _margins(fig, left=min(0.3 + longest * label_size * 0.6 / 72, 3.5), right=2.0, top=0.45, bottom=0.55)
     duration = n_frames / q.rate
-    ax.imshow(index.T, aspect="auto", interpolation="nearest", cmap=cmap,
-              norm=BoundaryNorm(np.arange(len(codes) + 2) - 0.5, cmap.N),
-              extent=(0, duration, n_points - 0.5, -0.5))
+    ax.imshow(rgb, aspect="auto", interpolation="nearest", extent=(0, duration, n_points - 0.5, -0.5))
     ax.set_xlabel("time (s)")
     ax.set_yticks(range(n_points))
     ax.set_yticklabels(names, fontsize=label_size)
@@ -168,7 +169,7 @@ def gap_map(q: QCInputs) -> Plot:
                for c in sorted(present | {ORIGIN_MEASURED, ORIGIN_MISSING})]
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1), fontsize=8, title="origin")
     stage = "after gap filling" if q.filled_origin is not None else "as ingested (not gap-filled)"
-    ax.set_title(f"Samples per marker over time, {stage}")
+    ax.set_title(f"Samples per marker over time, {stage}", y=TITLE_Y)
     counts = {ORIGIN_NAMES.get(c, str(c)): int((origin == c).sum()) for c in sorted(present)}
     caption = "; ".join(f"{k}: {v} samples ({100 * v / origin.size:.2f} %)" for k, v in counts.items())
     return Plot(_png(fig), f"Gap map of {n_points} markers over {duration:.1f} s", caption)
@@ -221,7 +222,7 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
             if row == len(gaps) - 1:
                 ax.set_xlabel("time (s)")
         axes[row, 0].set_title(f"{_label(q.labels[marker])}: gap of {(stop - start) / q.rate:.2f} s "
-                               f"at {t[start]:.2f} s", loc="left", fontsize=9)
+                               f"at {t[start]:.2f} s", loc="left", fontsize=9, y=TITLE_Y)
         axes[row, 2].legend(fontsize=7, loc="upper right")
     caption = ", ".join(f"{q.labels[m]} ({(b - a) / q.rate:.2f} s)" for m, a, b in gaps)
     return Plot(_png(fig), f"Filled against measured trajectories around the {len(gaps)} longest gaps",
@@ -255,7 +256,7 @@ def bone_lengths(q: QCInputs) -> Plot:
         ax_bones.plot(t, deviation, lw=0.8, label=_label(sk.joint_names[j]))
     ax_bones.axhline(0, color="#999999", lw=0.6)
     ax_bones.set_ylabel("length - calibrated (mm)")
-    ax_bones.set_title("Bone-length stability: bones that vary, against their calibrated length")
+    ax_bones.set_title("Bone-length stability: bones that vary, against their calibrated length", y=TITLE_Y)
     if ax_bones.lines[:-1]:
         ax_bones.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
     ax_worst.plot(t, m.bone_length_deviation * 1000, color="#d62728", lw=1)
@@ -288,7 +289,7 @@ def hip_displacement(q: QCInputs) -> Plot:
         ax_hip.plot(t, m.hip_displacement[:, k] * 1000, color=colour, lw=1, label=side)
         ax_sh.plot(t, m.shoulder_displacement[:, k] * 1000, color=colour, lw=1, label=side)
     ax_hip.set_ylabel("hip (mm)")
-    ax_hip.set_title("Hip and shoulder displacement from the capsule point")
+    ax_hip.set_title("Hip and shoulder displacement from the capsule point", y=TITLE_Y)
     ax_hip.legend(fontsize=8, loc="upper right")
     ax_sh.set_ylabel("shoulder (mm)")
     ax_sh.set_xlabel("time (s)")
@@ -325,7 +326,8 @@ def joint_angles(q: QCInputs) -> Plot:
             ax.plot(t, m.euler_deg[:, j, k], lw=1, color=colours[k])
         # The axis of each angle in the title, one legend for the figure: the same
         # content as a legend per panel at a fraction of the text to lay out.
-        ax.set_title(f"{_label(name)} ({order}): e1 {order[0]}, e2 {order[1]}, e3 {order[2]}", fontsize=9, loc="left")
+        ax.set_title(f"{_label(name)} ({order}): e1 {order[0]}, e2 {order[1]}, e3 {order[2]}", fontsize=9,
+                     loc="left", y=TITLE_Y)
         ax.set_ylabel("deg")
         ax.locator_params(axis="y", nbins=4)
     for ax in axes.flat[len(joints):]:
@@ -408,7 +410,7 @@ def skeleton_poses(q: QCInputs, n: int = 4) -> Plot:
         ax.scatter(xy[:, 0], xy[:, 1], s=6, color="black", zorder=3)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_axis_off()
-        ax.set_title(f"t = {f / m.rate:.2f} s", fontsize=9)
+        ax.set_title(f"t = {f / m.rate:.2f} s", fontsize=9, y=TITLE_Y)
     return Plot(_png(fig), f"Skeleton poses at {len(frames)} frames",
                 "Solved joint positions in the lab frame at equal scale, seen from above the floor "
                 f"(elevation {POSE_ELEVATION:g} deg, azimuth {POSE_AZIMUTH:g} deg); left side blue, right side "

@@ -8,7 +8,8 @@ skeleton stage, as the pipeline does before its report stage. Timed: each sectio
 plot (``archive.qc.SECTIONS``) and the whole page (``render_qc_html``). The baseline is
 a fixed matplotlib workload, one Agg figure of three 10 000-point lines saved as PNG,
 so that results are ratios a run on another day can be set against: these machines
-are noisy and shared. Medians over repeats; pinned to one CPU, libraries on one thread.
+are noisy and shared. Processor seconds of this process, medians over interleaved
+rounds; pinned to one CPU, libraries on one thread.
 ``--against REV`` also times ``archive/qc.py`` as it was at git revision REV, loaded
 beside today's in the same process, so before and after share one machine state.
 ``--profile`` prints the top of a cProfile of one page.
@@ -26,6 +27,7 @@ import cProfile  # noqa: E402
 import importlib.util  # noqa: E402
 import io  # noqa: E402
 import pstats  # noqa: E402
+import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -40,7 +42,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from bench_exports import median_seconds, one_core  # noqa: E402
+from bench_exports import one_core  # noqa: E402
 
 from archive import qc  # noqa: E402
 from schemas.markerset import load_markerset  # noqa: E402
@@ -87,6 +89,14 @@ def qc_at(revision: str, directory: Path):
     return module
 
 
+def cpu_seconds(fn) -> float:
+    """Processor seconds of this process for one call: on a shared machine wall time
+    also counts the neighbours' work."""
+    start = time.process_time()
+    fn()
+    return time.process_time() - start
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--repeat", type=int, default=5)
@@ -112,13 +122,20 @@ def main() -> None:
               for name, module in modules.items()}
     for name, module in modules.items():
         module.render_qc_html(inputs[name], title="bench")
-    base = median_seconds(baseline, args.repeat)
-    sections = {
-        (name, anchor): median_seconds(lambda d=draw, i=inputs[name]: d(i), args.repeat)
-        for name, module in modules.items() for anchor, _, draw in module.SECTIONS
-    }
-    pages = {name: median_seconds(lambda m=module, i=inputs[name]: m.render_qc_html(i, title="bench"), args.repeat)
-             for name, module in modules.items()}
+    # Interleaved: each round times the baseline and every version once, so that a change
+    # in the machine's load falls on all of them alike; medians over the rounds.
+    samples: dict[tuple[str, str], list[float]] = {}
+    for _ in range(args.repeat):
+        samples.setdefault(("baseline", ""), []).append(cpu_seconds(baseline))
+        for name, module in modules.items():
+            for anchor, _, draw in module.SECTIONS:
+                samples.setdefault((name, anchor), []).append(cpu_seconds(lambda d=draw, i=inputs[name]: d(i)))
+            samples.setdefault((name, "page"), []).append(
+                cpu_seconds(lambda m=module, i=inputs[name]: m.render_qc_html(i, title="bench")))
+    medians = {key: statistics.median(values) for key, values in samples.items()}
+    base = medians[("baseline", "")]
+    sections = {key: value for key, value in medians.items() if key[1] not in ("", "page")}
+    pages = {name: medians[(name, "page")] for name in modules}
     n_frames = q.filled.shape[0]
     lines = [
         "# QC page benchmark",
@@ -129,9 +146,9 @@ def main() -> None:
         "(shared machine: compare ratios, not seconds).",
         "",
         f"Capture: {len(q.labels)} markers, {q.motion.skeleton.n_joints} joints, {n_frames} frames at "
-        f"{q.rate:g} Hz; {pinning}; medians of {args.repeat} runs.",
+        f"{q.rate:g} Hz; {pinning}; medians of {args.repeat} interleaved rounds.",
         "",
-        "| part | " + " | ".join(f"{name}: seconds | {name}: ratio to baseline" for name in modules)
+        "| part | " + " | ".join(f"{name}: CPU seconds | {name}: ratio to baseline" for name in modules)
         + (" | today against " + args.against + " |" if args.against else " |"),
         "|---|" + "---:|---:|" * len(modules) + ("---:|" if args.against else ""),
     ]

@@ -420,6 +420,23 @@ def read_skeleton(path: Path) -> Skeleton:
     )
 
 
+def rest_offsets_restored(local_translations: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """``(F, J, 3)`` stored translations with each joint that never left its rest offset
+    (every solved frame on the grid point nearest ``offsets[j]``) given back the float64
+    offset itself, so that fixed joints read back exactly and only those that move in
+    their socket differ from the skeleton (as the BVH and glTF writers test for).
+    Such a joint then errs by at most one grid step; NaN frames stay NaN."""
+    out = np.array(local_translations, dtype=np.float64)
+    if not out.size:
+        return out
+    rest = on_grid(offsets, RESOLUTION["position_m"]).astype(np.float64)
+    finite = np.isfinite(out).all(axis=2)
+    at_rest = ((out == rest[None]).all(axis=2) | ~finite).all(axis=0)
+    for j in np.flatnonzero(at_rest):
+        out[finite[:, j], j] = offsets[j]
+    return out
+
+
 def read_motion(directory: Path) -> MotionResult:
     """``joints``, ``skeleton`` and ``quality`` back as :class:`~schemas.motion.MotionResult`.
 
@@ -430,13 +447,15 @@ def read_motion(directory: Path) -> MotionResult:
     joints_path = directory / FILE_NAMES["joints"]
     joints = pq.read_table(joints_path)
     meta = read_file_metadata(joints_path)
-    check_schema_version(meta, joints_path)
+    version = check_schema_version(meta, joints_path)
     names = list(skeleton.joint_names)
     quality = pq.read_table(directory / FILE_NAMES["quality"])
     n_frames = quality.num_rows
     where = _grid(joints, "joint", names, n_frames)
     shape = (n_frames, len(names))
     local_t = _scatter(joints, ["tx", "ty", "tz"], where, shape, np.float64)
+    if int(version.split(".")[0]) >= 2:
+        local_t = rest_offsets_restored(local_t, skeleton.offsets)
     world = _scatter(joints, ["x", "y", "z"], where, shape, np.float64)
     q = {c: quality.column(c).to_numpy() for c in quality.column_names}
     parameters = json.loads(meta.get("motion_parameters", "{}"))

@@ -33,9 +33,10 @@ joints
     ``x, y, z`` float32 world position, ``qx, qy, qz, qw`` float32 rotation relative to
     the parent (root: to the lab), ``e1, e2, e3`` float32 degrees in the joint's
     declared order (``skeleton.rotation_order``), and beyond the minimal contract:
-    ``tx, ty, tz`` float32 the joint's translation in its parent's frame (equal to the
-    rest offset, within the position step, except for joints that move in their
-    socket, e.g. the hips; the root's world position is its ``x, y, z``),
+    ``tx, ty, tz`` float32 the joint's translation in its parent's frame (the rest
+    offset on the position grid, except for joints that move in their socket, e.g. the
+    hips; the reader gives a joint that never leaves that grid point its float64 rest
+    offset back; the root's world position is its ``x, y, z``),
     ``euler_singular`` bool (near gimbal lock: the Euler angles there are not
     meaningful), ``origin`` uint8 (measured, filled by a method, or 255 unsolved).
     Values are the solver's float64 rounded to the grids of :data:`RESOLUTION`.

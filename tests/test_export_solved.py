@@ -112,7 +112,12 @@ def test_bvh_and_gltf_of_the_re_read_archive_pose_as_the_solved_fk(solved, tmp_p
     write_motion_archive(tmp_path, provenance={}, markers=markers, motion=motion)
     back = read_motion_archive(tmp_path)
     solved_cells = np.isfinite(motion.world_positions).all(axis=2)
-    write_bvh(back.motion, tmp_path / "motion.bvh")
+    # Joints fixed at their rest offset read back exactly, so the BVH of the re-read
+    # archive has position channels where the solved one has them, and only there.
+    sockets = write_bvh(motion, tmp_path / "original.bvh")["position_channel_joints"]
+    assert write_bvh(back.motion, tmp_path / "motion.bvh")["position_channel_joints"] == sockets
+    fixed = [j for j in range(motion.skeleton.n_joints) if motion.skeleton.joint_names[j] not in sockets]
+    np.testing.assert_array_equal(back.motion.local_translations[:, fixed], motion.local_translations[:, fixed])
     positions = bvhio_world_positions(tmp_path / "motion.bvh", motion.skeleton.joint_names, motion.n_frames)
     error = np.abs(positions[solved_cells] - motion.world_positions[solved_cells]).max()
     assert error < TOLERANCE_M, f"bvh {error * 1000:.4f} mm"

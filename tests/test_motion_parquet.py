@@ -21,6 +21,7 @@ from archive.motion_parquet import (
     read_markers,
     read_motion,
     read_motion_archive,
+    rest_offsets_restored,
     write_motion_archive,
 )
 from schemas.conventions import ORIGIN_MISSING
@@ -411,3 +412,15 @@ def test_an_unknown_major_version_is_refused(tmp_path):
     pq.write_table(table.replace_schema_metadata(meta), path)
     with pytest.raises(ValueError, match=r"3\.0\.0"):
         read_markers(path)
+
+
+def test_fixed_joints_get_their_rest_offsets_back_and_moving_ones_keep_theirs():
+    offsets = np.array([[0.0, 0.0, 0.0], [0.1, 0.2, 0.3000001], [0.0, -0.4, 0.0]])
+    stored = np.broadcast_to(on_grid(offsets, RESOLUTION["position_m"]).astype(np.float64), (4, 3, 3)).copy()
+    stored[2, 2, 1] += 1e-3  # joint 2 moves in its socket in one frame
+    stored[1, 1] = np.nan  # joint 1 unsolved in one frame
+    back = rest_offsets_restored(stored, offsets)
+    np.testing.assert_array_equal(back[[0, 2, 3], 1], np.broadcast_to(offsets[1], (3, 3)))
+    assert np.isnan(back[1, 1]).all()
+    np.testing.assert_array_equal(back[:, 2], stored[:, 2])
+    np.testing.assert_array_equal(back[:, 0], np.zeros((4, 3)))

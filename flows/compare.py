@@ -101,7 +101,14 @@ def _world_rotations(result: MotionResult) -> np.ndarray:
 
 def marker_errors(calibration: SkeletonCalibration, result: MotionResult, capture: Capture) -> np.ndarray:
     """``(F, M)`` metres: predicted minus measured marker distance, NaN where a sample
-    is not a measurement."""
+    is not a measurement.
+
+    A result solved with a calibration refitted on the trial carries that calibration;
+    the markers are predicted from it, as the solver did, not from the static one.
+    """
+    refitted = (result.parameters or {}).get("trial_calibration", {}).get("calibration")
+    if refitted is not None:
+        calibration = SkeletonCalibration.from_dict(refitted)
     predicted = predicted_markers(calibration, result.world_positions, _world_rotations(result))
     measured, codes = select_markers(np.asarray(capture.positions), capture.labels,
                                      calibration.marker_labels, np.asarray(capture.origin))

@@ -132,8 +132,8 @@ def layout_study(
     markers, motion, provenance, only: tuple[str, ...] | None = None, timing_runs: int = 1
 ) -> list[tuple[str, dict[str, int], float]]:
     """Bytes per table of the archive in the written layout and in the alternatives
-    (``only``: the named ones), with the seconds the four writes took (best of
-    ``timing_runs``; the values already laid out)."""
+    (``only``: the named ones), with the processor seconds the four writes took (best
+    of ``timing_runs``; the values already laid out)."""
     tables = archive_tables(markers, motion, provenance)
     rows = motion_parquet._name_major
     # The float64 values 1.0.0 wrote, and float32 without the grids, from the carriers.
@@ -157,6 +157,12 @@ def layout_study(
             flat = array.reshape(motion.n_frames, -1).T
             f64["quality"].update(zip(motion_parquet._parameter_columns(name, array.shape[1:]), flat, strict=True))
     f32 = {t: {c: v.astype(np.float32) for c, v in cols.items()} for t, cols in f64.items()}
+    # The written values in float64 columns (the 1.0.0 types): what float32 itself saves.
+    widened = {
+        name: {f.name: t.column(f.name).to_numpy().astype(np.float64) for f in t.schema
+               if pa.types.is_float32(f.type) and f.name != "residual"}
+        for name, t in tables.items()
+    }
     step = {c: RESOLUTION["position_m"] for c in ("x", "y", "z", "tx", "ty", "tz")}
     step |= {c: RESOLUTION["quaternion"] for c in ("qx", "qy", "qz", "qw")}
     step |= {c: RESOLUTION["euler_deg"] for c in ("e1", "e2", "e3")}
@@ -169,9 +175,11 @@ def layout_study(
         laid = {name: relaid(t, (values or {}).get(name), frame_major, with_time) for name, t in tables.items()}
         seconds = []
         for _ in range(timing_runs):
-            start = time.perf_counter()
+            # Processor time: the write is one thread, and wall time on a shared machine
+            # counts the neighbours.
+            start = time.process_time()
             out = {name: parquet_bytes(t, **kw) for name, t in laid.items()}
-            seconds.append(time.perf_counter() - start)
+            seconds.append(time.process_time() - start)
         return out, min(seconds)
 
     layouts = {
@@ -180,6 +188,7 @@ def layout_study(
             f64, frame_major=True, byte_stream_split=False),
         "float64, point/joint-major, byte-stream-split": lambda: sizes(f64),
         "float32 nearest (no grids), point/joint-major, byte-stream-split": lambda: sizes(f32),
+        "as written but in float64 columns (the same values)": lambda: sizes(widened),
         COARSER: lambda: sizes(coarse),
         "as written but frame-major rows": lambda: sizes(frame_major=True),
         "as written but plain floats (no byte-stream-split)": lambda: sizes(byte_stream_split=False),
@@ -298,10 +307,10 @@ def main() -> None:
         "",
         f"Sizes against the original C3D (float, mm), {c3d_bytes} B:",
         "",
-        "| layout | " + " | ".join(FILE_NAMES) + " | total | ratio to C3D | write time, ratio to as written |",
+        "| layout | " + " | ".join(FILE_NAMES) + " | total | ratio to C3D | write CPU time, ratio to as written |",
         "|---|" + "---:|" * (len(FILE_NAMES) + 3),
     ]
-    study = layout_study(markers, motion, provenance, timing_runs=3)
+    study = layout_study(markers, motion, provenance, timing_runs=5)
     assert study[0][1] == table_bytes, "the study's written layout must be what write_motion_archive writes"
     written_seconds = study[0][2]
     for name, per_table, seconds in study:
@@ -359,6 +368,9 @@ def main() -> None:
         f"- float32 on the grids against the nearest float32: {ratio[WRITTEN]:.3f} against "
         f"{ratio['float32 nearest (no grids), point/joint-major, byte-stream-split']:.3f}; the grids",
         "  zero the mantissa bits below a micrometre, which zstd then drops.",
+        f"- float32 columns against float64 ones holding the same values: "
+        f"{ratio['as written but in float64 columns (the same values)']:.3f} in float64 (markers grow, joints",
+        "  shrink a little); float32 says the values' precision in the column type.",
         f"- byte-stream-split against plain floats: {ratio['as written but plain floats (no byte-stream-split)']:.3f}"
         " without it.",
         f"- point/joint-major rows (each column a run of smooth series) against frame-major: "

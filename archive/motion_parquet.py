@@ -407,6 +407,7 @@ def read_skeleton(path: Path) -> Skeleton:
     """``skeleton.parquet`` back as :class:`~schemas.motion.Skeleton`."""
     table = pq.read_table(path)
     meta = read_file_metadata(path)
+    check_schema_version(meta, path)
     names = [str(s) for s in table.column("joint").to_pylist()]
     parents = np.array([-1 if p is None else names.index(p) for p in table.column("parent").to_pylist()], dtype=np.int64)
     offsets = np.stack([table.column(c).to_numpy() for c in ("offset_x", "offset_y", "offset_z")], axis=1)

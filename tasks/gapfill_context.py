@@ -41,9 +41,9 @@ DEFAULT_PARAMETERS: dict[str, Any] = {
     "pca_max_gap_s": None,
     # Combined filler. A gap is filled only when its best fill is expected within
     # per_s x its duration, clamped to [min, max].
-    "auto_max_expected_error_m": 0.04,
-    "auto_min_expected_error_m": 0.015,
-    "auto_max_expected_error_per_s_m": 0.025,
+    "auto_max_expected_error_m": 0.05,
+    "auto_min_expected_error_m": 0.02,
+    "auto_max_expected_error_per_s_m": 0.03,
     # Rigid neighbours that bound a fill's error from below (see rigid_error_floor).
     "auto_floor_neighbours": 3,
     "auto_floor_max_std_m": 0.004,

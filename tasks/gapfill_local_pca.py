@@ -16,7 +16,7 @@ from dataclasses import replace
 import numpy as np
 
 from tasks.gapfill_gaps import Gap
-from tasks.gapfill_pca import PcaSettings, pca_fill
+from tasks.gapfill_pca import PcaSettings, pca_fill, thinning
 from tasks.gapfill_rigid import kabsch_frames, to_lab
 
 
@@ -41,12 +41,13 @@ def local_pca_fill(
     lo, hi = max(gap.start - reach, 0), min(gap.stop + reach, gap.n_frames)
     # Only the training frames and the gap with its edge frames are needed in the local
     # frame; the gap's run stays contiguous so it is still one gap there.
+    columns = _columns(measured, gap, neighbours, nearness, settings.max_predictors)
     frames = np.arange(lo, hi)
-    keep = (frames % max(settings.training_stride, 1) == 0) | (
+    n_training = int(np.count_nonzero(measured[lo:hi][:, columns].all(axis=1)))
+    keep = (frames % thinning(n_training, settings) == 0) | (
         (frames >= gap.start - 1) & (frames <= gap.stop)
     )
     frames = frames[keep]
-    columns = _columns(measured, gap, neighbours, nearness, settings.max_predictors)
     window = positions[frames][:, columns]
     window_measured = measured[frames][:, columns]
     cluster = np.arange(1, 1 + neighbours.size)

@@ -37,7 +37,8 @@ class PcaSettings:
     to the retained subspace, rather than reading them off one projection (which
     shrinks them towards the mean); ``training_stride``: train on every that-many-th
     frame only (by absolute frame index), since neighbouring frames of a smooth motion
-    add cost but almost no new postures."""
+    add cost but almost no new postures; never thinned below ``min_training_frames``
+    (see ``thinning``)."""
 
     variance_kept: float = 0.99999
     target_weight: float = 0.02
@@ -47,6 +48,7 @@ class PcaSettings:
     max_predictors: int | None = None
     solve_missing: bool = True
     training_stride: int = 1
+    min_training_frames: int = 60
 
 
 def pca_fill(
@@ -73,8 +75,9 @@ def pca_fill(
         return None
     columns = np.r_[gap.marker, predictors]
     training = window_measured[:, columns].all(axis=1)
-    if settings.training_stride > 1:
-        training &= np.arange(lo, hi) % settings.training_stride == 0
+    stride = thinning(int(np.count_nonzero(training)), settings)
+    if stride > 1:
+        training &= np.arange(lo, hi) % stride == 0
     if np.count_nonzero(training) < _MIN_TRAINING_FRAMES:
         return None
     window = positions[lo:hi][:, columns]
@@ -88,6 +91,13 @@ def pca_fill(
     return estimate + edge_join_correction(
         rebuilt[0], rebuilt[-1], target[gap.start - 1], target[gap.stop], gap.length
     )
+
+
+def thinning(n_training: int, settings: PcaSettings) -> int:
+    """The stride actually used for ``n_training`` candidate training frames: at most
+    ``training_stride``, and small enough to keep ``min_training_frames`` of them
+    (in a short trial every frame counts)."""
+    return max(1, min(settings.training_stride, n_training // max(settings.min_training_frames, 1)))
 
 
 def _window(gap: Gap, window_frames: int | None) -> tuple[int, int]:

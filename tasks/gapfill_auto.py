@@ -26,7 +26,7 @@ import numpy as np
 from schemas.conventions import ORIGIN_COMBINED, ORIGIN_LINEAR, ORIGIN_MISSING, ORIGIN_SPLINE
 from tasks.gapfill_context import FillContext, GapOutcome
 from tasks.gapfill_gaps import Gap
-from tasks.gapfill_interp import has_cubic_support, hermite_fill, short_gap_cubic
+from tasks.gapfill_interp import has_cubic_support, hermite_fill, short_gap_cubic, spline_fill
 from tasks.gapfill_methods import (
     REASON_NEVER_MEASURED,
     fill_rigid3,
@@ -72,13 +72,21 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
     def rigid_ls_few(c: FillContext, g: Gap) -> GapOutcome:
         return fill_rigid_ls(c, g, max_neighbours=4)
 
-    def fast_spline(c: FillContext, g: Gap) -> GapOutcome:
-        values = hermite_fill(c.positions[:, g.marker], c.measured[:, g.marker], g)
+    def cubic_spline(c: FillContext, g: Gap) -> GapOutcome:
+        # An interpolating cubic spline through the samples around the gap: the
+        # validated candidate, where the quick Hermite segment of the agreement test
+        # is too crude.
+        values = spline_fill(
+            c.positions[:, g.marker], c.measured[:, g.marker], g,
+            rate=c.rate, context_s=p["spline_context_s"], smoothing=0,
+        )
+        if values is None:
+            return unfilled(g, "spline", "too few measured samples around the gap")
         return GapOutcome(g, values, ORIGIN_SPLINE, "spline")
 
     chosen: dict[str, Candidate] = {}
     if gap.length <= ctx.seconds_to_frames(p["auto_spline_max_gap_s"]):
-        chosen["spline"] = fast_spline
+        chosen["spline"] = cubic_spline
     chosen["rigid_ls"] = fill_rigid_ls
     if gap.length >= ctx.seconds_to_frames(p["auto_long_gap_s"]):
         extra = {"rigid3": fill_rigid3, "rigid_ls4": rigid_ls_few, "rigid_pca": rigid_pca, "pca": local_pca}
@@ -193,16 +201,15 @@ def _agreed_blend(ctx: FillContext, gap: Gap, real: _RealFills) -> GapOutcome | 
         return None
     if "spline" not in real.fillers or "rigid_ls" not in real.fillers:
         return None
-    spline, rigid = real.get("spline"), real.get("rigid_ls")
-    if spline is None or rigid is None:
+    rigid = real.get("rigid_ls")
+    if rigid is None:
         return None
-    spread = float(np.linalg.norm(spline.values - rigid.values, axis=1).max())
+    spline = hermite_fill(ctx.positions[:, gap.marker], ctx.measured[:, gap.marker], gap)
+    spread = float(np.linalg.norm(spline - rigid.values, axis=1).max())
     if spread > p["auto_agreement_m"]:
         return None
     details = {"selection": "spline and rigid_ls agree", "spread_m": round(spread, 6)}
-    return GapOutcome(
-        gap, 0.5 * (spline.values + rigid.values), ORIGIN_COMBINED, "combined", None, details
-    )
+    return GapOutcome(gap, 0.5 * (spline + rigid.values), ORIGIN_COMBINED, "combined", None, details)
 
 
 def _fill_edge(ctx: FillContext, gap: Gap) -> GapOutcome:

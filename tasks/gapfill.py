@@ -23,12 +23,18 @@ Methods
     ``auto``
         Flicker (gaps up to ``auto_short_gap_s``) is bridged by a cubic through two
         samples either side, in bulk. For a longer gap the spline and the rigid fit are
-        computed; where the gap is short and the two agree within ``auto_agreement_m``
-        their mean is used. Otherwise every applicable method is also run on
-        artificial gaps of the same length cut from the marker's own measured frames
-        next to the real gap; the best, or an inverse-variance blend of those close to
-        the best, is used, and the gap is left missing when even the best is expected
-        to be worse than ``auto_max_expected_error_m``.
+        computed; where the gap is up to ``auto_agreement_max_gap_s`` and the two agree
+        within ``auto_agreement_m`` their mean is used. Otherwise every applicable
+        method (from ``auto_long_gap_s`` on also the dummy marker and both PCAs) is run
+        on artificial gaps of the same length cut from the marker's own measured frames
+        next to the real gap. A candidate's expected error is that validated error, or
+        more where its fill of the real gap breaks the marker's distances to its
+        tightest neighbours (a lower bound on its error). The best, or an
+        inverse-variance blend of those close to the best, is used; the gap is left
+        missing, with the reason in the record, when even the best is expected to be
+        worse than a limit that grows with the gap's length
+        (``auto_max_expected_error_per_s_m``, between ``auto_min_expected_error_m`` and
+        ``auto_max_expected_error_m``).
 
 Gaps that touch either end of the trial cannot be interpolated; they are filled only by
 rigid methods from tightly rigid neighbours, and only up to ``edge_max_gap_s``.

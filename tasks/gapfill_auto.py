@@ -2,19 +2,23 @@
 
 Flicker (gaps up to ``auto_short_gap_s``) is bridged in bulk by a cubic through two
 samples either side; those fills then count as measured when the longer gaps choose
-their neighbours. For a longer gap the candidates are the spline (up to
-``auto_spline_max_gap_s``) and the rigid fit, and from ``auto_long_gap_s`` on also the
-rigid fit over four neighbours, the PCA in the rigid neighbours' frame, and the plain
-PCA where no rigid fit applies. A short gap where the spline and the rigid fit agree
-within ``auto_agreement_m`` takes their mean. Otherwise each candidate also fills
-artificial gaps of the same length cut from the same marker's measured frames just
-before and just after the real gap, with the same neighbours withheld that are missing
-during it. Those have a known answer, so each candidate gets an expected error for this
-marker, this gap length and this stretch of motion. The best is used, or an
-inverse-variance blend of those close to the best; the gap is left missing when the
-best expected error is above ``auto_max_expected_error_m`` or nothing applies.
-A gap at a trial end cannot be validated this way (there is no far edge to join); it
-is filled only by the rigid fit from tight neighbours, under the edge limits.
+their neighbours. For every longer interior gap the rigid fit is computed, all gaps in
+one batch. A gap up to ``auto_agreement_max_gap_s`` where a quick cubic Hermite segment
+and the rigid fit agree within ``auto_agreement_m`` takes their mean. Otherwise the
+candidates are the interpolating spline (up to ``auto_spline_max_gap_s``), the rigid
+fit, and from ``auto_long_gap_s`` on ``auto_long_candidates`` (the dummy marker, the
+PCA in the rigid neighbours' frame, the plain PCA). Each candidate fills artificial gaps
+of the same length cut from the same marker's measured frames just before and just after
+the real gap, with the same neighbours withheld that are missing during it. Those have a
+known answer, so each candidate gets an expected error for this marker, this gap length
+and this stretch of motion; where its fill of the real gap breaks the marker's distances
+to its tightest neighbours by more, the expected error is raised to that lower bound.
+The best is used, or an inverse-variance blend of those close to the best; the gap is
+left missing, and the record says why, when the best expected error is above the limit
+for its length (``trust_limit_m``) or nothing applies. Real fills are computed only for
+the candidates that can win. A gap at a trial end cannot be validated this way (there is
+no far edge to join); it is filled only by the rigid fit from tight neighbours, under the
+edge limits.
 """
 
 from __future__ import annotations

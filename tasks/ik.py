@@ -18,6 +18,14 @@ shoulder girdle. The distance from the solved hip to its capsule point is the hi
 displacement, per frame; the same for the shoulders. ``hip_reach_residual`` always
 reports what the plain method would say.
 
+Two things sharpen the femoral head a thigh cluster carries. Where the trial shows the
+knee turning about one axis (``_hinge_knees``), the thigh and shank clusters are posed
+together through that hinge, so the shank's markers also fix the thigh's turn about the
+two other axes. And the head's coordinates in the thigh frame are calibrated again on
+the trial's frames with the thigh hanging within ``QUIET_ELEVATION_DEG`` of the
+pelvis's down axis (``_head_at_capsule``), where the head is taken to sit at its
+capsule as the static trial takes it.
+
 ``solve_motion`` turns one trial's markers into a ``MotionResult``. For sets that ask for
 it (``trial_calibration``: Plug-in Gait, CMU) it first refits the static calibration's
 constants to the trial (``calibrate_on_trial``: bone offsets and marker coordinates by
@@ -47,6 +55,7 @@ prediction.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -58,9 +67,12 @@ from schemas.motion import MotionResult
 from tasks.kinematics import ALGORITHM_VERSION as KINEMATICS_VERSION
 from tasks.kinematics import (
     aim_segment,
+    axis_angle_matrix,
     compose_rotations,
     euler_angles,
     fit_rotation,
+    hinge_axis,
+    hinged_pair_fit,
     matrices_to_quaternions,
     quaternions_to_matrices,
     relative_rotations,
@@ -87,7 +99,24 @@ from tasks.skeleton import (
     track_clusters,
 )
 
-ALGORITHM_VERSION = "1.2.0"
+ALGORITHM_VERSION = "1.3.0"
+
+# Knees as hinges (``_hinge_knees``): the thigh and shank clusters are posed together,
+# the shank turning about one axis of the thigh, where the trial shows the knee moving
+# so: the two clusters' relative rotation stays within this RMS (degrees) of one axis
+# (the generated sessions' hinged knees, measured through skin motion, 0.3-0.9; a
+# knee that visibly twists or tilts in the trial keeps its free clusters), over at
+# least HINGE_MIN_FRAMES frames where both are posed by measured markers.
+HINGE_MAX_OFF_AXIS_DEG = 2.0
+HINGE_MIN_FRAMES = 10
+
+# Degrees: below this elevation of the thigh from the pelvis's down axis the femoral
+# head is taken to sit at its capsule, as the static trial takes it. The translations
+# measured in dancers belong to extreme flexion and abduction (docs/BALLET.md), so
+# such frames of the trial itself calibrate the head further (``_head_at_capsule``):
+# the static trial's seconds do not average out a skin motion of a few tenths of a
+# hertz, and every quiet frame of the trial averages more of it out.
+QUIET_ELEVATION_DEG = 45.0
 
 # Rounds of calibration on the trial itself before the solve (``calibrate_on_trial``),
 # and the most frames each round solves: the constants need the trial's range of
@@ -286,6 +315,9 @@ def solve_motion(
     filled = (raw_codes != ORIGIN_MEASURED) & (raw_codes != ORIGIN_MISSING)
     fit_weights = np.where(filled & on_measured, 0.0, sample_weights(raw_codes))
     cluster_rot, cluster_origin = track_clusters(calibration, raw, fit_weights)
+    knee_hinges = _hinge_knees(calibration, raw, fit_weights, pose_measured, cluster_rot, cluster_origin)
+    calibration, head_calibration = _head_at_capsule(calibration, pose_measured, cluster_rot, cluster_origin)
+    sk = calibration.skeleton
     cluster_trust = np.where(pose_measured, 1.0, FILLED_WEIGHT)
     markers, codes = complete_markers(
         calibration, raw, raw_codes, cluster_rot, cluster_origin, measured=pose_measured
@@ -417,7 +449,9 @@ def solve_motion(
         "hip_target_from_capsule": [fallback_fraction.get(index.get(n, -1), float("nan")) for n in HIP_CHAINS],
         "euler_paper_gap_deg": {n: float(g) for n, g in zip(sk.joint_names, paper_gap, strict=True)},
         "markers_predicted": int(predicted.sum()),
-        "trial_calibration": _trial_provenance(static_calibration, calibration, trial_rounds),
+        "knee_hinges": knee_hinges,
+        "hip_head_calibration": head_calibration,
+        "trial_calibration": _trial_provenance(static_calibration, calibration, trial_rounds, head_calibration),
     }
     return MotionResult(
         skeleton=sk,
@@ -501,12 +535,145 @@ def calibrate_on_trial(
     return calibration
 
 
+def _hinge_knees(
+    calibration: SkeletonCalibration,
+    markers: np.ndarray,
+    weights: np.ndarray,
+    pose_measured: np.ndarray,
+    cluster_rot: np.ndarray,
+    cluster_origin: np.ndarray,
+) -> dict[str, dict[str, Any]]:
+    """Pose each leg's thigh and shank clusters together through a hinged knee, in place.
+
+    markers ``(F, M, 3)`` metres and weights ``(F, M)`` as ``track_clusters`` took them;
+    pose_measured ``(F, J)``; cluster_rot ``(F, J, 3, 3)`` and cluster_origin ``(F, J, 3)``
+    are overwritten for the thigh and shank in the frames where measured markers pose
+    both. Why: a thigh cluster's markers sit near the knee and along the bone, so its
+    skin motion turns the femoral head by a millimetre or more; a hinge lets the shank's
+    markers fix the thigh's turn about every axis but the hinge's, independently of the
+    thigh's own markers. The axis and the knee's reference rotation are fitted to the
+    trial (``hinge_axis``); a knee whose relative rotation leaves that axis by more than
+    ``HINGE_MAX_OFF_AXIS_DEG`` (RMS) is left free. Returns per knee what was measured:
+    frames used, the axis (thigh frame), the flexion range and the off-axis RMS
+    (degrees), and whether the hinge was applied.
+    """
+    sk = calibration.skeleton
+    index = {n: j for j, n in enumerate(sk.joint_names)}
+    out: dict[str, dict[str, Any]] = {}
+    for _, knee_name, hip_name in HIP_CHAINS.values():
+        if knee_name not in index or hip_name not in index:
+            continue
+        thigh, shank = index[hip_name], index[knee_name]
+        upper = calibration.cluster_markers(thigh)
+        lower = calibration.cluster_markers(shank)
+        upper = upper[np.isfinite(calibration.marker_local[upper]).all(axis=1)]
+        lower = lower[np.isfinite(calibration.marker_local[lower]).all(axis=1)]
+        both = (
+            pose_measured[:, thigh] & pose_measured[:, shank]
+            & np.isfinite(cluster_rot[:, thigh]).all(axis=(1, 2)) & np.isfinite(cluster_rot[:, shank]).all(axis=(1, 2))
+        )
+        frames = np.flatnonzero(both)
+        record: dict[str, Any] = {"frames": len(frames), "applied": False}
+        out[knee_name] = record
+        if len(frames) < HINGE_MIN_FRAMES or len(upper) < 3 or len(lower) < 3:
+            continue
+        rot_t, rot_s = cluster_rot[frames, thigh], cluster_rot[frames, shank]
+        axis, reference, angle, off_axis = hinge_axis(np.swapaxes(rot_t, 1, 2) @ rot_s)
+        record.update(
+            axis=[float(v) for v in axis], range_deg=float(np.degrees(np.ptp(angle))),
+            off_axis_deg=float(np.degrees(off_axis)),
+        )
+        if np.degrees(off_axis) > HINGE_MAX_OFF_AXIS_DEG:
+            continue
+        rot, origin, angle = hinged_pair_fit(
+            rot_t, cluster_origin[frames, thigh], angle,
+            calibration.marker_local[upper], markers[frames][:, upper], weights[frames][:, upper],
+            calibration.marker_local[lower], markers[frames][:, lower], weights[frames][:, lower],
+            sk.offsets[shank], axis, reference,
+        )
+        cluster_rot[frames, thigh] = rot
+        cluster_origin[frames, thigh] = origin
+        turn = np.broadcast_to(axis, (len(frames), 3))
+        cluster_rot[frames, shank] = rot @ (axis_angle_matrix(turn, angle) @ reference)
+        cluster_origin[frames, shank] = origin + rot @ sk.offsets[shank]
+        record["applied"] = True
+    return out
+
+
+def _head_at_capsule(
+    calibration: SkeletonCalibration,
+    pose_measured: np.ndarray,
+    cluster_rot: np.ndarray,
+    cluster_origin: np.ndarray,
+) -> tuple[SkeletonCalibration, dict[str, dict[str, Any]]]:
+    """Calibrate each femoral head in its thigh's frame on the trial's quiet frames.
+
+    The static trial puts the head where the pelvis's capsule point is and the thigh
+    cluster carries it there. Frames of the trial whose thigh cluster is posed by
+    measured markers and hangs less than ``QUIET_ELEVATION_DEG`` from the pelvis's down
+    axis make the same statement; the head's coordinates become the mean over the
+    static trial's complete frames and these of the capsule point in the thigh frame
+    (each frame counting once). The pelvis is posed by its cluster (``cluster_rot``
+    ``(F, J, 3, 3)``, ``cluster_origin`` ``(F, J, 3)``), the thigh by its (hinged) cluster.
+    Returns the calibration with the thigh's marker coordinates and the knee's offset
+    moved by the head's change ``d`` (thigh frame; the knee and the markers stay where
+    they were relative to each other, the thigh's length changes by at most ``|d|``),
+    and per hip the change in metres and the frames used. ``cluster_origin`` of the
+    thighs is moved in place to the recalibrated head.
+    """
+    sk = calibration.skeleton
+    index = {n: j for j, n in enumerate(sk.joint_names)}
+    static_frames = int(calibration.parameters.get("static_frames_complete", 0))
+    offsets = np.array(sk.offsets, dtype=np.float64)
+    marker_local = calibration.marker_local.copy()
+    record: dict[str, dict[str, Any]] = {}
+    pelvis_r, pelvis_t = cluster_rot[:, 0], cluster_origin[:, 0]
+    for hip_name, (_, knee_name, _) in HIP_CHAINS.items():
+        if hip_name not in index or knee_name not in index:
+            continue
+        hip, knee = index[hip_name], index[knee_name]
+        if sk.parents[hip] != 0:
+            continue
+        thigh_r, head = cluster_rot[:, hip], cluster_origin[:, hip]
+        ok = pose_measured[:, hip] & np.isfinite(head).all(axis=1) & np.isfinite(pelvis_r).all(axis=(1, 2))
+        ok &= np.isfinite(pelvis_t).all(axis=1)
+        frames = np.flatnonzero(ok)
+        if not len(frames):
+            continue
+        # The thigh's long axis (toward the knee) in the pelvis frame; 0 degrees hangs down.
+        down = np.einsum("fji,fj->fi", pelvis_r[frames], thigh_r[frames] @ offsets[knee])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cos = -down[:, 2] / np.linalg.norm(down, axis=1)
+        quiet = frames[np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) < QUIET_ELEVATION_DEG]
+        record[hip_name] = {"quiet_frames": len(quiet), "static_frames": static_frames, "change_m": [0.0, 0.0, 0.0]}
+        if not len(quiet):
+            continue
+        capsule = pelvis_t[quiet] + pelvis_r[quiet] @ offsets[hip]
+        in_thigh = np.einsum("fji,fj->fi", thigh_r[quiet], capsule - head[quiet])
+        change = in_thigh.sum(axis=0) / (len(quiet) + static_frames)
+        members = calibration.cluster_markers(hip)
+        marker_local[members] -= change
+        offsets[knee] -= change
+        cluster_origin[frames, hip] += thigh_r[frames] @ change
+        record[hip_name]["change_m"] = [float(v) for v in change]
+    if not any(np.any(r["change_m"]) for r in record.values()):
+        return calibration, record
+    skeleton = replace(sk, offsets=offsets, segment_lengths=np.linalg.norm(offsets, axis=1))
+    return replace(calibration, skeleton=skeleton, marker_local=marker_local), record
+
+
 def _trial_provenance(
-    static: SkeletonCalibration, fitted: SkeletonCalibration, rounds: int
+    static: SkeletonCalibration,
+    fitted: SkeletonCalibration,
+    rounds: int,
+    head_calibration: dict[str, dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """What the calibration on the trial derived, against the static calibration."""
     if rounds <= 0:
-        return {"rounds": 0}
+        if fitted is static:
+            return {"rounds": 0}
+        # Only the femoral heads moved: the result's markers are carried by this one.
+        return {"rounds": 0, "hip_heads": head_calibration or {}, "calibration": fitted.to_dict()}
     offsets = np.asarray(fitted.skeleton.offsets) - np.asarray(static.skeleton.offsets)
     markers = fitted.marker_local - static.marker_local
     return {

@@ -382,6 +382,11 @@ def _axis_angle_matrix(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     return out
 
 
+def axis_angle_matrix(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotation ``(..., 3, 3)`` by ``angle`` ``(...)`` radians about unit ``axis`` ``(..., 3)``."""
+    return _axis_angle_matrix(np.asarray(axis, dtype=np.float64), np.asarray(angle, dtype=np.float64))
+
+
 def aim_segment(rotation: np.ndarray, child_offset: np.ndarray, direction: np.ndarray) -> np.ndarray:
     """Turn a measured segment frame so a child joint lies along a wanted direction.
 
@@ -420,3 +425,100 @@ def euler_angles(
         euler[:, j] = angles
         singular[:, j] = sing
     return np.degrees(unwrap_euler(euler)), singular, gap
+
+
+def _cross_matrices(v: np.ndarray) -> np.ndarray:
+    """``(..., 3, 3)`` matrices ``[v]x`` with ``[v]x @ u == cross(v, u)``."""
+    out = np.zeros((*v.shape[:-1], 3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
+def hinge_axis(
+    relative: np.ndarray, iterations: int = 3
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """The single axis that best explains a joint's relative rotations.
+
+    relative ``(F, 3, 3)`` the lower segment's rotation in the upper segment's frame
+    (finite frames only). Model: ``relative[f] ~ Rot(axis, angle[f]) @ reference``.
+    Returns axis ``(3,)`` (unit, upper frame), reference ``(3, 3)``, angle ``(F,)``
+    radians and the RMS rotation off that axis in radians: of a true hinge, only the
+    two segments' own pose noise; of a joint that also twists or tilts, more.
+    """
+    reference = relative[len(relative) // 2]
+    axis = np.array([0.0, 1.0, 0.0])
+    for _ in range(iterations):
+        vectors = Rotation.from_matrix(relative @ reference.T).as_rotvec()
+        axis = np.linalg.eigh(vectors.T @ vectors)[1][:, -1]
+        angle = vectors @ axis
+        # The mean of the relative rotations with the hinge turned back out of them.
+        reference = nearest_rotation((_axis_angle_matrix(axis, -angle) @ relative).sum(axis=0)[None])[0]
+    vectors = Rotation.from_matrix(relative @ reference.T).as_rotvec()
+    angle = vectors @ axis
+    off = vectors - angle[:, None] * axis
+    return axis, reference, angle, float(np.sqrt(np.mean(np.sum(off**2, axis=1))))
+
+
+def hinged_pair_fit(
+    rotation: np.ndarray,
+    translation: np.ndarray,
+    angle: np.ndarray,
+    upper_local: np.ndarray,
+    upper_world: np.ndarray,
+    upper_weights: np.ndarray,
+    lower_local: np.ndarray,
+    lower_world: np.ndarray,
+    lower_weights: np.ndarray,
+    joint_offset: np.ndarray,
+    axis: np.ndarray,
+    reference: np.ndarray,
+    iterations: int = 3,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted least-squares pose of two segments joined by a hinge, frame by frame.
+
+    The upper segment's pose ``world ~ R @ local + t`` and the hinge angle are the
+    unknowns (7 per frame); the lower segment's markers are carried by
+    ``R @ (joint_offset + Rot(axis, angle) @ reference @ lower_local) + t``. rotation
+    ``(F, 3, 3)``, translation ``(F, 3)`` metres and angle ``(F,)`` radians start the
+    Gauss-Newton iterations (each segment's own rigid fit is close enough: the
+    corrections are of the order of the skin motion); upper_local ``(M, 3)`` /
+    lower_local ``(N, 3)`` marker coordinates in each segment's frame about its joint;
+    upper_world ``(F, M, 3)`` / lower_world ``(F, N, 3)`` lab frame, weights ``(F, M)`` /
+    ``(F, N)`` (0 where missing); joint_offset ``(3,)`` the joint in the upper frame;
+    axis ``(3,)`` and reference ``(3, 3)`` from ``hinge_axis``. Returns R ``(F, 3, 3)``,
+    t ``(F, 3)`` and the angle ``(F,)``; frames that need a pose must have weighted
+    markers that pose each segment.
+    """
+    rot, t, theta = rotation.copy(), translation.copy(), angle.copy()
+    x = np.where(upper_weights[..., None] > 0, upper_world, 0.0)
+    y = np.where(lower_weights[..., None] > 0, lower_world, 0.0)
+    root_weights = np.sqrt(np.concatenate([upper_weights, lower_weights], axis=1))
+    n_frames, n_upper = x.shape[0], x.shape[1]
+    jac = np.zeros((n_frames, n_upper + y.shape[1], 3, 7))
+    jac[..., 3:6] = np.eye(3)
+    upper_cross = _cross_matrices(upper_local)
+    for _ in range(iterations):
+        hinge = _axis_angle_matrix(np.broadcast_to(axis, (n_frames, 3)), theta) @ reference
+        turned = np.einsum("fij,nj->fni", hinge, lower_local)
+        carried = joint_offset + turned
+        res_x = np.einsum("fij,mj->fmi", rot, upper_local) + t[:, None] - x
+        res_y = np.einsum("fij,fnj->fni", rot, carried) + t[:, None] - y
+        # Perturbation R <- R @ exp([w]x): d(R v)/dw = -R [v]x.
+        jac[:, :n_upper, :, :3] = -rot[:, None] @ upper_cross
+        jac[:, n_upper:, :, :3] = -rot[:, None] @ _cross_matrices(carried)
+        jac[:, n_upper:, :, 6] = np.einsum("fij,fnj->fni", rot, np.cross(axis, turned))
+        residual = np.concatenate([res_x, res_y], axis=1)
+        scaled = (jac * root_weights[..., None, None]).reshape(n_frames, -1, 7)
+        normal = np.swapaxes(scaled, 1, 2) @ scaled
+        gradient = (np.swapaxes(scaled, 1, 2) @ (residual * root_weights[..., None]).reshape(n_frames, -1, 1))[..., 0]
+        step = -np.linalg.solve(normal + 1e-12 * np.eye(7), gradient[..., None])[..., 0]
+        size = np.linalg.norm(step[:, :3], axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            unit = step[:, :3] / size[:, None]
+        unit = np.where((size > 0)[:, None], unit, [1.0, 0.0, 0.0])
+        rot = rot @ _axis_angle_matrix(unit, size)
+        t = t + step[:, 3:6]
+        theta = theta + step[:, 6]
+    return rot, t, theta

@@ -125,9 +125,16 @@ def test_bone_lengths_are_constant(dense_clean):
             continue
         length = np.linalg.norm(result.world_positions[:, j] - result.world_positions[:, sk.parents[j]], axis=1)
         np.testing.assert_allclose(length, sk.segment_lengths[j], atol=1e-9)
-    # dense72's static trial measures its joint centres: no refit on the trial.
+    # dense72's static trial measures its joint centres: no refit on the trial. Only
+    # the femoral heads are recalibrated on the trial's quiet frames, which moves each
+    # thigh's length by no more than the head moved.
     assert result.parameters["trial_calibration"]["rounds"] == 0
-    np.testing.assert_array_equal(sk.segment_lengths, calibration.skeleton.segment_lengths)
+    knees = [sk.index(n) for n in ("knee_l", "knee_r")]
+    others = [j for j in range(sk.n_joints) if j not in knees]
+    np.testing.assert_array_equal(sk.segment_lengths[others], calibration.skeleton.segment_lengths[others])
+    for hip, knee in zip(("hip_l", "hip_r"), knees, strict=True):
+        change = np.linalg.norm(result.parameters["hip_head_calibration"][hip]["change_m"])
+        assert abs(sk.segment_lengths[knee] - calibration.skeleton.segment_lengths[knee]) <= change + 1e-12
 
 
 def test_hip_displacement_follows_the_truth(dense_clean):

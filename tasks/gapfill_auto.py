@@ -38,10 +38,11 @@ from tasks.gapfill_methods import (
     fill_rigid_ls_many,
     fill_rigid_pca,
     pca_settings,
+    rigid_neighbours,
     run_pca,
     unfilled,
 )
-from tasks.gapfill_rigid import support_frames, usable_neighbours
+from tasks.gapfill_rigid import support_frames
 
 Candidate = Callable[[FillContext, Gap], GapOutcome]
 
@@ -93,19 +94,11 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
         chosen["spline"] = cubic_spline
     chosen["rigid_ls"] = fill_rigid_ls
     if gap.length >= ctx.seconds_to_frames(p["auto_long_gap_s"]):
-        extra = {"rigid3": fill_rigid3, "rigid_ls4": rigid_ls_few, "rigid_pca": rigid_pca, "pca": local_pca}
+        extra = {
+            "rigid3": fill_rigid3, "rigid_ls4": rigid_ls_few, "rigid_pca": rigid_pca, "pca": local_pca
+        }
         chosen.update({n: extra[n] for n in p["auto_long_candidates"]})
     return chosen
-
-
-def applicable(ctx: FillContext, gap: Gap) -> dict[str, GapOutcome]:
-    """Each candidate's fill of the real gap, keeping those that gave finite values."""
-    outcomes: dict[str, GapOutcome] = {}
-    for name, fill in candidates(ctx, gap).items():
-        outcome = _finite(fill(ctx, gap))
-        if outcome is not None:
-            outcomes[name] = outcome
-    return outcomes
 
 
 def _finite(outcome: GapOutcome) -> GapOutcome | None:
@@ -213,7 +206,8 @@ def _agreed_blend(ctx: FillContext, gap: Gap, real: _RealFills) -> GapOutcome | 
     if spread > p["auto_agreement_m"]:
         return None
     details = {"selection": "spline and rigid_ls agree", "spread_m": round(spread, 6)}
-    return GapOutcome(gap, 0.5 * (spline + rigid.values), ORIGIN_COMBINED, "combined", None, details)
+    mean = 0.5 * (spline + rigid.values)
+    return GapOutcome(gap, mean, ORIGIN_COMBINED, "combined", None, details)
 
 
 def _fill_edge(ctx: FillContext, gap: Gap) -> GapOutcome:
@@ -245,12 +239,14 @@ def _decide(
         return _by_rule(ctx, gap, real)
     ranked = sorted(adjusted, key=adjusted.__getitem__)
     best = adjusted[ranked[0]]
-    details: dict = {"expected_error_m": {n: round(v, 6) for n, v in sorted(expected.items(), key=lambda kv: kv[1])}}
+    by_expected = sorted(expected, key=expected.__getitem__)
+    details: dict = {"expected_error_m": {n: round(expected[n], 6) for n in by_expected}}
     if any(floors.values()):
         details["rigid_error_floor_m"] = {n: round(v, 6) for n, v in floors.items()}
     limit = trust_limit_m(ctx, gap)
     if best > limit:
-        return GapOutcome(gap, None, ORIGIN_MISSING, "auto", _refusal(best, limit, ranked[0], expected, floors), details)
+        reason = _refusal(best, limit, ranked[0], expected, floors)
+        return GapOutcome(gap, None, ORIGIN_MISSING, "auto", reason, details)
     close = [n for n in ranked if adjusted[n] <= best * p["auto_blend_within"]][:3]
     if len(close) == 1:
         chosen = real.get(close[0])
@@ -289,9 +285,9 @@ def _refusal(
 ) -> str:
     if floors.get(name, 0.0) > expected[name]:
         return (
-            f"every fill breaks the marker's distances to its rigid neighbours: the best "
-            f"({name}) must be at least {1000 * best:.0f} mm off, above the {1000 * limit:.0f} mm "
-            "allowed for a gap of this length"
+            "every fill breaks the marker's distances to its rigid neighbours: the best "
+            f"({name}) must be at least {1000 * best:.0f} mm off, above the "
+            f"{1000 * limit:.0f} mm allowed for a gap of this length"
         )
     return (
         f"no method expected within {1000 * limit:.0f} mm (allowed for a gap of this "
@@ -312,7 +308,8 @@ def _by_rule(ctx: FillContext, gap: Gap, real: _RealFills) -> GapOutcome:
             f"no artificial gap fits to validate a method, and the {name} fill breaks the "
             f"marker's distances to its rigid neighbours by {1000 * floor:.0f} mm"
         )
-        return GapOutcome(gap, None, ORIGIN_MISSING, "auto", reason, {"rigid_error_floor_m": floor})
+        details = {"rigid_error_floor_m": floor}
+        return GapOutcome(gap, None, ORIGIN_MISSING, "auto", reason, details)
     chosen.details["selection"] = "rule: no validation window"
     return _named(chosen, name)
 
@@ -327,7 +324,8 @@ def trust_limit_m(ctx: FillContext, gap: Gap) -> float:
     """
     p = ctx.parameters
     by_length = p["auto_max_expected_error_per_s_m"] * gap.length / ctx.rate
-    return float(min(max(by_length, p["auto_min_expected_error_m"]), p["auto_max_expected_error_m"]))
+    at_least = max(by_length, p["auto_min_expected_error_m"])
+    return float(min(at_least, p["auto_max_expected_error_m"]))
 
 
 def rigid_error_floor(ctx: FillContext, gap: Gap, values: np.ndarray) -> float:
@@ -343,10 +341,11 @@ def rigid_error_floor(ctx: FillContext, gap: Gap, values: np.ndarray) -> float:
     """
     p = ctx.parameters
     rigidity = ctx.rigidity
-    neighbours = _visible_rigid(ctx, gap)[: p["auto_floor_neighbours"]]
+    neighbours = rigid_neighbours(ctx, gap, p["rigid_max_distance_std_m"])[: p["auto_floor_neighbours"]]
     # Only neighbours on the marker's own segment: a pair that merely varies little over
     # the trial may still part in a posture seen only inside the gap.
-    neighbours = neighbours[rigidity.distance_std[gap.marker, neighbours] <= p["auto_floor_max_std_m"]]
+    tight = rigidity.distance_std[gap.marker, neighbours] <= p["auto_floor_max_std_m"]
+    neighbours = neighbours[tight]
     if neighbours.size == 0:
         return 0.0
     mean = rigidity.distance_mean[gap.marker, neighbours]
@@ -354,14 +353,6 @@ def rigid_error_floor(ctx: FillContext, gap: Gap, values: np.ndarray) -> float:
     distance = np.linalg.norm(ctx.positions[gap.frames][:, neighbours] - values[:, None, :], axis=2)
     excess = np.clip(np.abs(distance - mean) - band, 0.0, None)
     return float(excess.max(axis=1).mean())
-
-
-def _visible_rigid(ctx: FillContext, gap: Gap) -> np.ndarray:
-    max_std = ctx.parameters["rigid_max_distance_std_m"]
-    key = (gap.marker, gap.start, gap.stop, max_std)
-    if key not in ctx.neighbours:
-        ctx.neighbours[key] = usable_neighbours(ctx.measured, ctx.rigidity, gap, max_distance_std=max_std)
-    return ctx.neighbours[key]
 
 
 def _named(outcome: GapOutcome, name: str) -> GapOutcome:

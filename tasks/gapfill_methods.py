@@ -81,6 +81,15 @@ def fill_spline(ctx: FillContext, gap: Gap) -> GapOutcome:
     return GapOutcome(gap, values, ORIGIN_SPLINE, "spline")
 
 
+def rigid_neighbours(ctx: FillContext, gap: Gap, max_std: float) -> np.ndarray:
+    """``usable_neighbours`` of a gap, most rigid first, remembered in the context:
+    every candidate method of a gap asks for them."""
+    key = (gap.marker, gap.start, gap.stop, max_std)
+    if key not in ctx.neighbours:
+        ctx.neighbours[key] = usable_neighbours(ctx.measured, ctx.rigidity, gap, max_distance_std=max_std)
+    return ctx.neighbours[key]
+
+
 def _rigid_candidates(ctx: FillContext, gap: Gap, method: str) -> np.ndarray | GapOutcome:
     """Usable neighbours for a rigid fill, or the outcome that refuses the gap."""
     p = ctx.parameters
@@ -92,12 +101,7 @@ def _rigid_candidates(ctx: FillContext, gap: Gap, method: str) -> np.ndarray | G
         if gap.length > ctx.seconds_to_frames(p["edge_max_gap_s"]):
             return unfilled(gap, method, REASON_EDGE_TOO_LONG)
         max_std = min(max_std, p["edge_max_distance_std_m"])
-    key = (gap.marker, gap.start, gap.stop, max_std)
-    if key not in ctx.neighbours:
-        ctx.neighbours[key] = usable_neighbours(
-            ctx.measured, ctx.rigidity, gap, max_distance_std=max_std
-        )
-    candidates = ctx.neighbours[key]
+    candidates = rigid_neighbours(ctx, gap, max_std)
     if candidates.size < 3:
         reason = REASON_FEW_NEIGHBOURS if gap.is_interior else REASON_EDGE_LOOSE
         return unfilled(gap, method, reason)

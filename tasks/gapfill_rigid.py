@@ -228,7 +228,7 @@ def _svd_rotations(covariance: np.ndarray) -> np.ndarray:
     return v @ np.swapaxes(u, 1, 2)
 
 
-def _polar_rotations(covariance: np.ndarray, max_iterations: int = 20) -> tuple[np.ndarray, np.ndarray]:
+def _polar_rotations(covariance: np.ndarray, max_iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
     """Orthogonal polar factors of ``H^T`` ``(n, 3, 3)`` and where they are the answer.
 
     Newton's iteration ``X <- (g X + X^-T / g) / 2`` with determinant scaling ``g``

@@ -24,7 +24,9 @@ together through that hinge, so the shank's markers also fix the thigh's turn ab
 two other axes. And the head's coordinates in the thigh frame are calibrated again on
 the trial's frames with the thigh hanging within ``QUIET_ELEVATION_DEG`` of the
 pelvis's down axis (``_head_at_capsule``), where the head is taken to sit at its
-capsule as the static trial takes it.
+capsule as the static trial takes it. Before any of it the measured marker paths are
+low-passed at ``MARKER_LOWPASS_HZ`` (``lowpass_measured``), which removes the cameras'
+white noise and none of the movement.
 
 ``solve_motion`` turns one trial's markers into a ``MotionResult``. For sets that ask for
 it (``trial_calibration``: Plug-in Gait, CMU) it first refits the static calibration's
@@ -59,6 +61,7 @@ from dataclasses import replace
 from typing import Any
 
 import numpy as np
+from scipy.signal import butter, filtfilt
 
 from schemas.capture import Capture
 from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_RIGID_LS
@@ -109,6 +112,17 @@ ALGORITHM_VERSION = "1.3.0"
 # least HINGE_MIN_FRAMES frames where both are posed by measured markers.
 HINGE_MAX_OFF_AXIS_DEG = 2.0
 HINGE_MIN_FRAMES = 10
+
+# Hz: zero-phase low-pass (2nd-order Butterworth, run forward and back) of every
+# measured marker path before the solve. The cameras' reconstruction noise is white
+# while segments move below about 10 Hz even in jumps and battements; on the generated
+# sessions it lowers the hip displacement p95 by 0.15-0.25 mm and the joint-centre
+# median by 0.05 mm (bench/results_kinematics.md). Stretches of measured samples
+# shorter than MIN_LOWPASS_RUN frames, and trials sampled at less than
+# MIN_RATE_PER_CUTOFF times the cutoff, are left as they are.
+MARKER_LOWPASS_HZ = 12.0
+MIN_LOWPASS_RUN = 12
+MIN_RATE_PER_CUTOFF = 4.0
 
 # Degrees: below this elevation of the thigh from the pelvis's down axis the femoral
 # head is taken to sit at its capsule, as the static trial takes it. The translations
@@ -258,6 +272,7 @@ def solve_motion(
     refine_sweeps: int = 0,
     trial_rounds: int | None = None,
     trial_frames: int = TRIAL_FRAMES,
+    lowpass_hz: float | None = MARKER_LOWPASS_HZ,
 ) -> MotionResult:
     """Solve one trial's skeleton motion.
 
@@ -281,6 +296,9 @@ def solve_motion(
     result's ``skeleton`` is then the refitted one, constant over the trial, and every
     predicted marker (``marker_rms``) comes from it; ``parameters["trial_calibration"]``
     records what was derived, the refitted calibration included.
+    ``lowpass_hz``: the measured marker paths are low-passed before the solve
+    (``lowpass_measured``; None or 0 solves the samples as given); ``marker_rms`` is
+    always against the samples as given.
 
     Every field of ``MotionResult`` is filled. ``parameters`` adds: the stage versions
     and options, ``hip_displacement_vectors`` and ``shoulder_displacement_vectors``
@@ -306,7 +324,8 @@ def solve_motion(
     n_joints = sk.n_joints
     index = {n: j for j, n in enumerate(sk.joint_names)}
 
-    raw, raw_codes = select_markers(positions, tuple(labels), calibration.marker_labels, origin)
+    given, raw_codes = select_markers(positions, tuple(labels), calibration.marker_labels, origin)
+    raw = lowpass_measured(given, raw_codes, rate, lowpass_hz)
     # A segment its measured markers pose ignores its filled samples and has them
     # predicted instead; elsewhere filled samples settle only what the measured leave
     # free, and a pose that needs them is trusted no more than they are.
@@ -432,7 +451,7 @@ def solve_motion(
         if index.get(name) in reach_residual:
             reach[:, side] = reach_residual[index[name]]
 
-    marker_rms = marker_reconstruction_rms(calibration, world_p, world_r, raw, raw_codes)
+    marker_rms = marker_reconstruction_rms(calibration, world_p, world_r, given, raw_codes)
     bone_dev = bone_length_deviation(sk.parents, sk.segment_lengths, world_p, socket_set)
     joint_origin = _joint_origin(calibration, codes, world_p, extra_deps)
 
@@ -441,6 +460,7 @@ def solve_motion(
         "kinematics_version": KINEMATICS_VERSION,
         "skeleton_version": SKELETON_VERSION,
         "capsule_pull": capsule_pull,
+        "marker_lowpass_hz": float(lowpass_hz) if lowpass_hz and rate > MIN_RATE_PER_CUTOFF * lowpass_hz else None,
         "markerset": sk.markerset,
         "markerset_sha256": calibration.markerset_sha256,
         "hip_displacement_vectors": hip_vec,
@@ -533,6 +553,34 @@ def calibrate_on_trial(
     if done:
         calibration.parameters["trial_fit"].update(rounds=int(done), frames_of_trial=int(n_frames))
     return calibration
+
+
+def lowpass_measured(
+    markers: np.ndarray, codes: np.ndarray, rate: float, cutoff_hz: float | None
+) -> np.ndarray:
+    """Measured marker paths low-passed, ``(F, M, 3)`` metres (a new array).
+
+    markers ``(F, M, 3)``, codes ``(F, M)`` uint8 origin codes; rate and cutoff_hz Hz.
+    Each unbroken stretch of measured samples of a marker is filtered on its own
+    (zero-phase 2nd-order Butterworth), so no gap, filled sample or missing sample
+    leaks into it; stretches shorter than ``MIN_LOWPASS_RUN`` frames and every other
+    sample are returned as given. None or 0, or a rate below ``MIN_RATE_PER_CUTOFF``
+    times the cutoff, returns a copy unchanged.
+    """
+    out = np.array(markers, dtype=np.float64, copy=True)
+    if not cutoff_hz or rate <= MIN_RATE_PER_CUTOFF * cutoff_hz or out.shape[0] < MIN_LOWPASS_RUN:
+        return out
+    b, a = butter(2, cutoff_hz / (0.5 * rate))
+    measured = (codes == ORIGIN_MEASURED) & np.isfinite(out).all(axis=2)
+    whole = measured.all(axis=0)
+    if whole.any():
+        out[:, whole] = filtfilt(b, a, out[:, whole], axis=0)
+    for m in np.flatnonzero(~whole & measured.any(axis=0)):
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], measured[:, m].astype(np.int8), [0]])))
+        for start, stop in zip(edges[::2], edges[1::2], strict=True):
+            if stop - start >= MIN_LOWPASS_RUN:
+                out[start:stop, m] = filtfilt(b, a, out[start:stop, m], axis=0, padlen=min(3 * max(len(a), len(b)), stop - start - 1))
+    return out
 
 
 def _hinge_knees(

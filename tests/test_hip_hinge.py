@@ -69,7 +69,7 @@ def test_hinged_pair_fit_recovers_an_exact_pose():
     np.testing.assert_allclose(got_angle, angle, atol=1e-9)
 
 
-def _hip_p95(seed: int, **constants: float) -> tuple[float, dict]:
+def _hip_p95(seed: int, lowpass_hz: float | None = ik.MARKER_LOWPASS_HZ, **constants: float) -> tuple[float, dict]:
     ms = load_markerset("dense72")
     static = generate_trial(ms, seed=seed, index=0, options=BENCH)
     dynamic = generate_trial(ms, seed=seed, index=3, options=BENCH)
@@ -78,7 +78,9 @@ def _hip_p95(seed: int, **constants: float) -> tuple[float, dict]:
     try:
         for k, v in constants.items():
             setattr(ik, k, v)
-        result = ik.solve_motion(dynamic.markers_measured, dynamic.labels, calibration, rate=dynamic.rate)
+        result = ik.solve_motion(
+            dynamic.markers_measured, dynamic.labels, calibration, rate=dynamic.rate, lowpass_hz=lowpass_hz
+        )
     finally:
         for k, v in saved.items():
             setattr(ik, k, v)
@@ -89,16 +91,19 @@ def _hip_p95(seed: int, **constants: float) -> tuple[float, dict]:
 @pytest.mark.parametrize("seed", [1, 3])
 def test_hip_displacement_p95_within_the_target(seed):
     p95, parameters = _hip_p95(seed)
-    # The free thigh cluster with the static trial's head (ik 1.2.0) gave 2.10 and
-    # 2.23 mm on these trials.
-    assert p95 < 0.0019
+    # The free thigh cluster with the static trial's head on the samples as given
+    # (ik 1.2.0) gave 2.10 and 2.23 mm on these trials.
+    assert p95 < 0.0017
+    assert parameters["marker_lowpass_hz"] == ik.MARKER_LOWPASS_HZ
     assert all(k["applied"] for k in parameters["knee_hinges"].values())
     assert all(h["quiet_frames"] > 0 for h in parameters["hip_head_calibration"].values())
-    # Each of the two parts helps on its own.
-    free, _ = _hip_p95(seed, HINGE_MAX_OFF_AXIS_DEG=-1.0, QUIET_ELEVATION_DEG=0.0)
+    old = {"lowpass_hz": None, "HINGE_MAX_OFF_AXIS_DEG": -1.0, "QUIET_ELEVATION_DEG": 0.0}
+    free, _ = _hip_p95(seed, **old)
     assert free > 0.0020
-    assert _hip_p95(seed, QUIET_ELEVATION_DEG=0.0)[0] < free
-    assert _hip_p95(seed, HINGE_MAX_OFF_AXIS_DEG=-1.0)[0] < free
+    # Each of the three parts helps on its own.
+    for part in old:
+        alone = {k: v for k, v in old.items() if k != part}
+        assert _hip_p95(seed, **alone)[0] < free
 
 
 def test_a_twisting_knee_keeps_its_free_clusters():

@@ -304,3 +304,32 @@ def test_a_rigidly_moved_lab_moves_the_solution_and_leaves_the_joint_angles():
     np.testing.assert_allclose(other.hip_displacement, base.hip_displacement, atol=1e-9)
     np.testing.assert_allclose(other.marker_rms, base.marker_rms, atol=1e-9)
     assert np.isfinite(base.shoulder_displacement).all()
+
+
+def test_lowpass_keeps_gaps_and_fills_and_removes_noise():
+    from tasks.ik import MIN_LOWPASS_RUN, lowpass_measured
+
+    rng = np.random.default_rng(0)
+    n = 600
+    t = np.arange(n) / 120.0
+    path = np.stack([np.sin(2 * np.pi * 0.5 * t), np.cos(2 * np.pi * 1.0 * t), 0.1 * t], axis=1)
+    noisy = path + rng.normal(scale=0.001, size=path.shape)
+    markers = np.stack([noisy, noisy, noisy], axis=1)
+    codes = np.zeros((n, 3), dtype=np.uint8)
+    markers[200:250, 1] = np.nan
+    codes[200:250, 1] = ORIGIN_MISSING
+    codes[300:320, 2] = 3
+    markers[300:320, 2] = 5.0  # a filler's guess far off: it must not leak
+    short = slice(320, 320 + MIN_LOWPASS_RUN - 2)
+    codes[short.stop:short.stop + 10, 2] = 3
+    out = lowpass_measured(markers, codes, 120.0, 12.0)
+    assert np.isnan(out[200:250, 1]).all()
+    np.testing.assert_array_equal(out[300:320, 2], markers[300:320, 2])
+    # A stretch of measured samples too short to filter stays as given.
+    np.testing.assert_array_equal(out[short, 2], markers[short, 2])
+    inner = np.r_[20:180, 260:290, 500:580]
+    for m in range(3):
+        before = np.sqrt(np.mean((markers[inner, m] - path[inner]) ** 2))
+        after = np.sqrt(np.mean((out[inner, m] - path[inner]) ** 2))
+        assert after < 0.6 * before
+    np.testing.assert_array_equal(lowpass_measured(markers, codes, 120.0, None), markers)

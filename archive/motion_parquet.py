@@ -31,6 +31,7 @@ from schemas.capture import Capture
 from schemas.conventions import LENGTH_UNIT, QUATERNION_ORDER, TIME_UNIT
 from schemas.motion import MotionResult, Skeleton
 from schemas.tables import (
+    GRIDDED_TABLES,
     JOINTS,
     MARKERS,
     QUALITY,
@@ -116,11 +117,13 @@ def _name_major(values: np.ndarray) -> np.ndarray:
 def on_grid(values: np.ndarray, step: float) -> np.ndarray:
     """``values`` rounded to multiples of ``step`` (a power of two), as float32; NaN stays NaN.
 
-    Errs by at most ``step / 2`` while the multiple fits float32's 24-bit significand,
-    beyond that by float32's own half step.
+    Errs by at most ``step / 2`` while the multiple fits float32's 24-bit significand
+    (``|v| < 2**24 * step``); beyond that the value is the nearest float32 (rounding to
+    the grid first would round twice), which errs by float32's own half step.
     """
     values = np.asarray(values, dtype=np.float64)
-    return (np.round(values / step) * step).astype(np.float32)
+    gridded = np.round(values / step) * step
+    return np.where(np.abs(values) < 2.0**24 * step, gridded, values).astype(np.float32)
 
 
 def _metadata(table: str, rate: float, first_frame: int, provenance: dict[str, Any], **extra: str) -> dict[str, str]:
@@ -134,8 +137,9 @@ def _metadata(table: str, rate: float, first_frame: int, provenance: dict[str, A
         "time_unit": TIME_UNIT,
         "frame": "lab",
         "quaternion_order": QUATERNION_ORDER,
-        "resolution": json.dumps(RESOLUTION, sort_keys=True),
     }
+    if table in GRIDDED_TABLES:
+        meta["resolution"] = json.dumps(RESOLUTION, sort_keys=True)
     meta.update(extra)
     return meta
 
@@ -143,7 +147,8 @@ def _metadata(table: str, rate: float, first_frame: int, provenance: dict[str, A
 def markers_table(markers: MarkerSamples, provenance: dict[str, Any]) -> pa.Table:
     """One row per (frame, point), point-major, with the file metadata attached.
 
-    x, y, z are the nearest float32 to the given metres (no grid: they are measured).
+    x, y, z are the nearest float32 to the given metres, on no grid: measured samples
+    keep the C3D's own resolution, and gap-filled ones (``origin`` 1-6) are stored alike.
     """
     f, p = markers.n_frames, markers.n_points
     frame, time = _frame_time(f, p, markers.rate)
@@ -451,7 +456,14 @@ def read_motion(directory: Path) -> MotionResult:
     meta = read_file_metadata(joints_path)
     version = check_schema_version(meta, joints_path)
     names = list(skeleton.joint_names)
-    quality = pq.read_table(directory / FILE_NAMES["quality"])
+    quality_path = directory / FILE_NAMES["quality"]
+    quality_meta = read_file_metadata(quality_path)
+    if check_schema_version(quality_meta, quality_path) != version:
+        raise ValueError(
+            f"{quality_path}: schema version {quality_meta['schema_version']} differs from "
+            f"{joints_path.name}'s {version}: the tables are not from one export"
+        )
+    quality = pq.read_table(quality_path)
     n_frames = quality.num_rows
     where = _grid(joints, "joint", names, n_frames)
     shape = (n_frames, len(names))
@@ -461,7 +473,7 @@ def read_motion(directory: Path) -> MotionResult:
     world = _scatter(joints, ["x", "y", "z"], where, shape, np.float64)
     q = {c: quality.column(c).to_numpy() for c in quality.column_names}
     parameters = json.loads(meta.get("motion_parameters", "{}"))
-    layout = json.loads(read_file_metadata(directory / FILE_NAMES["quality"]).get("per_frame_parameters", "{}"))
+    layout = json.loads(quality_meta.get("per_frame_parameters", "{}"))
     for name, spec in layout.items():
         stacked = np.stack([q[c] for c in spec["columns"]], axis=1) if spec["columns"] else np.zeros((n_frames, 0))
         parameters[name] = stacked.reshape(n_frames, *spec["shape"]).astype(np.dtype(spec["dtype"]))

@@ -147,6 +147,8 @@ def gap_map(q: QCInputs) -> Plot:
     """Marker x time image coloured by origin code, with a legend of the codes shown."""
     origin = _final_origin(q)
     n_frames, n_points = origin.shape
+    if origin.size == 0:
+        raise Unavailable(f"no samples to map ({n_frames} frames, {n_points} points)")
     # The colours looked up here, one per code (codes beyond uint8 as unknown), and the
     # image given as RGB: a colour map and norm cost matplotlib a float pass per sample.
     palette = np.array([to_rgb(ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR)) for code in range(257)])
@@ -468,10 +470,9 @@ def _summary(q: QCInputs) -> dict[str, Any]:
         n_frames = arrays[0].shape[0]
         facts["frames"] = n_frames
         facts["duration (s)"] = f"{n_frames / q.rate:.3f}" if q.rate > 0 else "-"
-    if q.origin is not None:
-        facts["missing as ingested"] = f"{100 * float((q.origin == ORIGIN_MISSING).mean()):.2f} %"
-    if q.filled_origin is not None:
-        facts["missing after gap filling"] = f"{100 * float((q.filled_origin == ORIGIN_MISSING).mean()):.2f} %"
+    for key, origin in (("missing as ingested", q.origin), ("missing after gap filling", q.filled_origin)):
+        if origin is not None:
+            facts[key] = f"{100 * float((origin == ORIGIN_MISSING).mean()):.2f} %" if origin.size else "no samples"
     if q.motion is not None:
         facts["joints"] = q.motion.skeleton.n_joints
     return facts

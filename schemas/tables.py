@@ -15,7 +15,8 @@ key-value metadata (visible to any Parquet reader, unlike Arrow field metadata):
 ``rate``, ``first_frame``, ``length_unit``, ``time_unit``, ``frame``, ``quaternion_order``
     as text; ``rate`` is ``repr`` of the float so it reads back exactly;
 ``resolution``
-    (2.0.0 on) JSON of the grid steps of :data:`RESOLUTION` the file's values lie on.
+    (2.0.0 on, joints and quality only: :data:`GRIDDED_TABLES`) JSON of the grid steps
+    of :data:`RESOLUTION` the file's float values lie on.
 
 Tables
 ------
@@ -83,9 +84,10 @@ SCHEMA_VERSION: Final = "2.0.0"
 READABLE_SCHEMA_VERSIONS: Final = ("1.0.0", "2.0.0")
 
 # Grid steps of the derived values. Powers of two, so that a float32 holds each grid
-# point exactly (positions below 16 m, angles below 4096 degrees; beyond, float32's own
-# rounding is the bound) and the mantissa bits below the step are zeros, which zstd
-# removes. Rounding to a grid errs by at most half its step:
+# point exactly (positions below 16 m, angles below 4096 degrees; beyond, the value is
+# stored as the nearest float32 and float32's own rounding is the bound) and the
+# mantissa bits below the step are zeros, which zstd removes. Rounding to a grid errs
+# by at most half its step:
 #   position_m  2**-20 m   = 0.95 um   (error <= 0.48 um; marker noise is 0.1-1 mm)
 #   quaternion  2**-21     = 4.8e-7    per component (rotation error about 1e-6 rad)
 #   euler_deg   2**-12 deg = 2.4e-4 deg (error <= 1.2e-4 deg = 2.1e-6 rad)
@@ -94,6 +96,10 @@ RESOLUTION: Final[dict[str, float]] = {
     "quaternion": 2.0**-21,
     "euler_deg": 2.0**-12,
 }
+
+# The tables whose float columns lie on those grids (and whose files say so in
+# ``resolution``): markers are stored as the nearest float32, skeleton as float64.
+GRIDDED_TABLES: Final = ("joints", "quality")
 
 _NAME = pa.dictionary(pa.int32(), pa.string())
 

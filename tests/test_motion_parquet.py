@@ -424,3 +424,35 @@ def test_fixed_joints_get_their_rest_offsets_back_and_moving_ones_keep_theirs():
     assert np.isnan(back[1, 1]).all()
     np.testing.assert_array_equal(back[:, 2], stored[:, 2])
     np.testing.assert_array_equal(back[:, 0], np.zeros((4, 3)))
+
+
+@pytest.mark.parametrize("step", [RESOLUTION["position_m"], RESOLUTION["euler_deg"], RESOLUTION["quaternion"]])
+def test_on_grid_keeps_its_bound_beyond_float32s_exact_range(step):
+    # Unwrapped Euler angles of 32 fouettes reach 11520 degrees; a root may travel past 16 m.
+    rng = np.random.default_rng(7)
+    limit = 2.0**24 * step
+    values = np.concatenate([rng.uniform(-limit, limit, 2000), rng.uniform(0.9, 8.0, 2000) * limit * rng.choice([-1, 1], 2000)])
+    stored = on_grid(values, step).astype(np.float64)
+    assert_within(stored, values, grid_bound(values, step), f"step {step}")
+    inside = np.abs(values) < limit
+    np.testing.assert_array_equal(np.round(stored[inside] / step) * step, stored[inside])
+
+
+def test_resolution_is_declared_only_where_values_lie_on_the_grids(archive_dir):
+    _, paths, _, _, _ = archive_dir
+    for name, path in paths.items():
+        meta = read_file_metadata(path)
+        assert ("resolution" in meta) == (name in ("joints", "quality")), name
+        if "resolution" in meta:
+            assert json.loads(meta["resolution"]) == RESOLUTION
+
+
+def test_tables_of_two_schema_versions_are_refused_together(archive_dir, tmp_path):
+    _, paths, _, _, _ = archive_dir
+    for path in paths.values():
+        (tmp_path / path.name).write_bytes(path.read_bytes())
+    quality = tmp_path / FILE_NAMES["quality"]
+    table = pq.read_table(quality)
+    pq.write_table(table.replace_schema_metadata(read_file_metadata(quality) | {"schema_version": "1.0.0"}), quality)
+    with pytest.raises(ValueError, match="not from one export"):
+        read_motion(tmp_path)

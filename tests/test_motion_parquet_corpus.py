@@ -48,7 +48,7 @@ def point_scale(capture) -> float:
 
 
 @pytest.mark.parametrize("entry", CORPUS, ids=lambda e: e["path"])
-def test_markers_archive_holds_the_c3d_values(tmp_path, entry):
+def test_markers_archive_holds_the_ingested_values_to_float32_resolution(tmp_path, entry):
     path = shared_c3d_dir() / entry["path"]
     capture = read_c3d(path)
     markers = marker_samples_from_capture(capture)

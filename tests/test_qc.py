@@ -214,3 +214,13 @@ def test_the_pose_panel_is_mplot3d_s_orthographic_view_at_equal_scale():
     assert scale > 0
     np.testing.assert_allclose(fit[:2], scale * np.eye(2), atol=1e-12)
     np.testing.assert_allclose(np.c_[ours, np.ones(len(ours))] @ fit, theirs, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape", [(0, 3), (50, 0)])
+def test_an_empty_capture_gets_a_note_in_its_gap_map_section(shape):
+    labels = tuple(f"M{i}" for i in range(shape[1]))
+    q = QCInputs(labels, 100.0, positions=np.full((*shape, 3), np.nan), origin=np.full(shape, ORIGIN_MISSING, np.uint8))
+    with pytest.raises(qc.Unavailable, match="no samples"):
+        qc.gap_map(q)
+    body = sections(render_qc_html(q))["gap-map"]
+    assert "not available: no samples" in body

@@ -8,6 +8,9 @@ joint count, the distance between the two sets' joint centres, the marker
 reconstruction error, the range of motion of each spine segment, the hip displacement,
 and how many gaps each set could fill by the three-neighbour rule. Output: a Markdown
 and an HTML table and PNG plots in ``out_dir``; the numbers are returned as a dict.
+A set that declares ``trial_calibration`` (Plug-in Gait, CMU; not dense72 or core30)
+refits its calibration on the dynamic trial before solving, so its marker error is
+measured on the frames it was fitted to.
 """
 
 from __future__ import annotations

@@ -10,8 +10,12 @@ centre of mass) are not markers and are left out. A speed case (72 markers, 60 s
 120 Hz, 5 % missing) times the combined filler against linear interpolation in the
 same process, on one core.
 
-Run: ``.venv/bin/python bench/bench_gapfill.py`` (about five minutes on two cores).
-Needs the benchmark extra (``gapfill``, ``kineticstoolkit``, ``matplotlib``).
+Run: ``.venv/bin/python bench/bench_gapfill.py --workers 2`` (about nine minutes on two
+cores). ``--speed-only`` runs just the speed case (the same capture and gaps, best of
+``--repeats``) and prints seconds and the ratio to linear interpolation; ``--methods
+auto`` runs only the named fillers, for a quick look at their errors (written under
+``out/bench_gapfill_partial``). Needs the benchmark extra (``gapfill``,
+``kineticstoolkit``, ``matplotlib``).
 """
 
 from __future__ import annotations

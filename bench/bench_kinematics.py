@@ -32,6 +32,7 @@ sys.path.insert(0, str(REPO))
 
 from scipy.signal import butter, filtfilt  # noqa: E402
 
+import tasks.ik as ik  # noqa: E402
 from schemas.markerset import evaluate_markerset, load_markerset  # noqa: E402
 from schemas.motion import forward_kinematics  # noqa: E402
 from synthetic.body import JOINT_NAMES  # noqa: E402
@@ -113,8 +114,20 @@ def main() -> None:
     print(f"\nskeleton build + FK/IK: {total:.2f} s for {n_frames / dynamic.rate:.0f} s of capture "
           f"(target < 2 s); {total / t_formulas:.1f} x the formulas alone, {total / t_fk:.1f} x the reference FK")
     accuracy(args.seeds)
+    hip_parts(args.seeds)
     hip_smoothing(args.seeds)
     real_captures()
+
+
+def _generated(ms, n_seeds: int):
+    """Seed, occlusion, the dynamic trial (index 3, 12 s) and its static calibration
+    (2 s), for seeds 1..n_seeds with occlusion off and on."""
+    for seed in range(1, n_seeds + 1):
+        for occlusion in (False, True):
+            options = SessionOptions(occlusion=occlusion, trial_seconds=12.0, static_seconds=2.0)
+            static = generate_trial(ms, seed=seed, index=0, options=options)
+            dynamic = generate_trial(ms, seed=seed, index=3, options=options)
+            yield seed, occlusion, dynamic, calibrate_skeleton(static.markers_measured, static.labels, ms)
 
 
 def accuracy(n_seeds: int) -> None:
@@ -128,30 +141,65 @@ def accuracy(n_seeds: int) -> None:
           "marker RMS mm | trial refit rounds |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for markerset in ("dense72", "core30", "plugin_gait_fullbody", "cmu41"):
-        ms = load_markerset(markerset)
-        for seed in range(1, n_seeds + 1):
-            for occlusion in (False, True):
-                options = SessionOptions(occlusion=occlusion, trial_seconds=12.0, static_seconds=2.0)
-                static = generate_trial(ms, seed=seed, index=0, options=options)
-                dynamic = generate_trial(ms, seed=seed, index=3, options=options)
-                cal = calibrate_skeleton(static.markers_measured, static.labels, ms)
-                res = solve_motion(dynamic.markers_measured, dynamic.labels, cal, rate=dynamic.rate)
-                truth = np.stack(
-                    [dynamic.pose.joint_positions[:, JOINT_NAMES.index(n)] for n in res.skeleton.joint_names], axis=1
-                )
-                err = np.linalg.norm(res.world_positions - truth, axis=2)
-                hip = np.linalg.norm(res.parameters["hip_displacement_vectors"] - dynamic.pose.hip_displacements, axis=2)
-                true_norm = np.linalg.norm(dynamic.pose.hip_displacements, axis=2)
-                moving = hip[true_norm > 0.001]
-                peak = np.unravel_index(np.argmax(true_norm), true_norm.shape)
-                print(f"| {markerset} | {seed} / 3 | {'on' if occlusion else 'off'} | "
-                      f"{1e3 * np.nanmedian(err):.2f} / {1e3 * np.nanpercentile(err, 95):.2f} | "
-                      f"{np.nanmax(res.bone_length_deviation):.1e} | "
-                      f"{1e3 * np.nanmedian(hip):.2f} / {1e3 * np.nanpercentile(hip, 95):.2f} / {1e3 * np.nanmax(hip):.2f} | "
-                      f"{1e3 * np.nanmedian(moving):.2f} / {1e3 * np.nanpercentile(moving, 95):.2f} | "
-                      f"{1e3 * true_norm[peak]:.1f} / {1e3 * res.hip_displacement[peak]:.1f} | "
-                      f"{1e3 * np.sqrt(np.nanmean(res.marker_rms**2)):.2f} | "
-                      f"{res.parameters['trial_calibration']['rounds']} |")
+        for seed, occlusion, dynamic, cal in _generated(load_markerset(markerset), n_seeds):
+            res = solve_motion(dynamic.markers_measured, dynamic.labels, cal, rate=dynamic.rate)
+            truth = np.stack(
+                [dynamic.pose.joint_positions[:, JOINT_NAMES.index(n)] for n in res.skeleton.joint_names], axis=1
+            )
+            err = np.linalg.norm(res.world_positions - truth, axis=2)
+            hip = np.linalg.norm(res.parameters["hip_displacement_vectors"] - dynamic.pose.hip_displacements, axis=2)
+            true_norm = np.linalg.norm(dynamic.pose.hip_displacements, axis=2)
+            moving = hip[true_norm > 0.001]
+            peak = np.unravel_index(np.argmax(true_norm), true_norm.shape)
+            print(f"| {markerset} | {seed} / 3 | {'on' if occlusion else 'off'} | "
+                  f"{1e3 * np.nanmedian(err):.2f} / {1e3 * np.nanpercentile(err, 95):.2f} | "
+                  f"{np.nanmax(res.bone_length_deviation):.1e} | "
+                  f"{1e3 * np.nanmedian(hip):.2f} / {1e3 * np.nanpercentile(hip, 95):.2f} / {1e3 * np.nanmax(hip):.2f} | "
+                  f"{1e3 * np.nanmedian(moving):.2f} / {1e3 * np.nanpercentile(moving, 95):.2f} | "
+                  f"{1e3 * true_norm[peak]:.1f} / {1e3 * res.hip_displacement[peak]:.1f} | "
+                  f"{1e3 * np.sqrt(np.nanmean(res.marker_rms**2)):.2f} | "
+                  f"{res.parameters['trial_calibration']['rounds']} |")
+
+
+# What each part of the femoral head's estimate does (dense72, hip displacement p95):
+# the free thigh cluster with the static trial's head on the samples as given is
+# ik 1.2.0; each column adds one part, the last is the solver as shipped.
+_PARTS = {
+    "ik 1.2.0": {"lowpass_hz": None, "HINGE_MAX_OFF_AXIS_DEG": -1.0, "QUIET_ELEVATION_DEG": 0.0},
+    "+ hinged knee": {"lowpass_hz": None, "QUIET_ELEVATION_DEG": 0.0},
+    "+ head on quiet frames": {"lowpass_hz": None, "HINGE_MAX_OFF_AXIS_DEG": -1.0},
+    "+ 12 Hz marker low-pass": {"HINGE_MAX_OFF_AXIS_DEG": -1.0, "QUIET_ELEVATION_DEG": 0.0},
+    "hinge + head": {"lowpass_hz": None},
+    "all three (shipped)": {},
+}
+
+
+def _solve_with(dynamic, cal, parts: dict):
+    constants = {k: v for k, v in parts.items() if k.isupper()}
+    saved = {k: getattr(ik, k) for k in constants}
+    try:
+        for k, v in constants.items():
+            setattr(ik, k, v)
+        return solve_motion(dynamic.markers_measured, dynamic.labels, cal, rate=dynamic.rate,
+                            lowpass_hz=parts.get("lowpass_hz", ik.MARKER_LOWPASS_HZ))
+    finally:
+        for k, v in saved.items():
+            setattr(ik, k, v)
+
+
+def hip_parts(n_seeds: int) -> None:
+    """The hip displacement error with each part of the head's estimate on its own."""
+    print("\n## Hip displacement (dense72): what each part does\n")
+    print("Vector error median / p95 mm against the truth; occlusion off, then on.\n")
+    print("| seed / trial | occlusion | " + " | ".join(_PARTS) + " |")
+    print("|---|---|" + "---|" * len(_PARTS))
+    for seed, occlusion, dynamic, cal in _generated(load_markerset("dense72"), n_seeds):
+        cells = []
+        for parts in _PARTS.values():
+            res = _solve_with(dynamic, cal, parts)
+            err = np.linalg.norm(res.parameters["hip_displacement_vectors"] - dynamic.pose.hip_displacements, axis=2)
+            cells.append(f"{1e3 * np.median(err):.2f} / {1e3 * np.percentile(err, 95):.2f}")
+        print(f"| {seed} / 3 | {'on' if occlusion else 'off'} | " + " | ".join(cells) + " |")
 
 
 def hip_smoothing(n_seeds: int) -> None:

@@ -474,7 +474,7 @@ def hinged_pair_fit(
     joint_offset: np.ndarray,
     axis: np.ndarray,
     reference: np.ndarray,
-    iterations: int = 3,
+    iterations: int = 2,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Weighted least-squares pose of two segments joined by a hinge, frame by frame.
 

@@ -57,6 +57,7 @@ prediction.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import replace
 from typing import Any
 
@@ -102,7 +103,7 @@ from tasks.skeleton import (
     track_clusters,
 )
 
-ALGORITHM_VERSION = "1.3.0"
+ALGORITHM_VERSION = "1.3.1"
 
 # Knees as hinges (``_hinge_knees``): the thigh and shank clusters are posed together,
 # the shank turning about one axis of the thigh, where the trial shows the knee moving
@@ -315,11 +316,14 @@ def solve_motion(
     static_calibration = calibration
     if trial_rounds is None:
         trial_rounds = TRIAL_ROUNDS if ms.trial_calibration else 0
+    refit_rounds = 0
     if trial_rounds > 0:
         calibration = calibrate_on_trial(
             positions, labels, calibration, rounds=trial_rounds, max_frames=trial_frames, origin=origin,
             markerset=ms, capsule_pull=capsule_pull, prefer_clusters=prefer_clusters,
         )
+        # The rounds actually run: none when the trial gave nothing to refit from.
+        refit_rounds = int(calibration.parameters.get("trial_fit", {}).get("rounds", 0)) if calibration is not static_calibration else 0
     sk = calibration.skeleton
     n_joints = sk.n_joints
     index = {n: j for j, n in enumerate(sk.joint_names)}
@@ -471,7 +475,7 @@ def solve_motion(
         "markers_predicted": int(predicted.sum()),
         "knee_hinges": knee_hinges,
         "hip_head_calibration": head_calibration,
-        "trial_calibration": _trial_provenance(static_calibration, calibration, trial_rounds, head_calibration),
+        "trial_calibration": _trial_provenance(static_calibration, calibration, refit_rounds, head_calibration),
     }
     return MotionResult(
         skeleton=sk,
@@ -535,6 +539,7 @@ def calibrate_on_trial(
     weights = (codes == ORIGIN_MEASURED).astype(np.float64)
     index = {n: j for j, n in enumerate(calibration.skeleton.joint_names)}
     fixed = frozenset({0} | {index[name] for name in SOCKET_CHAINS if name in index})
+    static = calibration
     done = 0
     while done < rounds:
         done += 1
@@ -548,6 +553,14 @@ def calibrate_on_trial(
             prior_samples=prior_samples,
         )
         fit = calibration.parameters["trial_fit"]
+        if fit["samples"] == 0:
+            # Nothing measured where the skeleton was solved: there is nothing to refit
+            # from, and the record must not claim a refit happened.
+            warnings.warn(
+                "calibration on the trial skipped: no measured marker sample where the skeleton was solved",
+                RuntimeWarning, stacklevel=2,
+            )
+            return static
         if fit["offset_change_max_m"] < TRIAL_SETTLED and fit["marker_change_max_m"] < TRIAL_SETTLED:
             break
     if done:

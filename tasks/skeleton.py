@@ -700,21 +700,28 @@ def fit_calibration(
 
     Each constant is pulled toward its current value with the weight of
     ``prior_samples`` marker samples, so what the motion does not show stays as it was.
-    The rotations stay as solved (the caller alternates this with the solve), and only
-    frames where every joint is solved take part. Returns a new calibration whose
+    The rotations stay as solved (the caller alternates this with the solve), and a
+    marker sample takes part where its segment and the joint it is placed from are
+    solved, with every joint above them. Returns a new calibration whose
     ``parameters["trial_fit"]`` records the fit and the largest changes it made.
     """
     sk = calibration.skeleton
     n_joints = world_p.shape[1]
     joint = np.maximum(calibration.marker_joint, 0)
     anchor = np.maximum(calibration.marker_anchor, 0)
-    solved = np.isfinite(world_p).all(axis=(1, 2)) & np.isfinite(world_r).all(axis=(1, 2, 3))
-    usable = np.isfinite(markers).all(axis=2) & solved[:, None] & (calibration.marker_joint >= 0)[None, :]
+    # Per frame and joint: the joint and every joint above it solved. A limb unsolved in
+    # every frame (a marker lost for the whole trial) then leaves only its own markers
+    # out, not every frame of the body.
+    solved = np.isfinite(world_p).all(axis=2) & np.isfinite(world_r).all(axis=(2, 3))
+    for k in range(1, n_joints):
+        solved[:, k] &= solved[:, int(sk.parents[k])]
+    usable = np.isfinite(markers).all(axis=2) & (calibration.marker_joint >= 0)[None, :]
+    usable &= solved[:, joint] & solved[:, anchor]
     usable &= np.isfinite(calibration.marker_local).all(axis=1)[None, :]
     w = np.where(usable, weights, 0.0)
     x = np.where(w[..., None] > 0, markers, 0.0)
-    p = np.where(solved[:, None, None], world_p, 0.0)
-    r = np.where(solved[:, None, None, None], world_r, 0.0)
+    p = np.where(solved[..., None], world_p, 0.0)
+    r = np.where(solved[..., None, None], world_r, 0.0)
     r_marker = r[:, joint]
     local0 = np.where(np.isfinite(calibration.marker_local), calibration.marker_local, 0.0)
     local = local0.copy()
@@ -767,7 +774,9 @@ def fit_calibration(
     marker_moved = np.linalg.norm(np.nan_to_num(marker_local - calibration.marker_local), axis=1)
     parameters = dict(calibration.parameters)
     parameters["trial_fit"] = {
-        "frames": int(solved.sum()),
+        # Frames and marker samples that took part in the fit.
+        "frames": int((w > 0).any(axis=1).sum()),
+        "samples": int((w > 0).sum()),
         "prior_samples": float(prior_samples),
         "passes": int(passes),
         "offset_change_max_m": float(moved.max()) if len(moved) else 0.0,

@@ -172,3 +172,32 @@ def test_pycgm_movement_refit_on_one_half_predicts_the_other():
     assert overall_rms(held_out) < 0.6 * overall_rms(static_only)
     in_sample = solve_capture(movement, calibration)
     assert (in_sample.joint_origin != ORIGIN_MISSING).mean() > 0.99
+
+
+def test_a_marker_lost_for_the_whole_trial_leaves_the_rest_refitted(pig_session):
+    _, _, dynamic, calibration = pig_session
+    # The left leg gestures in this trial, so its thigh is the one the motion can refit.
+    knee = calibration.skeleton.index("knee_l")
+    offsets = np.array(calibration.skeleton.offsets)
+    offsets[knee] += np.array([0.0, 0.0, 0.02])  # a left thigh 2 cm short
+    skeleton = dataclasses.replace(calibration.skeleton, offsets=offsets, segment_lengths=np.linalg.norm(offsets, axis=1))
+    wrong = dataclasses.replace(calibration, skeleton=skeleton)
+    positions = dynamic.markers_measured.copy()
+    positions[:, dynamic.labels.index("RTOE")] = np.nan  # the right foot unsolved throughout
+    fitted = calibrate_on_trial(positions, dynamic.labels, wrong)
+    fit = fitted.parameters["trial_fit"]
+    assert fit["rounds"] >= 1 and fit["frames"] > 0 and fit["samples"] > 0
+    error = np.linalg.norm(fitted.skeleton.offsets[knee] - calibration.skeleton.offsets[knee])
+    assert error < 0.010  # as with every marker there
+
+
+def test_a_trial_with_nothing_measured_records_no_refit(pig_session):
+    _, _, dynamic, calibration = pig_session
+    empty = np.full_like(dynamic.markers_measured[:30], np.nan)
+    with pytest.warns(RuntimeWarning, match="no measured marker sample"):
+        fitted = calibrate_on_trial(empty, dynamic.labels, calibration)
+    assert fitted is calibration
+    with pytest.warns(RuntimeWarning, match="no measured marker sample"):
+        result = solve_motion(empty, dynamic.labels, calibration, rate=dynamic.rate)
+    assert result.parameters["trial_calibration"]["rounds"] == 0
+    assert "calibration" not in result.parameters["trial_calibration"]

@@ -58,14 +58,19 @@ def pairwise_rigidity(
     distance_std = np.full((n_points, n_points), np.inf)
     distance_mean = np.full((n_points, n_points), np.nan)
     for point in range(n_points):
-        distances = np.linalg.norm(sample - sample[:, point : point + 1], axis=2)
-        shared = np.count_nonzero(~np.isnan(distances), axis=0)
+        offsets = sample - sample[:, point : point + 1]
+        distances = np.sqrt(np.einsum("fpd,fpd->fp", offsets, offsets))
+        seen = ~np.isnan(distances)
+        shared = seen.sum(axis=0)
         enough = shared >= min_shared_frames
         if not enough.any():
             continue
-        usable = distances[:, enough]
-        distance_mean[point, enough] = np.nanmean(usable, axis=0)
-        distance_std[point, enough] = np.nanstd(usable, axis=0)
+        # nanmean and nanstd, two-pass, without their per-call overhead
+        zeroed = np.where(seen, distances, 0.0)
+        mean = zeroed.sum(axis=0)[enough] / shared[enough]
+        spread = np.where(seen[:, enough], distances[:, enough] - mean, 0.0)
+        distance_mean[point, enough] = mean
+        distance_std[point, enough] = np.sqrt((spread**2).sum(axis=0) / shared[enough])
     np.fill_diagonal(distance_std, np.inf)
     return Rigidity(distance_std, distance_mean)
 

@@ -648,8 +648,8 @@ def _hinge_knees(
             continue
         rot, origin, angle = hinged_pair_fit(
             rot_t, cluster_origin[frames, thigh], angle,
-            calibration.marker_local[upper], markers[frames][:, upper], weights[frames][:, upper],
-            calibration.marker_local[lower], markers[frames][:, lower], weights[frames][:, lower],
+            calibration.marker_local[upper], markers[np.ix_(frames, upper)], weights[np.ix_(frames, upper)],
+            calibration.marker_local[lower], markers[np.ix_(frames, lower)], weights[np.ix_(frames, lower)],
             sk.offsets[shank], axis, reference,
         )
         cluster_rot[frames, thigh] = rot
@@ -822,7 +822,7 @@ def _marker_implied_centres(
         members = members[np.isfinite(calibration.marker_local[members]).all(axis=1)]
         if not len(members):
             continue
-        carried = np.swapaxes(np.matmul(rotations[:, j], calibration.marker_local[members].T), 1, 2)
+        carried = rows_times(calibration.marker_local[members], np.swapaxes(rotations[:, j], 1, 2))
         implied = markers[:, members] - carried
         votes = np.concatenate([centres[:, j : j + 1], implied], axis=1)
         weights = np.concatenate(
@@ -869,7 +869,6 @@ def _segment_rotation(
     sk = calibration.skeleton
     members = calibration.cluster_markers(j)
     members = members[np.isfinite(calibration.marker_local[members]).all(axis=1)]
-    n_frames = joint_p.shape[0]
     local = [np.eye(3) * FRAME_PRIOR_LENGTH]
     world = [np.swapaxes(measured_r, 1, 2) * FRAME_PRIOR_LENGTH]
     weights = [np.repeat(FRAME_PRIOR_WEIGHT * frame_trust[:, None], 3, axis=1)]
@@ -881,10 +880,7 @@ def _segment_rotation(
         local.append(sk.offsets[children])
         world.append(target_p[:, children] - joint_p[:, None, :])
         weights.append(CHILD_WEIGHT * centre_trust[:, children])
-    n_vectors = sum(len(x) for x in local)
-    local_all = np.concatenate([np.broadcast_to(x, (n_frames, len(x), 3)) for x in local], axis=1)
-    world_all = np.concatenate(world, axis=1)
-    rot = fit_rotation(local_all.reshape(n_frames, n_vectors, 3), world_all, np.concatenate(weights, axis=1))
+    rot = fit_rotation(np.concatenate(local), np.concatenate(world, axis=1), np.concatenate(weights, axis=1))
     if exact_bones:
         bones = [c for c in children if sk.segment_lengths[c] > MIN_BONE_LENGTH]
         if len(bones) == 1 and bones[0] not in sockets:
@@ -981,8 +977,7 @@ def predicted_markers(
     joint, anchor = calibration.marker_joint, calibration.marker_anchor
     for j, a in {(int(j), int(a)) for j, a in zip(joint, anchor, strict=True) if j >= 0}:
         members = np.flatnonzero((joint == j) & (anchor == a))
-        carried = np.matmul(world_r[:, j], calibration.marker_local[members].T)
-        out[:, members] = world_p[:, a, None, :] + np.swapaxes(carried, 1, 2)
+        out[:, members] = world_p[:, a, None, :] + rows_times(calibration.marker_local[members], np.swapaxes(world_r[:, j], 1, 2))
     return out
 
 

@@ -19,6 +19,8 @@ ALGORITHM_VERSION = "1.0.0"
 
 # A frame is flagged singular when the middle Euler angle is this close to +-90 degrees.
 SINGULAR_MARGIN_DEG = 5.0
+# Largest element change of the polar Newton step at which nearest_rotation stops.
+NEWTON_STOP = 1e-8
 
 _AXIS = {"X": 0, "Y": 1, "Z": 2}
 
@@ -218,6 +220,11 @@ def weighted_cross_covariance(world: np.ndarray, local: np.ndarray, weights: np.
     """``sum_k w_k world_k local_k^T`` per frame, ``(F, 3, 3)``; world, local ``(F, K, 3)``
     (local may also be ``(K, 3)``), weights ``(F, K)``, all finite."""
     wb = world * weights[..., None]
+    if local.ndim == 2:
+        # Vectors shared by every frame: one matrix product over all frames at once
+        # (a fifth of the time of nine reductions; the sums differ only in rounding).
+        n_frames, n_vectors = wb.shape[:2]
+        return (np.swapaxes(wb, 1, 2).reshape(n_frames * 3, n_vectors) @ local).reshape(n_frames, 3, 3)
     local = np.broadcast_to(local, world.shape)
     out = np.empty((world.shape[0], 3, 3))
     for i in range(3):
@@ -227,21 +234,26 @@ def weighted_cross_covariance(world: np.ndarray, local: np.ndarray, weights: np.
 
 
 def _cofactor(m: np.ndarray) -> np.ndarray:
-    """Cofactor matrices ``(F, 3, 3)`` (``det(m) * inv(m).T``), element by element."""
-    a, b, c = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
-    d, e, f = m[:, 1, 0], m[:, 1, 1], m[:, 1, 2]
-    g, h, i = m[:, 2, 0], m[:, 2, 1], m[:, 2, 2]
+    """Cofactor matrices ``(3, 3, F)`` (``det(m) * inv(m).T``) of m ``(3, 3, F)``,
+    element by element; the frame axis last keeps every element contiguous."""
+    a, b, c = m[0, 0], m[0, 1], m[0, 2]
+    d, e, f = m[1, 0], m[1, 1], m[1, 2]
+    g, h, i = m[2, 0], m[2, 1], m[2, 2]
     out = np.empty_like(m)
-    out[:, 0, 0] = e * i - f * h
-    out[:, 0, 1] = f * g - d * i
-    out[:, 0, 2] = d * h - e * g
-    out[:, 1, 0] = c * h - b * i
-    out[:, 1, 1] = a * i - c * g
-    out[:, 1, 2] = b * g - a * h
-    out[:, 2, 0] = b * f - c * e
-    out[:, 2, 1] = c * d - a * f
-    out[:, 2, 2] = a * e - b * d
+    out[0, 0] = e * i - f * h
+    out[0, 1] = f * g - d * i
+    out[0, 2] = d * h - e * g
+    out[1, 0] = c * h - b * i
+    out[1, 1] = a * i - c * g
+    out[1, 2] = b * g - a * h
+    out[2, 0] = b * f - c * e
+    out[2, 1] = c * d - a * f
+    out[2, 2] = a * e - b * d
     return out
+
+
+def _first_row_det(y: np.ndarray, cof: np.ndarray) -> np.ndarray:
+    return y[0, 0] * cof[0, 0] + y[0, 1] * cof[0, 1] + y[0, 2] * cof[0, 2]
 
 
 def nearest_rotation(m: np.ndarray) -> np.ndarray:
@@ -264,23 +276,28 @@ def nearest_rotation(m: np.ndarray) -> np.ndarray:
     scale = np.sqrt(np.sum(safe**2, axis=(1, 2)))
     ok_scale = scale > 0
     x = safe / np.where(ok_scale, scale, 1.0)[:, None, None]
-    y = x + _cofactor(x)
+    xt = np.ascontiguousarray(x.transpose(1, 2, 0))
+    cof_x = _cofactor(xt)
+    y = xt + cof_x
     cof = _cofactor(y)
-    det = np.sum(y[:, 0, :] * cof[:, 0, :], axis=1)
+    det = _first_row_det(y, cof)
     newton = ok_scale & (det > 1e-9)
     idx = np.flatnonzero(newton)
-    y, cof, det = y[idx], cof[idx], det[idx]
+    if len(idx) < len(det):
+        y, cof, det = y[:, :, idx], cof[:, :, idx], det[idx]
     for _ in range(40):
         gamma = det ** (-1.0 / 3.0)
-        y_next = 0.5 * (gamma[:, None, None] * y + cof / (gamma * det)[:, None, None])
-        change = np.abs(y_next - y).max() if len(y) else 0.0
+        y_next = 0.5 * (gamma * y + cof / (gamma * det))
+        change = np.abs(y_next - y).max() if len(idx) else 0.0
         y = y_next
         cof = _cofactor(y)
-        det = np.sum(y[:, 0, :] * cof[:, 0, :], axis=1)
-        if change < 1e-13:
+        det = _first_row_det(y, cof)
+        # Newton converges quadratically: after a step of 1e-8 the next would move y
+        # by about 1e-16, so it is not taken.
+        if change < NEWTON_STOP:
             break
     proper = det > 0.5
-    out[idx[proper]] = y[proper]
+    out[idx[proper]] = y[:, :, proper].transpose(2, 0, 1)
     rest = ok_scale & np.isnan(out[:, 0, 0])
     if rest.any():
         u, sv, vt = np.linalg.svd(x[rest])
@@ -290,7 +307,7 @@ def nearest_rotation(m: np.ndarray) -> np.ndarray:
         rot[~(sv[:, 1] > 1e-9 * sv[:, 0])] = np.nan
         out[rest] = rot
     # A line (rank one) has no defined rotation about itself.
-    line = ok_scale & ~(np.sum(_cofactor(x) ** 2, axis=(1, 2)) > 1e-18)
+    line = ok_scale & ~(np.sum(cof_x**2, axis=(0, 1)) > 1e-18)
     out[line] = np.nan
     return out
 
@@ -311,9 +328,11 @@ def rigid_fit(
     safe = np.where(total > 0, total, 1.0)
     local_mean = (w @ local) / safe[:, None]
     world_mean = np.matmul(w[:, None, :], x)[:, 0] / safe[:, None]
-    a = local[None, :, :] - local_mean[:, None, :]
     b = x - world_mean[:, None, :]
-    cov = weighted_cross_covariance(b, a, w)
+    # sum w b (l - l_mean)^T, with the coordinates shared by every frame (the second
+    # term is zero but for rounding).
+    wb_sum = np.einsum("fk,fki->fi", w, b)
+    cov = weighted_cross_covariance(b, local, w) - wb_sum[:, :, None] * local_mean[:, None, :]
     rot = nearest_rotation(cov)
     t = world_mean - np.matmul(rot, local_mean[..., None])[..., 0]
     bad = (w > 0).sum(axis=1) < 3
@@ -330,6 +349,10 @@ def fit_rotation(local: np.ndarray, world: np.ndarray, weights: np.ndarray) -> n
     weights ``(F, K)`` (0 drops a vector; NaN vectors are dropped). Returns ``(F, 3, 3)``;
     NaN in frames where the weighted vectors span less than a plane.
     """
+    if local.ndim == 2 and np.isfinite(local).all():
+        ok = np.isfinite(world).all(axis=2)
+        return nearest_rotation(weighted_cross_covariance(np.where(ok[..., None], world, 0.0), local,
+                                                          np.where(ok, weights, 0.0)))
     local = np.broadcast_to(local, world.shape)
     ok = np.isfinite(world).all(axis=2) & np.isfinite(local).all(axis=2)
     w = np.where(ok, weights, 0.0)
@@ -427,15 +450,6 @@ def euler_angles(
     return np.degrees(unwrap_euler(euler)), singular, gap
 
 
-def _cross_matrices(v: np.ndarray) -> np.ndarray:
-    """``(..., 3, 3)`` matrices ``[v]x`` with ``[v]x @ u == cross(v, u)``."""
-    out = np.zeros((*v.shape[:-1], 3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
-    return out
-
-
 def hinge_axis(
     relative: np.ndarray, iterations: int = 3
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -459,6 +473,17 @@ def hinge_axis(
     angle = vectors @ axis
     off = vectors - angle[:, None] * axis
     return axis, reference, angle, float(np.sqrt(np.mean(np.sum(off**2, axis=1))))
+
+
+def _set_minus_rotated_cross(out: np.ndarray, rot: np.ndarray, v: np.ndarray) -> None:
+    """Write ``-R [v]x`` into out ``(F, K, 3, 3)``; rot ``(F, 3, 3)``, v ``(K, 3)`` or
+    ``(F, K, 3)``. Column k of ``R [v]x`` is ``R (v x e_k)``: combinations of R's
+    columns, as whole arrays rather than stacked 3 x 3 products."""
+    r0, r1, r2 = (rot[:, None, :, c] for c in range(3))
+    v0, v1, v2 = (v[..., c, None] for c in range(3))
+    out[..., 0] = r2 * v1 - r1 * v2
+    out[..., 1] = r0 * v2 - r2 * v0
+    out[..., 2] = r1 * v0 - r0 * v1
 
 
 def hinged_pair_fit(
@@ -498,17 +523,17 @@ def hinged_pair_fit(
     n_frames, n_upper = x.shape[0], x.shape[1]
     jac = np.zeros((n_frames, n_upper + y.shape[1], 3, 7))
     jac[..., 3:6] = np.eye(3)
-    upper_cross = _cross_matrices(upper_local)
     for _ in range(iterations):
         hinge = _axis_angle_matrix(np.broadcast_to(axis, (n_frames, 3)), theta) @ reference
-        turned = np.einsum("fij,nj->fni", hinge, lower_local)
+        rot_t = np.swapaxes(rot, 1, 2)
+        turned = rows_times(lower_local, np.swapaxes(hinge, 1, 2))
         carried = joint_offset + turned
-        res_x = np.einsum("fij,mj->fmi", rot, upper_local) + t[:, None] - x
-        res_y = np.einsum("fij,fnj->fni", rot, carried) + t[:, None] - y
+        res_x = rows_times(upper_local, rot_t) + t[:, None] - x
+        res_y = rows_times(carried, rot_t) + t[:, None] - y
         # Perturbation R <- R @ exp([w]x): d(R v)/dw = -R [v]x.
-        jac[:, :n_upper, :, :3] = -rot[:, None] @ upper_cross
-        jac[:, n_upper:, :, :3] = -rot[:, None] @ _cross_matrices(carried)
-        jac[:, n_upper:, :, 6] = np.einsum("fij,fnj->fni", rot, np.cross(axis, turned))
+        _set_minus_rotated_cross(jac[:, :n_upper, :, :3], rot, upper_local)
+        _set_minus_rotated_cross(jac[:, n_upper:, :, :3], rot, carried)
+        jac[:, n_upper:, :, 6] = rows_times(np.cross(axis, turned), rot_t)
         residual = np.concatenate([res_x, res_y], axis=1)
         scaled = (jac * root_weights[..., None, None]).reshape(n_frames, -1, 7)
         normal = np.swapaxes(scaled, 1, 2) @ scaled

@@ -593,7 +593,11 @@ def measured_clusters(calibration: SkeletonCalibration, markers: np.ndarray, ori
         members = members[np.isfinite(calibration.marker_local[members]).all(axis=1)]
         if len(members) < MIN_CLUSTER_MARKERS:
             continue
-        w = measured[:, members].astype(np.float64)
+        # The answer depends only on which markers are measured, and a trial shows few
+        # such patterns: each is judged once.
+        codes = measured[:, members] @ (1 << np.arange(len(members), dtype=np.int64))
+        unique_codes, inverse = np.unique(codes, return_inverse=True)
+        w = ((unique_codes[:, None] >> np.arange(len(members))) & 1).astype(np.float64)
         count = w.sum(axis=1)
         local = calibration.marker_local[members]
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -604,10 +608,10 @@ def measured_clusters(calibration: SkeletonCalibration, markers: np.ndarray, ori
             cov = cov / count[:, None, None]
         ok = count >= MIN_CLUSTER_MARKERS
         # The two smaller principal variances are the mean square distance off the line.
-        spread = np.zeros(n_frames)
+        spread = np.zeros(len(unique_codes))
         if ok.any():
             spread[ok] = np.sqrt(np.clip(np.linalg.eigvalsh(cov[ok])[:, :2].sum(axis=1), 0.0, None))
-        out[:, j] = ok & (spread >= MIN_CLUSTER_SPREAD)
+        out[:, j] = (ok & (spread >= MIN_CLUSTER_SPREAD))[inverse.reshape(-1)]
     return out
 
 

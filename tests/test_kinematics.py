@@ -274,3 +274,19 @@ def test_compose_rotations_inverts_relative_rotations():
     parents = np.array([-1, 0, 1, 1, 0])
     world = Rotation.random(4 * 5, random_state=rng).as_matrix().reshape(4, 5, 3, 3)
     np.testing.assert_allclose(compose_rotations(relative_rotations(world, parents), parents), world, atol=1e-12)
+
+
+def test_fit_rotation_shared_vectors_equal_the_per_frame_path():
+    rng = np.random.default_rng(21)
+    rot = Rotation.random(50, random_state=22).as_matrix()
+    local = rng.normal(size=(6, 3))
+    world = np.einsum("fij,kj->fki", rot, local) + 0.01 * rng.normal(size=(50, 6, 3))
+    weights = rng.uniform(0.1, 2.0, size=(50, 6))
+    world[3, 2] = np.nan
+    weights[7, :4] = 0.0
+    shared = fit_rotation(local, world, weights)
+    per_frame = fit_rotation(np.broadcast_to(local, world.shape).copy(), world, weights)
+    np.testing.assert_allclose(shared, per_frame, atol=1e-12)
+    np.testing.assert_allclose(weighted_cross_covariance(np.nan_to_num(world), local, weights),
+                               weighted_cross_covariance(np.nan_to_num(world), np.broadcast_to(local, world.shape), weights),
+                               atol=1e-12)

@@ -7,13 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from schemas.conventions import ORIGIN_MISSING
+from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING
 from schemas.markerset import evaluate_markerset, load_markerset
 from synthetic.body import JOINT_NAMES
 from synthetic.session import SessionOptions, generate_trial, performer_body
 from tasks.ingest import read_c3d
 from tasks.skeleton import (
     DEFAULT_MARKER_DIAMETER,
+    MIN_CLUSTER_SPREAD,
     SkeletonCalibration,
     calibrate_skeleton,
     joint_order,
@@ -180,3 +181,21 @@ def test_a_thigh_triple_near_a_line_does_not_pose_the_thigh(dense_static):
                 origin[:, m] = ORIGIN_MISSING
         # The lateral triple lies within 7.3 mm (RMS) of a line, the head 8 cm off it.
         assert measured_clusters(cal, markers, origin)[:, thigh].all() == poses
+
+
+def test_measured_clusters_judge_each_frame_by_its_own_measured_markers(dense_static):
+    _, static, cal = dense_static
+    markers, codes = select_markers(static.markers_measured, static.labels, cal.marker_labels)
+    rng = np.random.default_rng(3)
+    origin = np.where(rng.random(codes.shape) < 0.3, ORIGIN_MISSING, codes).astype(codes.dtype)
+    got = measured_clusters(cal, markers, origin)
+    thigh = cal.skeleton.index("hip_l")
+    members = cal.cluster_markers(thigh)
+    local = cal.marker_local[members]
+    for f in range(0, len(origin), 7):
+        seen = local[(origin[f, members] == ORIGIN_MEASURED) & np.isfinite(markers[f, members]).all(axis=1)]
+        if len(seen) < 3:
+            assert not got[f, thigh]
+            continue
+        spread = np.sqrt(np.linalg.eigvalsh(np.cov(seen.T, bias=True))[:2].sum())
+        assert got[f, thigh] == (spread >= MIN_CLUSTER_SPREAD)

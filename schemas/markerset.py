@@ -32,7 +32,8 @@ Markers
     on the shoulder girdle, ``follows``: the child joint whose centre carries it.
 Calibration on the trial
     ``trial_calibration: true`` asks the motion stage to refit the static calibration's
-    bones and marker coordinates to each trial's own motion (``tasks.ik.calibrate_on_trial``).
+    bones and marker coordinates to each trial's own motion (``tasks.ik.calibrate_on_trial``);
+    a joint with ``trial_refit: false`` keeps its static offset from its parent in that refit.
 Joints
     ``name``, ``parent`` (None for the root), ``segment`` (the segment the joint
     moves), ``rotation_order`` (scipy's intrinsic sequence, upper case, e.g. ``YXZ``:
@@ -144,6 +145,9 @@ class JointDef(_Strict):
     segment: str
     rotation_order: str
     centre: Expr
+    # False: calibration on the trial keeps this joint's offset from its parent at the
+    # static value (its segment's marker coordinates are still refitted).
+    trial_refit: bool = True
 
     @field_validator("rotation_order")
     @classmethod

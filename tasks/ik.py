@@ -103,7 +103,7 @@ from tasks.skeleton import (
     track_clusters,
 )
 
-ALGORITHM_VERSION = "1.3.1"
+ALGORITHM_VERSION = "1.4.0"
 
 # Knees as hinges (``_hinge_knees``): the thigh and shank clusters are posed together,
 # the shank turning about one axis of the thigh, where the trial shows the knee moving
@@ -539,6 +539,7 @@ def calibrate_on_trial(
     weights = (codes == ORIGIN_MEASURED).astype(np.float64)
     index = {n: j for j, n in enumerate(calibration.skeleton.joint_names)}
     fixed = frozenset({0} | {index[name] for name in SOCKET_CHAINS if name in index})
+    fixed_offsets = frozenset(index[j.name] for j in ms.joints if not j.trial_refit and j.name in index)
     static = calibration
     done = 0
     while done < rounds:
@@ -550,7 +551,7 @@ def calibrate_on_trial(
         world_r = compose_rotations(quaternions_to_matrices(result.local_rotations), result.skeleton.parents)
         calibration = fit_calibration(
             calibration, np.asarray(result.world_positions), world_r, raw, weights, fixed=fixed,
-            prior_samples=prior_samples,
+            fixed_offsets=fixed_offsets, prior_samples=prior_samples,
         )
         fit = calibration.parameters["trial_fit"]
         if fit["samples"] == 0:

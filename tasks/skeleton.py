@@ -682,6 +682,7 @@ def fit_calibration(
     weights: np.ndarray,
     *,
     fixed: set[int] | frozenset[int] = frozenset(),
+    fixed_offsets: set[int] | frozenset[int] = frozenset(),
     prior_samples: float = TRIAL_PRIOR_SAMPLES,
     passes: int = TRIAL_FIT_PASSES,
 ) -> SkeletonCalibration:
@@ -699,7 +700,8 @@ def fit_calibration(
     - every bone's offset in its parent's frame, which moves the joint's whole subtree,
       except for the joints in ``fixed`` (the sockets, whose rest point is the static
       trial's capsule point and whose per-frame translation is the solver's; the root
-      has no offset, and fixing it keeps its markers, the reference frame);
+      has no offset, and fixing it keeps its markers, the reference frame) and in
+      ``fixed_offsets`` (offset kept, the segment's markers still refitted);
     - the root's position in each frame (a nuisance: only the constants are kept).
 
     Each constant is pulled toward its current value with the weight of
@@ -737,7 +739,7 @@ def fit_calibration(
     keep = np.isin(calibration.marker_joint, sorted(fixed)) & (calibration.marker_anchor == calibration.marker_joint)
     w_local = np.where(keep[None, :], 0.0, w)
     count = w.sum(axis=0)
-    movable = [k for k in range(1, n_joints) if k not in fixed]
+    movable = [k for k in range(1, n_joints) if k not in fixed and k not in fixed_offsets]
     # Markers a bone's offset moves: on its subtree's segments and placed from it.
     moved_by = {
         k: np.flatnonzero(np.isin(joint, subtree[k]) & np.isin(anchor, subtree[k]) & (count > 0)) for k in movable

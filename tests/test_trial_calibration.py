@@ -201,3 +201,37 @@ def test_a_trial_with_nothing_measured_records_no_refit(pig_session):
         result = solve_motion(empty, dynamic.labels, calibration, rate=dynamic.rate)
     assert result.parameters["trial_calibration"]["rounds"] == 0
     assert "calibration" not in result.parameters["trial_calibration"]
+
+
+@pytest.fixture(scope="module")
+def cmu_session():
+    ms = load_markerset("cmu41")
+    options = SessionOptions(occlusion=False, trial_seconds=6.0, static_seconds=1.0)
+    static = generate_trial(ms, seed=SEED, index=0, options=options)
+    dynamic = generate_trial(ms, seed=SEED, index=TRIAL, options=options)
+    return ms, dynamic, calibrate_skeleton(static.markers_measured, static.labels, ms)
+
+
+def test_a_joint_the_set_keeps_is_not_refitted_but_its_markers_are(cmu_session):
+    ms, dynamic, calibration = cmu_session
+    kept = [j.name for j in ms.joints if not j.trial_refit]
+    assert kept == ["lumbosacral"]
+    fitted = calibrate_on_trial(dynamic.markers_measured, dynamic.labels, calibration)
+    assert fitted.parameters["trial_fit"]["rounds"] >= 1
+    j = calibration.skeleton.index("lumbosacral")
+    np.testing.assert_array_equal(fitted.skeleton.offsets[j], calibration.skeleton.offsets[j])
+    moved = np.linalg.norm(fitted.marker_local - calibration.marker_local, axis=1)
+    assert moved[calibration.cluster_markers(j)].max() > 1e-4
+    # The joint above the upper trunk is refitted as before.
+    upper = calibration.skeleton.index("upperthoracic")
+    assert np.linalg.norm(fitted.skeleton.offsets[upper] - calibration.skeleton.offsets[upper]) > 1e-5
+
+
+def test_the_cmu_trunk_has_two_segments_split_between_t10_and_c7(cmu_session):
+    ms, _, _ = cmu_session
+    segment_of = {m.label: m.segment for m in ms.markers}
+    assert {segment_of[m] for m in ("T10", "STRN", "RBAC")} == {"thorax_lower"}
+    assert {segment_of[m] for m in ("C7", "CLAV", "LSHO", "RSHO")} == {"thorax_upper"}
+    assert ms.joint("upperthoracic").parent == "lumbosacral"
+    for child in ("cervicothoracic", "shoulder_l", "shoulder_r"):
+        assert ms.joint(child).parent == "upperthoracic"

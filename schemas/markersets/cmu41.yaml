@@ -66,20 +66,20 @@ markers:
   segment: foot_r
   description: right head of the second metatarsal
 - label: CLAV
-  segment: thorax
+  segment: thorax_upper
   description: jugular notch of the sternum
 - label: STRN
-  segment: thorax
+  segment: thorax_lower
   description: xiphoid process of the sternum
 - label: C7
-  segment: thorax
+  segment: thorax_upper
   description: spinous process of C7
 - label: T10
-  segment: thorax
+  segment: thorax_lower
   description: spinous process of T10
 - label: RBAC
-  segment: thorax
-  description: right right scapula (asymmetry marker)
+  segment: thorax_lower
+  description: right scapula (asymmetry marker)
 - label: LFHD
   segment: head
   description: left front head, above the temple
@@ -93,7 +93,7 @@ markers:
   segment: head
   description: right back head
 - label: LSHO
-  segment: thorax
+  segment: thorax_upper
   follows: shoulder_l
   description: left acromion
 - label: LUPA
@@ -115,7 +115,7 @@ markers:
   segment: hand_l
   description: left head of the third metacarpal
 - label: RSHO
-  segment: thorax
+  segment: thorax_upper
   follows: shoulder_r
   description: right acromion
 - label: RUPA
@@ -141,10 +141,18 @@ segments:
     origin: root
     primary: {axis: y, from: RFWT, to: LFWT}
     secondary: {axis: x, from: {midpoint: [LBWT, RBWT]}, to: {midpoint: [LFWT, RFWT]}}
-  thorax:
+  # The trunk in two segments: in the acrobatic trials the spine bends between T10 and
+  # C7 (their distance varies by 12 mm, standard deviation, in cmu_85_02), which one
+  # rigid thorax cannot follow. The lower carries T10, STRN and RBAC (the three vary
+  # against each other by 7-8 mm), the upper C7 and CLAV (5 mm) and the acromion markers.
+  thorax_lower:
     origin: lumbosacral
-    primary: {axis: z, from: T10, to: C7}
-    secondary: {axis: x, from: {midpoint: [T10, C7]}, to: {midpoint: [CLAV, STRN]}}
+    primary: {axis: x, from: T10, to: STRN}
+    secondary: {axis: z, from: lumbosacral, to: {midpoint: [T10, STRN]}}
+  thorax_upper:
+    origin: upperthoracic
+    primary: {axis: x, from: C7, to: CLAV}
+    secondary: {axis: z, from: upperthoracic, to: {midpoint: [C7, CLAV]}}
   head:
     origin: cervicothoracic
     primary: {axis: x, from: {midpoint: [LBHD, RBHD]}, to: {midpoint: [LFHD, RFHD]}}
@@ -205,19 +213,29 @@ joints:
   centre: {mean: [LFWT, RFWT, LBWT, RBWT]}
 - name: lumbosacral
   parent: root
-  segment: thorax
+  # The trunk bends along the whole spine, so the trial's motion places this joint
+  # poorly: refitted, its median error on a generated session (seed 1) grew from 0.5 mm
+  # to 2.0 mm with one thorax and to 5.2 mm with two; the nominal offset is kept.
+  trial_refit: false
+  segment: thorax_lower
   rotation_order: YXZ
   centre: {in_frame: pelvis, offset: [-0.151, 0.0, 0.15639], scale: [LFWT, RFWT]}
-- name: cervicothoracic
+# Between the two trunk segments, the generator's upper thoracic joint (about T7-T8).
+- name: upperthoracic
   parent: lumbosacral
+  segment: thorax_upper
+  rotation_order: YXZ
+  centre: {in_frame: thorax_lower, offset: [0.27582, 0.0, 1.16362], scale: [T10, STRN]}
+- name: cervicothoracic
+  parent: upperthoracic
   segment: head
   rotation_order: YXZ
-  centre: {in_frame: thorax, offset: [0.37306, 0.0, -0.02124], at: C7, scale: [C7, CLAV]}
+  centre: {in_frame: thorax_upper, offset: [0.37358, 0.0, 0.00755], at: C7, scale: [C7, CLAV]}
 - name: shoulder_l
-  parent: lumbosacral
+  parent: upperthoracic
   segment: upperarm_l
   rotation_order: YXZ
-  centre: {in_frame: thorax, offset: [0.03319, -0.06143, -0.30535], at: LSHO, scale: [C7, CLAV]}
+  centre: {in_frame: thorax_upper, offset: [0.0566, -0.06143, -0.30189], at: LSHO, scale: [C7, CLAV]}
 - name: elbow_l
   parent: shoulder_l
   segment: forearm_l
@@ -237,10 +255,10 @@ joints:
     at: {midpoint: [LWRA, LWRB]}
     scale: [C7, CLAV]
 - name: shoulder_r
-  parent: lumbosacral
+  parent: upperthoracic
   segment: upperarm_r
   rotation_order: YXZ
-  centre: {in_frame: thorax, offset: [0.03319, 0.06143, -0.30535], at: RSHO, scale: [C7, CLAV]}
+  centre: {in_frame: thorax_upper, offset: [0.0566, 0.06143, -0.30189], at: RSHO, scale: [C7, CLAV]}
 - name: elbow_r
   parent: shoulder_r
   segment: forearm_r

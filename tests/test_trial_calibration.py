@@ -27,14 +27,18 @@ SEED = 1
 TRIAL = 3
 
 
-@pytest.fixture(scope="module")
-def pig_session():
-    ms = load_markerset("plugin_gait_fullbody")
+def _session(name: str):
+    ms = load_markerset(name)
     options = SessionOptions(occlusion=False, trial_seconds=6.0, static_seconds=1.0)
     static = generate_trial(ms, seed=SEED, index=0, options=options)
     dynamic = generate_trial(ms, seed=SEED, index=TRIAL, options=options)
     calibration = calibrate_skeleton(static.markers_measured, static.labels, ms)
     return ms, static, dynamic, calibration
+
+
+@pytest.fixture(scope="module")
+def pig_session():
+    return _session("plugin_gait_fullbody")
 
 
 def overall_rms(result) -> float:
@@ -205,11 +209,8 @@ def test_a_trial_with_nothing_measured_records_no_refit(pig_session):
 
 @pytest.fixture(scope="module")
 def cmu_session():
-    ms = load_markerset("cmu41")
-    options = SessionOptions(occlusion=False, trial_seconds=6.0, static_seconds=1.0)
-    static = generate_trial(ms, seed=SEED, index=0, options=options)
-    dynamic = generate_trial(ms, seed=SEED, index=TRIAL, options=options)
-    return ms, dynamic, calibrate_skeleton(static.markers_measured, static.labels, ms)
+    ms, _, dynamic, calibration = _session("cmu41")
+    return ms, dynamic, calibration
 
 
 def test_a_joint_the_set_keeps_is_not_refitted_but_its_markers_are(cmu_session):

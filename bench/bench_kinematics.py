@@ -130,6 +130,11 @@ def _generated(ms, n_seeds: int):
             yield seed, occlusion, dynamic, calibrate_skeleton(static.markers_measured, static.labels, ms)
 
 
+# Joints a marker set gained in ik 1.4 (CMU's two-segment trunk): the last column of
+# the accuracy table leaves them out, to compare with the tables of earlier versions.
+_NEW_JOINTS = {"cmu41": ("upperthoracic",)}
+
+
 def accuracy(n_seeds: int) -> None:
     """Joint centres, bones and hip displacement against the generator's truth."""
     print("\n## Generated sessions (truth known), 12 s trials, occlusion off and on\n")
@@ -138,8 +143,8 @@ def accuracy(n_seeds: int) -> None:
           "Peak: the true largest displacement and the solved one at that frame.\n")
     print("| set | seed / trial | occlusion | joint-centre error median / p95 mm | bone dev max m | "
           "hip error median / p95 / max mm | hip error while moving median / p95 mm | peak true / solved mm | "
-          "marker RMS mm | trial refit rounds |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "marker RMS mm | trial refit rounds | joint-centre error without joints new in ik 1.4 median / p95 mm |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for markerset in ("dense72", "core30", "plugin_gait_fullbody", "cmu41"):
         for seed, occlusion, dynamic, cal in _generated(load_markerset(markerset), n_seeds):
             res = solve_motion(dynamic.markers_measured, dynamic.labels, cal, rate=dynamic.rate)
@@ -147,6 +152,7 @@ def accuracy(n_seeds: int) -> None:
                 [dynamic.pose.joint_positions[:, JOINT_NAMES.index(n)] for n in res.skeleton.joint_names], axis=1
             )
             err = np.linalg.norm(res.world_positions - truth, axis=2)
+            shared = [j for j, n in enumerate(res.skeleton.joint_names) if n not in _NEW_JOINTS.get(markerset, ())]
             hip = np.linalg.norm(res.parameters["hip_displacement_vectors"] - dynamic.pose.hip_displacements, axis=2)
             true_norm = np.linalg.norm(dynamic.pose.hip_displacements, axis=2)
             moving = hip[true_norm > 0.001]
@@ -158,7 +164,8 @@ def accuracy(n_seeds: int) -> None:
                   f"{1e3 * np.nanmedian(moving):.2f} / {1e3 * np.nanpercentile(moving, 95):.2f} | "
                   f"{1e3 * true_norm[peak]:.1f} / {1e3 * res.hip_displacement[peak]:.1f} | "
                   f"{1e3 * np.sqrt(np.nanmean(res.marker_rms**2)):.2f} | "
-                  f"{res.parameters['trial_calibration']['rounds']} |")
+                  f"{res.parameters['trial_calibration']['rounds']} | "
+                  f"{1e3 * np.nanmedian(err[:, shared]):.2f} / {1e3 * np.nanpercentile(err[:, shared], 95):.2f} |")
 
 
 # What each part of the femoral head's estimate does (dense72, hip displacement p95):

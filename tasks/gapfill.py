@@ -55,7 +55,7 @@ from tasks.gapfill_context import DEFAULT_PARAMETERS, FillContext, GapOutcome, m
 from tasks.gapfill_gaps import Gap, find_gaps, missing_mask
 from tasks.gapfill_methods import fill_linear, fill_pca, fill_rigid3, fill_rigid_ls, fill_spline
 
-ALGORITHM_VERSION = "1.1.0"
+ALGORITHM_VERSION = "1.2.0"
 
 GapFiller = Callable[[FillContext, Gap], GapOutcome]
 

@@ -11,8 +11,12 @@ PCA in the rigid neighbours' frame, the plain PCA). Each candidate fills artific
 of the same length cut from the same marker's measured frames just before and just after
 the real gap, with the same neighbours withheld that are missing during it. Those have a
 known answer, so each candidate gets an expected error for this marker, this gap length
-and this stretch of motion; where its fill of the real gap breaks the marker's distances
-to its tightest neighbours by more, the expected error is raised to that lower bound.
+and this stretch of motion. Where an artificial gap would leave the PCA candidates less
+than half the marker's frames the real fill learns from (a short trial beside a long
+gap, a marker with many gaps), each PCA candidate is validated with its own fill of the
+real gap standing in as measured, so that it keeps the postures next to the real gap to
+learn from. Where a candidate's fill of the real gap breaks the marker's distances to
+its tightest neighbours by more, the expected error is raised to that lower bound.
 The best is used, or an inverse-variance blend of those close to the best; the gap is
 left missing, and the record says why, when the best expected error is above the limit
 for its length (``trust_limit_m``) or nothing applies. Real fills are computed only for
@@ -180,7 +184,7 @@ def fill_auto(
     agreed = _agreed_blend(ctx, gap, real)
     if agreed is not None:
         return agreed
-    expected = _validated_errors(ctx, gap, fillers)
+    expected = _validated_errors(ctx, gap, fillers, real)
     return _decide(ctx, gap, real, expected)
 
 
@@ -362,13 +366,17 @@ def _named(outcome: GapOutcome, name: str) -> GapOutcome:
 
 
 def _validated_errors(
-    ctx: FillContext, gap: Gap, fillers: dict[str, Candidate]
+    ctx: FillContext, gap: Gap, fillers: dict[str, Candidate], real: _RealFills | None = None
 ) -> dict[str, float]:
     """Mean 3-D error (metres) of each method over artificial gaps near the real one.
 
     Where only shorter artificial gaps fit, their errors are scaled up in proportion
     to the real gap's length: errors grow with gap length, and an estimate from a
-    short stretch must not make a long gap look safe.
+    short stretch must not make a long gap look safe. Where an artificial gap leaves
+    less than half the training frames of the real one (``_training_share``), a PCA
+    candidate is validated with its own real fill in the real gap (from ``real``):
+    without it the artificial gap's fill loses the postures next to the real gap and
+    is rated several times worse than the real fill it stands for.
     """
     withheld = ~ctx.measured[support_frames(gap)].all(axis=0)
     withheld[gap.marker] = False
@@ -377,8 +385,14 @@ def _validated_errors(
     scale = gap.length / length
     for start in starts:
         trial_ctx, trial_gap, truth = _artificial_gap(ctx, gap, start, length, withheld)
+        short = real is not None and _training_share(ctx, gap, start, length) < _STAND_IN_SHARE
         for name, fill in fillers.items():
-            attempt = fill(trial_ctx, trial_gap)
+            use = trial_ctx
+            if short and name in _TRAINED:
+                own = real.get(name)
+                if own is not None:
+                    use = _with_stand_in(trial_ctx, trial_gap, gap, start, own.values)
+            attempt = fill(use, trial_gap)
             if attempt.values is None:
                 errors[name].append(np.inf)
             else:
@@ -386,6 +400,41 @@ def _validated_errors(
     return {
         name: scale * float(np.mean(e)) for name, e in errors.items() if e and np.isfinite(e).all()
     }
+
+
+# Candidates that learn from the marker's measured frames near the gap.
+_TRAINED = ("pca", "rigid_pca")
+# Below this share of the real fill's training frames an artificial gap's PCA fill is
+# given the candidate's own fill of the real gap.
+_STAND_IN_SHARE = 0.5
+
+
+def _training_share(ctx: FillContext, gap: Gap, start: int, length: int) -> float:
+    """Measured frames of the marker within PCA reach of an artificial gap (the real
+    gap and the artificial one missing) over those within reach of the real gap."""
+    reach = round(pca_window_s(ctx, gap) * ctx.rate)
+    seen = ctx.measured[:, gap.marker]
+    real = seen[max(gap.start - reach, 0) : gap.stop + reach].sum()
+    artificial = seen[max(start - reach, 0) : start + length + reach].sum() - length
+    return float(artificial / real) if real else 1.0
+
+
+def _with_stand_in(
+    cropped: FillContext, trial_gap: Gap, gap: Gap, start: int, values: np.ndarray
+) -> FillContext:
+    """An artificial gap's cropped context (``_artificial_gap``, artificial gap at trial
+    frame ``start``) with the real gap's samples of the marker set to ``values``
+    ``(gap.length, 3)`` metres and counted as measured, where the crop holds them."""
+    lo = start - trial_gap.start
+    first, last = max(gap.start - lo, 0), min(gap.stop - lo, trial_gap.n_frames)
+    positions = cropped.positions.copy()
+    measured = cropped.measured.copy()
+    if first < last:
+        positions[first:last, gap.marker] = values[first + lo - gap.start : last + lo - gap.start]
+        measured[first:last, gap.marker] = True
+    stood = FillContext(positions, measured, cropped.rate, None, cropped.parameters)
+    stood.__dict__["rigidity"] = cropped.rigidity
+    return stood
 
 
 def _validation_plan(ctx: FillContext, gap: Gap) -> tuple[int, list[int]]:

@@ -8,7 +8,13 @@ from scipy.spatial.transform import Rotation
 
 from schemas.conventions import ORIGIN_MISSING
 from tasks.gapfill import fill_gaps_with_report
-from tasks.gapfill_auto import rigid_error_floor, trust_limit_m
+from tasks.gapfill_auto import (
+    _artificial_gap,
+    _training_share,
+    _with_stand_in,
+    rigid_error_floor,
+    trust_limit_m,
+)
 from tasks.gapfill_context import FillContext, merged_parameters
 from tasks.gapfill_gaps import Gap, find_gaps
 from tasks.gapfill_methods import fill_rigid_ls, fill_rigid_ls_many
@@ -126,3 +132,44 @@ def test_generated_developpe_knee_markers_are_filled_close_or_left_with_a_reason
             assert error.mean() < 0.02 and error.max() < 0.04
         else:
             assert entry["reason"]
+
+
+def one_gap(positions: np.ndarray, start: int, stop: int) -> tuple[FillContext, Gap]:
+    """A context with marker 0 missing over ``start:stop``, and that gap."""
+    holed = positions.copy()
+    holed[start:stop, 0] = np.nan
+    return context(holed), Gap(0, start, stop, positions.shape[0])
+
+
+def test_training_share_is_small_only_where_the_trial_is_short_beside_the_gap() -> None:
+    long_trial = two_segment_body(np.random.default_rng(5), 2000)
+    ctx, gap = one_gap(long_trial, 1000, 1024)
+    # An artificial gap of the same length just before loses only its own frames from
+    # the one-second reach either side.
+    reach = round(RATE_HZ)
+    assert _training_share(ctx, gap, 970, 24) == pytest.approx((2 * reach - 24) / (2 * reach))
+    assert _training_share(ctx, gap, 970, 24) > 0.5
+    ctx, gap = one_gap(long_trial[:300], 100, 220)
+    # 180 frames outside the real gap; an artificial 60-frame gap leaves 120 of them.
+    assert _training_share(ctx, gap, 225, 60) == pytest.approx((180 - 60) / 180)
+    assert _training_share(ctx, gap, 0, 96) < 0.5
+
+
+def test_stand_in_context_holds_the_given_fill_and_keeps_the_artificial_gap_missing() -> None:
+    positions = two_segment_body(np.random.default_rng(6), 300)
+    ctx, gap = one_gap(positions, 100, 220)
+    withheld = np.zeros(positions.shape[1], dtype=bool)
+    values = positions[100:220, 0] + 0.01
+    plain, trial_gap, truth = _artificial_gap(ctx, gap, 4, 90, withheld)
+    stood = _with_stand_in(plain, trial_gap, gap, 4, values)
+    lo = 4 - trial_gap.start  # the crop's first frame in the trial
+    inside = slice(gap.start - lo, gap.stop - lo)
+    np.testing.assert_array_equal(stood.positions[inside, 0], values)
+    assert stood.measured[inside, 0].all()
+    assert not stood.measured[trial_gap.frames, 0].any()
+    np.testing.assert_array_equal(truth, positions[4:94, 0])
+    # Everything else is the plain artificial context, sample for sample.
+    other = np.ones(stood.measured.shape, dtype=bool)
+    other[inside, 0] = False
+    np.testing.assert_array_equal(stood.measured[other], plain.measured[other])
+    np.testing.assert_array_equal(stood.positions[other], plain.positions[other])

@@ -260,9 +260,32 @@ def _polar_rotations(covariance: np.ndarray, max_iterations: int = 10) -> tuple[
 def _cofactors(x: np.ndarray) -> np.ndarray:
     """Cofactor matrices ``(n, 3, 3)``: row ``i`` is the cross product of the other two
     rows, so that ``X^-T = C / det X``."""
-    a = x[:, [1, 2, 0], :]
-    b = x[:, [2, 0, 1], :]
-    return a[:, :, [1, 2, 0]] * b[:, :, [2, 0, 1]] - a[:, :, [2, 0, 1]] * b[:, :, [1, 2, 0]]
+    # Gathered from the transposed, flattened matrices, one contiguous row per entry,
+    # not by two fancy indexings per factor; built column-major per matrix so the
+    # result has the strides the fancy indexing gave, and the einsum reductions over it
+    # add in the same order.
+    rows = np.ascontiguousarray(x.reshape(x.shape[0], 9).T)
+    take = _COFACTOR_TAKE
+    products = rows[take[0]] * rows[take[1]] - rows[take[2]] * rows[take[3]]
+    return products.reshape(3, 3, x.shape[0]).transpose(2, 1, 0)
+
+
+def _cofactor_take() -> np.ndarray:
+    """Flat indices into a 3x3 matrix of the four factors of each cofactor entry,
+    entries in column-major order."""
+    shift_a, shift_b = np.array([1, 2, 0]), np.array([2, 0, 1])
+    row, col = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
+    row, col = row.T.ravel(), col.T.ravel()
+
+    def flat(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        return 3 * rows[row] + cols[col]
+
+    return np.stack([
+        flat(shift_a, shift_a), flat(shift_b, shift_b), flat(shift_a, shift_b), flat(shift_b, shift_a)
+    ])
+
+
+_COFACTOR_TAKE = _cofactor_take()
 
 
 def _determinants(x: np.ndarray) -> np.ndarray:

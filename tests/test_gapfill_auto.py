@@ -18,7 +18,7 @@ from tasks.gapfill_auto import (
 from tasks.gapfill_context import FillContext, merged_parameters
 from tasks.gapfill_gaps import Gap, find_gaps
 from tasks.gapfill_methods import fill_rigid_ls, fill_rigid_ls_many
-from tasks.gapfill_rigid import _svd_rotations, best_rotations
+from tasks.gapfill_rigid import _cofactors, _svd_rotations, best_rotations
 from tests.test_gapfill import RATE_HZ, assert_contract, punch_gaps, rigid_cluster, two_segment_body
 
 
@@ -173,3 +173,15 @@ def test_stand_in_context_holds_the_given_fill_and_keeps_the_artificial_gap_miss
     other[inside, 0] = False
     np.testing.assert_array_equal(stood.measured[other], plain.measured[other])
     np.testing.assert_array_equal(stood.positions[other], plain.positions[other])
+
+
+def test_cofactors_match_the_fancy_indexed_formula_bit_for_bit() -> None:
+    # The polar iteration's einsum reductions add in an order that depends on the
+    # cofactors' strides; the faster gather must keep both values and strides, or the
+    # combined filler's output would move in the last bits.
+    x = np.random.default_rng(3).normal(size=(257, 3, 3))
+    a, b = x[:, [1, 2, 0], :], x[:, [2, 0, 1], :]
+    expected = a[:, :, [1, 2, 0]] * b[:, :, [2, 0, 1]] - a[:, :, [2, 0, 1]] * b[:, :, [1, 2, 0]]
+    found = _cofactors(x)
+    assert np.array_equal(found, expected)
+    assert found.strides == expected.strides

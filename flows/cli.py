@@ -27,6 +27,10 @@ def _prefect_environment() -> None:
         # logs cancellation tracebacks about its own, discarded, database. Flow and
         # task states and logs still reach the console through the client.
         os.environ.setdefault("PREFECT_SERVER_LOGGING_LEVEL", "CRITICAL")
+        # A first start in a new PREFECT_HOME builds the server's database; on a busy
+        # machine that took longer than Prefect's default 20 s and the run failed before
+        # it began. A scheduled ingest should wait instead.
+        os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
 
 
 def print_results_table(results: list[dict[str, Any]], out=sys.stdout) -> None:

@@ -46,6 +46,7 @@ from tasks.gapfill_methods import (
     run_pca,
     unfilled,
 )
+from tasks.gapfill_pca import PcaSettings
 from tasks.gapfill_rigid import support_frames
 
 Candidate = Callable[[FillContext, Gap], GapOutcome]
@@ -66,17 +67,16 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
     """
     p = ctx.parameters
 
-    def local_pca(c: FillContext, g: Gap) -> GapOutcome:
-        settings = pca_settings(
+    def settings(c: FillContext, g: Gap) -> PcaSettings:
+        return pca_settings(
             c, pca_window_s(c, g), p["auto_pca_max_predictors"], p["auto_pca_training_rate_hz"]
         )
-        return run_pca(c, g, settings)
+
+    def local_pca(c: FillContext, g: Gap) -> GapOutcome:
+        return run_pca(c, g, settings(c, g))
 
     def rigid_pca(c: FillContext, g: Gap) -> GapOutcome:
-        settings = pca_settings(
-            c, pca_window_s(c, g), p["auto_pca_max_predictors"], p["auto_pca_training_rate_hz"]
-        )
-        return fill_rigid_pca(c, g, settings)
+        return fill_rigid_pca(c, g, settings(c, g))
 
     def rigid_ls_few(c: FillContext, g: Gap) -> GapOutcome:
         return fill_rigid_ls(c, g, max_neighbours=4)
@@ -154,8 +154,7 @@ def fill_auto_trial(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
         outcomes[id(gap)] = outcome
         positions[gap.frames, gap.marker] = values
         measured[gap.frames, gap.marker] = True
-    second = FillContext(positions, measured, ctx.rate, ctx.reference, ctx.parameters)
-    second.__dict__["rigidity"] = ctx.rigidity
+    second = _with_samples(ctx, positions, measured, ctx.reference)
     longer = [g for g in gaps if id(g) not in outcomes]
     # Every longer interior gap has the rigid fit as a candidate: one batch for all.
     interior = [g for g in longer if g.is_interior]
@@ -419,6 +418,17 @@ def _training_share(ctx: FillContext, gap: Gap, start: int, length: int) -> floa
     return float(artificial / real) if real else 1.0
 
 
+def _with_samples(
+    ctx: FillContext, positions: np.ndarray, measured: np.ndarray, reference: np.ndarray | None = None
+) -> FillContext:
+    """A context over other samples that keeps ``ctx``'s rigidity: rigidity is a
+    property of the whole trial, and judging it again on changed or cropped samples
+    would differ from what the real gap gets."""
+    other = FillContext(positions, measured, ctx.rate, reference, ctx.parameters)
+    other.__dict__["rigidity"] = ctx.rigidity
+    return other
+
+
 def _with_stand_in(
     cropped: FillContext, trial_gap: Gap, gap: Gap, start: int, values: np.ndarray
 ) -> FillContext:
@@ -432,9 +442,7 @@ def _with_stand_in(
     if first < last:
         positions[first:last, gap.marker] = values[first + lo - gap.start : last + lo - gap.start]
         measured[first:last, gap.marker] = True
-    stood = FillContext(positions, measured, cropped.rate, None, cropped.parameters)
-    stood.__dict__["rigidity"] = cropped.rigidity
-    return stood
+    return _with_samples(cropped, positions, measured)
 
 
 def _validation_plan(ctx: FillContext, gap: Gap) -> tuple[int, list[int]]:
@@ -494,10 +502,7 @@ def _artificial_gap(
     truth = positions[start - lo : start - lo + length, gap.marker].copy()
     positions[start - lo : start - lo + length, gap.marker] = np.nan
     measured[start - lo : start - lo + length, gap.marker] = False
-    cropped = FillContext(positions, measured, ctx.rate, None, ctx.parameters)
-    # Rigidity is a property of the whole trial; judging it on the crop would differ
-    # from what the real gap gets.
-    cropped.__dict__["rigidity"] = ctx.rigidity
+    cropped = _with_samples(ctx, positions, measured)
     trial_gap = Gap(gap.marker, start - lo, start - lo + length, hi - lo)
     return cropped, trial_gap, truth
 

@@ -308,13 +308,20 @@ def test_auto_fills_flicker_by_cubic_and_long_gaps_from_neighbours() -> None:
     assert long_gap["method"] in {"rigid_ls", "rigid_pca", "combined"}
 
 
-def test_auto_leaves_a_gap_unfilled_when_no_method_can_be_trusted() -> None:
-    rng = np.random.default_rng(17)
-    positions, *_ = rigid_cluster(rng, 400, 6)
-    # Skin that slides a few millimetres at random: no method can be exact.
-    positions[:, 1] += np.cumsum(rng.normal(0.0, 5e-4, size=(400, 3)), axis=0)
+def sliding_marker_gap(seed: int, n_frames: int, step_m: float, start: int, stop: int) -> np.ndarray:
+    """A six-marker rigid cluster whose marker 1 slides on the skin (a random walk of
+    ``step_m`` per frame), missing over ``start:stop``."""
+    rng = np.random.default_rng(seed)
+    positions, *_ = rigid_cluster(rng, n_frames, 6)
+    positions[:, 1] += np.cumsum(rng.normal(0.0, step_m, size=(n_frames, 3)), axis=0)
     holed = positions.copy()
-    holed[200:260, 1] = np.nan
+    holed[start:stop, 1] = np.nan
+    return holed
+
+
+def test_auto_leaves_a_gap_unfilled_when_no_method_can_be_trusted() -> None:
+    # Skin that slides a few millimetres at random: no method can be exact.
+    holed = sliding_marker_gap(17, 400, 5e-4, 200, 260)
     filled, origin, report = fill_gaps_with_report(
         holed, rate=RATE_HZ, method="auto", auto_max_expected_error_m=1e-4
     )

@@ -19,7 +19,14 @@ from tasks.gapfill_context import FillContext, merged_parameters
 from tasks.gapfill_gaps import Gap, find_gaps
 from tasks.gapfill_methods import fill_rigid_ls, fill_rigid_ls_many
 from tasks.gapfill_rigid import _cofactors, _svd_rotations, best_rotations
-from tests.test_gapfill import RATE_HZ, assert_contract, punch_gaps, rigid_cluster, two_segment_body
+from tests.test_gapfill import (
+    RATE_HZ,
+    assert_contract,
+    punch_gaps,
+    rigid_cluster,
+    sliding_marker_gap,
+    two_segment_body,
+)
 
 
 def context(holed: np.ndarray, **params) -> FillContext:
@@ -94,12 +101,8 @@ def test_rigid_error_floor_is_zero_for_the_truth_and_bounds_a_wrong_fill() -> No
 
 
 def test_a_gap_no_method_can_be_trusted_with_says_by_how_much() -> None:
-    rng = np.random.default_rng(6)
-    positions, *_ = rigid_cluster(rng, 600, 6)
     # The marker slides on the skin by centimetres: validation sees large errors.
-    positions[:, 1] += np.cumsum(rng.normal(0.0, 3e-3, size=(600, 3)), axis=0)
-    holed = positions.copy()
-    holed[300:420, 1] = np.nan
+    holed = sliding_marker_gap(6, 600, 3e-3, 300, 420)
     filled, origin, report = fill_gaps_with_report(holed, rate=RATE_HZ, method="auto")
     assert_contract(holed, filled, origin)
     entry = next(g for g in report["gaps"] if g["marker"] == 1)

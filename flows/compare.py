@@ -29,7 +29,7 @@ from tasks.gapfill_gaps import find_gaps
 from tasks.gapfill_rigid import choose_triplet, pairwise_rigidity, support_frames, usable_neighbours
 from tasks.ik import predicted_markers, solve_motion
 from tasks.ingest import read_c3d
-from tasks.kinematics import quaternions_to_matrices
+from tasks.kinematics import compose_rotations, quaternions_to_matrices
 from tasks.skeleton import (
     SkeletonCalibration,
     calibrate_skeleton,
@@ -93,15 +93,6 @@ def _stats(values: np.ndarray) -> dict[str, float]:
     return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)), "max": float(v.max())}
 
 
-def _world_rotations(result: MotionResult) -> np.ndarray:
-    local = quaternions_to_matrices(result.local_rotations)
-    world = np.empty_like(local)
-    world[:, 0] = local[:, 0]
-    for j in range(1, result.skeleton.n_joints):
-        world[:, j] = world[:, result.skeleton.parents[j]] @ local[:, j]
-    return world
-
-
 def marker_errors(calibration: SkeletonCalibration, result: MotionResult, capture: Capture) -> np.ndarray:
     """``(F, M)`` metres: predicted minus measured marker distance, NaN where a sample
     is not a measurement.
@@ -112,7 +103,7 @@ def marker_errors(calibration: SkeletonCalibration, result: MotionResult, captur
     refitted = (result.parameters or {}).get("trial_calibration", {}).get("calibration")
     if refitted is not None:
         calibration = SkeletonCalibration.from_dict(refitted)
-    predicted = predicted_markers(calibration, result.world_positions, _world_rotations(result))
+    predicted = predicted_markers(calibration, result.world_positions, compose_rotations(quaternions_to_matrices(result.local_rotations), result.skeleton.parents))
     measured, codes = select_markers(np.asarray(capture.positions), capture.labels,
                                      calibration.marker_labels, np.asarray(capture.origin))
     err = np.linalg.norm(predicted - measured, axis=2)

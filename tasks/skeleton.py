@@ -38,6 +38,7 @@ Everything is metres, lab frame; pure numpy, no I/O.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -768,14 +769,7 @@ def fit_calibration(
         p += np.where(frame_total[:, None] > 0, root_shift, 0.0)[:, None, :]
 
     marker_local = np.where(np.isfinite(calibration.marker_local), local, np.nan)
-    skeleton = Skeleton(
-        joint_names=sk.joint_names,
-        parents=sk.parents,
-        rotation_orders=sk.rotation_orders,
-        offsets=offsets,
-        segment_lengths=np.linalg.norm(offsets, axis=1),
-        markerset=sk.markerset,
-    )
+    skeleton = dataclasses.replace(sk, offsets=offsets, segment_lengths=np.linalg.norm(offsets, axis=1))
     moved = np.linalg.norm(offsets - offsets0, axis=1)
     marker_moved = np.linalg.norm(np.nan_to_num(marker_local - calibration.marker_local), axis=1)
     parameters = dict(calibration.parameters)
@@ -788,18 +782,7 @@ def fit_calibration(
         "offset_change_max_m": float(moved.max()) if len(moved) else 0.0,
         "marker_change_max_m": float(marker_moved.max()) if len(marker_moved) else 0.0,
     }
-    return SkeletonCalibration(
-        skeleton=skeleton,
-        segments=calibration.segments,
-        marker_labels=calibration.marker_labels,
-        marker_joint=calibration.marker_joint,
-        marker_local=marker_local,
-        joint_markers=calibration.joint_markers,
-        centre_adjust=calibration.centre_adjust,
-        markerset_sha256=calibration.markerset_sha256,
-        parameters=parameters,
-        marker_anchor=calibration.marker_anchor,
-    )
+    return dataclasses.replace(calibration, skeleton=skeleton, marker_local=marker_local, parameters=parameters)
 
 
 def _subtrees(parents: np.ndarray) -> list[list[int]]:

@@ -6,19 +6,13 @@ from __future__ import annotations
 import numpy as np
 
 from flows.compare import marker_errors
-from schemas.markerset import load_markerset
-from synthetic.session import SessionOptions, generate_trial
 from tasks.ik import solve_motion
-from tasks.skeleton import calibrate_skeleton
+from tests.generated import calibrated_pair
 from tests.test_validate import make_capture
 
 
 def test_marker_errors_use_the_refitted_calibration():
-    ms = load_markerset("plugin_gait_fullbody")
-    options = SessionOptions(occlusion=False, trial_seconds=3.0, static_seconds=1.0)
-    static = generate_trial(ms, seed=2, index=0, options=options)
-    dynamic = generate_trial(ms, seed=2, index=2, options=options)
-    calibration = calibrate_skeleton(static.markers_measured, static.labels, ms)
+    ms, _, dynamic, calibration = calibrated_pair("plugin_gait_fullbody", seed=2, trial=2, trial_seconds=3.0)
     result = solve_motion(dynamic.markers_measured, dynamic.labels, calibration, rate=dynamic.rate, markerset=ms)
     assert result.parameters["trial_calibration"]["rounds"] > 0
     capture = make_capture(dynamic.markers_measured, list(dynamic.labels), rate=dynamic.rate)

@@ -8,14 +8,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import tasks.ik as ik
-from schemas.markerset import load_markerset
 from synthetic.body import JOINT_NAMES
-from synthetic.session import SessionOptions, generate_trial
 from tasks.kinematics import axis_angle_matrix, hinge_axis, hinged_pair_fit
-from tasks.skeleton import calibrate_skeleton
+from tests.generated import calibrated_pair
 
 # The benchmark's trials (bench/bench_kinematics.py): 12 s, a 2 s static trial.
-BENCH = SessionOptions(occlusion=False, trial_seconds=12.0, static_seconds=2.0)
+BENCH = {"trial_seconds": 12.0, "static_seconds": 2.0}
 
 
 def _hinge_motion(n: int, seed: int = 0):
@@ -70,10 +68,7 @@ def test_hinged_pair_fit_recovers_an_exact_pose():
 
 
 def _hip_p95(seed: int, lowpass_hz: float | None = ik.MARKER_LOWPASS_HZ, **constants: float) -> tuple[float, dict]:
-    ms = load_markerset("dense72")
-    static = generate_trial(ms, seed=seed, index=0, options=BENCH)
-    dynamic = generate_trial(ms, seed=seed, index=3, options=BENCH)
-    calibration = calibrate_skeleton(static.markers_measured, static.labels, ms)
+    _, _, dynamic, calibration = calibrated_pair("dense72", seed=seed, trial=3, **BENCH)
     saved = {k: getattr(ik, k) for k in constants}
     try:
         for k, v in constants.items():
@@ -107,11 +102,7 @@ def test_hip_displacement_p95_within_the_target(seed):
 
 
 def test_a_twisting_knee_keeps_its_free_clusters():
-    ms = load_markerset("dense72")
-    options = SessionOptions(occlusion=False, trial_seconds=6.0, static_seconds=1.0)
-    static = generate_trial(ms, seed=1, index=0, options=options)
-    dynamic = generate_trial(ms, seed=1, index=3, options=options)
-    calibration = calibrate_skeleton(static.markers_measured, static.labels, ms)
+    _, _, dynamic, calibration = calibrated_pair("dense72", seed=1, trial=3)
     markers = dynamic.markers_measured.copy()
     knee = dynamic.pose.joint_positions[:, JOINT_NAMES.index("knee_l")]
     ankle = dynamic.pose.joint_positions[:, JOINT_NAMES.index("ankle_l")]

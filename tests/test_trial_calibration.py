@@ -22,18 +22,14 @@ from tasks.skeleton import (
     subject_measurements,
 )
 from tests.conftest import shared_c3d_dir
+from tests.generated import calibrated_pair
 
 SEED = 1
 TRIAL = 3
 
 
 def _session(name: str):
-    ms = load_markerset(name)
-    options = SessionOptions(occlusion=False, trial_seconds=6.0, static_seconds=1.0)
-    static = generate_trial(ms, seed=SEED, index=0, options=options)
-    dynamic = generate_trial(ms, seed=SEED, index=TRIAL, options=options)
-    calibration = calibrate_skeleton(static.markers_measured, static.labels, ms)
-    return ms, static, dynamic, calibration
+    return calibrated_pair(name, seed=SEED, trial=TRIAL)
 
 
 @pytest.fixture(scope="module")

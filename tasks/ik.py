@@ -322,8 +322,10 @@ def solve_motion(
             positions, labels, calibration, rounds=trial_rounds, max_frames=trial_frames, origin=origin,
             markerset=ms, capsule_pull=capsule_pull, prefer_clusters=prefer_clusters,
         )
-        # The rounds actually run: none when the trial gave nothing to refit from.
-        refit_rounds = int(calibration.parameters.get("trial_fit", {}).get("rounds", 0)) if calibration is not static_calibration else 0
+        # The rounds actually run: none when the trial gave nothing to refit from (the
+        # static calibration comes back as it was).
+        if calibration is not static_calibration:
+            refit_rounds = int(calibration.parameters["trial_fit"]["rounds"])
     sk = calibration.skeleton
     n_joints = sk.n_joints
     index = {n: j for j, n in enumerate(sk.joint_names)}

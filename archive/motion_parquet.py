@@ -359,6 +359,16 @@ def check_schema_version(meta: dict[str, str], path: Path) -> str:
     return version
 
 
+def _read_checked(path: Path) -> tuple[pa.Table, dict[str, str], str]:
+    """One archive file's table, key-value metadata and checked schema version, its
+    footer read once."""
+    parquet = pq.ParquetFile(path)
+    raw = parquet.metadata.metadata or {}
+    meta = {k.decode(): v.decode() for k, v in raw.items()}
+    version = check_schema_version(meta, path)
+    return parquet.read(), meta, version
+
+
 def _name_indices(column: pa.ChunkedArray, names: list[str]) -> np.ndarray:
     lookup = {n: i for i, n in enumerate(names)}
     parts = []
@@ -392,9 +402,7 @@ def _scatter(table: pa.Table, columns: list[str], where: tuple[np.ndarray, np.nd
 def read_markers(path: Path) -> MarkerSamples:
     """``markers.parquet`` (any row order, float32 or 1.0.0's float64) back as
     :class:`~schemas.tables.MarkerSamples`, positions widened to float64."""
-    table = pq.read_table(path)
-    meta = read_file_metadata(path)
-    check_schema_version(meta, path)
+    table, meta, _ = _read_checked(path)
     labels = json.loads(meta["names"])
     n_frames = int(table.column("frame").to_numpy().max()) + 1 if table.num_rows else 0
     where = _grid(table, "point", labels, n_frames)
@@ -411,9 +419,7 @@ def read_markers(path: Path) -> MarkerSamples:
 
 def read_skeleton(path: Path) -> Skeleton:
     """``skeleton.parquet`` back as :class:`~schemas.motion.Skeleton`."""
-    table = pq.read_table(path)
-    meta = read_file_metadata(path)
-    check_schema_version(meta, path)
+    table, meta, _ = _read_checked(path)
     names = [str(s) for s in table.column("joint").to_pylist()]
     parents = np.array([-1 if p is None else names.index(p) for p in table.column("parent").to_pylist()], dtype=np.int64)
     offsets = np.stack([table.column(c).to_numpy() for c in ("offset_x", "offset_y", "offset_z")], axis=1)
@@ -452,18 +458,15 @@ def read_motion(directory: Path) -> MotionResult:
     directory = Path(directory)
     skeleton = read_skeleton(directory / FILE_NAMES["skeleton"])
     joints_path = directory / FILE_NAMES["joints"]
-    joints = pq.read_table(joints_path)
-    meta = read_file_metadata(joints_path)
-    version = check_schema_version(meta, joints_path)
+    joints, meta, version = _read_checked(joints_path)
     names = list(skeleton.joint_names)
     quality_path = directory / FILE_NAMES["quality"]
-    quality_meta = read_file_metadata(quality_path)
-    if check_schema_version(quality_meta, quality_path) != version:
+    quality, quality_meta, quality_version = _read_checked(quality_path)
+    if quality_version != version:
         raise ValueError(
             f"{quality_path}: schema version {quality_meta['schema_version']} differs from "
             f"{joints_path.name}'s {version}: the tables are not from one export"
         )
-    quality = pq.read_table(quality_path)
     n_frames = quality.num_rows
     where = _grid(joints, "joint", names, n_frames)
     shape = (n_frames, len(names))

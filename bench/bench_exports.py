@@ -58,6 +58,12 @@ from tasks.skeleton import calibrate_skeleton  # noqa: E402
 TARGET_SECONDS = 2.0
 
 
+def run_line(command: str) -> str:
+    """The results' first line: the command in backticks, when, and the load it ran under."""
+    return (f"`{command}`, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, load average "
+            f"{os.getloadavg()[0]:.1f} (shared machine: compare ratios, not seconds).")
+
+
 def one_core() -> str:
     pa.set_cpu_count(1)
     pa.set_io_thread_count(1)
@@ -336,10 +342,8 @@ def main() -> None:
     header = [
         "# Export benchmark",
         "",
-        f"`.venv/bin/python bench/bench_exports.py --repeat {args.repeat} --seconds {args.seconds:g}"
-        + (f" --corpus {args.corpus}" if args.corpus else "") + "`, "
-        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, load average "
-        f"{os.getloadavg()[0]:.1f} (shared machine: compare ratios, not seconds).",
+        run_line(f".venv/bin/python bench/bench_exports.py --repeat {args.repeat} --seconds {args.seconds:g}"
+                 + (f" --corpus {args.corpus}" if args.corpus else "")),
         "",
     ]
     ratio = {name: sum(per_table.values()) / c3d_bytes for name, per_table, _ in study}

@@ -42,7 +42,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from bench_exports import one_core  # noqa: E402
+from bench_exports import one_core, run_line  # noqa: E402
 
 from archive import qc  # noqa: E402
 from schemas.markerset import load_markerset  # noqa: E402
@@ -140,10 +140,8 @@ def main() -> None:
     lines = [
         "# QC page benchmark",
         "",
-        f"`.venv/bin/python bench/bench_qc.py --repeat {args.repeat} --seconds {args.seconds:g}"
-        + (f" --against {args.against}" if args.against else "") + "`, "
-        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, load average {os.getloadavg()[0]:.1f} "
-        "(shared machine: compare ratios, not seconds).",
+        run_line(f".venv/bin/python bench/bench_qc.py --repeat {args.repeat} --seconds {args.seconds:g}"
+                 + (f" --against {args.against}" if args.against else "")),
         "",
         f"Capture: {len(q.labels)} markers, {q.motion.skeleton.n_joints} joints, {n_frames} frames at "
         f"{q.rate:g} Hz; {pinning}; medians of {args.repeat} interleaved rounds.",

@@ -38,6 +38,8 @@ from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
+from matplotlib.transforms import ScaledTranslation
+from PIL import Image
 
 from archive.carriers import load_capture
 from archive.motion_parquet import read_motion_archive
@@ -97,12 +99,38 @@ def _label(text: Any) -> str:
     return str(text).replace("\x00", "").replace("$", r"\$")
 
 
-def _png(fig: Figure) -> str:
-    FigureCanvasAgg(fig)
+def _pixels(fig: Figure) -> np.ndarray:
+    """The figure drawn at :data:`DPI`, ``(H, W, 3)`` uint8 (a copy: the canvas buffer
+    is reused by the next draw)."""
+    fig.set_dpi(DPI)
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    return np.array(np.asarray(canvas.buffer_rgba())[..., :3])
+
+
+def _encode_png(pixels: np.ndarray) -> str:
     buffer = io.BytesIO()
-    # PNG's default zlib level stays: level 1 would save 0.02 s a page for 10 % larger images.
-    fig.savefig(buffer, format="png", dpi=DPI)
+    # RGB rather than matplotlib's RGBA: the figures are opaque, and the alpha channel
+    # is a quarter of the bytes to compress. PNG's default zlib level stays: level 1
+    # would save 0.02 s a page for 10 % larger images.
+    Image.fromarray(pixels).save(buffer, format="png")
     return base64.b64encode(buffer.getvalue()).decode("ascii")
+
+
+def _png(fig: Figure) -> str:
+    return _encode_png(_pixels(fig))
+
+
+def _stacked_png(fig: Figure, draw_row: Callable[[int], None], n_rows: int) -> str:
+    """One image of ``n_rows`` panel rows, each drawn by ``draw_row(row)`` into the same
+    figure and stacked top to bottom. A row's axes are built once and their tick
+    objects reused by every row: building and ticking axes is most of a plot's cost,
+    and a grid of rows x columns axes would build each one anew."""
+    rows = []
+    for row in range(n_rows):
+        draw_row(row)
+        rows.append(_pixels(fig))
+    return _encode_png(np.concatenate(rows, axis=0))
 
 
 def _margins(fig: Figure, left: float, right: float, top: float, bottom: float,
@@ -115,6 +143,15 @@ def _margins(fig: Figure, left: float, right: float, top: float, bottom: float,
     axes_w = max(width - left - right - wspace * (cols - 1), 0.1) / cols
     fig.subplots_adjust(left=left / width, right=1 - right / width, top=1 - top / height,
                         bottom=bottom / height, hspace=hspace / axes_h, wspace=wspace / axes_w)
+
+
+def _place_axis_labels(ax: Any, *, below: float = 0.32, left: float = 0.5) -> None:
+    """The x label ``below`` inches under the axes, the y label ``left`` inches left of
+    them. Placed automatically, matplotlib measures every tick label of the axes (and of
+    the axes sharing it) at each draw to clear them: half the cost of drawing a panel."""
+    inches = ax.figure.dpi_scale_trans
+    ax.xaxis.set_label_coords(0.5, 0, transform=ax.transAxes + ScaledTranslation(0, -below, inches))
+    ax.yaxis.set_label_coords(0, 0.5, transform=ax.transAxes + ScaledTranslation(-left, 0, inches))
 
 
 def _grid_shape(fig: Figure) -> tuple[int, int]:
@@ -164,6 +201,7 @@ def gap_map(q: QCInputs) -> Plot:
     duration = n_frames / q.rate
     ax.imshow(rgb, aspect="auto", interpolation="nearest", extent=(0, duration, n_points - 0.5, -0.5))
     ax.set_xlabel("time (s)")
+    _place_axis_labels(ax)
     ax.set_yticks(range(n_points))
     ax.set_yticklabels(names, fontsize=label_size)
     present = set(np.unique(origin).tolist())
@@ -200,35 +238,53 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
         raise Unavailable("gap filling filled no samples (no gaps, or none fillable)")
     measured_pos = q.positions if q.positions is not None else np.where(
         (q.filled_origin == ORIGIN_MEASURED)[..., None], q.filled, np.nan)
-    n_frames = q.filled.shape[0]
-    t = _times(n_frames, q.rate)
-    fig = Figure(figsize=(11, 2.4 * len(gaps)))
-    axes = fig.subplots(len(gaps), 3, squeeze=False)
-    _margins(fig, left=0.75, right=0.15, top=0.35, bottom=0.55, hspace=0.65, wspace=0.7)
-    for row, (marker, start, stop) in enumerate(gaps):
-        pad = max(stop - start, int(0.5 * q.rate))
-        lo, hi = max(0, start - pad), min(n_frames, stop + pad)
-        codes = q.filled_origin[lo:hi, marker]
-        methods = sorted(set(codes[(codes != ORIGIN_MEASURED) & (codes != ORIGIN_MISSING)].tolist()))
-        for k, axis in enumerate("xyz"):
-            ax = axes[row, k]
-            measured = measured_pos[lo:hi, marker, k] * 1000
-            ax.plot(t[lo:hi], measured, color="black", lw=1.2, label="measured")
-            for code in methods:
-                values = np.where(codes == code, q.filled[lo:hi, marker, k] * 1000, np.nan)
-                ax.plot(t[lo:hi], values, color=ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR), lw=1.6,
-                        ls="--", label=f"filled: {ORIGIN_NAMES.get(code, code)}")
-            ax.axvspan(t[start], t[stop - 1], color="#f3e5ab", alpha=0.5, lw=0)
-            ax.set_ylabel(f"{axis} (mm)")
-            ax.locator_params(nbins=5)
-            if row == len(gaps) - 1:
-                ax.set_xlabel("time (s)")
-        axes[row, 0].set_title(f"{_label(q.labels[marker])}: gap of {(stop - start) / q.rate:.2f} s "
-                               f"at {t[start]:.2f} s", loc="left", fontsize=9, y=TITLE_Y)
-        axes[row, 2].legend(fontsize=7, loc="upper right")
+    t = _times(q.filled.shape[0], q.rate)
+    # One row of three axes per gap, drawn in turn (see _stacked_png); each row keeps
+    # its own time axis label, as each row has its own time window.
+    fig = Figure(figsize=(11, 2.4))
+    axes = fig.subplots(1, 3)
+    _margins(fig, left=0.85, right=0.15, top=0.35, bottom=0.55, wspace=0.85)
+    for ax, axis in zip(axes, "xyz", strict=True):
+        ax.set_ylabel(f"{axis} (mm)")
+        ax.set_xlabel("time (s)")
+        ax.locator_params(nbins=5)
+        _place_axis_labels(ax, left=0.66)
+
+    def draw_row(row: int) -> None:
+        for ax in axes:
+            for artist in [*ax.lines, *ax.patches]:
+                artist.remove()
+        _gap_row(axes, q, measured_pos, t, gaps[row])
+        for ax in axes:
+            ax.relim()
+            ax.autoscale_view()
+
     caption = ", ".join(f"{q.labels[m]} ({(b - a) / q.rate:.2f} s)" for m, a, b in gaps)
-    return Plot(_png(fig), f"Filled against measured trajectories around the {len(gaps)} longest gaps",
+    return Plot(_stacked_png(fig, draw_row, len(gaps)),
+                f"Filled against measured trajectories around the {len(gaps)} longest gaps",
                 f"Longest filled gaps: {caption}. Shaded: the gap; black: measured; dashed: filled.")
+
+
+def _gap_row(axes: Sequence[Any], q: QCInputs, measured_pos: np.ndarray, t: np.ndarray,
+             gap: tuple[int, int, int]) -> None:
+    """x, y, z of one gap's marker over a window around the gap: measured, and filled
+    per method."""
+    assert q.filled is not None and q.filled_origin is not None
+    marker, start, stop = gap
+    pad = max(stop - start, int(0.5 * q.rate))
+    lo, hi = max(0, start - pad), min(len(t), stop + pad)
+    codes = q.filled_origin[lo:hi, marker]
+    methods = sorted(set(codes[(codes != ORIGIN_MEASURED) & (codes != ORIGIN_MISSING)].tolist()))
+    for k, ax in enumerate(axes):
+        ax.plot(t[lo:hi], measured_pos[lo:hi, marker, k] * 1000, color="black", lw=1.2, label="measured")
+        for code in methods:
+            values = np.where(codes == code, q.filled[lo:hi, marker, k] * 1000, np.nan)
+            ax.plot(t[lo:hi], values, color=ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR), lw=1.6,
+                    ls="--", label=f"filled: {ORIGIN_NAMES.get(code, code)}")
+        ax.axvspan(t[start], t[stop - 1], color="#f3e5ab", alpha=0.5, lw=0)
+    axes[0].set_title(f"{_label(q.labels[marker])}: gap of {(stop - start) / q.rate:.2f} s "
+                      f"at {t[start]:.2f} s", loc="left", fontsize=9, y=TITLE_Y)
+    axes[2].legend(fontsize=7, loc="upper right")
 
 
 def _motion(q: QCInputs) -> MotionResult:
@@ -267,6 +323,8 @@ def bone_lengths(q: QCInputs) -> Plot:
     ax_rms.plot(t, m.marker_rms * 1000, color="#1f77b4", lw=1)
     ax_rms.set_ylabel("marker RMS (mm)")
     ax_rms.set_xlabel("time (s)")
+    for ax in (ax_bones, ax_worst, ax_rms):
+        _place_axis_labels(ax, left=0.5)
     finite = m.bone_length_deviation[np.isfinite(m.bone_length_deviation)]
     worst = float(finite.max()) * 1000 if finite.size else float("nan")
     rms = m.marker_rms[np.isfinite(m.marker_rms)]
@@ -295,6 +353,8 @@ def hip_displacement(q: QCInputs) -> Plot:
     ax_hip.legend(fontsize=8, loc="upper right")
     ax_sh.set_ylabel("shoulder (mm)")
     ax_sh.set_xlabel("time (s)")
+    for ax in (ax_hip, ax_sh):
+        _place_axis_labels(ax, left=0.45)
     peak = np.nanmax(m.hip_displacement, axis=0) * 1000 if np.isfinite(m.hip_displacement).any() else [np.nan] * 2
     return Plot(_png(fig), "Hip displacement over time",
                 f"Peak hip displacement: left {peak[0]:.1f} mm, right {peak[1]:.1f} mm.")
@@ -307,40 +367,64 @@ def main_joints(names: Sequence[str]) -> list[str]:
     return found or list(names[1:9])
 
 
+ANGLE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c")  # e1, e2, e3
+
+
 def joint_angles(q: QCInputs) -> Plot:
-    """Euler angles (degrees, declared order) of the main joints over time."""
+    """Euler angles (degrees, declared order) of the main joints over time, two joints
+    a row; one legend above the rows, the time axis under the last."""
     m = _motion(q)
     sk = m.skeleton
     joints = main_joints(sk.joint_names)
     if not joints:
         raise Unavailable("the skeleton has no joint besides the root")
-    cols = 2
-    rows = (len(joints) + cols - 1) // cols
-    fig = Figure(figsize=(11, 2.2 * rows + 0.4))
-    axes = fig.subplots(rows, cols, squeeze=False, sharex=True)
-    _margins(fig, left=0.7, right=0.15, top=0.75, bottom=0.55, hspace=0.4, wspace=0.55)
-    t = m.times
-    colours = ("#1f77b4", "#ff7f0e", "#2ca02c")
-    for ax, name in zip(axes.flat, joints, strict=False):
-        j = sk.index(name)
-        order = sk.rotation_orders[j]
-        for k in range(3):
-            ax.plot(t, m.euler_deg[:, j, k], lw=1, color=colours[k])
-        # The axis of each angle in the title, one legend for the figure: the same
-        # content as a legend per panel at a fraction of the text to lay out.
-        ax.set_title(f"{_label(name)} ({order}): e1 {order[0]}, e2 {order[1]}, e3 {order[2]}", fontsize=9,
-                     loc="left", y=TITLE_Y)
+    pairs = [joints[i:i + 2] for i in range(0, len(joints), 2)]
+    fig = Figure(figsize=(11, 2.0))
+    axes = fig.subplots(1, 2)
+    for ax in axes:
+        for colour in ANGLE_COLOURS:
+            ax.plot(m.times, np.zeros_like(m.times), lw=1, color=colour)
         ax.set_ylabel("deg")
         ax.locator_params(axis="y", nbins=4)
-    for ax in axes.flat[len(joints):]:
-        ax.set_visible(False)
-    for ax in axes[-1]:
-        ax.set_xlabel("time (s)")
-    fig.legend(handles=[Line2D([], [], color=c, lw=1.5, label=f"e{k + 1}: {('first', 'second', 'third')[k]} axis "
-                               "of the joint's order") for k, c in enumerate(colours)],
-               loc="upper center", ncols=3, fontsize=8, frameon=False)
-    return Plot(_png(fig), f"Joint angles of {len(joints)} joints",
+        _place_axis_labels(ax, left=0.5)
+    legend = fig.legend(handles=[Line2D([], [], color=c, lw=1.5, label=f"e{k + 1}: {('first', 'second', 'third')[k]} "
+                                        "axis of the joint's order") for k, c in enumerate(ANGLE_COLOURS)],
+                        loc="upper center", ncols=3, fontsize=8, frameon=False)
+
+    def draw_row(row: int) -> None:
+        first, last = row == 0, row == len(pairs) - 1
+        # The legend heads the first row; the time axis is labelled under the last.
+        legend.set_visible(first)
+        top, bottom = 0.3 + 0.45 * first, 0.1 + 0.45 * last
+        fig.set_size_inches(11, top + JOINT_PANEL_HEIGHT + bottom)
+        _margins(fig, left=0.7, right=0.15, top=top, bottom=bottom, wspace=0.65)
+        for ax, name in zip(axes, [*pairs[row], None], strict=False):
+            _angle_panel(ax, m, name, last)
+
+    return Plot(_stacked_png(fig, draw_row, len(pairs)), f"Joint angles of {len(joints)} joints",
                 "Euler angles relative to the parent segment, in each joint's declared order: " + ", ".join(joints))
+
+
+JOINT_PANEL_HEIGHT = 1.7  # inches, the axes of one joint
+
+
+def _angle_panel(ax: Any, m: MotionResult, name: str | None, last: bool) -> None:
+    """The three angles of joint ``name`` in ``ax`` (hidden when ``name`` is None)."""
+    ax.set_visible(name is not None)
+    if name is None:
+        return
+    j = m.skeleton.index(name)
+    order = m.skeleton.rotation_orders[j]
+    for line, k in zip(ax.lines, range(3), strict=True):
+        line.set_ydata(m.euler_deg[:, j, k])
+    ax.relim()
+    ax.autoscale_view()
+    # The axis of each angle in the title, one legend for the figure: the same content
+    # as a legend per panel at a fraction of the text to lay out.
+    ax.set_title(f"{_label(name)} ({order}): e1 {order[0]}, e2 {order[1]}, e3 {order[2]}", fontsize=9,
+                 loc="left", y=TITLE_Y)
+    ax.tick_params(axis="x", labelbottom=last)
+    ax.set_xlabel("time (s)" if last else "")
 
 
 def pose_frames(motion: MotionResult, n: int) -> list[int]:

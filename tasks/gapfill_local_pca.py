@@ -48,16 +48,23 @@ def local_pca_fill(
         (frames >= gap.start - 1) & (frames <= gap.stop)
     )
     frames = frames[keep]
-    window = positions[frames][:, columns]
-    window_measured = measured[frames][:, columns]
+    window = positions[frames[:, None], columns]
+    window_measured = measured[frames[:, None], columns]
     cluster = np.arange(1, 1 + neighbours.size)
     cluster_seen = window_measured[:, cluster].all(axis=1)
     first = int(np.searchsorted(frames, gap.start))
-    template = window[first - 1, cluster]
-    rotations, origins = kabsch_frames(np.nan_to_num(window[:, cluster]), weights, template)
-    # local[n, p, :] = R[n].T @ (x[n, p] - o[n]), as one batched product
-    local = np.einsum("npi,nij->npj", window - origins[:, None, :], rotations)
     local_measured = window_measured & cluster_seen[:, None]
+    # The PCA reads local coordinates only where the marker is measured (its training
+    # frames) and in the gap with its edge frames; the other frames keep their mask,
+    # which chooses the predictors, but need no rigid fit. The cluster is measured in
+    # every used frame (the neighbours span the gap and its edges).
+    used = local_measured[:, 0].copy()
+    used[first - 1 : first + gap.length + 1] = True
+    template = window[first - 1, cluster]
+    rotations, origins = kabsch_frames(window[used][:, cluster], weights, template)
+    local = np.full(window.shape, np.nan)
+    # local[n, p, :] = R[n].T @ (x[n, p] - o[n]), as one batched product
+    local[used] = np.einsum("npi,nij->npj", window[used] - origins[:, None, :], rotations)
     local[~local_measured] = np.nan
     local_gap = Gap(0, first, first + gap.length, frames.size)
     estimate = pca_fill(
@@ -68,7 +75,9 @@ def local_pca_fill(
     )
     if estimate is None:
         return None
-    inside = slice(first, first + gap.length)
+    # The gap's rows among the fitted ones: every used row before it, then the gap.
+    before = int(np.count_nonzero(used[:first]))
+    inside = slice(before, before + gap.length)
     return to_lab(rotations[inside], origins[inside], estimate)
 
 

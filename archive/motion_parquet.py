@@ -31,18 +31,14 @@ from schemas.capture import Capture
 from schemas.conventions import LENGTH_UNIT, QUATERNION_ORDER, TIME_UNIT
 from schemas.motion import MotionResult, Skeleton
 from schemas.tables import (
-    DECIMAL_PRECISION,
-    DECIMAL_SCALE,
     GRIDDED_TABLES,
     JOINTS,
     MARKERS,
     QUALITY,
     READABLE_SCHEMA_VERSIONS,
     RESOLUTION,
-    RESOLUTION_2_0_0,
     SCHEMA_VERSION,
     SKELETON,
-    WIDE_DECIMAL_PRECISION,
     MarkerSamples,
 )
 
@@ -56,8 +52,8 @@ COMPRESSION = "zstd"
 # Level 6: 15 saves 4 % more for 5 times the time, 19 5 % for 14 times (bench/results_exports.md).
 COMPRESSION_LEVEL = 6
 _DICTIONARY_COLUMNS = ["point", "joint", "parent", "rotation_order"]
-# Per-frame solver arrays that ``tasks.ik.solve_motion`` documents in metres: they are
-# position decimals like the contract's quality columns; other arrays, of units not
+# Per-frame solver arrays that ``tasks.ik.solve_motion`` documents in metres: they go on
+# the position grid like the contract's quality columns; other arrays, of units not
 # known here, keep the nearest float32.
 METRE_PARAMETERS = frozenset({"hip_displacement_vectors", "shoulder_displacement_vectors", "hip_reach_residual"})
 
@@ -130,73 +126,9 @@ def on_grid(values: np.ndarray, step: float) -> np.ndarray:
     return np.where(np.abs(values) < 2.0**24 * step, gridded, values).astype(np.float32)
 
 
-# The largest unscaled decimal written: beyond 2**53 a float64 no longer holds every
-# integer, so the half-step bound would not hold.
-_MAX_UNSCALED = 2.0**53
-
-
-def decimal_array(values: np.ndarray, scale: int) -> pa.Array:
-    """``values`` (any shape, flattened; float64 in the stored unit) as a Parquet-ready
-    DECIMAL array of ``scale`` places: the unscaled integer is ``round(value * 10**scale)``,
-    NaN becomes null. Precision 9 (stored as INT32) when every value fits, else 18 (INT64).
-
-    Errs by at most half of ``10**-scale`` (plus 1e-16 relative from the product); a
-    ValueError for infinities or values too large for exact integers (``2**53`` units).
-    """
-    values = np.asarray(values, dtype=np.float64).reshape(-1)
-    missing = np.isnan(values)
-    units = np.round(np.where(missing, 0.0, values) * 10.0**scale)
-    largest = float(np.abs(units).max(initial=0.0))
-    if not largest < _MAX_UNSCALED:
-        raise ValueError(f"values up to {largest * 10.0**-scale:g} do not fit a decimal of {scale} places")
-    precision = DECIMAL_PRECISION if largest < 10.0**DECIMAL_PRECISION else WIDE_DECIMAL_PRECISION
-    ints = units.astype(np.int64)
-    # Arrow's decimal128 is 16 bytes little-endian two's complement: the integer, then its sign.
-    raw = np.stack([ints, ints >> 63], axis=1)
-    validity = pa.py_buffer(np.packbits(~missing, bitorder="little")) if missing.any() else None
-    return pa.Array.from_buffers(
-        pa.decimal128(precision, scale), len(ints), [validity, pa.py_buffer(raw)], null_count=int(missing.sum())
-    )
-
-
-def on_decimal(values: np.ndarray, scale: int) -> np.ndarray:
-    """float64 ``values`` as :func:`decimal_array` stores them and the reader gives them
-    back: ``round(value * 10**scale) / 10**scale`` (the float64 nearest the decimal); NaN stays NaN."""
-    return np.round(np.asarray(values, dtype=np.float64) * 10.0**scale) / 10.0**scale
-
-
-def decimal_values(column: pa.ChunkedArray | pa.Array) -> np.ndarray:
-    """A DECIMAL column as float64, the nearest float64 to each decimal (its unscaled
-    integer divided by ``10**scale``, as :func:`on_decimal`), null as NaN. Exact for
-    unscaled integers below ``2**63``, which the writer never exceeds."""
-    chunks = column.chunks if isinstance(column, pa.ChunkedArray) else [column]
-    parts = [np.zeros(0)]
-    for chunk in chunks:
-        width = chunk.type.byte_width
-        # The low 64 bits of a 128-bit decimal hold every integer the writer stores.
-        words = np.frombuffer(chunk.buffers()[1], dtype=np.int32 if width == 4 else np.int64)
-        units = words.reshape(-1, max(1, width // 8))[chunk.offset: chunk.offset + len(chunk), 0]
-        values = units / 10.0**chunk.type.scale
-        if chunk.null_count:
-            values[chunk.is_null().to_numpy(zero_copy_only=False)] = np.nan
-        parts.append(values)
-    return np.concatenate(parts)
-
-
-def column_values(table: pa.Table, name: str) -> np.ndarray:
-    """One column as numpy: decimals as float64 (:func:`decimal_values`), others as stored."""
-    column = table.column(name)
-    return decimal_values(column) if pa.types.is_decimal(column.type) else column.to_numpy()
-
-
-def _json(value: Any) -> str:
-    """Strict JSON without the spaces after separators (metadata lives in every footer)."""
-    return json.dumps(value, sort_keys=True, allow_nan=False, separators=(",", ":"))
-
-
 def _metadata(table: str, rate: float, first_frame: int, provenance: dict[str, Any], **extra: str) -> dict[str, str]:
     meta = {
-        "provenance": _json(provenance),
+        "provenance": json.dumps(provenance, sort_keys=True, allow_nan=False),
         "schema_version": SCHEMA_VERSION,
         "table": table,
         "rate": repr(float(rate)),
@@ -207,7 +139,7 @@ def _metadata(table: str, rate: float, first_frame: int, provenance: dict[str, A
         "quaternion_order": QUATERNION_ORDER,
     }
     if table in GRIDDED_TABLES:
-        meta["resolution"] = _json(RESOLUTION)
+        meta["resolution"] = json.dumps(RESOLUTION, sort_keys=True)
     meta.update(extra)
     return meta
 
@@ -227,38 +159,32 @@ def markers_table(markers: MarkerSamples, provenance: dict[str, Any]) -> pa.Tabl
         _name_major(markers.residuals)[:, 0].astype(np.float32),
         _name_major(markers.origin)[:, 0],
     ]
-    meta = _metadata("markers", markers.rate, markers.first_frame, provenance, names=_json(list(markers.labels)))
+    meta = _metadata("markers", markers.rate, markers.first_frame, provenance, names=json.dumps(list(markers.labels)))
     return pa.Table.from_arrays(columns, schema=MARKERS.with_metadata(meta))
 
 
-def _decimals(values: np.ndarray, kind: str) -> list[pa.Array]:
-    """``(rows, K)`` float64 as K decimal columns of ``DECIMAL_SCALE[kind]`` places."""
-    return [decimal_array(values[:, k], DECIMAL_SCALE[kind]) for k in range(values.shape[1])]
-
-
 def joints_table(motion: MotionResult, provenance: dict[str, Any]) -> pa.Table:
-    """One row per (frame, joint), joint-major, values decimals of ``DECIMAL_SCALE`` places.
+    """One row per (frame, joint), joint-major, values on the ``RESOLUTION`` grids.
 
     ``tx, ty, tz`` are ``local_translations`` as given (the root's, ignored by FK,
     included); ``root_translation`` is the root's ``x, y, z`` (the FK contract).
     """
     f, j = motion.n_frames, motion.skeleton.n_joints
     frame, time = _frame_time(f, j, motion.rate)
-    columns = [pa.array(frame), pa.array(time), _names(motion.skeleton.joint_names, f)]
-    columns += _decimals(_name_major(motion.world_positions), "position_m")
-    columns += _decimals(_name_major(motion.local_rotations), "quaternion")
-    columns += _decimals(_name_major(motion.euler_deg), "euler_deg")
-    columns += _decimals(_name_major(motion.local_translations), "position_m")
-    columns += [pa.array(_name_major(motion.euler_singular)[:, 0].astype(bool)),
-                pa.array(_name_major(motion.joint_origin)[:, 0])]
+    xyz = on_grid(_name_major(motion.world_positions), RESOLUTION["position_m"])
+    quat = on_grid(_name_major(motion.local_rotations), RESOLUTION["quaternion"])
+    euler = on_grid(_name_major(motion.euler_deg), RESOLUTION["euler_deg"])
+    local = on_grid(_name_major(motion.local_translations), RESOLUTION["position_m"])
+    columns = [frame, time, _names(motion.skeleton.joint_names, f)]
+    columns += [xyz[:, k] for k in range(3)] + [quat[:, k] for k in range(4)]
+    columns += [euler[:, k] for k in range(3)] + [local[:, k] for k in range(3)]
+    columns += [_name_major(motion.euler_singular)[:, 0].astype(bool), _name_major(motion.joint_origin)[:, 0]]
     meta = _metadata(
         "joints", motion.rate, motion.first_frame, provenance,
-        names=_json(list(motion.skeleton.joint_names)),
-        motion_parameters=_json(jsonable(other_parameters(motion))),
+        names=json.dumps(list(motion.skeleton.joint_names)),
+        motion_parameters=json.dumps(jsonable(other_parameters(motion)), sort_keys=True, allow_nan=False),
     )
-    # The schema of JOINTS, but a column written at the wide precision says so.
-    fields = [pa.field(name, array.type) for name, array in zip(JOINTS.names, columns, strict=True)]
-    return pa.Table.from_arrays(columns, schema=pa.schema(fields, metadata=meta))
+    return pa.Table.from_arrays(columns, schema=JOINTS.with_metadata(meta))
 
 
 def skeleton_table(skeleton: Skeleton, provenance: dict[str, Any], rate: float, first_frame: int) -> pa.Table:
@@ -317,34 +243,34 @@ def _parameter_columns(name: str, shape: tuple[int, ...]) -> list[str]:
 def quality_table(motion: MotionResult, provenance: dict[str, Any]) -> pa.Table:
     """One row per frame: how well the solved skeleton fits the markers.
 
-    The contract's columns are metres, position decimals. Per-frame arrays among the
+    The contract's columns are metres on the position grid. Per-frame arrays among the
     motion's parameters (for example the hip displacement vectors, ``(F, 2, 3)``)
-    follow, one column per element, named ``name[i,k]``: position decimals when
-    :data:`METRE_PARAMETERS` says they are metres, other floats the nearest float32,
-    integers and flags as they are; metadata ``per_frame_parameters`` gives their shapes
-    and original dtypes.
+    follow, one column per element, named ``name[i,k]``, floats as float32 (on the
+    position grid when :data:`METRE_PARAMETERS` says they are metres, else the nearest
+    float32); metadata ``per_frame_parameters`` gives their shapes and original dtypes.
     """
     frame, time = _frame_time(motion.n_frames, 1, motion.rate)
     hip, shoulder = motion.hip_displacement, motion.shoulder_displacement
-    contract = np.stack(
-        [motion.marker_rms, motion.bone_length_deviation, hip[:, 0], hip[:, 1], shoulder[:, 0], shoulder[:, 1]], axis=1
-    )
-    columns = [pa.array(frame), pa.array(time), *_decimals(contract, "position_m")]
-    names = list(QUALITY.names)
+    step = RESOLUTION["position_m"]
+    columns = [frame, time] + [
+        on_grid(c, step)
+        for c in (motion.marker_rms, motion.bone_length_deviation, hip[:, 0], hip[:, 1], shoulder[:, 0], shoulder[:, 1])
+    ]
+    fields = list(QUALITY)
     layout = {}
     for name, values in per_frame_parameters(motion).items():
         flat = values.reshape(motion.n_frames, int(np.prod(values.shape[1:], dtype=np.int64)))
-        element_names = _parameter_columns(name, values.shape[1:])
-        layout[name] = {"shape": list(values.shape[1:]), "dtype": values.dtype.str, "columns": element_names}
-        if np.issubdtype(flat.dtype, np.floating) and name in METRE_PARAMETERS:
-            columns += _decimals(flat, "position_m")
-        else:
-            flat = flat.astype(np.float32) if np.issubdtype(flat.dtype, np.floating) else flat
-            columns += [pa.array(np.ascontiguousarray(flat[:, k])) for k in range(flat.shape[1])]
-        names += element_names
-    meta = _metadata("quality", motion.rate, motion.first_frame, provenance, per_frame_parameters=_json(layout))
-    schema = pa.schema([pa.field(n, c.type) for n, c in zip(names, columns, strict=True)], metadata=meta)
-    return pa.Table.from_arrays(columns, schema=schema)
+        if np.issubdtype(flat.dtype, np.floating):
+            flat = on_grid(flat, step) if name in METRE_PARAMETERS else flat.astype(np.float32)
+        names = _parameter_columns(name, values.shape[1:])
+        layout[name] = {"shape": list(values.shape[1:]), "dtype": values.dtype.str, "columns": names}
+        for k, column in enumerate(names):
+            array = pa.array(np.ascontiguousarray(flat[:, k]))
+            columns.append(array)
+            fields.append(pa.field(column, array.type))
+    meta = _metadata("quality", motion.rate, motion.first_frame, provenance, per_frame_parameters=json.dumps(layout))
+    schema = pa.schema(fields, metadata=meta)
+    return pa.Table.from_arrays([c if isinstance(c, pa.Array) else np.asarray(c) for c in columns], schema=schema)
 
 
 # -- files --------------------------------------------------------------------------
@@ -355,18 +281,17 @@ def write_parquet(
     compression_level: int = COMPRESSION_LEVEL,
     byte_stream_split: bool = True,
     decimal_encoding: str | None = "DELTA_BINARY_PACKED",
-    store_schema: bool = False,
+    store_schema: bool = True,
 ) -> None:
     """Write ``table`` to ``sink`` (a path or a writable binary file) as the archive does:
-    zstd, dictionary names, byte-stream-split floats, decimals as INT32 (INT64 at
-    precision 18) delta-coded like ``frame``, no serialised Arrow schema, and the
+    zstd, dictionary names, byte-stream-split floats, delta-coded ``frame``, and the
     schema's metadata as the file's key-value metadata. The keywords exist to measure
-    the alternatives (``bench/bench_exports.py``; ``decimal_encoding`` None: the
-    writer's default, dictionary falling back to plain)."""
+    the alternatives (``bench/bench_exports.py``): decimal columns, which the archive
+    does not write, go as INT32/INT64 in ``decimal_encoding`` (None: the writer's
+    default); ``store_schema`` False leaves out the serialised Arrow schema."""
     names = set(table.column_names)
     # Byte-stream-split puts each float's exponent bytes side by side, where the smooth
-    # series of a point or joint repeat them; frame counts up and a decimal series moves
-    # by small steps from row to row, which deltas code in few bits.
+    # series of a point or joint repeat them; frame counts up, which deltas code in bits.
     encodings = {
         f.name: "BYTE_STREAM_SPLIT" for f in table.schema if byte_stream_split and pa.types.is_floating(f.type)
     }
@@ -388,9 +313,6 @@ def write_parquet(
         column_encoding=encodings,
         write_statistics=True,
         store_decimal_as_integer=True,
-        # Every Parquet type here maps back to its Arrow type but the dictionary strings,
-        # which the reader asks for (``read_dictionary``): the base64 schema blob
-        # (0.7-2.1 kB a file) would only repeat the footer's own schema.
         store_schema=store_schema,
     ) as writer:
         writer.write_table(table)
@@ -450,16 +372,13 @@ def check_schema_version(meta: dict[str, str], path: Path) -> str:
 
 
 def _read_checked(path: Path) -> tuple[pa.Table, dict[str, str], str]:
-    """One archive file's table (names as dictionary strings), key-value metadata and
-    checked schema version, its footer read once."""
-    footer = pq.read_metadata(path)
-    raw = footer.metadata or {}
+    """One archive file's table, key-value metadata and checked schema version, its
+    footer read once."""
+    parquet = pq.ParquetFile(path)
+    raw = parquet.metadata.metadata or {}
     meta = {k.decode(): v.decode() for k, v in raw.items()}
     version = check_schema_version(meta, path)
-    # From 3.0.0 the files hold no Arrow schema, which told pyarrow the names were
-    # dictionaries: ask for them (the Parquet columns are dictionary-encoded anyway).
-    names = [c for c in _DICTIONARY_COLUMNS if c in footer.schema.names]
-    return pq.ParquetFile(path, metadata=footer, read_dictionary=names).read(), meta, version
+    return parquet.read(), meta, version
 
 
 def _name_indices(column: pa.ChunkedArray, names: list[str]) -> np.ndarray:
@@ -488,7 +407,7 @@ def _grid(table: pa.Table, name_column: str, names: list[str], n_frames: int) ->
 def _scatter(table: pa.Table, columns: list[str], where: tuple[np.ndarray, np.ndarray], shape: tuple[int, int], dtype: Any) -> np.ndarray:
     out = np.empty((*shape, len(columns)), dtype=dtype)
     for k, c in enumerate(columns):
-        out[where[0], where[1], k] = column_values(table, c)
+        out[where[0], where[1], k] = table.column(c).to_numpy()
     return out
 
 
@@ -526,24 +445,16 @@ def read_skeleton(path: Path) -> Skeleton:
     )
 
 
-def stored_positions(values: np.ndarray, major: int) -> np.ndarray:
-    """float64 metres as the writer of schema ``major`` (2 or 3) stored them and the
-    reader gives them back: 2.x the float32 on the 2**-20 m grid, 3.x the 6-place decimal."""
-    if major == 2:
-        return on_grid(values, RESOLUTION_2_0_0["position_m"]).astype(np.float64)
-    return on_decimal(values, DECIMAL_SCALE["position_m"])
-
-
-def rest_offsets_restored(local_translations: np.ndarray, offsets: np.ndarray, major: int = 3) -> np.ndarray:
-    """``(F, J, 3)`` stored translations of a schema ``major`` file with each joint that
-    never left its rest offset (every solved frame on the stored value of ``offsets[j]``)
-    given back the float64 offset itself, so that fixed joints read back exactly and
-    only those that move in their socket differ from the skeleton (as the BVH and glTF
-    writers test for). Such a joint then errs by at most one step; NaN frames stay NaN."""
+def rest_offsets_restored(local_translations: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """``(F, J, 3)`` stored translations with each joint that never left its rest offset
+    (every solved frame on the grid point nearest ``offsets[j]``) given back the float64
+    offset itself, so that fixed joints read back exactly and only those that move in
+    their socket differ from the skeleton (as the BVH and glTF writers test for).
+    Such a joint then errs by at most one grid step; NaN frames stay NaN."""
     out = np.array(local_translations, dtype=np.float64)
     if not out.size:
         return out
-    rest = stored_positions(offsets, major)
+    rest = on_grid(offsets, RESOLUTION["position_m"]).astype(np.float64)
     finite = np.isfinite(out).all(axis=2)
     at_rest = ((out == rest[None]).all(axis=2) | ~finite).all(axis=0)
     for j in np.flatnonzero(at_rest):
@@ -572,11 +483,10 @@ def read_motion(directory: Path) -> MotionResult:
     where = _grid(joints, "joint", names, n_frames)
     shape = (n_frames, len(names))
     local_t = _scatter(joints, ["tx", "ty", "tz"], where, shape, np.float64)
-    major = int(version.split(".")[0])
-    if major >= 2:
-        local_t = rest_offsets_restored(local_t, skeleton.offsets, major)
+    if int(version.split(".")[0]) >= 2:
+        local_t = rest_offsets_restored(local_t, skeleton.offsets)
     world = _scatter(joints, ["x", "y", "z"], where, shape, np.float64)
-    q = {c: column_values(quality, c) for c in quality.column_names}
+    q = {c: quality.column(c).to_numpy() for c in quality.column_names}
     parameters = json.loads(meta.get("motion_parameters", "{}"))
     layout = json.loads(quality_meta.get("per_frame_parameters", "{}"))
     for name, spec in layout.items():

@@ -13,9 +13,10 @@ seconds and as ratios to the baseline because these machines are noisy. The proc
 pinned to one CPU and every library is limited to one thread.
 
 Sizes are deterministic: per Parquet table, in total and against the C3D, then the same
-tables in other layouts (float64 as schema 1.0.0 wrote them, plain float32, rows
-frame-major, no ``time`` column, other zstd levels) so that each choice of
-``archive.motion_parquet`` is a measurement. ``--corpus`` adds every readable file of
+tables in other layouts (float64 as schema 1.0.0 wrote them, plain float32, the derived
+values as Parquet DECIMALs stored as delta-coded integers, rows frame-major, no ``time``
+column, footers without the Arrow schema or with compact JSON, other zstd levels) so
+that each choice of ``archive.motion_parquet`` is a measurement. ``--corpus`` adds every readable file of
 the real C3D corpus, archived as the pipeline's stages archive it.
 """
 
@@ -34,9 +35,11 @@ import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pyarrow as pa  # noqa: E402
+import pyarrow.parquet as pq  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -45,7 +48,7 @@ from archive import motion_parquet  # noqa: E402
 from archive.motion_parquet import FILE_NAMES, marker_samples_from_capture, write_motion_archive  # noqa: E402
 from schemas.markerset import load_markerset  # noqa: E402
 from schemas.provenance import build_provenance, stage_record  # noqa: E402
-from schemas.tables import QUALITY, RESOLUTION, SCHEMA_VERSION  # noqa: E402
+from schemas.tables import QUALITY, SCHEMA_VERSION  # noqa: E402
 from synthetic.c3dfile import write_c3d  # noqa: E402
 from synthetic.session import SessionOptions, generate_trial  # noqa: E402
 from tasks.export_bvh import write_bvh  # noqa: E402
@@ -103,18 +106,30 @@ def archive_tables(markers, motion, provenance) -> dict[str, pa.Table]:
     }
 
 
-def relaid(table: pa.Table, values: dict[str, np.ndarray] | None, frame_major: bool, with_time: bool) -> pa.Table:
-    """``table`` with some float columns replaced by ``values``, rows re-sorted, ``time`` kept or not."""
+JSON_KEYS = ("provenance", "names", "motion_parameters", "per_frame_parameters", "resolution")
+
+
+def relaid(
+    table: pa.Table, values: dict[str, np.ndarray | pa.Array] | None, frame_major: bool, with_time: bool,
+    compact_json: bool = False,
+) -> pa.Table:
+    """``table`` with some value columns replaced by ``values`` (numpy or Arrow arrays),
+    rows re-sorted, ``time`` kept or not, the JSON metadata without spaces or as written."""
     columns, fields = [], []
     for field, column in zip(table.schema, table.columns, strict=True):
         if field.name == "time" and not with_time:
             continue
         if values is not None and field.name in values:
-            column = pa.array(values[field.name])
+            column = values[field.name]
+            column = column if isinstance(column, pa.Array) else pa.array(column)
             field = pa.field(field.name, column.type)
         columns.append(column)
         fields.append(field)
-    out = pa.Table.from_arrays(columns, schema=pa.schema(fields, metadata=table.schema.metadata))
+    metadata = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
+    if compact_json:  # no space after "," and ":"; the same JSON values
+        metadata = {k: json.dumps(json.loads(v), sort_keys=True, separators=(",", ":")) if k in JSON_KEYS else v
+                    for k, v in metadata.items()}
+    out = pa.Table.from_arrays(columns, schema=pa.schema(fields, metadata=metadata))
     names = [c for c in ("point", "joint") if c in out.column_names]
     if frame_major and names and "frame" in out.column_names:
         key = np.asarray(out.column(names[0]).combine_chunks().indices)
@@ -129,9 +144,39 @@ def parquet_bytes(table: pa.Table, **options) -> int:
     return buffer.tell()
 
 
-COARSE = 64  # the coarser grids' factor: 61 um, 3.1e-5 per quaternion component, 0.016 deg
+# Decimal places of the DECIMAL candidate, at least as fine as the grids written: 1 um
+# (error 0.5 um against 0.48), 1e-7 per quaternion component (5e-8 against 2.4e-7),
+# 1e-4 degree (5e-5 against 1.2e-4). A DECIMAL's resolution is a power of ten.
+DECIMAL_PLACES = {"position_m": 6, "quaternion": 7, "euler_deg": 4}
+
+
+def decimal_array(values: np.ndarray, places: int) -> pa.Array:
+    """float64 ``values`` ``(N,)`` as an Arrow DECIMAL of ``places`` places, the unscaled
+    integer ``round(value * 10**places)``, NaN as null; precision 9 (Parquet INT32) when
+    every value fits, else 18 (INT64). Errs by at most half a step."""
+    values = np.asarray(values, dtype=np.float64)
+    missing = np.isnan(values)
+    units = np.round(np.where(missing, 0.0, values) * 10.0**places).astype(np.int64)
+    precision = 9 if np.abs(units).max(initial=0) < 10**9 else 18
+    # Arrow's decimal128: 16 bytes little-endian two's complement, the integer then its sign.
+    raw = np.stack([units, units >> 63], axis=1)
+    validity = pa.py_buffer(np.packbits(~missing, bitorder="little")) if missing.any() else None
+    return pa.Array.from_buffers(pa.decimal128(precision, places), len(units), [validity, pa.py_buffer(raw)],
+                                 null_count=int(missing.sum()))
+
+
 WRITTEN = "as written: float32 on grids, point/joint-major, byte-stream-split, zstd 6"
-COARSER = f"as written but the derived values on grids {COARSE} times coarser"
+DECIMALS = "derived values DECIMAL(9,6) m, (9,7) quaternion, (9,4) deg as INT32, delta-coded"
+CANDIDATE = "DECIMALs delta-coded, no Arrow schema, compact JSON (all three ideas together)"
+NO_DELTA = "DECIMALs plain (no delta coding)"
+BSS_DECIMALS = "DECIMALs byte-stream-split instead of delta-coded"
+COARSER = "DECIMALs one place coarser (10 um, 1e-6 per quaternion component, 1e-3 deg)"
+QUAT6 = "DECIMALs, quaternions 6 places (error 5e-7, over the 2.4e-7 promised)"
+EULER3 = "DECIMALs, Euler angles 3 places (error 5e-4 deg, over the 1.2e-4 promised)"
+NO_SCHEMA = "as written without the Arrow schema (ARROW:schema) in the footers"
+COMPACT = "as written with the JSON metadata compact (no spaces after separators)"
+NEAREST = "float32 nearest (no grids), point/joint-major, byte-stream-split"
+WIDENED = "as written but in float64 columns (the same values)"
 
 
 def layout_study(
@@ -169,16 +214,21 @@ def layout_study(
                if pa.types.is_float32(f.type) and f.name != "residual"}
         for name, t in tables.items()
     }
-    step = {c: RESOLUTION["position_m"] for c in ("x", "y", "z", "tx", "ty", "tz")}
-    step |= {c: RESOLUTION["quaternion"] for c in ("qx", "qy", "qz", "qw")}
-    step |= {c: RESOLUTION["euler_deg"] for c in ("e1", "e2", "e3")}
-    coarse = {
-        "joints": {c: motion_parquet.on_grid(v, step[c] * COARSE) for c, v in f64["joints"].items()},
-        "quality": {c: motion_parquet.on_grid(v, RESOLUTION["position_m"] * COARSE) for c, v in f64["quality"].items()},
-    }
+    # The columns on the grids, by kind: the joints' and quality's metres (the contract's
+    # and the per-frame arrays in metres).
+    kind = {c: "position_m" for c in ("x", "y", "z", "tx", "ty", "tz")}
+    kind |= {c: "quaternion" for c in ("qx", "qy", "qz", "qw")} | {c: "euler_deg" for c in ("e1", "e2", "e3")}
+    metres = [c for c in tables["quality"].column_names if c in QUALITY.names[2:]
+              or c.split("[")[0] in motion_parquet.METRE_PARAMETERS]
+    gridded = {"joints": {c: kind[c] for c in f64["joints"]}, "quality": dict.fromkeys(metres, "position_m")}
 
-    def sizes(values=None, frame_major=False, with_time=True, **kw) -> tuple[dict[str, int], float]:
-        laid = {name: relaid(t, (values or {}).get(name), frame_major, with_time) for name, t in tables.items()}
+    def decimals(places: dict[str, int]) -> dict[str, dict[str, pa.Array]]:
+        """The gridded columns as DECIMALs of ``places`` per kind, from the float64 values."""
+        return {t: {c: decimal_array(f64[t][c], places[k]) for c, k in cols.items()} for t, cols in gridded.items()}
+
+    def sizes(values=None, frame_major=False, with_time=True, compact_json=False, **kw) -> tuple[dict[str, int], float]:
+        laid = {name: relaid(t, (values or {}).get(name), frame_major, with_time, compact_json)
+                for name, t in tables.items()}
         seconds = []
         for _ in range(timing_runs):
             # Processor time: the write is one thread, and wall time on a shared machine
@@ -193,9 +243,17 @@ def layout_study(
         "float64 (schema 1.0.0 values), frame-major, plain": lambda: sizes(
             f64, frame_major=True, byte_stream_split=False),
         "float64, point/joint-major, byte-stream-split": lambda: sizes(f64),
-        "float32 nearest (no grids), point/joint-major, byte-stream-split": lambda: sizes(f32),
-        "as written but in float64 columns (the same values)": lambda: sizes(widened),
-        COARSER: lambda: sizes(coarse),
+        NEAREST: lambda: sizes(f32),
+        WIDENED: lambda: sizes(widened),
+        DECIMALS: lambda: sizes(decimals(DECIMAL_PLACES)),
+        CANDIDATE: lambda: sizes(decimals(DECIMAL_PLACES), compact_json=True, store_schema=False),
+        NO_DELTA: lambda: sizes(decimals(DECIMAL_PLACES), decimal_encoding="PLAIN"),
+        BSS_DECIMALS: lambda: sizes(decimals(DECIMAL_PLACES), decimal_encoding="BYTE_STREAM_SPLIT"),
+        QUAT6: lambda: sizes(decimals(DECIMAL_PLACES | {"quaternion": 6})),
+        EULER3: lambda: sizes(decimals(DECIMAL_PLACES | {"euler_deg": 3})),
+        COARSER: lambda: sizes(decimals({k: p - 1 for k, p in DECIMAL_PLACES.items()})),
+        NO_SCHEMA: lambda: sizes(store_schema=False),
+        COMPACT: lambda: sizes(compact_json=True),
         "as written but frame-major rows": lambda: sizes(frame_major=True),
         "as written but plain floats (no byte-stream-split)": lambda: sizes(byte_stream_split=False),
         "as written without the time column": lambda: sizes(with_time=False),
@@ -205,10 +263,25 @@ def layout_study(
     return [(name, *measure()) for name, measure in layouts.items() if only is None or name in only]
 
 
-def corpus_sizes(corpus: Path, work: Path) -> list[tuple[str, str | None, dict[str, int], int, dict[str, int] | None]]:
-    """Per readable corpus file: (path, marker set, bytes per table, C3D bytes, bytes per
-    table on the coarser grids or None), the tables as the pipeline's stages write them
-    (gap-filled markers; joints, skeleton and quality where a marker set applies)."""
+MOVING = ("x", "y", "z", "qx", "qy", "qz", "qw", "e1", "e2", "e3")  # the joints' columns that change every frame
+
+
+def value_bytes(path: Path, columns: tuple[str, ...]) -> float:
+    """Compressed bytes per value of ``columns`` in one Parquet file (data pages only)."""
+    meta = pq.read_metadata(path)
+    chunks = [meta.row_group(g).column(c) for g in range(meta.num_row_groups) for c in range(meta.num_columns)]
+    stored = sum(c.total_compressed_size for c in chunks if c.path_in_schema in columns)
+    return stored / max(meta.num_rows * len(columns), 1)
+
+
+def corpus_sizes(corpus: Path, work: Path) -> list[tuple[str, str | None, dict[str, int], int, dict[str, Any]]]:
+    """Per readable corpus file: (path, marker set, bytes per table, C3D bytes, others),
+    the tables as the pipeline's stages write them (gap-filled markers; joints, skeleton
+    and quality where a marker set applies). ``others`` holds the bytes per table of the
+    same tables rebuilt (markers as read back) as written (``WRITTEN``) and as the DECIMAL
+    candidate (``CANDIDATE``: for markers alone, its footers), and for a solved motion also
+    on coarser decimals (``COARSER``), the footer bytes per table (``"footers"``) and the
+    bytes per value of markers x, y, z and of the joints' moving columns."""
     from archive.carriers import load_carrier
     from flows import stages
 
@@ -228,14 +301,20 @@ def corpus_sizes(corpus: Path, work: Path) -> list[tuple[str, str | None, dict[s
         stages.run_motion(directory, markerset, stages.MOTION_PARAMETERS)
         stages.run_export(directory, {"source_sha256": capture.source_sha256})
         sizes = {n: (directory / f).stat().st_size for n, f in FILE_NAMES.items() if (directory / f).is_file()}
-        coarser = None
+        archived = motion_parquet.read_markers(directory / FILE_NAMES["markers"])
+        provenance = {"source_sha256": capture.source_sha256}
         if (directory / "motion.json").exists():
-            archived = motion_parquet.read_markers(directory / FILE_NAMES["markers"])
-            # Rounded once more from the stored values: the same grid points up to ties.
-            study = layout_study(archived, load_carrier(directory, "motion"), {"source_sha256": capture.source_sha256},
-                                 only=(WRITTEN, COARSER))
-            coarser = study[1][1]
-        out.append((entry["path"], markerset, sizes, original.stat().st_size, coarser))
+            study = layout_study(archived, load_carrier(directory, "motion"), provenance,
+                                 only=(WRITTEN, CANDIDATE, COARSER))
+            others = {name: per_table for name, per_table, _ in study}
+            others["footers"] = {n: pq.read_metadata(directory / f).serialized_size for n, f in FILE_NAMES.items()}
+            others["markers_value_bytes"] = value_bytes(directory / FILE_NAMES["markers"], ("x", "y", "z"))
+            others["joints_value_bytes"] = value_bytes(directory / FILE_NAMES["joints"], MOVING)
+        else:  # markers alone: only the footers' ideas apply
+            table = motion_parquet.markers_table(archived, provenance)
+            others = {WRITTEN: {"markers": parquet_bytes(table)}, CANDIDATE: {"markers": parquet_bytes(
+                relaid(table, None, False, True, compact_json=True), store_schema=False)}}
+        out.append((entry["path"], markerset, sizes, original.stat().st_size, others))
     return out
 
 
@@ -323,22 +402,44 @@ def main() -> None:
         lines.append(f"| {name} | " + " | ".join(str(per_table[t]) for t in FILE_NAMES)
                      + f" | {sum(per_table.values())} | {sum(per_table.values()) / c3d_bytes:.3f} | "
                      f"{seconds / written_seconds:.2f} |")
+    rows = []
     if args.corpus:
         with tempfile.TemporaryDirectory() as tmp:
             rows = corpus_sizes(args.corpus, Path(tmp))
         lines += [
             "",
-            f"Real corpus ({args.corpus.name}/, every readable file, archived by the pipeline's stages):",
+            f"Real corpus ({args.corpus.name}/, every readable file, archived by the pipeline's stages; the last "
+            "columns rebuild the same tables, markers as read back, as written and in other layouts):",
             "",
-            "| file | marker set | " + " | ".join(FILE_NAMES) + f" | total | C3D | ratio | ratio, grids {COARSE}x coarser |",
-            "|---|---|" + "---:|" * (len(FILE_NAMES) + 4),
+            "| file | marker set | " + " | ".join(FILE_NAMES) + " | total | C3D | ratio | DECIMAL candidate "
+            "against as written | candidate's ratio to C3D | ratio, DECIMALs one place coarser |",
+            "|---|---|" + "---:|" * (len(FILE_NAMES) + 6),
         ]
-        for path, markerset, per_table, c3d, coarser in rows:
+        for path, markerset, per_table, c3d, others in rows:
             cells = " | ".join(str(per_table.get(t, "")) for t in FILE_NAMES)
             total = sum(per_table.values())
             mark = "" if total < c3d else " **over**"
+            candidate = sum(others[CANDIDATE].values())
+            coarser = f"{sum(others[COARSER].values()) / c3d:.3f}" if COARSER in others else ""
             lines.append(f"| {path} | {markerset or '-'} | {cells} | {total} | {c3d} | {total / c3d:.3f}{mark} | "
-                         + (f"{sum(coarser.values()) / c3d:.3f}" if coarser else "") + " |")
+                         f"{candidate / sum(others[WRITTEN].values()):.3f} | {candidate / c3d:.3f} | {coarser} |")
+        over = [(path, per_table, c3d, others) for path, _, per_table, c3d, others in rows
+                if "footers" in others and sum(per_table.values()) >= c3d]
+        if over:
+            lines += [
+                "",
+                "The captures over their C3D, per table (bytes as written -> as the DECIMAL candidate; footers as "
+                "written; bytes per value as written of markers x, y, z and of the joints' ten moving columns x..e3):",
+                "",
+                "| file | C3D | markers | joints | skeleton | quality | footers (4 files) | B/value markers | "
+                "B/value joints | C3D less markers |",
+                "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+            ]
+            for path, per_table, c3d, others in over:
+                cells = " | ".join(f"{others[WRITTEN][t]} -> {others[CANDIDATE][t]}" for t in FILE_NAMES)
+                lines.append(f"| {path} | {c3d} | {cells} | {sum(others['footers'].values())} | "
+                             f"{others['markers_value_bytes']:.2f} | {others['joints_value_bytes']:.2f} | "
+                             f"{c3d - per_table['markers']} |")
     header = [
         "# Export benchmark",
         "",
@@ -347,7 +448,15 @@ def main() -> None:
         "",
     ]
     ratio = {name: sum(per_table.values()) / c3d_bytes for name, per_table, _ in study}
+    study_bytes = {name: per_table for name, per_table, _ in study}
     seconds = {name: t / written_seconds for name, _, t in study}
+
+    def saved(name: str, table: str | None = None) -> str:
+        """How much smaller layout ``name`` is than as written, in percent (one table or all)."""
+        if table:
+            return f"{100 * (1 - study_bytes[name][table] / study_bytes[WRITTEN][table]):.1f} %"
+        return f"{100 * (1 - ratio[name] / ratio[WRITTEN]):.1f} %"
+
     notes = [
         "",
         f"Schema {SCHEMA_VERSION} (`schemas/tables.py`). Before it, schema 1.0.0 (this benchmark on",
@@ -370,10 +479,10 @@ def main() -> None:
         "The choices, from the layout table (total against the C3D):",
         "",
         f"- float32 on the grids against the nearest float32: {ratio[WRITTEN]:.3f} against "
-        f"{ratio['float32 nearest (no grids), point/joint-major, byte-stream-split']:.3f}; the grids",
+        f"{ratio[NEAREST]:.3f}; the grids",
         "  zero the mantissa bits below a micrometre, which zstd then drops.",
         f"- float32 columns against float64 ones holding the same values: "
-        f"{ratio['as written but in float64 columns (the same values)']:.3f} in float64 (markers grow, joints",
+        f"{ratio[WIDENED]:.3f} in float64 (markers grow, joints",
         "  shrink a little); float32 says the values' precision in the column type.",
         f"- byte-stream-split against plain floats: {ratio['as written but plain floats (no byte-stream-split)']:.3f}"
         " without it.",
@@ -385,10 +494,53 @@ def main() -> None:
         f"for {seconds['as written at zstd level 19']:.0f} times the write time, level 3 costs "
         f"{100 * (ratio['as written at zstd level 3'] / ratio[WRITTEN] - 1):.0f} %.",
         "",
-        "Still over the C3D: the two cmu41 captures of the corpus. Their 41 markers solve 15",
-        "joints, 195 derived values a frame against 123 measured ones, and the markers alone take",
-        "half the C3D; grids 64 times coarser do not bring both under, so no layout of float",
-        "columns measured here fits them at micrometre resolution.",
+        "Measured and not adopted: the derived values as Parquet DECIMALs (a schema 3.0.0 candidate).",
+        "",
+        "- DECIMAL(9,6) metres, (9,7) quaternion components, (9,4) degrees, stored as INT32 and",
+        f"  delta-coded: {ratio[DECIMALS]:.3f} of the C3D, {saved(DECIMALS)} smaller than as written (joints "
+        f"{saved(DECIMALS, 'joints')},",
+        f"  quality {saved(DECIMALS, 'quality')}); written in {seconds[DECIMALS]:.2f} of the processor time. A "
+        "smooth series moves",
+        "  a few thousand steps a frame, which DELTA_BINARY_PACKED codes in the bits of the spread",
+        f"  of each 32-value block; byte-stream-split decimals {ratio[BSS_DECIMALS]:.3f}, plain {ratio[NO_DELTA]:.3f}.",
+        "  Powers of ten cannot match the binary grids: to promise no less, quaternions need 7",
+        "  places (4.8 times finer than 2^-21) and angles 4 (2.4 times finer than 2^-12); with 6",
+        f"  places for quaternions {ratio[QUAT6]:.3f}, 3 for angles {ratio[EULER3]:.3f}, both less precise than promised.",
+        f"- no Arrow schema in the footers: {ratio[NO_SCHEMA]:.3f} "
+        f"({sum(study_bytes[WRITTEN].values()) - sum(study_bytes[NO_SCHEMA].values())} B in four files); pyarrow then",
+        "  reads the names as plain strings unless asked for dictionaries, a type change for readers",
+        "  comparing Arrow schemas.",
+        f"- compact JSON metadata: {ratio[COMPACT]:.3f} "
+        f"({sum(study_bytes[WRITTEN].values()) - sum(study_bytes[COMPACT].values())} B; the motion parameters hold the",
+        "  calibration's 17-digit floats, which no spacing changes).",
+        f"- all three together: {ratio[CANDIDATE]:.3f}, {saved(CANDIDATE)} smaller for this capture.",
+    ]
+    if rows:
+        solved = [o for *_, o in rows if "footers" in o]
+        before = sum(sum(o[WRITTEN].values()) for o in solved)
+        after = sum(sum(o[CANDIDATE].values()) for o in solved)
+        alone = [o for *_, o in rows if "footers" not in o]
+        notes += [
+            f"  Over the corpus: the {len(solved)} solved captures {100 * (1 - after / before):.1f} % smaller "
+            f"({before} -> {after} B), the {len(alone)} marker-only",
+            f"  ones {100 * (1 - sum(o[CANDIDATE]['markers'] for o in alone) / sum(o[WRITTEN]['markers'] for o in alone)):.1f}"
+            " % (footers alone apply).",
+        ]
+    notes += [
+        "- Not adopted: under the 10 % of the whole archive that a new major version (every",
+        "  archived capture re-exported, readers' column types changed) has to pay for, for every",
+        "  capture. DECIMALs would also reach pandas as Python `Decimal` objects (object columns)",
+        "  unless read with `dtype_backend=\"pyarrow\"`; DuckDB reads them as exact DECIMAL(9,6).",
+        "- Kept though derivable: quality's hip and shoulder displacements are the norms of the",
+        "  displacement vectors that follow them, and the joints' positions and Euler angles follow",
+        "  from the rotations; the contract (`schemas/tables.py`, DESIGN.md) promises each column.",
+        "",
+        "Still over the C3D: the two cmu41 captures of the corpus (their tables above). Their 41",
+        "markers solve 16 joints: 160 moving derived values a frame against 123 measured ones. The",
+        "markers, lossless float32 of full-entropy millimetres at about 2.7 bytes a value, take half",
+        "the C3D; the joints' moving values cost 2.3-2.8 bytes each on the grids and about 2 as",
+        "delta-coded DECIMALs, so the derived tables need more than the C3D leaves beside the",
+        "markers in every layout measured at the promised resolution, and even one place coarser.",
         "(tests/test_motion_parquet_corpus.py marks them as strict expected failures.)",
     ]
     text = "\n".join(header + lines + notes)

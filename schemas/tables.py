@@ -79,34 +79,25 @@ import pyarrow as pa
 
 from schemas.conventions import ORIGIN_MISSING
 
-SCHEMA_VERSION: Final = "3.0.0"
+SCHEMA_VERSION: Final = "2.0.0"
 # Versions ``archive.motion_parquet`` reads; older archives stay readable.
-READABLE_SCHEMA_VERSIONS: Final = ("1.0.0", "2.0.0", "3.0.0")
+READABLE_SCHEMA_VERSIONS: Final = ("1.0.0", "2.0.0")
 
-# Decimal places of the derived values (3.0.0): each is stored as a Parquet DECIMAL whose
-# unscaled integer is the value times 10**scale, rounded, so any Parquet reader reads the
-# exact decimal number and the column type says the resolution. Rounding errs by at most
-# half a step (plus the float64 rounding of the product, 1e-16 relative):
-#   position_m  6 places: 1e-6 m   (error <= 0.5 um; marker noise is 0.1-1 mm)
-#   quaternion  7 places: 1e-7     per component (error <= 5e-8)
-#   euler_deg   4 places: 1e-4 deg (error <= 5e-5 deg = 8.7e-7 rad)
-DECIMAL_SCALE: Final[dict[str, int]] = {"position_m": 6, "quaternion": 7, "euler_deg": 4}
-RESOLUTION: Final[dict[str, float]] = {kind: 10.0**-scale for kind, scale in DECIMAL_SCALE.items()}
-# Precision 9 is what an INT32 holds (|unscaled| < 10**9: 1000 m, 100 per quaternion
-# component, 100000 degrees or 277 turns of an unwrapped angle); a column with a value
-# beyond it is written at precision 18 (INT64) instead, the same decimals.
-DECIMAL_PRECISION: Final = 9
-WIDE_DECIMAL_PRECISION: Final = 18
-
-# Schema 2.0.0's grids: powers of two, each value the float32 of a multiple of the step
-# (the reader restores the rest offsets of 2.0.0 files on them).
-RESOLUTION_2_0_0: Final[dict[str, float]] = {
+# Grid steps of the derived values. Powers of two, so that a float32 holds each grid
+# point exactly (positions below 16 m, angles below 4096 degrees; beyond, the value is
+# stored as the nearest float32 and float32's own rounding is the bound) and the
+# mantissa bits below the step are zeros, which zstd removes. Rounding to a grid errs
+# by at most half its step:
+#   position_m  2**-20 m   = 0.95 um   (error <= 0.48 um; marker noise is 0.1-1 mm)
+#   quaternion  2**-21     = 4.8e-7    per component (rotation error about 1e-6 rad)
+#   euler_deg   2**-12 deg = 2.4e-4 deg (error <= 1.2e-4 deg = 2.1e-6 rad)
+RESOLUTION: Final[dict[str, float]] = {
     "position_m": 2.0**-20,
     "quaternion": 2.0**-21,
     "euler_deg": 2.0**-12,
 }
 
-# The tables whose derived values are decimals (and whose files give the steps in
+# The tables whose float columns lie on those grids (and whose files say so in
 # ``resolution``): markers are stored as the nearest float32, skeleton as float64.
 GRIDDED_TABLES: Final = ("joints", "quality")
 
@@ -125,34 +116,24 @@ MARKERS: Final = pa.schema(
     ]
 )
 
-
-def _decimal(kind: str) -> pa.DataType:
-    """The DECIMAL type of one kind of derived value (``DECIMAL_SCALE``), precision 9."""
-    return pa.decimal128(DECIMAL_PRECISION, DECIMAL_SCALE[kind])
-
-
-POSITION: Final = _decimal("position_m")
-QUATERNION: Final = _decimal("quaternion")
-EULER: Final = _decimal("euler_deg")
-
 JOINTS: Final = pa.schema(
     [
         ("frame", pa.int32()),
         ("time", pa.float64()),
         ("joint", _NAME),
-        ("x", POSITION),
-        ("y", POSITION),
-        ("z", POSITION),
-        ("qx", QUATERNION),
-        ("qy", QUATERNION),
-        ("qz", QUATERNION),
-        ("qw", QUATERNION),
-        ("e1", EULER),
-        ("e2", EULER),
-        ("e3", EULER),
-        ("tx", POSITION),
-        ("ty", POSITION),
-        ("tz", POSITION),
+        ("x", pa.float32()),
+        ("y", pa.float32()),
+        ("z", pa.float32()),
+        ("qx", pa.float32()),
+        ("qy", pa.float32()),
+        ("qz", pa.float32()),
+        ("qw", pa.float32()),
+        ("e1", pa.float32()),
+        ("e2", pa.float32()),
+        ("e3", pa.float32()),
+        ("tx", pa.float32()),
+        ("ty", pa.float32()),
+        ("tz", pa.float32()),
         ("euler_singular", pa.bool_()),
         ("origin", pa.uint8()),
     ]
@@ -174,12 +155,12 @@ QUALITY: Final = pa.schema(
     [
         ("frame", pa.int32()),
         ("time", pa.float64()),
-        ("marker_rms", POSITION),
-        ("bone_length_deviation", POSITION),
-        ("hip_displacement_left", POSITION),
-        ("hip_displacement_right", POSITION),
-        ("shoulder_displacement_left", POSITION),
-        ("shoulder_displacement_right", POSITION),
+        ("marker_rms", pa.float32()),
+        ("bone_length_deviation", pa.float32()),
+        ("hip_displacement_left", pa.float32()),
+        ("hip_displacement_right", pa.float32()),
+        ("shoulder_displacement_left", pa.float32()),
+        ("shoulder_displacement_right", pa.float32()),
     ]
 )
 

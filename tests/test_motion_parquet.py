@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-from dataclasses import fields
-from decimal import Decimal
 
 import duckdb
 import numpy as np
@@ -15,12 +13,7 @@ import pytest
 from archive.motion_parquet import (
     FILE_NAMES,
     METRE_PARAMETERS,
-    column_values,
-    decimal_array,
-    decimal_values,
-    joints_table,
     jsonable,
-    on_decimal,
     on_grid,
     other_parameters,
     per_frame_parameters,
@@ -29,22 +22,12 @@ from archive.motion_parquet import (
     read_motion,
     read_motion_archive,
     rest_offsets_restored,
-    stored_positions,
     write_motion_archive,
-    write_parquet,
 )
 from schemas.conventions import ORIGIN_MISSING
-from schemas.motion import MotionResult, forward_kinematics
+from schemas.motion import forward_kinematics
 from schemas.provenance import build_provenance, stage_record
-from schemas.tables import (
-    DECIMAL_SCALE,
-    METADATA_KEYS,
-    RESOLUTION,
-    RESOLUTION_2_0_0,
-    SCHEMA_VERSION,
-    TABLES,
-    MarkerSamples,
-)
+from schemas.tables import METADATA_KEYS, RESOLUTION, SCHEMA_VERSION, TABLES, MarkerSamples
 from tests.test_export_fixtures import make_markers, make_motion
 
 MOTION_FIELDS = (
@@ -64,14 +47,8 @@ def provenance() -> dict:
 
 
 def grid_bound(values: np.ndarray, step: float) -> np.ndarray:
-    """How far a value on a ``step`` grid stored as float32 (schema 2.0.0) may be from ``values``."""
+    """How far a value on a ``step`` grid stored as float32 may be from ``values``."""
     return np.maximum(step / 2, np.spacing(np.abs(values).astype(np.float32)).astype(np.float64) / 2)
-
-
-def decimal_bound(values: np.ndarray, step: float) -> np.ndarray:
-    """How far a decimal of ``step`` places, read back as float64, may be from ``values``:
-    half a step, plus the float64 roundings of ``value * 10**scale`` and of the quotient."""
-    return step / 2 + np.abs(values) * 2.0**-51
 
 
 def assert_within(actual: np.ndarray, expected: np.ndarray, bound: np.ndarray | float, what: str) -> None:
@@ -98,8 +75,7 @@ def assert_same_markers(a: MarkerSamples, b: MarkerSamples) -> None:
 
 def assert_same_motion(a, b) -> None:
     """``b`` is ``a`` as archived: the skeleton, flags and origins bit for bit; positions,
-    rotations, angles and quality the decimals of ``DECIMAL_SCALE`` places nearest them
-    (within half a step), bit for bit as :func:`on_decimal` gives them."""
+    rotations, angles and quality within half a step of their ``RESOLUTION`` grid."""
     sk_a, sk_b = a.skeleton, b.skeleton
     assert sk_a.joint_names == sk_b.joint_names and sk_a.rotation_orders == sk_b.rotation_orders
     assert sk_a.markerset == sk_b.markerset
@@ -113,29 +89,23 @@ def assert_same_motion(a, b) -> None:
     for key, value in a.parameters.items():
         if key in per_frame:
             if np.issubdtype(value.dtype, np.floating):
-                if key in METRE_PARAMETERS:
-                    assert_within(b.parameters[key], value, decimal_bound(value, position), key)
-                    np.testing.assert_array_equal(b.parameters[key], on_decimal(value, DECIMAL_SCALE["position_m"]))
-                else:
-                    assert_within(b.parameters[key], value, np.abs(value) * 2.0**-24, key)
+                bound = grid_bound(value, position) if key in METRE_PARAMETERS else np.abs(value) * 2.0**-24
+                assert_within(b.parameters[key], value, bound, key)
             else:
                 np.testing.assert_array_equal(value, b.parameters[key], err_msg=key)
             assert value.dtype == b.parameters[key].dtype
         else:
             assert jsonable(value) == b.parameters[key], key
-    kinds = {
-        "root_translation": "position_m", "local_translations": "position_m", "world_positions": "position_m",
-        "hip_displacement": "position_m", "shoulder_displacement": "position_m", "marker_rms": "position_m",
-        "bone_length_deviation": "position_m", "local_rotations": "quaternion", "euler_deg": "euler_deg",
+    steps = {
+        "root_translation": position, "local_translations": position, "world_positions": position,
+        "hip_displacement": position, "shoulder_displacement": position, "marker_rms": position,
+        "bone_length_deviation": position, "local_rotations": RESOLUTION["quaternion"],
+        "euler_deg": RESOLUTION["euler_deg"],
     }
     for name in MOTION_FIELDS:
         expected, actual = getattr(a, name), getattr(b, name)
-        if name in kinds:
-            assert_within(actual, expected, decimal_bound(expected, RESOLUTION[kinds[name]]), name)
-            stored = on_decimal(expected, DECIMAL_SCALE[kinds[name]])
-            if name == "local_translations":  # fixed joints read back their float64 rest offsets
-                stored = rest_offsets_restored(stored, sk_a.offsets)
-            np.testing.assert_array_equal(actual, stored, err_msg=name)
+        if name in steps:
+            assert_within(actual, expected, grid_bound(expected, steps[name]), name)
         else:
             np.testing.assert_array_equal(actual, expected, err_msg=name)
             assert actual.dtype == expected.dtype, name
@@ -219,11 +189,8 @@ def test_duckdb_values_equal_the_carriers(archive_dir):
     rows = con.execute(
         f"SELECT frame, tx, ty, tz FROM read_parquet('{paths['joints']}') WHERE joint = 'hip_r' ORDER BY frame"
     ).fetchall()
-    # DuckDB reads the exact decimals: the unscaled integers the writer rounded to.
-    units = np.round(motion.local_translations[:, hip] * 1e6).astype(np.int64)
-    assert [r[1:] for r in rows] == [tuple(Decimal(int(u)).scaleb(-6) for u in row) for row in units]
-    (kind,) = con.execute(f"SELECT DISTINCT typeof(tx) FROM read_parquet('{paths['joints']}')").fetchone()
-    assert kind == "DECIMAL(9,6)"
+    expected = on_grid(motion.local_translations[:, hip], RESOLUTION["position_m"]).astype(np.float64)
+    np.testing.assert_array_equal(np.array([r[1:] for r in rows]), expected)
     assert [r[0] for r in rows] == list(range(motion.n_frames))
     (unsolved,) = con.execute(
         f"SELECT count(*) FROM read_parquet('{paths['joints']}') WHERE origin = {ORIGIN_MISSING}"
@@ -245,12 +212,8 @@ def test_files_are_zstd_with_dictionary_names(archive_dir):
                 assert column.compression == "ZSTD"
                 if column.path_in_schema in ("point", "joint", "parent", "rotation_order"):
                     assert "RLE_DICTIONARY" in column.encodings or "PLAIN_DICTIONARY" in column.encodings, (table, column)
-        file = pq.ParquetFile(path, read_dictionary=[n for n in ("point", "joint", "parent", "rotation_order")
-                                                     if n in meta.schema.names])
-        schema = file.schema_arrow.remove_metadata()
+        schema = pq.read_schema(path).remove_metadata()
         assert pa.schema(list(schema)[: len(TABLES[table])]).equals(TABLES[table])
-        # No serialised Arrow schema: the Parquet types say everything but dictionary-ness.
-        assert b"ARROW:schema" not in meta.metadata
 
 
 def test_known_values_of_a_tiny_archive(tmp_path):
@@ -283,10 +246,9 @@ def test_per_frame_parameters_become_quality_columns(archive_dir):
     vectors = motion.parameters["hip_displacement_vectors"]
     con = duckdb.connect()
     rows = con.execute(
-        f'SELECT "hip_displacement_vectors[1,2]"::DOUBLE FROM read_parquet(\'{paths["quality"]}\') ORDER BY frame'
+        f'SELECT "hip_displacement_vectors[1,2]" FROM read_parquet(\'{paths["quality"]}\') ORDER BY frame'
     ).fetchall()
-    # DuckDB's double of the decimal is the reader's: the float64 nearest it.
-    expected = on_decimal(vectors[:, 1, 2], DECIMAL_SCALE["position_m"])
+    expected = on_grid(vectors[:, 1, 2], RESOLUTION["position_m"]).astype(np.float64)
     np.testing.assert_array_equal([r[0] for r in rows], expected)
     meta = read_file_metadata(paths["joints"])
     assert "hip_displacement_vectors" not in json.loads(meta["motion_parameters"])
@@ -301,25 +263,17 @@ def test_zero_frames_round_trip(tmp_path):
     assert_same_motion(motion, back.motion)
 
 
-def test_floats_are_byte_stream_split_decimals_and_frame_delta_coded(archive_dir):
-    _, paths, _, motion, _ = archive_dir
-    decimals = 0
+def test_floats_are_byte_stream_split_and_frame_delta_coded(archive_dir):
+    _, paths, _, _, _ = archive_dir
     for table, path in paths.items():
         meta = pq.ParquetFile(path).metadata
         schema = pq.read_schema(path)
         for c in range(meta.num_columns):
             column = meta.row_group(0).column(c)
-            kind = schema.field(column.path_in_schema).type
-            if pa.types.is_floating(kind):
+            if pa.types.is_floating(schema.field(column.path_in_schema).type):
                 assert "BYTE_STREAM_SPLIT" in column.encodings, (table, column.path_in_schema)
-            if pa.types.is_decimal(kind):
-                decimals += 1
-                assert column.physical_type == "INT32", (table, column.path_in_schema)
-                assert "DELTA_BINARY_PACKED" in column.encodings, (table, column.path_in_schema)
             if column.path_in_schema == "frame":
                 assert "DELTA_BINARY_PACKED" in column.encodings, table
-    metres = sum(v[0].size for k, v in per_frame_parameters(motion).items() if k in METRE_PARAMETERS)
-    assert metres and decimals == 13 + 6 + metres  # joints, quality's contract, the metre arrays
 
 
 def test_rows_run_one_point_or_joint_at_a_time(archive_dir):
@@ -332,7 +286,7 @@ def test_rows_run_one_point_or_joint_at_a_time(archive_dir):
 
 def test_provenance_is_stored_once_per_file(archive_dir):
     _, paths, _, _, prov = archive_dir
-    text = json.dumps(prov, sort_keys=True, allow_nan=False, separators=(",", ":")).encode()
+    text = json.dumps(prov, sort_keys=True, allow_nan=False).encode()
     for path in paths.values():
         assert path.read_bytes().count(text) == 1, path.name
 
@@ -454,27 +408,25 @@ def test_an_unknown_major_version_is_refused(tmp_path):
     markers = make_markers(seed=1, n_frames=5, n_points=2)
     path = write_motion_archive(tmp_path, provenance={}, markers=markers)["markers"]
     table = pq.read_table(path)
-    meta = read_file_metadata(path) | {"schema_version": "4.0.0"}
+    meta = read_file_metadata(path) | {"schema_version": "3.0.0"}
     pq.write_table(table.replace_schema_metadata(meta), path)
-    with pytest.raises(ValueError, match=r"4\.0\.0"):
+    with pytest.raises(ValueError, match=r"3\.0\.0"):
         read_markers(path)
 
 
-@pytest.mark.parametrize("major", [2, 3])
-def test_fixed_joints_get_their_rest_offsets_back_and_moving_ones_keep_theirs(major):
+def test_fixed_joints_get_their_rest_offsets_back_and_moving_ones_keep_theirs():
     offsets = np.array([[0.0, 0.0, 0.0], [0.1, 0.2, 0.3000001], [0.0, -0.4, 0.0]])
-    stored = np.broadcast_to(stored_positions(offsets, major), (4, 3, 3)).copy()
-    assert not np.array_equal(stored[0, 1], offsets[1])  # 0.3000001 is on neither grid
+    stored = np.broadcast_to(on_grid(offsets, RESOLUTION["position_m"]).astype(np.float64), (4, 3, 3)).copy()
     stored[2, 2, 1] += 1e-3  # joint 2 moves in its socket in one frame
     stored[1, 1] = np.nan  # joint 1 unsolved in one frame
-    back = rest_offsets_restored(stored, offsets, major)
+    back = rest_offsets_restored(stored, offsets)
     np.testing.assert_array_equal(back[[0, 2, 3], 1], np.broadcast_to(offsets[1], (3, 3)))
     assert np.isnan(back[1, 1]).all()
     np.testing.assert_array_equal(back[:, 2], stored[:, 2])
     np.testing.assert_array_equal(back[:, 0], np.zeros((4, 3)))
 
 
-@pytest.mark.parametrize("step", list(RESOLUTION_2_0_0.values()))
+@pytest.mark.parametrize("step", [RESOLUTION["position_m"], RESOLUTION["euler_deg"], RESOLUTION["quaternion"]])
 def test_on_grid_keeps_its_bound_beyond_float32s_exact_range(step):
     # Unwrapped Euler angles of 32 fouettes reach 11520 degrees; a root may travel past 16 m.
     rng = np.random.default_rng(7)
@@ -504,128 +456,3 @@ def test_tables_of_two_schema_versions_are_refused_together(archive_dir, tmp_pat
     pq.write_table(table.replace_schema_metadata(read_file_metadata(quality) | {"schema_version": "1.0.0"}), quality)
     with pytest.raises(ValueError, match="not from one export"):
         read_motion(tmp_path)
-
-
-# -- the 3.0.0 decimals ---------------------------------------------------------------
-@pytest.mark.parametrize("kind", list(DECIMAL_SCALE))
-def test_decimals_are_the_nearest_of_their_places_and_nan_is_null(kind):
-    rng = np.random.default_rng(11)
-    scale = DECIMAL_SCALE[kind]
-    values = np.concatenate([rng.uniform(-2.0, 2.0, 3000), rng.uniform(-1.0, 1.0, 1000) * 10.0 ** (9 - scale),
-                             [np.nan, 0.0, -0.0, 0.5 * 10.0**-scale]])
-    array = decimal_array(values, scale)
-    assert array.type == pa.decimal128(9, scale) and array.null_count == 1
-    back = decimal_values(array)
-    np.testing.assert_array_equal(back, on_decimal(values, scale))
-    assert_within(back, values, decimal_bound(values, 10.0**-scale), kind)
-    # The unscaled integers are whole numbers of steps, exactly.
-    units = np.array([int(v.scaleb(scale)) for v in array.to_pylist() if v is not None])
-    np.testing.assert_array_equal(units, np.round(values[~np.isnan(values)] * 10.0**scale))
-
-
-def test_values_beyond_precision_9_take_a_wide_decimal_and_infinities_are_refused():
-    # An unwrapped angle of 300 turns passes 10**5 degrees, what DECIMAL(9,4) holds.
-    angles = np.array([0.0, 108000.00004, -5.0])
-    array = decimal_array(angles, DECIMAL_SCALE["euler_deg"])
-    assert array.type == pa.decimal128(18, DECIMAL_SCALE["euler_deg"])
-    np.testing.assert_array_equal(decimal_values(array), on_decimal(angles, DECIMAL_SCALE["euler_deg"]))
-    with pytest.raises(ValueError, match="do not fit"):
-        decimal_array(np.array([1.0, np.inf]), 6)
-
-
-def test_a_joint_turning_300_times_is_written_as_int64_decimals_and_reads_back(tmp_path):
-    motion = make_motion(seed=4, n_frames=30)
-    euler = motion.euler_deg.copy()
-    euler[:, 0, 2] += 108000.0
-    motion = MotionResult(**{**{f.name: getattr(motion, f.name) for f in fields(motion)}, "euler_deg": euler})
-    path = tmp_path / FILE_NAMES["joints"]
-    write_parquet(joints_table(motion, {}), path)
-    meta = pq.ParquetFile(path).metadata
-    physical = {meta.row_group(0).column(c).path_in_schema: meta.row_group(0).column(c).physical_type
-                for c in range(meta.num_columns)}
-    assert physical["e3"] == "INT64" and physical["e1"] == "INT32" and physical["x"] == "INT32"
-    (kind,) = duckdb.connect().execute(f"SELECT DISTINCT typeof(e3) FROM read_parquet('{path}')").fetchone()
-    assert kind == "DECIMAL(18,4)"
-    table = pq.read_table(path)
-    stored = column_values(table, "e3").reshape(motion.skeleton.n_joints, motion.n_frames).T
-    np.testing.assert_array_equal(stored, on_decimal(euler[..., 2], DECIMAL_SCALE["euler_deg"]))
-
-
-def test_pandas_reads_the_decimals_as_exact_numbers(archive_dir):
-    import pandas as pd
-
-    _, paths, _, motion, _ = archive_dir
-    frame = pd.read_parquet(paths["joints"], columns=["frame", "joint", "qw"])
-    root = frame[frame["joint"] == "root"].sort_values("frame")
-    # Without a dtype backend pandas gives Python Decimals (exact); with pyarrow's, a decimal dtype.
-    assert all(isinstance(v, Decimal) for v in root["qw"])
-    np.testing.assert_array_equal(root["qw"].astype(float).to_numpy(),
-                                  on_decimal(motion.local_rotations[:, 0, 3], DECIMAL_SCALE["quaternion"]))
-    typed = pd.read_parquet(paths["joints"], columns=["qw"], dtype_backend="pyarrow")
-    assert str(typed["qw"].dtype) == "decimal128(9, 7)[pyarrow]"
-
-
-# -- the 2.0.0 archives written before the decimals -----------------------------------
-def write_v2_archive(directory, markers: MarkerSamples, motion, prov: dict) -> None:
-    """The four tables as the 2.0.0 writer laid them out: the derived values float32 on
-    the power-of-two grids of ``RESOLUTION_2_0_0`` (byte-stream-split), the Arrow schema
-    stored, spaced JSON; the other columns as 3.0.0 writes them."""
-    rows = {  # column -> (float64 per row, joint-major as the tables run, grid kind)
-        **{c: (motion.world_positions, k, "position_m") for k, c in enumerate("xyz")},
-        **{c: (motion.local_rotations, k, "quaternion") for k, c in enumerate(("qx", "qy", "qz", "qw"))},
-        **{c: (motion.euler_deg, k, "euler_deg") for k, c in enumerate(("e1", "e2", "e3"))},
-        **{c: (motion.local_translations, k, "position_m") for k, c in enumerate(("tx", "ty", "tz"))},
-    }
-    per_row = {c: (a[..., k].T.reshape(-1), kind) for c, (a, k, kind) in rows.items()}
-    hip, shoulder = motion.hip_displacement, motion.shoulder_displacement
-    quality = dict(zip(TABLES["quality"].names[2:], (motion.marker_rms, motion.bone_length_deviation, hip[:, 0],
-                                                     hip[:, 1], shoulder[:, 0], shoulder[:, 1]), strict=True))
-    for name, array in per_frame_parameters(motion).items():
-        if name in METRE_PARAMETERS:
-            flat = array.reshape(motion.n_frames, -1)
-            quality |= {f"{name}[{','.join(map(str, i))}]": flat[:, k]
-                        for k, i in enumerate(np.ndindex(*array.shape[1:]))}
-    per_row |= {c: (v, "position_m") for c, v in quality.items()}
-    paths = write_motion_archive(directory, provenance=prov, markers=markers, motion=motion)
-    for path in paths.values():
-        table = pq.read_table(path)
-        meta = {k: json.dumps(json.loads(v)) if k in ("provenance", "names", "motion_parameters") else v
-                for k, v in read_file_metadata(path).items()}
-        meta["schema_version"] = "2.0.0"
-        if "resolution" in meta:
-            meta["resolution"] = json.dumps(RESOLUTION_2_0_0, sort_keys=True)
-        for c in table.column_names:
-            if pa.types.is_decimal(table.schema.field(c).type):
-                values, kind = per_row[c]
-                table = table.set_column(table.column_names.index(c), c,
-                                         pa.array(on_grid(values, RESOLUTION_2_0_0[kind])))
-        floats = [f.name for f in table.schema if pa.types.is_floating(f.type)]
-        pq.write_table(table.replace_schema_metadata(meta), path, compression="zstd",
-                       column_encoding=dict.fromkeys(floats, "BYTE_STREAM_SPLIT"),
-                       use_dictionary=[c for c in ("point", "joint", "parent", "rotation_order") if c in table.column_names])
-
-
-def test_a_2_0_0_archive_reads_back_its_float32_grid_values(tmp_path):
-    markers = make_markers(seed=7, n_frames=60, n_points=8)
-    motion = make_motion(seed=8, n_frames=60, unsolved=5)
-    write_v2_archive(tmp_path, markers, motion, {"v2": True})
-    assert pq.read_schema(tmp_path / FILE_NAMES["joints"]).field("qx").type == pa.float32()
-    back = read_motion_archive(tmp_path)
-    assert back.schema_version == "2.0.0" and back.provenance == {"v2": True}
-    assert_same_markers(markers, back.markers)
-    kinds = {"world_positions": "position_m", "local_rotations": "quaternion", "euler_deg": "euler_deg",
-             "local_translations": "position_m", "root_translation": "position_m", "marker_rms": "position_m",
-             "hip_displacement": "position_m", "bone_length_deviation": "position_m"}
-    for name, kind in kinds.items():
-        expected = on_grid(getattr(motion, name), RESOLUTION_2_0_0[kind]).astype(np.float64)
-        if name == "local_translations":  # fixed joints: their float64 rest offsets, on the 2.0.0 grid
-            expected = rest_offsets_restored(expected, motion.skeleton.offsets, 2)
-            fixed = motion.skeleton.index("knee_l")
-            np.testing.assert_array_equal(back.motion.local_translations[:, fixed],
-                                          np.broadcast_to(motion.skeleton.offsets[fixed], (60, 3)))
-        np.testing.assert_array_equal(getattr(back.motion, name), expected, err_msg=name)
-        assert_within(getattr(back.motion, name), getattr(motion, name),
-                      grid_bound(getattr(motion, name), RESOLUTION_2_0_0[kind]), name)
-    vectors = motion.parameters["hip_displacement_vectors"]
-    np.testing.assert_array_equal(back.motion.parameters["hip_displacement_vectors"],
-                                  on_grid(vectors, RESOLUTION_2_0_0["position_m"]).astype(np.float64))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from decimal import Decimal
 
 import duckdb
 import numpy as np
@@ -23,6 +24,7 @@ from archive.motion_parquet import (
     read_motion_archive,
     rest_offsets_restored,
     write_motion_archive,
+    write_parquet,
 )
 from schemas.conventions import ORIGIN_MISSING
 from schemas.motion import forward_kinematics
@@ -456,3 +458,25 @@ def test_tables_of_two_schema_versions_are_refused_together(archive_dir, tmp_pat
     pq.write_table(table.replace_schema_metadata(read_file_metadata(quality) | {"schema_version": "1.0.0"}), quality)
     with pytest.raises(ValueError, match="not from one export"):
         read_motion(tmp_path)
+
+
+def test_the_bench_can_measure_delta_coded_decimals_and_footers_without_the_arrow_schema(tmp_path):
+    # write_parquet's measuring keywords (bench/bench_exports.py): a DECIMAL column goes
+    # as delta-coded INT32, which DuckDB reads as the exact decimal and pandas as Decimal.
+    units = np.array([1234567, -5, 0, 999999999], dtype=np.int64)
+    raw = np.stack([units, units >> 63], axis=1)
+    x = pa.Array.from_buffers(pa.decimal128(9, 6), 4, [None, pa.py_buffer(raw)])
+    table = pa.table({"frame": np.arange(4, dtype=np.int32), "x": x}).replace_schema_metadata({"table": "t"})
+    path = tmp_path / "t.parquet"
+    write_parquet(table, path, store_schema=False)
+    meta = pq.ParquetFile(path).metadata
+    column = meta.row_group(0).column(1)
+    assert column.physical_type == "INT32" and "DELTA_BINARY_PACKED" in column.encodings
+    assert set(meta.metadata) == {b"table"}  # no ARROW:schema
+    rows = duckdb.connect().execute(f"SELECT x, typeof(x) FROM read_parquet('{path}') ORDER BY frame").fetchall()
+    assert rows == [(Decimal(int(u)).scaleb(-6), "DECIMAL(9,6)") for u in units]
+    import pandas as pd
+
+    assert pd.read_parquet(path)["x"].tolist() == [r[0] for r in rows]
+    write_parquet(table, path)  # the archive's default keeps the Arrow schema
+    assert b"ARROW:schema" in pq.ParquetFile(path).metadata.metadata

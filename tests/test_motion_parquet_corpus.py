@@ -35,9 +35,10 @@ def readable(entry: dict) -> bool:
 
 CORPUS = [e for e in manifest_entries() if readable(e)] or [{"path": "<corpus missing>"}]
 
-# 41 markers (the CMU set) drive 15 joints: the solved values outnumber the measured
-# ones 1.6 to 1, and no float column layout found brings the four tables under the
-# C3D at micrometre resolution (bench/results_exports.md has the measurements).
+# 41 markers (the CMU set) drive 16 joints: the moving solved values outnumber the
+# measured ones 1.3 to 1, the lossless markers take half the C3D, and no layout measured
+# (float32 grids, delta-coded DECIMALs, smaller footers) brings the four tables under the
+# C3D at the promised resolution (bench/results_exports.md has the numbers per table).
 # Strict: the day these fit, the mark must go.
 OVER_THE_C3D = {"cmu/cmu_85_02.c3d", "hdm05/HDM_dg_06-03_03_120.c3d"}
 

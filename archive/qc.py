@@ -34,11 +34,12 @@ from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
 from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
-from matplotlib.transforms import ScaledTranslation
+from matplotlib.transforms import ScaledTranslation, blended_transform_factory
 from PIL import Image
 
 from archive.carriers import load_capture
@@ -60,6 +61,7 @@ STABLE_BONE_MM = 0.01
 # Titles placed at the top of their axes: left to itself matplotlib lays out every tick
 # of the axes at each draw to find whether one rises above it (none does here).
 TITLE_Y = 1.0
+TICK_LABEL_GAP = 7 / 72  # inches between an axes and its tick labels (tick length and pad)
 
 
 class Unavailable(Exception):
@@ -103,7 +105,10 @@ def _pixels(fig: Figure) -> np.ndarray:
     """The figure drawn at :data:`DPI`, ``(H, W, 3)`` uint8 (a copy: the canvas buffer
     is reused by the next draw)."""
     fig.set_dpi(DPI)
-    canvas = FigureCanvasAgg(fig)
+    # The figure's own Agg canvas when it has one: its renderer (kept while the size
+    # stays) caches the metrics of every text drawn, which the rows of a stacked image
+    # share.
+    canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else FigureCanvasAgg(fig)
     canvas.draw()
     return np.array(np.asarray(canvas.buffer_rgba())[..., :3])
 
@@ -202,8 +207,7 @@ def gap_map(q: QCInputs) -> Plot:
     ax.imshow(rgb, aspect="auto", interpolation="nearest", extent=(0, duration, n_points - 0.5, -0.5))
     ax.set_xlabel("time (s)")
     _place_axis_labels(ax)
-    ax.set_yticks(range(n_points))
-    ax.set_yticklabels(names, fontsize=label_size)
+    _row_names(ax, names, label_size)
     present = set(np.unique(origin).tolist())
     handles = [Patch(color=ORIGIN_COLOURS.get(c, UNKNOWN_COLOUR), label=f"{c} {ORIGIN_NAMES.get(c, 'unknown')}")
                for c in sorted(present | {ORIGIN_MEASURED, ORIGIN_MISSING})]
@@ -213,6 +217,17 @@ def gap_map(q: QCInputs) -> Plot:
     counts = {ORIGIN_NAMES.get(c, str(c)): int((origin == c).sum()) for c in sorted(present)}
     caption = "; ".join(f"{k}: {v} samples ({100 * v / origin.size:.2f} %)" for k, v in counts.items())
     return Plot(_png(fig), f"Gap map of {n_points} markers over {duration:.1f} s", caption)
+
+
+def _row_names(ax: Any, names: Sequence[str], size: float) -> None:
+    """``names[i]`` left of image row ``i``, in place of tick labels: a tick costs some
+    ten artists to build, and a gap map has a row per marker."""
+    ax.set_yticks([])
+    # x in inches left of the axes, y in data (row) units: the place of a tick label.
+    place = blended_transform_factory(ax.transAxes, ax.transData) + ScaledTranslation(
+        -TICK_LABEL_GAP, 0, ax.figure.dpi_scale_trans)
+    for row, name in enumerate(names):
+        ax.text(0, row, name, transform=place, fontsize=size, ha="right", va="center")
 
 
 def worst_gaps(q: QCInputs, limit: int) -> list[tuple[int, int, int]]:
@@ -451,6 +466,47 @@ def view_basis(elevation_deg: float, azimuth_deg: float) -> np.ndarray:
     return np.stack([right, up])
 
 
+LAB_AXIS_COLOURS = ("#d62728", "#2ca02c", "#1f77b4")  # x, y, z
+
+
+def _floor(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The floor (z = 0) under joint positions ``p`` ``(J, 3)``: ``(S, 2, 3)`` segments
+    of a grid of :data:`FLOOR_STEP` squares one square beyond the footprint, and the
+    grid's corner, where the lab axes are drawn from."""
+    low, high = np.nanmin(p, axis=0), np.nanmax(p, axis=0)
+    lo = np.floor(low[:2] / FLOOR_STEP) * FLOOR_STEP - FLOOR_STEP
+    hi = np.ceil(high[:2] / FLOOR_STEP) * FLOOR_STEP + FLOOR_STEP
+    segments = []
+    for axis in (0, 1):
+        for value in np.arange(lo[axis], hi[axis] + FLOOR_STEP / 2, FLOOR_STEP):
+            line = np.zeros((2, 3))
+            line[:, axis] = value
+            line[:, 1 - axis] = (lo[1 - axis], hi[1 - axis])
+            segments.append(line)
+    return np.stack(segments), np.array([lo[0], lo[1], 0.0])
+
+
+def _pose_panel(ax: Any, p: np.ndarray, parents: Sequence[int], colours: Sequence[str], basis: np.ndarray) -> None:
+    """One pose ``p`` ``(J, 3)`` projected by ``basis``: the floor, the lab axes from its
+    corner, the bones coloured by side and the solved joints."""
+    floor, corner = _floor(p)
+    # One collection per kind of line rather than a Line2D per segment: a pose has some
+    # fifty segments, and each Line2D costs more to build than to draw.
+    ax.add_collection(LineCollection(floor @ basis.T, colors="#dddddd", linewidths=0.6, zorder=2,
+                                     capstyle="projecting"))
+    tips = corner + 2 * FLOOR_STEP * np.eye(3)
+    ax.add_collection(LineCollection(np.stack([np.broadcast_to(corner, (3, 3)), tips], axis=1) @ basis.T,
+                                     colors=LAB_AXIS_COLOURS, linewidths=1.2, zorder=2, capstyle="projecting"))
+    for tip, name, colour in zip(tips @ basis.T, "xyz", LAB_AXIS_COLOURS, strict=True):
+        ax.text(*tip, name, fontsize=7, color=colour)
+    bones = [j for j in range(1, len(parents)) if np.isfinite(p[[parents[j], j]]).all()]
+    ends = np.array([[parents[j], j] for j in bones], dtype=np.intp).reshape(-1, 2)
+    ax.add_collection(LineCollection(p[ends] @ basis.T, colors=[colours[j] for j in bones], linewidths=2,
+                                     zorder=2, capstyle="projecting"))
+    xy = p[np.isfinite(p).all(axis=1)] @ basis.T
+    ax.scatter(xy[:, 0], xy[:, 1], s=6, color="black", zorder=3)
+
+
 def skeleton_poses(q: QCInputs, n: int = 4) -> Plot:
     """A few frames of the solved skeleton in the lab frame (left blue, right red), seen
     from one oblique view at equal scale, with the floor under it and the lab axes."""
@@ -466,34 +522,7 @@ def skeleton_poses(q: QCInputs, n: int = 4) -> Plot:
     colours = ["#1f77b4" if s.endswith("_l") else "#d62728" if s.endswith("_r") else "#333333"
                for s in sk.joint_names]
     for ax, f in zip(axes, frames, strict=True):
-        p = m.world_positions[f]
-        low, high = np.nanmin(p, axis=0), np.nanmax(p, axis=0)
-        # The floor (z = 0) in 0.25 m squares under the pose's footprint, then the lab axes
-        # from its corner.
-        lo = np.floor(low[:2] / FLOOR_STEP) * FLOOR_STEP - FLOOR_STEP
-        hi = np.ceil(high[:2] / FLOOR_STEP) * FLOOR_STEP + FLOOR_STEP
-        for axis in (0, 1):
-            for value in np.arange(lo[axis], hi[axis] + FLOOR_STEP / 2, FLOOR_STEP):
-                line = np.zeros((2, 3))
-                line[:, axis] = value
-                line[:, 1 - axis] = (lo[1 - axis], hi[1 - axis])
-                xy = line @ basis.T
-                ax.plot(xy[:, 0], xy[:, 1], color="#dddddd", lw=0.6)
-        corner = np.array([lo[0], lo[1], 0.0])
-        for axis, colour in enumerate(("#d62728", "#2ca02c", "#1f77b4")):
-            tip = corner.copy()
-            tip[axis] += 2 * FLOOR_STEP
-            xy = np.stack([corner, tip]) @ basis.T
-            ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=1.2)
-            ax.text(*(tip @ basis.T), "xyz"[axis], fontsize=7, color=colour)
-        for j in range(1, sk.n_joints):
-            seg = p[[sk.parents[j], j]]
-            if np.isfinite(seg).all():
-                xy = seg @ basis.T
-                ax.plot(xy[:, 0], xy[:, 1], color=colours[j], lw=2)
-        solved = np.isfinite(p).all(axis=1)
-        xy = p[solved] @ basis.T
-        ax.scatter(xy[:, 0], xy[:, 1], s=6, color="black", zorder=3)
+        _pose_panel(ax, m.world_positions[f], sk.parents, colours, basis)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_axis_off()
         ax.set_title(f"t = {f / m.rate:.2f} s", fontsize=9, y=TITLE_Y)

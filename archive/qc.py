@@ -191,11 +191,6 @@ def gap_map(q: QCInputs) -> Plot:
     n_frames, n_points = origin.shape
     if origin.size == 0:
         raise Unavailable(f"no samples to map ({n_frames} frames, {n_points} points)")
-    # The colours looked up here, one per code (codes beyond uint8 as unknown), and the
-    # image given as RGB: a colour map and norm cost matplotlib a float pass per sample.
-    palette = np.array([to_rgb(ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR)) for code in range(257)])
-    codes = np.asarray(origin, dtype=np.int64)
-    rgb = (palette[np.where((codes >= 0) & (codes < 256), codes, 256).T] * 255).round().astype(np.uint8)
     fig = Figure(figsize=(11, max(3.0, 0.14 * n_points + 1.2)))
     ax = fig.add_subplot()
     label_size = 6 if n_points > 40 else 8
@@ -204,7 +199,10 @@ def gap_map(q: QCInputs) -> Plot:
     longest = max((len(n) for n in names), default=1)
     _margins(fig, left=min(0.3 + longest * label_size * 0.6 / 72, 3.5), right=2.0, top=0.45, bottom=0.55)
     duration = n_frames / q.rate
-    ax.imshow(rgb, aspect="auto", interpolation="nearest", extent=(0, duration, n_points - 0.5, -0.5))
+    # The map itself is painted into the drawn axes (see _paint_axes); the axes give it
+    # its time axis and frame.
+    ax.set_xlim(0, duration)
+    ax.set_ylim(n_points - 0.5, -0.5)
     ax.set_xlabel("time (s)")
     _place_axis_labels(ax)
     _row_names(ax, names, label_size)
@@ -214,9 +212,58 @@ def gap_map(q: QCInputs) -> Plot:
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1), fontsize=8, title="origin")
     stage = "after gap filling" if q.filled_origin is not None else "as ingested (not gap-filled)"
     ax.set_title(f"Samples per marker over time, {stage}", y=TITLE_Y)
+    pixels = _pixels(fig)
+    _paint_axes(pixels, ax, lambda height, width: _map_pixels(origin, height, width))
     counts = {ORIGIN_NAMES.get(c, str(c)): int((origin == c).sum()) for c in sorted(present)}
     caption = "; ".join(f"{k}: {v} samples ({100 * v / origin.size:.2f} %)" for k, v in counts.items())
-    return Plot(_png(fig), f"Gap map of {n_points} markers over {duration:.1f} s", caption)
+    return Plot(_encode_png(pixels), f"Gap map of {n_points} markers over {duration:.1f} s", caption)
+
+
+# The RGB of each origin code (index 256: a code beyond uint8), as 0-255.
+_PALETTE = (np.array([to_rgb(ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR)) for code in range(257)]) * 255
+            ).round().astype(np.uint8)
+
+
+def _code_rank(codes: np.ndarray) -> np.ndarray:
+    """How much a sample's code has to be seen: missing 3, unknown 2, filled 1,
+    measured 0."""
+    known_fill = np.isin(codes, [c for c in ORIGIN_COLOURS if c not in (ORIGIN_MEASURED, ORIGIN_MISSING)])
+    return np.select([codes == ORIGIN_MISSING, codes == ORIGIN_MEASURED, known_fill], [3, 0, 1], default=2)
+
+
+def column_codes(origin: np.ndarray, width: int) -> np.ndarray:
+    """``(width, P)`` palette indices: for each of ``width`` equal spans of the frames of
+    ``origin`` ``(F, P)``, the code of each marker that most has to be seen in it
+    (missing over unknown over filled over measured, the higher code on a tie). A gap of
+    one frame thus keeps its column however many frames share it; with fewer frames
+    than columns, each frame spans several."""
+    codes = np.asarray(origin, dtype=np.int64)
+    index = np.where((codes >= 0) & (codes < 256), codes, 256)
+    score = _code_rank(codes) * 512 + index
+    starts = (np.arange(width) * codes.shape[0]) // width
+    return np.maximum.reduceat(score, starts, axis=0) % 512
+
+
+def _map_pixels(origin: np.ndarray, height: int, width: int) -> np.ndarray:
+    """The gap map as ``(height, width, 3)`` RGB: marker rows top to bottom, time left
+    to right, each pixel column summarising its frames (:func:`column_codes`)."""
+    n_points = origin.shape[1]
+    rows = ((np.arange(height) + 0.5) * n_points / height).astype(np.intp)
+    return _PALETTE[column_codes(origin, width)[:, rows].T]
+
+
+def _paint_axes(pixels: np.ndarray, ax: Any, paint: Callable[[int, int], np.ndarray]) -> None:
+    """Fill the inside of ``ax`` in the drawn figure ``pixels`` with ``paint(height,
+    width)``, inside the frame. An image given to matplotlib is resampled to the screen
+    in a float pass per screen pixel, a tenth of a second for a gap map; and it would
+    sample one frame per pixel column, letting short gaps fall between columns."""
+    box = ax.get_window_extent()
+    # Display y runs upwards, array rows downwards; one pixel kept for each frame line.
+    x0, y0, x1, y1 = (round(float(v)) for v in box.extents)
+    top, bottom = pixels.shape[0] - y1 + 1, pixels.shape[0] - y0 - 1
+    left, right = x0 + 1, x1 - 1
+    if bottom > top and right > left:
+        pixels[top:bottom, left:right] = paint(bottom - top, right - left)
 
 
 def _row_names(ax: Any, names: Sequence[str], size: float) -> None:

@@ -224,3 +224,45 @@ def test_an_empty_capture_gets_a_note_in_its_gap_map_section(shape):
         qc.gap_map(q)
     body = sections(render_qc_html(q))["gap-map"]
     assert "not available: no samples" in body
+
+
+def test_map_columns_keep_a_one_frame_gap_and_rank_holes_over_fills_over_measured():
+    n_frames, width = 12_000, 600  # 20 frames a column
+    origin = np.full((n_frames, 3), ORIGIN_MEASURED, np.uint8)
+    origin[4321, 0] = ORIGIN_MISSING
+    origin[100:140, 1] = 3
+    origin[105, 1] = ORIGIN_MISSING
+    origin[7000, 2] = 2
+    origin[7001, 2] = 6
+    columns = qc.column_codes(origin, width)
+    assert columns.shape == (width, 3)
+    expected = np.full((width, 3), ORIGIN_MEASURED)
+    expected[4321 // 20, 0] = ORIGIN_MISSING
+    expected[5:7, 1] = 3
+    expected[105 // 20, 1] = ORIGIN_MISSING  # the hole inside the fill
+    expected[7000 // 20, 2] = 6  # two fills in one column: the higher code
+    np.testing.assert_array_equal(columns, expected)
+
+
+def test_map_columns_of_a_short_capture_repeat_each_frame():
+    origin = np.array([[0], [1], [255]], np.uint8)
+    np.testing.assert_array_equal(qc.column_codes(origin, 6)[:, 0], [0, 0, 1, 1, 255, 255])
+    # A code beyond uint8 is drawn as unknown, above fills.
+    wide = np.array([[0], [300], [1]])
+    np.testing.assert_array_equal(qc.column_codes(wide, 1)[:, 0], [256])
+
+
+def test_the_gap_map_of_a_long_capture_shows_a_one_frame_hole():
+    n_frames = 60_000  # over eight minutes at 120 Hz: some 90 frames a pixel column
+    origin = np.full((n_frames, 4), ORIGIN_MEASURED, np.uint8)
+    origin[33_333, 2] = ORIGIN_MISSING
+    plot = qc.gap_map(QCInputs(("a", "b", "c", "d"), 120.0, origin=origin))
+    pixels = (imread(io.BytesIO(base64.b64decode(plot.png_base64)))[..., :3] * 255).round().astype(int)
+    red = np.all(pixels == [0xD6, 0x27, 0x28], axis=2)
+    # The hole's column, in the third of four rows only (the legend's swatch aside).
+    rows, cols = np.nonzero(red)
+    map_cols = cols < pixels.shape[1] - 2.0 * qc.DPI
+    assert map_cols.any()
+    assert len(set(cols[map_cols].tolist())) <= 2
+    span = rows[map_cols]
+    assert span.min() > pixels.shape[0] * 0.3 and span.max() < pixels.shape[0] * 0.85

@@ -137,11 +137,27 @@ def relaid(
     return out
 
 
-def parquet_bytes(table: pa.Table, **options) -> int:
-    """Size of ``table`` written by ``archive.motion_parquet.write_parquet`` with ``options``."""
+def parquet_file(table: pa.Table, **options) -> io.BytesIO:
+    """``table`` written by ``archive.motion_parquet.write_parquet`` with ``options``, in memory."""
     buffer = io.BytesIO()
     motion_parquet.write_parquet(table, buffer, **options)
-    return buffer.tell()
+    return buffer
+
+
+def parquet_bytes(table: pa.Table, **options) -> int:
+    """Size of ``table`` written by ``archive.motion_parquet.write_parquet`` with ``options``."""
+    return parquet_file(table, **options).tell()
+
+
+MOVING = ("x", "y", "z", "qx", "qy", "qz", "qw", "e1", "e2", "e3")  # the joints' columns that change every frame
+
+
+def value_bytes(source: Path | io.BytesIO, columns: tuple[str, ...]) -> float:
+    """Compressed bytes per value of ``columns`` in one Parquet file (column chunks only)."""
+    meta = pq.read_metadata(source)
+    chunks = [meta.row_group(g).column(c) for g in range(meta.num_row_groups) for c in range(meta.num_columns)]
+    stored = sum(c.total_compressed_size for c in chunks if c.path_in_schema in columns)
+    return stored / max(meta.num_rows * len(columns), 1)
 
 
 # Decimal places of the DECIMAL candidate, at least as fine as the grids written: 1 um
@@ -181,10 +197,11 @@ WIDENED = "as written but in float64 columns (the same values)"
 
 def layout_study(
     markers, motion, provenance, only: tuple[str, ...] | None = None, timing_runs: int = 1
-) -> list[tuple[str, dict[str, int], float]]:
+) -> list[tuple[str, dict[str, int], float, float]]:
     """Bytes per table of the archive in the written layout and in the alternatives
     (``only``: the named ones), with the processor seconds the four writes took (best
-    of ``timing_runs``; the values already laid out)."""
+    of ``timing_runs``; the values already laid out) and the joints' bytes per value of
+    their moving columns (:data:`MOVING`)."""
     tables = archive_tables(markers, motion, provenance)
     rows = motion_parquet._name_major
     # The float64 values 1.0.0 wrote, and float32 without the grids, from the carriers.
@@ -226,7 +243,7 @@ def layout_study(
         """The gridded columns as DECIMALs of ``places`` per kind, from the float64 values."""
         return {t: {c: decimal_array(f64[t][c], places[k]) for c, k in cols.items()} for t, cols in gridded.items()}
 
-    def sizes(values=None, frame_major=False, with_time=True, compact_json=False, **kw) -> tuple[dict[str, int], float]:
+    def sizes(values=None, frame_major=False, with_time=True, compact_json=False, **kw):
         laid = {name: relaid(t, (values or {}).get(name), frame_major, with_time, compact_json)
                 for name, t in tables.items()}
         seconds = []
@@ -234,9 +251,9 @@ def layout_study(
             # Processor time: the write is one thread, and wall time on a shared machine
             # counts the neighbours.
             start = time.process_time()
-            out = {name: parquet_bytes(t, **kw) for name, t in laid.items()}
+            files = {name: parquet_file(t, **kw) for name, t in laid.items()}
             seconds.append(time.process_time() - start)
-        return out, min(seconds)
+        return {name: f.tell() for name, f in files.items()}, min(seconds), value_bytes(files["joints"], MOVING)
 
     layouts = {
         WRITTEN: lambda: sizes(),
@@ -261,17 +278,6 @@ def layout_study(
         "as written at zstd level 19": lambda: sizes(compression_level=19),
     }
     return [(name, *measure()) for name, measure in layouts.items() if only is None or name in only]
-
-
-MOVING = ("x", "y", "z", "qx", "qy", "qz", "qw", "e1", "e2", "e3")  # the joints' columns that change every frame
-
-
-def value_bytes(path: Path, columns: tuple[str, ...]) -> float:
-    """Compressed bytes per value of ``columns`` in one Parquet file (data pages only)."""
-    meta = pq.read_metadata(path)
-    chunks = [meta.row_group(g).column(c) for g in range(meta.num_row_groups) for c in range(meta.num_columns)]
-    stored = sum(c.total_compressed_size for c in chunks if c.path_in_schema in columns)
-    return stored / max(meta.num_rows * len(columns), 1)
 
 
 def corpus_sizes(corpus: Path, work: Path) -> list[tuple[str, str | None, dict[str, int], int, dict[str, Any]]]:
@@ -306,7 +312,8 @@ def corpus_sizes(corpus: Path, work: Path) -> list[tuple[str, str | None, dict[s
         if (directory / "motion.json").exists():
             study = layout_study(archived, load_carrier(directory, "motion"), provenance,
                                  only=(WRITTEN, CANDIDATE, COARSER))
-            others = {name: per_table for name, per_table, _ in study}
+            others = {name: per_table for name, per_table, *_ in study}
+            others["candidate_joints_value_bytes"] = {name: b for name, *_, b in study}[CANDIDATE]
             others["footers"] = {n: pq.read_metadata(directory / f).serialized_size for n, f in FILE_NAMES.items()}
             others["markers_value_bytes"] = value_bytes(directory / FILE_NAMES["markers"], ("x", "y", "z"))
             others["joints_value_bytes"] = value_bytes(directory / FILE_NAMES["joints"], MOVING)
@@ -398,7 +405,7 @@ def main() -> None:
     study = layout_study(markers, motion, provenance, timing_runs=5)
     assert study[0][1] == table_bytes, "the study's written layout must be what write_motion_archive writes"
     written_seconds = study[0][2]
-    for name, per_table, seconds in study:
+    for name, per_table, seconds, _ in study:
         lines.append(f"| {name} | " + " | ".join(str(per_table[t]) for t in FILE_NAMES)
                      + f" | {sum(per_table.values())} | {sum(per_table.values()) / c3d_bytes:.3f} | "
                      f"{seconds / written_seconds:.2f} |")
@@ -429,7 +436,8 @@ def main() -> None:
             lines += [
                 "",
                 "The captures over their C3D, per table (bytes as written -> as the DECIMAL candidate; footers as "
-                "written; bytes per value as written of markers x, y, z and of the joints' ten moving columns x..e3):",
+                "written; bytes per value of markers x, y, z and of the joints' ten moving columns x..e3, as written "
+                "-> as DECIMALs):",
                 "",
                 "| file | C3D | markers | joints | skeleton | quality | footers (4 files) | B/value markers | "
                 "B/value joints | C3D less markers |",
@@ -438,8 +446,8 @@ def main() -> None:
             for path, per_table, c3d, others in over:
                 cells = " | ".join(f"{others[WRITTEN][t]} -> {others[CANDIDATE][t]}" for t in FILE_NAMES)
                 lines.append(f"| {path} | {c3d} | {cells} | {sum(others['footers'].values())} | "
-                             f"{others['markers_value_bytes']:.2f} | {others['joints_value_bytes']:.2f} | "
-                             f"{c3d - per_table['markers']} |")
+                             f"{others['markers_value_bytes']:.2f} | {others['joints_value_bytes']:.2f} -> "
+                             f"{others['candidate_joints_value_bytes']:.2f} | {c3d - per_table['markers']} |")
     header = [
         "# Export benchmark",
         "",
@@ -447,9 +455,10 @@ def main() -> None:
                  + (f" --corpus {args.corpus}" if args.corpus else "")),
         "",
     ]
-    ratio = {name: sum(per_table.values()) / c3d_bytes for name, per_table, _ in study}
-    study_bytes = {name: per_table for name, per_table, _ in study}
-    seconds = {name: t / written_seconds for name, _, t in study}
+    ratio = {name: sum(per_table.values()) / c3d_bytes for name, per_table, *_ in study}
+    study_bytes = {name: per_table for name, per_table, *_ in study}
+    seconds = {name: t / written_seconds for name, _, t, _ in study}
+    joints_value_bytes = {name: b for name, *_, b in study}
 
     def saved(name: str, table: str | None = None) -> str:
         """How much smaller layout ``name`` is than as written, in percent (one table or all)."""
@@ -499,10 +508,11 @@ def main() -> None:
         "- DECIMAL(9,6) metres, (9,7) quaternion components, (9,4) degrees, stored as INT32 and",
         f"  delta-coded: {ratio[DECIMALS]:.3f} of the C3D, {saved(DECIMALS)} smaller than as written (joints "
         f"{saved(DECIMALS, 'joints')},",
-        f"  quality {saved(DECIMALS, 'quality')}); written in {seconds[DECIMALS]:.2f} of the processor time. A "
-        "smooth series moves",
-        "  a few thousand steps a frame, which DELTA_BINARY_PACKED codes in the bits of the spread",
-        f"  of each 32-value block; byte-stream-split decimals {ratio[BSS_DECIMALS]:.3f}, plain {ratio[NO_DELTA]:.3f}.",
+        f"  quality {saved(DECIMALS, 'quality')}). A smooth series moves a few thousand steps a frame,",
+        "  which DELTA_BINARY_PACKED codes in the bits of the spread",
+        f"  of each 32-value block ({joints_value_bytes[WRITTEN]:.2f} bytes per moving joint value as written, "
+        f"{joints_value_bytes[DECIMALS]:.2f} as",
+        f"  DECIMALs); byte-stream-split decimals {ratio[BSS_DECIMALS]:.3f}, plain {ratio[NO_DELTA]:.3f}.",
         "  Powers of ten cannot match the binary grids: to promise no less, quaternions need 7",
         "  places (4.8 times finer than 2^-21) and angles 4 (2.4 times finer than 2^-12); with 6",
         f"  places for quaternions {ratio[QUAT6]:.3f}, 3 for angles {ratio[EULER3]:.3f}, both less precise than promised.",
@@ -515,32 +525,41 @@ def main() -> None:
         "  calibration's 17-digit floats, which no spacing changes).",
         f"- all three together: {ratio[CANDIDATE]:.3f}, {saved(CANDIDATE)} smaller for this capture.",
     ]
+    still_over = [(path, c3d, others) for path, _, per_table, c3d, others in rows
+                  if "footers" in others and sum(per_table.values()) >= c3d]
     if rows:
         solved = [o for *_, o in rows if "footers" in o]
         before = sum(sum(o[WRITTEN].values()) for o in solved)
         after = sum(sum(o[CANDIDATE].values()) for o in solved)
         alone = [o for *_, o in rows if "footers" not in o]
+        alone_saved = 1 - sum(o[CANDIDATE]["markers"] for o in alone) / sum(o[WRITTEN]["markers"] for o in alone)
         notes += [
             f"  Over the corpus: the {len(solved)} solved captures {100 * (1 - after / before):.1f} % smaller "
             f"({before} -> {after} B), the {len(alone)} marker-only",
-            f"  ones {100 * (1 - sum(o[CANDIDATE]['markers'] for o in alone) / sum(o[WRITTEN]['markers'] for o in alone)):.1f}"
-            " % (footers alone apply).",
+            f"  ones {100 * alone_saved:.1f} % (footers alone apply); "
+            + ", ".join(f"{Path(p).name} {100 * (1 - sum(o[CANDIDATE].values()) / sum(o[WRITTEN].values())):.1f} % "
+                        f"({sum(o[CANDIDATE].values()) / c3d:.3f} of its C3D)" for p, c3d, o in still_over) + ".",
         ]
     notes += [
-        "- Not adopted: under the 10 % of the whole archive that a new major version (every",
-        "  archived capture re-exported, readers' column types changed) has to pay for, for every",
-        "  capture. DECIMALs would also reach pandas as Python `Decimal` objects (object columns)",
-        "  unless read with `dtype_backend=\"pyarrow\"`; DuckDB reads them as exact DECIMAL(9,6).",
+        "- Not adopted: a new major version (every archived capture re-exported, readers' column",
+        "  types changed) is worth it at 10 % of the whole archive for every capture, and these",
+        "  save less, least where the lossless markers dominate. DECIMALs would also reach pandas",
+        "  as Python `Decimal` objects (object columns) unless read with `dtype_backend=\"pyarrow\"`;",
+        "  DuckDB reads them as exact DECIMAL(9,6) (tests/test_motion_parquet.py checks both; polars",
+        "  is not installed here).",
         "- Kept though derivable: quality's hip and shoulder displacements are the norms of the",
         "  displacement vectors that follow them, and the joints' positions and Euler angles follow",
         "  from the rotations; the contract (`schemas/tables.py`, DESIGN.md) promises each column.",
         "",
         "Still over the C3D: the two cmu41 captures of the corpus (their tables above). Their 41",
         "markers solve 16 joints: 160 moving derived values a frame against 123 measured ones. The",
-        "markers, lossless float32 of full-entropy millimetres at about 2.7 bytes a value, take half",
-        "the C3D; the joints' moving values cost 2.3-2.8 bytes each on the grids and about 2 as",
-        "delta-coded DECIMALs, so the derived tables need more than the C3D leaves beside the",
-        "markers in every layout measured at the promised resolution, and even one place coarser.",
+        "markers, lossless float32 of full-entropy millimetres, take half the C3D; the joints'",
+        "moving values cost more than 2 bytes each at the promised resolution in every layout",
+        "measured (float32 on the grids, delta-coded DECIMALs), so the derived tables need more",
+        "than the C3D leaves beside the markers. Only resolutions ten times coarser than promised",
+        "come near: "
+        + ", ".join(f"{Path(p).name} {sum(o[COARSER].values()) / c3d:.3f} of its C3D" for p, c3d, o in still_over)
+        + ".",
         "(tests/test_motion_parquet_corpus.py marks them as strict expected failures.)",
     ]
     text = "\n".join(header + lines + notes)

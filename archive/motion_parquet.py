@@ -5,9 +5,9 @@ Values are float32 (derived ones rounded to the power-of-two grids of
 ``schemas.tables.RESOLUTION``), rows run one point or joint at a time so that each
 column holds smooth time series, floats are written byte-stream-split and ``frame``
 delta-coded, then zstd level 6; names are dictionary-encoded. The four tables of a
-72-marker trial take 0.90 of its C3D where float64 frame-major rows took 2.4 times it;
-captures of few markers solving many joints (the CMU set's 41) stay above it
-(``bench/results_exports.md``). Every file carries the file-level key-value
+72-marker trial take 0.84 of its C3D where float64 frame-major rows took 2.4 times it;
+captures of few markers solving many joints (the CMU set's 41) stay above it, also with
+the derived values as delta-coded DECIMALs (``bench/results_exports.md``). Every file carries the file-level key-value
 metadata every Parquet reader sees: ``provenance`` (JSON), ``schema_version``, the
 units, rate, first frame and resolution. Each file is written to a temporary name in
 its directory and renamed into place, so a reader never sees half a file. The reader

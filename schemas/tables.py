@@ -66,7 +66,8 @@ patch for a change in how the same values are written.
     :data:`RESOLUTION`), markers point-major and joints joint-major, ``resolution``
     metadata. Major: a column's type narrows (a reader comparing Arrow schemas or
     expecting doubles breaks) and the values are no longer the float64 bits. Files
-    are smaller than the C3D they came from; ``archive.motion_parquet`` reads both.
+    are smaller than the C3D they came from, but for captures of few markers solving
+    many joints (``bench/results_exports.md``); ``archive.motion_parquet`` reads both.
 """
 
 from __future__ import annotations

@@ -116,9 +116,10 @@ def _pixels(fig: Figure) -> np.ndarray:
 def _encode_png(pixels: np.ndarray) -> str:
     buffer = io.BytesIO()
     # RGB rather than matplotlib's RGBA: the figures are opaque, and the alpha channel
-    # is a quarter of the bytes to compress. PNG's default zlib level stays: level 1
-    # would save 0.02 s a page for 10 % larger images.
-    Image.fromarray(pixels).save(buffer, format="png")
+    # is a quarter of the bytes to compress. zlib level 1: a quarter of the encoding
+    # time of the default level 6 saved, for images 6 % larger (still smaller than the
+    # RGBA ones at level 6).
+    Image.fromarray(pixels).save(buffer, format="png", compress_level=1)
     return base64.b64encode(buffer.getvalue()).decode("ascii")
 
 
@@ -157,6 +158,14 @@ def _place_axis_labels(ax: Any, *, below: float = 0.32, left: float = 0.5) -> No
     inches = ax.figure.dpi_scale_trans
     ax.xaxis.set_label_coords(0.5, 0, transform=ax.transAxes + ScaledTranslation(0, -below, inches))
     ax.yaxis.set_label_coords(0, 0.5, transform=ax.transAxes + ScaledTranslation(-left, 0, inches))
+
+
+def _size_row(fig: Figure, axes_height: float, *, left: float, right: float, top: float, bottom: float,
+              wspace: float) -> None:
+    """Size a figure of one row of axes (the row of a stacked image) to axes of
+    ``axes_height`` inches with these margins, in inches."""
+    fig.set_size_inches(fig.get_size_inches()[0], top + axes_height + bottom)
+    _margins(fig, left=left, right=right, top=top, bottom=bottom, wspace=wspace)
 
 
 def _grid_shape(fig: Figure) -> tuple[int, int]:
@@ -301,21 +310,22 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
     measured_pos = q.positions if q.positions is not None else np.where(
         (q.filled_origin == ORIGIN_MEASURED)[..., None], q.filled, np.nan)
     t = _times(q.filled.shape[0], q.rate)
-    # One row of three axes per gap, drawn in turn (see _stacked_png); each row keeps
-    # its own time axis label, as each row has its own time window.
+    # One row of three axes per gap, drawn in turn (see _stacked_png); each row has its
+    # own time window, the time axis is labelled under the last.
     fig = Figure(figsize=(11, 2.4))
     axes = fig.subplots(1, 3)
-    _margins(fig, left=0.85, right=0.15, top=0.35, bottom=0.55, wspace=0.85)
     for ax, axis in zip(axes, "xyz", strict=True):
         ax.set_ylabel(f"{axis} (mm)")
-        ax.set_xlabel("time (s)")
         ax.locator_params(nbins=5)
         _place_axis_labels(ax, left=0.66)
 
     def draw_row(row: int) -> None:
+        last = row == len(gaps) - 1
+        _size_row(fig, 1.6, left=0.85, right=0.15, top=0.35, bottom=0.55 if last else 0.3, wspace=0.85)
         for ax in axes:
             for artist in [*ax.lines, *ax.patches]:
                 artist.remove()
+            ax.set_xlabel("time (s)" if last else "")
         _gap_row(axes, q, measured_pos, t, gaps[row])
         for ax in axes:
             ax.relim()
@@ -355,16 +365,44 @@ def _motion(q: QCInputs) -> MotionResult:
     return q.motion
 
 
-def bone_lengths(q: QCInputs) -> Plot:
-    """Per-bone deviation from the calibrated length over time, the worst bone per frame,
-    and the marker reconstruction RMS."""
-    m = _motion(q)
+def _time_panels_png(fig: Figure, panels: Sequence[Callable[[Any], None]], axes_height: float, *,
+                     left: float, right: float, top: float, gap: float, bottom: float) -> str:
+    """Panels over one time axis, stacked top to bottom and drawn in turn by
+    ``panels[i](ax)`` into the one axes of ``fig`` (see :func:`_stacked_png`): ``top``
+    inches above the first for its title, ``gap`` between panels, the time axis labelled
+    under the last."""
+    ax = fig.axes[0]
+
+    def draw_row(row: int) -> None:
+        first, last = row == 0, row == len(panels) - 1
+        _size_row(fig, axes_height, left=left, right=right, top=top if first else gap / 2,
+                  bottom=bottom if last else gap / 2, wspace=0.0)
+        _clear_panel(ax)
+        ax.tick_params(axis="x", labelbottom=last)
+        ax.set_xlabel("time (s)" if last else "")
+        panels[row](ax)
+        ax.relim()
+        ax.autoscale_view()
+
+    return _stacked_png(fig, draw_row, len(panels))
+
+
+def _clear_panel(ax: Any) -> None:
+    """Remove what a panel drew, keeping the axes and their ticks for the next."""
+    for artist in [*ax.lines, *ax.collections, *ax.patches]:
+        artist.remove()
+    if ax.get_legend() is not None:
+        ax.get_legend().remove()
+    ax.set_title("")
+    ax.set_ylabel("")
+    ax.ticklabel_format(axis="y", useOffset=True)
+
+
+def _varying_bones(m: MotionResult) -> tuple[list[tuple[str, np.ndarray]], list[str]]:
+    """(name, deviation from the calibrated length in mm per frame) of the bones whose
+    length varies, and the names of those held at their calibrated length."""
     sk = m.skeleton
-    t = m.times
-    fig = Figure(figsize=(11, 7.5))
-    ax_bones, ax_worst, ax_rms = fig.subplots(3, 1, sharex=True)
-    _margins(fig, left=1.0, right=1.6, top=0.35, bottom=0.55, hspace=0.3)
-    held = []
+    varying, held = [], []
     for j in (j for j in range(1, sk.n_joints) if sk.segment_lengths[j] > 0):
         length = np.linalg.norm(m.world_positions[:, j] - m.world_positions[:, sk.parents[j]], axis=1)
         deviation = (length - sk.segment_lengths[j]) * 1000
@@ -372,53 +410,76 @@ def bone_lengths(q: QCInputs) -> Plot:
         # over the ones that vary (joints in a socket); they are listed instead.
         if not np.isfinite(deviation).any() or np.nanmax(np.abs(deviation)) < STABLE_BONE_MM:
             held.append(sk.joint_names[j])
-            continue
-        ax_bones.plot(t, deviation, lw=0.8, label=_label(sk.joint_names[j]))
-    ax_bones.axhline(0, color="#999999", lw=0.6)
-    ax_bones.set_ylabel("length - calibrated (mm)")
-    ax_bones.set_title("Bone-length stability: bones that vary, against their calibrated length", y=TITLE_Y)
-    if ax_bones.lines[:-1]:
-        ax_bones.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
-    ax_worst.plot(t, m.bone_length_deviation * 1000, color="#d62728", lw=1)
-    ax_worst.ticklabel_format(axis="y", useOffset=False)
-    ax_worst.set_ylabel("solver's largest\ndeviation (mm)")
-    ax_rms.plot(t, m.marker_rms * 1000, color="#1f77b4", lw=1)
-    ax_rms.set_ylabel("marker RMS (mm)")
-    ax_rms.set_xlabel("time (s)")
-    for ax in (ax_bones, ax_worst, ax_rms):
-        _place_axis_labels(ax, left=0.5)
+        else:
+            varying.append((sk.joint_names[j], deviation))
+    return varying, held
+
+
+def bone_lengths(q: QCInputs) -> Plot:
+    """Per-bone deviation from the calibrated length over time, the worst bone per frame,
+    and the marker reconstruction RMS."""
+    m = _motion(q)
+    t = m.times
+    varying, held = _varying_bones(m)
+    fig = Figure(figsize=(11, 2.5))
+    _place_axis_labels(fig.add_subplot(), left=0.5)
+
+    def bones(ax: Any) -> None:
+        for name, deviation in varying:
+            ax.plot(t, deviation, lw=0.8, label=_label(name))
+        ax.axhline(0, color="#999999", lw=0.6)
+        ax.set_ylabel("length - calibrated (mm)")
+        ax.set_title("Bone-length stability: bones that vary, against their calibrated length", y=TITLE_Y)
+        if varying:
+            ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
+
+    def worst(ax: Any) -> None:
+        ax.plot(t, m.bone_length_deviation * 1000, color="#d62728", lw=1)
+        ax.ticklabel_format(axis="y", useOffset=False)
+        ax.set_ylabel("solver's largest\ndeviation (mm)")
+
+    def rms(ax: Any) -> None:
+        ax.plot(t, m.marker_rms * 1000, color="#1f77b4", lw=1)
+        ax.set_ylabel("marker RMS (mm)")
+
+    png = _time_panels_png(fig, (bones, worst, rms), 2.0, left=1.0, right=1.6, top=0.35, gap=0.3, bottom=0.55)
     finite = m.bone_length_deviation[np.isfinite(m.bone_length_deviation)]
-    worst = float(finite.max()) * 1000 if finite.size else float("nan")
-    rms = m.marker_rms[np.isfinite(m.marker_rms)]
+    largest = float(finite.max()) * 1000 if finite.size else float("nan")
+    solved_rms = m.marker_rms[np.isfinite(m.marker_rms)]
     caption = ("Top: bones whose length varies (joints that move in a socket, such as the hips, do so "
                "by design); middle: the solver's largest bone-length deviation per frame; bottom: "
                "markers predicted from the solved skeleton against the measured ones. "
-               f"Largest deviation {worst:.3g} mm; median marker RMS "
-               f"{float(np.median(rms)) * 1000 if rms.size else float('nan'):.2f} mm.")
+               f"Largest deviation {largest:.3g} mm; median marker RMS "
+               f"{float(np.median(solved_rms)) * 1000 if solved_rms.size else float('nan'):.2f} mm.")
     if held:
         caption += f" Held within {STABLE_BONE_MM} mm of their calibrated length throughout: {', '.join(held)}."
-    return Plot(_png(fig), "Bone-length deviation and marker RMS over time", caption)
+    return Plot(png, "Bone-length deviation and marker RMS over time", caption)
 
 
 def hip_displacement(q: QCInputs) -> Plot:
     """Each hip's and shoulder's distance from its capsule point over time (mm)."""
     m = _motion(q)
     t = m.times
-    fig = Figure(figsize=(11, 4.5))
-    ax_hip, ax_sh = fig.subplots(2, 1, sharex=True)
-    _margins(fig, left=0.85, right=0.2, top=0.35, bottom=0.55, hspace=0.2)
-    for side, colour, k in (("left", "#1f77b4", 0), ("right", "#d62728", 1)):
-        ax_hip.plot(t, m.hip_displacement[:, k] * 1000, color=colour, lw=1, label=side)
-        ax_sh.plot(t, m.shoulder_displacement[:, k] * 1000, color=colour, lw=1, label=side)
-    ax_hip.set_ylabel("hip (mm)")
-    ax_hip.set_title("Hip and shoulder displacement from the capsule point", y=TITLE_Y)
-    ax_hip.legend(fontsize=8, loc="upper right")
-    ax_sh.set_ylabel("shoulder (mm)")
-    ax_sh.set_xlabel("time (s)")
-    for ax in (ax_hip, ax_sh):
-        _place_axis_labels(ax, left=0.45)
+    fig = Figure(figsize=(11, 2.0))
+    _place_axis_labels(fig.add_subplot(), left=0.45)
+
+    def sides(ax: Any, displacement: np.ndarray) -> None:
+        for side, colour, k in (("left", "#1f77b4", 0), ("right", "#d62728", 1)):
+            ax.plot(t, displacement[:, k] * 1000, color=colour, lw=1, label=side)
+
+    def hips(ax: Any) -> None:
+        sides(ax, m.hip_displacement)
+        ax.set_ylabel("hip (mm)")
+        ax.set_title("Hip and shoulder displacement from the capsule point", y=TITLE_Y)
+        ax.legend(fontsize=8, loc="upper right")
+
+    def shoulders(ax: Any) -> None:
+        sides(ax, m.shoulder_displacement)
+        ax.set_ylabel("shoulder (mm)")
+
+    png = _time_panels_png(fig, (hips, shoulders), 1.7, left=0.85, right=0.2, top=0.35, gap=0.2, bottom=0.55)
     peak = np.nanmax(m.hip_displacement, axis=0) * 1000 if np.isfinite(m.hip_displacement).any() else [np.nan] * 2
-    return Plot(_png(fig), "Hip displacement over time",
+    return Plot(png, "Hip displacement over time",
                 f"Peak hip displacement: left {peak[0]:.1f} mm, right {peak[1]:.1f} mm.")
 
 
@@ -457,9 +518,8 @@ def joint_angles(q: QCInputs) -> Plot:
         first, last = row == 0, row == len(pairs) - 1
         # The legend heads the first row; the time axis is labelled under the last.
         legend.set_visible(first)
-        top, bottom = 0.3 + 0.45 * first, 0.1 + 0.45 * last
-        fig.set_size_inches(11, top + JOINT_PANEL_HEIGHT + bottom)
-        _margins(fig, left=0.7, right=0.15, top=top, bottom=bottom, wspace=0.65)
+        _size_row(fig, JOINT_PANEL_HEIGHT, left=0.7, right=0.15, top=0.3 + 0.45 * first, bottom=0.1 + 0.45 * last,
+                  wspace=0.65)
         for ax, name in zip(axes, [*pairs[row], None], strict=False):
             _angle_panel(ax, m, name, last)
 

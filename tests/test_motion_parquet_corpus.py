@@ -87,7 +87,7 @@ def pipeline_archive(original, work) -> tuple[dict, str | None]:
 @pytest.mark.parametrize(
     "entry",
     [
-        pytest.param(e, marks=pytest.mark.xfail(strict=True, reason="41 markers, 15 joints: over the C3D"))
+        pytest.param(e, marks=pytest.mark.xfail(strict=True, reason="41 markers, 16 joints: over the C3D"))
         if e["path"] in OVER_THE_C3D else e
         for e in CORPUS
     ],

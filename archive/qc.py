@@ -319,8 +319,15 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
         ax.locator_params(nbins=5)
         _place_axis_labels(ax, left=0.66)
 
+    # One legend, in the first row, for the methods of every row.
+    methods = sorted(set().union(*(_gap_window(q, gap)[2] for gap in gaps)))
+    legend = axes[2].legend(handles=[Line2D([], [], color="black", lw=1.2, label="measured")] + [
+        Line2D([], [], color=ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR), lw=1.6, ls="--",
+               label=f"filled: {ORIGIN_NAMES.get(code, code)}") for code in methods], fontsize=7, loc="upper right")
+
     def draw_row(row: int) -> None:
         last = row == len(gaps) - 1
+        legend.set_visible(row == 0)
         _size_row(fig, 1.6, left=0.85, right=0.15, top=0.35, bottom=0.55 if last else 0.3, wspace=0.85)
         for ax in axes:
             for artist in [*ax.lines, *ax.patches]:
@@ -341,22 +348,29 @@ def _gap_row(axes: Sequence[Any], q: QCInputs, measured_pos: np.ndarray, t: np.n
              gap: tuple[int, int, int]) -> None:
     """x, y, z of one gap's marker over a window around the gap: measured, and filled
     per method."""
-    assert q.filled is not None and q.filled_origin is not None
+    assert q.filled is not None
     marker, start, stop = gap
-    pad = max(stop - start, int(0.5 * q.rate))
-    lo, hi = max(0, start - pad), min(len(t), stop + pad)
+    lo, hi, methods = _gap_window(q, gap)
     codes = q.filled_origin[lo:hi, marker]
-    methods = sorted(set(codes[(codes != ORIGIN_MEASURED) & (codes != ORIGIN_MISSING)].tolist()))
     for k, ax in enumerate(axes):
-        ax.plot(t[lo:hi], measured_pos[lo:hi, marker, k] * 1000, color="black", lw=1.2, label="measured")
+        ax.plot(t[lo:hi], measured_pos[lo:hi, marker, k] * 1000, color="black", lw=1.2)
         for code in methods:
             values = np.where(codes == code, q.filled[lo:hi, marker, k] * 1000, np.nan)
-            ax.plot(t[lo:hi], values, color=ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR), lw=1.6,
-                    ls="--", label=f"filled: {ORIGIN_NAMES.get(code, code)}")
+            ax.plot(t[lo:hi], values, color=ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR), lw=1.6, ls="--")
         ax.axvspan(t[start], t[stop - 1], color="#f3e5ab", alpha=0.5, lw=0)
     axes[0].set_title(f"{_label(q.labels[marker])}: gap of {(stop - start) / q.rate:.2f} s "
                       f"at {t[start]:.2f} s", loc="left", fontsize=9, y=TITLE_Y)
-    axes[2].legend(fontsize=7, loc="upper right")
+
+
+def _gap_window(q: QCInputs, gap: tuple[int, int, int]) -> tuple[int, int, list[int]]:
+    """The frames shown around a gap, ``lo:hi`` (the gap's length or half a second each
+    side, whichever is longer), and the fill methods in them."""
+    assert q.filled_origin is not None
+    marker, start, stop = gap
+    pad = max(stop - start, int(0.5 * q.rate))
+    lo, hi = max(0, start - pad), min(q.filled_origin.shape[0], stop + pad)
+    codes = q.filled_origin[lo:hi, marker]
+    return lo, hi, sorted(set(codes[(codes != ORIGIN_MEASURED) & (codes != ORIGIN_MISSING)].tolist()))
 
 
 def _motion(q: QCInputs) -> MotionResult:

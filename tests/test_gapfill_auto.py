@@ -17,7 +17,7 @@ from tasks.gapfill_auto import (
 )
 from tasks.gapfill_context import FillContext, merged_parameters
 from tasks.gapfill_gaps import Gap, find_gaps
-from tasks.gapfill_methods import fill_rigid_ls, fill_rigid_ls_many
+from tasks.gapfill_methods import fill_rigid_ls, fill_rigid_ls_many, fill_rigid_pca, pca_settings
 from tasks.gapfill_rigid import _cofactors, _svd_rotations, best_rotations
 from tests.test_gapfill import (
     RATE_HZ,
@@ -188,3 +188,23 @@ def test_cofactors_match_the_fancy_indexed_formula_bit_for_bit() -> None:
     found = _cofactors(x)
     assert np.array_equal(found, expected)
     assert found.strides == expected.strides
+
+
+def test_local_frame_pca_maps_the_gap_back_with_the_gap_frames_own_rigid_fits() -> None:
+    # The local-frame PCA fits the neighbours' frame only where it reads local
+    # coordinates, so frames before the gap where the marker or a neighbour is missing
+    # are left out; the gap's rows must still be mapped back with their own frames.
+    # On a rigid cluster the marker's local coordinates are constant, so the fill is
+    # the truth.
+    rng = np.random.default_rng(11)
+    positions, *_ = rigid_cluster(rng, 600, 8)
+    holed = positions.copy()
+    holed[200:260, 0] = np.nan  # the gap
+    holed[110:150, 0] = np.nan  # the marker missing within the training reach before it
+    holed[160:175, 3] = np.nan  # a neighbour missing there too
+    holed[300:330, 5] = np.nan
+    ctx = context(holed)
+    gap = next(g for g in find_gaps(~ctx.measured) if g.marker == 0 and g.start == 200)
+    outcome = fill_rigid_pca(ctx, gap, pca_settings(ctx, 1.0, 16, 40.0))
+    assert outcome.values is not None
+    np.testing.assert_allclose(outcome.values, positions[200:260, 0], rtol=0, atol=1e-9)

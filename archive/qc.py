@@ -25,8 +25,9 @@ from __future__ import annotations
 
 import base64
 import html
-import io
 import json
+import struct
+import zlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +41,6 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 from matplotlib.transforms import ScaledTranslation, blended_transform_factory
-from PIL import Image
 
 from archive.carriers import load_capture
 from archive.motion_parquet import read_motion_archive
@@ -113,14 +113,26 @@ def _pixels(fig: Figure) -> np.ndarray:
     return np.array(np.asarray(canvas.buffer_rgba())[..., :3])
 
 
+def png_bytes(pixels: np.ndarray, level: int = 3) -> bytes:
+    """A PNG of ``(H, W, 3)`` uint8 RGB ``pixels``, its rows unfiltered (PNG filter
+    type 0). Plots are mostly flat colour, which zlib packs better as it is than after
+    the per-row filters that PNG encoders try (matplotlib's and Pillow's): smaller
+    images in a quarter of the time. RGB rather than matplotlib's RGBA: the figures are
+    opaque."""
+    height, width, _ = pixels.shape
+    rows = np.zeros((height, 1 + 3 * width), np.uint8)  # each row: its filter byte, then RGB
+    rows[:, 1:] = pixels.reshape(height, 3 * width)
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8 bits, truecolour
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header)
+            + chunk(b"IDAT", zlib.compress(rows.tobytes(), level)) + chunk(b"IEND", b""))
+
+
 def _encode_png(pixels: np.ndarray) -> str:
-    buffer = io.BytesIO()
-    # RGB rather than matplotlib's RGBA: the figures are opaque, and the alpha channel
-    # is a quarter of the bytes to compress. zlib level 1: a quarter of the encoding
-    # time of the default level 6 saved, for images 6 % larger (still smaller than the
-    # RGBA ones at level 6).
-    Image.fromarray(pixels).save(buffer, format="png", compress_level=1)
-    return base64.b64encode(buffer.getvalue()).decode("ascii")
+    return base64.b64encode(png_bytes(pixels)).decode("ascii")
 
 
 def _png(fig: Figure) -> str:

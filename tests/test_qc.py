@@ -266,3 +266,17 @@ def test_the_gap_map_of_a_long_capture_shows_a_one_frame_hole():
     assert len(set(cols[map_cols].tolist())) <= 2
     span = rows[map_cols]
     assert span.min() > pixels.shape[0] * 0.3 and span.max() < pixels.shape[0] * 0.85
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 3), (7, 13, 3), (120, 333, 3)])
+def test_png_bytes_decode_to_the_same_pixels(shape):
+    from PIL import Image
+
+    pixels = np.random.default_rng(sum(shape)).integers(0, 256, shape, dtype=np.uint8)
+    pixels[: shape[0] // 2] = (12, 200, 99)  # flat colour, as plots mostly are
+    png = qc.png_bytes(pixels)
+    Image.open(io.BytesIO(png)).verify()  # chunk lengths and CRCs
+    with Image.open(io.BytesIO(png)) as image:
+        assert image.mode == "RGB" and image.size == (shape[1], shape[0])
+        np.testing.assert_array_equal(np.asarray(image), pixels)
+    np.testing.assert_array_equal((imread(io.BytesIO(png)) * 255).round().astype(np.uint8), pixels)

@@ -14,11 +14,18 @@ works on an ingest-only capture and on a fully processed one alike):
 
 Images are PNG made with matplotlib's Agg canvas (no pyplot, so no global state shared
 between threads) and embedded as base64 ``data:`` URIs: the page needs nothing but
-itself, offline, decades later. Each figure is drawn once: margins are set in inches
-rather than measured by ``tight_layout`` (which draws every text to measure it),
-legends have fixed places (``loc="best"`` searches the data), and the poses are
-projected onto plain axes rather than drawn by mplot3d (``bench/bench_qc.py``). Every name shown (C3D labels, session fields) is
+itself, offline, decades later. Every name shown (C3D labels, session fields) is
 escaped. Units: metres and seconds in, millimetres, degrees and seconds on the plots.
+
+What a page costs is matplotlib building axes and ticks and laying out and rendering
+text, so (measured by ``bench/bench_qc.py``): margins are set in inches rather than
+measured by ``tight_layout``; legends have fixed places; axis labels sit at fixed
+distances rather than being placed past the measured tick labels; a figure of several
+rows of panels is one row of axes drawn once per row and the rows stacked
+(:func:`_stacked_png`), so that axes and ticks are built once; the gap map is painted
+into its axes at screen resolution, marker names as plain texts; the poses are
+projected onto plain axes rather than drawn by mplot3d, in one line collection per
+kind; and the PNG rows are left unfiltered (:func:`png_bytes`).
 """
 
 from __future__ import annotations

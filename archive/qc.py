@@ -286,10 +286,11 @@ def _paint_axes(pixels: np.ndarray, ax: Any, paint: Callable[[int, int], np.ndar
     in a float pass per screen pixel, a tenth of a second for a gap map; and it would
     sample one frame per pixel column, letting short gaps fall between columns."""
     box = ax.get_window_extent()
-    # Display y runs upwards, array rows downwards; one pixel kept for each frame line.
+    # Agg snaps each frame line to the pixel at the rounded edge (display y runs upwards,
+    # array rows downwards); the inside is what lies between them.
     x0, y0, x1, y1 = (round(float(v)) for v in box.extents)
-    top, bottom = pixels.shape[0] - y1 + 1, pixels.shape[0] - y0 - 1
-    left, right = x0 + 1, x1 - 1
+    top, bottom = pixels.shape[0] - y1 + 1, pixels.shape[0] - y0
+    left, right = x0 + 1, x1
     if bottom > top and right > left:
         pixels[top:bottom, left:right] = paint(bottom - top, right - left)
 

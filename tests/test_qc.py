@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from matplotlib.image import imread
+from PIL import Image
 
 from archive import qc
 from archive.bagging import make_package_bag
@@ -270,8 +271,6 @@ def test_the_gap_map_of_a_long_capture_shows_a_one_frame_hole():
 
 @pytest.mark.parametrize("shape", [(1, 1, 3), (7, 13, 3), (120, 333, 3)])
 def test_png_bytes_decode_to_the_same_pixels(shape):
-    from PIL import Image
-
     pixels = np.random.default_rng(sum(shape)).integers(0, 256, shape, dtype=np.uint8)
     pixels[: shape[0] // 2] = (12, 200, 99)  # flat colour, as plots mostly are
     png = qc.png_bytes(pixels)
@@ -280,3 +279,72 @@ def test_png_bytes_decode_to_the_same_pixels(shape):
         assert image.mode == "RGB" and image.size == (shape[1], shape[0])
         np.testing.assert_array_equal(np.asarray(image), pixels)
     np.testing.assert_array_equal((imread(io.BytesIO(png)) * 255).round().astype(np.uint8), pixels)
+
+
+def test_stacked_rows_are_drawn_in_turn_and_stacked_top_to_bottom():
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(3, 1))
+    fig.subplots(1, 2)
+    colours = ("#ff0000", "#00ff00", "#0000ff")
+    heights = (1.0, 0.5, 0.75)
+
+    def draw_row(row: int) -> None:
+        qc._size_row(fig, heights[row] - 0.2, left=0.1, right=0.1, top=0.1, bottom=0.1, wspace=0.2)
+        fig.set_facecolor(colours[row])
+
+    with Image.open(io.BytesIO(base64.b64decode(qc._stacked_png(fig, draw_row, 3)))) as image:
+        pixels = np.asarray(image)
+    rows_px = [round(h * qc.DPI) for h in heights]
+    assert pixels.shape == (sum(rows_px), 3 * qc.DPI, 3)
+    tops = np.cumsum([0, *rows_px[:-1]])
+    for top, colour in zip(tops, colours, strict=True):
+        np.testing.assert_array_equal(pixels[top + 1, 1], [int(colour[i:i + 2], 16) for i in (1, 3, 5)])
+
+
+def test_painting_an_axes_fills_its_inside_and_keeps_its_frame():
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(4, 3))
+    ax = fig.add_axes((0.2, 0.2, 0.6, 0.6))
+    pixels = qc._pixels(fig)
+    sizes = []
+
+    def paint(height: int, width: int) -> np.ndarray:
+        sizes.append((height, width))
+        return np.full((height, width, 3), (0, 200, 0), np.uint8)
+
+    qc._paint_axes(pixels, ax, paint)
+    painted = np.all(pixels == (0, 200, 0), axis=2)
+    rows, cols = np.nonzero(painted)
+    assert painted.sum() == sizes[0][0] * sizes[0][1]
+    box = ax.get_window_extent()
+    assert abs(cols.min() - box.x0) <= 2 and abs(cols.max() - box.x1) <= 2
+    assert abs((pixels.shape[0] - rows.max()) - box.y0) <= 2
+    # Right against the frame on every side, which stays dark (the axes' spines).
+    middle_row, middle_col = int(rows.mean()), int(cols.mean())
+    for r, c in ((rows.min() - 1, middle_col), (rows.max() + 1, middle_col),
+                 (middle_row, cols.min() - 1), (middle_row, cols.max() + 1)):
+        assert pixels[r, c].max() < 100, (r, c)
+
+
+def test_bones_are_either_varying_or_held(processed):
+    *_, motion = processed
+    varying, held = qc._varying_bones(motion)
+    sk = motion.skeleton
+    with_length = [sk.joint_names[j] for j in range(1, sk.n_joints) if sk.segment_lengths[j] > 0]
+    assert sorted([name for name, _ in varying] + held) == sorted(with_length)
+    assert varying and held
+    for _, deviation in varying:
+        assert np.nanmax(np.abs(deviation)) >= qc.STABLE_BONE_MM
+
+
+def test_the_floor_is_a_grid_under_the_pose_one_square_beyond_it():
+    pose = np.array([[0.1, 0.1, 0.9], [0.6, 0.35, 0.0], [np.nan, np.nan, np.nan]])
+    segments, corner = qc._floor(pose)
+    assert np.all(segments[..., 2] == 0)
+    np.testing.assert_allclose(corner, [-0.25, -0.25, 0.0])
+    xs, ys = np.unique(segments[..., 0]), np.unique(segments[..., 1])
+    np.testing.assert_allclose(xs, np.arange(-0.25, 1.01, qc.FLOOR_STEP))
+    np.testing.assert_allclose(ys, np.arange(-0.25, 0.76, qc.FLOOR_STEP))
+    assert len(segments) == len(xs) + len(ys)

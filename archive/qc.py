@@ -627,25 +627,43 @@ def _floor(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(segments), np.array([lo[0], lo[1], 0.0])
 
 
-def _pose_panel(ax: Any, p: np.ndarray, parents: Sequence[int], colours: Sequence[str], basis: np.ndarray) -> None:
+POSE_GAP = 0.3  # m on screen between the floors of two poses
+
+
+def _pose_panel(ax: Any, p: np.ndarray, parents: Sequence[int], colours: Sequence[str], basis: np.ndarray,
+                left: float, title: str) -> float:
     """One pose ``p`` ``(J, 3)`` projected by ``basis``: the floor, the lab axes from its
-    corner, the bones coloured by side and the solved joints."""
+    corner, the bones coloured by side, the solved joints and ``title`` above. Placed
+    with its floor's left edge at ``left`` and its floor's lowest point at 0 (screen
+    metres); returns its floor's right edge."""
     floor, corner = _floor(p)
+    flat_floor = floor @ basis.T
+    shift = np.array([left, 0.0]) - flat_floor.reshape(-1, 2).min(axis=0)
+
+    def screen(points: np.ndarray) -> np.ndarray:
+        return points @ basis.T + shift
+
     # One collection per kind of line rather than a Line2D per segment: a pose has some
     # fifty segments, and each Line2D costs more to build than to draw.
-    ax.add_collection(LineCollection(floor @ basis.T, colors="#dddddd", linewidths=0.6, zorder=2,
+    ax.add_collection(LineCollection(flat_floor + shift, colors="#dddddd", linewidths=0.6, zorder=2,
                                      capstyle="projecting"))
     tips = corner + 2 * FLOOR_STEP * np.eye(3)
-    ax.add_collection(LineCollection(np.stack([np.broadcast_to(corner, (3, 3)), tips], axis=1) @ basis.T,
+    ax.add_collection(LineCollection(screen(np.stack([np.broadcast_to(corner, (3, 3)), tips], axis=1)),
                                      colors=LAB_AXIS_COLOURS, linewidths=1.2, zorder=2, capstyle="projecting"))
-    for tip, name, colour in zip(tips @ basis.T, "xyz", LAB_AXIS_COLOURS, strict=True):
+    for tip, name, colour in zip(screen(tips), "xyz", LAB_AXIS_COLOURS, strict=True):
         ax.text(*tip, name, fontsize=7, color=colour)
     bones = [j for j in range(1, len(parents)) if np.isfinite(p[[parents[j], j]]).all()]
     ends = np.array([[parents[j], j] for j in bones], dtype=np.intp).reshape(-1, 2)
-    ax.add_collection(LineCollection(p[ends] @ basis.T, colors=[colours[j] for j in bones], linewidths=2,
+    ax.add_collection(LineCollection(screen(p[ends]), colors=[colours[j] for j in bones], linewidths=2,
                                      zorder=2, capstyle="projecting"))
-    xy = p[np.isfinite(p).all(axis=1)] @ basis.T
+    xy = screen(p[np.isfinite(p).all(axis=1)])
     ax.scatter(xy[:, 0], xy[:, 1], s=6, color="black", zorder=3)
+    right = left + float(np.ptp(flat_floor[..., 0]))
+    # Above the axes, centred on the pose's floor.
+    above = blended_transform_factory(ax.transData, ax.transAxes) + ScaledTranslation(0, 6 / 72,
+                                                                                      ax.figure.dpi_scale_trans)
+    ax.text((left + right) / 2, 1.0, title, transform=above, fontsize=9, ha="center", va="bottom")
+    return right
 
 
 def skeleton_poses(q: QCInputs, n: int = 4) -> Plot:
@@ -658,15 +676,18 @@ def skeleton_poses(q: QCInputs, n: int = 4) -> Plot:
     sk = m.skeleton
     basis = view_basis(POSE_ELEVATION, POSE_AZIMUTH)
     fig = Figure(figsize=(2.8 * len(frames), 4.6))
-    axes = fig.subplots(1, len(frames), squeeze=False)[0]
-    _margins(fig, left=0.1, right=0.1, top=0.35, bottom=0.1, wspace=0.2)
+    # The poses side by side in one axes, at one scale: axes cost more to build than a
+    # pose to draw.
+    ax = fig.add_subplot()
+    _margins(fig, left=0.1, right=0.1, top=0.35, bottom=0.1)
     colours = ["#1f77b4" if s.endswith("_l") else "#d62728" if s.endswith("_r") else "#333333"
                for s in sk.joint_names]
-    for ax, f in zip(axes, frames, strict=True):
-        _pose_panel(ax, m.world_positions[f], sk.parents, colours, basis)
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_axis_off()
-        ax.set_title(f"t = {f / m.rate:.2f} s", fontsize=9, y=TITLE_Y)
+    left = 0.0
+    for f in frames:
+        left = _pose_panel(ax, m.world_positions[f], sk.parents, colours, basis, left, f"t = {f / m.rate:.2f} s")
+        left += POSE_GAP
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_axis_off()
     return Plot(_png(fig), f"Skeleton poses at {len(frames)} frames",
                 "Solved joint positions in the lab frame at equal scale, seen from above the floor "
                 f"(elevation {POSE_ELEVATION:g} deg, azimuth {POSE_AZIMUTH:g} deg); left side blue, right side "

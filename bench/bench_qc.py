@@ -9,7 +9,11 @@ plot (``archive.qc.SECTIONS``) and the whole page (``render_qc_html``). The base
 a fixed matplotlib workload, one Agg figure of three 10 000-point lines saved as PNG,
 so that results are ratios a run on another day can be set against: these machines
 are noisy and shared. Processor seconds of this process, medians over interleaved
-rounds; pinned to one CPU, libraries on one thread.
+rounds; pinned to one CPU, libraries on one thread. Each timed call starts on a collected
+heap: a full garbage collection costs a fifth of a page in this process, and would
+otherwise fall on whichever call crosses the collector's threshold, set by the garbage of
+the calls before it. What a page leaves to the collector is reported beside (objects in
+the cycles of its figures, freed only by a collection).
 ``--against REV`` also times ``archive/qc.py`` as it was at git revision REV, loaded
 beside today's in the same process, so before and after share one machine state.
 ``--profile`` prints the top of a cProfile of one page.
@@ -24,6 +28,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUME
 
 import argparse  # noqa: E402
 import cProfile  # noqa: E402
+import gc  # noqa: E402
 import importlib.util  # noqa: E402
 import io  # noqa: E402
 import pstats  # noqa: E402
@@ -91,10 +96,18 @@ def qc_at(revision: str, directory: Path):
 
 def cpu_seconds(fn) -> float:
     """Processor seconds of this process for one call: on a shared machine wall time
-    also counts the neighbours' work."""
+    also counts the neighbours' work. Starts on a collected heap (see the module notes)."""
+    gc.collect()
     start = time.process_time()
     fn()
     return time.process_time() - start
+
+
+def garbage(fn) -> int:
+    """Objects that one call leaves for the garbage collector (unreachable cycles)."""
+    gc.collect()
+    fn()
+    return gc.collect()
 
 
 def main() -> None:
@@ -160,6 +173,9 @@ def main() -> None:
         lines.append(row(f"section {anchor}", [sections.get((name, anchor), float("nan")) for name in modules]))
     lines.append(row("**whole page**", list(pages.values())))
     lines.append("")
+    lines.append("Left to the garbage collector by one page: " + ", ".join(
+        f"{name} {garbage(lambda m=module, i=inputs[name]: m.render_qc_html(i, title='bench'))} objects"
+        for name, module in modules.items()) + ".")
     lines.append("Page size: " + ", ".join(
         f"{name} {len(module.render_qc_html(inputs[name], title='bench'))} B" for name, module in modules.items()) + ".")
     text = "\n".join(lines)

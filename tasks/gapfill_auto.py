@@ -3,7 +3,7 @@
 Flicker (gaps up to ``auto_short_gap_s``) is bridged in bulk by a cubic through two
 samples either side; those fills then count as measured when the longer gaps choose
 their neighbours. For every longer interior gap the rigid fit is computed, all gaps in
-one batch. A gap up to ``auto_agreement_max_gap_s`` where a quick cubic Hermite segment
+one batch, and so are the rigid fits of the artificial gaps below. A gap up to ``auto_agreement_max_gap_s`` where a quick cubic Hermite segment
 and the rigid fit agree within ``auto_agreement_m`` takes their mean. Otherwise the
 candidates are the interpolating spline (up to ``auto_spline_max_gap_s``), the rigid
 fit, and from ``auto_long_gap_s`` on ``auto_long_candidates`` (the dummy marker, the
@@ -31,23 +31,33 @@ from collections.abc import Callable
 
 import numpy as np
 
-from schemas.conventions import ORIGIN_COMBINED, ORIGIN_LINEAR, ORIGIN_MISSING, ORIGIN_SPLINE
+from schemas.conventions import (
+    ORIGIN_COMBINED,
+    ORIGIN_LINEAR,
+    ORIGIN_MISSING,
+    ORIGIN_RIGID_LS,
+    ORIGIN_SPLINE,
+)
 from tasks.gapfill_context import FillContext, GapOutcome
 from tasks.gapfill_gaps import Gap
 from tasks.gapfill_interp import has_cubic_support, hermite_fill, short_gap_cubic, spline_fill
 from tasks.gapfill_methods import (
+    REASON_FEW_NEIGHBOURS,
     REASON_NEVER_MEASURED,
+    REASON_NO_TRIPLET,
+    REASON_TOO_LONG,
     fill_rigid3,
     fill_rigid_ls,
     fill_rigid_ls_many,
     fill_rigid_pca,
     pca_settings,
+    rigid_ls_values,
     rigid_neighbours,
     run_pca,
     unfilled,
 )
 from tasks.gapfill_pca import PcaSettings
-from tasks.gapfill_rigid import support_frames
+from tasks.gapfill_rigid import choose_triplet, support_frames
 
 Candidate = Callable[[FillContext, Gap], GapOutcome]
 
@@ -156,35 +166,55 @@ def fill_auto_trial(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
         measured[gap.frames, gap.marker] = True
     second = _with_samples(ctx, positions, measured, ctx.reference)
     longer = [g for g in gaps if id(g) not in outcomes]
-    # Every longer interior gap has the rigid fit as a candidate: one batch for all.
     interior = [g for g in longer if g.is_interior]
-    rigid = dict(zip(map(id, interior), fill_rigid_ls_many(second, interior), strict=True))
     for gap in longer:
-        preset = {"rigid_ls": rigid[id(gap)]} if id(gap) in rigid else None
-        outcomes[id(gap)] = fill_auto(second, gap, preset)
+        if not gap.is_interior:
+            outcomes[id(gap)] = fill_auto(second, gap)
+    # Every longer interior gap has the rigid fit as a candidate: one batch for all.
+    rigid = fill_rigid_ls_many(second, interior)
+    for gap, outcome in zip(interior, _fill_interior(second, interior, rigid), strict=True):
+        outcomes[id(gap)] = outcome
     return [outcomes[id(g)] for g in gaps]
 
 
-def fill_auto(
-    ctx: FillContext, gap: Gap, preset: dict[str, GapOutcome] | None = None
-) -> GapOutcome:
-    """Fill one gap with the best-validated method or blend (see the module text).
-
-    ``preset`` holds candidates' fills of this gap already computed (by name).
-    """
+def fill_auto(ctx: FillContext, gap: Gap) -> GapOutcome:
+    """Fill one gap with the best-validated method or blend (see the module text)."""
     if gap.is_leading and gap.is_trailing:
         return unfilled(gap, "auto", REASON_NEVER_MEASURED)
     if not gap.is_interior:
         return _fill_edge(ctx, gap)
-    fillers = candidates(ctx, gap)
-    real = _RealFills(ctx, gap, fillers)
-    for name, outcome in (preset or {}).items():
-        real.done[name] = _finite(outcome)
-    agreed = _agreed_blend(ctx, gap, real)
-    if agreed is not None:
-        return agreed
-    expected = _validated_errors(ctx, gap, fillers, real)
-    return _decide(ctx, gap, real, expected)
+    return _fill_interior(ctx, [gap], [fill_rigid_ls(ctx, gap)])[0]
+
+
+def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -> list[GapOutcome]:
+    """Fill interior gaps, given each one's rigid fit ``rigid[i]``.
+
+    The rigid fits of every validated gap's artificial gaps are computed up front, in
+    one batch (``_artificial_rigid_fills``), as the real gaps' are.
+    """
+    reals = []
+    for gap, outcome in zip(gaps, rigid, strict=True):
+        real = _RealFills(ctx, gap, candidates(ctx, gap))
+        real.done["rigid_ls"] = _finite(outcome)
+        reals.append(real)
+    agreed = [_agreed_blend(ctx, real.gap, real) for real in reals]
+    plans = {i: _validation_plan(ctx, gaps[i]) for i, a in enumerate(agreed) if a is None}
+    trials = [
+        (i, Gap(gaps[i].marker, start, start + length, gaps[i].n_frames))
+        for i, (length, starts) in plans.items()
+        for start in starts
+    ]
+    artificial: dict[int, dict[int, GapOutcome]] = {i: {} for i in plans}
+    for (i, trial), outcome in zip(trials, _artificial_rigid_fills(ctx, gaps, trials), strict=True):
+        artificial[i][trial.start] = outcome
+    outcomes = []
+    for i, (real, blend) in enumerate(zip(reals, agreed, strict=True)):
+        if blend is not None:
+            outcomes.append(blend)
+            continue
+        expected = _validated_errors(ctx, real.gap, real.fillers, real, artificial[i])
+        outcomes.append(_decide(ctx, real.gap, real, expected))
+    return outcomes
 
 
 def _agreed_blend(ctx: FillContext, gap: Gap, real: _RealFills) -> GapOutcome | None:
@@ -365,7 +395,11 @@ def _named(outcome: GapOutcome, name: str) -> GapOutcome:
 
 
 def _validated_errors(
-    ctx: FillContext, gap: Gap, fillers: dict[str, Candidate], real: _RealFills | None = None
+    ctx: FillContext,
+    gap: Gap,
+    fillers: dict[str, Candidate],
+    real: _RealFills | None = None,
+    rigid: dict[int, GapOutcome] | None = None,
 ) -> dict[str, float]:
     """Mean 3-D error (metres) of each method over artificial gaps near the real one.
 
@@ -375,7 +409,8 @@ def _validated_errors(
     less than half the training frames of the real one (``_training_share``), a PCA
     candidate is validated with its own real fill in the real gap (from ``real``):
     without it the artificial gap's fill loses the postures next to the real gap and
-    is rated several times worse than the real fill it stands for.
+    is rated several times worse than the real fill it stands for. ``rigid`` holds
+    the ``rigid_ls`` fills of the artificial gaps already computed, by start frame.
     """
     withheld = ~ctx.measured[support_frames(gap)].all(axis=0)
     withheld[gap.marker] = False
@@ -386,12 +421,15 @@ def _validated_errors(
         trial_ctx, trial_gap, truth = _artificial_gap(ctx, gap, start, length, withheld)
         short = real is not None and _training_share(ctx, gap, start, length) < _STAND_IN_SHARE
         for name, fill in fillers.items():
-            use = trial_ctx
-            if short and name in _TRAINED:
-                own = real.get(name)
-                if own is not None:
-                    use = _with_stand_in(trial_ctx, trial_gap, gap, start, own.values)
-            attempt = fill(use, trial_gap)
+            if name == "rigid_ls" and rigid is not None and start in rigid:
+                attempt = rigid[start]
+            else:
+                use = trial_ctx
+                if short and name in _TRAINED:
+                    own = real.get(name)
+                    if own is not None:
+                        use = _with_stand_in(trial_ctx, trial_gap, gap, start, own.values)
+                attempt = fill(use, trial_gap)
             if attempt.values is None:
                 errors[name].append(np.inf)
             else:
@@ -399,6 +437,42 @@ def _validated_errors(
     return {
         name: scale * float(np.mean(e)) for name, e in errors.items() if e and np.isfinite(e).all()
     }
+
+
+def _artificial_rigid_fills(
+    ctx: FillContext, gaps: list[Gap], trials: list[tuple[int, Gap]]
+) -> list[GapOutcome]:
+    """The ``rigid_ls`` fill of each artificial gap ``trials[j] = (i, artificial gap)``
+    of ``gaps[i]``, in one batch: the fill ``_validated_errors`` would get from the
+    artificial gap's cropped trial.
+
+    There the neighbours missing during the real gap are withheld, so the usable
+    neighbours are the real gap's usable ones also seen through the artificial gap, in
+    the same order; and the fit reads only the frames around the artificial gap,
+    which the crop leaves as they are in the trial.
+    """
+    p = ctx.parameters
+    max_std, most = p["rigid_max_distance_std_m"], p["rigid_ls_max_neighbours"]
+    usable = {i: rigid_neighbours(ctx, gaps[i], max_std) for i, _ in trials}
+    outcomes: list[GapOutcome] = []
+    batch: list[tuple[int, Gap, np.ndarray]] = []
+    for j, (i, trial) in enumerate(trials):
+        seen = usable[i][ctx.measured[support_frames(trial)][:, usable[i]].all(axis=0)]
+        neighbours = seen[:most]
+        if trial.length > ctx.seconds_to_frames(p["rigid_max_gap_s"]):
+            outcomes.append(unfilled(trial, "rigid_ls", REASON_TOO_LONG))
+        elif seen.size < 3:
+            outcomes.append(unfilled(trial, "rigid_ls", REASON_FEW_NEIGHBOURS))
+        elif choose_triplet(neighbours, ctx.rigidity, trial.marker) is None:
+            outcomes.append(unfilled(trial, "rigid_ls", REASON_NO_TRIPLET))
+        else:
+            outcomes.append(unfilled(trial, "rigid_ls", "batched"))
+            batch.append((j, trial, neighbours))
+    values = rigid_ls_values(ctx, [t for _, t, _ in batch], [n for _, _, n in batch])
+    for (j, trial, neighbours), fill in zip(batch, values, strict=True):
+        details = {"neighbours": neighbours.tolist()}
+        outcomes[j] = GapOutcome(trial, fill, ORIGIN_RIGID_LS, "rigid_ls", details=details)
+    return outcomes
 
 
 # Candidates that learn from the marker's measured frames near the gap.

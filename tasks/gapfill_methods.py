@@ -188,19 +188,26 @@ def fill_rigid_ls_many(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
             outcomes[i] = unfilled(gap, "rigid_ls", REASON_NO_TRIPLET)
         else:
             batch.append((i, neighbours))
-    values = rigid_fill_many(
-        ctx.positions,
-        ctx.measured,
-        [gaps[i] for i, _ in batch],
-        [n for _, n in batch],
-        [rigidity_weights(ctx, gaps[i].marker, n) for i, n in batch],
-        settings,
-    )
+    values = rigid_ls_values(ctx, [gaps[i] for i, _ in batch], [n for _, n in batch])
     for (i, neighbours), fill in zip(batch, values, strict=True):
         outcomes[i] = GapOutcome(
             gaps[i], fill, ORIGIN_RIGID_LS, "rigid_ls", details={"neighbours": neighbours.tolist()}
         )
     return outcomes
+
+
+def rigid_ls_values(ctx: FillContext, gaps: list[Gap], neighbours: list[np.ndarray]) -> list[np.ndarray]:
+    """The weighted Kabsch fills ``(gap.length, 3)`` metres of interior gaps from the
+    given neighbours (``neighbours[i]``: three to six point indices, measured through
+    gap ``i`` and its edges), in one batch where the carry allows it."""
+    settings = _settings(ctx, "kabsch")
+    weights = [rigidity_weights(ctx, g.marker, n) for g, n in zip(gaps, neighbours, strict=True)]
+    if settings.carry in ("hermite", "linear"):
+        return rigid_fill_many(ctx.positions, ctx.measured, gaps, neighbours, weights, settings)
+    return [
+        rigid_fill(ctx.positions, ctx.measured, g, n, w, settings)
+        for g, n, w in zip(gaps, neighbours, weights, strict=True)
+    ]
 
 
 def pca_settings(

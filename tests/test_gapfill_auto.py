@@ -10,6 +10,7 @@ from schemas.conventions import ORIGIN_MISSING
 from tasks.gapfill import fill_gaps_with_report
 from tasks.gapfill_auto import (
     _artificial_gap,
+    _artificial_rigid_fills,
     _training_share,
     _with_stand_in,
     rigid_error_floor,
@@ -208,3 +209,31 @@ def test_local_frame_pca_maps_the_gap_back_with_the_gap_frames_own_rigid_fits() 
     outcome = fill_rigid_pca(ctx, gap, pca_settings(ctx, 1.0, 16, 40.0))
     assert outcome.values is not None
     np.testing.assert_allclose(outcome.values, positions[200:260, 0], rtol=0, atol=1e-9)
+
+
+def test_artificial_rigid_fills_in_one_batch_equal_the_cropped_trials_fills() -> None:
+    # Marker 0 (an eight-marker segment) has its real gap at 200:230. Neighbour 1 is
+    # missing during it, so it is withheld everywhere; neighbour 2 is missing at the
+    # artificial gap before it only, so only that one goes without it.
+    rng = np.random.default_rng(7)
+    segments = [rigid_cluster(rng, 500, n)[0] for n in (8, 5)]
+    positions = np.concatenate(segments, axis=1) + rng.normal(0.0, 5e-4, (500, 13, 3))
+    holed = positions.copy()
+    holed[200:230, 0] = np.nan
+    holed[210:215, 1] = np.nan
+    holed[180:185, 2] = np.nan
+    ctx = context(holed)
+    gap = Gap(0, 200, 230, 500)
+    trials = [(0, Gap(0, start, start + 30, 500)) for start in (166, 235)]
+    batched = _artificial_rigid_fills(ctx, [gap], trials)
+    withheld = ~ctx.measured[199:231].all(axis=0)
+    withheld[0] = False
+    assert withheld[1] and not withheld[2]
+    for (_, trial), outcome in zip(trials, batched, strict=True):
+        cropped, trial_gap, _ = _artificial_gap(ctx, gap, trial.start, trial.length, withheld)
+        single = fill_rigid_ls(cropped, trial_gap)
+        assert single.values is not None and outcome.values is not None
+        assert outcome.details == single.details
+        np.testing.assert_allclose(outcome.values, single.values, rtol=0, atol=1e-12)
+    assert 1 not in batched[0].details["neighbours"] and 2 not in batched[0].details["neighbours"]
+    assert 2 in batched[1].details["neighbours"]

@@ -149,8 +149,8 @@ def _png(fig: Figure) -> str:
 def _stacked_png(fig: Figure, draw_row: Callable[[int], None], n_rows: int) -> str:
     """One image of ``n_rows`` panel rows, each drawn by ``draw_row(row)`` into the same
     figure and stacked top to bottom. A row's axes are built once and their tick
-    objects reused by every row: building and ticking axes is most of a plot's cost,
-    and a grid of rows x columns axes would build each one anew."""
+    objects reused by every row: building axes and their ticks is a large part of a
+    plot's cost, and a grid of rows x columns axes would build each one anew."""
     rows = []
     for row in range(n_rows):
         draw_row(row)
@@ -368,7 +368,7 @@ def _gap_row(axes: Sequence[Any], q: QCInputs, measured_pos: np.ndarray, t: np.n
              gap: tuple[int, int, int]) -> None:
     """x, y, z of one gap's marker over a window around the gap: measured, and filled
     per method."""
-    assert q.filled is not None
+    assert q.filled is not None and q.filled_origin is not None
     marker, start, stop = gap
     lo, hi, methods = _gap_window(q, gap)
     codes = q.filled_origin[lo:hi, marker]

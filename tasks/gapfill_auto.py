@@ -35,6 +35,7 @@ from schemas.conventions import (
     ORIGIN_COMBINED,
     ORIGIN_LINEAR,
     ORIGIN_MISSING,
+    ORIGIN_RIGID3,
     ORIGIN_RIGID_LS,
     ORIGIN_SPLINE,
 )
@@ -51,8 +52,8 @@ from tasks.gapfill_methods import (
     fill_rigid_ls_many,
     fill_rigid_pca,
     pca_settings,
-    rigid_ls_values,
     rigid_neighbours,
+    rigid_values,
     run_pca,
     unfilled,
 )
@@ -189,8 +190,9 @@ def fill_auto(ctx: FillContext, gap: Gap) -> GapOutcome:
 def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -> list[GapOutcome]:
     """Fill interior gaps, given each one's rigid fit ``rigid[i]``.
 
-    The rigid fits of every validated gap's artificial gaps are computed up front, in
-    one batch (``_artificial_rigid_fills``), as the real gaps' are.
+    The rigid fits (``rigid_ls``, ``rigid3``) of every validated gap's artificial gaps
+    are computed up front, one batch each (``_artificial_rigid_fills``), as the real
+    gaps' are.
     """
     reals = []
     for gap, outcome in zip(gaps, rigid, strict=True):
@@ -204,9 +206,12 @@ def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -
         for i, (length, starts) in plans.items()
         for start in starts
     ]
-    artificial: dict[int, dict[int, GapOutcome]] = {i: {} for i in plans}
-    for (i, trial), outcome in zip(trials, _artificial_rigid_fills(ctx, gaps, trials), strict=True):
-        artificial[i][trial.start] = outcome
+    # by gap, candidate and artificial gap start
+    artificial: dict[int, dict[tuple[str, int], GapOutcome]] = {i: {} for i in plans}
+    for name in ("rigid_ls", "rigid3"):
+        wanted = [(i, trial) for i, trial in trials if name in reals[i].fillers]
+        for (i, trial), outcome in zip(wanted, _artificial_rigid_fills(ctx, gaps, wanted, name), strict=True):
+            artificial[i][name, trial.start] = outcome
     outcomes = []
     for i, (real, blend) in enumerate(zip(reals, agreed, strict=True)):
         if blend is not None:
@@ -399,7 +404,7 @@ def _validated_errors(
     gap: Gap,
     fillers: dict[str, Candidate],
     real: _RealFills | None = None,
-    rigid: dict[int, GapOutcome] | None = None,
+    preset: dict[tuple[str, int], GapOutcome] | None = None,
 ) -> dict[str, float]:
     """Mean 3-D error (metres) of each method over artificial gaps near the real one.
 
@@ -409,8 +414,8 @@ def _validated_errors(
     less than half the training frames of the real one (``_training_share``), a PCA
     candidate is validated with its own real fill in the real gap (from ``real``):
     without it the artificial gap's fill loses the postures next to the real gap and
-    is rated several times worse than the real fill it stands for. ``rigid`` holds
-    the ``rigid_ls`` fills of the artificial gaps already computed, by start frame.
+    is rated several times worse than the real fill it stands for. ``preset`` holds
+    candidates' fills of the artificial gaps already computed, by name and start.
     """
     withheld = ~ctx.measured[support_frames(gap)].all(axis=0)
     withheld[gap.marker] = False
@@ -421,8 +426,8 @@ def _validated_errors(
         trial_ctx, trial_gap, truth = _artificial_gap(ctx, gap, start, length, withheld)
         short = real is not None and _training_share(ctx, gap, start, length) < _STAND_IN_SHARE
         for name, fill in fillers.items():
-            if name == "rigid_ls" and rigid is not None and start in rigid:
-                attempt = rigid[start]
+            if preset is not None and (name, start) in preset:
+                attempt = preset[name, start]
             else:
                 use = trial_ctx
                 if short and name in _TRAINED:
@@ -440,11 +445,11 @@ def _validated_errors(
 
 
 def _artificial_rigid_fills(
-    ctx: FillContext, gaps: list[Gap], trials: list[tuple[int, Gap]]
+    ctx: FillContext, gaps: list[Gap], trials: list[tuple[int, Gap]], name: str
 ) -> list[GapOutcome]:
-    """The ``rigid_ls`` fill of each artificial gap ``trials[j] = (i, artificial gap)``
-    of ``gaps[i]``, in one batch: the fill ``_validated_errors`` would get from the
-    artificial gap's cropped trial.
+    """The ``name`` (``rigid_ls`` or ``rigid3``) fill of each artificial gap
+    ``trials[j] = (i, artificial gap)`` of ``gaps[i]``, in one batch: the fill
+    ``_validated_errors`` would get from the artificial gap's cropped trial.
 
     There the neighbours missing during the real gap are withheld, so the usable
     neighbours are the real gap's usable ones also seen through the artificial gap, in
@@ -458,20 +463,24 @@ def _artificial_rigid_fills(
     batch: list[tuple[int, Gap, np.ndarray]] = []
     for j, (i, trial) in enumerate(trials):
         seen = usable[i][ctx.measured[support_frames(trial)][:, usable[i]].all(axis=0)]
-        neighbours = seen[:most]
+        # As fill_rigid3 and fill_rigid_ls: the triplet from all usable neighbours, or
+        # the check that the least-squares cluster spans a plane.
+        pool = seen if name == "rigid3" else seen[:most]
+        trio = choose_triplet(pool, ctx.rigidity, trial.marker) if seen.size >= 3 else None
         if trial.length > ctx.seconds_to_frames(p["rigid_max_gap_s"]):
-            outcomes.append(unfilled(trial, "rigid_ls", REASON_TOO_LONG))
+            outcomes.append(unfilled(trial, name, REASON_TOO_LONG))
         elif seen.size < 3:
-            outcomes.append(unfilled(trial, "rigid_ls", REASON_FEW_NEIGHBOURS))
-        elif choose_triplet(neighbours, ctx.rigidity, trial.marker) is None:
-            outcomes.append(unfilled(trial, "rigid_ls", REASON_NO_TRIPLET))
+            outcomes.append(unfilled(trial, name, REASON_FEW_NEIGHBOURS))
+        elif trio is None:
+            outcomes.append(unfilled(trial, name, REASON_NO_TRIPLET))
         else:
-            outcomes.append(unfilled(trial, "rigid_ls", "batched"))
-            batch.append((j, trial, neighbours))
-    values = rigid_ls_values(ctx, [t for _, t, _ in batch], [n for _, _, n in batch])
+            outcomes.append(unfilled(trial, name, "batched"))
+            batch.append((j, trial, np.array(trio) if name == "rigid3" else pool))
+    kind, origin = ("triad", ORIGIN_RIGID3) if name == "rigid3" else ("kabsch", ORIGIN_RIGID_LS)
+    values = rigid_values(ctx, [t for _, t, _ in batch], [n for _, _, n in batch], kind)
     for (j, trial, neighbours), fill in zip(batch, values, strict=True):
         details = {"neighbours": neighbours.tolist()}
-        outcomes[j] = GapOutcome(trial, fill, ORIGIN_RIGID_LS, "rigid_ls", details=details)
+        outcomes[j] = GapOutcome(trial, fill, origin, name, details=details)
     return outcomes
 
 

@@ -188,7 +188,7 @@ def fill_rigid_ls_many(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
             outcomes[i] = unfilled(gap, "rigid_ls", REASON_NO_TRIPLET)
         else:
             batch.append((i, neighbours))
-    values = rigid_ls_values(ctx, [gaps[i] for i, _ in batch], [n for _, n in batch])
+    values = rigid_values(ctx, [gaps[i] for i, _ in batch], [n for _, n in batch])
     for (i, neighbours), fill in zip(batch, values, strict=True):
         outcomes[i] = GapOutcome(
             gaps[i], fill, ORIGIN_RIGID_LS, "rigid_ls", details={"neighbours": neighbours.tolist()}
@@ -196,12 +196,18 @@ def fill_rigid_ls_many(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
     return outcomes
 
 
-def rigid_ls_values(ctx: FillContext, gaps: list[Gap], neighbours: list[np.ndarray]) -> list[np.ndarray]:
-    """The weighted Kabsch fills ``(gap.length, 3)`` metres of interior gaps from the
-    given neighbours (``neighbours[i]``: three to six point indices, measured through
-    gap ``i`` and its edges), in one batch where the carry allows it."""
-    settings = _settings(ctx, "kabsch")
-    weights = [rigidity_weights(ctx, g.marker, n) for g, n in zip(gaps, neighbours, strict=True)]
+def rigid_values(
+    ctx: FillContext, gaps: list[Gap], neighbours: list[np.ndarray], frame_kind: str = "kabsch"
+) -> list[np.ndarray]:
+    """The rigid fills ``(gap.length, 3)`` metres of interior gaps from the given
+    neighbours (``neighbours[i]``, measured through gap ``i`` and its edges: three to
+    six point indices for the weighted Kabsch frame, the triplet for ``"triad"``), in
+    one batch where the carry allows it."""
+    settings = _settings(ctx, frame_kind)
+    if frame_kind == "triad":
+        weights = [np.ones(3) for _ in gaps]
+    else:
+        weights = [rigidity_weights(ctx, g.marker, n) for g, n in zip(gaps, neighbours, strict=True)]
     if settings.carry in ("hermite", "linear"):
         return rigid_fill_many(ctx.positions, ctx.measured, gaps, neighbours, weights, settings)
     return [

@@ -431,13 +431,14 @@ def rigid_fill_many(
     weights: list[np.ndarray],
     settings: RigidSettings,
 ) -> list[np.ndarray]:
-    """``rigid_fill`` with a Kabsch frame for many interior gaps at once.
+    """``rigid_fill`` for many interior gaps at once.
 
     The same result as one ``rigid_fill`` per gap, in one batch of rigid fits over
     every gap's frames: a trial has hundreds of gaps of a few dozen frames, where
     per-gap array overheads would cost more than the arithmetic. ``neighbours[i]`` and
-    ``weights[i]`` are gap ``i``'s (at most six, at least three). Interior gaps and
-    the ``"hermite"`` or ``"linear"`` carry only. Returns one ``(gap.length, 3)``
+    ``weights[i]`` are gap ``i``'s (at most six, at least three; exactly three, in
+    order, for a ``"triad"`` frame). Interior gaps and the ``"hermite"`` or
+    ``"linear"`` carry only. Returns one ``(gap.length, 3)``
     array per gap, metres, lab frame.
     """
     if not gaps:
@@ -463,13 +464,11 @@ def rigid_fill_many(
     edge = np.array([g.start - 1 for g in gaps])
     cluster = positions[frame[:, None], index[owner]]
     seen = measured[frame[:, None], index[owner]].all(axis=1)
-    cluster = np.nan_to_num(cluster, nan=0.0)
-    template = positions[edge[:, None], index]
-    frame_share = share[owner]
-    centroids = np.einsum("nk,nkd->nd", frame_share, cluster)
-    template_centred = (template - np.einsum("gk,gkd->gd", share, template)[:, None, :]) * share[:, :, None]
-    covariance = np.einsum("nki,nkj->nij", template_centred[owner], cluster - centroids[:, None, :])
-    rotations = best_rotations(covariance)
+    if settings.frame_kind == "triad":
+        # Frames without a neighbour get NaN axes, as in rigid_fill, and drop out.
+        rotations, centroids = triad_frames(cluster)
+    else:
+        rotations, centroids = _kabsch_many(positions, cluster, index, share, owner, edge)
     target = positions[frame, marker[owner]]
     usable = seen & measured[frame, marker[owner]]
     local = np.full((frame.size, 3), np.nan)
@@ -487,6 +486,25 @@ def rigid_fill_many(
     inside = np.repeat(before + 1 - np.r_[0, np.cumsum(lengths)[:-1]], lengths) + np.arange(lengths.sum())
     values = to_lab(rotations[inside], centroids[inside], carried)
     return np.split(values, np.cumsum(lengths)[:-1])
+
+
+def _kabsch_many(
+    positions: np.ndarray,
+    cluster: np.ndarray,
+    index: np.ndarray,
+    share: np.ndarray,
+    owner: np.ndarray,
+    edge: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``rigid_fill_many``'s weighted Kabsch frames: rotations ``(n, 3, 3)`` and
+    centroids ``(n, 3)`` of every frame's ``cluster`` ``(n, width, 3)`` metres, the
+    templates at each gap's frame ``edge``."""
+    cluster = np.nan_to_num(cluster, nan=0.0)
+    template = positions[edge[:, None], index]
+    centroids = np.einsum("nk,nkd->nd", share[owner], cluster)
+    template_centred = (template - np.einsum("gk,gkd->gd", share, template)[:, None, :]) * share[:, :, None]
+    covariance = np.einsum("nki,nkj->nij", template_centred[owner], cluster - centroids[:, None, :])
+    return best_rotations(covariance), centroids
 
 
 def _edge_slopes(

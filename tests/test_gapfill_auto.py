@@ -18,7 +18,13 @@ from tasks.gapfill_auto import (
 )
 from tasks.gapfill_context import FillContext, merged_parameters
 from tasks.gapfill_gaps import Gap, find_gaps
-from tasks.gapfill_methods import fill_rigid_ls, fill_rigid_ls_many, fill_rigid_pca, pca_settings
+from tasks.gapfill_methods import (
+    fill_rigid3,
+    fill_rigid_ls,
+    fill_rigid_ls_many,
+    fill_rigid_pca,
+    pca_settings,
+)
 from tasks.gapfill_rigid import _cofactors, _svd_rotations, best_rotations
 from tests.test_gapfill import (
     RATE_HZ,
@@ -211,7 +217,8 @@ def test_local_frame_pca_maps_the_gap_back_with_the_gap_frames_own_rigid_fits() 
     np.testing.assert_allclose(outcome.values, positions[200:260, 0], rtol=0, atol=1e-9)
 
 
-def test_artificial_rigid_fills_in_one_batch_equal_the_cropped_trials_fills() -> None:
+@pytest.mark.parametrize("name", ["rigid_ls", "rigid3"])
+def test_artificial_rigid_fills_in_one_batch_equal_the_cropped_trials_fills(name: str) -> None:
     # Marker 0 (an eight-marker segment) has its real gap at 200:230. Neighbour 1 is
     # missing during it, so it is withheld everywhere; neighbour 2 is missing at the
     # artificial gap before it only, so only that one goes without it.
@@ -225,15 +232,18 @@ def test_artificial_rigid_fills_in_one_batch_equal_the_cropped_trials_fills() ->
     ctx = context(holed)
     gap = Gap(0, 200, 230, 500)
     trials = [(0, Gap(0, start, start + 30, 500)) for start in (166, 235)]
-    batched = _artificial_rigid_fills(ctx, [gap], trials)
+    batched = _artificial_rigid_fills(ctx, [gap], trials, name)
+    single_fill = {"rigid_ls": fill_rigid_ls, "rigid3": fill_rigid3}[name]
     withheld = ~ctx.measured[199:231].all(axis=0)
     withheld[0] = False
     assert withheld[1] and not withheld[2]
     for (_, trial), outcome in zip(trials, batched, strict=True):
         cropped, trial_gap, _ = _artificial_gap(ctx, gap, trial.start, trial.length, withheld)
-        single = fill_rigid_ls(cropped, trial_gap)
+        single = single_fill(cropped, trial_gap)
         assert single.values is not None and outcome.values is not None
+        assert outcome.method == single.method and outcome.origin == single.origin
         assert outcome.details == single.details
         np.testing.assert_allclose(outcome.values, single.values, rtol=0, atol=1e-12)
     assert 1 not in batched[0].details["neighbours"] and 2 not in batched[0].details["neighbours"]
-    assert 2 in batched[1].details["neighbours"]
+    if name == "rigid_ls":  # all usable neighbours, not only a triplet
+        assert 2 in batched[1].details["neighbours"]

@@ -47,6 +47,7 @@ from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
+from matplotlib.ticker import AutoLocator
 from matplotlib.transforms import ScaledTranslation, blended_transform_factory
 
 from archive.carriers import load_capture
@@ -170,6 +171,25 @@ def _margins(fig: Figure, left: float, right: float, top: float, bottom: float,
                         bottom=bottom / height, hspace=hspace / axes_h, wspace=wspace / axes_w)
 
 
+class _InViewLocator(AutoLocator):
+    """matplotlib's default tick locator, keeping only the ticks inside the view: the
+    default adds one beyond each end (for autoscaling to round numbers, not done here),
+    and an axis builds a tick, some ten artists, for every location it is given."""
+
+    def __call__(self) -> np.ndarray:
+        vmin, vmax = sorted(self.axis.get_view_interval())
+        locs = np.asarray(super().__call__())
+        slack = (vmax - vmin) * 1e-9
+        return locs[(locs >= vmin - slack) & (locs <= vmax + slack)]
+
+
+def _new_axes(ax: Any) -> Any:
+    """``ax`` with ticks only where they show (:class:`_InViewLocator`); returns it."""
+    ax.xaxis.set_major_locator(_InViewLocator())
+    ax.yaxis.set_major_locator(_InViewLocator())
+    return ax
+
+
 def _place_axis_labels(ax: Any, *, below: float = 0.32, left: float = 0.5) -> None:
     """The x label ``below`` inches under the axes, the y label ``left`` inches left of
     them. Placed automatically, matplotlib measures every tick label of the axes (and of
@@ -220,7 +240,7 @@ def gap_map(q: QCInputs) -> Plot:
     if origin.size == 0:
         raise Unavailable(f"no samples to map ({n_frames} frames, {n_points} points)")
     fig = Figure(figsize=(11, max(3.0, 0.14 * n_points + 1.2)))
-    ax = fig.add_subplot()
+    ax = _new_axes(fig.add_subplot())
     label_size = 6 if n_points > 40 else 8
     names = [_label(s) for s in q.labels]
     # Room for the longest label at its font size (about 0.6 em a character).
@@ -335,7 +355,7 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
     fig = Figure(figsize=(11, 2.4))
     axes = fig.subplots(1, 3)
     for ax, axis in zip(axes, "xyz", strict=True):
-        ax.set_ylabel(f"{axis} (mm)")
+        _new_axes(ax).set_ylabel(f"{axis} (mm)")
         ax.locator_params(nbins=5)
         _place_axis_labels(ax, left=0.66)
 
@@ -456,7 +476,7 @@ def bone_lengths(q: QCInputs) -> Plot:
     t = m.times
     varying, held = _varying_bones(m)
     fig = Figure(figsize=(11, 2.5))
-    _place_axis_labels(fig.add_subplot(), left=0.5)
+    _place_axis_labels(_new_axes(fig.add_subplot()), left=0.5)
 
     def bones(ax: Any) -> None:
         for name, deviation in varying:
@@ -495,7 +515,7 @@ def hip_displacement(q: QCInputs) -> Plot:
     m = _motion(q)
     t = m.times
     fig = Figure(figsize=(11, 2.0))
-    _place_axis_labels(fig.add_subplot(), left=0.45)
+    _place_axis_labels(_new_axes(fig.add_subplot()), left=0.45)
 
     def sides(ax: Any, displacement: np.ndarray) -> None:
         for side, colour, k in (("left", "#1f77b4", 0), ("right", "#d62728", 1)):
@@ -540,7 +560,7 @@ def joint_angles(q: QCInputs) -> Plot:
     axes = fig.subplots(1, 2)
     for ax in axes:
         for colour in ANGLE_COLOURS:
-            ax.plot(m.times, np.zeros_like(m.times), lw=1, color=colour)
+            _new_axes(ax).plot(m.times, np.zeros_like(m.times), lw=1, color=colour)
         ax.set_ylabel("deg")
         ax.locator_params(axis="y", nbins=4)
         _place_axis_labels(ax, left=0.5)

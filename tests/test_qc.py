@@ -348,3 +348,21 @@ def test_the_floor_is_a_grid_under_the_pose_one_square_beyond_it():
     np.testing.assert_allclose(xs, np.arange(-0.25, 1.01, qc.FLOOR_STEP))
     np.testing.assert_allclose(ys, np.arange(-0.25, 0.76, qc.FLOOR_STEP))
     assert len(segments) == len(xs) + len(ys)
+
+
+@pytest.mark.parametrize(("limits", "beyond"), [((-0.67, 13.99), True), ((1273.4, 1275.8), True),
+                                               ((5.0, -5.0), True), ((0.0, 1e-13), False)])
+def test_ticks_are_located_inside_the_view_only_and_where_matplotlib_puts_them(limits, beyond):
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import AutoLocator
+
+    ax = qc._new_axes(Figure().add_subplot())
+    ax.set_xlim(*limits)
+    ours = ax.xaxis.get_major_locator()()
+    low, high = sorted(limits)
+    theirs = AutoLocator()
+    theirs.set_axis(ax.xaxis)
+    everywhere = np.asarray(theirs())
+    assert len(ours) >= 2
+    assert (len(everywhere) > len(ours)) == beyond  # matplotlib's own went beyond the view
+    np.testing.assert_array_equal(ours, everywhere[(everywhere >= low) & (everywhere <= high)])

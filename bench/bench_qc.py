@@ -9,11 +9,12 @@ plot (``archive.qc.SECTIONS``) and the whole page (``render_qc_html``). The base
 a fixed matplotlib workload, one Agg figure of three 10 000-point lines saved as PNG,
 so that results are ratios a run on another day can be set against: these machines
 are noisy and shared. Processor seconds of this process, medians over interleaved
-rounds; pinned to one CPU, libraries on one thread. Each timed call starts on a collected
-heap: a full garbage collection costs a fifth of a page in this process, and would
-otherwise fall on whichever call crosses the collector's threshold, set by the garbage of
-the calls before it. What a page leaves to the collector is reported beside (objects in
-the cycles of its figures, freed only by a collection).
+rounds; pinned to one CPU, libraries on one thread. Each call is charged the garbage
+collection of what it leaves (the cycles of its figures, freed only by a collection): it
+starts on a collected heap and its time includes a full collection after it, less what a
+collection with nothing to free costs. Left to itself, a full collection (a fifth of a
+page in this process) falls on whichever call crosses the collector's threshold, set by
+the garbage of the calls before it. The objects a page leaves are reported beside.
 ``--against REV`` also times ``archive/qc.py`` as it was at git revision REV, loaded
 beside today's in the same process, so before and after share one machine state.
 ``--profile`` prints the top of a cProfile of one page.
@@ -95,12 +96,17 @@ def qc_at(revision: str, directory: Path):
 
 
 def cpu_seconds(fn) -> float:
-    """Processor seconds of this process for one call: on a shared machine wall time
-    also counts the neighbours' work. Starts on a collected heap (see the module notes)."""
+    """Processor seconds of this process for one call and the collection of its
+    garbage (see the module notes): on a shared machine wall time also counts the
+    neighbours' work."""
     gc.collect()
     start = time.process_time()
+    gc.collect()
+    clean = time.process_time() - start
+    start = time.process_time()
     fn()
-    return time.process_time() - start
+    gc.collect()
+    return time.process_time() - start - clean
 
 
 def garbage(fn) -> int:

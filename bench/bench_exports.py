@@ -160,9 +160,10 @@ def value_bytes(source: Path | io.BytesIO, columns: tuple[str, ...]) -> float:
     return stored / max(meta.num_rows * len(columns), 1)
 
 
-# Decimal places of the DECIMAL candidate, at least as fine as the grids written: 1 um
-# (error 0.5 um against 0.48), 1e-7 per quaternion component (5e-8 against 2.4e-7),
-# 1e-4 degree (5e-5 against 1.2e-4). A DECIMAL's resolution is a power of ten.
+# Decimal places of the DECIMAL candidate against the grids written: 1 um (error 0.5 um,
+# a little coarser than the 2^-20 m grid's 0.48), 1e-7 per quaternion component (5e-8
+# against 2.4e-7), 1e-4 degree (5e-5 against 1.2e-4). A DECIMAL's resolution is a power
+# of ten.
 DECIMAL_PLACES = {"position_m": 6, "quaternion": 7, "euler_deg": 4}
 
 

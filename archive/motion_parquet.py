@@ -7,9 +7,9 @@ column holds smooth time series, floats are written byte-stream-split and ``fram
 delta-coded, then zstd level 6; names are dictionary-encoded. The four tables of a
 72-marker trial take 0.84 of its C3D where float64 frame-major rows took 2.4 times it;
 captures of few markers solving many joints (the CMU set's 41) stay above it, also with
-the derived values as delta-coded DECIMALs (``bench/results_exports.md``). Every file carries the file-level key-value
-metadata every Parquet reader sees: ``provenance`` (JSON), ``schema_version``, the
-units, rate, first frame and resolution. Each file is written to a temporary name in
+the derived values as delta-coded DECIMALs (``bench/results_exports.md``). Every file
+carries the file-level key-value metadata every Parquet reader sees: ``provenance``
+(JSON), ``schema_version``, the units, rate, first frame and resolution. Each file is written to a temporary name in
 its directory and renamed into place, so a reader never sees half a file. The reader
 returns the carriers the writer was given (values as stored: float32 widened to
 float64) and reads every version in ``READABLE_SCHEMA_VERSIONS``.

@@ -359,15 +359,8 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
         ax.locator_params(nbins=5)
         _place_axis_labels(ax, left=0.66)
 
-    # One legend, in the first row, for the methods of every row.
-    methods = sorted(set().union(*(_gap_window(q, gap)[2] for gap in gaps)))
-    legend = axes[2].legend(handles=[Line2D([], [], color="black", lw=1.2, label="measured")] + [
-        Line2D([], [], color=ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR), lw=1.6, ls="--",
-               label=f"filled: {ORIGIN_NAMES.get(code, code)}") for code in methods], fontsize=7, loc="upper right")
-
     def draw_row(row: int) -> None:
         last = row == len(gaps) - 1
-        legend.set_visible(row == 0)
         _size_row(fig, 1.6, left=0.85, right=0.15, top=0.35, bottom=0.55 if last else 0.3, wspace=0.85)
         for ax in axes:
             for artist in [*ax.lines, *ax.patches]:
@@ -377,11 +370,19 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
         for ax in axes:
             ax.relim()
             ax.autoscale_view()
+        # Each row's legend names that row's methods only, placed where it hides least.
+        if axes[2].get_legend() is not None:
+            axes[2].get_legend().remove()
+        axes[2].legend(handles=[Line2D([], [], color="black", lw=1.2, label="measured")] + [
+            Line2D([], [], color=ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR), lw=1.6, ls="--", marker=".",
+                   label=f"filled: {ORIGIN_NAMES.get(code, code)}") for code in _gap_window(q, gaps[row])[2]],
+            fontsize=7, loc="best")
 
     caption = ", ".join(f"{q.labels[m]} ({(b - a) / q.rate:.2f} s)" for m, a, b in gaps)
     return Plot(_stacked_png(fig, draw_row, len(gaps)),
                 f"Filled against measured trajectories around the {len(gaps)} longest gaps",
-                f"Longest filled gaps: {caption}. Shaded: the gap; black: measured; dashed: filled.")
+                f"Longest filled gaps: {caption}. Shaded: the gap; black: measured; dashed: filled "
+                "(a dot: a lone filled sample).")
 
 
 def _gap_row(axes: Sequence[Any], q: QCInputs, measured_pos: np.ndarray, t: np.ndarray,
@@ -396,10 +397,24 @@ def _gap_row(axes: Sequence[Any], q: QCInputs, measured_pos: np.ndarray, t: np.n
         ax.plot(t[lo:hi], measured_pos[lo:hi, marker, k] * 1000, color="black", lw=1.2)
         for code in methods:
             values = np.where(codes == code, q.filled[lo:hi, marker, k] * 1000, np.nan)
-            ax.plot(t[lo:hi], values, color=ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR), lw=1.6, ls="--")
-        ax.axvspan(t[start], t[stop - 1], color="#f3e5ab", alpha=0.5, lw=0)
+            colour = ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR)
+            ax.plot(t[lo:hi], values, color=colour, lw=1.6, ls="--")
+            # A line needs two samples: a lone filled sample gets a dot, or it would not show.
+            alone = isolated_samples(codes == code)
+            ax.plot(t[lo:hi][alone], values[alone], ls="none", marker=".", ms=5, color=colour)
+        # Each frame owns the half frame either side of its time, so a one-frame gap
+        # is shaded one frame wide rather than not at all.
+        half = 0.5 / q.rate
+        ax.axvspan(t[start] - half, t[stop - 1] + half, color="#f3e5ab", alpha=0.5, lw=0)
     axes[0].set_title(f"{_label(q.labels[marker])}: gap of {(stop - start) / q.rate:.2f} s "
                       f"at {t[start]:.2f} s", loc="left", fontsize=9, y=TITLE_Y)
+
+
+def isolated_samples(mask: np.ndarray) -> np.ndarray:
+    """``(n,)`` bool: the True samples of ``mask`` (``(n,)`` bool) whose neighbours on
+    both sides are False (or outside the array)."""
+    padded = np.concatenate(([False], mask, [False]))
+    return mask & ~padded[:-2] & ~padded[2:]
 
 
 def _gap_window(q: QCInputs, gap: tuple[int, int, int]) -> tuple[int, int, list[int]]:
@@ -486,6 +501,11 @@ def bone_lengths(q: QCInputs) -> Plot:
         ax.set_title("Bone-length stability: bones that vary, against their calibrated length", y=TITLE_Y)
         if varying:
             ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
+        else:
+            ax.text(0.5, 0.5, f"every bone held within {STABLE_BONE_MM} mm of its calibrated length",
+                    transform=ax.transAxes, ha="center", va="center", fontsize=9, color="#555555")
+            if t.size > 1:
+                ax.set_xlim(t[0], t[-1])  # else the empty panel's 0..1 would not match the time axes below
 
     def worst(ax: Any) -> None:
         ax.plot(t, m.bone_length_deviation * 1000, color="#d62728", lw=1)
@@ -525,13 +545,13 @@ def hip_displacement(q: QCInputs) -> Plot:
         sides(ax, m.hip_displacement)
         ax.set_ylabel("hip (mm)")
         ax.set_title("Hip and shoulder displacement from the capsule point", y=TITLE_Y)
-        ax.legend(fontsize=8, loc="upper right")
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1))
 
     def shoulders(ax: Any) -> None:
         sides(ax, m.shoulder_displacement)
         ax.set_ylabel("shoulder (mm)")
 
-    png = _time_panels_png(fig, (hips, shoulders), 1.7, left=0.85, right=0.2, top=0.35, gap=0.2, bottom=0.55)
+    png = _time_panels_png(fig, (hips, shoulders), 1.7, left=0.85, right=0.8, top=0.35, gap=0.2, bottom=0.55)
     peak = np.nanmax(m.hip_displacement, axis=0) * 1000 if np.isfinite(m.hip_displacement).any() else [np.nan] * 2
     return Plot(png, "Hip displacement over time",
                 f"Peak hip displacement: left {peak[0]:.1f} mm, right {peak[1]:.1f} mm.")

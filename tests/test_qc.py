@@ -366,3 +366,9 @@ def test_ticks_are_located_inside_the_view_only_and_where_matplotlib_puts_them(l
     assert len(ours) >= 2
     assert (len(everywhere) > len(ours)) == beyond  # matplotlib's own went beyond the view
     np.testing.assert_array_equal(ours, everywhere[(everywhere >= low) & (everywhere <= high)])
+
+
+def test_isolated_samples_are_the_lone_true_runs_including_at_the_ends() -> None:
+    mask = np.array([True, False, True, True, False, True, False, False, True])
+    assert qc.isolated_samples(mask).tolist() == [True, False, False, False, False, True, False, False, True]
+    assert not qc.isolated_samples(np.zeros(0, bool)).size

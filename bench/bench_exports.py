@@ -547,7 +547,7 @@ def main() -> None:
         "  save less, least where the lossless markers dominate. DECIMALs would also reach pandas",
         "  as Python `Decimal` objects (object columns) unless read with `dtype_backend=\"pyarrow\"`;",
         "  DuckDB reads them as exact DECIMAL(9,6) (tests/test_motion_parquet.py checks both; polars",
-        "  is not installed here).",
+        "  was not measured).",
         "- Kept though derivable: quality's hip and shoulder displacements are the norms of the",
         "  displacement vectors that follow them, and the joints' positions and Euler angles follow",
         "  from the rotations; the contract (`schemas/tables.py`, DESIGN.md) promises each column.",

@@ -55,7 +55,9 @@ from tasks.gapfill_context import DEFAULT_PARAMETERS, FillContext, GapOutcome, m
 from tasks.gapfill_gaps import Gap, find_gaps, missing_mask
 from tasks.gapfill_methods import fill_linear, fill_pca, fill_rigid3, fill_rigid_ls, fill_spline
 
-ALGORITHM_VERSION = "1.2.0"
+# 1.2.1: the same method as 1.2.0; rotations solved in batches of other sizes move a few
+# PCA-blended fills by up to 8 um (bench/results_gapfill.md), so archived fills are redone.
+ALGORITHM_VERSION = "1.2.1"
 
 GapFiller = Callable[[FillContext, Gap], GapOutcome]
 

@@ -690,8 +690,10 @@ def _pose_panel(ax: Any, p: np.ndarray, parents: Sequence[int], colours: Sequenc
     tips = corner + 2 * FLOOR_STEP * np.eye(3)
     ax.add_collection(LineCollection(screen(np.stack([np.broadcast_to(corner, (3, 3)), tips], axis=1)),
                                      colors=LAB_AXIS_COLOURS, linewidths=1.2, zorder=2, capstyle="projecting"))
-    for tip, name, colour in zip(screen(tips), "xyz", LAB_AXIS_COLOURS, strict=True):
-        ax.text(*tip, name, fontsize=7, color=colour)
+    # Labels centred a little beyond each tip, so none sits on its own line (z points up).
+    label_at = corner + 2.5 * FLOOR_STEP * np.eye(3)
+    for at, name, colour in zip(screen(label_at), "xyz", LAB_AXIS_COLOURS, strict=True):
+        ax.text(*at, name, fontsize=7, color=colour, ha="center", va="center")
     bones = [j for j in range(1, len(parents)) if np.isfinite(p[[parents[j], j]]).all()]
     ends = np.array([[parents[j], j] for j in bones], dtype=np.intp).reshape(-1, 2)
     ax.add_collection(LineCollection(screen(p[ends]), colors=[colours[j] for j in bones], linewidths=2,

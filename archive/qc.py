@@ -363,19 +363,16 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
         last = row == len(gaps) - 1
         _size_row(fig, 1.6, left=0.85, right=0.15, top=0.35, bottom=0.55 if last else 0.3, wspace=0.85)
         for ax in axes:
-            for artist in [*ax.lines, *ax.patches]:
-                artist.remove()
+            _remove_drawn(ax)
             ax.set_xlabel("time (s)" if last else "")
-        _gap_row(axes, q, measured_pos, t, gaps[row])
+        methods = _gap_row(axes, q, measured_pos, t, gaps[row])
         for ax in axes:
             ax.relim()
             ax.autoscale_view()
         # Each row's legend names that row's methods only, placed where it hides least.
-        if axes[2].get_legend() is not None:
-            axes[2].get_legend().remove()
         axes[2].legend(handles=[Line2D([], [], color="black", lw=1.2, label="measured")] + [
             Line2D([], [], color=ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR), lw=1.6, ls="--", marker=".",
-                   label=f"filled: {ORIGIN_NAMES.get(code, code)}") for code in _gap_window(q, gaps[row])[2]],
+                   label=f"filled: {ORIGIN_NAMES.get(code, code)}") for code in methods],
             fontsize=7, loc="best")
 
     caption = ", ".join(f"{q.labels[m]} ({(b - a) / q.rate:.2f} s)" for m, a, b in gaps)
@@ -386,9 +383,9 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
 
 
 def _gap_row(axes: Sequence[Any], q: QCInputs, measured_pos: np.ndarray, t: np.ndarray,
-             gap: tuple[int, int, int]) -> None:
+             gap: tuple[int, int, int]) -> list[int]:
     """x, y, z of one gap's marker over a window around the gap: measured, and filled
-    per method."""
+    per method; returns the fill methods drawn."""
     assert q.filled is not None and q.filled_origin is not None
     marker, start, stop = gap
     lo, hi, methods = _gap_window(q, gap)
@@ -408,6 +405,7 @@ def _gap_row(axes: Sequence[Any], q: QCInputs, measured_pos: np.ndarray, t: np.n
         ax.axvspan(t[start] - half, t[stop - 1] + half, color="#f3e5ab", alpha=0.5, lw=0)
     axes[0].set_title(f"{_label(q.labels[marker])}: gap of {(stop - start) / q.rate:.2f} s "
                       f"at {t[start]:.2f} s", loc="left", fontsize=9, y=TITLE_Y)
+    return methods
 
 
 def isolated_samples(mask: np.ndarray) -> np.ndarray:
@@ -456,12 +454,18 @@ def _time_panels_png(fig: Figure, panels: Sequence[Callable[[Any], None]], axes_
     return _stacked_png(fig, draw_row, len(panels))
 
 
-def _clear_panel(ax: Any) -> None:
-    """Remove what a panel drew, keeping the axes and their ticks for the next."""
+def _remove_drawn(ax: Any) -> None:
+    """Remove the lines, collections, patches and legend drawn into ``ax``, keeping the
+    axes and their ticks for the next row."""
     for artist in [*ax.lines, *ax.collections, *ax.patches]:
         artist.remove()
     if ax.get_legend() is not None:
         ax.get_legend().remove()
+
+
+def _clear_panel(ax: Any) -> None:
+    """Remove what a panel drew (:func:`_remove_drawn`), its title and y label."""
+    _remove_drawn(ax)
     ax.set_title("")
     ax.set_ylabel("")
     ax.ticklabel_format(axis="y", useOffset=True)
@@ -579,8 +583,9 @@ def joint_angles(q: QCInputs) -> Plot:
     fig = Figure(figsize=(11, 2.0))
     axes = fig.subplots(1, 2)
     for ax in axes:
+        _new_axes(ax)
         for colour in ANGLE_COLOURS:
-            _new_axes(ax).plot(m.times, np.zeros_like(m.times), lw=1, color=colour)
+            ax.plot(m.times, np.zeros_like(m.times), lw=1, color=colour)
         ax.set_ylabel("deg")
         ax.locator_params(axis="y", nbins=4)
         _place_axis_labels(ax, left=0.5)

@@ -10,7 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from matplotlib.figure import Figure
 from matplotlib.image import imread
+from matplotlib.ticker import AutoLocator
 from PIL import Image
 
 from archive import qc
@@ -197,7 +199,6 @@ def test_an_empty_directory_is_refused(tmp_path):
 
 
 def test_the_pose_panel_is_mplot3d_s_orthographic_view_at_equal_scale():
-    from matplotlib.figure import Figure
     from mpl_toolkits.mplot3d import proj3d
 
     ax = Figure().add_subplot(projection="3d")
@@ -282,8 +283,6 @@ def test_png_bytes_decode_to_the_same_pixels(shape):
 
 
 def test_stacked_rows_are_drawn_in_turn_and_stacked_top_to_bottom():
-    from matplotlib.figure import Figure
-
     fig = Figure(figsize=(3, 1))
     fig.subplots(1, 2)
     colours = ("#ff0000", "#00ff00", "#0000ff")
@@ -303,8 +302,6 @@ def test_stacked_rows_are_drawn_in_turn_and_stacked_top_to_bottom():
 
 
 def test_painting_an_axes_fills_its_inside_and_keeps_its_frame():
-    from matplotlib.figure import Figure
-
     fig = Figure(figsize=(4, 3))
     ax = fig.add_axes((0.2, 0.2, 0.6, 0.6))
     pixels = qc._pixels(fig)
@@ -353,9 +350,6 @@ def test_the_floor_is_a_grid_under_the_pose_one_square_beyond_it():
 @pytest.mark.parametrize(("limits", "beyond"), [((-0.67, 13.99), True), ((1273.4, 1275.8), True),
                                                ((5.0, -5.0), True), ((0.0, 1e-13), False)])
 def test_ticks_are_located_inside_the_view_only_and_where_matplotlib_puts_them(limits, beyond):
-    from matplotlib.figure import Figure
-    from matplotlib.ticker import AutoLocator
-
     ax = qc._new_axes(Figure().add_subplot())
     ax.set_xlim(*limits)
     ours = ax.xaxis.get_major_locator()()

@@ -217,7 +217,7 @@ def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -
         if blend is not None:
             outcomes.append(blend)
             continue
-        expected = _validated_errors(ctx, real.gap, real.fillers, real, artificial[i])
+        expected = _validated_errors(ctx, real, plans[i], artificial[i])
         outcomes.append(_decide(ctx, real.gap, real, expected))
     return outcomes
 
@@ -401,10 +401,9 @@ def _named(outcome: GapOutcome, name: str) -> GapOutcome:
 
 def _validated_errors(
     ctx: FillContext,
-    gap: Gap,
-    fillers: dict[str, Candidate],
-    real: _RealFills | None = None,
-    preset: dict[tuple[str, int], GapOutcome] | None = None,
+    real: _RealFills,
+    plan: tuple[int, list[int]],
+    preset: dict[tuple[str, int], GapOutcome],
 ) -> dict[str, float]:
     """Mean 3-D error (metres) of each method over artificial gaps near the real one.
 
@@ -414,19 +413,21 @@ def _validated_errors(
     less than half the training frames of the real one (``_training_share``), a PCA
     candidate is validated with its own real fill in the real gap (from ``real``):
     without it the artificial gap's fill loses the postures next to the real gap and
-    is rated several times worse than the real fill it stands for. ``preset`` holds
-    candidates' fills of the artificial gaps already computed, by name and start.
+    is rated several times worse than the real fill it stands for. ``plan`` is the
+    gap's ``_validation_plan``; ``preset`` holds candidates' fills of the artificial
+    gaps already computed, by name and start.
     """
+    gap, fillers = real.gap, real.fillers
     withheld = ~ctx.measured[support_frames(gap)].all(axis=0)
     withheld[gap.marker] = False
     errors: dict[str, list[float]] = {name: [] for name in fillers}
-    length, starts = _validation_plan(ctx, gap)
+    length, starts = plan
     scale = gap.length / length
     for start in starts:
         trial_ctx, trial_gap, truth = _artificial_gap(ctx, gap, start, length, withheld)
-        short = real is not None and _training_share(ctx, gap, start, length) < _STAND_IN_SHARE
+        short = _training_share(ctx, gap, start, length) < _STAND_IN_SHARE
         for name, fill in fillers.items():
-            if preset is not None and (name, start) in preset:
+            if (name, start) in preset:
                 attempt = preset[name, start]
             else:
                 use = trial_ctx
@@ -459,22 +460,23 @@ def _artificial_rigid_fills(
     p = ctx.parameters
     max_std, most = p["rigid_max_distance_std_m"], p["rigid_ls_max_neighbours"]
     usable = {i: rigid_neighbours(ctx, gaps[i], max_std) for i, _ in trials}
-    outcomes: list[GapOutcome] = []
+    outcomes: list[GapOutcome | None] = [None] * len(trials)
     batch: list[tuple[int, Gap, np.ndarray]] = []
     for j, (i, trial) in enumerate(trials):
+        if trial.length > ctx.seconds_to_frames(p["rigid_max_gap_s"]):
+            outcomes[j] = unfilled(trial, name, REASON_TOO_LONG)
+            continue
         seen = usable[i][ctx.measured[support_frames(trial)][:, usable[i]].all(axis=0)]
+        if seen.size < 3:
+            outcomes[j] = unfilled(trial, name, REASON_FEW_NEIGHBOURS)
+            continue
         # As fill_rigid3 and fill_rigid_ls: the triplet from all usable neighbours, or
         # the check that the least-squares cluster spans a plane.
         pool = seen if name == "rigid3" else seen[:most]
-        trio = choose_triplet(pool, ctx.rigidity, trial.marker) if seen.size >= 3 else None
-        if trial.length > ctx.seconds_to_frames(p["rigid_max_gap_s"]):
-            outcomes.append(unfilled(trial, name, REASON_TOO_LONG))
-        elif seen.size < 3:
-            outcomes.append(unfilled(trial, name, REASON_FEW_NEIGHBOURS))
-        elif trio is None:
-            outcomes.append(unfilled(trial, name, REASON_NO_TRIPLET))
+        trio = choose_triplet(pool, ctx.rigidity, trial.marker)
+        if trio is None:
+            outcomes[j] = unfilled(trial, name, REASON_NO_TRIPLET)
         else:
-            outcomes.append(unfilled(trial, name, "batched"))
             batch.append((j, trial, np.array(trio) if name == "rigid3" else pool))
     kind, origin = ("triad", ORIGIN_RIGID3) if name == "rigid3" else ("kabsch", ORIGIN_RIGID_LS)
     values = rigid_values(ctx, [t for _, t, _ in batch], [n for _, _, n in batch], kind)

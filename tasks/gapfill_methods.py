@@ -173,7 +173,6 @@ def fill_rigid_ls(ctx: FillContext, gap: Gap, max_neighbours: int | None = None)
 
 def fill_rigid_ls_many(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
     """``fill_rigid_ls`` for many gaps, the interior ones fitted in one batch."""
-    settings = _settings(ctx, "kabsch")
     outcomes: list[GapOutcome | None] = [None] * len(gaps)
     batch: list[tuple[int, np.ndarray]] = []
     for i, gap in enumerate(gaps):
@@ -182,7 +181,7 @@ def fill_rigid_ls_many(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
             outcomes[i] = candidates
             continue
         neighbours = candidates[: ctx.parameters["rigid_ls_max_neighbours"]]
-        if not gap.is_interior or settings.carry not in ("hermite", "linear"):
+        if not gap.is_interior:
             outcomes[i] = fill_rigid_ls(ctx, gap)
         elif choose_triplet(neighbours, ctx.rigidity, gap.marker) is None:
             outcomes[i] = unfilled(gap, "rigid_ls", REASON_NO_TRIPLET)

@@ -357,8 +357,11 @@ def write_motion_archive(
 
 def read_file_metadata(path: Path) -> dict[str, str]:
     """The file-level key-value metadata of one archive file, as text."""
-    raw = pq.read_metadata(path).metadata or {}
-    return {k.decode(): v.decode() for k, v in raw.items()}
+    return _text_metadata(pq.read_metadata(path))
+
+
+def _text_metadata(meta: pq.FileMetaData) -> dict[str, str]:
+    return {k.decode(): v.decode() for k, v in (meta.metadata or {}).items()}
 
 
 def check_schema_version(meta: dict[str, str], path: Path) -> str:
@@ -375,8 +378,7 @@ def _read_checked(path: Path) -> tuple[pa.Table, dict[str, str], str]:
     """One archive file's table, key-value metadata and checked schema version, its
     footer read once."""
     parquet = pq.ParquetFile(path)
-    raw = parquet.metadata.metadata or {}
-    meta = {k.decode(): v.decode() for k, v in raw.items()}
+    meta = _text_metadata(parquet.metadata)
     version = check_schema_version(meta, path)
     return parquet.read(), meta, version
 

@@ -152,9 +152,9 @@ def parquet_bytes(table: pa.Table, **options) -> int:
 MOVING = ("x", "y", "z", "qx", "qy", "qz", "qw", "e1", "e2", "e3")  # the joints' columns that change every frame
 
 
-def value_bytes(source: Path | io.BytesIO, columns: tuple[str, ...]) -> float:
-    """Compressed bytes per value of ``columns`` in one Parquet file (column chunks only)."""
-    meta = pq.read_metadata(source)
+def value_bytes(meta: pq.FileMetaData, columns: tuple[str, ...]) -> float:
+    """Compressed bytes per value of ``columns`` in one Parquet file, from its footer
+    ``meta`` (column chunks only)."""
     chunks = [meta.row_group(g).column(c) for g in range(meta.num_row_groups) for c in range(meta.num_columns)]
     stored = sum(c.total_compressed_size for c in chunks if c.path_in_schema in columns)
     return stored / max(meta.num_rows * len(columns), 1)
@@ -254,7 +254,7 @@ def layout_study(
             start = time.process_time()
             files = {name: parquet_file(t, **kw) for name, t in laid.items()}
             seconds.append(time.process_time() - start)
-        return {name: f.tell() for name, f in files.items()}, min(seconds), value_bytes(files["joints"], MOVING)
+        return {name: f.tell() for name, f in files.items()}, min(seconds), value_bytes(pq.read_metadata(files["joints"]), MOVING)
 
     layouts = {
         WRITTEN: lambda: sizes(),
@@ -315,9 +315,10 @@ def corpus_sizes(corpus: Path, work: Path) -> list[tuple[str, str | None, dict[s
                                  only=(WRITTEN, CANDIDATE, COARSER))
             others = {name: per_table for name, per_table, *_ in study}
             others["candidate_joints_value_bytes"] = {name: b for name, *_, b in study}[CANDIDATE]
-            others["footers"] = {n: pq.read_metadata(directory / f).serialized_size for n, f in FILE_NAMES.items()}
-            others["markers_value_bytes"] = value_bytes(directory / FILE_NAMES["markers"], ("x", "y", "z"))
-            others["joints_value_bytes"] = value_bytes(directory / FILE_NAMES["joints"], MOVING)
+            footers = {n: pq.read_metadata(directory / f) for n, f in FILE_NAMES.items()}
+            others["footers"] = {n: meta.serialized_size for n, meta in footers.items()}
+            others["markers_value_bytes"] = value_bytes(footers["markers"], ("x", "y", "z"))
+            others["joints_value_bytes"] = value_bytes(footers["joints"], MOVING)
         else:  # markers alone: only the footers' ideas apply
             table = motion_parquet.markers_table(archived, provenance)
             others = {WRITTEN: {"markers": parquet_bytes(table)}, CANDIDATE: {"markers": parquet_bytes(
@@ -410,7 +411,7 @@ def main() -> None:
         lines.append(f"| {name} | " + " | ".join(str(per_table[t]) for t in FILE_NAMES)
                      + f" | {sum(per_table.values())} | {sum(per_table.values()) / c3d_bytes:.3f} | "
                      f"{seconds / written_seconds:.2f} |")
-    rows = []
+    rows, over = [], []
     if args.corpus:
         with tempfile.TemporaryDirectory() as tmp:
             rows = corpus_sizes(args.corpus, Path(tmp))
@@ -526,8 +527,6 @@ def main() -> None:
         "  calibration's 17-digit floats, which no spacing changes).",
         f"- all three together: {ratio[CANDIDATE]:.3f}, {saved(CANDIDATE)} smaller for this capture.",
     ]
-    still_over = [(path, c3d, others) for path, _, per_table, c3d, others in rows
-                  if "footers" in others and sum(per_table.values()) >= c3d]
     if rows:
         solved = [o for *_, o in rows if "footers" in o]
         before = sum(sum(o[WRITTEN].values()) for o in solved)
@@ -539,7 +538,7 @@ def main() -> None:
             f"({before} -> {after} B), the {len(alone)} marker-only",
             f"  ones {100 * alone_saved:.1f} % (footers alone apply); "
             + ", ".join(f"{Path(p).name} {100 * (1 - sum(o[CANDIDATE].values()) / sum(o[WRITTEN].values())):.1f} % "
-                        f"({sum(o[CANDIDATE].values()) / c3d:.3f} of its C3D)" for p, c3d, o in still_over) + ".",
+                        f"({sum(o[CANDIDATE].values()) / c3d:.3f} of its C3D)" for p, _, c3d, o in over) + ".",
         ]
     notes += [
         "- Not adopted: a new major version (every archived capture re-exported, readers' column",
@@ -559,7 +558,7 @@ def main() -> None:
         "measured (float32 on the grids, delta-coded DECIMALs), so the derived tables need more",
         "than the C3D leaves beside the markers. Only resolutions ten times coarser than promised",
         "come near: "
-        + ", ".join(f"{Path(p).name} {sum(o[COARSER].values()) / c3d:.3f} of its C3D" for p, c3d, o in still_over)
+        + ", ".join(f"{Path(p).name} {sum(o[COARSER].values()) / c3d:.3f} of its C3D" for p, _, c3d, o in over)
         + ".",
         "(tests/test_motion_parquet_corpus.py marks them as strict expected failures.)",
     ]

@@ -103,7 +103,8 @@ def marker_errors(calibration: SkeletonCalibration, result: MotionResult, captur
     refitted = (result.parameters or {}).get("trial_calibration", {}).get("calibration")
     if refitted is not None:
         calibration = SkeletonCalibration.from_dict(refitted)
-    predicted = predicted_markers(calibration, result.world_positions, compose_rotations(quaternions_to_matrices(result.local_rotations), result.skeleton.parents))
+    world_r = compose_rotations(quaternions_to_matrices(result.local_rotations), result.skeleton.parents)
+    predicted = predicted_markers(calibration, result.world_positions, world_r)
     measured, codes = select_markers(np.asarray(capture.positions), capture.labels,
                                      calibration.marker_labels, np.asarray(capture.origin))
     err = np.linalg.norm(predicted - measured, axis=2)

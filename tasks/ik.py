@@ -980,7 +980,8 @@ def predicted_markers(
     joint, anchor = calibration.marker_joint, calibration.marker_anchor
     for j, a in {(int(j), int(a)) for j, a in zip(joint, anchor, strict=True) if j >= 0}:
         members = np.flatnonzero((joint == j) & (anchor == a))
-        out[:, members] = world_p[:, a, None, :] + rows_times(calibration.marker_local[members], np.swapaxes(world_r[:, j], 1, 2))
+        carried = rows_times(calibration.marker_local[members], np.swapaxes(world_r[:, j], 1, 2))
+        out[:, members] = world_p[:, a, None, :] + carried
     return out
 
 

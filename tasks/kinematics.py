@@ -349,16 +349,15 @@ def fit_rotation(local: np.ndarray, world: np.ndarray, weights: np.ndarray) -> n
     weights ``(F, K)`` (0 drops a vector; NaN vectors are dropped). Returns ``(F, 3, 3)``;
     NaN in frames where the weighted vectors span less than a plane.
     """
+    ok = np.isfinite(world).all(axis=2)
     if local.ndim == 2 and np.isfinite(local).all():
-        ok = np.isfinite(world).all(axis=2)
-        return nearest_rotation(weighted_cross_covariance(np.where(ok[..., None], world, 0.0), local,
-                                                          np.where(ok, weights, 0.0)))
-    local = np.broadcast_to(local, world.shape)
-    ok = np.isfinite(world).all(axis=2) & np.isfinite(local).all(axis=2)
-    w = np.where(ok, weights, 0.0)
-    a = np.where(ok[..., None], local, 0.0)
+        a = local  # shared by every frame: weighted_cross_covariance's one product
+    else:
+        local = np.broadcast_to(local, world.shape)
+        ok &= np.isfinite(local).all(axis=2)
+        a = np.where(ok[..., None], local, 0.0)
     b = np.where(ok[..., None], world, 0.0)
-    return nearest_rotation(weighted_cross_covariance(b, a, w))
+    return nearest_rotation(weighted_cross_covariance(b, a, np.where(ok, weights, 0.0)))
 
 
 def swing_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:

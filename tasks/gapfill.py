@@ -24,15 +24,16 @@ Methods
         Flicker (gaps up to ``auto_short_gap_s``) is bridged by a cubic through two
         samples either side, in bulk. For a longer gap the spline and the rigid fit are
         computed; where the gap is up to ``auto_agreement_max_gap_s`` and the two agree
-        within ``auto_agreement_m`` their mean is used. Otherwise every applicable
-        method (from ``auto_long_gap_s`` on also the dummy marker and both PCAs) is run
-        on artificial gaps of the same length cut from the marker's own measured frames
-        next to the real gap. A candidate's expected error is that validated error, or
-        more where its fill of the real gap breaks the marker's distances to its
-        tightest neighbours (a lower bound on its error). The best, or an
-        inverse-variance blend of those close to the best, is used; the gap is left
-        missing, with the reason in the record, when even the best is expected to be
-        worse than a limit that grows with the gap's length
+        within ``auto_agreement_m`` only those two are weighed. Otherwise every
+        applicable method (from ``auto_long_gap_s`` on also the dummy marker and both
+        PCAs) is. Each is run on artificial gaps of the same length cut from the
+        marker's own measured frames next to the real gap, and its error measured at
+        ``auto_validation_rows`` frames spread over each. A candidate's expected error
+        is that validated error, or more where its fill of the real gap breaks the
+        marker's distances to its tightest neighbours (a lower bound on its error).
+        The best, or an inverse-variance blend of those close to the best, is used;
+        the gap is left missing, with the reason in the record, when even the best is
+        expected to be worse than a limit that grows with the gap's length
         (``auto_max_expected_error_per_s_m``, between ``auto_min_expected_error_m`` and
         ``auto_max_expected_error_m``).
 
@@ -55,9 +56,10 @@ from tasks.gapfill_context import DEFAULT_PARAMETERS, FillContext, GapOutcome, m
 from tasks.gapfill_gaps import Gap, find_gaps, missing_mask
 from tasks.gapfill_methods import fill_linear, fill_pca, fill_rigid3, fill_rigid_ls, fill_spline
 
-# 1.2.1: the same method as 1.2.0; rotations solved in batches of other sizes move a few
-# PCA-blended fills by up to 8 um (bench/results_gapfill.md), so archived fills are redone.
-ALGORITHM_VERSION = "1.2.1"
+# 1.3.0: where the quick spline and the rigid fit agree, the interpolating spline and
+# the rigid fit are validated and chosen or blended, no longer averaged unvalidated; every
+# candidate's validation error is measured at a few frames spread over each artificial gap.
+ALGORITHM_VERSION = "1.3.0"
 
 GapFiller = Callable[[FillContext, Gap], GapOutcome]
 

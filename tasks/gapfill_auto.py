@@ -3,15 +3,17 @@
 Flicker (gaps up to ``auto_short_gap_s``) is bridged in bulk by a cubic through two
 samples either side; those fills then count as measured when the longer gaps choose
 their neighbours. For every longer interior gap the rigid fit is computed, all gaps in
-one batch, and so are the rigid fits of the artificial gaps below. A gap up to ``auto_agreement_max_gap_s`` where a quick cubic Hermite segment
-and the rigid fit agree within ``auto_agreement_m`` takes their mean. Otherwise the
-candidates are the interpolating spline (up to ``auto_spline_max_gap_s``), the rigid
-fit, and from ``auto_long_gap_s`` on ``auto_long_candidates`` (the dummy marker, the
-PCA in the rigid neighbours' frame, the plain PCA). Each candidate fills artificial gaps
-of the same length cut from the same marker's measured frames just before and just after
-the real gap, with the same neighbours withheld that are missing during it. Those have a
-known answer, so each candidate gets an expected error for this marker, this gap length
-and this stretch of motion. Where an artificial gap would leave the PCA candidates less
+one batch, and so are the interpolating splines and the rigid fits of the artificial
+gaps below. The candidates are the interpolating spline (up to
+``auto_spline_max_gap_s``), the rigid fit, and from ``auto_long_gap_s`` on
+``auto_long_candidates`` (the dummy marker, the PCA in the rigid neighbours' frame, the
+plain PCA); but for a gap up to ``auto_agreement_max_gap_s`` where a quick cubic Hermite
+segment and the rigid fit agree within ``auto_agreement_m``, only the spline and the
+rigid fit. Each candidate fills artificial gaps of the same length cut from the same
+marker's measured frames just before and just after the real gap, with the same
+neighbours withheld that are missing during it. Those have a known answer, measured at
+``auto_validation_rows`` frames spread over each, so each candidate gets an expected
+error for this marker, this gap length and this stretch of motion. Where an artificial gap would leave the PCA candidates less
 than half the marker's frames the real fill learns from (a short trial beside a long
 gap, a marker with many gaps), each PCA candidate is validated with its own fill of the
 real gap standing in as measured, so that it keeps the postures next to the real gap to
@@ -41,7 +43,13 @@ from schemas.conventions import (
 )
 from tasks.gapfill_context import FillContext, GapOutcome
 from tasks.gapfill_gaps import Gap
-from tasks.gapfill_interp import has_cubic_support, hermite_fill, short_gap_cubic, spline_fill
+from tasks.gapfill_interp import (
+    has_cubic_support,
+    hermite_fill,
+    interpolating_spline_fills,
+    short_gap_cubic,
+    spline_fill,
+)
 from tasks.gapfill_methods import (
     REASON_FEW_NEIGHBOURS,
     REASON_NEVER_MEASURED,
@@ -100,9 +108,7 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
             c.positions[:, g.marker], c.measured[:, g.marker], g,
             rate=c.rate, context_s=p["spline_context_s"], smoothing=0,
         )
-        if values is None:
-            return unfilled(g, "spline", "too few measured samples around the gap")
-        return GapOutcome(g, values, ORIGIN_SPLINE, "spline")
+        return _spline_outcome(g, values)
 
     chosen: dict[str, Candidate] = {}
     if gap.length <= ctx.seconds_to_frames(p["auto_spline_max_gap_s"]):
@@ -129,6 +135,7 @@ class _RealFills:
     def __init__(self, ctx: FillContext, gap: Gap, fillers: dict[str, Candidate]) -> None:
         self.ctx, self.gap, self.fillers = ctx, gap, fillers
         self.done: dict[str, GapOutcome | None] = {}
+        self.agreed = False
 
     def get(self, name: str) -> GapOutcome | None:
         """The named candidate's finite fill, or None where it does not apply."""
@@ -190,17 +197,22 @@ def fill_auto(ctx: FillContext, gap: Gap) -> GapOutcome:
 def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -> list[GapOutcome]:
     """Fill interior gaps, given each one's rigid fit ``rigid[i]``.
 
-    The rigid fits (``rigid_ls``, ``rigid3``) of every validated gap's artificial gaps
-    are computed up front, one batch each (``_artificial_rigid_fills``), as the real
-    gaps' are.
+    Where the quick Hermite segment and the rigid fit agree (``_agrees``), only the
+    spline and the rigid fit are validated: the others cannot do much better there.
+    The interpolating splines of every gap and artificial gap are computed in one
+    batch, and so are the rigid fits (``rigid_ls``, ``rigid3``) of the artificial
+    gaps (``_artificial_rigid_fills``), as the real gaps' rigid fits are.
     """
     reals = []
     for gap, outcome in zip(gaps, rigid, strict=True):
         real = _RealFills(ctx, gap, candidates(ctx, gap))
         real.done["rigid_ls"] = _finite(outcome)
+        if _agrees(ctx, gap, real):
+            real.fillers = {n: real.fillers[n] for n in _AGREED_PAIR}
+            real.agreed = True
         reals.append(real)
-    agreed = [_agreed_blend(ctx, real.gap, real) for real in reals]
-    plans = {i: _validation_plan(ctx, gaps[i]) for i, a in enumerate(agreed) if a is None}
+    runs = _MeasuredRuns(ctx.measured)
+    plans = {i: _validation_plan(ctx, gap, runs) for i, gap in enumerate(gaps)}
     trials = [
         (i, Gap(gaps[i].marker, start, start + length, gaps[i].n_frames))
         for i, (length, starts) in plans.items()
@@ -212,40 +224,131 @@ def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -
         wanted = [(i, trial) for i, trial in trials if name in reals[i].fillers]
         for (i, trial), outcome in zip(wanted, _artificial_rigid_fills(ctx, gaps, wanted, name), strict=True):
             artificial[i][name, trial.start] = outcome
+    _preset_splines(ctx, reals, trials, artificial)
+    # The agreed gaps' errors and floors in one batch each (where artificial gaps fit).
+    agreed = [i for i, real in enumerate(reals) if real.agreed and plans[i][1]]
+    pair_expected = dict(
+        zip(agreed, _pair_errors(ctx, [(reals[i], plans[i], artificial[i]) for i in agreed]), strict=True)
+    )
+    pair_floors = dict(zip(agreed, _pair_floors(ctx, [reals[i] for i in agreed]), strict=True))
     outcomes = []
-    for i, (real, blend) in enumerate(zip(reals, agreed, strict=True)):
-        if blend is not None:
-            outcomes.append(blend)
-            continue
-        expected = _validated_errors(ctx, real, plans[i], artificial[i])
-        outcomes.append(_decide(ctx, real.gap, real, expected))
+    for i, real in enumerate(reals):
+        if i in pair_expected:
+            outcome = _decide(ctx, real.gap, real, pair_expected[i], pair_floors[i])
+            outcome.details["agreement"] = "spline and rigid_ls agree: only they validated"
+        else:
+            outcome = _decide(ctx, real.gap, real, _validated_errors(ctx, real, plans[i], artificial[i]))
+        outcomes.append(outcome)
     return outcomes
 
 
-def _agreed_blend(ctx: FillContext, gap: Gap, real: _RealFills) -> GapOutcome | None:
-    """For a gap up to ``auto_agreement_max_gap_s`` where the spline and the rigid fit
-    agree, their mean.
+# Where the quick spline and the rigid fit agree, the candidates validated.
+_AGREED_PAIR = ("spline", "rigid_ls")
+
+
+def _agrees(ctx: FillContext, gap: Gap, real: _RealFills) -> bool:
+    """True for a gap up to ``auto_agreement_max_gap_s`` where a quick cubic Hermite
+    segment and the rigid fit agree within ``auto_agreement_m`` everywhere.
 
     Two methods built on independent evidence (the marker's own path, its neighbours)
-    that agree within ``auto_agreement_m`` everywhere in the gap leave little to
-    validate: each would have to be wrong in the same way. This saves the validation
-    for the gaps that need it.
+    that agree that closely leave the others little room to do better, so only the
+    two are weighed; which of them is nearer the truth still differs from gap to gap.
     """
     p = ctx.parameters
     if gap.length > ctx.seconds_to_frames(p["auto_agreement_max_gap_s"]):
-        return None
-    if "spline" not in real.fillers or "rigid_ls" not in real.fillers:
-        return None
+        return False
+    if any(n not in real.fillers for n in _AGREED_PAIR):
+        return False
     rigid = real.get("rigid_ls")
     if rigid is None:
-        return None
-    spline = hermite_fill(ctx.positions[:, gap.marker], ctx.measured[:, gap.marker], gap)
-    spread = float(np.linalg.norm(spline - rigid.values, axis=1).max())
-    if spread > p["auto_agreement_m"]:
-        return None
-    details = {"selection": "spline and rigid_ls agree", "spread_m": round(spread, 6)}
-    mean = 0.5 * (spline + rigid.values)
-    return GapOutcome(gap, mean, ORIGIN_COMBINED, "combined", None, details)
+        return False
+    quick = hermite_fill(ctx.positions[:, gap.marker], ctx.measured[:, gap.marker], gap)
+    return float(np.linalg.norm(quick - rigid.values, axis=1).max()) <= p["auto_agreement_m"]
+
+
+def _pair_errors(
+    ctx: FillContext,
+    gaps: list[tuple[_RealFills, tuple[int, list[int]], dict[tuple[str, int], GapOutcome]]],
+) -> list[dict[str, float]]:
+    """``_validated_errors`` of the agreed pair for many gaps at once: for each
+    ``(real fills, validation plan, preset artificial fills)`` the mean 3-D error
+    (metres) of each of the two over its artificial gaps, scaled to the real gap's
+    length, where every artificial gap got a fill."""
+    most = ctx.parameters["auto_validation_rows"]
+    values, truths, groups = [], [], []
+    missed: set[int] = set()
+    for g, (real, (length, starts), preset) in enumerate(gaps):
+        rows = validation_rows(length, most)
+        for start in starts:
+            truth = ctx.positions[start + rows, real.gap.marker]
+            for c, name in enumerate(_AGREED_PAIR):
+                attempt = preset[name, start]
+                if attempt.values is None:
+                    missed.add(2 * g + c)
+                    continue
+                values.append(attempt.values if "rows" in attempt.details else attempt.values[rows])
+                truths.append(truth)
+                groups.append(np.full(rows.size, 2 * g + c))
+    if not values:
+        return [{} for _ in gaps]
+    group = np.concatenate(groups)
+    errors = np.linalg.norm(np.concatenate(values) - np.concatenate(truths), axis=1)
+    sums = np.bincount(group, errors, minlength=2 * len(gaps))
+    counts = np.bincount(group, minlength=2 * len(gaps))
+    expected = []
+    for g, (real, (length, _), _) in enumerate(gaps):
+        scale = real.gap.length / length
+        expected.append({
+            name: float(scale * sums[2 * g + c] / counts[2 * g + c])
+            for c, name in enumerate(_AGREED_PAIR)
+            if 2 * g + c not in missed and counts[2 * g + c]
+        })
+    return expected
+
+
+def _pair_floors(ctx: FillContext, reals: list[_RealFills]) -> list[dict[str, float]]:
+    """``rigid_error_floor`` of the agreed pair's real fills, for many gaps at once."""
+    wanted = [
+        (g, name, real.done[name]) for g, real in enumerate(reals) for name in _AGREED_PAIR
+        if real.done.get(name) is not None
+    ]
+    floors: list[dict[str, float]] = [{} for _ in reals]
+    if wanted:
+        values = rigid_error_floors(ctx, [o.gap for *_, o in wanted], [o.values for *_, o in wanted])
+        for (g, name, _), floor in zip(wanted, values, strict=True):
+            floors[g][name] = float(floor)
+    return floors
+
+
+def _preset_splines(
+    ctx: FillContext,
+    reals: list[_RealFills],
+    trials: list[tuple[int, Gap]],
+    artificial: dict[int, dict[tuple[str, int], GapOutcome]],
+) -> None:
+    """The spline candidate's fills of every real gap (into ``reals``) and artificial
+    gap (into ``artificial``) that has it, in one batch.
+
+    An artificial gap's spline reads only the marker's own samples within the spline's
+    context, all of which its cropped trial keeps as they are in the trial.
+    """
+    with_spline = [r for r in reals if "spline" in r.fillers]
+    wanted = [(i, trial) for i, trial in trials if "spline" in reals[i].fillers]
+    gaps = [r.gap for r in with_spline] + [t for _, t in wanted]
+    values = interpolating_spline_fills(
+        ctx.positions, ctx.measured, gaps, rate=ctx.rate, context_s=ctx.parameters["spline_context_s"]
+    )
+    outcomes = [_spline_outcome(g, v) for g, v in zip(gaps, values, strict=True)]
+    for real, outcome in zip(with_spline, outcomes[: len(with_spline)], strict=True):
+        real.done["spline"] = _finite(outcome)
+    for (i, trial), outcome in zip(wanted, outcomes[len(with_spline) :], strict=True):
+        artificial[i]["spline", trial.start] = outcome
+
+
+def _spline_outcome(gap: Gap, values: np.ndarray | None) -> GapOutcome:
+    if values is None:
+        return unfilled(gap, "spline", "too few measured samples around the gap")
+    return GapOutcome(gap, values, ORIGIN_SPLINE, "spline")
 
 
 def _fill_edge(ctx: FillContext, gap: Gap) -> GapOutcome:
@@ -258,7 +361,11 @@ def _fill_edge(ctx: FillContext, gap: Gap) -> GapOutcome:
 
 
 def _decide(
-    ctx: FillContext, gap: Gap, real: _RealFills, expected: dict[str, float]
+    ctx: FillContext,
+    gap: Gap,
+    real: _RealFills,
+    expected: dict[str, float],
+    known_floors: dict[str, float] | None = None,
 ) -> GapOutcome:
     """Pick or blend by expected error; refuse when nothing is trustworthy.
 
@@ -268,9 +375,10 @@ def _decide(
     that occurs only inside it, but a fill that breaks the body's rigid distances
     shows it. Real fills are computed best-validated first, and only until no
     remaining candidate could rank higher, so losers are never run on the real gap.
+    ``known_floors`` are the candidates' floors where already computed.
     """
     p = ctx.parameters
-    adjusted, floors = _adjusted_errors(ctx, gap, real, expected)
+    adjusted, floors = _adjusted_errors(ctx, gap, real, expected, known_floors)
     if not adjusted:
         # No artificial gap fits (the marker is rarely measured), or no validated
         # candidate applies here: a fixed order, most constrained method first.
@@ -298,7 +406,11 @@ def _decide(
 
 
 def _adjusted_errors(
-    ctx: FillContext, gap: Gap, real: _RealFills, expected: dict[str, float]
+    ctx: FillContext,
+    gap: Gap,
+    real: _RealFills,
+    expected: dict[str, float],
+    known_floors: dict[str, float] | None = None,
 ) -> tuple[dict[str, float], dict[str, float]]:
     """Expected errors (metres) raised to each real fill's rigid-distance floor, for
     every candidate that could be the best or blend with it; and those floors."""
@@ -313,7 +425,10 @@ def _adjusted_errors(
         outcome = real.get(name)
         if outcome is None:
             continue
-        floors[name] = rigid_error_floor(ctx, gap, outcome.values)
+        if known_floors is not None and name in known_floors:
+            floors[name] = known_floors[name]
+        else:
+            floors[name] = rigid_error_floor(ctx, gap, outcome.values)
         adjusted[name] = max(expected[name], floors[name])
     return adjusted, floors
 
@@ -377,20 +492,34 @@ def rigid_error_floor(ctx: FillContext, gap: Gap, values: np.ndarray) -> float:
     largest such excess over ``auto_floor_neighbours`` neighbours, averaged over the
     gap; 0 where no rigid neighbour is seen.
     """
+    return float(rigid_error_floors(ctx, [gap], [values])[0])
+
+
+def rigid_error_floors(ctx: FillContext, gaps: list[Gap], fills: list[np.ndarray]) -> np.ndarray:
+    """``rigid_error_floor`` of fill ``fills[i]`` of gap ``gaps[i]`` for many at once:
+    ``(len(gaps),)`` metres."""
     p = ctx.parameters
     rigidity = ctx.rigidity
-    neighbours = rigid_neighbours(ctx, gap, p["rigid_max_distance_std_m"])[: p["auto_floor_neighbours"]]
-    # Only neighbours on the marker's own segment: a pair that merely varies little over
-    # the trial may still part in a posture seen only inside the gap.
-    tight = rigidity.distance_std[gap.marker, neighbours] <= p["auto_floor_max_std_m"]
-    neighbours = neighbours[tight]
-    if neighbours.size == 0:
-        return 0.0
-    mean = rigidity.distance_mean[gap.marker, neighbours]
-    band = 3.0 * rigidity.distance_std[gap.marker, neighbours]
-    distance = np.linalg.norm(ctx.positions[gap.frames][:, neighbours] - values[:, None, :], axis=2)
-    excess = np.clip(np.abs(distance - mean) - band, 0.0, None)
-    return float(excess.max(axis=1).mean())
+    most = p["auto_floor_neighbours"]
+    index = np.zeros((len(gaps), most), dtype=np.int64)
+    used = np.zeros((len(gaps), most), dtype=bool)
+    for i, gap in enumerate(gaps):
+        neighbours = rigid_neighbours(ctx, gap, p["rigid_max_distance_std_m"])[:most]
+        # Only neighbours on the marker's own segment: a pair that merely varies little
+        # over the trial may still part in a posture seen only inside the gap.
+        neighbours = neighbours[rigidity.distance_std[gap.marker, neighbours] <= p["auto_floor_max_std_m"]]
+        index[i, : neighbours.size] = neighbours
+        used[i, : neighbours.size] = True
+    lengths = np.array([g.length for g in gaps])
+    owner = np.repeat(np.arange(len(gaps)), lengths)
+    frame = np.concatenate([np.arange(g.start, g.stop) for g in gaps])
+    marker = np.array([g.marker for g in gaps])[owner]
+    mean = rigidity.distance_mean[marker[:, None], index[owner]]
+    band = 3.0 * rigidity.distance_std[marker[:, None], index[owner]]
+    values = np.concatenate(fills)
+    distance = np.linalg.norm(ctx.positions[frame[:, None], index[owner]] - values[:, None, :], axis=2)
+    excess = np.where(used[owner], np.clip(np.abs(distance - mean) - band, 0.0, None), 0.0)
+    return np.bincount(owner, excess.max(axis=1), minlength=len(gaps)) / lengths
 
 
 def _named(outcome: GapOutcome, name: str) -> GapOutcome:
@@ -423,13 +552,18 @@ def _validated_errors(
     errors: dict[str, list[float]] = {name: [] for name in fillers}
     length, starts = plan
     scale = gap.length / length
+    rows = validation_rows(length, ctx.parameters["auto_validation_rows"])
     for start in starts:
-        trial_ctx, trial_gap, truth = _artificial_gap(ctx, gap, start, length, withheld)
-        short = _training_share(ctx, gap, start, length) < _STAND_IN_SHARE
+        truth = ctx.positions[start : start + length, gap.marker][rows]
+        cropped = None
         for name, fill in fillers.items():
             if (name, start) in preset:
                 attempt = preset[name, start]
             else:
+                if cropped is None:
+                    cropped = _artificial_gap(ctx, gap, start, length, withheld)
+                    short = _training_share(ctx, gap, start, length) < _STAND_IN_SHARE
+                trial_ctx, trial_gap, _ = cropped
                 use = trial_ctx
                 if short and name in _TRAINED:
                     own = real.get(name)
@@ -438,8 +572,10 @@ def _validated_errors(
                 attempt = fill(use, trial_gap)
             if attempt.values is None:
                 errors[name].append(np.inf)
-            else:
-                errors[name].append(float(np.linalg.norm(attempt.values - truth, axis=1).mean()))
+                continue
+            # Fills sampled at the validation rows already (the batched rigid fits) or whole.
+            values = attempt.values if "rows" in attempt.details else attempt.values[rows]
+            errors[name].append(float(np.linalg.norm(values - truth, axis=1).mean()))
     return {
         name: scale * float(np.mean(e)) for name, e in errors.items() if e and np.isfinite(e).all()
     }
@@ -479,11 +615,23 @@ def _artificial_rigid_fills(
         else:
             batch.append((j, trial, np.array(trio) if name == "rigid3" else pool))
     kind, origin = ("triad", ORIGIN_RIGID3) if name == "rigid3" else ("kabsch", ORIGIN_RIGID_LS)
-    values = rigid_values(ctx, [t for _, t, _ in batch], [n for _, _, n in batch], kind)
-    for (j, trial, neighbours), fill in zip(batch, values, strict=True):
-        details = {"neighbours": neighbours.tolist()}
+    at = [validation_rows(t.length, p["auto_validation_rows"]) for _, t, _ in batch]
+    values = rigid_values(ctx, [t for _, t, _ in batch], [n for _, _, n in batch], kind, at)
+    for (j, trial, neighbours), fill, rows in zip(batch, values, at, strict=True):
+        details = {"neighbours": neighbours.tolist(), "rows": rows}
         outcomes[j] = GapOutcome(trial, fill, origin, name, details=details)
     return outcomes
+
+
+def validation_rows(length: int, most: int) -> np.ndarray:
+    """The positions in an artificial gap of ``length`` frames where the candidates'
+    errors are measured: ``most`` spread evenly (the middles of equal parts), or every
+    frame of a shorter gap. A fill's error changes smoothly along a gap, so its mean
+    over a few evenly spread frames estimates the whole gap's, at a fraction of the
+    rigid fits."""
+    if length <= most:
+        return np.arange(length)
+    return ((np.arange(most) + 0.5) * length / most).astype(np.int64)
 
 
 # Candidates that learn from the marker's measured frames near the gap.
@@ -530,7 +678,31 @@ def _with_stand_in(
     return _with_samples(cropped, positions, measured)
 
 
-def _validation_plan(ctx: FillContext, gap: Gap) -> tuple[int, list[int]]:
+class _MeasuredRuns:
+    """Where each marker has runs of measured frames long enough for an artificial gap:
+    computed once per marker and run length, for every gap of a trial."""
+
+    def __init__(self, measured: np.ndarray) -> None:
+        self.measured = measured
+        self.cumulative: dict[int, np.ndarray] = {}
+        self.fits: dict[tuple[int, int], np.ndarray] = {}
+
+    def starts(self, marker: int, length: int) -> np.ndarray:
+        """Frames ``s`` where ``length`` frames from ``s`` and ``_VALIDATION_MARGIN``
+        frames either side are all measured, ascending."""
+        key = (marker, length)
+        if key not in self.fits:
+            if marker not in self.cumulative:
+                self.cumulative[marker] = np.concatenate(([0], np.cumsum(self.measured[:, marker])))
+            cumulative = self.cumulative[marker]
+            span = length + 2 * _VALIDATION_MARGIN
+            # A run of ``span`` measured frames starting at f: all ones in a rolling sum.
+            full = cumulative[span:] - cumulative[:-span] == span
+            self.fits[key] = np.flatnonzero(full) + _VALIDATION_MARGIN
+        return self.fits[key]
+
+
+def _validation_plan(ctx: FillContext, gap: Gap, runs: _MeasuredRuns) -> tuple[int, list[int]]:
     """Length and start frames of the artificial gaps for a real one.
 
     The real gap's length when such a stretch of measured frames exists near it; in a
@@ -540,30 +712,28 @@ def _validation_plan(ctx: FillContext, gap: Gap) -> tuple[int, list[int]]:
     for length in (gap.length, gap.length // 2, gap.length // 4):
         if length < 2:
             break
-        starts = _validation_starts(ctx, gap, length)
+        starts = _validation_starts(ctx, gap, length, runs.starts(gap.marker, length))
         if starts:
             return length, starts
     return gap.length, []
 
 
-def _validation_starts(ctx: FillContext, gap: Gap, length: int) -> list[int]:
-    """Start frames of artificial gaps of ``length`` frames: the nearest fits before
-    and after the real gap."""
+def _validation_starts(ctx: FillContext, gap: Gap, length: int, fits: np.ndarray) -> list[int]:
+    """Start frames of artificial gaps of ``length`` frames: the nearest ``fits``
+    (``_MeasuredRuns.starts``) before and after the real gap."""
     wanted = ctx.parameters["auto_validation_windows"]
-    marker_measured = ctx.measured[:, gap.marker]
     span = length + 2 * _VALIDATION_MARGIN
-    # A run of ``span`` measured frames starting at s: all ones in a rolling sum.
-    cumulative = np.r_[0, np.cumsum(marker_measured)]
-    fits = np.flatnonzero(cumulative[span:] - cumulative[:-span] == span) + _VALIDATION_MARGIN
-    before = fits[fits + length + _VALIDATION_MARGIN <= gap.start - 1]
-    after = fits[fits - _VALIDATION_MARGIN >= gap.stop + 1]
+    n_before = int(np.searchsorted(fits, gap.start - 1 - length - _VALIDATION_MARGIN, side="right"))
+    first_after = int(np.searchsorted(fits, gap.stop + 1 + _VALIDATION_MARGIN, side="left"))
     starts: list[int] = []
-    if before.size:
-        starts.append(int(before[-1]))
-    if after.size:
-        starts.append(int(after[0]))
+    if n_before:
+        starts.append(int(fits[n_before - 1]))
+    if first_after < fits.size:
+        starts.append(int(fits[first_after]))
+    if len(starts) >= wanted:
+        return starts[:wanted]
     # Farther ones only when one side has none.
-    pool = np.r_[before[::-1][1:], after[1:]]
+    pool = np.concatenate((fits[: max(n_before - 1, 0)][::-1], fits[first_after + 1 :]))
     for start in pool:
         if len(starts) >= wanted:
             break

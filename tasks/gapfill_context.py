@@ -56,6 +56,8 @@ DEFAULT_PARAMETERS: dict[str, Any] = {
     "auto_agreement_m": 0.002,
     "auto_agreement_max_gap_s": 0.5,
     "auto_validation_windows": 2,
+    # Frames of an artificial gap where the candidates' errors are measured.
+    "auto_validation_rows": 4,
     "auto_pca_window_s": 1.0,
     "auto_pca_max_predictors": 16,
     # Postures a tenth of a second apart differ little; training on frames thinned to

@@ -8,11 +8,14 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.interpolate import CubicSpline, make_smoothing_spline
+from scipy.linalg import lapack
 
 from tasks.gapfill_gaps import Gap
 
 # make_smoothing_spline needs at least this many samples to fit.
 _MIN_SPLINE_SAMPLES = 5
+# LAPACK's tridiagonal solver: (sub-, main, super-diagonal, right-hand sides).
+_tridiagonal_solve = lapack.get_lapack_funcs("gtsv", (np.empty(1),))
 
 
 def linear_fill(trajectory: np.ndarray, gap: Gap) -> np.ndarray:
@@ -96,8 +99,9 @@ def context_frames(measured: np.ndarray, gap: Gap, n_context: int) -> np.ndarray
     """
     lo = max(gap.start - n_context, 0)
     hi = min(gap.stop + n_context, gap.n_frames)
-    window = np.r_[lo : gap.start, gap.stop : hi]
-    return window[measured[window]]
+    seen = measured[lo:hi].copy()
+    seen[gap.start - lo : gap.stop - lo] = False
+    return np.flatnonzero(seen) + lo
 
 
 def spline_fill(
@@ -142,6 +146,109 @@ def spline_fill(
         at_edges[0], at_edges[1], trajectory[gap.start - 1], trajectory[gap.stop], gap.length
     )
     return estimate + correction
+
+
+def interpolating_spline_fills(
+    trajectories: np.ndarray,
+    measured: np.ndarray,
+    gaps: list[Gap],
+    *,
+    rate: float,
+    context_s: float,
+) -> list[np.ndarray | None]:
+    """``spline_fill`` with ``smoothing=0`` for many interior gaps at once.
+
+    ``trajectories`` ``(n_frames, n_points, 3)`` metres and ``measured`` ``(n_frames,
+    n_points)``; gap ``g`` is filled from column ``g.marker``, and is interior with
+    both edge samples measured (as every gap is). An interpolating spline,
+    its joining correction included, is linear in the context samples: the fill is a
+    ``(gap.length, n_context)`` matrix times them. That matrix depends only on where
+    the measured context frames lie relative to the gap, which is the same for most
+    gaps of one length, so it is found once per layout (by the spline of the identity)
+    and applied to every gap with that layout. Equal to ``spline_fill`` within
+    rounding (1e-13 m on random gaps). Returns one ``(gap.length, 3)`` array
+    per gap, metres, or None where too few samples surround it.
+    """
+    results: list[np.ndarray | None] = [None] * len(gaps)
+    n_frames = measured.shape[0]
+    lengths = np.array([g.length for g in gaps], dtype=np.int64)
+    for length in np.unique(lengths):
+        members = np.flatnonzero(lengths == length)
+        n_context = max(round(context_s * rate), int(length), _MIN_SPLINE_SAMPLES)
+        starts = np.array([gaps[i].start for i in members])
+        markers = np.array([gaps[i].marker for i in members])
+        # Each gap's context window as one row: n_context frames, the gap, n_context.
+        offsets = np.r_[-n_context:0, length : length + n_context]
+        frames = starts[:, None] + offsets
+        inside = (frames >= 0) & (frames < n_frames)
+        seen = inside & measured[np.clip(frames, 0, n_frames - 1), markers[:, None]]
+        n_before = seen[:, :n_context].sum(axis=1)
+        n_seen = seen.sum(axis=1)
+        enough = (n_before >= 2) & (n_seen - n_before >= 2) & (n_seen >= _MIN_SPLINE_SAMPLES)
+        members, frames, markers, seen = members[enough], frames[enough], markers[enough], seen[enough]
+        layouts: dict[bytes, list[int]] = {}
+        for row, key in enumerate(np.packbits(seen, axis=1)):
+            layouts.setdefault(key.tobytes(), []).append(row)
+        for rows in layouts.values():
+            layout = seen[rows[0]]
+            weights = _spline_weights(int(length), offsets[layout])
+            samples = trajectories[frames[rows][:, layout], markers[rows][:, None]]
+            for i, fill in zip(members[rows], weights @ samples, strict=True):
+                results[i] = fill
+    return results
+
+
+def _spline_weights(length: int, offsets: np.ndarray) -> np.ndarray:
+    """The ``(length, offsets.size)`` matrix taking the context samples at frame
+    ``offsets`` (relative to the gap's first frame, ascending) to ``spline_fill``'s
+    values in the gap.
+
+    Inside the gap the not-a-knot interpolating spline (scipy's default) is the cubic
+    Hermite segment between the samples at -1 and ``length``, with the spline's
+    slopes there. The slopes solve the spline's tridiagonal system, whose right-hand
+    side is linear in the samples' divided differences, so the two slopes' weights
+    come from one banded solve of the transposed system. The spline meets both edge
+    samples, so ``spline_fill``'s join adds nothing. Frames stand in for seconds: the
+    spline does not change when time is scaled.
+    """
+    x = offsets.astype(float)
+    n = x.size
+    h = np.diff(x)
+    first_span, last_span = x[2] - x[0], x[-1] - x[-3]
+    # The system's diagonals: rows 1 .. n-2 are the spline's continuity conditions,
+    # rows 0 and n-1 the not-a-knot conditions.
+    # The transposed system's three diagonals: its lower one is the system's upper.
+    below, above = np.empty(n - 1), np.empty(n - 1)
+    diagonal = np.empty(n)
+    below[0], below[1:] = first_span, h[:-1]
+    diagonal[0], diagonal[1:-1], diagonal[-1] = h[1], 2.0 * (h[:-1] + h[1:]), h[-2]
+    above[:-1], above[-1] = h[1:], last_span
+    k = int(np.searchsorted(x, -1.0))
+    picks = np.zeros((n, 2))
+    picks[k, 0] = picks[k + 1, 1] = 1.0
+    # z: rows k and k + 1 of the system's inverse.
+    *_, z, info = _tridiagonal_solve(below, diagonal, above, picks)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"spline system singular for context offsets {offsets.tolist()}")
+    z = z.T  # (2, n)
+    # Weight of each divided difference d_i = (y[i + 1] - y[i]) / h[i] in the slopes.
+    on_difference = np.zeros((2, n - 1))
+    on_difference[:, :-1] += 3.0 * z[:, 1:-1] * h[1:]
+    on_difference[:, 1:] += 3.0 * z[:, 1:-1] * h[:-1]
+    on_difference[:, 0] += z[:, 0] * (h[0] + 2.0 * first_span) * h[1] / first_span
+    on_difference[:, 1] += z[:, 0] * h[0] ** 2 / first_span
+    on_difference[:, -2] += z[:, -1] * h[-1] ** 2 / last_span
+    on_difference[:, -1] += z[:, -1] * (2.0 * last_span + h[-1]) * h[-2] / last_span
+    slopes = np.zeros((2, n))
+    slopes[:, :-1] -= on_difference / h
+    slopes[:, 1:] += on_difference / h
+    step = length + 1.0
+    u = (np.arange(1.0, length + 1.0) / step)[:, None]
+    u2, u3 = u * u, u * u * u
+    weights = (step * (u3 - 2 * u2 + u)) * slopes[0] + (step * (u3 - u2)) * slopes[1]
+    weights[:, k] += (2 * u3 - 3 * u2 + 1)[:, 0]
+    weights[:, k + 1] += (3 * u2 - 2 * u3)[:, 0]
+    return weights
 
 
 def short_gap_cubic(positions: np.ndarray, measured: np.ndarray, gaps: list[Gap]) -> list[np.ndarray | None]:

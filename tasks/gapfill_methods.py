@@ -196,23 +196,29 @@ def fill_rigid_ls_many(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
 
 
 def rigid_values(
-    ctx: FillContext, gaps: list[Gap], neighbours: list[np.ndarray], frame_kind: str = "kabsch"
+    ctx: FillContext,
+    gaps: list[Gap],
+    neighbours: list[np.ndarray],
+    frame_kind: str = "kabsch",
+    at: list[np.ndarray] | None = None,
 ) -> list[np.ndarray]:
     """The rigid fills ``(gap.length, 3)`` metres of interior gaps from the given
     neighbours (``neighbours[i]``, measured through gap ``i`` and its edges: three to
     six point indices for the weighted Kabsch frame, the triplet for ``"triad"``), in
-    one batch where the carry allows it."""
+    one batch where the carry allows it; with ``at``, only at positions ``at[i]`` of
+    gap ``i`` (``(at[i].size, 3)``, see ``rigid_fill_many``)."""
     settings = _settings(ctx, frame_kind)
     if frame_kind == "triad":
         weights = [np.ones(3) for _ in gaps]
     else:
         weights = [rigidity_weights(ctx, g.marker, n) for g, n in zip(gaps, neighbours, strict=True)]
     if settings.carry in ("hermite", "linear"):
-        return rigid_fill_many(ctx.positions, ctx.measured, gaps, neighbours, weights, settings)
-    return [
+        return rigid_fill_many(ctx.positions, ctx.measured, gaps, neighbours, weights, settings, at)
+    fills = [
         rigid_fill(ctx.positions, ctx.measured, g, n, w, settings)
         for g, n, w in zip(gaps, neighbours, weights, strict=True)
     ]
+    return fills if at is None else [f[a] for f, a in zip(fills, at, strict=True)]
 
 
 def pca_settings(

@@ -430,6 +430,7 @@ def rigid_fill_many(
     neighbours: list[np.ndarray],
     weights: list[np.ndarray],
     settings: RigidSettings,
+    at: list[np.ndarray] | None = None,
 ) -> list[np.ndarray]:
     """``rigid_fill`` for many interior gaps at once.
 
@@ -438,20 +439,38 @@ def rigid_fill_many(
     per-gap array overheads would cost more than the arithmetic. ``neighbours[i]`` and
     ``weights[i]`` are gap ``i``'s (at most six, at least three; exactly three, in
     order, for a ``"triad"`` frame). Interior gaps and the ``"hermite"`` or
-    ``"linear"`` carry only. Returns one ``(gap.length, 3)``
-    array per gap, metres, lab frame.
+    ``"linear"`` carry only. ``at[i]``, when given, are the only positions in gap
+    ``i`` (0 is its first frame, ascending) where the fill is wanted: the fits of the
+    other frames are then skipped. Returns one ``(gap.length, 3)`` array per gap
+    (``(at[i].size, 3)`` with ``at``), metres, lab frame.
     """
     if not gaps:
         return []
     n_frames = positions.shape[0]
     width = max(len(n) for n in neighbours)
     reach = settings.slope_frames
-    lo = np.array([max(g.start - 1 - reach, 0) for g in gaps])
-    hi = np.array([min(g.stop + 1 + reach, n_frames) for g in gaps])
-    sizes = hi - lo
+    starts = np.array([g.start for g in gaps])
+    stops = np.array([g.stop for g in gaps])
+    lo = np.maximum(starts - 1 - reach, 0)
+    hi = np.minimum(stops + 1 + reach, n_frames)
+    lengths = stops - starts
+    if at is None:
+        counts, wanted = lengths, _ramps(lengths)
+    else:
+        counts, wanted = np.array([a.size for a in at]), np.concatenate(at)
+    # Each gap's frames: the edge and slope frames before it, the wanted frames inside,
+    # the edge and slope frames after it.
+    n_before, n_after = starts - lo, hi - stops
+    sizes = n_before + counts + n_after
     owner = np.repeat(np.arange(len(gaps)), sizes)
     offsets = np.r_[0, np.cumsum(sizes)[:-1]]
-    frame = lo[owner] + np.arange(sizes.sum()) - offsets[owner]
+    frame = np.empty(sizes.sum(), dtype=np.int64)
+    for first, count, values in (
+        (offsets, n_before, np.repeat(lo, n_before) + _ramps(n_before)),
+        (offsets + n_before, counts, np.repeat(starts, counts) + wanted),
+        (offsets + n_before + counts, n_after, np.repeat(stops, n_after) + _ramps(n_after)),
+    ):
+        frame[np.repeat(first, count) + _ramps(count)] = values
     # Pad every cluster to the same width with copies of its first neighbour at zero
     # weight: they change neither the centroid nor the fit.
     index = np.empty((len(gaps), width), dtype=np.int64)
@@ -473,19 +492,23 @@ def rigid_fill_many(
     usable = seen & measured[frame, marker[owner]]
     local = np.full((frame.size, 3), np.nan)
     local[usable] = to_local(rotations[usable], centroids[usable], target[usable])
-    lengths = np.array([g.length for g in gaps])
     before = offsets + edge - lo
-    after = offsets + np.array([g.stop for g in gaps]) - lo
+    after = before + 1 + counts
     local_before, local_after = local[before], local[after]
     slope_before = slope_after = None
     if settings.carry == "hermite":
         fade = np.exp(-lengths / settings.slope_decay_frames)[:, None]
         slope_before = _edge_slopes(local, before, offsets, sizes, -1, reach) * fade
         slope_after = _edge_slopes(local, after, offsets, sizes, +1, reach) * fade
-    carried = _hermite_many(local_before, local_after, slope_before, slope_after, lengths)
-    inside = np.repeat(before + 1 - np.r_[0, np.cumsum(lengths)[:-1]], lengths) + np.arange(lengths.sum())
+    carried = _hermite_many(local_before, local_after, slope_before, slope_after, lengths, counts, wanted + 1)
+    inside = np.repeat(before + 1 - np.r_[0, np.cumsum(counts)[:-1]], counts) + np.arange(counts.sum())
     values = to_lab(rotations[inside], centroids[inside], carried)
-    return np.split(values, np.cumsum(lengths)[:-1])
+    return np.split(values, np.cumsum(counts)[:-1])
+
+
+def _ramps(counts: np.ndarray) -> np.ndarray:
+    """0, 1, ..., counts[i] - 1 for every i in turn."""
+    return np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
 
 
 def _kabsch_many(
@@ -528,11 +551,13 @@ def _hermite_many(
     slope_before: np.ndarray | None,
     slope_after: np.ndarray | None,
     lengths: np.ndarray,
+    counts: np.ndarray,
+    position: np.ndarray,
 ) -> np.ndarray:
-    """``hermite_segment`` for many gaps: ``(sum(lengths), 3)``, gap after gap; a gap
-    with a NaN slope gets the straight line."""
-    owner = np.repeat(np.arange(lengths.size), lengths)
-    position = np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths) + 1
+    """``hermite_segment`` for many gaps at ``counts[i]`` positions each (``position``,
+    1 for a gap's first frame, gap after gap): ``(sum(counts), 3)``; a gap with a NaN
+    slope gets the straight line."""
+    owner = np.repeat(np.arange(lengths.size), counts)
     span = (lengths + 1)[owner][:, None].astype(float)
     fraction = position[:, None] / span
     line = before[owner] + fraction * (after - before)[owner]

@@ -15,6 +15,7 @@ from tasks.gapfill_auto import (
     _with_stand_in,
     rigid_error_floor,
     trust_limit_m,
+    validation_rows,
 )
 from tasks.gapfill_context import FillContext, merged_parameters
 from tasks.gapfill_gaps import Gap, find_gaps
@@ -242,8 +243,12 @@ def test_artificial_rigid_fills_in_one_batch_equal_the_cropped_trials_fills(name
         single = single_fill(cropped, trial_gap)
         assert single.values is not None and outcome.values is not None
         assert outcome.method == single.method and outcome.origin == single.origin
+        # The batch fills only the frames where validation measures errors.
+        rows = outcome.details.pop("rows")
+        np.testing.assert_array_equal(rows, validation_rows(30, ctx.parameters["auto_validation_rows"]))
+        assert rows.size < trial.length
         assert outcome.details == single.details
-        np.testing.assert_allclose(outcome.values, single.values, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(outcome.values, single.values[rows], rtol=0, atol=1e-12)
     assert 1 not in batched[0].details["neighbours"] and 2 not in batched[0].details["neighbours"]
     if name == "rigid_ls":  # all usable neighbours, not only a triplet
         assert 2 in batched[1].details["neighbours"]

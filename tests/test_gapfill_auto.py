@@ -14,17 +14,20 @@ from tasks.gapfill_auto import (
     _training_share,
     _with_stand_in,
     rigid_error_floor,
+    rigid_error_floors,
     trust_limit_m,
     validation_rows,
 )
 from tasks.gapfill_context import FillContext, merged_parameters
 from tasks.gapfill_gaps import Gap, find_gaps
+from tasks.gapfill_interp import interpolating_spline_fills, spline_fill
 from tasks.gapfill_methods import (
     fill_rigid3,
     fill_rigid_ls,
     fill_rigid_ls_many,
     fill_rigid_pca,
     pca_settings,
+    rigid_values,
 )
 from tasks.gapfill_rigid import _cofactors, _svd_rotations, best_rotations
 from tests.test_gapfill import (
@@ -252,3 +255,103 @@ def test_artificial_rigid_fills_in_one_batch_equal_the_cropped_trials_fills(name
     assert 1 not in batched[0].details["neighbours"] and 2 not in batched[0].details["neighbours"]
     if name == "rigid_ls":  # all usable neighbours, not only a triplet
         assert 2 in batched[1].details["neighbours"]
+
+
+def test_interpolating_splines_in_one_batch_equal_one_gap_at_a_time() -> None:
+    rng = np.random.default_rng(5)
+    positions = two_segment_body(rng, 600) + rng.normal(0.0, 5e-4, (600, 10, 3))
+    # Gaps of many lengths, some with other holes in their spline context.
+    holed = punch_gaps(rng, positions, 60, 45)
+    measured = ~np.isnan(holed).any(axis=2)
+    gaps = [g for g in find_gaps(~measured) if g.is_interior]
+    batched = interpolating_spline_fills(holed, measured, gaps, rate=RATE_HZ, context_s=0.25)
+    compared = 0
+    for gap, values in zip(gaps, batched, strict=True):
+        single = spline_fill(
+            holed[:, gap.marker], measured[:, gap.marker], gap, rate=RATE_HZ, context_s=0.25, smoothing=0
+        )
+        assert (single is None) == (values is None)
+        if single is not None:
+            np.testing.assert_allclose(values, single, rtol=0, atol=1e-12)
+            compared += 1
+    assert compared > 30
+
+
+def test_rigid_fits_at_chosen_frames_equal_the_whole_fill_there() -> None:
+    rng = np.random.default_rng(8)
+    positions = two_segment_body(rng, 400) + rng.normal(0.0, 5e-4, (400, 10, 3))
+    holed = positions.copy()
+    for marker, start, stop in ((0, 100, 130), (6, 200, 207), (3, 250, 290)):
+        holed[start:stop, marker] = np.nan
+    ctx = context(holed)
+    gaps = find_gaps(~ctx.measured)
+    neighbours = [np.array([1, 2, 3, 4]), np.array([5, 7, 8, 9]), np.array([0, 1, 2, 4])]
+    whole = rigid_values(ctx, gaps, neighbours)
+    at = [validation_rows(g.length, 4) for g in gaps]
+    sampled = rigid_values(ctx, gaps, neighbours, at=at)
+    for full, part, rows in zip(whole, sampled, at, strict=True):
+        assert part.shape == (rows.size, 3)
+        np.testing.assert_allclose(part, full[rows], rtol=0, atol=1e-12)
+
+
+def test_validation_rows_are_the_middles_of_equal_parts() -> None:
+    np.testing.assert_array_equal(validation_rows(12, 4), [1, 4, 7, 10])
+    np.testing.assert_array_equal(validation_rows(40, 4), [5, 15, 25, 35])
+    np.testing.assert_array_equal(validation_rows(3, 4), [0, 1, 2])
+
+
+def test_rigid_error_floors_in_one_batch_equal_one_gap_at_a_time() -> None:
+    rng = np.random.default_rng(9)
+    positions = two_segment_body(rng, 400)
+    holed = positions.copy()
+    holed[100:130, 0] = np.nan
+    holed[200:240, 7] = np.nan
+    ctx = context(holed)
+    gaps = find_gaps(~ctx.measured)
+    fills = [positions[g.frames, g.marker] + [0.0, 0.02 * k, 0.0] for k, g in enumerate(gaps)]
+    batched = rigid_error_floors(ctx, gaps, fills)
+    singles = [rigid_error_floor(ctx, g, f) for g, f in zip(gaps, fills, strict=True)]
+    np.testing.assert_allclose(batched, singles, rtol=0, atol=1e-15)
+    assert batched[0] == 0.0 and batched[1] > 0.01
+
+
+def agreed_gap_case(kind: str) -> tuple[np.ndarray, np.ndarray]:
+    """A six-marker cluster with marker 1 missing over 200:212 (0.12 s), where the
+    quick spline and the rigid fit agree within 2 mm but one is far better:
+    ``"smooth"``: the marker moves smoothly and the neighbours carry 0.3 mm of noise
+    (the spline wins); ``"wiggle"``: the exactly rigid cluster shakes at 8 Hz by
+    0.6 mm (the rigid fit wins). Returns the truth and the holed positions, metres."""
+    rng = np.random.default_rng(21)
+    positions, *_ = rigid_cluster(rng, 500, 6)
+    if kind == "smooth":
+        noise = rng.normal(0.0, 3e-4, positions.shape)
+        noise[:, 1] = 0.0
+        positions = positions + noise
+    else:
+        t = np.arange(500) / RATE_HZ
+        positions = positions + 6e-4 * np.sin(2 * np.pi * 8.0 * t)[:, None, None]
+    holed = positions.copy()
+    holed[200:212, 1] = np.nan
+    return positions, holed
+
+
+@pytest.mark.parametrize("kind", ["smooth", "wiggle"])
+def test_agreed_gap_takes_the_validated_better_of_spline_and_rigid_fit(kind: str) -> None:
+    truth, holed = agreed_gap_case(kind)
+    filled, origin, report = fill_gaps_with_report(holed, rate=RATE_HZ, method="auto")
+    assert_contract(holed, filled, origin)
+    entry = report["gaps"][0]
+    assert entry["agreement"] == "spline and rigid_ls agree: only they validated"
+    assert set(entry["expected_error_m"]) == {"spline", "rigid_ls"}
+    ctx = context(holed)
+    gap = find_gaps(~ctx.measured)[0]
+    spline = spline_fill(holed[:, 1], ctx.measured[:, 1], gap, rate=RATE_HZ, context_s=0.25, smoothing=0)
+    rigid = fill_rigid_ls(ctx, gap).values
+
+    def error(values: np.ndarray) -> float:
+        return float(np.linalg.norm(values - truth[200:212, 1], axis=1).mean())
+
+    better, worse = (spline, rigid) if kind == "smooth" else (rigid, spline)
+    assert error(better) < 0.2 * error(worse)  # the case is what it says
+    assert error(filled[200:212, 1]) <= 1.2 * error(better)
+    assert error(filled[200:212, 1]) < 0.5 * error(0.5 * (spline + rigid))

@@ -22,9 +22,9 @@ Methods
         (after Gløersen and Federolf 2016), joined to the measured path at both ends.
     ``auto``
         Flicker (gaps up to ``auto_short_gap_s``) is bridged by a cubic through two
-        samples either side, in bulk. For a longer gap the spline and the rigid fit are
-        computed; where the gap is up to ``auto_agreement_max_gap_s`` and the two agree
-        within ``auto_agreement_m`` only those two are weighed. Otherwise every
+        samples either side, in bulk. For a longer gap the interpolating spline and the
+        rigid fit are computed; where the gap is up to ``auto_agreement_max_gap_s``
+        and the two agree within ``auto_agreement_m`` only they are weighed. Otherwise every
         applicable method (from ``auto_long_gap_s`` on also the dummy marker and both
         PCAs) is. Each is run on artificial gaps of the same length cut from the
         marker's own measured frames next to the real gap, and its error measured at
@@ -56,9 +56,9 @@ from tasks.gapfill_context import DEFAULT_PARAMETERS, FillContext, GapOutcome, m
 from tasks.gapfill_gaps import Gap, find_gaps, missing_mask
 from tasks.gapfill_methods import fill_linear, fill_pca, fill_rigid3, fill_rigid_ls, fill_spline
 
-# 1.3.0: where the quick spline and the rigid fit agree, the interpolating spline and
-# the rigid fit are validated and chosen or blended, no longer averaged unvalidated; every
-# candidate's validation error is measured at a few frames spread over each artificial gap.
+# 1.3.0: where the spline and the rigid fit agree, the two are validated and chosen or
+# blended, no longer averaged unvalidated; every candidate's validation error is measured
+# at a few frames spread over each artificial gap.
 ALGORITHM_VERSION = "1.3.0"
 
 GapFiller = Callable[[FillContext, Gap], GapOutcome]

@@ -7,13 +7,13 @@ one batch, and so are the interpolating splines and the rigid fits of the artifi
 gaps below. The candidates are the interpolating spline (up to
 ``auto_spline_max_gap_s``), the rigid fit, and from ``auto_long_gap_s`` on
 ``auto_long_candidates`` (the dummy marker, the PCA in the rigid neighbours' frame, the
-plain PCA); but for a gap up to ``auto_agreement_max_gap_s`` where a quick cubic Hermite
-segment and the rigid fit agree within ``auto_agreement_m``, only the spline and the
-rigid fit. Each candidate fills artificial gaps of the same length cut from the same
-marker's measured frames just before and just after the real gap, with the same
-neighbours withheld that are missing during it. Those have a known answer, measured at
-``auto_validation_rows`` frames spread over each, so each candidate gets an expected
-error for this marker, this gap length and this stretch of motion. Where an artificial gap would leave the PCA candidates less
+plain PCA); but for a gap up to ``auto_agreement_max_gap_s`` where the spline and the
+rigid fit agree within ``auto_agreement_m``, only those two. Each candidate fills
+artificial gaps of the same length cut from the same marker's measured frames just
+before and just after the real gap, with the same neighbours withheld that are missing
+during it. Those have a known answer, measured at ``auto_validation_rows`` frames spread
+over each, so each candidate gets an expected error for this marker, this gap length
+and this stretch of motion. Where an artificial gap would leave the PCA candidates less
 than half the marker's frames the real fill learns from (a short trial beside a long
 gap, a marker with many gaps), each PCA candidate is validated with its own fill of the
 real gap standing in as measured, so that it keeps the postures next to the real gap to
@@ -45,7 +45,6 @@ from tasks.gapfill_context import FillContext, GapOutcome
 from tasks.gapfill_gaps import Gap
 from tasks.gapfill_interp import (
     has_cubic_support,
-    hermite_fill,
     interpolating_spline_fills,
     short_gap_cubic,
     spline_fill,
@@ -101,9 +100,8 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
         return fill_rigid_ls(c, g, max_neighbours=4)
 
     def cubic_spline(c: FillContext, g: Gap) -> GapOutcome:
-        # An interpolating cubic spline through the samples around the gap: the
-        # validated candidate, where the quick Hermite segment of the agreement test
-        # is too crude.
+        # An interpolating cubic spline through the samples around the gap (the
+        # batched fills of fill_auto_trial give the same within rounding).
         values = spline_fill(
             c.positions[:, g.marker], c.measured[:, g.marker], g,
             rate=c.rate, context_s=p["spline_context_s"], smoothing=0,
@@ -197,8 +195,8 @@ def fill_auto(ctx: FillContext, gap: Gap) -> GapOutcome:
 def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -> list[GapOutcome]:
     """Fill interior gaps, given each one's rigid fit ``rigid[i]``.
 
-    Where the quick Hermite segment and the rigid fit agree (``_agrees``), only the
-    spline and the rigid fit are validated: the others cannot do much better there.
+    Where the spline and the rigid fit agree (``_agrees``), only they are validated:
+    the others cannot do much better there.
     The interpolating splines of every gap and artificial gap are computed in one
     batch, and so are the rigid fits (``rigid_ls``, ``rigid3``) of the artificial
     gaps (``_artificial_rigid_fills``), as the real gaps' rigid fits are.
@@ -207,10 +205,14 @@ def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -
     for gap, outcome in zip(gaps, rigid, strict=True):
         real = _RealFills(ctx, gap, candidates(ctx, gap))
         real.done["rigid_ls"] = _finite(outcome)
-        if _agrees(ctx, gap, real):
+        reals.append(real)
+    with_spline = [r for r in reals if "spline" in r.fillers]
+    for real, outcome in zip(with_spline, _spline_fills(ctx, [r.gap for r in with_spline]), strict=True):
+        real.done["spline"] = _finite(outcome)
+    for real in reals:
+        if _agrees(ctx, real):
             real.fillers = {n: real.fillers[n] for n in _AGREED_PAIR}
             real.agreed = True
-        reals.append(real)
     runs = _MeasuredRuns(ctx.measured)
     plans = {i: _validation_plan(ctx, gap, runs) for i, gap in enumerate(gaps)}
     trials = [
@@ -224,7 +226,9 @@ def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -
         wanted = [(i, trial) for i, trial in trials if name in reals[i].fillers]
         for (i, trial), outcome in zip(wanted, _artificial_rigid_fills(ctx, gaps, wanted, name), strict=True):
             artificial[i][name, trial.start] = outcome
-    _preset_splines(ctx, reals, trials, artificial)
+    wanted = [(i, trial) for i, trial in trials if "spline" in reals[i].fillers]
+    for (i, trial), outcome in zip(wanted, _spline_fills(ctx, [t for _, t in wanted]), strict=True):
+        artificial[i]["spline", trial.start] = outcome
     # The agreed gaps' errors and floors in one batch each (where artificial gaps fit).
     agreed = [i for i, real in enumerate(reals) if real.agreed and plans[i][1]]
     pair_expected = dict(
@@ -242,28 +246,25 @@ def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -
     return outcomes
 
 
-# Where the quick spline and the rigid fit agree, the candidates validated.
+# Where the spline and the rigid fit agree, the candidates validated.
 _AGREED_PAIR = ("spline", "rigid_ls")
 
 
-def _agrees(ctx: FillContext, gap: Gap, real: _RealFills) -> bool:
-    """True for a gap up to ``auto_agreement_max_gap_s`` where a quick cubic Hermite
-    segment and the rigid fit agree within ``auto_agreement_m`` everywhere.
+def _agrees(ctx: FillContext, real: _RealFills) -> bool:
+    """True for a gap up to ``auto_agreement_max_gap_s`` where the interpolating
+    spline and the rigid fit agree within ``auto_agreement_m`` everywhere.
 
     Two methods built on independent evidence (the marker's own path, its neighbours)
     that agree that closely leave the others little room to do better, so only the
     two are weighed; which of them is nearer the truth still differs from gap to gap.
     """
     p = ctx.parameters
-    if gap.length > ctx.seconds_to_frames(p["auto_agreement_max_gap_s"]):
+    if real.gap.length > ctx.seconds_to_frames(p["auto_agreement_max_gap_s"]):
         return False
-    if any(n not in real.fillers for n in _AGREED_PAIR):
+    spline, rigid = (real.done.get(n) for n in _AGREED_PAIR)
+    if spline is None or rigid is None:
         return False
-    rigid = real.get("rigid_ls")
-    if rigid is None:
-        return False
-    quick = hermite_fill(ctx.positions[:, gap.marker], ctx.measured[:, gap.marker], gap)
-    return float(np.linalg.norm(quick - rigid.values, axis=1).max()) <= p["auto_agreement_m"]
+    return float(np.linalg.norm(spline.values - rigid.values, axis=1).max()) <= p["auto_agreement_m"]
 
 
 def _pair_errors(
@@ -320,29 +321,16 @@ def _pair_floors(ctx: FillContext, reals: list[_RealFills]) -> list[dict[str, fl
     return floors
 
 
-def _preset_splines(
-    ctx: FillContext,
-    reals: list[_RealFills],
-    trials: list[tuple[int, Gap]],
-    artificial: dict[int, dict[tuple[str, int], GapOutcome]],
-) -> None:
-    """The spline candidate's fills of every real gap (into ``reals``) and artificial
-    gap (into ``artificial``) that has it, in one batch.
+def _spline_fills(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
+    """The spline candidate's fills of many gaps, real or artificial, in one batch.
 
     An artificial gap's spline reads only the marker's own samples within the spline's
     context, all of which its cropped trial keeps as they are in the trial.
     """
-    with_spline = [r for r in reals if "spline" in r.fillers]
-    wanted = [(i, trial) for i, trial in trials if "spline" in reals[i].fillers]
-    gaps = [r.gap for r in with_spline] + [t for _, t in wanted]
     values = interpolating_spline_fills(
         ctx.positions, ctx.measured, gaps, rate=ctx.rate, context_s=ctx.parameters["spline_context_s"]
     )
-    outcomes = [_spline_outcome(g, v) for g, v in zip(gaps, values, strict=True)]
-    for real, outcome in zip(with_spline, outcomes[: len(with_spline)], strict=True):
-        real.done["spline"] = _finite(outcome)
-    for (i, trial), outcome in zip(wanted, outcomes[len(with_spline) :], strict=True):
-        artificial[i]["spline", trial.start] = outcome
+    return [_spline_outcome(g, v) for g, v in zip(gaps, values, strict=True)]
 
 
 def _spline_outcome(gap: Gap, values: np.ndarray | None) -> GapOutcome:

@@ -30,23 +30,6 @@ def linear_fill(trajectory: np.ndarray, gap: Gap) -> np.ndarray:
     return before + fraction[:, None] * (after - before)
 
 
-def hermite_fill(trajectory: np.ndarray, measured: np.ndarray, gap: Gap) -> np.ndarray:
-    """Cubic Hermite segment matching position and velocity at both gap edges.
-
-    The velocity at each edge is the one-frame difference into the measured side
-    (where that frame is not measured, the segment falls back to a straight line).
-    A cheap stand-in for an interpolating cubic spline over short gaps: near the gap
-    the two agree closely. ``trajectory`` ``(n_frames, 3)`` metres, ``measured``
-    ``(n_frames,)`` bool; interior gaps only. Returns ``(gap.length, 3)`` metres.
-    """
-    before, after = trajectory[gap.start - 1], trajectory[gap.stop]
-    slope_before = slope_after = None
-    if gap.start >= 2 and gap.stop + 1 < gap.n_frames and measured[gap.start - 2] and measured[gap.stop + 1]:
-        slope_before = before - trajectory[gap.start - 2]
-        slope_after = trajectory[gap.stop + 1] - after
-    return hermite_segment(before, after, slope_before, slope_after, gap.length)
-
-
 def hermite_segment(
     before: np.ndarray,
     after: np.ndarray,

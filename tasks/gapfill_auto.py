@@ -29,6 +29,7 @@ edge limits.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import numpy as np
@@ -584,13 +585,19 @@ def _artificial_rigid_fills(
     p = ctx.parameters
     max_std, most = p["rigid_max_distance_std_m"], p["rigid_ls_max_neighbours"]
     usable = {i: rigid_neighbours(ctx, gaps[i], max_std) for i, _ in trials}
+    longest = ctx.seconds_to_frames(p["rigid_max_gap_s"])
+    # Measured frames of every point before each frame: a point is measured throughout
+    # frames a:b where the count grows by b - a.
+    counts = np.concatenate((np.zeros((1, ctx.measured.shape[1]), np.int64), np.cumsum(ctx.measured, axis=0)))
     outcomes: list[GapOutcome | None] = [None] * len(trials)
     batch: list[tuple[int, Gap, np.ndarray]] = []
     for j, (i, trial) in enumerate(trials):
-        if trial.length > ctx.seconds_to_frames(p["rigid_max_gap_s"]):
+        if trial.length > longest:
             outcomes[j] = unfilled(trial, name, REASON_TOO_LONG)
             continue
-        seen = usable[i][ctx.measured[support_frames(trial)][:, usable[i]].all(axis=0)]
+        support = support_frames(trial)
+        within = counts[support.stop, usable[i]] - counts[support.start, usable[i]]
+        seen = usable[i][within == support.stop - support.start]
         if seen.size < 3:
             outcomes[j] = unfilled(trial, name, REASON_FEW_NEIGHBOURS)
             continue
@@ -611,15 +618,16 @@ def _artificial_rigid_fills(
     return outcomes
 
 
+@functools.lru_cache(maxsize=1024)
 def validation_rows(length: int, most: int) -> np.ndarray:
     """The positions in an artificial gap of ``length`` frames where the candidates'
     errors are measured: ``most`` spread evenly (the middles of equal parts), or every
     frame of a shorter gap. A fill's error changes smoothly along a gap, so its mean
     over a few evenly spread frames estimates the whole gap's, at a fraction of the
     rigid fits."""
-    if length <= most:
-        return np.arange(length)
-    return ((np.arange(most) + 0.5) * length / most).astype(np.int64)
+    rows = np.arange(length) if length <= most else ((np.arange(most) + 0.5) * length / most).astype(np.int64)
+    rows.flags.writeable = False  # shared by every caller
+    return rows
 
 
 # Candidates that learn from the marker's measured frames near the gap.

@@ -21,10 +21,11 @@ learn from. Where a candidate's fill of the real gap breaks the marker's distanc
 its tightest neighbours by more, the expected error is raised to that lower bound.
 The best is used, or an inverse-variance blend of those close to the best; the gap is
 left missing, and the record says why, when the best expected error is above the limit
-for its length (``trust_limit_m``) or nothing applies. Real fills are computed only for
-the candidates that can win. A gap at a trial end cannot be validated this way (there is
-no far edge to join); it is filled only by the rigid fit from tight neighbours, under the
-edge limits.
+for its length (``trust_limit_m``) or nothing applies. The costly candidates' real fills
+(the dummy marker, the PCAs) are computed only where they can win; the spline's and the
+rigid fit's are computed for every gap, in batches. A gap at a trial end cannot be
+validated this way (there is no far edge to join); it is filled only by the rigid fit
+from tight neighbours, under the edge limits.
 """
 
 from __future__ import annotations
@@ -240,9 +241,10 @@ def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -
     for i, real in enumerate(reals):
         if i in pair_expected:
             outcome = _decide(ctx, real.gap, real, pair_expected[i], pair_floors[i])
-            outcome.details["agreement"] = "spline and rigid_ls agree: only they validated"
         else:
             outcome = _decide(ctx, real.gap, real, _validated_errors(ctx, real, plans[i], artificial[i]))
+        if real.agreed:
+            outcome.details["agreement"] = "spline and rigid_ls agree: only they weighed"
         outcomes.append(outcome)
     return outcomes
 
@@ -362,9 +364,9 @@ def _decide(
     its real fill must at least have, judged by the marker's distances to its rigid
     neighbours (``rigid_error_floor``): validation near the gap cannot see a posture
     that occurs only inside it, but a fill that breaks the body's rigid distances
-    shows it. Real fills are computed best-validated first, and only until no
-    remaining candidate could rank higher, so losers are never run on the real gap.
-    ``known_floors`` are the candidates' floors where already computed.
+    shows it. Real fills not yet computed are computed best-validated first, and only
+    until no remaining candidate could rank higher, so costly losers are never run on
+    the real gap. ``known_floors`` are the candidates' floors where already computed.
     """
     p = ctx.parameters
     adjusted, floors = _adjusted_errors(ctx, gap, real, expected, known_floors)
@@ -523,7 +525,8 @@ def _validated_errors(
     plan: tuple[int, list[int]],
     preset: dict[tuple[str, int], GapOutcome],
 ) -> dict[str, float]:
-    """Mean 3-D error (metres) of each method over artificial gaps near the real one.
+    """Mean 3-D error (metres) of each method over artificial gaps near the real one,
+    measured at each artificial gap's ``validation_rows``.
 
     Where only shorter artificial gaps fit, their errors are scaled up in proportion
     to the real gap's length: errors grow with gap length, and an estimate from a
@@ -575,7 +578,8 @@ def _artificial_rigid_fills(
 ) -> list[GapOutcome]:
     """The ``name`` (``rigid_ls`` or ``rigid3``) fill of each artificial gap
     ``trials[j] = (i, artificial gap)`` of ``gaps[i]``, in one batch: the fill
-    ``_validated_errors`` would get from the artificial gap's cropped trial.
+    ``_validated_errors`` would get from the artificial gap's cropped trial, at the
+    artificial gap's ``validation_rows`` only (``details["rows"]``).
 
     There the neighbours missing during the real gap are withheld, so the usable
     neighbours are the real gap's usable ones also seen through the artificial gap, in
@@ -622,10 +626,15 @@ def _artificial_rigid_fills(
 def validation_rows(length: int, most: int) -> np.ndarray:
     """The positions in an artificial gap of ``length`` frames where the candidates'
     errors are measured: ``most`` spread evenly (the middles of equal parts), or every
-    frame of a shorter gap. A fill's error changes smoothly along a gap, so its mean
+    frame of a gap up to ``2 * most`` frames. A fill's error changes smoothly along a gap, so its mean
     over a few evenly spread frames estimates the whole gap's, at a fraction of the
     rigid fits."""
-    rows = np.arange(length) if length <= most else ((np.arange(most) + 0.5) * length / most).astype(np.int64)
+    if most < 1:
+        raise ValueError(f"auto_validation_rows must be at least 1, not {most}")
+    # Up to twice as many frames as wanted, all of them: a few spread over a short gap
+    # would miss its middle, where errors peak.
+    spread = length > 2 * most
+    rows = ((np.arange(most) + 0.5) * length / most).astype(np.int64) if spread else np.arange(length)
     rows.flags.writeable = False  # shared by every caller
     return rows
 

@@ -142,15 +142,15 @@ def interpolating_spline_fills(
     """``spline_fill`` with ``smoothing=0`` for many interior gaps at once.
 
     ``trajectories`` ``(n_frames, n_points, 3)`` metres and ``measured`` ``(n_frames,
-    n_points)``; gap ``g`` is filled from column ``g.marker``, and is interior with
-    both edge samples measured (as every gap is). An interpolating spline,
+    n_points)``; gap ``g`` is filled from column ``g.marker``. An interpolating spline,
     its joining correction included, is linear in the context samples: the fill is a
     ``(gap.length, n_context)`` matrix times them. That matrix depends only on where
     the measured context frames lie relative to the gap, which is the same for most
     gaps of one length, so it is found once per layout (by the spline of the identity)
     and applied to every gap with that layout. Equal to ``spline_fill`` within
     rounding (1e-13 m on random gaps). Returns one ``(gap.length, 3)`` array
-    per gap, metres, or None where too few samples surround it.
+    per gap, metres, or None where too few samples surround it or an edge sample is
+    missing.
     """
     results: list[np.ndarray | None] = [None] * len(gaps)
     n_frames = measured.shape[0]
@@ -168,6 +168,9 @@ def interpolating_spline_fills(
         n_before = seen[:, :n_context].sum(axis=1)
         n_seen = seen.sum(axis=1)
         enough = (n_before >= 2) & (n_seen - n_before >= 2) & (n_seen >= _MIN_SPLINE_SAMPLES)
+        # The weights join the spline to the samples at both edges: a gap that is not a
+        # whole run of missing frames has none there (spline_fill gives NaN for it).
+        enough &= seen[:, n_context - 1] & seen[:, n_context]
         members, frames, markers, seen = members[enough], frames[enough], markers[enough], seen[enough]
         layouts: dict[bytes, list[int]] = {}
         for row, key in enumerate(np.packbits(seen, axis=1)):

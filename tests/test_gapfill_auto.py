@@ -298,6 +298,9 @@ def test_validation_rows_are_the_middles_of_equal_parts() -> None:
     np.testing.assert_array_equal(validation_rows(12, 4), [1, 4, 7, 10])
     np.testing.assert_array_equal(validation_rows(40, 4), [5, 15, 25, 35])
     np.testing.assert_array_equal(validation_rows(3, 4), [0, 1, 2])
+    np.testing.assert_array_equal(validation_rows(7, 4), np.arange(7))  # the middle kept
+    with pytest.raises(ValueError, match="auto_validation_rows"):
+        validation_rows(12, 0)
 
 
 def test_rigid_error_floors_in_one_batch_equal_one_gap_at_a_time() -> None:
@@ -317,7 +320,7 @@ def test_rigid_error_floors_in_one_batch_equal_one_gap_at_a_time() -> None:
 
 def agreed_gap_case(kind: str) -> tuple[np.ndarray, np.ndarray]:
     """A six-marker cluster with marker 1 missing over 200:212 (0.12 s), where the
-    quick spline and the rigid fit agree within 2 mm but one is far better:
+    interpolating spline and the rigid fit agree within 2 mm but one is far better:
     ``"smooth"``: the marker moves smoothly and the neighbours carry 0.3 mm of noise
     (the spline wins); ``"wiggle"``: the exactly rigid cluster shakes at 8 Hz by
     0.6 mm (the rigid fit wins). Returns the truth and the holed positions, metres."""
@@ -341,7 +344,7 @@ def test_agreed_gap_takes_the_validated_better_of_spline_and_rigid_fit(kind: str
     filled, origin, report = fill_gaps_with_report(holed, rate=RATE_HZ, method="auto")
     assert_contract(holed, filled, origin)
     entry = report["gaps"][0]
-    assert entry["agreement"] == "spline and rigid_ls agree: only they validated"
+    assert entry["agreement"] == "spline and rigid_ls agree: only they weighed"
     assert set(entry["expected_error_m"]) == {"spline", "rigid_ls"}
     ctx = context(holed)
     gap = find_gaps(~ctx.measured)[0]
@@ -355,3 +358,13 @@ def test_agreed_gap_takes_the_validated_better_of_spline_and_rigid_fit(kind: str
     assert error(better) < 0.2 * error(worse)  # the case is what it says
     assert error(filled[200:212, 1]) <= 1.2 * error(better)
     assert error(filled[200:212, 1]) < 0.5 * error(0.5 * (spline + rigid))
+
+
+def test_interpolating_spline_refuses_a_gap_whose_edge_sample_is_missing() -> None:
+    rng = np.random.default_rng(12)
+    positions = two_segment_body(rng, 200)
+    measured = np.ones((200, 10), dtype=bool)
+    measured[20:30, 0] = False
+    gaps = [Gap(0, 22, 30, 200), Gap(0, 20, 30, 200)]  # the first starts inside the hole
+    fills = interpolating_spline_fills(positions, measured, gaps, rate=RATE_HZ, context_s=0.25)
+    assert fills[0] is None and fills[1] is not None

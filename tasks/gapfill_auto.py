@@ -685,26 +685,23 @@ def _with_stand_in(
 
 class _MeasuredRuns:
     """Where each marker has runs of measured frames long enough for an artificial gap:
-    computed once per marker and run length, for every gap of a trial."""
+    found once per marker, for every gap of a trial."""
 
     def __init__(self, measured: np.ndarray) -> None:
         self.measured = measured
-        self.cumulative: dict[int, np.ndarray] = {}
-        self.fits: dict[tuple[int, int], np.ndarray] = {}
+        self.runs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
-    def starts(self, marker: int, length: int) -> np.ndarray:
-        """Frames ``s`` where ``length`` frames from ``s`` and ``_VALIDATION_MARGIN``
-        frames either side are all measured, ascending."""
-        key = (marker, length)
-        if key not in self.fits:
-            if marker not in self.cumulative:
-                self.cumulative[marker] = np.concatenate(([0], np.cumsum(self.measured[:, marker])))
-            cumulative = self.cumulative[marker]
-            span = length + 2 * _VALIDATION_MARGIN
-            # A run of ``span`` measured frames starting at f: all ones in a rolling sum.
-            full = cumulative[span:] - cumulative[:-span] == span
-            self.fits[key] = np.flatnonzero(full) + _VALIDATION_MARGIN
-        return self.fits[key]
+    def fit_ranges(self, marker: int, length: int) -> tuple[np.ndarray, np.ndarray]:
+        """The frames ``s`` where ``length`` frames from ``s`` and ``_VALIDATION_MARGIN``
+        frames either side are all measured, as ranges ``first[k] <= s <= last[k]``,
+        ascending."""
+        if marker not in self.runs:
+            edges = np.flatnonzero(np.diff(np.concatenate(([0], self.measured[:, marker].view(np.int8), [0]))))
+            self.runs[marker] = edges[0::2], edges[1::2]  # run k is frames starts[k]:stops[k]
+        starts, stops = self.runs[marker]
+        first, last = starts + _VALIDATION_MARGIN, stops - _VALIDATION_MARGIN - length
+        keep = last >= first
+        return first[keep], last[keep]
 
 
 def _validation_plan(ctx: FillContext, gap: Gap, runs: _MeasuredRuns) -> tuple[int, list[int]]:
@@ -717,28 +714,37 @@ def _validation_plan(ctx: FillContext, gap: Gap, runs: _MeasuredRuns) -> tuple[i
     for length in (gap.length, gap.length // 2, gap.length // 4):
         if length < 2:
             break
-        starts = _validation_starts(ctx, gap, length, runs.starts(gap.marker, length))
+        starts = _validation_starts(ctx, gap, length, runs.fit_ranges(gap.marker, length))
         if starts:
             return length, starts
     return gap.length, []
 
 
-def _validation_starts(ctx: FillContext, gap: Gap, length: int, fits: np.ndarray) -> list[int]:
-    """Start frames of artificial gaps of ``length`` frames: the nearest ``fits``
-    (``_MeasuredRuns.starts``) before and after the real gap."""
+def _validation_starts(
+    ctx: FillContext, gap: Gap, length: int, fits: tuple[np.ndarray, np.ndarray]
+) -> list[int]:
+    """Start frames of artificial gaps of ``length`` frames: the nearest of the frames
+    ``fits`` allows (``_MeasuredRuns.fit_ranges``) before and after the real gap."""
     wanted = ctx.parameters["auto_validation_windows"]
     span = length + 2 * _VALIDATION_MARGIN
-    n_before = int(np.searchsorted(fits, gap.start - 1 - length - _VALIDATION_MARGIN, side="right"))
-    first_after = int(np.searchsorted(fits, gap.stop + 1 + _VALIDATION_MARGIN, side="left"))
+    first, last = fits
+    latest_before = gap.start - 1 - length - _VALIDATION_MARGIN
+    earliest_after = gap.stop + 1 + _VALIDATION_MARGIN
+    n_before = int(np.searchsorted(first, latest_before, side="right"))  # ranges starting in time
+    n_after = int(np.searchsorted(last, earliest_after, side="left"))  # ranges ending too soon
     starts: list[int] = []
     if n_before:
-        starts.append(int(fits[n_before - 1]))
-    if first_after < fits.size:
-        starts.append(int(fits[first_after]))
+        starts.append(int(min(last[n_before - 1], latest_before)))
+    if n_after < first.size:
+        starts.append(int(max(first[n_after], earliest_after)))
     if len(starts) >= wanted:
         return starts[:wanted]
-    # Farther ones only when one side has none.
-    pool = np.concatenate((fits[: max(n_before - 1, 0)][::-1], fits[first_after + 1 :]))
+    # Farther ones only when one side has none: every allowed frame, nearest first.
+    allowed = np.concatenate([np.arange(a, b + 1) for a, b in zip(first, last, strict=True)] or [[]])
+    allowed = allowed.astype(np.int64)
+    before = allowed[allowed <= latest_before]
+    after = allowed[allowed >= earliest_after]
+    pool = np.concatenate((before[::-1][1:], after[1:]))
     for start in pool:
         if len(starts) >= wanted:
             break

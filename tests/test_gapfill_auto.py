@@ -11,7 +11,9 @@ from tasks.gapfill import fill_gaps_with_report
 from tasks.gapfill_auto import (
     _artificial_gap,
     _artificial_rigid_fills,
+    _MeasuredRuns,
     _training_share,
+    _validation_plan,
     _with_stand_in,
     rigid_error_floor,
     rigid_error_floors,
@@ -368,3 +370,21 @@ def test_interpolating_spline_refuses_a_gap_whose_edge_sample_is_missing() -> No
     gaps = [Gap(0, 22, 30, 200), Gap(0, 20, 30, 200)]  # the first starts inside the hole
     fills = interpolating_spline_fills(positions, measured, gaps, rate=RATE_HZ, context_s=0.25)
     assert fills[0] is None and fills[1] is not None
+
+
+def test_validation_plan_takes_the_nearest_measured_stretches_either_side() -> None:
+    # Marker 0 measured but for 10:12 and the gap 40:50; artificial gaps need four
+    # measured frames either side, and a third one keeps a gap's span from the others.
+    holed = np.zeros((100, 1, 3))
+    holed[10:12, 0] = np.nan
+    holed[40:50, 0] = np.nan
+    gap = Gap(0, 40, 50, 100)
+    runs = _MeasuredRuns(~np.isnan(holed).any(axis=2))
+    assert _validation_plan(context(holed), gap, runs) == (10, [25, 55])
+    assert _validation_plan(context(holed, auto_validation_windows=3), gap, runs) == (10, [25, 55, 73])
+    # Too little room for the gap's length either side: half of it.
+    holed[60:100, 0] = np.nan
+    holed[0:25, 0] = np.nan
+    short = Gap(0, 40, 50, 100)
+    runs = _MeasuredRuns(~np.isnan(holed).any(axis=2))
+    assert _validation_plan(context(holed), short, runs) == (5, [30])

@@ -38,7 +38,11 @@ class PcaSettings:
     shrinks them towards the mean); ``training_stride``: train on every that-many-th
     frame only (by absolute frame index), since neighbouring frames of a smooth motion
     add cost but almost no new postures; never thinned below ``min_training_frames``
-    (see ``thinning``)."""
+    (see ``thinning``); ``min_resolved``: with ``solve_missing``, the least weight
+    (of 1) with which the retained components along a direction of the marker's
+    coordinates must reach the predictors for the shrinkage to be undone in full;
+    below it the correction is capped, as there the predictors hardly constrain the
+    marker and undoing the shrinkage would amplify noise (see ``_project_rows``)."""
 
     variance_kept: float = 0.99999
     target_weight: float = 0.02
@@ -49,6 +53,7 @@ class PcaSettings:
     solve_missing: bool = True
     training_stride: int = 1
     min_training_frames: int = 60
+    min_resolved: float = 0.01
 
 
 def pca_fill(
@@ -141,10 +146,20 @@ def _project_rows(
     estimate = scores @ basis[:3].T
     if settings.solve_missing:
         # The marker's coordinates that put the whole frame closest to the retained
-        # subspace: the one-step projection above, undone of its shrinkage.
+        # subspace: the one-step projection above, undone of its shrinkage, which is
+        # ``I - B B^T`` for the marker's rows ``B`` of the basis. Along an eigenvector of
+        # ``B B^T`` with eigenvalue ``s`` the retained components reach the predictors
+        # with only ``1 - s`` of their weight. Near ``s = 1`` they are the marker's own
+        # motion (all of it when every component is kept, as on a rigid cluster whose
+        # local coordinates are noise): the predictors do not determine the marker
+        # there, the exact solution divides rounding noise by almost nothing, and a
+        # 1e-13 m change of the input moved fills by 1e-5 m. Capping the gain at
+        # ``1 / min_resolved`` leaves such a direction near the mean and the others
+        # exact, and bounds how much the predictors' noise is amplified.
         target_rows = basis[:3]
-        shrink = np.eye(3) - target_rows @ target_rows.T + 1e-12 * np.eye(3)
-        estimate = np.linalg.solve(shrink, estimate.T).T
+        overlap, directions = np.linalg.eigh(target_rows @ target_rows.T)
+        gain = 1.0 / np.maximum(1.0 - overlap, settings.min_resolved)
+        estimate = (estimate @ directions) * gain @ directions.T
     return estimate / column_weights[:3] + mean[0]
 
 

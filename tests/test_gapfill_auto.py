@@ -223,6 +223,28 @@ def test_local_frame_pca_maps_the_gap_back_with_the_gap_frames_own_rigid_fits() 
     np.testing.assert_allclose(outcome.values, positions[200:260, 0], rtol=0, atol=1e-9)
 
 
+@pytest.mark.parametrize("seed", [11, 12])
+def test_local_frame_pca_is_not_thrown_by_rounding_on_a_rigid_cluster(seed: int) -> None:
+    # On a rigid cluster with measurement noise the local coordinates are noise, every
+    # component is kept and the marker's rows of the basis leave nothing for the
+    # predictors to determine; a change of 1e-13 m in the input must not move the fill
+    # by more than a few times that.
+    rng = np.random.default_rng(seed)
+    positions, *_ = rigid_cluster(rng, 600, 8)
+    positions = positions + rng.normal(0.0, 1e-4, positions.shape)
+    holed = positions.copy()
+    holed[200:260, 0] = np.nan
+    fills = []
+    for shift in (0.0, 1e-13):
+        ctx = context(holed + shift * rng.standard_normal(holed.shape))
+        gap = next(g for g in find_gaps(~ctx.measured) if g.marker == 0 and g.start == 200)
+        outcome = fill_rigid_pca(ctx, gap, pca_settings(ctx, 1.0, 16, 40.0))
+        assert outcome.values is not None
+        fills.append(outcome.values)
+    assert np.abs(fills[1] - fills[0]).max() < 1e-11
+    assert np.abs(fills[0] - positions[200:260, 0]).max() < 1e-3
+
+
 @pytest.mark.parametrize("name", ["rigid_ls", "rigid3"])
 def test_artificial_rigid_fills_in_one_batch_equal_the_cropped_trials_fills(name: str) -> None:
     # Marker 0 (an eight-marker segment) has its real gap at 200:230. Neighbour 1 is

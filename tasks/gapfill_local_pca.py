@@ -11,12 +11,16 @@ Positions are metres.
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 
 from tasks.gapfill_gaps import Gap
-from tasks.gapfill_pca import PcaSettings, pca_fill, thinning
+from tasks.gapfill_pca import (
+    MIN_TRAINING_FRAMES,
+    PcaSettings,
+    estimate_marker,
+    thinning,
+    usable_predictors,
+)
 from tasks.gapfill_rigid import kabsch_frames, to_lab
 
 
@@ -43,41 +47,44 @@ def local_pca_fill(
     # frame; the gap's run stays contiguous so it is still one gap there.
     columns = _columns(measured, gap, neighbours, nearness, settings.max_predictors)
     frames = np.arange(lo, hi)
-    n_training = int(np.count_nonzero(measured[lo:hi][:, columns].all(axis=1)))
+    window_measured = measured[lo:hi][:, columns]
+    n_training = int(np.count_nonzero(window_measured.all(axis=1)))
     keep = (frames % thinning(n_training, settings) == 0) | (
         (frames >= gap.start - 1) & (frames <= gap.stop)
     )
     frames = frames[keep]
-    window = positions[frames[:, None], columns]
-    window_measured = measured[frames[:, None], columns]
+    window_measured = window_measured[keep]
     cluster = np.arange(1, 1 + neighbours.size)
-    cluster_seen = window_measured[:, cluster].all(axis=1)
+    # A point has local coordinates only where the whole cluster is measured.
+    local_measured = window_measured & window_measured[:, cluster].all(axis=1)[:, None]
     first = int(np.searchsorted(frames, gap.start))
-    local_measured = window_measured & cluster_seen[:, None]
-    # The PCA reads local coordinates only where the marker is measured (its training
-    # frames) and in the gap with its edge frames; the other frames keep their mask,
-    # which chooses the predictors, but need no rigid fit. The cluster is measured in
-    # every used frame (the neighbours span the gap and its edges).
-    used = local_measured[:, 0].copy()
-    used[first - 1 : first + gap.length + 1] = True
-    template = window[first - 1, cluster]
-    rotations, origins = kabsch_frames(window[used][:, cluster], weights, template)
-    local = np.full(window.shape, np.nan)
-    # local[n, p, :] = R[n].T @ (x[n, p] - o[n]), as one batched product
-    local[used] = np.einsum("npi,nij->npj", window[used] - origins[:, None, :], rotations)
-    local[~local_measured] = np.nan
-    local_gap = Gap(0, first, first + gap.length, frames.size)
-    estimate = pca_fill(
-        local,
-        local_measured,
-        local_gap,
-        replace(settings, window_frames=None, max_predictors=None, training_stride=1),
-    )
-    if estimate is None:
+    predictors = usable_predictors(local_measured, Gap(0, first, first + gap.length, frames.size), 0)
+    if predictors.size == 0:
         return None
-    # The gap's rows among the fitted ones: every used row before it, then the gap.
-    before = int(np.count_nonzero(used[:first]))
-    inside = slice(before, before + gap.length)
+    chosen = np.r_[0, predictors]
+    training = np.flatnonzero(local_measured[:, chosen].all(axis=1))
+    if training.size < MIN_TRAINING_FRAMES:
+        return None
+    # The rigid fit is made in every frame where the marker has local coordinates and
+    # in the gap with its edge frames, whichever predictors are chosen, so the batch
+    # (whose size steers how its rotations are found) does not depend on them; the
+    # PCA reads the training frames and the gap rows among them.
+    fitted = local_measured[:, 0].copy()
+    fitted[first - 1 : first + gap.length + 1] = True
+    fitted = np.flatnonzero(fitted)
+    block = positions[frames[fitted]][:, columns]
+    rotations, origins = kabsch_frames(block[:, cluster], weights, positions[gap.start - 1, neighbours])
+    join = settings.join_edges
+    gap_rows = np.arange(first - 1, first + gap.length + 1) if join else np.arange(first, first + gap.length)
+    at = np.searchsorted(fitted, np.r_[training, gap_rows])
+    rotations, origins = rotations[at], origins[at]
+    # local[n, p, :] = R[n].T @ (x[n, p] - o[n]), one small product per frame
+    points = block[at] if chosen.size == columns.size else block[at][:, chosen]
+    local = (points - origins[:, None, :]) @ rotations
+    n_train = training.size
+    edges = local[[n_train, -1], 0] if join else None
+    estimate = estimate_marker(local[:n_train], local[n_train:, 1:], settings, edges)
+    inside = slice(at.size - gap.length - int(join), at.size - int(join))
     return to_lab(rotations[inside], origins[inside], estimate)
 
 
@@ -95,7 +102,8 @@ def _columns(
     spanning[gap.marker] = False
     spanning[neighbours] = False
     others = np.flatnonzero(spanning)
-    order = np.argsort(np.nan_to_num(nearness[others], nan=np.inf), kind="stable")
+    ranked = nearness[others]
+    order = np.argsort(np.where(np.isnan(ranked), np.inf, ranked), kind="stable")
     if max_predictors is not None:
         order = order[: max(max_predictors - neighbours.size, 0)]
     return np.r_[gap.marker, neighbours, others[order]]

@@ -21,7 +21,7 @@ from tasks.gapfill_interp import edge_join_correction
 
 # Fewer training frames than this (or than three per retained component) is no basis
 # for a covariance estimate.
-_MIN_TRAINING_FRAMES = 20
+MIN_TRAINING_FRAMES = 20
 
 
 @dataclass(frozen=True)
@@ -72,29 +72,44 @@ def pca_fill(
     """
     lo, hi = _window(gap, settings.window_frames)
     window_measured = measured[lo:hi]
-    predictors = _predictors(window_measured, gap, lo)
+    predictors = usable_predictors(window_measured, gap, lo)
     if settings.max_predictors is not None and nearness is not None:
-        order = np.argsort(np.nan_to_num(nearness[predictors], nan=np.inf), kind="stable")
+        ranked = nearness[predictors]
+        order = np.argsort(np.where(np.isnan(ranked), np.inf, ranked), kind="stable")
         predictors = np.sort(predictors[order[: settings.max_predictors]])
     if predictors.size == 0:
         return None
     columns = np.r_[gap.marker, predictors]
-    training = window_measured[:, columns].all(axis=1)
-    stride = thinning(int(np.count_nonzero(training)), settings)
+    training = lo + np.flatnonzero(window_measured[:, columns].all(axis=1))
+    stride = thinning(training.size, settings)
     if stride > 1:
-        training &= np.arange(lo, hi) % stride == 0
-    if np.count_nonzero(training) < _MIN_TRAINING_FRAMES:
+        training = training[training % stride == 0]
+    if training.size < MIN_TRAINING_FRAMES:
         return None
-    window = positions[lo:hi][:, columns]
     join = settings.join_edges and gap.is_interior
-    rows = np.arange(gap.start - 1 if join else gap.start, gap.stop + 1 if join else gap.stop)
-    rebuilt = _project_rows(window, training, rows - lo, settings)
-    if not join:
+    first, last = (gap.start - 1, gap.stop + 1) if join else (gap.start, gap.stop)
+    edges = positions[[gap.start - 1, gap.stop], gap.marker] if join else None
+    return estimate_marker(
+        positions[training][:, columns], positions[first:last, predictors], settings, edges
+    )
+
+
+def estimate_marker(
+    train: np.ndarray, query: np.ndarray, settings: PcaSettings, edges: np.ndarray | None = None
+) -> np.ndarray:
+    """The marker at the query frames, from its intercorrelations with the predictors.
+
+    ``train`` ``(n, m, 3)`` metres holds the marker (point 0) and its ``m - 1``
+    predictors at the training frames, ``query`` ``(r, m - 1, 3)`` metres the predictors
+    at the frames to estimate. Returns ``(r, 3)`` metres; with ``edges`` ``(2, 3)``, the
+    marker measured at the first and last query frame (the gap's edge frames), only the
+    ``r - 2`` frames between them, joined to the measured path at both ends.
+    """
+    rebuilt = _project_rows(train, query, settings)
+    if edges is None:
         return rebuilt
-    target = positions[:, gap.marker]
-    estimate = rebuilt[1:-1]
-    return estimate + edge_join_correction(
-        rebuilt[0], rebuilt[-1], target[gap.start - 1], target[gap.stop], gap.length
+    return rebuilt[1:-1] + edge_join_correction(
+        rebuilt[0], rebuilt[-1], edges[0], edges[1], rebuilt.shape[0] - 2
     )
 
 
@@ -111,39 +126,41 @@ def _window(gap: Gap, window_frames: int | None) -> tuple[int, int]:
     return max(gap.start - window_frames, 0), min(gap.stop + window_frames, gap.n_frames)
 
 
-def _predictors(window_measured: np.ndarray, gap: Gap, lo: int) -> np.ndarray:
+def usable_predictors(window_measured: np.ndarray, gap: Gap, lo: int) -> np.ndarray:
     """Markers measured throughout the gap and its edge frames, and in most frames
-    where the marker is."""
+    where the marker is; ``window_measured`` ``(n, n_points)`` is the mask from frame
+    ``lo`` on."""
     first = max(gap.start - 1, 0) - lo
     last = min(gap.stop + 1, gap.n_frames) - lo
     in_gap = window_measured[first:last].all(axis=0)
     with_marker = window_measured[window_measured[:, gap.marker]]
     # A predictor missing often would shrink the training set for every other one.
-    mostly_there = with_marker.mean(axis=0) >= 0.9 if with_marker.size else in_gap
+    if with_marker.size:
+        mostly_there = np.count_nonzero(with_marker, axis=0) / with_marker.shape[0] >= 0.9
+    else:
+        mostly_there = in_gap
     chosen = in_gap & mostly_there
     chosen[gap.marker] = False
     return np.flatnonzero(chosen)
 
 
-def _project_rows(
-    window: np.ndarray, training: np.ndarray, rows: np.ndarray, settings: PcaSettings
-) -> np.ndarray:
-    """The marker (column block 0) estimated at ``rows`` of ``window`` ``(n, m, 3)``."""
-    train = window[training]
+def _project_rows(train: np.ndarray, query: np.ndarray, settings: PcaSettings) -> np.ndarray:
+    """The marker (point 0 of ``train`` ``(n, m, 3)``) at the ``query`` ``(r, m - 1, 3)``
+    frames of its predictors; ``(r, 3)`` metres."""
     mean = train.mean(axis=0)
-    weights = _marker_weights(train, settings)
-    column_weights = np.repeat(weights, 3)
-    weighted = (train - mean).reshape(train.shape[0], -1) * column_weights
+    weights = _marker_weights(train, settings)[:, None]
+    weighted = ((train - mean) * weights).reshape(train.shape[0], -1)
     # Eigenvectors of the small column covariance are the principal axes, at a
-    # fraction of the cost of an SVD of the tall training matrix.
+    # fraction of the cost of an SVD of the tall training matrix; eigh sorts them by
+    # increasing variance, so the retained ones are the last.
     variances, axes = np.linalg.eigh(weighted.T @ weighted)
-    variances, axes = np.clip(variances[::-1], 0.0, None), axes[:, ::-1]
-    kept = _components_kept(np.sqrt(variances), settings.variance_kept, train.shape[0])
-    basis = axes[:, :kept]
-    query = (window[rows] - mean).reshape(rows.size, -1) * column_weights
-    query[:, :3] = 0.0  # the marker is unknown here: its mean is the neutral value
-    scores = query @ basis
-    estimate = scores @ basis[:3].T
+    kept = _components_kept(variances, settings.variance_kept, train.shape[0])
+    basis = axes[:, axes.shape[1] - kept :]
+    target_rows = basis[:3]
+    # The marker is unknown in the query frames: its columns stay at the mean (zero),
+    # so only the predictors' rows of the basis take part in the scores.
+    predictors = ((query - mean[1:]) * weights[1:]).reshape(query.shape[0], -1)
+    estimate = (predictors @ basis[3:]) @ target_rows.T
     if settings.solve_missing:
         # The marker's coordinates that put the whole frame closest to the retained
         # subspace: the one-step projection above, undone of its shrinkage, which is
@@ -156,22 +173,28 @@ def _project_rows(
         # 1e-13 m change of the input moved fills by 1e-5 m. Capping the gain at
         # ``1 / min_resolved`` leaves such a direction near the mean and the others
         # exact, and bounds how much the predictors' noise is amplified.
-        target_rows = basis[:3]
         overlap, directions = np.linalg.eigh(target_rows @ target_rows.T)
         gain = 1.0 / np.maximum(1.0 - overlap, settings.min_resolved)
         estimate = (estimate @ directions) * gain @ directions.T
-    return estimate / column_weights[:3] + mean[0]
+    return estimate / settings.target_weight + mean[0]
 
 
 def _marker_weights(train: np.ndarray, settings: PcaSettings) -> np.ndarray:
     """Gaussian weight of each predictor's mean distance to the marker; small for it."""
-    distance = np.linalg.norm(train[:, 1:] - train[:, :1], axis=2).mean(axis=0)
+    offset = train[:, 1:] - train[:, :1]
+    # The three squares added one by one: numpy's reduction over a length-3 axis costs
+    # more than the arithmetic.
+    distance = np.sqrt(offset[..., 0] ** 2 + offset[..., 1] ** 2 + offset[..., 2] ** 2).mean(axis=0)
     scale = settings.distance_scale or float(np.median(distance))
-    weights = np.exp(-0.5 * (distance / scale) ** 2)
-    return np.r_[settings.target_weight, np.maximum(weights, 1e-6)]
+    weights = np.empty(distance.size + 1)
+    weights[0] = settings.target_weight
+    np.maximum(np.exp(-0.5 * (distance / scale) ** 2), 1e-6, out=weights[1:])
+    return weights
 
 
-def _components_kept(singular: np.ndarray, variance_kept: float, n_rows: int) -> int:
-    share = np.cumsum(singular**2) / max(np.sum(singular**2), np.finfo(float).tiny)
+def _components_kept(variances: np.ndarray, variance_kept: float, n_rows: int) -> int:
+    """How many of the largest of the increasing ``variances`` to keep."""
+    descending = np.clip(variances[::-1], 0.0, None)
+    share = np.cumsum(descending) / max(descending.sum(), np.finfo(float).tiny)
     kept = int(np.searchsorted(share, variance_kept) + 1)
-    return max(1, min(kept, singular.size, n_rows // 3))
+    return max(1, min(kept, descending.size, n_rows // 3))

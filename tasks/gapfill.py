@@ -58,7 +58,8 @@ from tasks.gapfill_methods import fill_linear, fill_pca, fill_rigid3, fill_rigid
 
 # 1.3.0: where the spline and the rigid fit agree, the two are validated and chosen or
 # blended, no longer averaged unvalidated; every candidate's validation error is measured
-# at a few frames spread over each artificial gap.
+# at a few frames spread over each artificial gap; the PCA's shrinkage is undone with a
+# capped gain (min_resolved), not a near-singular solve that magnified rounding 1e6 times.
 ALGORITHM_VERSION = "1.3.0"
 
 GapFiller = Callable[[FillContext, Gap], GapOutcome]

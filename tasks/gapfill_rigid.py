@@ -222,7 +222,7 @@ def best_rotations(covariance: np.ndarray) -> np.ndarray:
 
 
 # Below this many matrices the per-call cost of the elementwise iteration exceeds the SVD's.
-_POLAR_MIN_BATCH = 100
+_POLAR_MIN_BATCH = 200
 
 
 def _svd_rotations(covariance: np.ndarray) -> np.ndarray:

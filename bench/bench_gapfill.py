@@ -577,7 +577,7 @@ def _markdown_block(trial: str, kind: str, cells: list, summary: dict) -> list[s
         row = []
         for k in cells:
             v = summary[k].get(method)
-            row.append("n/a" if v is None else f"{v['mean_mm']:.1f} / {v['p95_mm']:.1f} (cov {v['coverage']:.2f})")
+            row.append("n/a" if v is None else f"{_mm(v['mean_mm'])} / {_mm(v['p95_mm'])} (cov {v['coverage']:.2f})")
         lines.append(f"| {method} | " + " | ".join(row) + " |")
     verdict = []
     for k in cells:
@@ -586,9 +586,17 @@ def _markdown_block(trial: str, kind: str, cells: list, summary: dict) -> list[s
             verdict.append("no peer filled as much")
             continue
         ratio = summary[k]["auto"]["mean_mm"] / best[1]
-        verdict.append(f"{ratio:.2f} x {best[0].removeprefix('peer_')}")
+        # Three places near 1, where two would hide which is ahead.
+        shown = f"{ratio:.3f}" if 0.99 <= ratio < 1.01 else f"{ratio:.2f}"
+        verdict.append(f"{shown} x {best[0].removeprefix('peer_')}")
     lines.append("| **auto / best peer** | " + " | ".join(verdict) + " |")
     return [*lines, ""]
+
+
+def _mm(value: float) -> str:
+    """An error in mm: one decimal, or three significant digits below 1 mm (the
+    generated trial's short gaps are filled to micrometres)."""
+    return f"{value:.3g}" if abs(value) < 1.0 else f"{value:.1f}"
 
 
 def _plot(summary: dict, path: Path) -> None:

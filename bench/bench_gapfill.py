@@ -10,12 +10,14 @@ centre of mass) are not markers and are left out. A speed case (72 markers, 60 s
 120 Hz, 5 % missing) times the combined filler against linear interpolation in the
 same process, on one core.
 
-Run: ``.venv/bin/python bench/bench_gapfill.py --workers 2`` (about nine minutes on two
+Run: ``.venv/bin/python bench/bench_gapfill.py --workers 2`` (two to four minutes on two
 cores). ``--speed-only`` runs just the speed case (the same capture and gaps, best of
 ``--repeats``) and prints seconds and the ratio to linear interpolation; ``--methods
 auto`` runs only the named fillers, for a quick look at their errors (written under
-``out/bench_gapfill_partial``). Needs the benchmark extra (``gapfill``,
-``kineticstoolkit``, ``matplotlib``).
+``out/bench_gapfill_partial``); ``--held-out`` compares ``auto`` with the peers on the
+corpus captures the benchmark does not use (``bench/results_gapfill_heldout.md``), a
+check that the method was not tuned to the benchmark's files. Needs the benchmark
+extra (``gapfill``, ``kineticstoolkit``, ``matplotlib``).
 """
 
 from __future__ import annotations
@@ -50,6 +52,11 @@ from tasks.ingest import read_c3d  # noqa: E402
 DATA = ROOT.parent / "shared" / "data" / "c3d"
 GAP_SECONDS = (0.1, 0.25, 0.5, 1.0, 2.0)
 PATTERN_SOURCES = ("c3d-org/codamotion_gaitwands.c3d", "ezc3d/vicon_upper_limb.c3d")
+BENCHMARK_CAPTURES = (
+    "cmu/cmu_85_02.c3d", "hdm05/HDM_dg_06-03_03_120.c3d", "pycgm/Movement_trial.c3d", "pycgm/Static_trial.c3d"
+)
+# A held-out capture needs this many complete markers for rigid neighbours to exist.
+HELD_OUT_MIN_MARKERS = 6
 # Plug-in Gait segment axes (origin, anterior, lateral, proximal) and similar outputs.
 _MODEL_SEGMENTS = (
     "PEL|[LR]FE|[LR]TI|[LR]FO|[LR]TO|HED|[LR]CL|TRX|[LR]HU|[LR]RA|[LR]HN"
@@ -623,6 +630,83 @@ def _plot(summary: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def held_out_trials() -> tuple[list[Trial], list[str]]:
+    """The corpus captures the benchmark neither holes nor copies gap patterns from,
+    with at least ``HELD_OUT_MIN_MARKERS`` complete markers; and a line for each other
+    one saying why it was left out."""
+    manifest = json.loads((DATA / "MANIFEST.json").read_text())
+    used = {*BENCHMARK_CAPTURES, *PATTERN_SOURCES}
+    trials, left_out = [], []
+    for entry in manifest["files"]:
+        path = entry["path"]
+        if path in used or not path.endswith(".c3d"):
+            continue
+        try:
+            trial = load_trial(path, Path(path).stem)
+        except Exception as error:  # an unreadable file is reported, not fatal
+            left_out.append(f"{path}: not read ({type(error).__name__})")
+            continue
+        n_frames, n_markers, _ = trial.positions.shape
+        if n_markers < HELD_OUT_MIN_MARKERS or not usable_lengths(trial):
+            left_out.append(f"{path}: {n_markers} complete markers, {n_frames / trial.rate:.1f} s")
+            continue
+        trials.append(trial)
+    return trials, left_out
+
+
+def run_held_out(args: argparse.Namespace) -> int:
+    """``auto`` against the peers on the held-out captures: one-marker and three-marker
+    gaps of every usable length, the same kind of cells as the benchmark's."""
+    began = time.perf_counter()
+    trials, left_out = held_out_trials()
+    rng = np.random.default_rng(args.seed)
+    scenarios = []
+    for trial in trials:
+        scenarios += single_gap_scenarios(trial, rng, max(args.gaps // 2, 1))
+        scenarios += multi_gap_scenarios(trial, rng, max(args.gaps // 6, 1))
+    methods = ("auto", *PEERS)
+    with Pool(args.workers, initializer=_init_worker, initargs=({t.name: t for t in trials}, methods)) as pool:
+        results = pool.map(run_scenario, scenarios, chunksize=2)
+    summary = summarise(results)
+    elapsed = time.perf_counter() - began
+    command = "python bench/bench_gapfill.py " + " ".join(sys.argv[1:])
+    lines = [
+        "# Gap filling on held-out captures",
+        "",
+        f"Produced by `{command.strip()}` in {elapsed:.0f} s.",
+        "The corpus captures that the benchmark (`results_gapfill.md`) does not use, holed",
+        f"the same way: {max(args.gaps // 2, 1)} one-marker gaps and {max(args.gaps // 6, 1)} "
+        "three-marker cases per length.",
+        "Mean 3-D error in mm of `auto` and of the best peer that filled as much (`cov`:",
+        "share of the deleted samples filled).",
+        "",
+        "| capture | rate (Hz) | markers | gaps | length (s) | auto | best peer | auto / peer |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    rates = {t.name: (t.rate, t.positions.shape[1]) for t in trials}
+    ahead = compared = 0
+    for key in sorted(summary, key=lambda k: (k[0], k[1], k[2])):
+        cell = summary[key]
+        best = best_peer(cell)
+        auto = cell["auto"]
+        peer = "none filled as much" if best is None else f"{best[0].removeprefix('peer_')} {_mm(best[1])}"
+        ratio = "" if best is None else f"{auto['mean_mm'] / best[1]:.3f}"
+        if best is not None:
+            compared += 1
+            ahead += auto["mean_mm"] < best[1]
+        rate, n_markers = rates[key[0]]
+        lines.append(
+            f"| {key[0]} | {rate:.1f} | {n_markers} | {key[1]} | {key[2]} | "
+            f"{_mm(auto['mean_mm'])} (cov {auto['coverage']:.2f}) | {peer} | {ratio} |"
+        )
+    lines += ["", f"`auto` ahead of the best peer in {ahead} of {compared} cells.", ""]
+    if left_out:
+        lines += ["Left out:", "", *[f"- {line}" for line in left_out], ""]
+    args.held_out_md.write_text("\n".join(lines))
+    print(args.held_out_md.read_text())
+    return 0
+
+
 def rerender(results_json: Path, out_dir: Path, results_md: Path) -> int:
     """Rebuild the markdown and plot of an earlier run from its results.json."""
     saved = json.loads(results_json.read_text())
@@ -656,6 +740,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per method (best kept)")
     parser.add_argument(
+        "--held-out", action="store_true",
+        help="auto against the peers on the corpus captures the benchmark does not use",
+    )
+    parser.add_argument(
+        "--held-out-md", type=Path, default=ROOT / "bench" / "results_gapfill_heldout.md",
+        help="where --held-out writes its table",
+    )
+    parser.add_argument(
         "--methods", nargs="+", choices=sorted(FILLERS),
         help="run only these fillers (a quick look; the table then lacks the others)",
     )
@@ -667,6 +759,8 @@ def main(argv: list[str] | None = None) -> int:
         args.results_md = args.out / "results.md" if partial else ROOT / "bench" / "results_gapfill.md"
     if args.from_json is not None:
         return rerender(args.from_json, args.out, args.results_md)
+    if args.held_out:
+        return run_held_out(args)
     began = time.perf_counter()
     rng = np.random.default_rng(args.seed)
     generated = generated_trials()

@@ -24,9 +24,10 @@ Methods
         Flicker (gaps up to ``auto_short_gap_s``) is bridged by a cubic through two
         samples either side, in bulk. For a longer gap the interpolating spline and the
         rigid fit are computed; where the gap is up to ``auto_agreement_max_gap_s``
-        and the two agree within ``auto_agreement_m`` only they are weighed. Otherwise every
-        applicable method (from ``auto_long_gap_s`` on also the dummy marker and both
-        PCAs) is. Each is run on artificial gaps of the same length cut from the
+        and the two agree within ``auto_agreement_m`` only they (and up to
+        ``auto_linear_max_gap_s`` the straight line) are weighed. Otherwise every
+        applicable method (also the line for short gaps, and from ``auto_long_gap_s`` on
+        the dummy marker and both PCAs) is. Each is run on artificial gaps of the same length cut from the
         marker's own measured frames next to the real gap, and its error measured at
         ``auto_validation_rows`` frames spread over each. A candidate's expected error
         is that validated error, or more where its fill of the real gap breaks the
@@ -57,9 +58,10 @@ from tasks.gapfill_gaps import Gap, find_gaps, missing_mask
 from tasks.gapfill_methods import fill_linear, fill_pca, fill_rigid3, fill_rigid_ls, fill_spline
 
 # 1.3.0: where the spline and the rigid fit agree, the two are validated and chosen or
-# blended, no longer averaged unvalidated; every candidate's validation error is measured
-# at a few frames spread over each artificial gap; the PCA's shrinkage is undone with a
-# capped gain (min_resolved), not a near-singular solve that magnified rounding 1e6 times.
+# blended, no longer averaged unvalidated; the straight line is a candidate for gaps up
+# to 0.25 s (noisy markers); every candidate's validation error is measured at a few
+# frames spread over each artificial gap; the PCA's shrinkage is undone with a capped
+# gain (min_resolved), not a near-singular solve that magnified rounding 1e6 times.
 ALGORITHM_VERSION = "1.3.0"
 
 GapFiller = Callable[[FillContext, Gap], GapOutcome]

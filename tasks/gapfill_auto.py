@@ -5,13 +5,14 @@ samples either side; those fills then count as measured when the longer gaps cho
 their neighbours. For every longer interior gap the rigid fit is computed, all gaps in
 one batch, and so are the interpolating splines and the rigid fits of the artificial
 gaps below. The candidates are the interpolating spline (up to
-``auto_spline_max_gap_s``), the rigid fit, and from ``auto_long_gap_s`` on
+``auto_spline_max_gap_s``), the rigid fit, the straight line (up to
+``auto_linear_max_gap_s``: noisy markers can favour it), and from ``auto_long_gap_s`` on
 ``auto_long_candidates`` (the dummy marker, the PCA in the rigid neighbours' frame, the
 plain PCA); but for a gap up to ``auto_agreement_max_gap_s`` where the spline and the
-rigid fit agree within ``auto_agreement_m``, only those two. Each candidate fills
-artificial gaps of the same length cut from the same marker's measured frames just
-before and just after the real gap, with the same neighbours withheld that are missing
-during it. Those have a known answer, measured at ``auto_validation_rows`` frames spread
+rigid fit agree within ``auto_agreement_m``, only those two and the line. Each
+candidate fills artificial gaps of the same length cut from the same marker's measured
+frames just before and just after the real gap, with the same neighbours withheld that
+are missing during it. Those have a known answer, measured at ``auto_validation_rows`` frames spread
 over each, so each candidate gets an expected error for this marker, this gap length
 and this stretch of motion. Where an artificial gap would leave the PCA candidates less
 than half the marker's frames the real fill learns from (a short trial beside a long
@@ -48,6 +49,8 @@ from tasks.gapfill_gaps import Gap
 from tasks.gapfill_interp import (
     has_cubic_support,
     interpolating_spline_fills,
+    linear_fill,
+    linear_fills,
     short_gap_cubic,
     spline_fill,
 )
@@ -79,8 +82,9 @@ _VALIDATION_MARGIN = 4
 def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
     """The methods the combined filler weighs for a gap of this length, by name.
 
-    Short gaps get only the two cheap candidates that are good at that length (the
-    spline and the rigid fit); longer gaps get every method: the three-marker dummy
+    Short gaps get only the cheap candidates that are good at that length (the
+    spline, the rigid fit and, up to ``auto_linear_max_gap_s``, the straight line,
+    which noisy markers can favour); longer gaps get every method: the three-marker dummy
     marker as well as the least-squares fits, because over a long gap one neighbour on
     the next segment can pull a six-marker fit where the three most mutually rigid
     neighbours stay true.
@@ -110,10 +114,15 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
         )
         return _spline_outcome(g, values)
 
+    def straight(c: FillContext, g: Gap) -> GapOutcome:
+        return _linear_outcome(g, linear_fill(c.positions[:, g.marker], g))
+
     chosen: dict[str, Candidate] = {}
     if gap.length <= ctx.seconds_to_frames(p["auto_spline_max_gap_s"]):
         chosen["spline"] = cubic_spline
     chosen["rigid_ls"] = fill_rigid_ls
+    if gap.length <= ctx.seconds_to_frames(p["auto_linear_max_gap_s"]):
+        chosen["linear"] = straight
     if gap.length >= ctx.seconds_to_frames(p["auto_long_gap_s"]):
         extra = {
             "rigid3": fill_rigid3, "rigid_ls4": rigid_ls_few, "rigid_pca": rigid_pca, "pca": local_pca
@@ -197,8 +206,8 @@ def fill_auto(ctx: FillContext, gap: Gap) -> GapOutcome:
 def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -> list[GapOutcome]:
     """Fill interior gaps, given each one's rigid fit ``rigid[i]``.
 
-    Where the spline and the rigid fit agree (``_agrees``), only they are validated:
-    the others cannot do much better there.
+    Where the spline and the rigid fit agree (``_agrees``), only they (and the line,
+    where it applies) are validated: the costly others cannot do much better there.
     The interpolating splines of every gap and artificial gap are computed in one
     batch, and so are the rigid fits (``rigid_ls``, ``rigid3``) of the artificial
     gaps (``_artificial_rigid_fills``), as the real gaps' rigid fits are.
@@ -211,9 +220,12 @@ def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -
     with_spline = [r for r in reals if "spline" in r.fillers]
     for real, outcome in zip(with_spline, _spline_fills(ctx, [r.gap for r in with_spline]), strict=True):
         real.done["spline"] = _finite(outcome)
+    with_line = [r for r in reals if "linear" in r.fillers]
+    for real, values in zip(with_line, linear_fills(ctx.positions, [r.gap for r in with_line]), strict=True):
+        real.done["linear"] = _linear_outcome(real.gap, values)
     for real in reals:
         if _agrees(ctx, real):
-            real.fillers = {n: real.fillers[n] for n in _AGREED_PAIR}
+            real.fillers = {n: f for n, f in real.fillers.items() if n in _AGREED}
             real.agreed = True
     runs = _MeasuredRuns(ctx.measured)
     plans = {i: _validation_plan(ctx, gap, runs) for i, gap in enumerate(gaps)}
@@ -231,6 +243,9 @@ def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -
     wanted = [(i, trial) for i, trial in trials if "spline" in reals[i].fillers]
     for (i, trial), outcome in zip(wanted, _spline_fills(ctx, [t for _, t in wanted]), strict=True):
         artificial[i]["spline", trial.start] = outcome
+    wanted = [(i, trial) for i, trial in trials if "linear" in reals[i].fillers]
+    for (i, trial), values in zip(wanted, linear_fills(ctx.positions, [t for _, t in wanted]), strict=True):
+        artificial[i]["linear", trial.start] = _linear_outcome(trial, values)
     # The agreed gaps' errors and floors in one batch each (where artificial gaps fit).
     agreed = [i for i, real in enumerate(reals) if real.agreed and plans[i][1]]
     pair_expected = dict(
@@ -244,13 +259,13 @@ def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -
         else:
             outcome = _decide(ctx, real.gap, real, _validated_errors(ctx, real, plans[i], artificial[i]))
         if real.agreed:
-            outcome.details["agreement"] = "spline and rigid_ls agree: only they weighed"
+            outcome.details["agreement"] = f"spline and rigid_ls agree: only {', '.join(real.fillers)} weighed"
         outcomes.append(outcome)
     return outcomes
 
 
-# Where the spline and the rigid fit agree, the candidates validated.
-_AGREED_PAIR = ("spline", "rigid_ls")
+# Where the spline and the rigid fit agree, the candidates validated (those that apply).
+_AGREED = ("spline", "rigid_ls", "linear")
 
 
 def _agrees(ctx: FillContext, real: _RealFills) -> bool:
@@ -264,7 +279,7 @@ def _agrees(ctx: FillContext, real: _RealFills) -> bool:
     p = ctx.parameters
     if real.gap.length > ctx.seconds_to_frames(p["auto_agreement_max_gap_s"]):
         return False
-    spline, rigid = (real.done.get(n) for n in _AGREED_PAIR)
+    spline, rigid = real.done.get("spline"), real.done.get("rigid_ls")
     if spline is None or rigid is None:
         return False
     return float(np.linalg.norm(spline.values - rigid.values, axis=1).max()) <= p["auto_agreement_m"]
@@ -279,33 +294,37 @@ def _pair_errors(
     (metres) of each of the two over its artificial gaps, scaled to the real gap's
     length, where every artificial gap got a fill."""
     most = ctx.parameters["auto_validation_rows"]
+    width = len(_AGREED)
     values, truths, groups = [], [], []
     missed: set[int] = set()
     for g, (real, (length, starts), preset) in enumerate(gaps):
         rows = validation_rows(length, most)
         for start in starts:
             truth = ctx.positions[start + rows, real.gap.marker]
-            for c, name in enumerate(_AGREED_PAIR):
+            for c, name in enumerate(_AGREED):
+                if name not in real.fillers:
+                    continue
                 attempt = preset[name, start]
                 if attempt.values is None:
-                    missed.add(2 * g + c)
+                    missed.add(width * g + c)
                     continue
                 values.append(attempt.values if "rows" in attempt.details else attempt.values[rows])
                 truths.append(truth)
-                groups.append(np.full(rows.size, 2 * g + c))
+                groups.append(np.full(rows.size, width * g + c))
     if not values:
         return [{} for _ in gaps]
     group = np.concatenate(groups)
     errors = np.linalg.norm(np.concatenate(values) - np.concatenate(truths), axis=1)
-    sums = np.bincount(group, errors, minlength=2 * len(gaps))
-    counts = np.bincount(group, minlength=2 * len(gaps))
+    sums = np.bincount(group, errors, minlength=width * len(gaps))
+    counts = np.bincount(group, minlength=width * len(gaps))
     expected = []
     for g, (real, (length, _), _) in enumerate(gaps):
         scale = real.gap.length / length
+        cells = {name: width * g + c for c, name in enumerate(_AGREED) if name in real.fillers}
         expected.append({
-            name: float(scale * sums[2 * g + c] / counts[2 * g + c])
-            for c, name in enumerate(_AGREED_PAIR)
-            if 2 * g + c not in missed and counts[2 * g + c]
+            name: float(scale * sums[k] / counts[k])
+            for name, k in cells.items()
+            if k not in missed and counts[k]
         })
     return expected
 
@@ -313,8 +332,8 @@ def _pair_errors(
 def _pair_floors(ctx: FillContext, reals: list[_RealFills]) -> list[dict[str, float]]:
     """``rigid_error_floor`` of the agreed pair's real fills, for many gaps at once."""
     wanted = [
-        (g, name, real.done[name]) for g, real in enumerate(reals) for name in _AGREED_PAIR
-        if real.done.get(name) is not None
+        (g, name, real.done[name]) for g, real in enumerate(reals) for name in _AGREED
+        if name in real.fillers and real.done.get(name) is not None
     ]
     floors: list[dict[str, float]] = [{} for _ in reals]
     if wanted:
@@ -334,6 +353,10 @@ def _spline_fills(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
         ctx.positions, ctx.measured, gaps, rate=ctx.rate, context_s=ctx.parameters["spline_context_s"]
     )
     return [_spline_outcome(g, v) for g, v in zip(gaps, values, strict=True)]
+
+
+def _linear_outcome(gap: Gap, values: np.ndarray) -> GapOutcome:
+    return GapOutcome(gap, values, ORIGIN_LINEAR, "linear")
 
 
 def _spline_outcome(gap: Gap, values: np.ndarray | None) -> GapOutcome:
@@ -440,7 +463,7 @@ def _refusal(
 
 
 def _by_rule(ctx: FillContext, gap: Gap, real: _RealFills) -> GapOutcome:
-    order = ("rigid_ls", "rigid3", "rigid_pca", "pca", "rigid_ls4", "spline")
+    order = ("rigid_ls", "rigid3", "rigid_pca", "pca", "rigid_ls4", "spline", "linear")
     name = next((n for n in order if n in real.fillers and real.get(n) is not None), None)
     if name is None:
         return unfilled(gap, "auto", "no method applies to this gap")

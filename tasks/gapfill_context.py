@@ -53,6 +53,9 @@ DEFAULT_PARAMETERS: dict[str, Any] = {
     # rigid3, rigid_ls4 (rigid_ls over four neighbours), rigid_pca, pca.
     "auto_long_candidates": ("rigid3", "rigid_pca", "pca"),
     "auto_spline_max_gap_s": 0.5,
+    # Linear interpolation is a candidate up to this length: on noisy markers it can
+    # beat a spline that follows the noise of the samples around the gap.
+    "auto_linear_max_gap_s": 0.25,
     "auto_agreement_m": 0.002,
     "auto_agreement_max_gap_s": 0.5,
     "auto_validation_windows": 2,

@@ -131,6 +131,23 @@ def spline_fill(
     return estimate + correction
 
 
+def linear_fills(positions: np.ndarray, gaps: list[Gap]) -> list[np.ndarray]:
+    """``linear_fill`` of many interior gaps at once: gap ``g`` of column ``g.marker``
+    of ``positions`` ``(n_frames, n_points, 3)`` metres. Returns one ``(g.length, 3)``
+    array per gap, metres."""
+    if not gaps:
+        return []
+    lengths = np.array([g.length for g in gaps])
+    markers = np.array([g.marker for g in gaps])
+    before = positions[np.array([g.start - 1 for g in gaps]), markers]
+    after = positions[np.array([g.stop for g in gaps]), markers]
+    owner = np.repeat(np.arange(len(gaps)), lengths)
+    step = np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths) + 1
+    fraction = (step / (lengths + 1)[owner])[:, None]
+    values = before[owner] + fraction * (after - before)[owner]
+    return np.split(values, np.cumsum(lengths)[:-1])
+
+
 def interpolating_spline_fills(
     trajectories: np.ndarray,
     measured: np.ndarray,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from schemas.conventions import ORIGIN_MISSING
+from schemas.conventions import ORIGIN_LINEAR, ORIGIN_MISSING
 from tasks.gapfill import fill_gaps_with_report
 from tasks.gapfill_auto import (
     _artificial_gap,
@@ -22,7 +22,7 @@ from tasks.gapfill_auto import (
 )
 from tasks.gapfill_context import FillContext, merged_parameters
 from tasks.gapfill_gaps import Gap, find_gaps
-from tasks.gapfill_interp import interpolating_spline_fills, spline_fill
+from tasks.gapfill_interp import interpolating_spline_fills, linear_fill, linear_fills, spline_fill
 from tasks.gapfill_methods import (
     fill_rigid3,
     fill_rigid_ls,
@@ -368,8 +368,8 @@ def test_agreed_gap_takes_the_validated_better_of_spline_and_rigid_fit(kind: str
     filled, origin, report = fill_gaps_with_report(holed, rate=RATE_HZ, method="auto")
     assert_contract(holed, filled, origin)
     entry = report["gaps"][0]
-    assert entry["agreement"] == "spline and rigid_ls agree: only they weighed"
-    assert set(entry["expected_error_m"]) == {"spline", "rigid_ls"}
+    assert entry["agreement"] == "spline and rigid_ls agree: only spline, rigid_ls, linear weighed"
+    assert set(entry["expected_error_m"]) == {"spline", "rigid_ls", "linear"}
     ctx = context(holed)
     gap = find_gaps(~ctx.measured)[0]
     spline = spline_fill(holed[:, 1], ctx.measured[:, 1], gap, rate=RATE_HZ, context_s=0.25, smoothing=0)
@@ -410,3 +410,32 @@ def test_validation_plan_takes_the_nearest_measured_stretches_either_side() -> N
     short = Gap(0, 40, 50, 100)
     runs = _MeasuredRuns(~np.isnan(holed).any(axis=2))
     assert _validation_plan(context(holed), short, runs) == (5, [30])
+
+
+def test_linear_fills_in_one_batch_equal_one_gap_at_a_time() -> None:
+    rng = np.random.default_rng(13)
+    positions = two_segment_body(rng, 300)
+    gaps = [Gap(0, 10, 20, 300), Gap(4, 100, 101, 300), Gap(9, 250, 290, 300)]
+    for gap, values in zip(gaps, linear_fills(positions, gaps), strict=True):
+        np.testing.assert_array_equal(values, linear_fill(positions[:, gap.marker], gap))
+
+
+def test_a_noisy_still_marker_takes_the_straight_line() -> None:
+    # A subject standing still, every marker with 1 mm of noise: a spline through the
+    # samples around a 0.1 s gap follows their noise, the straight line does not.
+    rng = np.random.default_rng(2)
+    positions, *_ = rigid_cluster(rng, 500, 6)
+    truth = positions[:1] + 0.02 * (positions - positions[:1])
+    holed = truth + rng.normal(0.0, 1e-3, truth.shape)
+    holed[200:210, 1] = np.nan
+    filled, origin, report = fill_gaps_with_report(holed, rate=RATE_HZ, method="auto")
+    assert_contract(holed, filled, origin)
+    entry = report["gaps"][0]
+    assert entry["method"] == "linear" and (origin[200:210, 1] == ORIGIN_LINEAR).all()
+    gap = find_gaps(np.isnan(holed).any(axis=2))[0]
+    spline = spline_fill(holed[:, 1], ~np.isnan(holed[:, 1, 0]), gap, rate=RATE_HZ, context_s=0.25, smoothing=0)
+
+    def error(values: np.ndarray) -> float:
+        return float(np.linalg.norm(values - truth[200:210, 1], axis=1).mean())
+
+    assert error(filled[200:210, 1]) < 0.5 * error(spline)

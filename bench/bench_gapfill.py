@@ -61,7 +61,9 @@ HELD_OUT_MIN_MARKERS = 6
 _MODEL_SEGMENTS = (
     "PEL|[LR]FE|[LR]TI|[LR]FO|[LR]TO|HED|[LR]CL|TRX|[LR]HU|[LR]RA|[LR]HN"
 )
-_MODEL_OUTPUT = re.compile(rf"^(\*\d+|CentreOfMass.*|({_MODEL_SEGMENTS})[OALP])$")
+# Model outputs of other labs' models: segment axes and origins, joint centres.
+_MODEL_POINTS = r"(AXIS[XYZ]|ORIGIN)\w*|\w*JC\d*|\w*MidCen"
+_MODEL_OUTPUT = re.compile(rf"^(\*\d+|CentreOfMass.*|({_MODEL_SEGMENTS})[OALP]|{_MODEL_POINTS})$")
 
 OURS = ("linear", "spline", "rigid3", "rigid_ls", "pca", "auto")
 PEERS = (

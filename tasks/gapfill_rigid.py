@@ -57,8 +57,9 @@ def pairwise_rigidity(
     n_points = sample.shape[1]
     distance_std = np.full((n_points, n_points), np.inf)
     distance_mean = np.full((n_points, n_points), np.nan)
-    for point in range(n_points):
-        offsets = sample - sample[:, point : point + 1]
+    # Each pair once, from its lower-numbered point: the statistics are symmetric.
+    for point in range(n_points - 1):
+        offsets = sample[:, point + 1 :] - sample[:, point : point + 1]
         distances = np.sqrt(np.einsum("fpd,fpd->fp", offsets, offsets))
         seen = ~np.isnan(distances)
         shared = seen.sum(axis=0)
@@ -69,8 +70,14 @@ def pairwise_rigidity(
         zeroed = np.where(seen, distances, 0.0)
         mean = zeroed.sum(axis=0)[enough] / shared[enough]
         spread = np.where(seen[:, enough], distances[:, enough] - mean, 0.0)
-        distance_mean[point, enough] = mean
-        distance_std[point, enough] = np.sqrt((spread**2).sum(axis=0) / shared[enough])
+        others = point + 1 + np.flatnonzero(enough)
+        distance_mean[point, others] = distance_mean[others, point] = mean
+        distance_std[point, others] = distance_std[others, point] = np.sqrt(
+            (spread**2).sum(axis=0) / shared[enough]
+        )
+    # A point is at distance 0 from itself wherever it is seen often enough.
+    self_seen = (~np.isnan(sample).any(axis=2)).sum(axis=0) >= min_shared_frames
+    distance_mean[np.flatnonzero(self_seen), np.flatnonzero(self_seen)] = 0.0
     np.fill_diagonal(distance_std, np.inf)
     return Rigidity(distance_std, distance_mean)
 

@@ -17,6 +17,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
+	mkdir -p $(CURDIR)/out/prefect-home
 	PREFECT_HOME=$(CURDIR)/out/prefect-home $(BIN)/mocap-archive demo --out $(DEMO_DIR)
 
 lint: $(STAMP)

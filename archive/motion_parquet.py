@@ -9,10 +9,11 @@ delta-coded, then zstd level 6; names are dictionary-encoded. The four tables of
 captures of few markers solving many joints (the CMU set's 41) stay above it, also with
 the derived values as delta-coded DECIMALs (``bench/results_exports.md``). Every file
 carries the file-level key-value metadata every Parquet reader sees: ``provenance``
-(JSON), ``schema_version``, the units, rate, first frame and resolution. Each file is written to a temporary name in
-its directory and renamed into place, so a reader never sees half a file. The reader
-returns the carriers the writer was given (values as stored: float32 widened to
-float64) and reads every version in ``READABLE_SCHEMA_VERSIONS``.
+(JSON), ``schema_version``, the units, rate, first frame and resolution. Each file is
+written to a temporary name in its directory and renamed into place, so a reader never
+sees half a file. The reader returns the carriers the writer was given (values as
+stored: float32 widened to float64) and reads every version in
+``READABLE_SCHEMA_VERSIONS``.
 """
 
 from __future__ import annotations

@@ -52,8 +52,11 @@ from tasks.ingest import read_c3d  # noqa: E402
 DATA = ROOT.parent / "shared" / "data" / "c3d"
 GAP_SECONDS = (0.1, 0.25, 0.5, 1.0, 2.0)
 PATTERN_SOURCES = ("c3d-org/codamotion_gaitwands.c3d", "ezc3d/vicon_upper_limb.c3d")
+# The real captures holed by the benchmark: (file, name, static trial or None).
 BENCHMARK_CAPTURES = (
-    "cmu/cmu_85_02.c3d", "hdm05/HDM_dg_06-03_03_120.c3d", "pycgm/Movement_trial.c3d", "pycgm/Static_trial.c3d"
+    ("cmu/cmu_85_02.c3d", "cmu_85_02", None),
+    ("hdm05/HDM_dg_06-03_03_120.c3d", "hdm05", None),
+    ("pycgm/Movement_trial.c3d", "pycgm", "pycgm/Static_trial.c3d"),
 )
 # A held-out capture needs this many complete markers for rigid neighbours to exist.
 HELD_OUT_MIN_MARKERS = 6
@@ -632,12 +635,17 @@ def _plot(summary: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def _command(argv: list[str]) -> str:
+    """The command line a results file says it came from."""
+    return " ".join(["python bench/bench_gapfill.py", *argv])
+
+
 def held_out_trials() -> tuple[list[Trial], list[str]]:
     """The corpus captures the benchmark neither holes nor copies gap patterns from,
     with at least ``HELD_OUT_MIN_MARKERS`` complete markers; and a line for each other
     one saying why it was left out."""
     manifest = json.loads((DATA / "MANIFEST.json").read_text())
-    used = {*BENCHMARK_CAPTURES, *PATTERN_SOURCES}
+    used = {*PATTERN_SOURCES, *(p for path, _, static in BENCHMARK_CAPTURES for p in (path, static) if p)}
     trials, left_out = [], []
     for entry in manifest["files"]:
         path = entry["path"]
@@ -662,22 +670,23 @@ def run_held_out(args: argparse.Namespace) -> int:
     began = time.perf_counter()
     trials, left_out = held_out_trials()
     rng = np.random.default_rng(args.seed)
+    n_single, n_multi = max(args.gaps // 2, 1), max(args.gaps // 6, 1)
     scenarios = []
     for trial in trials:
-        scenarios += single_gap_scenarios(trial, rng, max(args.gaps // 2, 1))
-        scenarios += multi_gap_scenarios(trial, rng, max(args.gaps // 6, 1))
+        scenarios += single_gap_scenarios(trial, rng, n_single)
+        scenarios += multi_gap_scenarios(trial, rng, n_multi)
     methods = ("auto", *PEERS)
     with Pool(args.workers, initializer=_init_worker, initargs=({t.name: t for t in trials}, methods)) as pool:
         results = pool.map(run_scenario, scenarios, chunksize=2)
     summary = summarise(results)
     elapsed = time.perf_counter() - began
-    command = "python bench/bench_gapfill.py " + " ".join(sys.argv[1:])
+    command = _command(args.argv)
     lines = [
         "# Gap filling on held-out captures",
         "",
-        f"Produced by `{command.strip()}` in {elapsed:.0f} s.",
+        f"Produced by `{command}` in {elapsed:.0f} s.",
         "The corpus captures that the benchmark (`results_gapfill.md`) does not use, holed",
-        f"the same way: {max(args.gaps // 2, 1)} one-marker gaps and {max(args.gaps // 6, 1)} "
+        f"the same way: {n_single} one-marker gaps and {n_multi} "
         "three-marker cases per length.",
         "Mean 3-D error in mm of `auto` and of the best peer that filled as much (`cov`:",
         "share of the deleted samples filled).",
@@ -754,6 +763,7 @@ def main(argv: list[str] | None = None) -> int:
         help="run only these fillers (a quick look; the table then lacks the others)",
     )
     args = parser.parse_args(argv)
+    args.argv = sys.argv[1:] if argv is None else argv
     partial = args.methods is not None
     if args.out is None:
         args.out = ROOT / "out" / ("bench_gapfill_partial" if partial else "bench_gapfill")
@@ -767,9 +777,7 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(args.seed)
     generated = generated_trials()
     trials = [
-        load_trial("cmu/cmu_85_02.c3d", "cmu_85_02"),
-        load_trial("hdm05/HDM_dg_06-03_03_120.c3d", "hdm05"),
-        load_trial("pycgm/Movement_trial.c3d", "pycgm", reference="pycgm/Static_trial.c3d"),
+        *(load_trial(path, name, reference=static) for path, name, static in BENCHMARK_CAPTURES),
         *generated,
     ]
     patterns = real_gap_patterns()
@@ -791,8 +799,8 @@ def main(argv: list[str] | None = None) -> int:
     speed = speed_case(generated[0] if generated else trials[0], patterns, rng, args.repeats)
     summary = summarise(results)
     elapsed = time.perf_counter() - began
-    command = "python bench/bench_gapfill.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    write_outputs(summary, speed, args.out, args.results_md, elapsed, command.strip())
+    command = _command(args.argv)
+    write_outputs(summary, speed, args.out, args.results_md, elapsed, command)
     failures = [r["failures"] for r in results if "failures" in r]
     print(args.results_md.read_text())
     print(f"{len(scenarios)} scenarios, {len(failures)} with a failing filler, {elapsed:.0f} s")

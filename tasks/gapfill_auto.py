@@ -12,9 +12,9 @@ plain PCA); but for a gap up to ``auto_agreement_max_gap_s`` where the spline an
 rigid fit agree within ``auto_agreement_m``, only those two and the line. Each
 candidate fills artificial gaps of the same length cut from the same marker's measured
 frames just before and just after the real gap, with the same neighbours withheld that
-are missing during it. Those have a known answer, measured at ``auto_validation_rows`` frames spread
-over each, so each candidate gets an expected error for this marker, this gap length
-and this stretch of motion. Where an artificial gap would leave the PCA candidates less
+are missing during it. Those have a known answer, measured at ``auto_validation_rows``
+frames spread over each, so each candidate gets an expected error for this marker, this
+gap length and this stretch of motion. Where an artificial gap would leave the PCA candidates less
 than half the marker's frames the real fill learns from (a short trial beside a long
 gap, a marker with many gaps), each PCA candidate is validated with its own fill of the
 real gap standing in as measured, so that it keeps the postures next to the real gap to
@@ -45,7 +45,7 @@ from schemas.conventions import (
     ORIGIN_SPLINE,
 )
 from tasks.gapfill_context import FillContext, GapOutcome
-from tasks.gapfill_gaps import Gap
+from tasks.gapfill_gaps import Gap, ramps
 from tasks.gapfill_interp import (
     has_cubic_support,
     interpolating_spline_fills,
@@ -84,8 +84,8 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
 
     Short gaps get only the cheap candidates that are good at that length (the
     spline, the rigid fit and, up to ``auto_linear_max_gap_s``, the straight line,
-    which noisy markers can favour); longer gaps get every method: the three-marker dummy
-    marker as well as the least-squares fits, because over a long gap one neighbour on
+    which noisy markers can favour); longer gaps get every method: the three-marker
+    dummy marker as well as the least-squares fits, because over a long gap one neighbour on
     the next segment can pull a six-marker fit where the three most mutually rigid
     neighbours stay true.
     """
@@ -217,12 +217,10 @@ def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -
         real = _RealFills(ctx, gap, candidates(ctx, gap))
         real.done["rigid_ls"] = _finite(outcome)
         reals.append(real)
-    with_spline = [r for r in reals if "spline" in r.fillers]
-    for real, outcome in zip(with_spline, _spline_fills(ctx, [r.gap for r in with_spline]), strict=True):
-        real.done["spline"] = _finite(outcome)
-    with_line = [r for r in reals if "linear" in r.fillers]
-    for real, values in zip(with_line, linear_fills(ctx.positions, [r.gap for r in with_line]), strict=True):
-        real.done["linear"] = _linear_outcome(real.gap, values)
+    for name, batch in _BATCHED.items():
+        owners = [r for r in reals if name in r.fillers]
+        for real, outcome in zip(owners, batch(ctx, [r.gap for r in owners]), strict=True):
+            real.done[name] = _finite(outcome)
     for real in reals:
         if _agrees(ctx, real):
             real.fillers = {n: f for n, f in real.fillers.items() if n in _AGREED}
@@ -236,30 +234,29 @@ def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -
     ]
     # by gap, candidate and artificial gap start
     artificial: dict[int, dict[tuple[str, int], GapOutcome]] = {i: {} for i in plans}
-    for name in ("rigid_ls", "rigid3"):
+    for name in ("rigid_ls", "rigid3", *_BATCHED):
         wanted = [(i, trial) for i, trial in trials if name in reals[i].fillers]
-        for (i, trial), outcome in zip(wanted, _artificial_rigid_fills(ctx, gaps, wanted, name), strict=True):
+        if name in _BATCHED:
+            fills = _BATCHED[name](ctx, [trial for _, trial in wanted])
+        else:
+            fills = _artificial_rigid_fills(ctx, gaps, wanted, name, runs)
+        for (i, trial), outcome in zip(wanted, fills, strict=True):
             artificial[i][name, trial.start] = outcome
-    wanted = [(i, trial) for i, trial in trials if "spline" in reals[i].fillers]
-    for (i, trial), outcome in zip(wanted, _spline_fills(ctx, [t for _, t in wanted]), strict=True):
-        artificial[i]["spline", trial.start] = outcome
-    wanted = [(i, trial) for i, trial in trials if "linear" in reals[i].fillers]
-    for (i, trial), values in zip(wanted, linear_fills(ctx.positions, [t for _, t in wanted]), strict=True):
-        artificial[i]["linear", trial.start] = _linear_outcome(trial, values)
     # The agreed gaps' errors and floors in one batch each (where artificial gaps fit).
     agreed = [i for i, real in enumerate(reals) if real.agreed and plans[i][1]]
-    pair_expected = dict(
-        zip(agreed, _pair_errors(ctx, [(reals[i], plans[i], artificial[i]) for i in agreed]), strict=True)
+    agreed_expected = dict(
+        zip(agreed, _agreed_errors(ctx, [(reals[i], plans[i], artificial[i]) for i in agreed]), strict=True)
     )
-    pair_floors = dict(zip(agreed, _pair_floors(ctx, [reals[i] for i in agreed]), strict=True))
+    agreed_floors = dict(zip(agreed, _agreed_floors(ctx, [reals[i] for i in agreed]), strict=True))
     outcomes = []
     for i, real in enumerate(reals):
-        if i in pair_expected:
-            outcome = _decide(ctx, real.gap, real, pair_expected[i], pair_floors[i])
+        if i in agreed_expected:
+            outcome = _decide(ctx, real.gap, real, agreed_expected[i], agreed_floors[i])
         else:
             outcome = _decide(ctx, real.gap, real, _validated_errors(ctx, real, plans[i], artificial[i]))
         if real.agreed:
-            outcome.details["agreement"] = f"spline and rigid_ls agree: only {', '.join(real.fillers)} weighed"
+            weighed = ", ".join(real.fillers)
+            outcome.details["agreement"] = f"spline and rigid_ls agree: only {weighed} weighed"
         outcomes.append(outcome)
     return outcomes
 
@@ -273,8 +270,9 @@ def _agrees(ctx: FillContext, real: _RealFills) -> bool:
     spline and the rigid fit agree within ``auto_agreement_m`` everywhere.
 
     Two methods built on independent evidence (the marker's own path, its neighbours)
-    that agree that closely leave the others little room to do better, so only the
-    two are weighed; which of them is nearer the truth still differs from gap to gap.
+    that agree that closely leave the costly others little room to do better, so only
+    the two (and the line) are weighed; which is nearest the truth still differs from
+    gap to gap.
     """
     p = ctx.parameters
     if real.gap.length > ctx.seconds_to_frames(p["auto_agreement_max_gap_s"]):
@@ -285,13 +283,13 @@ def _agrees(ctx: FillContext, real: _RealFills) -> bool:
     return float(np.linalg.norm(spline.values - rigid.values, axis=1).max()) <= p["auto_agreement_m"]
 
 
-def _pair_errors(
+def _agreed_errors(
     ctx: FillContext,
     gaps: list[tuple[_RealFills, tuple[int, list[int]], dict[tuple[str, int], GapOutcome]]],
 ) -> list[dict[str, float]]:
-    """``_validated_errors`` of the agreed pair for many gaps at once: for each
+    """``_validated_errors`` of the agreed candidates for many gaps at once: for each
     ``(real fills, validation plan, preset artificial fills)`` the mean 3-D error
-    (metres) of each of the two over its artificial gaps, scaled to the real gap's
+    (metres) of each candidate over its artificial gaps, scaled to the real gap's
     length, where every artificial gap got a fill."""
     most = ctx.parameters["auto_validation_rows"]
     width = len(_AGREED)
@@ -308,7 +306,7 @@ def _pair_errors(
                 if attempt.values is None:
                     missed.add(width * g + c)
                     continue
-                values.append(attempt.values if "rows" in attempt.details else attempt.values[rows])
+                values.append(_at_rows(attempt, rows))
                 truths.append(truth)
                 groups.append(np.full(rows.size, width * g + c))
     if not values:
@@ -329,8 +327,8 @@ def _pair_errors(
     return expected
 
 
-def _pair_floors(ctx: FillContext, reals: list[_RealFills]) -> list[dict[str, float]]:
-    """``rigid_error_floor`` of the agreed pair's real fills, for many gaps at once."""
+def _agreed_floors(ctx: FillContext, reals: list[_RealFills]) -> list[dict[str, float]]:
+    """``rigid_error_floor`` of the agreed candidates' real fills, for many gaps at once."""
     wanted = [
         (g, name, real.done[name]) for g, real in enumerate(reals) for name in _AGREED
         if name in real.fillers and real.done.get(name) is not None
@@ -353,6 +351,19 @@ def _spline_fills(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
         ctx.positions, ctx.measured, gaps, rate=ctx.rate, context_s=ctx.parameters["spline_context_s"]
     )
     return [_spline_outcome(g, v) for g, v in zip(gaps, values, strict=True)]
+
+
+def _linear_fills(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
+    """The straight line's fills of many gaps, real or artificial, in one batch."""
+    values = linear_fills(ctx.positions, gaps)
+    return [_linear_outcome(g, v) for g, v in zip(gaps, values, strict=True)]
+
+
+# The candidates filled in one batch for every gap, real and artificial, that has them.
+_BATCHED: dict[str, Callable[[FillContext, list[Gap]], list[GapOutcome]]] = {
+    "spline": _spline_fills,
+    "linear": _linear_fills,
+}
 
 
 def _linear_outcome(gap: Gap, values: np.ndarray) -> GapOutcome:
@@ -526,7 +537,7 @@ def rigid_error_floors(ctx: FillContext, gaps: list[Gap], fills: list[np.ndarray
         used[i, : neighbours.size] = True
     lengths = np.array([g.length for g in gaps])
     owner = np.repeat(np.arange(len(gaps)), lengths)
-    frame = np.concatenate([np.arange(g.start, g.stop) for g in gaps])
+    frame = np.repeat([g.start for g in gaps], lengths) + ramps(lengths)
     marker = np.array([g.marker for g in gaps])[owner]
     mean = rigidity.distance_mean[marker[:, None], index[owner]]
     band = 3.0 * rigidity.distance_std[marker[:, None], index[owner]]
@@ -588,16 +599,14 @@ def _validated_errors(
             if attempt.values is None:
                 errors[name].append(np.inf)
                 continue
-            # Fills sampled at the validation rows already (the batched rigid fits) or whole.
-            values = attempt.values if "rows" in attempt.details else attempt.values[rows]
-            errors[name].append(float(np.linalg.norm(values - truth, axis=1).mean()))
+            errors[name].append(float(np.linalg.norm(_at_rows(attempt, rows) - truth, axis=1).mean()))
     return {
         name: scale * float(np.mean(e)) for name, e in errors.items() if e and np.isfinite(e).all()
     }
 
 
 def _artificial_rigid_fills(
-    ctx: FillContext, gaps: list[Gap], trials: list[tuple[int, Gap]], name: str
+    ctx: FillContext, gaps: list[Gap], trials: list[tuple[int, Gap]], name: str, runs: _MeasuredRuns
 ) -> list[GapOutcome]:
     """The ``name`` (``rigid_ls`` or ``rigid3``) fill of each artificial gap
     ``trials[j] = (i, artificial gap)`` of ``gaps[i]``, in one batch: the fill
@@ -607,15 +616,14 @@ def _artificial_rigid_fills(
     There the neighbours missing during the real gap are withheld, so the usable
     neighbours are the real gap's usable ones also seen through the artificial gap, in
     the same order; and the fit reads only the frames around the artificial gap,
-    which the crop leaves as they are in the trial.
+    which the crop leaves as they are in the trial. ``runs`` is the trial's
+    ``_MeasuredRuns``.
     """
     p = ctx.parameters
     max_std, most = p["rigid_max_distance_std_m"], p["rigid_ls_max_neighbours"]
     usable = {i: rigid_neighbours(ctx, gaps[i], max_std) for i, _ in trials}
     longest = ctx.seconds_to_frames(p["rigid_max_gap_s"])
-    # Measured frames of every point before each frame: a point is measured throughout
-    # frames a:b where the count grows by b - a.
-    counts = np.concatenate((np.zeros((1, ctx.measured.shape[1]), np.int64), np.cumsum(ctx.measured, axis=0)))
+    counts = runs.counts
     outcomes: list[GapOutcome | None] = [None] * len(trials)
     batch: list[tuple[int, Gap, np.ndarray]] = []
     for j, (i, trial) in enumerate(trials):
@@ -649,9 +657,9 @@ def _artificial_rigid_fills(
 def validation_rows(length: int, most: int) -> np.ndarray:
     """The positions in an artificial gap of ``length`` frames where the candidates'
     errors are measured: ``most`` spread evenly (the middles of equal parts), or every
-    frame of a gap up to ``2 * most`` frames. A fill's error changes smoothly along a gap, so its mean
-    over a few evenly spread frames estimates the whole gap's, at a fraction of the
-    rigid fits."""
+    frame of a gap up to ``2 * most`` frames. A fill's error changes smoothly along a
+    gap, so its mean over a few evenly spread frames estimates the whole gap's, at a
+    fraction of the rigid fits."""
     if most < 1:
         raise ValueError(f"auto_validation_rows must be at least 1, not {most}")
     # Up to twice as many frames as wanted, all of them: a few spread over a short gap
@@ -660,6 +668,12 @@ def validation_rows(length: int, most: int) -> np.ndarray:
     rows = ((np.arange(most) + 0.5) * length / most).astype(np.int64) if spread else np.arange(length)
     rows.flags.writeable = False  # shared by every caller
     return rows
+
+
+def _at_rows(attempt: GapOutcome, rows: np.ndarray) -> np.ndarray:
+    """An artificial gap's fill at its validation ``rows``: the batched rigid fits are
+    computed there only (``details["rows"]``), the others over the whole gap."""
+    return attempt.values if "rows" in attempt.details else attempt.values[rows]
 
 
 # Candidates that learn from the marker's measured frames near the gap.
@@ -713,6 +727,14 @@ class _MeasuredRuns:
     def __init__(self, measured: np.ndarray) -> None:
         self.measured = measured
         self.runs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    @functools.cached_property
+    def counts(self) -> np.ndarray:
+        """``(n_frames + 1, n_points)``: measured frames of every point before each
+        frame, so a point is measured throughout frames a:b where the count grows by
+        b - a."""
+        zero = np.zeros((1, self.measured.shape[1]), np.int64)
+        return np.concatenate((zero, np.cumsum(self.measured, axis=0)))
 
     def fit_ranges(self, marker: int, length: int) -> tuple[np.ndarray, np.ndarray]:
         """The frames ``s`` where ``length`` frames from ``s`` and ``_VALIDATION_MARGIN``

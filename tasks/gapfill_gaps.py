@@ -73,3 +73,9 @@ def find_gaps(missing: np.ndarray) -> list[Gap]:
             Gap(marker, int(a), int(b), n_frames) for a, b in zip(starts, stops, strict=True)
         )
     return gaps
+
+
+def ramps(counts: np.ndarray) -> np.ndarray:
+    """0, 1, ..., counts[i] - 1 for every i in turn, one array: the positions within
+    their own gap of many gaps' frames laid end to end."""
+    return np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)

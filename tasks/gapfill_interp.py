@@ -10,7 +10,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline, make_smoothing_spline
 from scipy.linalg import lapack
 
-from tasks.gapfill_gaps import Gap
+from tasks.gapfill_gaps import Gap, ramps
 
 # make_smoothing_spline needs at least this many samples to fit.
 _MIN_SPLINE_SAMPLES = 5
@@ -142,8 +142,7 @@ def linear_fills(positions: np.ndarray, gaps: list[Gap]) -> list[np.ndarray]:
     before = positions[np.array([g.start - 1 for g in gaps]), markers]
     after = positions[np.array([g.stop for g in gaps]), markers]
     owner = np.repeat(np.arange(len(gaps)), lengths)
-    step = np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths) + 1
-    fraction = (step / (lengths + 1)[owner])[:, None]
+    fraction = ((ramps(lengths) + 1) / (lengths + 1)[owner])[:, None]
     values = before[owner] + fraction * (after - before)[owner]
     return np.split(values, np.cumsum(lengths)[:-1])
 
@@ -163,9 +162,9 @@ def interpolating_spline_fills(
     its joining correction included, is linear in the context samples: the fill is a
     ``(gap.length, n_context)`` matrix times them. That matrix depends only on where
     the measured context frames lie relative to the gap, which is the same for most
-    gaps of one length, so it is found once per layout (by the spline of the identity)
-    and applied to every gap with that layout. Equal to ``spline_fill`` within
-    rounding (1e-13 m on random gaps). Returns one ``(gap.length, 3)`` array
+    gaps of one length, so it is found once per layout (``_spline_weights``) and
+    applied to every gap with that layout. Equal to ``spline_fill`` within rounding
+    (1e-14 m on random gaps). Returns one ``(gap.length, 3)`` array
     per gap, metres, or None where too few samples surround it or an edge sample is
     missing.
     """
@@ -218,9 +217,9 @@ def _spline_weights(length: int, offsets: np.ndarray) -> np.ndarray:
     n = x.size
     h = np.diff(x)
     first_span, last_span = x[2] - x[0], x[-1] - x[-3]
-    # The system's diagonals: rows 1 .. n-2 are the spline's continuity conditions,
-    # rows 0 and n-1 the not-a-knot conditions.
-    # The transposed system's three diagonals: its lower one is the system's upper.
+    # The transposed system's three diagonals (its lower one is the system's upper):
+    # rows 1 .. n-2 of the system are the spline's continuity conditions, rows 0 and
+    # n-1 the not-a-knot conditions.
     below, above = np.empty(n - 1), np.empty(n - 1)
     diagonal = np.empty(n)
     below[0], below[1:] = first_span, h[:-1]
@@ -277,7 +276,7 @@ def short_gap_cubic(positions: np.ndarray, measured: np.ndarray, gaps: list[Gap]
     cubic_ok = inside & measured[clipped[:, 0], marker] & measured[clipped[:, 3], marker]
     lengths = stop - start
     owner = np.repeat(np.arange(len(interior)), lengths)
-    frame = start[owner] + np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    frame = start[owner] + ramps(lengths)
     weights = _lagrange_weights(nodes[owner].astype(float), frame.astype(float))
     linear = ~cubic_ok[owner]
     span = (stop - start + 1)[owner][linear]

@@ -16,7 +16,7 @@ from itertools import combinations
 
 import numpy as np
 
-from tasks.gapfill_gaps import Gap
+from tasks.gapfill_gaps import Gap, ramps
 from tasks.gapfill_interp import hermite_segment
 
 
@@ -462,7 +462,7 @@ def rigid_fill_many(
     hi = np.minimum(stops + 1 + reach, n_frames)
     lengths = stops - starts
     if at is None:
-        counts, wanted = lengths, _ramps(lengths)
+        counts, wanted = lengths, ramps(lengths)
     else:
         counts, wanted = np.array([a.size for a in at]), np.concatenate(at)
     # Each gap's frames: the edge and slope frames before it, the wanted frames inside,
@@ -473,11 +473,11 @@ def rigid_fill_many(
     offsets = np.r_[0, np.cumsum(sizes)[:-1]]
     frame = np.empty(sizes.sum(), dtype=np.int64)
     for first, count, values in (
-        (offsets, n_before, np.repeat(lo, n_before) + _ramps(n_before)),
+        (offsets, n_before, np.repeat(lo, n_before) + ramps(n_before)),
         (offsets + n_before, counts, np.repeat(starts, counts) + wanted),
-        (offsets + n_before + counts, n_after, np.repeat(stops, n_after) + _ramps(n_after)),
+        (offsets + n_before + counts, n_after, np.repeat(stops, n_after) + ramps(n_after)),
     ):
-        frame[np.repeat(first, count) + _ramps(count)] = values
+        frame[np.repeat(first, count) + ramps(count)] = values
     # Pad every cluster to the same width with copies of its first neighbour at zero
     # weight: they change neither the centroid nor the fit.
     index = np.empty((len(gaps), width), dtype=np.int64)
@@ -508,14 +508,9 @@ def rigid_fill_many(
         slope_before = _edge_slopes(local, before, offsets, sizes, -1, reach) * fade
         slope_after = _edge_slopes(local, after, offsets, sizes, +1, reach) * fade
     carried = _hermite_many(local_before, local_after, slope_before, slope_after, lengths, counts, wanted + 1)
-    inside = np.repeat(before + 1 - np.r_[0, np.cumsum(counts)[:-1]], counts) + np.arange(counts.sum())
+    inside = np.repeat(before + 1, counts) + ramps(counts)
     values = to_lab(rotations[inside], centroids[inside], carried)
     return np.split(values, np.cumsum(counts)[:-1])
-
-
-def _ramps(counts: np.ndarray) -> np.ndarray:
-    """0, 1, ..., counts[i] - 1 for every i in turn."""
-    return np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
 
 
 def _kabsch_many(

@@ -260,7 +260,7 @@ def test_artificial_rigid_fills_in_one_batch_equal_the_cropped_trials_fills(name
     ctx = context(holed)
     gap = Gap(0, 200, 230, 500)
     trials = [(0, Gap(0, start, start + 30, 500)) for start in (166, 235)]
-    batched = _artificial_rigid_fills(ctx, [gap], trials, name)
+    batched = _artificial_rigid_fills(ctx, [gap], trials, name, _MeasuredRuns(ctx.measured))
     single_fill = {"rigid_ls": fill_rigid_ls, "rigid3": fill_rigid3}[name]
     withheld = ~ctx.measured[199:231].all(axis=0)
     withheld[0] = False

@@ -38,6 +38,7 @@ import html
 import json
 import math
 import struct
+import threading
 import zlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -167,18 +168,24 @@ def _inches(inches: float) -> int:
 
 class _Glyphs:
     """Coverage bitmaps of text in :data:`FONT_FILE`, built from glyphs rendered once per
-    character and size (for one image: nothing is kept from one plot to the next).
+    character and size. One instance (:data:`GLYPHS`) serves every image of the process:
+    a glyph depends only on the font file, the character and the size, so the bitmaps a
+    page drew are the ones the next page needs (tick digits, axis names, legends). The
+    cache of whole texts is bounded (:attr:`max_masks`); a lock makes it safe for the
+    threads of one process to draw at once (FreeType's face is not).
 
     A glyph is placed at the pen position rounded to a whole pixel and the pen advances
     by the glyph's unhinted width, which is what matplotlib's own layout does; a run of
     text is thus a few array copies once its characters are known."""
 
-    def __init__(self) -> None:
+    def __init__(self, max_masks: int = 4096) -> None:
         self.font = FT2Font(str(FONT_FILE))
         self.units = float(self.font.units_per_EM)
         self.glyphs: dict[tuple[str, float], tuple[np.ndarray, int, int, float]] = {}
         self.masks: dict[tuple[str, float], np.ndarray] = {}
+        self.max_masks = max_masks
         self.size = -1.0
+        self.lock = threading.RLock()
 
     def glyph(self, char: str, size: float) -> tuple[np.ndarray, int, int, float]:
         """(coverage, left, top, advance) of ``char`` at ``size`` points: the bitmap's
@@ -186,7 +193,12 @@ class _Glyphs:
         the baseline, the pen's advance in pixels."""
         key = (char, size)
         found = self.glyphs.get(key)
-        if found is None:
+        if found is not None:
+            return found
+        with self.lock:
+            found = self.glyphs.get(key)
+            if found is not None:
+                return found
             if self.size != size:
                 self.font.set_size(size, DPI)
                 self.size = size
@@ -201,7 +213,8 @@ class _Glyphs:
             # a whole pixel, leaving an empty first row.
             top = math.ceil(y_max) + (1 if y_max == math.ceil(y_max) else 0)
             advance = self.font.load_char(ord(char), flags=FONT_HINTING).linearHoriAdvance / 65536
-            found = (image, math.floor(x_min), top, advance)
+            # The bitmap is FreeType's buffer, reused by its next glyph: keep a copy.
+            found = (np.array(image), math.floor(x_min), top, advance)
             self.glyphs[key] = found
         return found
 
@@ -219,6 +232,14 @@ class _Glyphs:
         found = self.masks.get(key)
         if found is not None:
             return found
+        with self.lock:
+            found = self._compose(text, size)
+            if len(self.masks) >= self.max_masks:
+                self.masks.clear()  # labels that name one capture are not asked for again
+            self.masks[key] = found
+        return found
+
+    def _compose(self, text: str, size: float) -> np.ndarray:
         ascent, descent, spacing = self.metrics(size)
         lines = text.split("\n")
         placed = []
@@ -244,11 +265,14 @@ class _Glyphs:
         found = out[pad_top:pad_top + ascent + descent + (len(lines) - 1) * spacing, pad_left:pad_left + width]
         if found.shape[0] < out.shape[0] - pad_top or found.shape[1] < out.shape[1] - pad_left:
             found = out[pad_top:, pad_left:]
-        self.masks[key] = found
+        found.flags.writeable = False  # shared by every image that draws this text
         return found
 
     def width(self, text: str, size: float) -> int:
         return self.mask(text, size).shape[1]
+
+
+GLYPHS = _Glyphs()
 
 
 # -- the canvas -------------------------------------------------------------------------
@@ -272,7 +296,7 @@ class _Canvas:
         self.width, self.height = int(width), int(height)
         self.agg = RendererAgg(self.width, self.height, DPI)
         self.to_agg = Affine2D.from_values(1, 0, 0, -1, 0, self.height)
-        self.glyphs = _Glyphs()
+        self.glyphs = GLYPHS
         self.paints: list[tuple[tuple[int, int, int, int], Callable[[int, int], np.ndarray]]] = []
         self.rules: list[tuple[int, int, int, int, np.ndarray]] = []
         self.texts: list[tuple[int, int, np.ndarray, np.ndarray]] = []

@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import io
 import re
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -391,6 +392,26 @@ def test_the_page_is_the_same_bytes_every_time(processed):
             chunks.append(png[at + 4:at + 8])
             at += 12 + length
         assert chunks == [b"IHDR", b"IDAT", b"IEND"]  # no time, no text
+
+
+def test_the_shared_glyph_cache_changes_no_pixel_and_serves_threads(processed, monkeypatch):
+    trial, filled, origin, motion = processed
+    q = QCInputs(tuple(trial.labels), trial.rate, trial.positions, trial.origin, filled, origin, motion)
+    warm = render_qc_html(q, title="synthetic_s7_trial01")
+    assert qc.GLYPHS.glyphs  # the process-wide cache was used and kept
+    # A cold cache, and one too small to keep a page's texts, draw the same bytes.
+    monkeypatch.setattr(qc, "GLYPHS", qc._Glyphs())
+    assert render_qc_html(q, title="synthetic_s7_trial01") == warm
+    monkeypatch.setattr(qc, "GLYPHS", qc._Glyphs(max_masks=3))
+    assert render_qc_html(q, title="synthetic_s7_trial01") == warm
+    assert len(qc.GLYPHS.masks) <= 3
+    # Threads drawing at once from one cold cache (FreeType's face is shared).
+    monkeypatch.setattr(qc, "GLYPHS", qc._Glyphs())
+    titles = [f"page {k}" for k in range(4)]
+    with ThreadPoolExecutor(4) as pool:
+        pages = list(pool.map(lambda t: render_qc_html(q, title=t), titles))
+    monkeypatch.setattr(qc, "GLYPHS", qc._Glyphs())
+    assert pages == [render_qc_html(q, title=t) for t in titles]
 
 
 def test_bones_are_either_varying_or_held(processed):

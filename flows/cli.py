@@ -195,6 +195,13 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
+    out = args.out
+    # A rerun into the folder of an earlier comparison replaces that comparison; any
+    # other non-empty folder may hold someone's files of the same names.
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "compare.json").is_file())):
+        print(f"mocap-archive compare: {out} is not empty and holds no earlier comparison; "
+              "give --out a new or empty folder", file=sys.stderr)
+        return 2
     from flows.compare import markdown_report
     from flows.deployments import compare_markersets_flow
 
@@ -213,8 +220,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
-    from synthetic.session import write_session
+    from synthetic.session import session_folder, write_session
 
+    # Writing a session replaces its trials: never over a folder that is already there.
+    target = session_folder(args.out, args.seed)
+    if target.exists():
+        print(f"mocap-archive generate: {target} already exists; remove it or choose another --out or --seed",
+              file=sys.stderr)
+        return 2
     folder = write_session(Path(args.out), seed=args.seed, n_trials=args.trials)
     print(folder)
     return 0

@@ -156,6 +156,11 @@ def _session_date(seed: int, options: SessionOptions) -> str:
     return (dt.date(2003, 3, 1) + dt.timedelta(days=seed % 3650)).isoformat()
 
 
+def session_folder(out_dir: Path, seed: int) -> Path:
+    """Where :func:`write_session` puts the session of ``seed`` under ``out_dir``."""
+    return Path(out_dir) / f"synthetic_s{seed}"
+
+
 def write_session(
     out_dir: Path,
     *,
@@ -178,8 +183,8 @@ def write_session(
         raise TypeError(f"unknown session options: {sorted(unknown)}")
     opts = SessionOptions(**options)
     ms = load_markerset(markerset)
-    session_id = f"synthetic_s{seed}"
-    folder = Path(out_dir) / session_id
+    folder = session_folder(out_dir, seed)
+    session_id = folder.name
     (folder / "truth").mkdir(parents=True, exist_ok=True)
     # A rewrite with fewer trials must not leave trials of an earlier run behind.
     for stale in [*folder.glob(f"{session_id}_*.c3d"), *(folder / "truth").glob(f"{session_id}_*.parquet")]:

@@ -17,13 +17,17 @@ audit records, so :func:`rebuild` restores it, equal, from those alone. Each tab
 written through a temporary file and a rename, and all tables of one write carry the
 same ``catalog_generation`` tag: a reader that finds tags from different writes (a
 writer killed half-way) rebuilds instead of reading a mixed catalog. Writers hold the
-archive lock exclusive, readers shared.
+archive lock exclusive, readers shared. A root this process cannot write (a read-only
+mount) is still readable: the lock is taken on the existing lock file opened read-only,
+and whatever a writable reader would fold or rebuild is assembled in memory instead.
 """
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import json
+import logging
 import os
 import re
 import threading
@@ -43,6 +47,7 @@ from archive.store import atomic_path, contained_path, safe_component, write_jso
 from schemas.hashing import sha256_of_file
 
 LOCK_NAME = ".archive.lock"
+_log = logging.getLogger(__name__)
 
 # Per-thread lock state, keyed by archive root: (fd, depth, mode). A thread that
 # already holds the lock re-enters without blocking on itself, because flock locks
@@ -60,7 +65,8 @@ def archive_lock(root: str | Path, *, shared: bool = False) -> Iterator[None]:
     holding shared raises ``RuntimeError`` (an upgrade would not be atomic).
     """
     root = Path(root).resolve()
-    root.mkdir(parents=True, exist_ok=True)
+    if not root.is_dir():
+        root.mkdir(parents=True, exist_ok=True)
     table: dict[Path, list] = getattr(_held, "table", None) or {}
     _held.table = table
     entry = table.get(root)
@@ -73,7 +79,14 @@ def archive_lock(root: str | Path, *, shared: bool = False) -> Iterator[None]:
         finally:
             entry[1] -= 1
         return
-    fd = os.open(root / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = _open_lock_file(root, shared=shared)
+    if fd is None:
+        table[root] = [None, 1, "shared"]
+        try:
+            yield
+        finally:
+            del table[root]
+        return
     try:
         fcntl.flock(fd, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
         table[root] = [fd, 1, "shared" if shared else "exclusive"]
@@ -84,6 +97,39 @@ def archive_lock(root: str | Path, *, shared: bool = False) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_UN)
     finally:
         os.close(fd)
+
+
+_NOT_WRITABLE = (errno.EROFS, errno.EACCES, errno.EPERM)
+_unlocked_roots: set[Path] = set()
+
+
+def _open_lock_file(root: Path, *, shared: bool) -> int | None:
+    """The lock file's descriptor; None when a reader may go without one.
+
+    A reader on a root it cannot write (a read-only mount, an auditor's account) opens
+    an existing lock file read-only: flock works on any open file, so it still waits
+    for writers using the same root through a writable path. Without a lock file no
+    writer has ever used the root (writers create it before anything else), so the
+    reader goes on unlocked and says so once.
+    """
+    path = root / LOCK_NAME
+    try:
+        return os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        if not shared or exc.errno not in _NOT_WRITABLE:
+            raise
+    try:
+        return os.open(path, os.O_RDONLY)
+    except FileNotFoundError:
+        if root not in _unlocked_roots:
+            _unlocked_roots.add(root)
+            _log.warning("%s is not writable and has no %s: reading it without the archive lock", root, LOCK_NAME)
+        return None
+
+
+def is_writable(root: str | Path) -> bool:
+    """Whether this process may write under ``root`` (False on a read-only mount)."""
+    return os.access(Path(root), os.W_OK)
 
 
 # -- layout and schemas -------------------------------------------------------------
@@ -429,6 +475,10 @@ def load(root: str | Path) -> dict[str, pa.Table]:
     entries (captures moved in whose rows are not yet in the tables) are folded in.
     """
     root = Path(root).resolve()
+    if not is_writable(root):
+        # Nothing can be folded or rebuilt on disk: the same answer, assembled in memory.
+        with archive_lock(root, shared=True):
+            return _current_in_memory(root)
     if has_pending(root):
         apply_journal(root)
     with archive_lock(root, shared=True):
@@ -437,6 +487,21 @@ def load(root: str | Path) -> dict[str, pa.Table]:
         with archive_lock(root):
             tables = _read_tables(root) or rebuild(root)
     return tables
+
+
+def _current_in_memory(root: Path) -> dict[str, pa.Table]:
+    """The catalog as :func:`load` would leave it, without writing anything: the stored
+    tables with pending journal entries folded in, or built from the archive."""
+    tables = _read_tables(root)
+    if tables is None:
+        return build(root)
+    entries = _pending(root)
+    if not entries:
+        return tables
+    captures, derived = tables["captures"].to_pylist(), tables["derived"].to_pylist()
+    for _, entry in entries:
+        captures, derived = _fold(root, captures, derived, entry["kind"], entry["name"])
+    return assemble(captures, derived, read_audits(root))
 
 
 def _update(root: Path, drop: Callable[[dict[str, Any]], bool], add_captures: list[dict[str, Any]],

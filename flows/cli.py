@@ -139,18 +139,47 @@ def _require_archive(command: str, archive: Path) -> bool:
     return True
 
 
+# verify's exit status when every file checked out but the audit could not be filed.
+EXIT_RECORD_NOT_WRITTEN = 3
+
+
 def cmd_verify(args: argparse.Namespace) -> int:
+    from archive import catalog
     from archive.fixity import format_report, verify_archive
 
     if not _require_archive("verify", args.archive):
         return 2
-    report = verify_archive(args.archive)
+    record_to: Path | None = args.record_to
+    if record_to is not None and (record_to.exists() or not record_to.parent.is_dir()):
+        why = "already exists" if record_to.exists() else "is in a folder that does not exist"
+        print(f"mocap-archive verify: --record-to {record_to} {why}", file=sys.stderr)
+        return 2
+    report = verify_archive(args.archive, record=False)
+    not_written = None
+    if record_to is not None:
+        try:
+            # "x": the record goes to a new file, never over an existing one.
+            with open(record_to, "x", encoding="utf-8") as handle:
+                json.dump(report.to_dict(), handle, indent=2, sort_keys=True)
+                handle.write("\n")
+        except OSError as exc:
+            not_written = f"{record_to}: {exc.strerror or exc}"
+    elif not args.no_record:
+        try:
+            catalog.record_audit(args.archive, report.to_dict())
+        except OSError as exc:
+            not_written = f"{args.archive}: {exc.strerror or exc}"
     if args.json:
         json.dump(report.to_dict(), sys.stdout, indent=2)
         sys.stdout.write("\n")
     else:
         print(format_report(report))
-    return 0 if report.ok else 1
+    if not_written:
+        print(f"mocap-archive verify: the audit record could not be written ({not_written}); "
+              "the result above stands. Use --no-record, or --record-to FILE elsewhere.", file=sys.stderr)
+    if not report.ok:
+        return 1
+    return EXIT_RECORD_NOT_WRITTEN if not_written else 0
 
 
 def cmd_query(args: argparse.Namespace) -> int:
@@ -260,9 +289,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_worker_options(p)
     p.set_defaults(func=cmd_ingest)
 
-    p = sub.add_parser("verify", help="re-hash every package; non-zero exit when anything changed")
+    p = sub.add_parser("verify", help="re-hash every package; non-zero exit when anything changed",
+                       description="Re-hash every bag and every quarantined or failed original. Exit 0 when all "
+                                   "match, 1 when anything changed, is missing or extra, "
+                                   f"{EXIT_RECORD_NOT_WRITTEN} when all match but the audit record could not "
+                                   "be written (e.g. a read-only archive).")
     p.add_argument("--archive", required=True, type=Path)
     p.add_argument("--json", action="store_true")
+    record = p.add_mutually_exclusive_group()
+    record.add_argument("--no-record", action="store_true",
+                        help="do not file the audit in the archive (for a read-only archive)")
+    record.add_argument("--record-to", type=Path, metavar="FILE",
+                        help="write the audit record as JSON to FILE (a new file) instead of into the archive")
     p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("query", help="run SQL on the catalog (DuckDB)")

@@ -11,12 +11,15 @@ DEMO_DIR ?= out/demo
 .PHONY: demo test lint bench clean
 
 $(STAMP): pyproject.toml
+	@echo "==> creating $(VENV) and installing mocap-archive with its dependencies (first run: a few minutes)"
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
+	@echo "==> installed into $(VENV)"
 
 demo: $(STAMP)
+	@echo "==> running the demo into $(DEMO_DIR): generate a session, start a local Prefect server, archive it"
 	mkdir -p $(CURDIR)/out/prefect-home
 	PREFECT_HOME=$(CURDIR)/out/prefect-home $(BIN)/mocap-archive demo --out $(DEMO_DIR)
 
@@ -25,6 +28,7 @@ lint: $(STAMP)
 
 # The Khronos glTF validator (npm), pinned by tools/gltf-validator/package-lock.json.
 $(VALIDATOR): tools/gltf-validator/package.json tools/gltf-validator/package-lock.json
+	@echo "==> installing the Khronos glTF validator (npm) into tools/gltf-validator"
 	npm ci --prefix tools/gltf-validator --no-audit --no-fund
 	touch $(VALIDATOR)
 
@@ -33,6 +37,7 @@ test: $(STAMP) $(VALIDATOR) lint
 	PREFECT_HOME=$(CURDIR)/out/prefect-test-home $(BIN)/python -m pytest -q
 
 bench: $(STAMP)
+	@echo "==> installing the benchmark extras"
 	$(BIN)/python -m pip install --quiet -e '.[bench]'
 	$(BIN)/python bench/bench_ingest.py
 	$(BIN)/python bench/bench_scale.py --out bench/results_scale.md

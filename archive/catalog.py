@@ -658,25 +658,61 @@ def record_audit(root: str | Path, audit: dict[str, Any]) -> Path:
 
 # -- queries --------------------------------------------------------------------------
 
-def query(root: str | Path, sql: str) -> tuple[list[str], list[tuple[Any, ...]]]:
-    """Run ``sql`` (DuckDB dialect) over the catalog; returns (column names, rows).
+# Statements that only read; anything else would change nothing but a throw-away copy
+# (the catalog is derived from the bags) and so would mislead whoever ran it.
+_READING = ("SELECT", "EXPLAIN", "PRAGMA", "CALL")
 
-    Tables: ``captures`` (also as ``catalog``), ``derived``, ``sessions``,
-    ``performers``, ``pieces``, ``audits``, ``fixity_problems``. The tables are copied
-    into an in-memory database whose access to files is then switched off, so a query
-    can neither read nor write anything outside it. A bad query raises
-    :class:`CatalogError` with DuckDB's message.
-    """
-    tables = load(root)
+
+class QueryRefused(CatalogError):
+    """A statement that is not a read (DELETE, COPY, CREATE ...) given to :func:`query`."""
+
+
+def _check_reading(con: duckdb.DuckDBPyConnection, sql: str) -> None:
+    try:
+        statements = con.extract_statements(sql)
+    except duckdb.Error as exc:
+        raise CatalogError(f"query failed: {exc}") from exc
+    for statement in statements:
+        kind = str(statement.type).rsplit(".", 1)[-1]
+        if kind == "COPY":
+            raise QueryRefused("COPY is not run on the catalog; to write a result to a file use "
+                               "`mocap-archive query --csv OUT` or `--parquet OUT` with a SELECT")
+        if kind not in _READING:
+            raise QueryRefused(f"only reading statements run on the catalog (SELECT, EXPLAIN, ...), not {kind}: "
+                               "it is derived from the archive and changes only through ingest, reprocess "
+                               "and catalog --rebuild")
+
+
+@contextmanager
+def _sealed_catalog(root: str | Path, sql: str) -> Iterator[duckdb.DuckDBPyConnection]:
+    """An in-memory database holding the catalog's tables, with access to files off,
+    after checking that ``sql`` only reads."""
     con = duckdb.connect(":memory:")
     try:
-        for name, table in tables.items():
+        _check_reading(con, sql)
+        for name, table in load(root).items():
             con.register("incoming", table)
             con.execute(f"CREATE TABLE {name} AS SELECT * FROM incoming")
             con.unregister("incoming")
         con.execute("CREATE VIEW catalog AS SELECT * FROM captures")
         con.execute("SET enable_external_access = false")
         con.execute("SET lock_configuration = true")
+        yield con
+    finally:
+        con.close()
+
+
+def query(root: str | Path, sql: str) -> tuple[list[str], list[tuple[Any, ...]]]:
+    """Run ``sql`` (DuckDB dialect) over the catalog; returns (column names, rows).
+
+    Tables: ``captures`` (also as ``catalog``), ``derived``, ``sessions``,
+    ``performers``, ``pieces``, ``audits``, ``fixity_problems``. The tables are copied
+    into an in-memory database whose access to files is then switched off, so a query
+    can neither read nor write anything outside it. A statement that does not only
+    read raises :class:`QueryRefused`; a bad query raises :class:`CatalogError` with
+    DuckDB's message.
+    """
+    with _sealed_catalog(root, sql) as con:
         try:
             cursor = con.execute(sql)
         except duckdb.Error as exc:
@@ -684,8 +720,41 @@ def query(root: str | Path, sql: str) -> tuple[list[str], list[tuple[Any, ...]]]
         if cursor.description is None:
             return [], []
         return [d[0] for d in cursor.description], [tuple(r) for r in cursor.fetchall()]
+
+
+EXPORT_FORMATS = ("csv", "parquet")
+
+
+def export_query(root: str | Path, sql: str, out: str | Path, fmt: str) -> int:
+    """Write the result of ``sql`` over the catalog to a new file ``out`` as CSV (with a
+    header) or Parquet; returns the number of rows. ``out`` must not exist: an
+    existing file is never replaced (:class:`FileExistsError`)."""
+    if fmt not in EXPORT_FORMATS:
+        raise ValueError(f"unknown export format {fmt!r}; one of {', '.join(EXPORT_FORMATS)}")
+    out = Path(out)
+    if out.exists() or out.is_symlink():
+        raise FileExistsError(f"{out} already exists")
+    with _sealed_catalog(root, sql) as con:
+        try:
+            result = con.sql(sql).to_arrow_table()
+        except duckdb.Error as exc:
+            raise CatalogError(f"query failed: {exc}") from exc
+    # The sealed database may not touch files; a second one, holding only the result,
+    # writes it beside the target, then a hard link puts it in place only if nothing
+    # has appeared there meanwhile.
+    tmp = out.parent / f".tmp-{uuid.uuid4().hex}.{fmt}"
+    writer = duckdb.connect(":memory:")
+    try:
+        relation = writer.from_arrow(result)
+        if fmt == "csv":
+            relation.write_csv(str(tmp), header=True)
+        else:
+            relation.write_parquet(str(tmp), compression="zstd")
+        os.link(tmp, out)
     finally:
-        con.close()
+        writer.close()
+        tmp.unlink(missing_ok=True)
+    return result.num_rows
 
 
 def _cell(value: Any) -> str:

@@ -113,6 +113,27 @@ def _process_alive(pid: int) -> bool:
     return True
 
 
+def refused_folder(root: str | Path, capture_id: str) -> Path | None:
+    """The ``quarantine/<sha256>`` (or ``failed/<sha256>``) folder of an original that
+    was not archived, named by the capture id ingest gave it or by its sha256; None
+    when there is none. Reads only: safe on a read-only archive."""
+    root = Path(root).resolve()
+    match = re.fullmatch(r".*-([0-9a-f]{12})|([0-9a-f]{64})", capture_id)
+    if match is None:
+        return None
+    prefix = match.group(1) or match.group(2)
+    for kind in ("quarantine", "failed"):
+        folder = root / kind
+        for candidate in sorted(folder.glob(f"{prefix}*")) if folder.is_dir() else []:
+            if not candidate.is_dir():
+                continue
+            if candidate.name == capture_id or any(
+                    capture_id_for(p.name, candidate.name) == capture_id
+                    for p in candidate.iterdir() if p.is_file() and p.name != "report.json"):
+                return candidate
+    return None
+
+
 @dataclass(frozen=True)
 class Staged:
     """An original copied into a staging package, its copy's hash checked."""

@@ -187,11 +187,25 @@ def cmd_query(args: argparse.Namespace) -> int:
 
     if not _require_archive("query", args.archive):
         return 2
+    target, fmt = (args.csv, "csv") if args.csv is not None else (args.parquet, "parquet")
+    if target is not None and (target.exists() or not target.parent.is_dir()):
+        why = "already exists" if target.exists() else "is in a folder that does not exist"
+        print(f"mocap-archive query: --{fmt} {target} {why}", file=sys.stderr)
+        return 2
     try:
-        columns, rows = catalog.query(args.archive, args.sql)
+        if target is not None:
+            n_rows = catalog.export_query(args.archive, args.sql, target, fmt)
+        else:
+            columns, rows = catalog.query(args.archive, args.sql)
+    except catalog.QueryRefused as exc:
+        print(f"mocap-archive query: {exc}", file=sys.stderr)
+        return 2
     except Exception as exc:  # DuckDB's parser and binder errors, shown as they are
         print(f"mocap-archive query: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
+    if target is not None:
+        print(f"{n_rows} row{'s' if n_rows != 1 else ''} written to {target}", file=sys.stderr)
+        return 0
     print(catalog.format_json(columns, rows) if args.json else catalog.format_table(columns, rows))
     return 0
 
@@ -201,13 +215,50 @@ def cmd_catalog(args: argparse.Namespace) -> int:
 
     if not _require_archive("catalog", args.archive):
         return 2
-    tables = catalog.rebuild(args.archive)
-    for name, table in sorted(tables.items()):
-        print(f"{name}: {table.num_rows} rows")
+    if args.rebuild:
+        tables = catalog.rebuild(args.archive)
+        for name, table in sorted(tables.items()):
+            print(f"{name}: {table.num_rows} rows")
+        return 0
+    # Without --rebuild: bring the catalog up to date cheaply and say what is in it.
+    folded = catalog.apply_journal(args.archive) if catalog.is_writable(args.archive) else 0
+    tables = catalog.load(args.archive)
+    captures = tables["captures"].to_pylist()
+    print(f"catalog of {args.archive.resolve()}")
+    for key in ("status", "fixity_status", "validation_status"):
+        counts: dict[str, int] = {}
+        for row in captures:
+            counts[str(row[key])] = counts.get(str(row[key]), 0) + 1
+        print(f"  {key}: " + (", ".join(f"{n} {k}" for k, n in sorted(counts.items())) or "none"))
+    print("  tables: " + ", ".join(f"{name} {table.num_rows}" for name, table in tables.items()))
+    audits = tables["audits"].to_pylist()
+    if audits:
+        last = audits[-1]
+        print(f"  last fixity audit: {last['finished_utc']}, {last['n_checked']} checked, "
+              f"{last['n_problems']} problem(s)")
+    if folded:
+        print(f"  {folded} pending journal entr{'y' if folded == 1 else 'ies'} folded in")
+    elif catalog.has_pending(args.archive):
+        print("  pending journal entries shown but not folded in (the archive is not writable here)")
     return 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    from archive.store import refused_folder
+
+    if not (args.archive / "captures" / args.capture_id).is_dir():
+        folder = refused_folder(args.archive, args.capture_id)
+        if folder is not None:
+            # Refused or failed originals have no QC page: their report says why.
+            from archive.catalog import quarantine_row
+
+            status = "quarantined" if folder.parent.name == "quarantine" else "failed"
+            reason = quarantine_row(folder, status)["quarantine_reason"] or "no reason recorded"
+            print(f"mocap-archive report: {args.capture_id} was {status}, not archived: {reason[:300]}",
+                  file=sys.stderr)
+            path = folder / "report.json"
+            print(path)
+            return _open_report(path) if args.open else 0
     from archive.qc import qc_report_path
 
     try:
@@ -216,10 +267,19 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(f"mocap-archive report: {exc}", file=sys.stderr)
         return 2
     print(path)
-    if args.open:
-        import webbrowser
+    return _open_report(path) if args.open else 0
 
-        webbrowser.open(path.as_uri())
+
+def _open_report(path: Path) -> int:
+    import webbrowser
+
+    # Without a display, webbrowser either finds nothing or starts a console browser
+    # that takes over the terminal; neither opens the page for the person asking.
+    headless = sys.platform.startswith("linux") and not any(
+        os.environ.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "BROWSER"))
+    if headless or not webbrowser.open(path.as_uri()):
+        print(f"mocap-archive report: no browser or display available to open it; the file is {path}",
+              file=sys.stderr)
     return 0
 
 
@@ -231,7 +291,14 @@ def cmd_compare(args: argparse.Namespace) -> int:
         print(f"mocap-archive compare: {out} is not empty and holds no earlier comparison; "
               "give --out a new or empty folder", file=sys.stderr)
         return 2
-    from flows.compare import markdown_report
+    from flows.compare import check_compare_inputs, markdown_report
+    from schemas.errors import InputFileError
+
+    try:
+        check_compare_inputs(args.static, args.dynamic, full=args.full, subset=args.subset)
+    except (InputFileError, KeyError) as exc:
+        print(f"mocap-archive compare: {exc.args[0] if isinstance(exc, KeyError) else exc}", file=sys.stderr)
+        return 2
     from flows.deployments import compare_markersets_flow
 
     numbers = compare_markersets_flow(static=str(args.static), dynamic=str(args.dynamic), out_dir=str(args.out),
@@ -278,13 +345,51 @@ def _add_worker_options(p: argparse.ArgumentParser) -> None:
                             "archive root at the same path")
 
 
+DESCRIPTION = """\
+Archive optical motion capture (C3D) of dance as BagIt packages: originals kept
+byte-for-byte, every derived file (BVH, glTF, OpenEXR, Parquet, QC page) traceable to
+the stage versions and parameters that made it. Flows run on a temporary local Prefect
+server unless PREFECT_API_URL points at a real one."""
+
+ARCHIVE_HELP = "archive root folder (holds captures/, quarantine/, catalog.parquet)"
+JSON_HELP = "print JSON on stdout instead of a table (logs stay on stderr)"
+
+
+def version_text() -> str:
+    """The package version and each stage's algorithm version."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        package = version("mocap-archive")
+    except PackageNotFoundError:
+        package = "unknown (not installed)"
+    from flows.stages import STAGES
+
+    return f"mocap-archive {package}\nstages: " + ", ".join(f"{s.name} {s.version}" for s in STAGES)
+
+
+class _VersionAction(argparse.Action):
+    """--version, computed only when asked: the stage versions import every stage."""
+
+    def __init__(self, option_strings: list[str], dest: str = argparse.SUPPRESS, **kwargs: Any) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        print(version_text())
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mocap-archive", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = argparse.ArgumentParser(prog="mocap-archive", description=DESCRIPTION,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action=_VersionAction,
+                        help="print the package version and the stage versions, then exit")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("ingest", help="archive every C3D under the given paths")
     p.add_argument("paths", nargs="+", help="C3D files or folders (searched recursively)")
-    p.add_argument("--archive", required=True, type=Path, help="archive root folder")
+    p.add_argument("--archive", required=True, type=Path, help=ARCHIVE_HELP + "; created when absent")
     p.add_argument("--json", action="store_true", help="print one JSON array, one object per file")
     _add_worker_options(p)
     p.set_defaults(func=cmd_ingest)
@@ -294,8 +399,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "match, 1 when anything changed, is missing or extra, "
                                    f"{EXIT_RECORD_NOT_WRITTEN} when all match but the audit record could not "
                                    "be written (e.g. a read-only archive).")
-    p.add_argument("--archive", required=True, type=Path)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--archive", required=True, type=Path, help=ARCHIVE_HELP)
+    p.add_argument("--json", action="store_true", help=JSON_HELP)
     record = p.add_mutually_exclusive_group()
     record.add_argument("--no-record", action="store_true",
                         help="do not file the audit in the archive (for a read-only archive)")
@@ -303,60 +408,95 @@ def build_parser() -> argparse.ArgumentParser:
                         help="write the audit record as JSON to FILE (a new file) instead of into the archive")
     p.set_defaults(func=cmd_verify)
 
-    p = sub.add_parser("query", help="run SQL on the catalog (DuckDB)")
-    p.add_argument("--archive", required=True, type=Path)
+    p = sub.add_parser("query", help="run SQL on the catalog (DuckDB)",
+                       description="Run one reading SQL statement (DuckDB dialect) on the catalog's tables: "
+                                   "captures (also as catalog), derived, sessions, performers, pieces, audits, "
+                                   "fixity_problems. Statements that would change anything are refused.")
+    p.add_argument("--archive", required=True, type=Path, help=ARCHIVE_HELP)
     p.add_argument("sql", help="e.g. \"SELECT capture_id, performer FROM captures\"")
-    p.add_argument("--json", action="store_true")
+    out = p.add_mutually_exclusive_group()
+    out.add_argument("--json", action="store_true", help=JSON_HELP)
+    out.add_argument("--csv", type=Path, metavar="OUT", help="write the result to OUT (a new file) as CSV")
+    out.add_argument("--parquet", type=Path, metavar="OUT", help="write the result to OUT (a new file) as Parquet")
     p.set_defaults(func=cmd_query)
 
-    p = sub.add_parser("catalog", help="rebuild the catalog from the bags alone")
-    p.add_argument("--archive", required=True, type=Path)
-    p.add_argument("--rebuild", action="store_true", required=True)
+    p = sub.add_parser("catalog", help="summarise the catalog, or rebuild it from the bags alone")
+    p.add_argument("--archive", required=True, type=Path, help=ARCHIVE_HELP)
+    p.add_argument("--rebuild", action="store_true",
+                   help="rebuild every table from the bags, quarantine and audit records (default: fold "
+                        "pending entries in and print a summary)")
     p.set_defaults(func=cmd_catalog)
 
     p = sub.add_parser("report", help="print the path of a capture's QC report")
-    p.add_argument("--archive", required=True, type=Path)
-    p.add_argument("capture_id")
+    p.add_argument("--archive", required=True, type=Path, help=ARCHIVE_HELP)
+    p.add_argument("capture_id", help="a capture id as ingest printed it (a quarantined one too) or a sha256")
     p.add_argument("--open", action="store_true", help="also open it in a browser")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("compare", help="compare the dense72 skeleton with its core30 subset on one take")
     p.add_argument("static", type=Path, help="static trial C3D")
     p.add_argument("dynamic", type=Path, help="dynamic trial C3D (same take, dense72 labels)")
-    p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--full", default="dense72")
-    p.add_argument("--subset", default="core30")
+    p.add_argument("--out", required=True, type=Path,
+                   help="folder for compare.html, .md, .json and plots (new, empty, or an earlier comparison's)")
+    p.add_argument("--full", default="dense72", help="the full marker set (default: %(default)s)")
+    p.add_argument("--subset", default="core30", help="the subset marker set (default: %(default)s)")
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("serve", help="run the nightly ingest and weekly fixity schedules on this machine")
-    p.add_argument("--inbox", required=True, type=Path)
-    p.add_argument("--archive", required=True, type=Path)
+    p.add_argument("--inbox", required=True, type=Path, help="folder the nightly ingest reads sessions from")
+    p.add_argument("--archive", required=True, type=Path, help=ARCHIVE_HELP)
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("reprocess", help="redo the stages whose version or parameters changed")
-    p.add_argument("--archive", required=True, type=Path)
+    p.add_argument("--archive", required=True, type=Path, help=ARCHIVE_HELP)
     p.add_argument("--dry-run", action="store_true", help="only list what is stale")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help=JSON_HELP)
     _add_worker_options(p)
     p.set_defaults(func=cmd_reprocess)
 
     p = sub.add_parser("generate", help="write a synthetic ballet session (C3D + truth)")
-    p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--trials", type=int, default=9)
+    p.add_argument("--out", required=True, type=Path,
+                   help="folder to write the session folder synthetic_s<SEED> into")
+    p.add_argument("--seed", type=int, default=0,
+                   help="random seed; the same seed gives byte-identical files (default: %(default)s)")
+    p.add_argument("--trials", type=int, default=9,
+                   help="number of dynamic trials besides the static one (default: %(default)s)")
     p.set_defaults(func=cmd_generate)
 
     p = sub.add_parser("demo", help="generate a ballet session and archive it")
-    p.add_argument("--out", type=Path, default=Path("out/demo"))
-    p.add_argument("--seed", type=int, default=2003)
-    p.add_argument("--trials", type=int, default=9)
+    p.add_argument("--out", type=Path, default=Path("out/demo"),
+                   help="folder for inbox/ and archive/: new, empty, or an earlier demo's (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=2003, help="random seed of the session (default: %(default)s)")
+    p.add_argument("--trials", type=int, default=9, help="number of dynamic trials (default: %(default)s)")
     p.set_defaults(func=cmd_demo)
     return parser
+
+
+# Options naming folders the command reads or writes: a file there is a mistake.
+_FOLDER_OPTIONS = ("archive", "inbox")
+
+
+def _folder_options_problem(args: argparse.Namespace) -> str | None:
+    for name in _FOLDER_OPTIONS:
+        path = getattr(args, name, None)
+        if path is None:
+            continue
+        if path.exists() and not path.is_dir():
+            return f"--{name} {path} is a file, not a folder"
+        if not path.exists() and any(parent.exists() and not parent.is_dir() for parent in path.parents):
+            return f"--{name} {path} is inside a file, not a folder"
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
     _prefect_environment()
     args = build_parser().parse_args(argv)
+    # Checked before any command runs (and before Prefect is imported): one line, not a
+    # traceback from deep inside a flow.
+    problem = _folder_options_problem(args)
+    if problem:
+        print(f"mocap-archive {args.command}: {problem}", file=sys.stderr)
+        return 2
     return int(args.func(args))
 
 

@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 
 from schemas.capture import Capture
-from schemas.markerset import MarkerSet, load_markerset
+from schemas.errors import InputFileError
+from schemas.markerset import MarkerSet, available_markersets, load_markerset
 from schemas.motion import MotionResult
 from tasks.gapfill_gaps import find_gaps
 from tasks.gapfill_rigid import choose_triplet, pairwise_rigidity, support_frames, usable_neighbours
@@ -40,6 +41,34 @@ from tasks.skeleton import (
 SPINE_JOINTS = ("lumbosacral", "thoracolumbar", "midthoracic", "upperthoracic", "cervicothoracic", "craniovertebral")
 # The gap filler's own default for how rigid a neighbour must be (metres, distance std).
 RIGID_MAX_DISTANCE_STD = 0.03
+
+
+class CompareInputError(InputFileError):
+    """A take the comparison cannot use (e.g. it lacks the full marker set's labels)."""
+
+    kind = "compare-input"
+
+
+def check_compare_inputs(static_path: str | Path, dynamic_path: str | Path, *, full: str = "dense72",
+                         subset: str = "core30") -> None:
+    """Refuse, before any solving, inputs the comparison cannot use.
+
+    Raises ``KeyError`` for an unknown marker set, :class:`CompareInputError` naming
+    the file when a trial lacks labels of either set (a Plug-in Gait take given to the
+    dense72 comparison, say), and the reader's typed error when a file cannot be read.
+    """
+    for name in (full, subset):
+        if name not in available_markersets():
+            raise KeyError(f"unknown marker set {name!r}; known: {', '.join(available_markersets())}")
+    wanted = list(dict.fromkeys([*load_markerset(full).labels, *load_markerset(subset).labels]))
+    for path in (static_path, dynamic_path):
+        labels = set(read_c3d(path).labels)
+        lacking = [label for label in wanted if label not in labels]
+        if lacking:
+            shown = ", ".join(lacking[:6]) + (", ..." if len(lacking) > 6 else "")
+            raise CompareInputError(path, f"lacks {len(lacking)} of the {len(wanted)} labels of {full} and "
+                                          f"{subset} ({shown}); the comparison needs a take labelled with "
+                                          "both sets (choose them with --full and --subset)")
 
 
 def compare_markersets(

@@ -134,9 +134,10 @@ def test_queries_cannot_reach_files_and_bad_sql_is_reported(archive, tmp_path):
     assert not (tmp_path / "leak.csv").exists()
     with pytest.raises(CatalogError, match="query failed"):
         query(root, "SELEKT 1")
-    # Changing the in-memory copy changes nothing on disk.
+    # A statement that would change the catalog is refused, not run on a copy in silence.
     before = (root / catalog.CATALOG_FILE).read_bytes()
-    query(root, "DELETE FROM captures")
+    with pytest.raises(catalog.QueryRefused, match="only reading statements"):
+        query(root, "DELETE FROM captures")
     assert (root / catalog.CATALOG_FILE).read_bytes() == before
 
 

@@ -9,11 +9,16 @@ starts a server of its own.
 
 from __future__ import annotations
 
+import ctypes
 import os
+import signal
+import subprocess
+import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Any
 
 SERVICES_OFF_FOR_A_RUN = ("TRIGGERS", "EVENT_PERSISTER")
 
@@ -23,6 +28,62 @@ class RunApi:
     url: str
     started_here: bool
     start_seconds: float
+
+
+_PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
+
+
+def _die_with_parent(parent_pid: int) -> Callable[[], None]:
+    """A ``preexec_fn``: the child gets SIGTERM when the thread that started it ends.
+
+    So a run killed outright (SIGKILL, the OOM killer) cannot leave its server behind;
+    the kernel signals it. libc is loaded here, before the fork.
+    """
+    libc = ctypes.CDLL(None, use_errno=True)
+
+    def preexec() -> None:
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        # The parent may have died between the fork and the prctl: then no signal comes.
+        if os.getppid() != parent_pid:
+            os._exit(1)
+
+    return preexec
+
+
+class _SubprocessDyingWithParent:
+    """The ``subprocess`` module as Prefect's server module sees it while it starts
+    the server: the same, except that ``Popen`` children die with this process."""
+
+    def __init__(self, preexec: Callable[[], None]) -> None:
+        self._preexec = preexec
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(subprocess, name)
+
+    def Popen(self, *args: Any, **kwargs: Any) -> subprocess.Popen:
+        kwargs.setdefault("preexec_fn", self._preexec)
+        return subprocess.Popen(*args, **kwargs)
+
+
+def _start_server(server: Any, timeout: int) -> None:
+    """Start Prefect's server subprocess so that it dies with this process (Linux).
+
+    Prefect starts it with a plain ``subprocess.Popen``; its module's reference to
+    ``subprocess`` is swapped for the start only, so nothing else is affected. Must be
+    called from a thread that lives as long as the run (the death signal follows the
+    thread that forked): run_api is entered from the command's main thread.
+    """
+    if not sys.platform.startswith("linux"):
+        server.start(timeout=timeout)
+        return
+    import prefect.server.api.server as server_module
+
+    real = server_module.subprocess
+    server_module.subprocess = _SubprocessDyingWithParent(_die_with_parent(os.getpid()))
+    try:
+        server.start(timeout=timeout)
+    finally:
+        server_module.subprocess = real
 
 
 @contextmanager
@@ -48,7 +109,7 @@ def run_api(startup_timeout_s: int = 120) -> Iterator[RunApi]:
     started = time.perf_counter()
     server = SubprocessASGIServer()
     try:
-        server.start(timeout=startup_timeout_s)
+        _start_server(server, startup_timeout_s)
     finally:
         for k, v in saved.items():
             if v is None:

@@ -17,13 +17,17 @@ audit records, so :func:`rebuild` restores it, equal, from those alone. Each tab
 written through a temporary file and a rename, and all tables of one write carry the
 same ``catalog_generation`` tag: a reader that finds tags from different writes (a
 writer killed half-way) rebuilds instead of reading a mixed catalog. Writers hold the
-archive lock exclusive, readers shared.
+archive lock exclusive, readers shared. A root this process cannot write (a read-only
+mount) is still readable: the lock is taken on the existing lock file opened read-only,
+and whatever a writable reader would fold or rebuild is assembled in memory instead.
 """
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import json
+import logging
 import os
 import re
 import threading
@@ -43,6 +47,7 @@ from archive.store import atomic_path, contained_path, safe_component, write_jso
 from schemas.hashing import sha256_of_file
 
 LOCK_NAME = ".archive.lock"
+_log = logging.getLogger(__name__)
 
 # Per-thread lock state, keyed by archive root: (fd, depth, mode). A thread that
 # already holds the lock re-enters without blocking on itself, because flock locks
@@ -60,7 +65,8 @@ def archive_lock(root: str | Path, *, shared: bool = False) -> Iterator[None]:
     holding shared raises ``RuntimeError`` (an upgrade would not be atomic).
     """
     root = Path(root).resolve()
-    root.mkdir(parents=True, exist_ok=True)
+    if not root.is_dir():
+        root.mkdir(parents=True, exist_ok=True)
     table: dict[Path, list] = getattr(_held, "table", None) or {}
     _held.table = table
     entry = table.get(root)
@@ -73,7 +79,14 @@ def archive_lock(root: str | Path, *, shared: bool = False) -> Iterator[None]:
         finally:
             entry[1] -= 1
         return
-    fd = os.open(root / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = _open_lock_file(root, shared=shared)
+    if fd is None:
+        table[root] = [None, 1, "shared"]
+        try:
+            yield
+        finally:
+            del table[root]
+        return
     try:
         fcntl.flock(fd, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
         table[root] = [fd, 1, "shared" if shared else "exclusive"]
@@ -84,6 +97,39 @@ def archive_lock(root: str | Path, *, shared: bool = False) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_UN)
     finally:
         os.close(fd)
+
+
+_NOT_WRITABLE = (errno.EROFS, errno.EACCES, errno.EPERM)
+_unlocked_roots: set[Path] = set()
+
+
+def _open_lock_file(root: Path, *, shared: bool) -> int | None:
+    """The lock file's descriptor; None when a reader may go without one.
+
+    A reader on a root it cannot write (a read-only mount, an auditor's account) opens
+    an existing lock file read-only: flock works on any open file, so it still waits
+    for writers using the same root through a writable path. Without a lock file no
+    writer has ever used the root (writers create it before anything else), so the
+    reader goes on unlocked and says so once.
+    """
+    path = root / LOCK_NAME
+    try:
+        return os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        if not shared or exc.errno not in _NOT_WRITABLE:
+            raise
+    try:
+        return os.open(path, os.O_RDONLY)
+    except FileNotFoundError:
+        if root not in _unlocked_roots:
+            _unlocked_roots.add(root)
+            _log.warning("%s is not writable and has no %s: reading it without the archive lock", root, LOCK_NAME)
+        return None
+
+
+def is_writable(root: str | Path) -> bool:
+    """Whether this process may write under ``root`` (False on a read-only mount)."""
+    return os.access(Path(root), os.W_OK)
 
 
 # -- layout and schemas -------------------------------------------------------------
@@ -429,6 +475,10 @@ def load(root: str | Path) -> dict[str, pa.Table]:
     entries (captures moved in whose rows are not yet in the tables) are folded in.
     """
     root = Path(root).resolve()
+    if not is_writable(root):
+        # Nothing can be folded or rebuilt on disk: the same answer, assembled in memory.
+        with archive_lock(root, shared=True):
+            return _current_in_memory(root)
     if has_pending(root):
         apply_journal(root)
     with archive_lock(root, shared=True):
@@ -437,6 +487,21 @@ def load(root: str | Path) -> dict[str, pa.Table]:
         with archive_lock(root):
             tables = _read_tables(root) or rebuild(root)
     return tables
+
+
+def _current_in_memory(root: Path) -> dict[str, pa.Table]:
+    """The catalog as :func:`load` would leave it, without writing anything: the stored
+    tables with pending journal entries folded in, or built from the archive."""
+    tables = _read_tables(root)
+    if tables is None:
+        return build(root)
+    entries = _pending(root)
+    if not entries:
+        return tables
+    captures, derived = tables["captures"].to_pylist(), tables["derived"].to_pylist()
+    for _, entry in entries:
+        captures, derived = _fold(root, captures, derived, entry["kind"], entry["name"])
+    return assemble(captures, derived, read_audits(root))
 
 
 def _update(root: Path, drop: Callable[[dict[str, Any]], bool], add_captures: list[dict[str, Any]],
@@ -593,25 +658,61 @@ def record_audit(root: str | Path, audit: dict[str, Any]) -> Path:
 
 # -- queries --------------------------------------------------------------------------
 
-def query(root: str | Path, sql: str) -> tuple[list[str], list[tuple[Any, ...]]]:
-    """Run ``sql`` (DuckDB dialect) over the catalog; returns (column names, rows).
+# Statements that only read; anything else would change nothing but a throw-away copy
+# (the catalog is derived from the bags) and so would mislead whoever ran it.
+_READING = ("SELECT", "EXPLAIN", "PRAGMA", "CALL")
 
-    Tables: ``captures`` (also as ``catalog``), ``derived``, ``sessions``,
-    ``performers``, ``pieces``, ``audits``, ``fixity_problems``. The tables are copied
-    into an in-memory database whose access to files is then switched off, so a query
-    can neither read nor write anything outside it. A bad query raises
-    :class:`CatalogError` with DuckDB's message.
-    """
-    tables = load(root)
+
+class QueryRefused(CatalogError):
+    """A statement that is not a read (DELETE, COPY, CREATE ...) given to :func:`query`."""
+
+
+def _check_reading(con: duckdb.DuckDBPyConnection, sql: str) -> None:
+    try:
+        statements = con.extract_statements(sql)
+    except duckdb.Error as exc:
+        raise CatalogError(f"query failed: {exc}") from exc
+    for statement in statements:
+        kind = str(statement.type).rsplit(".", 1)[-1]
+        if kind == "COPY":
+            raise QueryRefused("COPY is not run on the catalog; to write a result to a file use "
+                               "`mocap-archive query --csv OUT` or `--parquet OUT` with a SELECT")
+        if kind not in _READING:
+            raise QueryRefused(f"only reading statements run on the catalog (SELECT, EXPLAIN, ...), not {kind}: "
+                               "it is derived from the archive and changes only through ingest, reprocess "
+                               "and catalog --rebuild")
+
+
+@contextmanager
+def _sealed_catalog(root: str | Path, sql: str) -> Iterator[duckdb.DuckDBPyConnection]:
+    """An in-memory database holding the catalog's tables, with access to files off,
+    after checking that ``sql`` only reads."""
     con = duckdb.connect(":memory:")
     try:
-        for name, table in tables.items():
+        _check_reading(con, sql)
+        for name, table in load(root).items():
             con.register("incoming", table)
             con.execute(f"CREATE TABLE {name} AS SELECT * FROM incoming")
             con.unregister("incoming")
         con.execute("CREATE VIEW catalog AS SELECT * FROM captures")
         con.execute("SET enable_external_access = false")
         con.execute("SET lock_configuration = true")
+        yield con
+    finally:
+        con.close()
+
+
+def query(root: str | Path, sql: str) -> tuple[list[str], list[tuple[Any, ...]]]:
+    """Run ``sql`` (DuckDB dialect) over the catalog; returns (column names, rows).
+
+    Tables: ``captures`` (also as ``catalog``), ``derived``, ``sessions``,
+    ``performers``, ``pieces``, ``audits``, ``fixity_problems``. The tables are copied
+    into an in-memory database whose access to files is then switched off, so a query
+    can neither read nor write anything outside it. A statement that does not only
+    read raises :class:`QueryRefused`; a bad query raises :class:`CatalogError` with
+    DuckDB's message.
+    """
+    with _sealed_catalog(root, sql) as con:
         try:
             cursor = con.execute(sql)
         except duckdb.Error as exc:
@@ -619,8 +720,41 @@ def query(root: str | Path, sql: str) -> tuple[list[str], list[tuple[Any, ...]]]
         if cursor.description is None:
             return [], []
         return [d[0] for d in cursor.description], [tuple(r) for r in cursor.fetchall()]
+
+
+EXPORT_FORMATS = ("csv", "parquet")
+
+
+def export_query(root: str | Path, sql: str, out: str | Path, fmt: str) -> int:
+    """Write the result of ``sql`` over the catalog to a new file ``out`` as CSV (with a
+    header) or Parquet; returns the number of rows. ``out`` must not exist: an
+    existing file is never replaced (:class:`FileExistsError`)."""
+    if fmt not in EXPORT_FORMATS:
+        raise ValueError(f"unknown export format {fmt!r}; one of {', '.join(EXPORT_FORMATS)}")
+    out = Path(out)
+    if out.exists() or out.is_symlink():
+        raise FileExistsError(f"{out} already exists")
+    with _sealed_catalog(root, sql) as con:
+        try:
+            result = con.sql(sql).to_arrow_table()
+        except duckdb.Error as exc:
+            raise CatalogError(f"query failed: {exc}") from exc
+    # The sealed database may not touch files; a second one, holding only the result,
+    # writes it beside the target, then a hard link puts it in place only if nothing
+    # has appeared there meanwhile.
+    tmp = out.parent / f".tmp-{uuid.uuid4().hex}.{fmt}"
+    writer = duckdb.connect(":memory:")
+    try:
+        relation = writer.from_arrow(result)
+        if fmt == "csv":
+            relation.write_csv(str(tmp), header=True)
+        else:
+            relation.write_parquet(str(tmp), compression="zstd")
+        os.link(tmp, out)
     finally:
-        con.close()
+        writer.close()
+        tmp.unlink(missing_ok=True)
+    return result.num_rows
 
 
 def _cell(value: Any) -> str:

@@ -86,8 +86,9 @@ class RunDigest:
         for stage, rec in stages_.items():
             self.per_stage[stage] = self.per_stage.get(stage, 0.0) + rec.get("seconds", 0.0)
         gap = stages_.get("gapfill")
-        if gap and gap.get("summary", {}).get("missing_before"):
-            left = gap["summary"].get("missing_after", 0)
+        # Only a capture with samples still missing can be the one with the most.
+        left = (gap or {}).get("summary", {}).get("missing_after") or 0
+        if left > 0:
             if self.worst_gap is None or left > self.worst_gap[0]:
                 self.worst_gap = (left, Path(r["path"]).name, gap["note"])
         failed_stages = [k for k, v in stages_.items() if v.get("status") == "failed"]

@@ -116,3 +116,20 @@ def test_a_batch_on_disk_lists_each_session_static_first(tmp_path: Path):
     assert all(r["after"] == static["key"] for r in rows if r["role"] == "dynamic")
     assert [r["role"] for r in rows].count("dynamic") == 2 and [r["role"] for r in rows].count("loose") == 1
     assert all(r["bytes"] == Path(r["path"]).stat().st_size for r in rows)
+
+
+def test_the_run_digest_names_only_a_capture_with_samples_still_missing():
+    from flows.pipeline import RunDigest
+
+    def result(path: str, before: int, after: int) -> dict:
+        gapfill = {"status": "done", "seconds": 0.1, "note": f"{before - after} of {before} missing samples filled",
+                   "summary": {"missing_before": before, "missing_after": after}}
+        return {"status": "archived", "path": path, "stages": {"gapfill": gapfill}}
+
+    digest = RunDigest()
+    digest.add(result("all_filled.c3d", 5, 0))
+    digest.add(result("nothing_missing.c3d", 0, 0))
+    assert digest.worst_gap is None
+    digest.add(result("some_left.c3d", 9, 4))
+    digest.add(result("fewer_left.c3d", 9, 1))
+    assert digest.worst_gap == (4, "some_left.c3d", "5 of 9 missing samples filled")

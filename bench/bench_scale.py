@@ -60,15 +60,38 @@ def worker_peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def cpu_snapshot() -> dict[str, float]:
+    """CPU seconds so far of this process (the flow, its Prefect client, the Dask
+    scheduler), of the run's API server and of every other process below this one
+    (Dask workers and their reader and bagit children)."""
+    import psutil
+
+    me = psutil.Process()
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    out = {"flow": own.ru_utime + own.ru_stime, "api": 0.0, "workers": 0.0}
+    for child in me.children(recursive=True):
+        try:
+            times = child.cpu_times()
+            command = " ".join(child.cmdline())
+        except psutil.Error:
+            continue
+        # The local API server runs as ``python -m uvicorn ... prefect.server...``.
+        out["api" if "uvicorn" in command else "workers"] += (times.user + times.system
+                                                               + times.children_user + times.children_system)
+    return out
+
+
 def _timed_batch(batch_flow, folder: Path, count: int, archive: Path, address: str | None) -> dict:
     from flows import batches
 
+    before = cpu_snapshot()
     started = time.perf_counter()
     summary = batch_flow(run_folder=str(folder), archive_root=str(archive.resolve()), run_name=folder.name,
                          dask_address=address)
     wall = time.perf_counter() - started
+    after = cpu_snapshot()
     return {"wall": wall, "count": count, "results": batches.read_results(folder), "summary": summary,
-            "folder": folder}
+            "folder": folder, "cpu_s": {k: after[k] - before[k] for k in after}}
 
 
 def ingest(paths: list[Path], archive: Path, address: str | None = None) -> dict:
@@ -98,6 +121,7 @@ def raw_scaling(work: Path, n_files: int = 24, seconds: float = 4.0) -> dict:
     inbox = migration_inbox(work, n_files, seconds, name="raw")
     files = sorted(inbox.glob("*.c3d"))
     walls: dict[int, list[float]] = {}
+    units_s: dict[int, list[float]] = {}
     for i, n in enumerate((1, 2, 1, 2)):
         with ProcessPoolExecutor(n) as pool:
             jobs = [{"path": str(files[0]), "session": {}, "role": "loose"}] * n
@@ -106,9 +130,48 @@ def raw_scaling(work: Path, n_files: int = 24, seconds: float = 4.0) -> dict:
             jobs = [{"path": str(f), "session": {}, "role": "loose"} for f in files]
             results = list(pool.map(units.archive_capture, jobs, [str(work / f"raw-arch{i}")] * len(jobs)))
             walls.setdefault(n, []).append(time.perf_counter() - started)
+            units_s.setdefault(n, []).append(sum(r["seconds"] for r in results))
         assert all(r["status"] == "archived" for r in results), {r["status"] for r in results}
         print(f"raw pool of {n}: {walls[n][-1]:.1f} s", file=sys.stderr)
-    return {"files": n_files, "seconds": seconds, "walls": walls}
+    return {"files": n_files, "seconds": seconds, "walls": walls, "units_s": units_s}
+
+
+def _units_seconds(run: dict) -> float:
+    return sum(r.get("seconds", 0.0) for r in run["results"])
+
+
+def _python_loop(n: int) -> int:
+    total = 0
+    for i in range(n):
+        total += i % 7
+    return total
+
+
+def _array_sweeps(n: int) -> float:
+    import numpy as np
+
+    a, b = np.ones(4_000_000), np.ones(4_000_000)  # 32 MB each: beyond the caches
+    for _ in range(n):
+        a += b * 1.0001
+    return float(a[0])
+
+
+def machine_scaling() -> dict:
+    """The machine's own ceiling: a pure-Python loop and memory-bound numpy sweeps, the
+    same work on a process pool of 1 and of 2 (alternated 1, 2, 1, 2), so that the
+    workers' scaling can be read against what two processes get here at all."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    kernels = {"python loop": (_python_loop, 8_000_000), "numpy sweeps over 32 MB arrays": (_array_sweeps, 60)}
+    out: dict[str, dict[int, list[float]]] = {}
+    for name, (kernel, size) in kernels.items():
+        for n in (1, 2, 1, 2):
+            with ProcessPoolExecutor(n) as pool:
+                list(pool.map(kernel, [size // 20] * n))  # started and imported
+                started = time.perf_counter()
+                list(pool.map(kernel, [size] * 4))
+                out.setdefault(name, {}).setdefault(n, []).append(time.perf_counter() - started)
+    return out
 
 
 def migration_inbox(work: Path, n_files: int, seconds: float, name: str = "migration") -> Path:
@@ -128,8 +191,10 @@ def migration_inbox(work: Path, n_files: int, seconds: float, name: str = "migra
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--trial-seconds", type=float, default=6.0)
-    parser.add_argument("--batch-sessions", type=int, default=4)
+    # The generator's own trial length; shorter trials measure Prefect's per-run cost
+    # more than the workers.
+    parser.add_argument("--trial-seconds", type=float, default=12.0)
+    parser.add_argument("--batch-sessions", type=int, default=8)
     parser.add_argument("--migration-files", type=int, default=3000)
     parser.add_argument("--migration-seconds", type=float, default=0.5)
     parser.add_argument("--skip-migration", action="store_true")
@@ -197,7 +262,7 @@ def main() -> None:
                 cluster = clusters[n][0]
                 run = ingest(batch, work / f"arch-batch{n}-{time.monotonic_ns()}", cluster.scheduler_address)
                 facts["ingest"].setdefault(n, []).append(
-                    {"wall": run["wall"], "count": run["count"],
+                    {"wall": run["wall"], "count": run["count"], "units_s": _units_seconds(run), "cpu_s": run["cpu_s"],
                      "statuses": sorted({r["status"] for r in run["results"]})})
                 print(f"ingest {run['count']} on {n}: {run['wall']:.1f} s", file=sys.stderr)
 
@@ -211,7 +276,8 @@ def main() -> None:
                 print(f"growth {run['count']}: {run['wall']:.1f} s", file=sys.stderr)
             big_archive = work / "arch-growth8"
 
-            facts["raw"] = raw_scaling(work)
+            facts["raw"] = raw_scaling(work, seconds=args.trial_seconds)
+            facts["machine"] = machine_scaling()
 
             facts["reprocess"] = {}
             for i, n in enumerate((1, 2, 1, 2)):
@@ -221,7 +287,7 @@ def main() -> None:
                     client.run(bump_motion_version, tag)
                 run = reprocess(big_archive, clusters[n][0].scheduler_address)
                 facts["reprocess"].setdefault(n, []).append(
-                    {"wall": run["wall"], "count": run["count"],
+                    {"wall": run["wall"], "count": run["count"], "units_s": _units_seconds(run), "cpu_s": run["cpu_s"],
                      "statuses": sorted({r["status"] for r in run["results"]})})
                 print(f"reprocess {run['count']} on {n}: {run['wall']:.1f} s", file=sys.stderr)
 
@@ -304,20 +370,54 @@ def report(facts: dict, args: argparse.Namespace) -> list[str]:
         f"({', '.join(f'{n} worker(s): {s:.1f} s' for n, s in facts['cluster_start_s'].items())}), "
         "warmed by a one-capture run; runs alternated 1, 2, 1, 2.",
         "",
-        "| work | captures | 1 worker (s) | 2 workers (s) | throughput 2 / 1 |",
-        "|---|---:|---|---|---:|",
+        "Busy: the captures' own seconds over the wall time and the workers (how full the "
+        "orchestration keeps them). One capture 2 / 1: a capture's mean time when two run at "
+        "once against one at a time (what the machine gives two processes).",
+        "",
+        "| work | captures | 1 worker (s) | 2 workers (s) | throughput 2 / 1 | busy on 2 | one capture 2 / 1 |",
+        "|---|---:|---|---|---:|---:|---:|",
     ]
+
+    def busy_and_slowdown(walls: dict, units: dict) -> tuple[str, str]:
+        if not units:
+            return "", ""
+        busy = sum(units[2]) / (2 * sum(walls[2]))
+        return f"{busy:.0%}", f"{sum(units[2]) / sum(units[1]):.2f}x"
+
     for name in ("ingest", "reprocess"):
         runs = facts[name]
         one, two = [r["wall"] for r in runs[1]], [r["wall"] for r in runs[2]]
+        busy, slow = busy_and_slowdown({n: [r["wall"] for r in runs[n]] for n in (1, 2)},
+                                       {n: [r["units_s"] for r in runs[n]] for n in (1, 2)})
         lines.append(f"| {name} | {runs[1][0]['count']} | {', '.join(f'{w:.1f}' for w in one)} | "
-                     f"{', '.join(f'{w:.1f}' for w in two)} | **{_median(one) / _median(two):.2f}x** |")
+                     f"{', '.join(f'{w:.1f}' for w in two)} | **{_median(one) / _median(two):.2f}x** | "
+                     f"{busy} | {slow} |")
     raw = facts["raw"]
     one, two = raw["walls"][1], raw["walls"][2]
+    cpu_lines = []
+    for name in ("ingest", "reprocess"):
+        for n in (1, 2):
+            runs = [r for r in facts[name][n] if "cpu_s" in r]
+            if runs:
+                count = sum(r["count"] for r in runs)
+                per = {k: 1000 * sum(r["cpu_s"][k] for r in runs) / count for k in runs[0]["cpu_s"]}
+                cpu_lines.append(f"| {name} | {n} | " + " | ".join(f"{per[k]:.0f}" for k in ("workers", "flow", "api"))
+                                 + f" | {100 * (per['flow'] + per['api']) / per['workers']:.0f}% |")
+    busy, slow = busy_and_slowdown(raw["walls"], raw.get("units_s", {}))
     lines.append(f"| the same work without Prefect or Dask: {raw['files']} loose {raw['seconds']:g} s trials "
-                 f"on a process pool (the machine's own scaling) | {raw['files']} | "
+                 f"on a process pool | {raw['files']} | "
                  f"{', '.join(f'{w:.1f}' for w in one)} | {', '.join(f'{w:.1f}' for w in two)} | "
-                 f"{_median(one) / _median(two):.2f}x |")
+                 f"{_median(one) / _median(two):.2f}x | {busy} | {slow} |")
+    for kernel, walls in facts.get("machine", {}).items():
+        one, two = walls[1], walls[2]
+        lines.append(f"| the machine alone: {kernel}, 4 equal pieces | | {', '.join(f'{w:.2f}' for w in one)} | "
+                     f"{', '.join(f'{w:.2f}' for w in two)} | {_median(one) / _median(two):.2f}x | | |")
+    if cpu_lines:
+        lines += ["", "CPU per capture (ms): the workers and their reader and bagit children; this process "
+                  "(the flow, its Prefect client, the Dask scheduler); the run's API server. On 2 cores the last "
+                  "two take from the workers once both are busy.", "",
+                  "| work | workers | workers and their children | flow | API server | flow + API against workers |",
+                  "|---|---:|---:|---:|---:|---:|", *cpu_lines]
     lines += ["", "Statuses: " + "; ".join(
         f"{name} on {n}: {sorted({s for r in facts[name][n] for s in r['statuses']})}"
         for name in ("ingest", "reprocess") for n in (1, 2)), ""]

@@ -83,7 +83,9 @@ def save_carrier(carrier: Any, directory: Path, name: str) -> dict[str, str]:
     tmp = directory / f".{name}.tmp.npz"
     np.savez(tmp, **arrays)
     tmp.replace(npz)
-    write_json_atomic(directory / f"{name}.json", encoded)
+    # One line: a carrier is read back by the next stage, not by people, and its
+    # encoding was a tenth of a trial's JSON time when indented.
+    write_json_atomic(directory / f"{name}.json", encoded, indent=None)
     return {"dir": str(directory), "name": name, "arrays_sha256": sha256_of_file(npz)}
 
 

@@ -91,10 +91,11 @@ def atomic_path(path: Path, suffix: str = "") -> Iterator[Path]:
         raise
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Write JSON to ``path`` through a temporary file and a rename."""
+def write_json_atomic(path: Path, data: Any, *, indent: int | None = 2) -> None:
+    """Write JSON to ``path`` through a temporary file and a rename; ``indent`` None
+    writes one line (Python's C encoder: several times faster than an indented one)."""
     with atomic_path(path, ".json") as tmp:
-        tmp.write_text(json.dumps(data, indent=2, sort_keys=True, allow_nan=False) + "\n")
+        tmp.write_text(json.dumps(data, indent=indent, sort_keys=True, allow_nan=False) + "\n")
 
 
 def latest_version_key(record: dict[str, Any]) -> str:

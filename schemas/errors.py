@@ -13,10 +13,16 @@ class InputFileError(MocapArchiveError):
     """A problem with one input file; ``path`` names it, ``reason`` says what."""
 
     kind = "input"
+    # True when the error is a judgement on the file's content: it is quarantined. An
+    # error of our own bounds (time, memory, a lost reader) says nothing about the file:
+    # the original is kept under failed/ and tried again.
+    judges_file = True
 
-    def __init__(self, path: str | Path, reason: str) -> None:
+    def __init__(self, path: str | Path, reason: str, *, judges_file: bool | None = None) -> None:
         self.path = str(path)
         self.reason = reason
+        if judges_file is not None:
+            self.judges_file = judges_file
         super().__init__(f"{self.path}: {reason}")
 
     def to_dict(self) -> dict[str, str]:
@@ -36,15 +42,38 @@ class C3DReaderCrash(C3DReadError):
 
 
 class C3DReaderTimeout(C3DReadError):
-    """The reader process exceeded its time bound."""
+    """The reader process exceeded its time bound (a stalled process, a slow disk, a
+    loaded machine: not a verdict on the file)."""
 
     kind = "c3d-reader-timeout"
+    judges_file = False
 
 
 class C3DReaderMemory(C3DReadError):
-    """The reader process exceeded its memory bound."""
+    """The reader process exceeded its memory bound (ours to raise: not a verdict on
+    its own; with the other reader refusing the file too, it is one)."""
 
     kind = "c3d-reader-memory"
+    judges_file = False
+
+
+class C3DReaderUnavailable(C3DReadError):
+    """The reader server stopped or fell silent before answering (not a verdict)."""
+
+    kind = "c3d-reader-unavailable"
+    judges_file = False
+
+
+class C3DTruncated(C3DReadError):
+    """The file holds fewer frames than its header or parameters declare."""
+
+    kind = "c3d-truncated"
+
+
+class C3DBadValue(C3DReadError):
+    """A header or parameter number is not finite, negative or beyond any capture."""
+
+    kind = "c3d-bad-value"
 
 
 class ValidationFailed(InputFileError):

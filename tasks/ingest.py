@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import atexit
 import json
+import math
 import os
 import select
 import signal
@@ -27,17 +28,30 @@ import numpy as np
 from schemas.capture import POINT_KIND_MARKER, Capture
 from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, UNIT_TO_METRES
 from schemas.errors import (
+    C3DBadValue,
     C3DReaderCrash,
     C3DReaderMemory,
     C3DReadError,
     C3DReaderTimeout,
+    C3DReaderUnavailable,
+    C3DTruncated,
 )
 from schemas.hashing import sha256_of_file
 from tasks.c3d_child import STDERR_FILE
+from tasks.c3d_header import C3DLayout, is_finite_number, read_layout
 
 # 1.1.0: the carrier's source_path is the original's place in its package
 # (data/original/<file>), no longer the staging folder it was read from.
-ALGORITHM_VERSION = "1.1.0"
+# 1.2.0: a file holding fewer frames than it declares, or with a non-finite, negative
+# or absurd rate, scale or frame count, is refused instead of read as it came.
+ALGORITHM_VERSION = "1.2.0"
+
+# Beyond any optical or analog acquisition system: a larger rate is damage, not data.
+MAX_POINT_RATE_HZ = 100_000.0
+MAX_ANALOG_RATE_HZ = 10_000_000.0
+# The header's last frame is a 16-bit word: a longer capture cannot state its length
+# there and POINT:FRAMES has to.
+HEADER_MAX_FRAME = 65535
 
 DEFAULT_TIMEOUT_S = 60.0
 CHILD_MODULE = "tasks.c3d_child"
@@ -210,7 +224,8 @@ def _run_child(reader: str, path: Path, out: Path, timeout_s: float, memory_byte
             _POOL.give_back(server)
             return reply["status"], reply["code"]
         if attempt:
-            raise C3DReaderCrash(path, f"{reader} reader server stopped without answering")
+            # Our reader process is gone or silent: nothing was learnt about the file.
+            raise C3DReaderUnavailable(path, f"{reader} reader server stopped without answering")
     raise AssertionError("unreachable")
 
 
@@ -317,8 +332,144 @@ def read_with_fallback(
         raw = parse_isolated(path, "c3d", timeout_s=timeout_s)
     except C3DReadError as exc:
         first = failure.reason if failure else "ezc3d read no data"
-        raise type(failure or exc)(path, f"no reader could parse the file: {first}; {exc.reason}") from exc
+        errors = [e for e in (failure, exc) if e is not None]
+        # A reader stopped by the clock or lost leaves the file unjudged, whatever the
+        # other reader said: the file is tried again. The memory bound is the same on
+        # every try, so a memory stop with the other reader refusing the file is a
+        # verdict; a memory stop alone is not.
+        transient = [e for e in errors if isinstance(e, C3DReaderTimeout | C3DReaderUnavailable)]
+        memory = [e for e in errors if isinstance(e, C3DReaderMemory)]
+        judged = [e for e in errors if e.judges_file]
+        reason = f"no reader could parse the file: {first}; {exc.reason}"
+        if transient:
+            raise type(transient[0])(path, reason, judges_file=False) from exc
+        if memory:
+            raise C3DReaderMemory(path, reason, judges_file=bool(judged)) from exc
+        raise type(failure or exc)(path, reason) from exc
     return raw, notes
+
+
+def _number(value: Any) -> float | None:
+    """A parameter's first value as a float (the readers write non-finite numbers as
+    the strings ``"nan"``, ``"inf"``, ``"-inf"``); None when absent or not a number."""
+    while isinstance(value, list):
+        if not value:
+            return None
+        value = value[0]
+    if isinstance(value, bool) or value is None:
+        return None
+    if isinstance(value, int | float):
+        return float(value)
+    if isinstance(value, str) and value.strip().lower() in {"nan", "inf", "-inf", "infinity", "-infinity"}:
+        return float(value)
+    return None
+
+
+def point_rate_of(raw: RawRead) -> float:
+    """The point rate a capture gets, Hz: the reader's header rate, else POINT:RATE
+    (0.0 when neither is a positive number; NaN and infinities are kept, to be judged)."""
+    if raw.rate > 0 or not math.isfinite(raw.rate):
+        return float(raw.rate)
+    return _number(parameter_value(raw.parameters, "POINT", "RATE")) or 0.0
+
+
+def _rate_problem(field: str, value: float | None, limit: float, *, zero_ok: bool) -> str | None:
+    if value is None:
+        return None
+    if not math.isfinite(value):
+        return f"{field} is {value!r}, not a finite number"
+    if value < 0 or (value == 0 and not zero_ok):
+        return f"{field} is {value:g} Hz, not positive"
+    if value > limit:
+        return f"{field} is {value:g} Hz, beyond any capture system ({limit:g} Hz)"
+    return None
+
+
+def bad_value_problems(raw: RawRead, layout: C3DLayout | None) -> list[str]:
+    """Header and parameter numbers no capture could have, each naming its field.
+
+    Checked both as the reader reported them and as the file stores them (the readers
+    repair some values, and the archive keeps the file, not the reader's repair).
+    """
+    stored = layout.parameters if layout is not None else {}
+    problems = [
+        _rate_problem("the header's point rate", raw.rate, MAX_POINT_RATE_HZ, zero_ok=True),
+        _rate_problem("POINT:RATE", _number(parameter_value(raw.parameters, "POINT", "RATE")), MAX_POINT_RATE_HZ,
+                      zero_ok=True),
+        _rate_problem("ANALOG:RATE", _number(parameter_value(raw.parameters, "ANALOG", "RATE")), MAX_ANALOG_RATE_HZ,
+                      zero_ok=True),
+        _rate_problem("the analog rate", raw.analog_rate, MAX_ANALOG_RATE_HZ, zero_ok=True),
+    ]
+    if layout is not None:
+        problems += [
+            _rate_problem("the stored header's point rate", layout.rate, MAX_POINT_RATE_HZ, zero_ok=True),
+            _rate_problem("the stored POINT:RATE", stored.get("POINT:RATE"), MAX_POINT_RATE_HZ, zero_ok=True),
+            _rate_problem("the stored ANALOG:RATE", stored.get("ANALOG:RATE"), MAX_ANALOG_RATE_HZ, zero_ok=True),
+        ]
+    problems = [p for p in problems if p is not None]
+    if not problems:
+        rate = point_rate_of(raw)
+        if not (math.isfinite(rate) and rate > 0):
+            problems.append(f"neither the header's point rate nor POINT:RATE is a positive rate ({rate!r})")
+    scales = [("POINT:SCALE", _number(parameter_value(raw.parameters, "POINT", "SCALE")))]
+    if layout is not None:
+        scales += [("the header's scale", layout.scale), ("the stored POINT:SCALE", stored.get("POINT:SCALE"))]
+    for field, value in scales:
+        if value is not None and not math.isfinite(value):
+            problems.append(f"{field} is {value!r}, not a finite number")
+    frames = _number(parameter_value(raw.parameters, "POINT", "FRAMES"))
+    if frames is not None and not (math.isfinite(frames) and frames >= 0):
+        problems.append(f"POINT:FRAMES is {frames!r}, not a frame count")
+    if raw.first_frame < 0:
+        problems.append(f"the first frame is {raw.first_frame}, before the start of any capture")
+    return problems
+
+
+def declared_frames(layout: C3DLayout) -> tuple[int | None, str, list[str]]:
+    """(frames the file declares, where that count comes from, notes on disagreements).
+
+    The header's count (last - first + 1) rules where it can state the length; POINT:FRAMES
+    where it cannot (a capture longer than the header's 16-bit last frame, or an unusable
+    header). Some writers' POINT:FRAMES is one more than the header's: a note, not damage.
+    """
+    stored = layout.parameters.get("POINT:FRAMES")
+    param = None
+    if is_finite_number(stored) and stored == int(stored):
+        param = int(stored) + (65536 if -32768 <= stored < 0 else 0)  # an int16 holding > 32767
+    header = layout.header_frames if layout.first_frame >= 1 else 0
+    notes: list[str] = []
+    header_can_say = header > 0 and layout.last_frame < HEADER_MAX_FRAME
+    if param is not None and param != header and header_can_say:
+        notes.append(f"the header declares {header} frames and POINT:FRAMES {param}; the header's count is used")
+    if header_can_say or (header > 0 and (param is None or param <= header)):
+        return header, "the header", notes
+    if param is not None and param > 0:
+        return param, "POINT:FRAMES", notes
+    return None, "", notes
+
+
+def completeness_problems(raw: RawRead, layout: C3DLayout) -> tuple[list[str], list[str]]:
+    """(why the file holds less than it declares, notes): frames read and the bytes the
+    declared frames need, against the declared frame count."""
+    expected, source, notes = declared_frames(layout)
+    if expected is None:
+        return [f"the header's frames {layout.first_frame}..{layout.last_frame} and POINT:FRAMES "
+                f"{layout.parameters.get('POINT:FRAMES')!r} give no usable frame count"], notes
+    problems: list[str] = []
+    read = int(raw.points.shape[0])
+    frame_bytes = layout.frame_bytes()
+    if layout.data_block < 1:
+        return [f"the header's data block is {layout.data_block}, not a block of the file"], notes
+    if frame_bytes:
+        needed = layout.data_offset + expected * frame_bytes
+        if layout.file_bytes < needed:
+            held = max(0, (layout.file_bytes - layout.data_offset) // frame_bytes)
+            problems.append(
+                f"truncated: {source} declares {expected} frames, {read} were read; the file has "
+                f"{layout.file_bytes} bytes, the declared data needs {needed} (data for {held} frames)")
+    if not problems and read < expected:
+        problems.append(f"truncated: {source} declares {expected} frames, {read} were read")
+    return problems, notes
 
 
 def parameter_value(parameters: dict[str, Any], group: str, name: str) -> Any:
@@ -504,10 +655,7 @@ def capture_from_raw(raw: RawRead, *, source_path: str, source_sha256: str, proc
     origin = np.where(missing, ORIGIN_MISSING, ORIGIN_MEASURED).astype(np.uint8)
     warnings = list(notes) + label_notes + ([unit_warning] if unit_warning else [])
     analog = raw.analog if raw.analog.size else None
-    rate = raw.rate
-    if not rate > 0:
-        rate_param = parameter_value(raw.parameters, "POINT", "RATE")
-        rate = float(rate_param[0] if isinstance(rate_param, list) else rate_param or 0.0)
+    rate = point_rate_of(raw)
     return Capture(
         positions=np.ascontiguousarray(positions, dtype=np.float64),
         origin=origin,
@@ -535,6 +683,25 @@ def capture_from_raw(raw: RawRead, *, source_path: str, source_sha256: str, proc
     )
 
 
+def check_declared(path: str | Path, raw: RawRead) -> list[str]:
+    """Hold a read against what the file declares; returns notes for the warnings.
+
+    Raises :class:`C3DBadValue` for a non-finite, negative or absurd header or parameter
+    number, :class:`C3DTruncated` for a file holding fewer frames than it declares; each
+    names the file and the numbers.
+    """
+    layout = read_layout(path)
+    bad = bad_value_problems(raw, layout)
+    if bad:
+        raise C3DBadValue(path, "; ".join(bad))
+    if layout is None:
+        return ["the header could not be read from the file's bytes; its completeness is unchecked"]
+    problems, notes = completeness_problems(raw, layout)
+    if problems:
+        raise C3DTruncated(path, "; ".join(problems))
+    return notes
+
+
 def read_c3d(path: str | Path, *, timeout_s: float = DEFAULT_TIMEOUT_S, tolerant: bool = False,
              source_path: str | None = None, sha256: str | None = None) -> Capture:
     """Read one C3D file into a :class:`Capture`, the reader isolated in a child process.
@@ -550,6 +717,7 @@ def read_c3d(path: str | Path, *, timeout_s: float = DEFAULT_TIMEOUT_S, tolerant
         raise C3DReadError(path, "no such file")
     sha = sha256 or sha256_of_file(path)
     raw, notes = read_with_fallback(path, timeout_s=timeout_s, tolerant=tolerant)
+    notes = notes + check_declared(path, raw)
     return capture_from_raw(
         raw, source_path=str(path) if source_path is None else source_path, source_sha256=sha,
         processor=processor_type(path), notes=notes,

@@ -226,6 +226,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(Path(args.out), seed=args.seed, n_trials=args.trials)
 
 
+def cmd_requeue(args: argparse.Namespace) -> int:
+    from flows.requeue import requeue_command
+
+    return requeue_command(args.archive, args.sha256, args.all_quarantined, args.json)
+
+
 def _add_worker_options(p: argparse.ArgumentParser) -> None:
     where = p.add_mutually_exclusive_group()
     where.add_argument("--dask-workers", type=int, default=0, metavar="N",
@@ -288,6 +294,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     _add_worker_options(p)
     p.set_defaults(func=cmd_reprocess)
+
+    p = sub.add_parser("requeue", help="judge quarantined originals again with this version's code")
+    p.add_argument("--archive", required=True, type=Path)
+    p.add_argument("sha256", nargs="*", help="sha256 of each quarantined original to judge again")
+    p.add_argument("--all-quarantined", action="store_true", help="every quarantined original")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_requeue)
 
     p = sub.add_parser("generate", help="write a synthetic ballet session (C3D + truth)")
     p.add_argument("--out", required=True, type=Path)

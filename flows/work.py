@@ -98,11 +98,14 @@ def _record(job: dict[str, Any], stage: str, outcome: stages.StageOutcome) -> di
 def archive_original(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
     """Hash the source, recognise a duplicate, copy it into a staging package verified."""
     store = ArchiveStore(archive_root)
-    sha = sha256_of_file(job["path"])
+    # ``read_from``: where the bytes are when they are not at ``path`` any more (an
+    # original taken back out of quarantine to be judged again).
+    source = job.get("read_from") or job["path"]
+    sha = sha256_of_file(source)
     earlier = store.find_sha256(sha)
     if earlier is not None:
         return {**job, "sha256": sha, "duplicate_of": list(earlier)}
-    staged = store.stage_original(job["path"], sha)
+    staged = store.stage_original(source, sha)
     work = staged.staging_dir / "work"
     work.mkdir()
     return {**job, "sha256": sha, "staging_dir": str(staged.staging_dir), "original": str(staged.original),
@@ -115,6 +118,8 @@ def ingest(job: dict[str, Any]) -> dict[str, Any]:
         capture, outcome = stages.run_ingest(Path(job["original"]), Path(job["work"]), stages.INGEST_TIMEOUT_S,
                                              sha256=job["sha256"])
     except InputFileError as exc:
+        if not exc.judges_file:
+            raise  # our bound stopped the reader: failed/, retried, never quarantined
         return {**job, "error": {**exc.to_dict(), "path": job["path"], "message": f"{job['path']}: {exc.reason}"}}
     markerset = stages.detect_markerset(capture.labels, job.get("session", {}).get("marker_set"))
     parameters = stages.stage_parameters(markerset=markerset, sha256=job["sha256"],
@@ -189,6 +194,8 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
     if "error" in job:
         report = job["error"].get("report") or {"status": "error", "path": job["path"], "sha256": job["sha256"],
                                                 "errors": [job["error"]], "warnings": result["warnings"]}
+        # Kept so that the original can be judged again later as the trial it was.
+        report = {**report, "session": job.get("session", {}), "role": job.get("role")}
         where = store.quarantine_staged(staged, report)
         catalog.journal_quarantine(archive_root, job["sha256"])
         return {**result, "status": "quarantined", "errors": [job["error"]["message"]], "quarantine": str(where)}
@@ -224,7 +231,12 @@ def failure_result(job: dict[str, Any], staged_job: dict[str, Any] | None, archi
                    exc: BaseException) -> dict[str, Any]:
     """A capture whose processing broke unexpectedly: reported, its original kept under
     ``failed/`` for the next ingest to retry, never dropped."""
-    message = f"{job['path']}: internal error: {type(exc).__name__}: {exc}"
+    if isinstance(exc, InputFileError) and not exc.judges_file:
+        message = f"{job['path']}: not judged, tried again by the next ingest: {exc.reason}"
+        kind = exc.kind
+    else:
+        message = f"{job['path']}: internal error: {type(exc).__name__}: {exc}"
+        kind = "internal"
     result = {"path": job["path"], "sha256": (staged_job or {}).get("sha256"), "status": "failed",
               "capture_id": None, "reader": None, "frames": None, "points": None, "rate": None,
               "errors": [message], "warnings": [], "stages": (staged_job or {}).get("stages", {})}
@@ -232,7 +244,7 @@ def failure_result(job: dict[str, Any], staged_job: dict[str, Any] | None, archi
         staged = Staged(Path(staged_job["staging_dir"]), Path(staged_job["original"]),
                         staged_job["sha256"], staged_job["capture_id"])
         report = {"status": "error", "path": job["path"], "sha256": staged.sha256,
-                  "errors": [{"kind": "internal", "path": job["path"], "message": message,
+                  "errors": [{"kind": kind, "path": job["path"], "message": message,
                               "traceback": "".join(traceback.format_exception(exc))[-4000:]}], "warnings": []}
         result["failed"] = str(ArchiveStore(archive_root).quarantine_staged(staged, report, failed=True))
         catalog.journal_quarantine(archive_root, staged.sha256, failed=True)

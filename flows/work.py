@@ -16,6 +16,7 @@ a capture whose processing broke on our side to ``failed/`` (retried next time).
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import socket
@@ -39,6 +40,8 @@ T = TypeVar("T")
 # Archive writes that fail on I/O (a busy network filesystem) are tried this often.
 IO_ATTEMPTS = 3
 IO_RETRY_DELAY_S = 1.0
+# Ingests in a row whose readers our bounds stopped before a file is judged unreadable.
+MAX_UNJUDGED_TRIES = 3
 
 RESULT_KEYS = ("path", "sha256", "status", "capture_id", "reader", "frames", "points", "rate", "errors",
                "warnings")
@@ -87,8 +90,20 @@ def stage_log_entry(outcome: stages.StageOutcome) -> dict[str, Any]:
     record = {"status": outcome.status, "seconds": round(outcome.seconds, 4), "note": outcome.note,
               "worker_pid": identity["pid"], "worker_host": identity["host"]}
     if outcome.summary:
-        record["summary"] = outcome.summary
+        record["summary"] = _finite_or_none(outcome.summary)
     return record
+
+
+def _finite_or_none(value: Any) -> Any:
+    """A stage summary with NaN and infinities as None: JSON (and provenance.json)
+    has no such numbers, and a summary of a capture with no measured hip is NaN."""
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite_or_none(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def _record(job: dict[str, Any], stage: str, outcome: stages.StageOutcome) -> dict[str, Any]:
@@ -227,17 +242,44 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
             "derived_dir": str(target / "data" / "derived" / key)}
 
 
+def _earlier_unjudged_tries(store: ArchiveStore, sha256: str | None) -> int:
+    """How many ingests in a row stopped this content's readers on our bounds."""
+    if not sha256:
+        return 0
+    try:
+        report = json.loads((store.failed / sha256 / "report.json").read_text())
+    except (OSError, ValueError):
+        return 0
+    tries = report.get("unjudged_tries") if isinstance(report, dict) else None
+    return tries if isinstance(tries, int) and tries > 0 else 0
+
+
 def failure_result(job: dict[str, Any], staged_job: dict[str, Any] | None, archive_root: str,
                    exc: BaseException) -> dict[str, Any]:
     """A capture whose processing broke unexpectedly: reported, its original kept under
-    ``failed/`` for the next ingest to retry, never dropped."""
-    if isinstance(exc, InputFileError) and not exc.judges_file:
-        message = f"{job['path']}: not judged, tried again by the next ingest: {exc.reason}"
+    ``failed/`` for the next ingest to retry, never dropped.
+
+    A reader stopped by our bounds is a failure too, but one that repeats on every try
+    is the file's doing (some damage sends a reader into an endless loop): on the
+    ``MAX_UNJUDGED_TRIES``-th ingest in a row it is quarantined, naming the tries, and
+    ``mocap-archive requeue`` can try it again later.
+    """
+    store = ArchiveStore(archive_root)
+    sha = (staged_job or {}).get("sha256")
+    unjudged = isinstance(exc, InputFileError) and not exc.judges_file
+    tries = _earlier_unjudged_tries(store, sha) + 1 if unjudged else 0
+    quarantine = unjudged and tries >= MAX_UNJUDGED_TRIES
+    if quarantine:
+        message = (f"{job['path']}: {exc.reason}, on {tries} ingests in a row: refused as a file the readers "
+                   "cannot finish")
+        kind = exc.kind
+    elif unjudged:
+        message = f"{job['path']}: not judged, tried again by the next ingest (try {tries}): {exc.reason}"
         kind = exc.kind
     else:
         message = f"{job['path']}: internal error: {type(exc).__name__}: {exc}"
         kind = "internal"
-    result = {"path": job["path"], "sha256": (staged_job or {}).get("sha256"), "status": "failed",
+    result = {"path": job["path"], "sha256": sha, "status": "quarantined" if quarantine else "failed",
               "capture_id": None, "reader": None, "frames": None, "points": None, "rate": None,
               "errors": [message], "warnings": [], "stages": (staged_job or {}).get("stages", {})}
     if staged_job and staged_job.get("staging_dir") and Path(staged_job["original"]).exists():
@@ -245,9 +287,20 @@ def failure_result(job: dict[str, Any], staged_job: dict[str, Any] | None, archi
                         staged_job["sha256"], staged_job["capture_id"])
         report = {"status": "error", "path": job["path"], "sha256": staged.sha256,
                   "errors": [{"kind": kind, "path": job["path"], "message": message,
-                              "traceback": "".join(traceback.format_exception(exc))[-4000:]}], "warnings": []}
-        result["failed"] = str(ArchiveStore(archive_root).quarantine_staged(staged, report, failed=True))
+                              "traceback": "".join(traceback.format_exception(exc))[-4000:]}], "warnings": [],
+                  "session": job.get("session", {}), "role": job.get("role")}
+        if unjudged:
+            report["unjudged_tries"] = tries
+        if quarantine:
+            result["quarantine"] = str(store.quarantine_staged(staged, report))
+            store.clear_failed(staged.sha256)
+            catalog.journal_quarantine(archive_root, staged.sha256)
+            catalog.journal_quarantine(archive_root, staged.sha256, failed=True)
+            return result
+        result["failed"] = str(store.quarantine_staged(staged, report, failed=True))
         catalog.journal_quarantine(archive_root, staged.sha256, failed=True)
+    elif quarantine:
+        result["status"] = "failed"  # nothing staged to quarantine: the source is left as it was
     return result
 
 

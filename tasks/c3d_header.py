@@ -38,6 +38,7 @@ class C3DLayout:
     file_bytes: int
     processor: str
     parameter_block: int
+    parameter_blocks: int
     n_points: int
     analog_per_frame: int
     first_frame: int
@@ -92,14 +93,27 @@ def _scalar(kind: int, data: bytes, processor: str) -> float | int | None:
     return None
 
 
-def _declared_parameters(section: bytes, processor: str) -> dict[str, float | int]:
-    """The first value of each wanted numeric parameter in a parameter section.
+@dataclass(frozen=True)
+class ParameterRecord:
+    """Where one parameter's data lies in the file: ``data_offset`` (bytes from the
+    file's start), ``kind`` (-1 char, 1 byte, 2 int16, 4 float) and ``dims``."""
 
-    ``section`` starts at the section's 4-byte header. Groups are matched by id, as the
-    format links them; a malformed record ends the scan with what was found so far.
+    group: str
+    name: str
+    kind: int
+    dims: tuple[int, ...]
+    data_offset: int
+
+
+def parameter_records(section: bytes, processor: str, section_offset: int = 0) -> list[ParameterRecord]:
+    """The parameter records of a parameter section, in file order.
+
+    ``section`` starts at the section's 4-byte header, which lies ``section_offset``
+    bytes into the file. Groups are matched by id, as the format links them; a
+    malformed record ends the scan with what was found so far.
     """
     groups: dict[int, str] = {}
-    found: dict[tuple[int, str], tuple[int, bytes]] = {}
+    found: list[tuple[int, str, int, tuple[int, ...], int]] = []
     pos = 4
     for _ in range(10_000):
         if pos + 2 > len(section):
@@ -118,17 +132,22 @@ def _declared_parameters(section: bytes, processor: str) -> dict[str, float | in
         elif group_id > 0 and link_at + 4 <= len(section):
             kind = struct.unpack("b", section[link_at + 2:link_at + 3])[0]
             n_dims = section[link_at + 3]
-            data_at = link_at + 4 + n_dims
-            found[(group_id, name)] = (kind, section[data_at:data_at + 4])
+            dims = tuple(section[link_at + 4:link_at + 4 + n_dims])
+            found.append((group_id, name, kind, dims, link_at + 4 + n_dims))
         if link == 0:
             break
         pos = link_at + link
+    return [ParameterRecord(groups.get(g, ""), n, k, d, section_offset + at) for g, n, k, d, at in found]
+
+
+def _declared_parameters(section: bytes, processor: str) -> dict[str, float | int]:
+    """The first value of each of :data:`DECLARED_PARAMETERS` present in a section."""
     wanted = {f"{g}:{n}" for g, n in DECLARED_PARAMETERS}
     out: dict[str, float | int] = {}
-    for (group_id, name), (kind, data) in found.items():
-        key = f"{groups.get(group_id, '')}:{name}"
+    for record in parameter_records(section, processor):
+        key = f"{record.group}:{record.name}"
         if key in wanted:
-            value = _scalar(kind, data, processor)
+            value = _scalar(record.kind, section[record.data_offset:record.data_offset + 4], processor)
             if value is not None:
                 out[key] = value
     return out
@@ -156,7 +175,8 @@ def read_layout(path: str | Path) -> C3DLayout | None:
     word = [_uint16(header[i:i + 2], processor) for i in range(0, 24, 2)]
     scale = _float(header[12:16], processor)
     return C3DLayout(
-        file_bytes=size, processor=processor, parameter_block=header[0], n_points=word[1],
+        file_bytes=size, processor=processor, parameter_block=header[0], parameter_blocks=section_head[2],
+        n_points=word[1],
         analog_per_frame=word[2], first_frame=word[3], last_frame=word[4], scale=scale,
         data_block=word[8], rate=_float(header[20:24], processor),
         parameters=_declared_parameters(section, processor),

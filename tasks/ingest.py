@@ -385,13 +385,30 @@ def _rate_problem(field: str, value: float | None, limit: float, *, zero_ok: boo
     return None
 
 
-def bad_value_problems(raw: RawRead, layout: C3DLayout | None) -> list[str]:
-    """Header and parameter numbers no capture could have, each naming its field.
+def stored_value_problems(layout: C3DLayout) -> list[str]:
+    """Numbers of the header and declared parameters, as the file stores them, that no
+    capture could have; each names its field. Checked before any reader runs, so the
+    refusal names the field whatever a reader would have made of it."""
+    stored = layout.parameters
+    problems = [
+        _rate_problem("the header's point rate", layout.rate, MAX_POINT_RATE_HZ, zero_ok=True),
+        _rate_problem("POINT:RATE", stored.get("POINT:RATE"), MAX_POINT_RATE_HZ, zero_ok=True),
+        _rate_problem("ANALOG:RATE", stored.get("ANALOG:RATE"), MAX_ANALOG_RATE_HZ, zero_ok=True),
+    ]
+    problems = [p for p in problems if p is not None]
+    for field, value in (("the header's scale", layout.scale), ("POINT:SCALE", stored.get("POINT:SCALE"))):
+        if value is not None and not math.isfinite(value):
+            problems.append(f"{field} is {value!r}, not a finite number")
+    first_data_block = layout.parameter_block + max(layout.parameter_blocks, 1)
+    if 0 < layout.data_block < first_data_block:
+        problems.append(f"the header's data block {layout.data_block} lies inside the header or the parameter "
+                        f"section (blocks 1-{first_data_block - 1})")
+    return problems
 
-    Checked both as the reader reported them and as the file stores them (the readers
-    repair some values, and the archive keeps the file, not the reader's repair).
-    """
-    stored = layout.parameters if layout is not None else {}
+
+def bad_value_problems(raw: RawRead) -> list[str]:
+    """Rates, scale and frame numbers as the reader reported them that no capture could
+    have, each naming its field (readers repair some stored values and derive others)."""
     problems = [
         _rate_problem("the header's point rate", raw.rate, MAX_POINT_RATE_HZ, zero_ok=True),
         _rate_problem("POINT:RATE", _number(parameter_value(raw.parameters, "POINT", "RATE")), MAX_POINT_RATE_HZ,
@@ -400,23 +417,14 @@ def bad_value_problems(raw: RawRead, layout: C3DLayout | None) -> list[str]:
                       zero_ok=True),
         _rate_problem("the analog rate", raw.analog_rate, MAX_ANALOG_RATE_HZ, zero_ok=True),
     ]
-    if layout is not None:
-        problems += [
-            _rate_problem("the stored header's point rate", layout.rate, MAX_POINT_RATE_HZ, zero_ok=True),
-            _rate_problem("the stored POINT:RATE", stored.get("POINT:RATE"), MAX_POINT_RATE_HZ, zero_ok=True),
-            _rate_problem("the stored ANALOG:RATE", stored.get("ANALOG:RATE"), MAX_ANALOG_RATE_HZ, zero_ok=True),
-        ]
     problems = [p for p in problems if p is not None]
     if not problems:
         rate = point_rate_of(raw)
         if not (math.isfinite(rate) and rate > 0):
             problems.append(f"neither the header's point rate nor POINT:RATE is a positive rate ({rate!r})")
-    scales = [("POINT:SCALE", _number(parameter_value(raw.parameters, "POINT", "SCALE")))]
-    if layout is not None:
-        scales += [("the header's scale", layout.scale), ("the stored POINT:SCALE", stored.get("POINT:SCALE"))]
-    for field, value in scales:
-        if value is not None and not math.isfinite(value):
-            problems.append(f"{field} is {value!r}, not a finite number")
+    scale = _number(parameter_value(raw.parameters, "POINT", "SCALE"))
+    if scale is not None and not math.isfinite(scale):
+        problems.append(f"POINT:SCALE is {scale!r}, not a finite number")
     frames = _number(parameter_value(raw.parameters, "POINT", "FRAMES"))
     if frames is not None and not (math.isfinite(frames) and frames >= 0):
         problems.append(f"POINT:FRAMES is {frames!r}, not a frame count")
@@ -691,7 +699,7 @@ def check_declared(path: str | Path, raw: RawRead) -> list[str]:
     names the file and the numbers.
     """
     layout = read_layout(path)
-    bad = bad_value_problems(raw, layout)
+    bad = bad_value_problems(raw)
     if bad:
         raise C3DBadValue(path, "; ".join(bad))
     if layout is None:
@@ -716,6 +724,10 @@ def read_c3d(path: str | Path, *, timeout_s: float = DEFAULT_TIMEOUT_S, tolerant
     if not path.is_file():
         raise C3DReadError(path, "no such file")
     sha = sha256 or sha256_of_file(path)
+    layout = read_layout(path)
+    stored = stored_value_problems(layout) if layout is not None else []
+    if stored:
+        raise C3DBadValue(path, "; ".join(stored))
     raw, notes = read_with_fallback(path, timeout_s=timeout_s, tolerant=tolerant)
     notes = notes + check_declared(path, raw)
     return capture_from_raw(

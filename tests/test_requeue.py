@@ -11,7 +11,7 @@ import pytest
 from archive import catalog
 from flows.cli import main
 from flows.requeue import requeue
-from flows.work import archive_capture
+from flows.work import MAX_UNJUDGED_TRIES, archive_capture
 from schemas.errors import C3DReaderTimeout
 from tasks.ingest import parse_isolated, read_with_fallback
 from tests.conftest import shared_c3d_dir
@@ -61,6 +61,21 @@ def test_a_stalled_reader_sends_the_file_to_failed_and_the_next_ingest_archives_
     second = archive_capture(_job(path), str(root))
     assert second["status"] == "archived", second["errors"]
     assert not (root / "failed" / first["sha256"]).exists()
+
+
+def test_a_reader_stalled_on_every_try_is_quarantined_then_requeue_archives_it(stalled_reader, tmp_path):
+    path = _inbox_copy(tmp_path)
+    root = tmp_path / "archive"
+    statuses = [archive_capture(_job(path), str(root)) for _ in range(MAX_UNJUDGED_TRIES)]
+    assert [r["status"] for r in statuses] == ["failed"] * (MAX_UNJUDGED_TRIES - 1) + ["quarantined"]
+    last = statuses[-1]
+    assert f"on {MAX_UNJUDGED_TRIES} ingests in a row" in last["errors"][0] and str(path) in last["errors"][0]
+    assert not (root / "failed" / last["sha256"]).exists()
+    assert (root / "quarantine" / last["sha256"] / path.name).is_file()
+    stalled_reader.undo()
+    _, results = requeue(root, all_quarantined=True)
+    assert [r["status"] for r in results] == ["archived"]
+    assert not (root / "quarantine" / last["sha256"]).exists()
 
 
 def _quarantined_by_an_older_reader(monkeypatch, tmp_path: Path) -> tuple[Path, dict]:

@@ -27,7 +27,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from flows.ingest import find_c3d_files, group_by_session
+from flows.ingest import discover_c3d_files, group_by_session
 
 RUNS_DIR = "runs"
 INPUTS = "inputs.jsonl"
@@ -74,14 +74,22 @@ def _size(path: str) -> int:
 def ingest_units(paths: list[str | Path]) -> Iterator[dict[str, Any]]:
     """The captures under ``paths`` as units of work, each session's static trial
     ahead of its dynamic trials, which follow it (``after``)."""
-    files = find_c3d_files(paths)
+    roots, refused = discover_c3d_files(paths)
+    files = list(roots)
     index = 0
+    for entry in refused:
+        # Recorded as a result of the run, never copied: the unit only says why.
+        yield {"index": index, "key": f"file:{index}", "path": entry["path"], "refused": entry["reason"],
+               "inbox": entry["root"], "session": {"kind": "loose"}, "role": "loose",
+               "session_id": "refused", "bytes": 0}
+        index += 1
     for group in group_by_session(files, [Path(p) for p in paths]):
         static = group["static"]
         session_key = f"session:{group['session_id']}:{group['session'].get('folder', '')}"
         if static is not None:
             yield {"index": index, "key": session_key, "path": static, "session": group["session"],
-                   "role": "static", "session_id": group["session_id"], "leads": True, "bytes": _size(static)}
+                   "role": "static", "session_id": group["session_id"], "leads": True, "bytes": _size(static),
+                   "inbox": roots[Path(static)]}
             index += 1
         for path in group["files"]:
             if path == static:
@@ -89,7 +97,7 @@ def ingest_units(paths: list[str | Path]) -> Iterator[dict[str, Any]]:
             unit = {"index": index, "key": f"file:{index}", "path": path,
                     "session": (group.get("file_sessions") or {}).get(path, group["session"]),
                     "role": "dynamic" if static else "loose", "session_id": group["session_id"],
-                    "bytes": _size(path)}
+                    "bytes": _size(path), "inbox": roots[Path(path)]}
             if static is not None:
                 unit["after"] = session_key
             yield unit

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -24,15 +25,80 @@ def retry_on_io(task, task_run, state) -> bool:
     return False
 
 
-def find_c3d_files(paths: list[str | Path]) -> list[Path]:
-    """Every ``.c3d`` (any case) under the given files and folders, sorted, unique."""
-    found: set[Path] = set()
-    for p in map(Path, paths):
-        if p.is_dir():
-            found.update(f for f in p.rglob("*") if f.is_file() and f.suffix.lower() == ".c3d")
+def _is_c3d_name(name: str) -> bool:
+    return name.lower().endswith(".c3d")
+
+
+def input_root(path: str | Path) -> Path:
+    """The folder an input given by the user must stay inside: the folder itself, or a
+    file's own folder; resolved, so a root reached through a link is fine."""
+    path = Path(path).absolute()
+    return (path if path.is_dir() else path.parent).resolve()
+
+
+def refusal_reason(file: Path, root: Path) -> str | None:
+    """Why ``file``, found under ``root``, must not be ingested; None when it may be.
+
+    A symbolic link is followed only to a regular file inside ``root``: a link out of
+    the inbox would copy whatever it names (any file this process can read) into the
+    archive as if it had been delivered.
+    """
+    try:
+        target = file.resolve(strict=True)
+    except (FileNotFoundError, RuntimeError):  # RuntimeError: a loop of links
+        return f"dangling symbolic link to {os.readlink(file)}" if file.is_symlink() else "no such file"
+    except OSError as exc:
+        return f"unreadable: {exc.strerror or exc}"
+    if file.is_symlink() and not target.is_relative_to(root):
+        return f"symbolic link to {target}, outside the folder it was found in ({root})"
+    if not target.is_file():
+        return "not a regular file"
+    return None
+
+
+def discover_c3d_files(paths: list[str | Path]) -> tuple[dict[Path, str], list[dict[str, str]]]:
+    """Every ``.c3d`` (any case) under the given files and folders, and those refused.
+
+    Returns the files to ingest, each with the folder it must stay inside (see
+    :func:`input_root`), and, for every other ``.c3d`` name met, ``{"path", "root",
+    "reason"}``: dangling links, links whose target leaves the folder the user gave,
+    what is not a regular file (a FIFO would hang the copy). Linked folders are not
+    descended into (their files inside the folder given are found where they are);
+    one pointing out of it is refused too.
+    """
+    found: dict[Path, str] = {}
+    refused: dict[Path, dict[str, str]] = {}
+
+    def consider(file: Path, root: Path) -> None:
+        reason = refusal_reason(file, root)
+        if reason is None:
+            found.setdefault(file, str(root))
         else:
-            found.add(p)
-    return sorted(found)
+            refused[file] = {"path": str(file), "root": str(root), "reason": reason}
+
+    for given in map(Path, paths):
+        root = input_root(given)
+        if not given.is_dir():
+            consider(given, root)
+            continue
+        for folder, dirs, files in os.walk(given, followlinks=False):
+            for name in dirs:
+                linked = Path(folder) / name
+                if linked.is_symlink():
+                    reason = refusal_reason(linked, root)
+                    if reason is not None and reason != "not a regular file":
+                        refused[linked] = {"path": str(linked), "root": str(root),
+                                           "reason": f"linked folder not followed: {reason}"}
+            for name in files:
+                if _is_c3d_name(name):
+                    consider(Path(folder) / name, root)
+    return dict(sorted(found.items())), [refused[k] for k in sorted(refused)]
+
+
+def find_c3d_files(paths: list[str | Path]) -> list[Path]:
+    """Every ``.c3d`` (any case) under the given files and folders that may be
+    ingested, sorted, unique (see :func:`discover_c3d_files` for those refused)."""
+    return list(discover_c3d_files(paths)[0])
 
 
 def session_of(file: Path, roots: list[Path]) -> dict[str, Any]:

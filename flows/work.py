@@ -32,7 +32,8 @@ from archive import bagging, catalog
 from archive.carriers import load_capture
 from archive.store import ArchiveStore, Staged, latest_version_key, write_json_atomic
 from flows import stages
-from schemas.errors import InputFileError
+from flows.ingest import refusal_reason
+from schemas.errors import InputFileError, InputRefused
 from schemas.hashing import sha256_of_file
 
 T = TypeVar("T")
@@ -113,6 +114,11 @@ def _record(job: dict[str, Any], stage: str, outcome: stages.StageOutcome) -> di
 def archive_original(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
     """Hash the source, recognise a duplicate, copy it into a staging package verified."""
     store = ArchiveStore(archive_root)
+    if job.get("inbox"):
+        # Checked again here: a link may have been swapped since the batch was planned.
+        reason = refusal_reason(Path(job["path"]), Path(job["inbox"]))
+        if reason is not None:
+            raise InputRefused(job["path"], reason)
     # ``read_from``: where the bytes are when they are not at ``path`` any more (an
     # original taken back out of quarantine to be judged again).
     source = job.get("read_from") or job["path"]
@@ -304,6 +310,14 @@ def failure_result(job: dict[str, Any], staged_job: dict[str, Any] | None, archi
     return result
 
 
+def refused_result(job: dict[str, Any], exc: InputRefused) -> dict[str, Any]:
+    """An input not taken at all (a link out of the inbox, a dangling link): reported
+    with the reason; nothing of it enters the archive."""
+    return {"path": job["path"], "sha256": None, "status": "refused", "capture_id": None, "reader": None,
+            "frames": None, "points": None, "rate": None, "errors": [f"{job['path']}: {exc.reason}"],
+            "warnings": [], "stages": {}}
+
+
 def archive_capture(job: dict[str, Any], archive_root: str, flow_run_id: str | None = None) -> dict[str, Any]:
     """One capture through every stage into the archive; returns its result.
 
@@ -316,6 +330,8 @@ def archive_capture(job: dict[str, Any], archive_root: str, flow_run_id: str | N
     started = time.perf_counter()
     staged_job: dict[str, Any] | None = None
     try:
+        if job.get("refused"):
+            raise InputRefused(job["path"], job["refused"])
         with single_threaded_numerics():
             staged_job = _with_io_retries(lambda: archive_original(job, archive_root))
             steps = (ingest, validate, gap_fill, build_skeleton, solve_motion,
@@ -326,6 +342,8 @@ def archive_capture(job: dict[str, Any], archive_root: str, flow_run_id: str | N
                 staged_job = step(staged_job)
             done = staged_job
             result = _with_io_retries(lambda: package(done, archive_root))
+    except InputRefused as exc:
+        result = refused_result(job, exc)
     except Exception as exc:  # one capture's failure must not lose the batch
         result = failure_result(job, staged_job, archive_root, exc)
     return {**result, "worker": worker_identity(), "seconds": round(time.perf_counter() - started, 4)}

@@ -76,6 +76,14 @@ class C3DBadValue(C3DReadError):
     kind = "c3d-bad-value"
 
 
+class InputRefused(InputFileError):
+    """An input the archive will not take at all: a link leaving the folder it was
+    found in, a dangling link, something that is not a regular file. Nothing of it is
+    copied into the archive."""
+
+    kind = "input-refused"
+
+
 class ValidationFailed(InputFileError):
     """The file parsed but its content breaks a rule the archive enforces."""
 

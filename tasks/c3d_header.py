@@ -47,6 +47,8 @@ class C3DLayout:
     data_block: int
     rate: float
     parameters: dict[str, float | int] = field(default_factory=dict)
+    # Byte offset of the last parameter record's data: where the records reach at least.
+    last_parameter_offset: int = 0
 
     @property
     def header_frames(self) -> int:
@@ -172,6 +174,8 @@ def read_layout(path: str | Path) -> C3DLayout | None:
             section = section_head + handle.read(n_blocks * BLOCK_BYTES - 4)
     except OSError:
         return None
+    section_offset = (header[0] - 1) * BLOCK_BYTES
+    records = parameter_records(section, processor, section_offset)
     word = [_uint16(header[i:i + 2], processor) for i in range(0, 24, 2)]
     scale = _float(header[12:16], processor)
     return C3DLayout(
@@ -180,6 +184,7 @@ def read_layout(path: str | Path) -> C3DLayout | None:
         analog_per_frame=word[2], first_frame=word[3], last_frame=word[4], scale=scale,
         data_block=word[8], rate=_float(header[20:24], processor),
         parameters=_declared_parameters(section, processor),
+        last_parameter_offset=max((r.data_offset for r in records), default=section_offset),
     )
 
 

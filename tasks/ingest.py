@@ -399,10 +399,12 @@ def stored_value_problems(layout: C3DLayout) -> list[str]:
     for field, value in (("the header's scale", layout.scale), ("POINT:SCALE", stored.get("POINT:SCALE"))):
         if value is not None and not math.isfinite(value):
             problems.append(f"{field} is {value!r}, not a finite number")
-    first_data_block = layout.parameter_block + max(layout.parameter_blocks, 1)
-    if 0 < layout.data_block < first_data_block:
-        problems.append(f"the header's data block {layout.data_block} lies inside the header or the parameter "
-                        f"section (blocks 1-{first_data_block - 1})")
+    # Against the records actually found, not the section's declared size: that byte is
+    # wrong in some files whose data is intact.
+    if 0 < layout.data_block and (layout.data_block <= layout.parameter_block
+                                  or layout.data_offset <= layout.last_parameter_offset):
+        problems.append(f"the header's data block {layout.data_block} starts inside the header or the parameter "
+                        f"records (which reach byte {layout.last_parameter_offset})")
     return problems
 
 

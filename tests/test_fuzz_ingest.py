@@ -125,7 +125,8 @@ TARGETED = [
     *[(f"header-last-frame-{v}", "cmu/cmu_85_02.c3d", _header_word(5, v), None) for v in (0, 1, 900, 65535)],
     *[(f"header-points-{v}", "cmu/cmu_85_02.c3d", _header_word(2, v), None) for v in (0, 1, 65535)],
     *[(f"point-used-{v}", "cmu/cmu_85_02.c3d", _param_int16("POINT", "USED", v), None) for v in (0, -1, 32767)],
-    *[(f"header-data-start-{v}", "cmu/cmu_85_02.c3d", _header_word(9, v), None) for v in (0, 1, 2, 18, 65535)],
+    *[(f"header-data-start-{v}", "cmu/cmu_85_02.c3d", _header_word(9, v), "data block") for v in (1, 2)],
+    *[(f"header-data-start-{v}", "cmu/cmu_85_02.c3d", _header_word(9, v), None) for v in (0, 18, 65535)],
     *[(f"param-data-start-{v}", "cmu/cmu_85_02.c3d", _param_int16("POINT", "DATA_START", v), None)
       for v in (0, -1, 32767)],
     ("label-dotdot", "cmu/cmu_85_02.c3d", _label(b"../../../../../../etc/passwd"), None),

@@ -251,7 +251,10 @@ def parse_isolated(
             raise C3DReaderTimeout(path, f"{reader} did not finish within {timeout_s:g} s")
         if status == "signal":
             name = signal.Signals(code).name if code in signal.valid_signals() else str(code)
-            raise C3DReaderCrash(path, f"{reader} reader process killed by signal {name}")
+            # A reader dies by SIGSEGV or SIGABRT on what it reads; SIGKILL comes from
+            # outside (the kernel short of memory, an operator): no verdict on the file.
+            raise C3DReaderCrash(path, f"{reader} reader process killed by signal {name}",
+                                 judges_file=code != signal.SIGKILL)
         rc = code
         detail = _child_json(out / "error.json")
         if rc == 3:
@@ -337,7 +340,8 @@ def read_with_fallback(
         # other reader said: the file is tried again. The memory bound is the same on
         # every try, so a memory stop with the other reader refusing the file is a
         # verdict; a memory stop alone is not.
-        transient = [e for e in errors if isinstance(e, C3DReaderTimeout | C3DReaderUnavailable)]
+        transient = [e for e in errors if isinstance(e, C3DReaderTimeout | C3DReaderUnavailable)
+                     or (isinstance(e, C3DReaderCrash) and not e.judges_file)]
         memory = [e for e in errors if isinstance(e, C3DReaderMemory)]
         judged = [e for e in errors if e.judges_file]
         reason = f"no reader could parse the file: {first}; {exc.reason}"

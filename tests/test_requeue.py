@@ -78,6 +78,16 @@ def test_a_reader_stalled_on_every_try_is_quarantined_then_requeue_archives_it(s
     assert not (root / "quarantine" / last["sha256"]).exists()
 
 
+def test_a_reader_killed_from_outside_sends_the_file_to_failed(monkeypatch, tmp_path):
+    monkeypatch.setattr("tasks.ingest.CHILD_MODULE", "tests.killed_child")
+    path = _inbox_copy(tmp_path)
+    result = archive_capture(_job(path), str(tmp_path / "archive"))
+    assert result["status"] == "failed" and "SIGKILL" in result["errors"][0]
+    monkeypatch.setattr("tasks.ingest.CHILD_MODULE", "tests.crashing_child")
+    crashed = archive_capture(_job(_inbox_copy(tmp_path, "c3d-org/Eb015pi.c3d")), str(tmp_path / "archive"))
+    assert crashed["status"] == "quarantined" and "SIGSEGV" in crashed["errors"][0]
+
+
 def _quarantined_by_an_older_reader(monkeypatch, tmp_path: Path) -> tuple[Path, dict]:
     """An original refused by a reader since replaced: quarantined, as it was then."""
     path = _inbox_copy(tmp_path)

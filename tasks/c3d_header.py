@@ -23,7 +23,7 @@ DECLARED_PARAMETERS = (
 )
 # A parameter section of more blocks than this is not one a capture system writes.
 MAX_PARAMETER_BLOCKS = 255
-_PROCESSOR_BY_CODE = {84: "Intel", 85: "DEC", 86: "MIPS"}
+PROCESSOR_BY_CODE = {84: "Intel", 85: "DEC", 86: "MIPS"}
 
 
 @dataclass(frozen=True)
@@ -167,9 +167,9 @@ def read_layout(path: str | Path) -> C3DLayout | None:
                 return None
             handle.seek((header[0] - 1) * BLOCK_BYTES)
             section_head = handle.read(4)
-            if len(section_head) < 4 or section_head[3] not in _PROCESSOR_BY_CODE:
+            if len(section_head) < 4 or section_head[3] not in PROCESSOR_BY_CODE:
                 return None
-            processor = _PROCESSOR_BY_CODE[section_head[3]]
+            processor = PROCESSOR_BY_CODE[section_head[3]]
             n_blocks = min(max(section_head[2], 1), MAX_PARAMETER_BLOCKS)
             section = section_head + handle.read(n_blocks * BLOCK_BYTES - 4)
     except OSError:

@@ -3,7 +3,10 @@
 Readers run in a child process (``tasks.c3d_child``) under a time and memory bound, so
 a reader crash, hang or refusal becomes a typed error naming the file. ezc3d is the
 primary reader; the pure-Python ``c3d`` reader is the fallback where ezc3d refuses a
-file or returns an empty one.
+file or returns an empty one. What was read is then held against what the file itself
+declares (``tasks.c3d_header``): a file cut short, or with a rate, scale or frame count
+no capture could have, is refused with the numbers, before it can pass for a shorter or
+stranger capture.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from schemas.errors import (
 )
 from schemas.hashing import sha256_of_file
 from tasks.c3d_child import STDERR_FILE
-from tasks.c3d_header import C3DLayout, is_finite_number, read_layout
+from tasks.c3d_header import PROCESSOR_BY_CODE, C3DLayout, is_finite_number, read_layout
 
 # 1.1.0: the carrier's source_path is the original's place in its package
 # (data/original/<file>), no longer the staging folder it was read from.
@@ -71,7 +74,6 @@ _NON_MARKER_GROUPS = {
     "SCALARS": "scalar",
     "REACTIONS": "reaction",
 }
-_PROCESSOR_BY_CODE = {84: "Intel", 85: "DEC", 86: "MIPS"}
 
 
 @dataclass(frozen=True)
@@ -111,7 +113,7 @@ def processor_type(path: str | Path) -> str:
             code = handle.read(1)
     except OSError:
         return "unknown"
-    return _PROCESSOR_BY_CODE.get(code[0], "unknown") if code else "unknown"
+    return PROCESSOR_BY_CODE.get(code[0], "unknown") if code else "unknown"
 
 
 def _reader_env() -> dict[str, str]:

@@ -192,7 +192,8 @@ def requeue_command(archive: Path, sha256s: list[str], all_quarantined: bool, as
         sys.stdout.write("\n")
     else:
         for r in results:
-            print(f"{r['sha256']}: {r['status']}" + (f" as {r['capture_id']}" if r.get("capture_id") else ""))
+            archived_as = r.get("capture_id") if r["status"] in ("archived", "duplicate") else None
+            print(f"{r['sha256']}: {r['status']}" + (f" as {archived_as}" if archived_as else ""))
             for e in r.get("errors") or []:
                 print(f"    error: {e}")
         if folder is None:

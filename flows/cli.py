@@ -45,10 +45,12 @@ def print_results_table(results: list[dict[str, Any]], out=sys.stdout) -> None:
               f"{r.get('points') if r.get('points') is not None else '-':>6}  {rate:>7}", file=out)
         for e in r.get("errors", []):
             print(f"    error: {e}", file=out)
-    counts = {s: sum(r["status"] == s for r in results) for s in ("archived", "quarantined", "duplicate", "failed")}
+    counts = {s: sum(r["status"] == s for r in results)
+              for s in ("archived", "quarantined", "duplicate", "failed", "refused")}
+    refused = f", {counts['refused']} refused (links out of the inbox, dangling or not files)" if counts["refused"] else ""
     print(f"{len(results)} files: {counts['archived']} archived, {counts['quarantined']} quarantined, "
-          f"{counts['duplicate']} duplicates, {counts['failed']} failed (kept under failed/, retried next time)",
-          file=out)
+          f"{counts['duplicate']} duplicates, {counts['failed']} failed (kept under failed/, retried next time)"
+          f"{refused}", file=out)
 
 
 def _run_batch(command: str, flow_name: str, folder: Path, total: int, args: argparse.Namespace,
@@ -335,6 +337,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(Path(args.out), seed=args.seed, n_trials=args.trials)
 
 
+def cmd_requeue(args: argparse.Namespace) -> int:
+    from flows.requeue import requeue_command
+
+    return requeue_command(args.archive, args.sha256, args.all_quarantined, args.json)
+
+
 def _add_worker_options(p: argparse.ArgumentParser) -> None:
     where = p.add_mutually_exclusive_group()
     where.add_argument("--dask-workers", type=int, default=0, metavar="N",
@@ -453,6 +461,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help=JSON_HELP)
     _add_worker_options(p)
     p.set_defaults(func=cmd_reprocess)
+
+    p = sub.add_parser("requeue", help="judge quarantined originals again with this version's code")
+    p.add_argument("--archive", required=True, type=Path, help=ARCHIVE_HELP)
+    p.add_argument("sha256", nargs="*", help="sha256 of each quarantined original to judge again")
+    p.add_argument("--all-quarantined", action="store_true", help="every quarantined original")
+    p.add_argument("--json", action="store_true", help=JSON_HELP)
+    p.set_defaults(func=cmd_requeue)
 
     p = sub.add_parser("generate", help="write a synthetic ballet session (C3D + truth)")
     p.add_argument("--out", required=True, type=Path,

@@ -56,7 +56,7 @@ def archive_capture_task(unit: dict[str, Any], archive_root: str, flow_run_id: s
     where = result.get("worker", {})
     logger.info("%s: %s (%.1f s on %s pid %s)", label, result["status"], result.get("seconds", 0.0),
                 where.get("host"), where.get("pid"))
-    if result["status"] in ("quarantined", "failed"):
+    if result["status"] in ("quarantined", "failed", "refused"):
         logger.warning("%s %s: %s", result["status"], result["path"], "; ".join(result["errors"])[:300])
     for stage, rec in result.get("stages", {}).items():
         if rec.get("status") == "failed":
@@ -92,7 +92,7 @@ class RunDigest:
             if self.worst_gap is None or left > self.worst_gap[0]:
                 self.worst_gap = (left, Path(r["path"]).name, gap["note"])
         failed_stages = [k for k, v in stages_.items() if v.get("status") == "failed"]
-        if r.get("status") not in ("quarantined", "failed") and not failed_stages:
+        if r.get("status") not in ("quarantined", "failed", "refused") and not failed_stages:
             return
         self.needing_look += 1
         if self.needing_look > SUMMARY_LISTED:

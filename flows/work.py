@@ -16,6 +16,7 @@ a capture whose processing broke on our side to ``failed/`` (retried next time).
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import socket
@@ -31,7 +32,8 @@ from archive import bagging, catalog
 from archive.carriers import load_capture
 from archive.store import ArchiveStore, Staged, latest_version_key, write_json_atomic
 from flows import stages
-from schemas.errors import InputFileError
+from flows.ingest import refusal_reason
+from schemas.errors import InputFileError, InputRefused
 from schemas.hashing import sha256_of_file
 
 T = TypeVar("T")
@@ -39,6 +41,8 @@ T = TypeVar("T")
 # Archive writes that fail on I/O (a busy network filesystem) are tried this often.
 IO_ATTEMPTS = 3
 IO_RETRY_DELAY_S = 1.0
+# Ingests in a row whose readers our bounds stopped before a file is judged unreadable.
+MAX_UNJUDGED_TRIES = 3
 
 RESULT_KEYS = ("path", "sha256", "status", "capture_id", "reader", "frames", "points", "rate", "errors",
                "warnings")
@@ -87,8 +91,20 @@ def stage_log_entry(outcome: stages.StageOutcome) -> dict[str, Any]:
     record = {"status": outcome.status, "seconds": round(outcome.seconds, 4), "note": outcome.note,
               "worker_pid": identity["pid"], "worker_host": identity["host"]}
     if outcome.summary:
-        record["summary"] = outcome.summary
+        record["summary"] = _finite_or_none(outcome.summary)
     return record
+
+
+def _finite_or_none(value: Any) -> Any:
+    """A stage summary with NaN and infinities as None: JSON (and provenance.json)
+    has no such numbers, and a summary of a capture with no measured hip is NaN."""
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite_or_none(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def _record(job: dict[str, Any], stage: str, outcome: stages.StageOutcome) -> dict[str, Any]:
@@ -98,11 +114,19 @@ def _record(job: dict[str, Any], stage: str, outcome: stages.StageOutcome) -> di
 def archive_original(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
     """Hash the source, recognise a duplicate, copy it into a staging package verified."""
     store = ArchiveStore(archive_root)
-    sha = sha256_of_file(job["path"])
+    if job.get("inbox"):
+        # Checked again here: a link may have been swapped since the batch was planned.
+        reason = refusal_reason(Path(job["path"]), Path(job["inbox"]))
+        if reason is not None:
+            raise InputRefused(job["path"], reason)
+    # ``read_from``: where the bytes are when they are not at ``path`` any more (an
+    # original taken back out of quarantine to be judged again).
+    source = job.get("read_from") or job["path"]
+    sha = sha256_of_file(source)
     earlier = store.find_sha256(sha)
     if earlier is not None:
         return {**job, "sha256": sha, "duplicate_of": list(earlier)}
-    staged = store.stage_original(job["path"], sha)
+    staged = store.stage_original(source, sha)
     work = staged.staging_dir / "work"
     work.mkdir()
     return {**job, "sha256": sha, "staging_dir": str(staged.staging_dir), "original": str(staged.original),
@@ -115,6 +139,8 @@ def ingest(job: dict[str, Any]) -> dict[str, Any]:
         capture, outcome = stages.run_ingest(Path(job["original"]), Path(job["work"]), stages.INGEST_TIMEOUT_S,
                                              sha256=job["sha256"])
     except InputFileError as exc:
+        if not exc.judges_file:
+            raise  # our bound stopped the reader: failed/, retried, never quarantined
         return {**job, "error": {**exc.to_dict(), "path": job["path"], "message": f"{job['path']}: {exc.reason}"}}
     markerset = stages.detect_markerset(capture.labels, job.get("session", {}).get("marker_set"))
     parameters = stages.stage_parameters(markerset=markerset, sha256=job["sha256"],
@@ -189,6 +215,8 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
     if "error" in job:
         report = job["error"].get("report") or {"status": "error", "path": job["path"], "sha256": job["sha256"],
                                                 "errors": [job["error"]], "warnings": result["warnings"]}
+        # Kept so that the original can be judged again later as the trial it was.
+        report = {**report, "session": job.get("session", {}), "role": job.get("role")}
         where = store.quarantine_staged(staged, report)
         catalog.journal_quarantine(archive_root, job["sha256"])
         return {**result, "status": "quarantined", "errors": [job["error"]["message"]], "quarantine": str(where)}
@@ -220,23 +248,74 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
             "derived_dir": str(target / "data" / "derived" / key)}
 
 
+def _earlier_unjudged_tries(store: ArchiveStore, sha256: str | None) -> int:
+    """How many ingests in a row stopped this content's readers on our bounds."""
+    if not sha256:
+        return 0
+    try:
+        report = json.loads((store.failed / sha256 / "report.json").read_text())
+    except (OSError, ValueError):
+        return 0
+    tries = report.get("unjudged_tries") if isinstance(report, dict) else None
+    return tries if isinstance(tries, int) and tries > 0 else 0
+
+
 def failure_result(job: dict[str, Any], staged_job: dict[str, Any] | None, archive_root: str,
                    exc: BaseException) -> dict[str, Any]:
     """A capture whose processing broke unexpectedly: reported, its original kept under
-    ``failed/`` for the next ingest to retry, never dropped."""
-    message = f"{job['path']}: internal error: {type(exc).__name__}: {exc}"
-    result = {"path": job["path"], "sha256": (staged_job or {}).get("sha256"), "status": "failed",
+    ``failed/`` for the next ingest to retry, never dropped.
+
+    A reader stopped by our bounds is a failure too, but one that repeats on every try
+    is the file's doing (some damage sends a reader into an endless loop): on the
+    ``MAX_UNJUDGED_TRIES``-th ingest in a row it is quarantined, naming the tries, and
+    ``mocap-archive requeue`` can try it again later.
+    """
+    store = ArchiveStore(archive_root)
+    sha = (staged_job or {}).get("sha256")
+    unjudged = isinstance(exc, InputFileError) and not exc.judges_file
+    tries = _earlier_unjudged_tries(store, sha) + 1 if unjudged else 0
+    quarantine = unjudged and tries >= MAX_UNJUDGED_TRIES
+    if quarantine:
+        message = (f"{job['path']}: {exc.reason}, on {tries} ingests in a row: refused as a file the readers "
+                   "cannot finish")
+        kind = exc.kind
+    elif unjudged:
+        message = f"{job['path']}: not judged, tried again by the next ingest (try {tries}): {exc.reason}"
+        kind = exc.kind
+    else:
+        message = f"{job['path']}: internal error: {type(exc).__name__}: {exc}"
+        kind = "internal"
+    result = {"path": job["path"], "sha256": sha, "status": "quarantined" if quarantine else "failed",
               "capture_id": None, "reader": None, "frames": None, "points": None, "rate": None,
               "errors": [message], "warnings": [], "stages": (staged_job or {}).get("stages", {})}
     if staged_job and staged_job.get("staging_dir") and Path(staged_job["original"]).exists():
         staged = Staged(Path(staged_job["staging_dir"]), Path(staged_job["original"]),
                         staged_job["sha256"], staged_job["capture_id"])
         report = {"status": "error", "path": job["path"], "sha256": staged.sha256,
-                  "errors": [{"kind": "internal", "path": job["path"], "message": message,
-                              "traceback": "".join(traceback.format_exception(exc))[-4000:]}], "warnings": []}
-        result["failed"] = str(ArchiveStore(archive_root).quarantine_staged(staged, report, failed=True))
+                  "errors": [{"kind": kind, "path": job["path"], "message": message,
+                              "traceback": "".join(traceback.format_exception(exc))[-4000:]}], "warnings": [],
+                  "session": job.get("session", {}), "role": job.get("role")}
+        if unjudged:
+            report["unjudged_tries"] = tries
+        if quarantine:
+            result["quarantine"] = str(store.quarantine_staged(staged, report))
+            store.clear_failed(staged.sha256)
+            catalog.journal_quarantine(archive_root, staged.sha256)
+            catalog.journal_quarantine(archive_root, staged.sha256, failed=True)
+            return result
+        result["failed"] = str(store.quarantine_staged(staged, report, failed=True))
         catalog.journal_quarantine(archive_root, staged.sha256, failed=True)
+    elif quarantine:
+        result["status"] = "failed"  # nothing staged to quarantine: the source is left as it was
     return result
+
+
+def refused_result(job: dict[str, Any], exc: InputRefused) -> dict[str, Any]:
+    """An input not taken at all (a link out of the inbox, a dangling link): reported
+    with the reason; nothing of it enters the archive."""
+    return {"path": job["path"], "sha256": None, "status": "refused", "capture_id": None, "reader": None,
+            "frames": None, "points": None, "rate": None, "errors": [f"{job['path']}: {exc.reason}"],
+            "warnings": [], "stages": {}}
 
 
 def archive_capture(job: dict[str, Any], archive_root: str, flow_run_id: str | None = None) -> dict[str, Any]:
@@ -251,6 +330,8 @@ def archive_capture(job: dict[str, Any], archive_root: str, flow_run_id: str | N
     started = time.perf_counter()
     staged_job: dict[str, Any] | None = None
     try:
+        if job.get("refused"):
+            raise InputRefused(job["path"], job["refused"])
         with single_threaded_numerics():
             staged_job = _with_io_retries(lambda: archive_original(job, archive_root))
             steps = (ingest, validate, gap_fill, build_skeleton, solve_motion,
@@ -261,6 +342,8 @@ def archive_capture(job: dict[str, Any], archive_root: str, flow_run_id: str | N
                 staged_job = step(staged_job)
             done = staged_job
             result = _with_io_retries(lambda: package(done, archive_root))
+    except InputRefused as exc:
+        result = refused_result(job, exc)
     except Exception as exc:  # one capture's failure must not lose the batch
         result = failure_result(job, staged_job, archive_root, exc)
     return {**result, "worker": worker_identity(), "seconds": round(time.perf_counter() - started, 4)}

@@ -118,7 +118,13 @@ def processor_type(path: str | Path) -> str:
 
 def _reader_env() -> dict[str, str]:
     # A reader is one core's work: no BLAS or OpenMP pools of its own.
-    return dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    # Each read is a freshly forked child whose heap starts empty: with malloc asking
+    # for transparent huge pages it takes a few hundred page faults instead of several
+    # thousand, a fifth of the read's time (a no-op where the kernel has them off).
+    tunables = [t for t in env.get("GLIBC_TUNABLES", "").split(":") if t and not t.startswith("glibc.malloc.hugetlb=")]
+    env["GLIBC_TUNABLES"] = ":".join([*tunables, "glibc.malloc.hugetlb=1"])
+    return env
 
 
 class _ReaderServer:

@@ -2,7 +2,8 @@
 thousands of loose files, a re-process of a whole archive after a version bump.
 
     .venv/bin/python bench/bench_scale.py [--out bench/results_scale.md]
-        [--trial-seconds 6] [--migration-files 3000] [--skip-migration]
+        [--trial-seconds 12] [--migration-files 3000] [--skip-migration]
+        [--migration-from bench/results_scale.json]
 
 Everything runs in this one process against one Prefect API (a local server started
 here, or ``PREFECT_API_URL``), so the ratios compare runs on the same machine at the
@@ -198,6 +199,9 @@ def main() -> None:
     parser.add_argument("--migration-files", type=int, default=3000)
     parser.add_argument("--migration-seconds", type=float, default=0.5)
     parser.add_argument("--skip-migration", action="store_true")
+    parser.add_argument("--migration-from", type=Path, default=None,
+                        help="with --skip-migration: report the migration figures of an earlier run's JSON "
+                             "(dated as that run)")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
 
@@ -211,7 +215,7 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="bench-scale-"))
     os.environ["PREFECT_HOME"] = str(work / "prefect-home")
     lines: list[str] = []
-    facts: dict = {}
+    facts: dict = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     try:
         with run_api() as first_api:
             pass
@@ -222,6 +226,10 @@ def main() -> None:
                   file=sys.stderr)
 
             # -- a nine-trial session, one capture at a time in this process --------
+            # One capture first, not timed: this process pays its imports and starts its
+            # reader server once, as every worker does before its first capture.
+            ingest([write_session(work / "warm-nine", seed=8, n_trials=1, trial_seconds=2.0, static_seconds=1.0)],
+                   work / "arch-warm-nine")
             nine = write_session(work / "nine", seed=2003, n_trials=9)
             files = find_c3d_files([nine])
             read_s = bare_read_seconds(files)
@@ -291,6 +299,11 @@ def main() -> None:
                      "statuses": sorted({r["status"] for r in run["results"]})})
                 print(f"reprocess {run['count']} on {n}: {run['wall']:.1f} s", file=sys.stderr)
 
+            if args.skip_migration and args.migration_from:
+                earlier = json.loads(args.migration_from.read_text())
+                facts["migration"] = {**earlier["migration"], "from": str(args.migration_from),
+                                      "date": earlier.get("date") or time.strftime(
+                                          "%Y-%m-%d %H:%M", time.gmtime(args.migration_from.stat().st_mtime))}
             if not args.skip_migration:
                 inbox = migration_inbox(work, args.migration_files, args.migration_seconds)
                 run = ingest([inbox], work / "arch-migration", address2)
@@ -431,6 +444,7 @@ def report(facts: dict, args: argparse.Namespace) -> list[str]:
     if "migration" in facts:
         m = facts["migration"]
         lines += ["", "## Migration of loose files (2 workers)", "",
+                  *([f"From the full run of {m['date']} (`{m['from']}`), not re-run here.", ""] if "from" in m else []),
                   f"- {m['files']} files of {args.migration_seconds:g} s: **{m['wall']:.0f} s** "
                   f"({m['wall'] / m['files']:.3f} s per file); results {m['results']}, {m['counts']}",
                   f"- the flow's parameters: {m['parameters_bytes']} bytes; the batch's inputs.jsonl "

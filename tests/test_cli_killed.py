@@ -47,7 +47,8 @@ def _describe(pids: list[int]) -> str:
 
 
 def test_sigkill_of_an_ingest_leaves_no_process_behind(tmp_path):
-    session = write_session(tmp_path / "inbox", seed=11, n_trials=4, trial_seconds=6.0, static_seconds=1.5)
+    # Work enough (about 8 s of captures) that the run is still going when it is killed.
+    session = write_session(tmp_path / "inbox", seed=11, n_trials=8, trial_seconds=12.0, static_seconds=1.5)
     tag = uuid.uuid4().hex
     env = dict(os.environ, PREFECT_HOME=str(tmp_path / "prefect"), **{TAG: tag})
     env.pop("PREFECT_API_URL", None)
@@ -62,7 +63,7 @@ def test_sigkill_of_an_ingest_leaves_no_process_behind(tmp_path):
             assert proc.poll() is None, (tmp_path / "stderr.txt").read_text()[-3000:]
             assert time.monotonic() < deadline, "the ingest never started its run"
             time.sleep(0.2)
-        time.sleep(3)
+        time.sleep(2)
         assert proc.poll() is None, "the ingest ended before it could be killed; give it more work"
         children = [p for p in _tagged(tag) if p != proc.pid]
         assert children, "the ingest started no process: nothing to check"

@@ -43,7 +43,13 @@ import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from archive.store import atomic_path, contained_path, safe_component, write_json_atomic
+from archive.store import (
+    atomic_path,
+    contained_path,
+    displayable,
+    safe_component,
+    write_json_atomic,
+)
 from schemas.hashing import sha256_of_file
 
 LOCK_NAME = ".archive.lock"
@@ -203,7 +209,9 @@ def _text(value: Any) -> str | None:
         value = value["id"]
     if not isinstance(value, str):
         value = json.dumps(value, sort_keys=True, default=str)
-    return value
+    # A file name that is not UTF-8 (kept as written by an older ingest) cannot go
+    # into Parquet as it is.
+    return displayable(value)
 
 
 def _read_json(path: Path) -> dict[str, Any]:

@@ -53,6 +53,39 @@ def safe_component(name: str) -> str:
     return cleaned
 
 
+def displayable(text: str) -> str:
+    """``text`` (a name from the file system, or a message holding one) as valid
+    Unicode, for JSON, Parquet, logs and the Prefect API.
+
+    Names that are not UTF-8 arrive as strings holding lone surrogates (Python's
+    ``surrogateescape``), which every UTF-8 encoder refuses; their bytes are shown as
+    ``\\xNN`` instead. The name itself is kept as it was wherever a file is read.
+    """
+    if text.isascii():
+        return text
+    try:
+        text.encode("utf-8")
+        return text
+    except UnicodeEncodeError:
+        pass
+    try:
+        raw = os.fsencode(text)
+    except UnicodeEncodeError:  # a surrogate no file name decodes to
+        return text.encode("utf-8", "backslashreplace").decode("utf-8")
+    return raw.decode("utf-8", "backslashreplace")
+
+
+def displayable_tree(value: Any) -> Any:
+    """``value`` (JSON-shaped: dicts, lists, text) with every text :func:`displayable`."""
+    if isinstance(value, str):
+        return displayable(value)
+    if isinstance(value, dict):
+        return {displayable(k) if isinstance(k, str) else k: displayable_tree(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [displayable_tree(v) for v in value]
+    return value
+
+
 def contained_path(root: Path, *parts: str) -> Path:
     """``root / parts`` after checking the result stays inside ``root``."""
     for part in parts:

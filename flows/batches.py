@@ -85,19 +85,20 @@ def ingest_units(paths: list[str | Path]) -> Iterator[dict[str, Any]]:
         index += 1
     for group in group_by_session(files, [Path(p) for p in paths]):
         static = group["static"]
-        session_key = f"session:{group['session_id']}:{group['session'].get('folder', '')}"
+        # The real folder, not the session's displayable one: two folders must never share a key.
+        session_key = f"session:{group['session_id']}:{group['folder']}"
+        common = {"session": group["session"], "session_id": group["session_id"]}
+        if group["warnings"]:
+            common["session_warnings"] = group["warnings"]
         if static is not None:
-            yield {"index": index, "key": session_key, "path": static, "session": group["session"],
-                   "role": "static", "session_id": group["session_id"], "leads": True, "bytes": _size(static),
-                   "inbox": roots[Path(static)]}
+            yield {"index": index, "key": session_key, "path": static, **common, "role": "static", "leads": True,
+                   "bytes": _size(static), "inbox": roots[Path(static)]}
             index += 1
         for path in group["files"]:
             if path == static:
                 continue
-            unit = {"index": index, "key": f"file:{index}", "path": path,
-                    "session": (group.get("file_sessions") or {}).get(path, group["session"]),
-                    "role": "dynamic" if static else "loose", "session_id": group["session_id"],
-                    "bytes": _size(path), "inbox": roots[Path(path)]}
+            unit = {"index": index, "key": f"file:{index}", "path": path, **common,
+                    "role": "dynamic" if static else "loose", "bytes": _size(path), "inbox": roots[Path(path)]}
             if static is not None:
                 unit["after"] = session_key
             yield unit

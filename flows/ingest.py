@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import os
+import stat
 from pathlib import Path
 from typing import Any
 
-import yaml
-
-from archive.store import safe_component
-from schemas.errors import InputFileError
+from archive.store import displayable, safe_component
+from schemas.errors import InputFileError, SessionFileError
+from schemas.session import MAX_SESSION_FILE_BYTES, SESSION_FILE, parse_session_yaml
 
 
 def retry_on_io(task, task_run, state) -> bool:
@@ -101,67 +101,150 @@ def find_c3d_files(paths: list[str | Path]) -> list[Path]:
     return list(discover_c3d_files(paths)[0])
 
 
-def session_of(file: Path, roots: list[Path]) -> dict[str, Any]:
-    """The session a file belongs to: the nearest ``session.yaml`` at or below a root.
+def read_session_file(path: Path, roots: list[Path]) -> bytes:
+    """The bytes of a ``session.yaml``, read within its bounds.
 
-    A loose C3D (no ``session.yaml`` between it and the root it was found under) is a
-    session of one trial. An unreadable ``session.yaml`` leaves the file loose, with a
-    warning that names it.
+    Refused (:class:`SessionFileError`) when it is a link leading out of the folders
+    given, not a regular file (a FIFO would hang the read), or larger than
+    ``MAX_SESSION_FILE_BYTES``: the size is checked before anything is read, so a
+    60 MB file costs nothing.
     """
+    shown = displayable(str(path))
+    allowed = [input_root(r) for r in roots]
+    if path.is_symlink():
+        try:
+            target = path.resolve(strict=True)
+        except (OSError, RuntimeError):
+            raise SessionFileError(shown, "a dangling symbolic link") from None
+        if not any(target.is_relative_to(a) for a in allowed):
+            raise SessionFileError(shown, f"a symbolic link to {displayable(str(target))}, outside the folders given")
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as exc:
+        raise SessionFileError(shown, f"unreadable: {exc.strerror or exc}") from None
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise SessionFileError(shown, "not a regular file")
+        if info.st_size > MAX_SESSION_FILE_BYTES:
+            raise SessionFileError(shown, f"{info.st_size} bytes, more than the {MAX_SESSION_FILE_BYTES} a session "
+                                          "description may hold")
+        with os.fdopen(os.dup(fd), "rb") as handle:
+            # One byte more than allowed: a file that grew since fstat is still caught.
+            return handle.read(MAX_SESSION_FILE_BYTES + 1)
+    except OSError as exc:
+        raise SessionFileError(shown, f"unreadable: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
+
+
+def session_folder_of(file: Path, roots: list[Path]) -> Path | None:
+    """The nearest folder at or above ``file`` (up to the root it was found under)
+    that holds a ``session.yaml``; None for a loose C3D."""
     here = file.resolve().parent
     stops = {r.resolve() for r in roots} | {r.resolve().parent for r in roots if r.is_file()}
     while True:
-        candidate = here / "session.yaml"
-        if candidate.is_file():
-            try:
-                fields = yaml.safe_load(candidate.read_text()) or {}
-                if not isinstance(fields, dict):
-                    raise ValueError("not a mapping")
-            except (yaml.YAMLError, ValueError, UnicodeDecodeError) as exc:
-                return {"kind": "loose", "warning": f"{candidate}: unreadable session.yaml ({exc})"}
-            return {"kind": "session", "folder": str(here), **{str(k): v for k, v in fields.items()}}
+        if os.path.lexists(here / SESSION_FILE):
+            return here
         if here in stops or here.parent == here:
-            return {"kind": "loose"}
+            return None
         here = here.parent
 
 
-def _static_of(session: dict[str, Any], files: list[Path]) -> str | None:
-    name = session.get("static_trial") or session.get("static")
-    if not isinstance(name, str):
-        return None
+def read_session(folder: Path, roots: list[Path]) -> dict[str, Any]:
+    """The session of ``folder`` as units carry it.
+
+    ``{"kind": "session", "folder", ...declared fields, "extra"}`` for a valid
+    ``session.yaml`` (see ``schemas.session``); ``{"kind": "invalid", "folder",
+    "file", "reason"}`` for one that is refused, whose trials are then quarantined
+    with that reason. Names are :func:`displayable`: the folder is for reading only
+    through the trials' own paths.
+    """
+    path = folder / SESSION_FILE
+    place = {"folder": displayable(str(folder)), "file": displayable(str(path))}
+    try:
+        description = parse_session_yaml(read_session_file(path, roots), place["file"])
+    except SessionFileError as exc:
+        return {"kind": "invalid", **place, "reason": exc.reason}
+    return {"kind": "session", "folder": place["folder"], **description.fields()}
+
+
+def session_of(file: Path, roots: list[Path]) -> dict[str, Any]:
+    """The session a file belongs to: the nearest ``session.yaml`` at or below a root
+    (see :func:`read_session`); ``{"kind": "loose"}`` for a loose C3D, a session of
+    one trial."""
+    folder = session_folder_of(file, roots)
+    return {"kind": "loose"} if folder is None else read_session(folder, roots)
+
+
+def _static_of(session: dict[str, Any], folder: Path, files: list[Path]) -> tuple[str | None, str | None, list[str]]:
+    """(static trial, reason the session is refused, warnings) of a valid session.
+
+    ``static_trial`` names a file by its name or by its path inside the session
+    folder. Naming none is allowed but said: every trial is then its own reference.
+    Naming a file that is nowhere in the folder, or several, refuses the session: its
+    dynamic trials would be calibrated on the wrong frames. A static trial on disk
+    but not in this batch (a single trial given by name) is said too.
+    """
+    where = session.get("file") or displayable(str(folder / SESSION_FILE))
+    name = session.get("static_trial")
+    if name is None:
+        return None, None, [f"{where}: no static_trial: each trial of the session is its own reference"]
+    wanted = name.replace("\\", "/")
+    by_path = "/" in wanted
+    matches = []
     for f in files:
-        if f.name == Path(name).name:
-            return str(f)
-    return None
+        resolved = f.resolve()
+        if by_path:
+            if resolved.is_relative_to(folder) and resolved.relative_to(folder).as_posix() == wanted:
+                matches.append(f)
+        elif f.name == wanted:
+            matches.append(f)
+    if len(matches) == 1:
+        return str(matches[0]), None, []
+    if len(matches) > 1:
+        return None, (f"static_trial {name!r} matches {len(matches)} files of the session; name it by its path "
+                      "inside the session folder"), []
+    on_disk = (folder / wanted).is_file() or (not by_path and any(wanted in names for _, _, names in os.walk(folder)))
+    if on_disk:
+        return None, None, [f"{where}: static trial {name!r} is not in this batch: each trial given is its own "
+                            "reference"]
+    return None, f"static_trial {name!r} names no file in the session folder", []
 
 
 def group_by_session(files: list[Path], roots: list[Path]) -> list[dict[str, Any]]:
-    """Files grouped into sessions: ``{"session_id", "session", "static", "files"}``.
+    """Files grouped into sessions: ``{"session_id", "session", "folder", "static",
+    "files", "warnings"}``.
 
     Files in a folder with a ``session.yaml`` form one session whose static trial (the
-    ``static_trial`` field) runs first. Loose files form one group in which each trial is
-    its own reference.
+    ``static_trial`` field) runs first; the description is read once per folder. A
+    session whose description is refused keeps its files together, with no static
+    trial, its session ``{"kind": "invalid", ...}``. Loose files form one group in
+    which each trial is its own reference.
     """
-    sessions: dict[str, dict[str, Any]] = {}
+    sessions: dict[Path, dict[str, Any]] = {}
     loose: list[Path] = []
-    loose_sessions: dict[str, dict[str, Any]] = {}
     for f in files:
-        session = session_of(f, roots)
-        if session["kind"] != "session":
+        folder = session_folder_of(f, roots)
+        if folder is None:
             loose.append(f)
-            loose_sessions[str(f)] = session
             continue
-        group = sessions.setdefault(session["folder"], {"session": session, "files": []})
-        group["files"].append(f)
+        if folder not in sessions:
+            sessions[folder] = {"session": read_session(folder, roots), "files": []}
+        sessions[folder]["files"].append(f)
     groups = []
     for folder, group in sorted(sessions.items()):
-        session = group["session"]
-        session_id = safe_component(str(session.get("session_id") or Path(folder).name))
-        groups.append({"session_id": session_id, "session": session,
-                       "static": _static_of(session, group["files"]),
-                       "files": [str(f) for f in group["files"]]})
+        session, static, warnings = group["session"], None, []
+        if session["kind"] == "session":
+            static, reason, warnings = _static_of(session, folder, group["files"])
+            if reason is not None:
+                session = {"kind": "invalid", "folder": session["folder"],
+                           "file": displayable(str(folder / SESSION_FILE)), "reason": reason}
+        name = session.get("session_id") if session["kind"] == "session" else None
+        groups.append({"session_id": safe_component(str(name or folder.name)), "session": session,
+                       "folder": str(folder), "static": static, "files": [str(f) for f in group["files"]],
+                       "warnings": warnings})
     if loose:
-        groups.append({"session_id": "loose-trials", "session": {"kind": "loose"}, "static": None,
-                       "files": [str(f) for f in loose],
-                       "file_sessions": loose_sessions})
+        groups.append({"session_id": "loose-trials", "session": {"kind": "loose"}, "folder": "", "static": None,
+                       "files": [str(f) for f in loose], "warnings": []})
     return groups

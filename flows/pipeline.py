@@ -26,7 +26,7 @@ from prefect.context import get_run_context
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from archive import bagging, catalog
-from archive.store import ArchiveStore, write_json_atomic
+from archive.store import ArchiveStore, displayable, write_json_atomic
 from flows import batches, progress, work
 from flows.executors import Executor, open_executor
 
@@ -40,7 +40,8 @@ MAX_IN_FLIGHT = 64
 
 
 def _unit_label(unit: dict[str, Any]) -> str:
-    return Path(unit.get("path") or unit.get("package") or unit["key"]).name[:80]
+    # The Prefect API takes UTF-8 only: a file name that is not is shown escaped.
+    return displayable(Path(unit.get("path") or unit.get("package") or unit["key"]).name)[:80]
 
 
 def _hand_to_worker(fn: Callable[..., dict[str, Any]], unit: dict[str, Any], archive_root: str,

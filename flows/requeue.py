@@ -31,6 +31,7 @@ from typing import Any
 from archive import catalog
 from archive.store import ArchiveStore, contained_path, write_json_atomic
 from flows import batches, work
+from flows.ingest import read_session
 from schemas.hashing import sha256_of_file
 
 HOLDING_PREFIX = "requeue-"
@@ -98,6 +99,15 @@ def _filed(store: ArchiveStore, result: dict[str, Any], sha: str) -> bool:
     return False
 
 
+def _session_again(session: dict[str, Any]) -> dict[str, Any]:
+    """A session whose description was refused is read again from its folder, where
+    staff may have put it right since; any other is taken as recorded."""
+    folder = Path(str(session.get("folder") or ""))
+    if session.get("kind") != "invalid" or not folder.is_absolute() or not folder.is_dir():
+        return session
+    return read_session(folder, [folder])
+
+
 def requeue_one(store: ArchiveStore, sha: str, run_name: str) -> dict[str, Any]:
     """Judge one quarantined original again; its result, with the earlier verdict."""
     folder = contained_path(store.quarantine, sha)
@@ -119,7 +129,7 @@ def requeue_one(store: ArchiveStore, sha: str, run_name: str) -> dict[str, Any]:
     os.rename(folder, held)
     role = report.get("role")
     job = {"path": report.get("path") or original.name, "read_from": str(held / original.name),
-           "session": report.get("session") or {"kind": "loose"}, "role": "loose"}
+           "session": _session_again(report.get("session") or {"kind": "loose"}), "role": "loose"}
     result = work.archive_capture(job, str(store.root))
     if role == "dynamic":
         result["warnings"] = [*result.get("warnings", []),

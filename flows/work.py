@@ -30,10 +30,17 @@ from typing import Any, TypeVar
 
 from archive import bagging, catalog
 from archive.carriers import load_capture
-from archive.store import ArchiveStore, Staged, latest_version_key, write_json_atomic
+from archive.store import (
+    ArchiveStore,
+    Staged,
+    displayable,
+    displayable_tree,
+    latest_version_key,
+    write_json_atomic,
+)
 from flows import stages
 from flows.ingest import refusal_reason
-from schemas.errors import InputFileError, InputRefused
+from schemas.errors import InputFileError, InputRefused, SessionFileError
 from schemas.hashing import sha256_of_file
 
 T = TypeVar("T")
@@ -133,6 +140,20 @@ def archive_original(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
             "capture_id": staged.capture_id, "work": str(work)}
 
 
+def check_session(job: dict[str, Any]) -> dict[str, Any]:
+    """Refuse a trial whose session description was refused when the batch was planned.
+
+    Run once the original is staged (hashed and copied), so the trial is quarantined
+    with its original kept and the reason recorded, like any refused file; the other
+    sessions of the batch go on."""
+    session = job.get("session") or {}
+    if session.get("kind") != "invalid":
+        return job
+    path = displayable(job["path"])
+    message = f"{path}: its session description {session.get('file')} was refused: {session.get('reason')}"
+    return {**job, "error": {"kind": SessionFileError.kind, "path": path, "message": message}}
+
+
 def ingest(job: dict[str, Any]) -> dict[str, Any]:
     """Parse the archived copy in a child process and fix the derivation chain."""
     try:
@@ -151,7 +172,7 @@ def ingest(job: dict[str, Any]) -> dict[str, Any]:
 
 
 def validate(job: dict[str, Any], expected_labels: list[str] | None = None) -> dict[str, Any]:
-    report, outcome = stages.run_validate(Path(job["work"]), source_path=job["path"],
+    report, outcome = stages.run_validate(Path(job["work"]), source_path=displayable(job["path"]),
                                           expected_labels=expected_labels)
     job = _record({**job, "validation_status": report["status"],
                    "warnings": [w["message"] for w in report["warnings"]]}, "validate", outcome)
@@ -191,8 +212,8 @@ def export(job: dict[str, Any], flow_run_id: str | None) -> dict[str, Any]:
 
 def qc_report(job: dict[str, Any]) -> dict[str, Any]:
     facts = {"capture id": job["capture_id"], "version key": job["provenance"]["version_key"]}
-    return _record(job, "report", stages.run_report(Path(job["work"]), f"QC report: {Path(job['path']).name}",
-                                                   facts))
+    title = f"QC report: {displayable(Path(job['path']).name)}"
+    return _record(job, "report", stages.run_report(Path(job["work"]), title, facts))
 
 
 def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
@@ -204,8 +225,9 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
     """
     store = ArchiveStore(archive_root)
     result = {k: job.get(k) for k in ("path", "sha256", "capture_id", "reader", "frames", "points", "rate")}
-    result.update(errors=[], warnings=list(job.get("warnings", [])), stages=job.get("stages", {}))
-    if job.get("session", {}).get("warning"):
+    result.update(errors=[], warnings=[*job.get("session_warnings", []), *job.get("warnings", [])],
+                  stages=job.get("stages", {}))
+    if job.get("session", {}).get("warning"):  # as recorded by earlier versions
         result["warnings"].append(job["session"]["warning"])
     if "duplicate_of" in job:
         status, earlier = job["duplicate_of"]
@@ -216,7 +238,7 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
         report = job["error"].get("report") or {"status": "error", "path": job["path"], "sha256": job["sha256"],
                                                 "errors": [job["error"]], "warnings": result["warnings"]}
         # Kept so that the original can be judged again later as the trial it was.
-        report = {**report, "session": job.get("session", {}), "role": job.get("role")}
+        report = displayable_tree({**report, "session": job.get("session", {}), "role": job.get("role")})
         where = store.quarantine_staged(staged, report)
         catalog.journal_quarantine(archive_root, job["sha256"])
         return {**result, "status": "quarantined", "errors": [job["error"]["message"]], "quarantine": str(where)}
@@ -229,7 +251,7 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
     work.rename(derived)
     record = {
         "capture_id": job["capture_id"], "sha256": job["sha256"],
-        "original": f"data/original/{Path(job['original']).name}", "source_path": job["path"],
+        "original": f"data/original/{Path(job['original']).name}", "source_path": displayable(job["path"]),
         "session": job.get("session", {}), "role": job.get("role"), "markerset": job.get("markerset"),
         "static_capture_id": job.get("static_capture_id"), "reader": job.get("reader"),
         "validation_status": job.get("validation_status"),
@@ -297,25 +319,26 @@ def failure_result(job: dict[str, Any], staged_job: dict[str, Any] | None, archi
                   "session": job.get("session", {}), "role": job.get("role")}
         if unjudged:
             report["unjudged_tries"] = tries
+        report = displayable_tree(report)
         if quarantine:
             result["quarantine"] = str(store.quarantine_staged(staged, report))
             store.clear_failed(staged.sha256)
             catalog.journal_quarantine(archive_root, staged.sha256)
             catalog.journal_quarantine(archive_root, staged.sha256, failed=True)
-            return result
+            return displayable_tree(result)
         result["failed"] = str(store.quarantine_staged(staged, report, failed=True))
         catalog.journal_quarantine(archive_root, staged.sha256, failed=True)
     elif quarantine:
         result["status"] = "failed"  # nothing staged to quarantine: the source is left as it was
-    return result
+    return displayable_tree(result)
 
 
 def refused_result(job: dict[str, Any], exc: InputRefused) -> dict[str, Any]:
     """An input not taken at all (a link out of the inbox, a dangling link): reported
     with the reason; nothing of it enters the archive."""
-    return {"path": job["path"], "sha256": None, "status": "refused", "capture_id": None, "reader": None,
-            "frames": None, "points": None, "rate": None, "errors": [f"{job['path']}: {exc.reason}"],
-            "warnings": [], "stages": {}}
+    return displayable_tree({"path": job["path"], "sha256": None, "status": "refused", "capture_id": None,
+                             "reader": None, "frames": None, "points": None, "rate": None,
+                             "errors": [f"{job['path']}: {exc.reason}"], "warnings": [], "stages": {}})
 
 
 def archive_capture(job: dict[str, Any], archive_root: str, flow_run_id: str | None = None) -> dict[str, Any]:
@@ -334,7 +357,7 @@ def archive_capture(job: dict[str, Any], archive_root: str, flow_run_id: str | N
             raise InputRefused(job["path"], job["refused"])
         with single_threaded_numerics():
             staged_job = _with_io_retries(lambda: archive_original(job, archive_root))
-            steps = (ingest, validate, gap_fill, build_skeleton, solve_motion,
+            steps = (check_session, ingest, validate, gap_fill, build_skeleton, solve_motion,
                      lambda j: export(j, flow_run_id), qc_report)
             for step in steps:
                 if _passing(staged_job):
@@ -346,7 +369,10 @@ def archive_capture(job: dict[str, Any], archive_root: str, flow_run_id: str | N
         result = refused_result(job, exc)
     except Exception as exc:  # one capture's failure must not lose the batch
         result = failure_result(job, staged_job, archive_root, exc)
-    return {**result, "worker": worker_identity(), "seconds": round(time.perf_counter() - started, 4)}
+    # What is reported names files as they can be shown (JSON, Parquet, Prefect);
+    # the batch's inputs keep each name as it is on disk.
+    return {**displayable_tree(result), "worker": worker_identity(),
+            "seconds": round(time.perf_counter() - started, 4)}
 
 
 def static_work_of(result: dict[str, Any], archive_root: str) -> str | None:

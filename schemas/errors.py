@@ -90,6 +90,14 @@ class ValidationFailed(InputFileError):
     kind = "validation"
 
 
+class SessionFileError(InputFileError):
+    """A ``session.yaml`` that cannot describe its session: too large, not YAML, not
+    the declared schema. ``path`` names the ``session.yaml``; the session's trials are
+    quarantined with this reason."""
+
+    kind = "session-file"
+
+
 class UnsafeNameError(MocapArchiveError):
     """A name from an input would leave the archive root or is not a usable name."""
 

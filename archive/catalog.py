@@ -453,7 +453,7 @@ def rebuild(root: str | Path) -> dict[str, pa.Table]:
     root = Path(root).resolve()
     with archive_lock(root):
         # Entries written before the scan are covered by it; later ones stay pending.
-        covered = _pending(root)
+        covered = [(path, entry) for path, entry in _pending(root) if _settled(root, entry)]
         tables = build(root)
         _write_tables(root, tables)
         for path, _ in covered:
@@ -552,22 +552,51 @@ def journal_path(root: str | Path) -> Path:
     return Path(root).resolve().joinpath(*JOURNAL_DIR)
 
 
-def _journal(root: str | Path, kind: str, name: str) -> Path:
+def _journal(root: str | Path, kind: str, name: str, staging: str | Path | None = None) -> Path:
     folder = journal_path(root)
     folder.mkdir(parents=True, exist_ok=True)
     entry = folder / f"{kind}-{safe_component(name)}-{uuid.uuid4().hex[:8]}.json"
-    write_json_atomic(entry, {"kind": kind, "name": name, "written_ns": time.time_ns()})
+    content: dict[str, Any] = {"kind": kind, "name": name, "written_ns": time.time_ns()}
+    if staging is not None:
+        content["staging"] = Path(staging).name
+    write_json_atomic(entry, content)
     return entry
 
 
-def journal_capture(root: str | Path, capture_id: str) -> Path:
-    """Note that ``captures/<capture_id>`` was committed or gained a derived version."""
-    return _journal(root, "capture", capture_id)
+def journal_capture(root: str | Path, capture_id: str, *, staging: str | Path | None = None) -> Path:
+    """Note that ``captures/<capture_id>`` was committed or gained a derived version.
+
+    With ``staging`` (the ``.staging/pkg-*`` package about to be moved there) the
+    entry is written before the move: a writer killed right after the rename leaves
+    the entry, and the next reader folds the capture in. Until the move is done (the
+    package still in staging) the entry waits; once the package is gone without
+    having moved (discarded, swept), the entry is dropped.
+    """
+    return _journal(root, "capture", capture_id, staging)
 
 
-def journal_quarantine(root: str | Path, sha256: str, *, failed: bool = False) -> Path:
-    """Note that ``quarantine/<sha256>`` (``failed/<sha256>`` with ``failed``) was filed."""
-    return _journal(root, "failed" if failed else "quarantine", sha256)
+def journal_quarantine(root: str | Path, sha256: str, *, failed: bool = False,
+                       staging: str | Path | None = None) -> Path:
+    """Note that ``quarantine/<sha256>`` (``failed/<sha256>`` with ``failed``) was
+    filed; ``staging`` as for :func:`journal_capture`."""
+    return _journal(root, "failed" if failed else "quarantine", sha256, staging)
+
+
+def _entry_location(root: Path, entry: dict[str, Any]) -> Path:
+    kind = entry["kind"]
+    parent = {"capture": "captures", "quarantine": "quarantine", "failed": "failed"}[kind]
+    return contained_path(root / parent, safe_component(entry["name"]))
+
+
+def _settled(root: Path, entry: dict[str, Any]) -> bool:
+    """Whether a journal entry can be folded and dropped: it announces no move, its
+    move is done, or its move will never be (the staging package is gone)."""
+    staging = entry.get("staging")
+    if not isinstance(staging, str):
+        return True
+    if os.path.lexists(_entry_location(root, entry)):
+        return True
+    return not os.path.lexists(contained_path(root / ".staging", safe_component(staging)))
 
 
 def _pending(root: Path) -> list[tuple[Path, dict[str, Any]]]:
@@ -616,7 +645,8 @@ def apply_journal(root: str | Path) -> int:
     since is gone from ``failed/`` and its row with it)."""
     root = Path(root).resolve()
     with archive_lock(root):
-        entries = _pending(root)
+        # An entry written before its move waits until the move is done or abandoned.
+        entries = [(path, entry) for path, entry in _pending(root) if _settled(root, entry)]
         if not entries:
             return 0
         current = _read_tables(root)
@@ -662,6 +692,91 @@ def record_audit(root: str | Path, audit: dict[str, Any]) -> Path:
         write_json_atomic(path, audit)
         _update(root, lambda r: False, [], [], lambda r: False)
     return path
+
+
+# -- the catalog held against the archive on disk ------------------------------------
+
+_LOCATION_KIND = {"captures": "capture", "quarantine": "quarantine", "failed": "failed"}
+
+
+def _stored_locations(root: Path) -> set[str] | None:
+    """The locations the stored captures table lists; None when there is no readable
+    one (the next reader rebuilds the catalog from the archive anyway)."""
+    try:
+        table = pq.ParquetFile(table_path(root, "captures")).read(columns=["location"])
+    except (OSError, pa.ArrowException):
+        return None
+    return {loc for loc in table.column("location").to_pylist() if loc}
+
+
+def _pending_locations(root: Path) -> set[str]:
+    kinds = {v: k for k, v in _LOCATION_KIND.items()}
+    return {f"{kinds[e['kind']]}/{safe_component(e['name'])}" for _, e in _pending(root)}
+
+
+def restore_missing_entry(root: str | Path, location: str) -> bool:
+    """Journal ``location`` (``captures/<id>``, ``quarantine/<sha256>`` or
+    ``failed/<sha256>``) when it is on disk but neither the catalog nor a pending
+    journal entry lists it: a writer killed between the move and its journal entry
+    (before entries were written ahead of the move) left it out. Returns True when
+    an entry was written."""
+    root = Path(root).resolve()
+    parent, _, name = location.partition("/")
+    if parent not in _LOCATION_KIND or not name:
+        raise ValueError(f"not an archive location: {location!r}")
+    if not contained_path(root / parent, safe_component(name)).is_dir():
+        return False
+    with archive_lock(root, shared=True):
+        listed = _stored_locations(root)
+        if listed is None or location in listed or location in _pending_locations(root):
+            return False
+    _journal(root, _LOCATION_KIND[parent], name)
+    return True
+
+
+def _on_disk(root: Path) -> dict[str, Path]:
+    found = {}
+    for parent in _LOCATION_KIND:
+        folder = root / parent
+        for entry in sorted(folder.iterdir()) if folder.is_dir() else []:
+            if entry.is_dir() and not entry.name.startswith("."):
+                found[f"{parent}/{entry.name}"] = entry
+    return found
+
+
+def disk_catalog_differences(root: str | Path) -> list[str]:
+    """Where the catalog and the archive on disk disagree, one line each, sorted.
+
+    Named: a bag under ``captures/`` (or a ``quarantine/`` or ``failed/`` folder)
+    the catalog does not list; a catalog row whose bag or folder is gone; a row of
+    an archived capture whose folder is not a bag. Pending journal entries count as
+    listed, as every reader folds them in first. An archive whose catalog is missing
+    or torn between writes gives one line saying so (any reader rebuilds it). Reads
+    only: safe on a read-only archive, under the shared lock.
+    """
+    root = Path(root).resolve()
+    with archive_lock(root, shared=True):
+        disk = _on_disk(root)
+        tables = _read_tables(root)
+        if tables is None:
+            if not disk:
+                return []
+            return [f"{CATALOG_FILE}: missing, unreadable or torn between two writes; "
+                    "`mocap-archive catalog --rebuild` rebuilds it from the archive"]
+        captures, derived = tables["captures"].to_pylist(), tables["derived"].to_pylist()
+        for _, entry in _pending(root):
+            captures, derived = _fold(root, captures, derived, entry["kind"], entry["name"])
+    listed = {row["location"]: row for row in captures if row.get("location")}
+    problems = []
+    for location in sorted(set(disk) - set(listed)):
+        what = "a bag" if (disk[location] / "bagit.txt").is_file() else "a folder"
+        problems.append(f"{location}: {what} on disk that the catalog does not list")
+    for location, row in sorted(listed.items()):
+        if location not in disk:
+            problems.append(f"{location}: listed in the catalog ({row.get('status')}) but not on disk")
+        elif location.startswith("captures/") and not (disk[location] / "bagit.txt").is_file():
+            problems.append(f"{location}: listed in the catalog but not a bag (no bagit.txt)")
+    return sorted(problems)
 
 
 # -- queries --------------------------------------------------------------------------

@@ -132,7 +132,16 @@ def archive_original(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
     sha = sha256_of_file(source)
     earlier = store.find_sha256(sha)
     if earlier is not None:
-        return {**job, "sha256": sha, "duplicate_of": list(earlier)}
+        status, name = earlier
+        location = f"{'captures' if status == 'archived' else 'quarantine'}/{name}"
+        # Moved in by a writer killed before it told the catalog: told now.
+        restored = catalog.restore_missing_entry(archive_root, location)
+        if status == "archived" and (store.failed / sha).is_dir():
+            # Left by a writer killed between archiving a retried failure and clearing it.
+            store.clear_failed(sha)
+            catalog.journal_quarantine(archive_root, sha, failed=True)
+        return {**job, "sha256": sha, "duplicate_of": list(earlier),
+                **({"catalog_restored": location} if restored else {})}
     staged = store.stage_original(source, sha)
     work = staged.staging_dir / "work"
     work.mkdir()
@@ -231,16 +240,20 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
         result["warnings"].append(job["session"]["warning"])
     if "duplicate_of" in job:
         status, earlier = job["duplicate_of"]
+        warnings = [f"same sha256 as the {status} {earlier}"]
+        if job.get("catalog_restored"):
+            warnings.append(f"{job['catalog_restored']} was missing from the catalog: listed again")
         return {**result, "status": "duplicate", "capture_id": earlier if status == "archived" else None,
-                "warnings": [f"same sha256 as the {status} {earlier}"]}
+                "warnings": warnings}
     staged = Staged(Path(job["staging_dir"]), Path(job["original"]), job["sha256"], job["capture_id"])
     if "error" in job:
         report = job["error"].get("report") or {"status": "error", "path": job["path"], "sha256": job["sha256"],
                                                 "errors": [job["error"]], "warnings": result["warnings"]}
         # Kept so that the original can be judged again later as the trial it was.
         report = displayable_tree({**report, "session": job.get("session", {}), "role": job.get("role")})
+        # Journaled ahead of the move: a kill right after it leaves the entry behind.
+        catalog.journal_quarantine(archive_root, job["sha256"], staging=staged.staging_dir)
         where = store.quarantine_staged(staged, report)
-        catalog.journal_quarantine(archive_root, job["sha256"])
         return {**result, "status": "quarantined", "errors": [job["error"]["message"]], "quarantine": str(where)}
     provenance = {**job["provenance"], "stages": job.get("stages", {})}
     chain, key = provenance["chain"], provenance["version_key"]
@@ -259,13 +272,16 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
                           "stages": job.get("stages", {}), "sequence": 0}},
     }
     bagging.make_package_bag(staged.staging_dir, record)
+    # Journaled ahead of the rename, naming the staging package: a kill between the
+    # rename and anything after it leaves the entry, and the next reader lists the
+    # capture. The entry waits while the package is still in staging.
+    catalog.journal_capture(archive_root, job["capture_id"], staging=staged.staging_dir)
     try:
         target = store.commit(staged, record)
     except FileExistsError:
         store.discard(staged)
         return {**result, "status": "duplicate", "warnings": [*result["warnings"], "archived meanwhile by another writer"]}
     store.clear_failed(job["sha256"])
-    catalog.journal_capture(archive_root, job["capture_id"])
     return {**result, "status": "archived", "package": str(target), "version_key": key,
             "derived_dir": str(target / "data" / "derived" / key)}
 
@@ -321,13 +337,13 @@ def failure_result(job: dict[str, Any], staged_job: dict[str, Any] | None, archi
             report["unjudged_tries"] = tries
         report = displayable_tree(report)
         if quarantine:
+            catalog.journal_quarantine(archive_root, staged.sha256, staging=staged.staging_dir)
             result["quarantine"] = str(store.quarantine_staged(staged, report))
             store.clear_failed(staged.sha256)
-            catalog.journal_quarantine(archive_root, staged.sha256)
             catalog.journal_quarantine(archive_root, staged.sha256, failed=True)
             return displayable_tree(result)
+        catalog.journal_quarantine(archive_root, staged.sha256, failed=True, staging=staged.staging_dir)
         result["failed"] = str(store.quarantine_staged(staged, report, failed=True))
-        catalog.journal_quarantine(archive_root, staged.sha256, failed=True)
     elif quarantine:
         result["status"] = "failed"  # nothing staged to quarantine: the source is left as it was
     return displayable_tree(result)

@@ -305,3 +305,4 @@ def test_the_command_archives_the_good_session_and_reports_every_bad_one_in_json
         assert (archive / "quarantine" / r["sha256"] / "static.c3d").is_file()
     _, rows = catalog.query(archive, "SELECT capture_date FROM captures WHERE session_id = 'good-session'")
     assert rows == [("2003-06-15",), ("2003-06-15",)]
+    assert catalog.disk_catalog_differences(archive) == []

@@ -22,7 +22,9 @@ import os
 import re
 import shutil
 import socket
+import stat
 import tempfile
+import time
 import unicodedata
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -35,6 +37,14 @@ from schemas.hashing import sha256_of_file
 
 MAX_NAME_CHARS = 80
 OWNER_FILE = ".owner"
+STAGING_PREFIX = "pkg-"
+# A staging package whose owner file is empty, unreadable or garbled is swept once
+# it has been left alone this long: a live writer fills its owner file within
+# microseconds of making the folder.
+ORPHAN_GRACE_S = 300.0
+# One with no owner file at all waits longer: a live writer takes the file out while
+# the bag is made (hashing a large payload takes a while) and just before the move.
+UNOWNED_GRACE_S = 24 * 3600.0
 _UNSAFE_CHARS = re.compile(r"[^A-Za-z0-9._-]+")
 
 
@@ -137,14 +147,59 @@ def latest_version_key(record: dict[str, Any]) -> str:
     return max(derived, key=lambda k: (derived[k].get("sequence", 0), derived[k].get("created_utc", "")))
 
 
-def _process_alive(pid: int) -> bool:
+def _process_start(pid: int) -> str | None:
+    """When process ``pid`` started (clock ticks since boot, from ``/proc``); None where
+    that cannot be read. With the pid it names one process: pids are reused."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as handle:
+            fields = handle.read().rsplit(b")", 1)[1].split()
+        return fields[19].decode()
+    except (OSError, IndexError, UnicodeDecodeError):
+        return None
+
+
+def _process_alive(pid: int, started: str | None = None) -> bool:
+    if pid <= 0:
+        return False  # 0 and negative pids name process groups, not a writer
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
+        pass
+    except OverflowError:
+        return False
+    if started is None:
         return True
-    return True
+    now = _process_start(pid)
+    return now is None or now == started
+
+
+def owner_line() -> str:
+    """What a staging package's owner file says: host, pid and the process's start."""
+    return f"{socket.gethostname()} {os.getpid()} {_process_start(os.getpid()) or '-'}\n"
+
+
+def _read_owner(path: Path) -> tuple[str, int, str | None] | None:
+    """(host, pid, start) from an owner file; None when it is missing, empty,
+    unreadable or not one. Never follows a link nor blocks on a FIFO."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError:
+        return None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return None
+        text = os.read(fd, 512).decode("utf-8", "replace")
+    except OSError:
+        return None
+    finally:
+        os.close(fd)
+    parts = text.split()
+    if len(parts) not in (2, 3) or not parts[1].isdigit():
+        return None
+    started = parts[2] if len(parts) == 3 and parts[2] != "-" else None
+    return parts[0], int(parts[1]), started
 
 
 def refused_folder(root: str | Path, capture_id: str) -> Path | None:
@@ -166,6 +221,17 @@ def refused_folder(root: str | Path, capture_id: str) -> Path | None:
                     for p in candidate.iterdir() if p.is_file() and p.name != "report.json"):
                 return candidate
     return None
+
+
+def _last_touched(folder: Path, owner_file: Path) -> float:
+    """When a staging package or its owner file last changed (without following links)."""
+    times = []
+    for path in (folder, owner_file):
+        try:
+            times.append(os.lstat(path).st_mtime)
+        except OSError:
+            pass
+    return max(times, default=0.0)
 
 
 @dataclass(frozen=True)
@@ -214,8 +280,11 @@ class ArchiveStore:
         """
         source = Path(source)
         sha = expected_sha256 or sha256_of_file(source)
-        staging_dir = Path(tempfile.mkdtemp(dir=self.staging, prefix="pkg-"))
-        (staging_dir / OWNER_FILE).write_text(f"{socket.gethostname()} {os.getpid()}\n")
+        staging_dir = Path(tempfile.mkdtemp(dir=self.staging, prefix=STAGING_PREFIX))
+        # Written beside and renamed in: the owner file is never seen half written.
+        owner_tmp = staging_dir / f"{OWNER_FILE}.tmp"
+        owner_tmp.write_text(owner_line())
+        os.rename(owner_tmp, staging_dir / OWNER_FILE)
         original_dir = staging_dir / "data" / "original"
         original_dir.mkdir(parents=True)
         stem = safe_component(Path(source.name).stem)
@@ -273,22 +342,36 @@ class ArchiveStore:
         """Forget an earlier failure of this content once it has been archived."""
         shutil.rmtree(contained_path(self.failed, sha256), ignore_errors=True)
 
-    def sweep_staging(self) -> list[str]:
-        """Remove staging packages left by processes on this host that no longer run.
+    def sweep_staging(self, *, now: float | None = None) -> list[str]:
+        """Remove staging packages (``.staging/pkg-*``) no live process owns.
 
-        Returns the names removed. Packages of live processes (a concurrent writer)
-        and of other hosts are left alone.
+        Swept: a package whose owner file names a process of this host that is gone
+        (or whose pid now belongs to a later process); one whose owner file is empty,
+        unreadable or not an owner line, once left alone ``ORPHAN_GRACE_S``; one with
+        no owner file, after ``UNOWNED_GRACE_S``. Kept: packages of live processes (a
+        concurrent writer) and of other hosts, whose processes cannot be seen from
+        here. Only real folders directly under ``.staging`` are removed; a link there
+        is left alone and nothing a package links to is followed. Returns the names
+        removed.
         """
         removed = []
         host = socket.gethostname()
-        for d in self.staging.iterdir():
-            owner = d / OWNER_FILE
-            try:
-                owner_host, pid = owner.read_text().split()
-            except (OSError, ValueError):
+        now = time.time() if now is None else now
+        for d in sorted(self.staging.iterdir()):
+            if not d.name.startswith(STAGING_PREFIX) or d.is_symlink() or not d.is_dir():
                 continue
-            if owner_host == host and not _process_alive(int(pid)):
-                shutil.rmtree(d, ignore_errors=True)
+            owner_file = d / OWNER_FILE
+            owner = _read_owner(owner_file)
+            if owner is not None:
+                owner_host, pid, started = owner
+                if owner_host != host or _process_alive(pid, started):
+                    continue
+            else:
+                grace = ORPHAN_GRACE_S if os.path.lexists(owner_file) else UNOWNED_GRACE_S
+                if now - _last_touched(d, owner_file) < grace:
+                    continue
+            shutil.rmtree(d, ignore_errors=True)
+            if not os.path.lexists(d):
                 removed.append(d.name)
         return removed
 

@@ -86,7 +86,10 @@ BAD_SESSIONS: dict[str, tuple[Callable[[Path], None], str]] = {
 
 
 def _trial(path: Path, seed: int) -> Path:
-    return write_c3d(path, body_like(n_frames=30, seed=seed), list("ABCDEF"))
+    # Written under a plain name and renamed: the C3D writer takes UTF-8 names only.
+    plain = write_c3d(path.parent.parent / f".writing-{seed}.c3d", body_like(n_frames=30, seed=seed), list("ABCDEF"))
+    os.rename(plain, path)
+    return path
 
 
 def _inbox(root: Path, bad: list[str]) -> Path:

@@ -14,10 +14,11 @@ KILLED_EXIT = 9
 
 def main(source: str, archive: str, where: str) -> None:
     real_rename = os.rename
+    into = (Path(archive) / where).resolve()
 
     def rename_then_die(src, dst, *args, **kwargs):
         real_rename(src, dst, *args, **kwargs)
-        if Path(dst).parent.name == where:
+        if Path(dst).resolve().parent == into:
             os._exit(KILLED_EXIT)
 
     os.rename = rename_then_die

@@ -22,6 +22,12 @@ from tests.test_fixity import quarantine_one
 
 
 def _kill_after_move(source: Path, archive: Path, where: str) -> None:
+    """Archive ``source`` in a child process killed right after its move into ``where``.
+
+    The archive has a catalog already, as any archive in use has: a reader finding
+    none would rebuild it from the bags and hide what a kill loses."""
+    ArchiveStore(archive)
+    catalog.rebuild(archive)
     proc = subprocess.run([sys.executable, "-m", "tests.kill_after_move_child", str(source), str(archive), where],
                           cwd=REPO, capture_output=True, text=True, timeout=300)
     assert proc.returncode == KILLED_EXIT, proc.stderr[-3000:]

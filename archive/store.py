@@ -196,7 +196,7 @@ def _read_owner(path: Path) -> tuple[str, int, str | None] | None:
     finally:
         os.close(fd)
     parts = text.split()
-    if len(parts) not in (2, 3) or not parts[1].isdigit():
+    if len(parts) not in (2, 3) or not (parts[1].isascii() and parts[1].isdigit()):
         return None
     started = parts[2] if len(parts) == 3 and parts[2] != "-" else None
     return parts[0], int(parts[1]), started

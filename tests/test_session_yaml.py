@@ -309,3 +309,20 @@ def test_the_command_archives_the_good_session_and_reports_every_bad_one_in_json
     _, rows = catalog.query(archive, "SELECT capture_date FROM captures WHERE session_id = 'good-session'")
     assert rows == [("2003-06-15",), ("2003-06-15",)]
     assert catalog.disk_catalog_differences(archive) == []
+
+
+def test_requeue_reads_a_refused_description_again(tmp_path):
+    from flows.requeue import requeue
+
+    inbox = _inbox(tmp_path, ["unknown_marker_set"])
+    archive = tmp_path / "archive"
+    (refused,) = [r for r in _run_batch(inbox, archive) if r["status"] == "quarantined"]
+    # Unchanged, it is refused again with the same reason.
+    _, (again,) = requeue(archive, [refused["sha256"]])
+    assert again["status"] == "quarantined" and "unknown marker set" in again["errors"][0]
+    (inbox / "unknown_marker_set" / "session.yaml").write_text("performer: P06\n")
+    _, (fixed,) = requeue(archive, [refused["sha256"]])
+    assert fixed["status"] == "archived", fixed
+    record = json.loads((archive / "captures" / fixed["capture_id"] / "capture.json").read_text())
+    assert record["session"]["kind"] == "session" and record["session"]["performer"] == "P06"
+    assert catalog.disk_catalog_differences(archive) == []

@@ -25,7 +25,10 @@ Adding a derived version to an archived bag never edits it in place:
    btrfs, tmpfs); where that call is unavailable, two renames are made instead and
    :func:`recover_interrupted_updates` finishes a swap cut between them, from the
    journal;
-4. the working directory (now holding the superseded bag) is removed.
+4. the new bag's tagmanifest is anchored in ``audits/anchors.jsonl``
+   (:mod:`archive.anchors`) under that log's lock; when the anchor cannot be written the
+   swap is undone, and a recovery that completes a swap anchors the bag it put in place;
+5. the working directory (now holding the superseded bag) is removed.
 
 An interrupt before step 3 leaves the archived bag untouched (the new outputs, moved
 into the clone, are discarded by the recovery and made again by the next run); after
@@ -52,6 +55,7 @@ from typing import Any
 
 import bagit
 
+from archive import anchors
 from archive.catalog import archive_lock
 from archive.store import contained_path, safe_component, write_json_atomic
 from schemas.errors import ChecksumMismatch, UnsafeNameError
@@ -326,7 +330,11 @@ def _exchange(a: Path, b: Path) -> bool:
 def _swap_in(work: Path, target: Path, root: Path) -> None:
     """Put ``work/bag`` at ``target`` (an existing bag), old bag into ``work``."""
     new, old = work / "bag", work / "old"
-    write_json_atomic(work / JOURNAL_NAME, {"target": str(target.relative_to(root)), "new": "bag", "old": "old"})
+    # The journal names the new bag's tagmanifest, so that a recovery finishing this
+    # swap can anchor what it put in place, and only that.
+    state = anchors.tagmanifest_state(new)
+    write_json_atomic(work / JOURNAL_NAME, {"target": str(target.relative_to(root)), "new": "bag", "old": "old",
+                                            "tagmanifest_sha256": state[0] if state else None})
     if not _exchange(new, target):
         os.rename(target, old)
         try:
@@ -334,6 +342,31 @@ def _swap_in(work: Path, target: Path, root: Path) -> None:
         except OSError:
             os.rename(old, target)
             raise
+
+
+def _swap_back(work: Path, target: Path) -> None:
+    """Undo :func:`_swap_in`: the superseded bag back at ``target``, the new one in ``work/bag``."""
+    new, old = work / "bag", work / "old"
+    if old.is_dir():
+        os.rename(target, new)
+        os.rename(old, target)
+    elif not _exchange(new, target):
+        raise OSError(f"cannot swap {target} back with {new}")
+
+
+def _anchor_recovered(root: Path, target: Path, plan: dict[str, Any]) -> str | None:
+    """Anchor a bag whose update swap a recovery saw through, when its tagmanifest is
+    the one the update's journal planned and the log does not hold it yet."""
+    planned = plan.get("tagmanifest_sha256")
+    state = anchors.tagmanifest_state(target)
+    if not planned or state is None or state[0] != planned:
+        return None
+    last = anchors.AnchorLog.read(root).latest.get(target.name)
+    if last is not None and last.tagmanifest_sha256 == planned:
+        return None
+    with anchors.appending(root) as log:
+        log.append(target.name, target, "derived-version-added")
+    return f"anchored the updated {plan['target']}"
 
 
 def recover_interrupted_updates(root: str | Path) -> list[str]:
@@ -358,6 +391,8 @@ def recover_interrupted_updates(root: str | Path) -> list[str]:
                             os.rename(candidate, target)
                             done.append(f"completed the swap of {plan['target']}")
                             break
+                if target.is_dir() and (anchored := _anchor_recovered(root, target, plan)):
+                    done.append(anchored)
             shutil.rmtree(work, ignore_errors=True)
             done.append(f"removed {work.name}")
     return done
@@ -411,7 +446,15 @@ def add_derived_version(
             if changed:
                 raise BagUpdateError(f"{capture_id}: files differ from the archived manifest: {', '.join(sorted(changed))}")
             bag.validate(processes=processes, completeness_only=True)
-            _swap_in(work, package, root)
+            # Swap and anchor under the log's lock: a bag whose anchor could not be
+            # written is swapped back, so the archived bag and its anchor never part.
+            with anchors.appending(root) as log:
+                _swap_in(work, package, root)
+                try:
+                    log.append(package.name, package, "derived-version-added")
+                except BaseException:
+                    _swap_back(work, package)
+                    raise
         except BaseException:
             staged_version = new / "data" / "derived" / version_key
             if staged_version.is_dir() and package.is_dir() and not (package / "data" / "derived" / version_key).exists():

@@ -5,13 +5,21 @@ when it fails, each file is diagnosed on its own so the report names it: ``chang
 (hash differs), ``missing`` (listed, not on disk) or ``extra`` (on disk, not listed).
 A quarantined (or failed, awaiting retry) original is checked against the sha256 its
 folder is named after.
-Packages the catalog lists but the disk lacks are ``missing`` too. The audit (when,
-what was checked, what failed) is filed in the catalog.
+Packages the catalog lists but the disk lacks are ``missing`` too.
+
+Each bag's tagmanifest is held against its last line in the anchor log
+(``audits/anchors.jsonl``, :mod:`archive.anchors`), written by the pipeline when it
+made or changed the bag: a bag whose files agree with manifests that are not the
+anchored ones was ``remanifested`` (a change laundered through new manifests); a bag
+with no anchor is ``unanchored``; a log line edited, deleted or inserted breaks the
+``chain``; a catalog whose hashes disagree with the log is a ``catalog`` problem. The audit (when, what was checked, what
+failed, how long the anchor log was) is filed in the catalog.
 """
 
 from __future__ import annotations
 
 import hashlib
+import os
 import re
 import time
 import uuid
@@ -22,7 +30,8 @@ from typing import Any
 
 import bagit
 
-from archive import catalog
+from archive import anchors, catalog
+from archive.anchors import LOG_LOCATION, TAGMANIFEST, Anchor, AnchorLog
 from archive.catalog import archive_lock
 from schemas.hashing import sha256_of_file
 
@@ -33,7 +42,10 @@ _TAGMANIFEST = re.compile(r"tagmanifest-[a-z0-9]+\.txt")
 @dataclass(frozen=True)
 class FixityProblem:
     """One file that failed: ``path`` relative to the archive root; ``problem`` is
-    ``changed``, ``missing``, ``extra`` or ``invalid`` (not a readable bag)."""
+    ``changed``, ``missing``, ``extra``, ``invalid`` (not a readable bag or log line),
+    ``remanifested`` (agrees with manifests that are not the anchored ones),
+    ``unanchored`` (a bag the anchor log does not know), ``chain`` (a log line not
+    chained to the one before) or ``catalog`` (the catalog disagrees with the log). With ``found`` alone, ``found`` says what is wrong."""
 
     location: str
     path: str
@@ -43,9 +55,21 @@ class FixityProblem:
 
     def describe(self) -> str:
         text = f"{self.problem.upper():8} {self.path}"
-        if self.expected or self.found:
+        if self.expected:
             text += f" (expected {self.expected}, found {self.found})"
+        elif self.found:
+            text += f": {self.found}"
         return text
+
+
+# What each kind of problem means, printed under the list when one occurs.
+_MEANING = {
+    "remanifested": "its files agree with manifests made after the pipeline anchored the bag: a change "
+                    "laundered through new manifests (the anchored hashes are in " + LOG_LOCATION + ")",
+    "unanchored": "a bag the anchor log does not know: put in place outside the pipeline, or the log lost lines",
+    "chain": "a line of the anchor log was edited, deleted or inserted",
+    "catalog": "the catalog disagrees with the anchor log (e.g. rebuilt from a changed bag)",
+}
 
 
 @dataclass
@@ -61,6 +85,12 @@ class FixityReport:
     n_bytes: int = 0
     seconds: float = 0.0
     problems: list[FixityProblem] = field(default_factory=list)
+    # The anchor log as this audit read it ({"lines", "head_sha256"}): the next audit
+    # checks that the log still begins with those lines.
+    anchor_log: dict[str, Any] | None = None
+    anchored: list[str] = field(default_factory=list)
+    # What the audit could not write (its record, anchors, the catalog): the result stands.
+    not_written: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -101,10 +131,11 @@ def _diagnose_bag(bag: bagit.Bag, location: str) -> list[FixityProblem]:
     return problems
 
 
-def _unlisted_tag_files(bag: bagit.Bag, location: str) -> list[FixityProblem]:
-    """Tag files outside ``data/`` that no tagmanifest covers (bagit ignores them)."""
+def _unlisted_tag_files(bag: bagit.Bag, location: str, listed: set[str] | None = None) -> list[FixityProblem]:
+    """Tag files outside ``data/`` that no tagmanifest covers (bagit ignores them);
+    ``listed``: the tag files to take as covered, instead of the tagmanifest's."""
     package = Path(bag.path)
-    listed = set(bag.tagfile_entries())
+    listed = set(bag.tagfile_entries()) if listed is None else listed
     extra = []
     for path in sorted(package.rglob("*")):
         rel = path.relative_to(package).as_posix()
@@ -154,25 +185,70 @@ def _diagnose_unopenable(package: Path, location: str, error: str) -> list[Fixit
     return problems or [FixityProblem(location, location, "invalid", "a BagIt bag", error)]
 
 
+def _against_anchor(package: Path, location: str, anchor: Anchor, consistent: bool) -> list[FixityProblem]:
+    """The bag's tag files and tagmanifest against its last anchor.
+
+    ``consistent``: the bag passed its own checks, so a difference from the anchor is a
+    change carried through new manifests (``remanifested``), else ``changed``.
+    """
+    state = anchors.tagmanifest_state(package)
+    if state is not None and state[0] == anchor.tagmanifest_sha256:
+        return []
+    kind = "remanifested" if consistent and state is not None else "changed"
+    where = f"as anchored {anchor.utc}, {LOG_LOCATION} line {anchor.line}"
+    problems = []
+    for name in sorted(set(anchor.tag_files) | set(state[1] if state else ())):
+        path, anchored = package / name, anchor.tag_files.get(name)
+        if "/" in name or name in ("", "..", "."):
+            continue
+        if anchored is None:
+            if path.is_file():
+                problems.append(FixityProblem(location, f"{location}/{name}", kind,
+                                              f"no such tag file ({where})", "one listed in the tagmanifest"))
+        elif not path.is_file():
+            problems.append(FixityProblem(location, f"{location}/{name}", "missing", f"sha256:{anchored} ({where})",
+                                          "no file"))
+        elif (found := sha256_of_file(path)) != anchored:
+            problems.append(FixityProblem(location, f"{location}/{name}", kind, f"sha256:{anchored} ({where})",
+                                          f"sha256:{found}"))
+    if state is not None and not problems:
+        problems.append(FixityProblem(location, f"{location}/{TAGMANIFEST}", kind,
+                                      f"sha256:{anchor.tagmanifest_sha256} ({where})", f"sha256:{state[0]}"))
+    return problems
+
+
 def check_bag(
-    package: Path, location: str, *, processes: int = 1, tagmanifest_sha256: str | None = None
+    package: Path, location: str, *, processes: int = 1, tagmanifest_sha256: str | None = None,
+    anchor: Anchor | None = None,
 ) -> tuple[int, int, list[FixityProblem]]:
     """Re-hash one bag: (files checked, bytes checked, problems).
 
-    ``tagmanifest_sha256``, when known (from the catalog), is checked too.
+    ``anchor``, the bag's last line in the anchor log, is what its tag files and
+    tagmanifest must be; without one, ``tagmanifest_sha256`` (from the catalog), when
+    known, is checked instead.
     """
-    problems = _tagmanifest_matches_catalog(package, location, tagmanifest_sha256)
+    problems = [] if anchor is not None else _tagmanifest_matches_catalog(package, location, tagmanifest_sha256)
     try:
         bag = bagit.Bag(str(package))
     except (bagit.BagError, ValueError, UnicodeDecodeError) as exc:
-        return 0, 0, problems + _diagnose_unopenable(package, location, str(exc))
+        problems += _diagnose_unopenable(package, location, str(exc))
+        return 0, 0, problems + (_against_anchor(package, location, anchor, False) if anchor else [])
     sizes = [(package / rel).stat().st_size for rel in bag.entries if (package / rel).is_file()]
-    problems += _unlisted_tag_files(bag, location) + _original_matches_bag_info(bag, location)
+    if not (package / TAGMANIFEST).is_file():
+        # One file gone, not every tag file unlisted; the anchor still knows the tag files.
+        problems.append(FixityProblem(location, f"{location}/{TAGMANIFEST}", "missing"))
+        if anchor is not None:
+            problems += _unlisted_tag_files(bag, location, set(anchor.tag_files))
+    else:
+        problems += _unlisted_tag_files(bag, location)
+    problems += _original_matches_bag_info(bag, location)
     try:
         bag.validate(processes=processes)
     except bagit.BagError as exc:
         found = _diagnose_bag(bag, location)
         problems += found or [FixityProblem(location, location, "invalid", "a valid bag", str(exc))]
+    if anchor is not None:
+        problems += _against_anchor(package, location, anchor, consistent=not problems)
     return len(bag.entries), sum(sizes), problems
 
 
@@ -197,29 +273,119 @@ def check_quarantine(folder: Path, location: str) -> tuple[int, int, list[Fixity
     return len(originals), sum(p.stat().st_size for p in originals), problems
 
 
-def _catalogued(root: Path) -> dict[str, str | None]:
-    """Location -> tagmanifest sha256 of everything the catalog lists."""
+def _reason(exc: OSError) -> str:
+    code = exc.errno if exc.errno is not None else next((a for a in exc.args if isinstance(a, int)), None)
+    return exc.strerror or (os.strerror(code) if code is not None else str(exc))
+
+
+def _catalog_tables(root: Path) -> tuple[dict[str, Any] | None, str | None]:
+    """The catalog's tables (None without a catalog) and, when they could not be
+    brought up to date on disk, why not."""
     if not (root / catalog.CATALOG_FILE).exists():
+        return None, None
+    return catalog.load(root), None
+
+
+def _catalogued(tables: dict[str, Any] | None) -> dict[str, str | None]:
+    """Location -> tagmanifest sha256 of everything the catalog lists."""
+    if tables is None:
         return {}
-    table = catalog.load(root)["captures"]
+    table = tables["captures"]
     return dict(zip(table.column("location").to_pylist(), table.column("tagmanifest_sha256").to_pylist(), strict=True))
 
 
-def verify_archive(root: str | Path, *, processes: int = 1, record: bool = True) -> FixityReport:
+def _current_anchor(log: AnchorLog, item: Path) -> Anchor | None:
+    """The bag's last anchor, re-reading the log when it seems not to match: a writer
+    may have anchored the bag after this audit first read the log."""
+    anchor = log.latest.get(item.name)
+    state = anchors.tagmanifest_state(item)
+    if anchor is None or state is None or state[0] != anchor.tagmanifest_sha256:
+        log.refresh()
+        anchor = log.latest.get(item.name)
+    return anchor
+
+
+def _log_problems(root: Path, log: AnchorLog, n_bags: int, anchor_existing: bool) -> list[FixityProblem]:
+    """The anchor log itself: each line against the chain, the whole against the
+    length and head hash the last recorded audit saw."""
+    problems = [FixityProblem(LOG_LOCATION, f"{LOG_LOCATION}:{p.line}", p.kind, found=p.text)
+                for p in log.all_problems()]
+    earlier = [a for a in catalog.read_audits(root) if isinstance(a.get("anchor_log"), dict)]
+    seen = earlier[-1] if earlier else None
+    if not log.exists:
+        if seen is not None and seen["anchor_log"].get("lines"):
+            problems.append(FixityProblem(LOG_LOCATION, LOG_LOCATION, "missing", found=(
+                f"audit history missing: audit {seen['audit_id']} read {seen['anchor_log']['lines']} lines here")))
+        elif n_bags and not anchor_existing:
+            problems.append(FixityProblem(LOG_LOCATION, LOG_LOCATION, "missing", found=(
+                f"audit history missing: the archive holds {n_bags} bag(s) but no anchor log (deleted, or an "
+                "archive from before anchoring: `mocap-archive verify --anchor-existing` starts it)")))
+        return problems
+    if seen is not None:
+        lines, head = seen["anchor_log"].get("lines"), seen["anchor_log"].get("head_sha256")
+        if isinstance(lines, int) and lines > log.n_lines:
+            problems.append(FixityProblem(LOG_LOCATION, LOG_LOCATION, "chain", found=(
+                f"{log.n_lines} lines, {lines} when audit {seen['audit_id']} read it: lines were deleted")))
+        elif isinstance(lines, int) and lines > 0 and log.line_hashes[lines - 1] != head:
+            problems.append(FixityProblem(LOG_LOCATION, f"{LOG_LOCATION}:{lines}", "chain", found=(
+                f"not the line audit {seen['audit_id']} read there (sha256 {head}): the log was rewritten")))
+    return problems
+
+
+def _catalog_against_log(log: AnchorLog, catalogued: dict[str, str | None]) -> list[FixityProblem]:
+    """Catalog rows whose tagmanifest hash is not the one last anchored for the bag."""
+    problems = []
+    for location, recorded in sorted(catalogued.items(), key=lambda r: str(r[0])):
+        kind, _, name = str(location).partition("/")
+        anchor = log.latest.get(name) if kind == "captures" else None
+        if anchor is not None and recorded is not None and recorded != anchor.tagmanifest_sha256:
+            problems.append(FixityProblem(
+                location, location, "catalog",
+                f"tagmanifest sha256:{anchor.tagmanifest_sha256} ({LOG_LOCATION} line {anchor.line})",
+                f"sha256:{recorded} in {catalog.CATALOG_FILE}"))
+    return problems
+
+
+def _anchor_existing(root: Path, report: FixityReport, candidates: dict[Path, str]) -> None:
+    """Anchor bags that had no anchor and passed this audit, each only if its
+    tagmanifest is still the one checked."""
+    if not candidates:
+        return
+    try:
+        with archive_lock(root, shared=True), anchors.appending(root) as log:
+            for item, checked in sorted(candidates.items()):
+                state = anchors.tagmanifest_state(item)
+                if state is not None and state[0] == checked and log.append(item.name, item, "anchored-existing"):
+                    report.anchored.append(f"captures/{item.name}")
+    except OSError as exc:
+        report.not_written.append(f"anchors of {len(candidates) - len(report.anchored)} bag(s) in "
+                                  f"{root / LOG_LOCATION}: {_reason(exc)}")
+
+
+def verify_archive(root: str | Path, *, processes: int = 1, record: bool = True,
+                   anchor_existing: bool = False) -> FixityReport:
     """Re-hash every bag under ``captures/`` and every original kept under
-    ``quarantine/`` and ``failed/``.
+    ``quarantine/`` and ``failed/``; hold each bag against its anchor, the anchor log
+    against its chain, and the catalog against the log.
 
     Each item is checked under the archive's shared lock (writers wait for one item at
     most, never for the whole audit). With ``record`` the audit is filed in the catalog
     (``audits/<audit_id>.json`` and the ``audits``, ``fixity_problems`` tables, and
-    each capture's ``fixity_status``). ``processes`` > 1 hashes a bag's files in
-    parallel. The report's ``ok`` is False when anything changed, is missing or extra.
+    each capture's ``fixity_status``). ``anchor_existing`` anchors every bag that has
+    no anchor yet and passed (an archive from before anchoring), listed in
+    ``anchored``. ``processes`` > 1 hashes a bag's files in parallel. The report's
+    ``ok`` is False when anything changed, is missing, extra, unanchored or
+    inconsistent; anchors that could not be written are in ``not_written``.
     """
     root = Path(root).resolve()
     started = _now()
     clock = time.perf_counter()
     report = FixityReport(audit_id=f"{started:%Y%m%dT%H%M%S.%fZ}-{uuid.uuid4().hex[:6]}", started_utc=_iso(started))
-    catalogued = _catalogued(root)
+    tables, note = _catalog_tables(root)
+    report.not_written += [note] if note else []
+    catalogued = _catalogued(tables)
+    log = AnchorLog.read(root)
+    unanchored: dict[Path, str] = {}
     for kind in ("captures", "quarantine", "failed"):
         folder = root / kind
         for item in sorted(folder.iterdir()) if folder.is_dir() else []:
@@ -231,17 +397,45 @@ def verify_archive(root: str | Path, *, processes: int = 1, record: bool = True)
                     report.problems.append(FixityProblem(location, location, "extra"))
                     continue
                 if kind == "captures":
+                    anchor = _current_anchor(log, item)
                     n_files, n_bytes, problems = check_bag(item, location, processes=processes,
-                                                           tagmanifest_sha256=catalogued.get(location))
+                                                           tagmanifest_sha256=catalogued.get(location), anchor=anchor)
+                    if anchor is None and (log.exists or anchor_existing):
+                        state = anchors.tagmanifest_state(item)
+                        if anchor_existing and not problems and state is not None:
+                            unanchored[item] = state[0]
+                        else:
+                            problems.append(FixityProblem(location, location, "unanchored",
+                                                          f"a line in {LOG_LOCATION}", "none"))
                 else:
                     n_files, n_bytes, problems = check_quarantine(item, location)
             report.checked.append(location)
             report.n_files += n_files
             report.n_bytes += n_bytes
             report.problems += problems
-    for location in sorted(set(catalogued) - set(report.checked)):
+    n_bags = sum(1 for loc in report.checked if loc.startswith("captures/"))
+    report.problems += _log_problems(root, log, n_bags, anchor_existing)
+    missing = set()
+    for location in sorted(set(catalogued) - set(report.checked), key=str):
         if not (root / location).exists():
             report.problems.append(FixityProblem(location, location, "missing", "a package the catalog lists"))
+            missing.add(location)
+    for name, anchor in sorted(log.latest.items()):
+        location = f"captures/{name}"
+        if location not in missing and not (root / location).exists():
+            report.problems.append(FixityProblem(location, location, "missing", f"a bag anchored {anchor.utc} "
+                                                 f"({LOG_LOCATION} line {anchor.line})"))
+            missing.add(location)
+    against = _catalog_against_log(log, catalogued)
+    if against:
+        # Confirmed on a fresh read: a re-process may have moved bag and log on meanwhile.
+        log.refresh()
+        against = _catalog_against_log(log, _catalogued(_catalog_tables(root)[0]))
+    report.problems += against
+    if anchor_existing:
+        _anchor_existing(root, report, unanchored)
+        log.refresh()
+    report.anchor_log = {"lines": log.n_lines, "head_sha256": log.head} if log.exists else None
     report.seconds = time.perf_counter() - clock
     report.finished_utc = _iso(_now())
     if record:
@@ -250,8 +444,15 @@ def verify_archive(root: str | Path, *, processes: int = 1, record: bool = True)
 
 
 def format_report(report: FixityReport) -> str:
-    """The report as text: one line per problem, then a summary line."""
+    """The report as text: one line per problem, what each kind of problem means, what
+    was anchored or not written, then a summary line."""
     lines = [p.describe() for p in report.problems]
+    kinds = sorted({p.problem for p in report.problems} & set(_MEANING))
+    lines += [f"  {kind}: {_MEANING[kind]}" for kind in kinds]
+    if report.anchored:
+        lines.append(f"ANCHORED {len(report.anchored)} bag(s) that had no anchor: from now on a change to them "
+                     "is detected; one made before now is not")
+    lines += [f"NOT WRITTEN {what}" for what in report.not_written]
     mib = report.n_bytes / 2**20
     verdict = "OK" if report.ok else f"FAILED: {len(report.problems)} problem(s)"
     lines.append(f"{verdict}: {len(report.checked)} packages, {report.n_files} files, {mib:.1f} MiB "

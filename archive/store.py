@@ -25,11 +25,12 @@ import socket
 import tempfile
 import unicodedata
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from archive import anchors
 from schemas.errors import ChecksumMismatch, UnsafeNameError
 from schemas.hashing import sha256_of_file
 
@@ -194,21 +195,34 @@ class ArchiveStore:
             raise ChecksumMismatch(original, sha, actual)
         return Staged(staging_dir, original, sha, capture_id_for(source.name, sha))
 
-    def commit(self, staged: Staged, record: dict[str, Any]) -> Path:
+    def commit(self, staged: Staged, record: dict[str, Any], *, event: str = "archived") -> Path:
         """Move a staged package into ``captures/<capture_id>`` with one rename.
 
-        Returns the package path. A package already there for the same id (a concurrent
-        writer won) raises ``FileExistsError`` and leaves the staged copy for cleanup.
+        A bag is anchored in ``audits/anchors.jsonl`` (``event``: ``archived`` or
+        ``requeued``) under the log's lock, in the same step: when the anchor cannot be
+        written the package goes back to staging and the error is raised, so no bag
+        stands in ``captures/`` unanchored. Returns the package path. A package already
+        there for the same id (a concurrent writer won) raises ``FileExistsError`` and
+        leaves the staged copy for cleanup.
         """
         write_json_atomic(staged.staging_dir / "capture.json", record)
         (staged.staging_dir / OWNER_FILE).unlink(missing_ok=True)
         target = self.capture_dir(staged.capture_id)
-        try:
-            os.rename(staged.staging_dir, target)
-        except OSError as exc:
-            if target.exists():
-                raise FileExistsError(f"capture {staged.capture_id} already archived") from exc
-            raise
+        bagged = (staged.staging_dir / anchors.TAGMANIFEST).is_file()
+        with anchors.appending(self.root) if bagged else nullcontext() as log:
+            try:
+                os.rename(staged.staging_dir, target)
+            except OSError as exc:
+                if target.exists():
+                    raise FileExistsError(f"capture {staged.capture_id} already archived") from exc
+                raise
+            if log is not None:
+                try:
+                    log.append(target.name, target, event)
+                except BaseException:
+                    # An unanchored bag would read as one put there by hand.
+                    os.rename(target, staged.staging_dir)
+                    raise
         return target
 
     def quarantine_staged(self, staged: Staged, report: dict[str, Any], *, failed: bool = False) -> Path:

@@ -156,7 +156,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
         why = "already exists" if record_to.exists() else "is in a folder that does not exist"
         print(f"mocap-archive verify: --record-to {record_to} {why}", file=sys.stderr)
         return 2
-    report = verify_archive(args.archive, record=False)
+    report = verify_archive(args.archive, record=False, anchor_existing=args.anchor_existing)
     not_written = None
     if record_to is not None:
         try:
@@ -181,7 +181,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
               "the result above stands. Use --no-record, or --record-to FILE elsewhere.", file=sys.stderr)
     if not report.ok:
         return 1
-    return EXIT_RECORD_NOT_WRITTEN if not_written else 0
+    return EXIT_RECORD_NOT_WRITTEN if not_written or report.not_written else 0
 
 
 def cmd_query(args: argparse.Namespace) -> int:
@@ -405,8 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("verify", help="re-hash every package; non-zero exit when anything changed",
                        description="Re-hash every bag and every quarantined or failed original. Exit 0 when all "
                                    "match, 1 when anything changed, is missing or extra, "
-                                   f"{EXIT_RECORD_NOT_WRITTEN} when all match but the audit record could not "
-                                   "be written (e.g. a read-only archive).")
+                                   f"{EXIT_RECORD_NOT_WRITTEN} when all match but the audit record (or an "
+                                   "anchor) could not be written (e.g. a read-only or full archive).")
     p.add_argument("--archive", required=True, type=Path, help=ARCHIVE_HELP)
     p.add_argument("--json", action="store_true", help=JSON_HELP)
     record = p.add_mutually_exclusive_group()
@@ -414,6 +414,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="do not file the audit in the archive (for a read-only archive)")
     record.add_argument("--record-to", type=Path, metavar="FILE",
                         help="write the audit record as JSON to FILE (a new file) instead of into the archive")
+    p.add_argument("--anchor-existing", action="store_true",
+                   help="anchor every bag that has no anchor yet and passes (an archive from before "
+                        "anchoring); without it such bags fail the audit")
     p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("query", help="run SQL on the catalog (DuckDB)",

@@ -119,7 +119,7 @@ def requeue_one(store: ArchiveStore, sha: str, run_name: str) -> dict[str, Any]:
     os.rename(folder, held)
     role = report.get("role")
     job = {"path": report.get("path") or original.name, "read_from": str(held / original.name),
-           "session": report.get("session") or {"kind": "loose"}, "role": "loose"}
+           "session": report.get("session") or {"kind": "loose"}, "role": "loose", "anchor_event": "requeued"}
     result = work.archive_capture(job, str(store.root))
     if role == "dynamic":
         result["warnings"] = [*result.get("warnings", []),

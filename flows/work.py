@@ -238,7 +238,8 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
     }
     bagging.make_package_bag(staged.staging_dir, record)
     try:
-        target = store.commit(staged, record)
+        # The commit anchors the bag; a requeue says so in the anchor log.
+        target = store.commit(staged, record, event=job.get("anchor_event", "archived"))
     except FileExistsError:
         store.discard(staged)
         return {**result, "status": "duplicate", "warnings": [*result["warnings"], "archived meanwhile by another writer"]}

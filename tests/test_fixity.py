@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import shutil
 import time
 from pathlib import Path
 
+import bagit
 import pytest
 
-from archive import catalog
+from archive import anchors, catalog
 from archive.bagging import make_package_bag
 from archive.fixity import format_report, verify_archive
 from archive.store import ArchiveStore
+from flows.cli import main
 from tests.test_bagging import all_files, archive_capture, flip_byte
 
 
@@ -146,3 +150,158 @@ def test_originals_kept_for_a_retry_are_checked_too(tmp_path):
     flip_byte(folder / "retry.c3d")
     report = verify_archive(root, record=False)
     assert [(p.path, p.problem) for p in report.problems] == [(f"failed/{folder.name}/retry.c3d", "changed")]
+
+
+# -- the anchor log: changes carried through new manifests, and the log itself --------
+
+def remanifest(package: Path, *, performer: str | None = None, derived_file: str | None = None) -> None:
+    """Change a bag the way a careful hand would: edit, then let bagit re-make its manifests."""
+    bag = bagit.Bag(str(package))
+    if performer is not None:
+        bag.info["Performer"] = performer
+    if derived_file is not None:
+        (package / derived_file).write_bytes(b"a quietly different derived file")
+    bag.save(manifests=derived_file is not None)
+    bagit.Bag(str(package)).validate()  # the bag agrees with itself
+
+
+def problems_of(report) -> set[tuple[str, str]]:
+    return {(p.path, p.problem) for p in report.problems}
+
+
+def test_an_edited_bag_info_re_manifested_and_rebuilt_into_the_catalog_is_caught(archive):
+    package = sorted((archive / "captures").iterdir())[0]
+    loc = f"captures/{package.name}"
+    log_before = (archive / anchors.LOG_LOCATION).read_bytes()
+    remanifest(package, performer="someone else")
+    catalog.rebuild(archive)
+    assert (archive / anchors.LOG_LOCATION).read_bytes() == log_before, "rebuild must never touch the log"
+    report = verify_archive(archive, record=False)
+    assert not report.ok
+    assert (f"{loc}/bag-info.txt", "remanifested") in problems_of(report), format_report(report)
+    # The rebuilt catalog took the bag's new tagmanifest: it disagrees with the log.
+    assert (loc, "catalog") in problems_of(report)
+    assert "laundered" in format_report(report)
+
+
+def test_a_derived_file_changed_and_re_listed_is_caught(archive):
+    package = sorted((archive / "captures").iterdir())[1]
+    loc = f"captures/{package.name}"
+    remanifest(package, derived_file="data/derived/v-0000000000000001/markers.bin")
+    report = verify_archive(archive, record=False)
+    assert (f"{loc}/manifest-sha256.txt", "remanifested") in problems_of(report), format_report(report)
+    assert {p.location for p in report.problems} == {loc}
+
+
+def test_a_deleted_tagmanifest_is_one_missing_file(archive):
+    package = sorted((archive / "captures").iterdir())[0]
+    loc = f"captures/{package.name}"
+    (package / "tagmanifest-sha256.txt").unlink()
+    report = verify_archive(archive, record=False)
+    assert [(p.path, p.problem) for p in report.problems] == [(f"{loc}/tagmanifest-sha256.txt", "missing")]
+
+
+def test_a_deleted_tagmanifest_does_not_hide_an_edited_tag_file(archive):
+    package = sorted((archive / "captures").iterdir())[0]
+    loc = f"captures/{package.name}"
+    (package / "tagmanifest-sha256.txt").unlink()
+    (package / "bag-info.txt").write_text((package / "bag-info.txt").read_text() + "Note: added by hand\n")
+    report = verify_archive(archive, record=False)
+    assert problems_of(report) == {(f"{loc}/tagmanifest-sha256.txt", "missing"), (f"{loc}/bag-info.txt", "changed")}
+
+
+def log_lines(root: Path) -> list[bytes]:
+    return (root / anchors.LOG_LOCATION).read_bytes().splitlines(keepends=True)
+
+
+def test_every_commit_is_anchored_and_chained(archive):
+    lines = log_lines(archive)
+    entries = [json.loads(line) for line in lines]
+    assert [e["event"] for e in entries] == ["archived", "archived"]
+    assert entries[0]["prev_sha256"] == "0" * 64
+    assert entries[1]["prev_sha256"] == hashlib.sha256(lines[0]).hexdigest()
+    for entry in entries:
+        package = archive / "captures" / entry["capture_id"]
+        assert entry["tagmanifest_sha256"] == hashlib.sha256((package / "tagmanifest-sha256.txt").read_bytes()).hexdigest()
+        assert set(entry["tag_files"]) == {"bagit.txt", "bag-info.txt", "manifest-sha256.txt", "capture.json"}
+
+
+def test_an_edited_line_breaks_the_chain(archive):
+    lines = log_lines(archive)
+    entry = json.loads(lines[0])
+    entry["utc"] = "2020-01-01T00:00:00.000000Z"
+    edited = json.dumps(entry, sort_keys=True, separators=(",", ":")).encode() + b"\n"
+    (archive / anchors.LOG_LOCATION).write_bytes(edited + b"".join(lines[1:]))
+    report = verify_archive(archive, record=False)
+    assert (f"{anchors.LOG_LOCATION}:2", "chain") in problems_of(report), format_report(report)
+
+
+def test_a_deleted_line_breaks_the_chain_and_unanchors_its_bag(archive):
+    lines = log_lines(archive)
+    (archive / anchors.LOG_LOCATION).write_bytes(b"".join(lines[1:]))
+    report = verify_archive(archive, record=False)
+    gone = json.loads(lines[0])["capture_id"]
+    assert (f"{anchors.LOG_LOCATION}:1", "chain") in problems_of(report), format_report(report)
+    assert (f"captures/{gone}", "unanchored") in problems_of(report)
+
+
+def test_a_cut_tail_is_caught_against_the_last_recorded_audit(archive):
+    assert verify_archive(archive).ok  # recorded: it saw two lines
+    lines = log_lines(archive)
+    (archive / anchors.LOG_LOCATION).write_bytes(lines[0])
+    report = verify_archive(archive, record=False)
+    dropped = json.loads(lines[1])["capture_id"]
+    assert (anchors.LOG_LOCATION, "chain") in problems_of(report), format_report(report)
+    assert (f"captures/{dropped}", "unanchored") in problems_of(report)
+
+
+def test_a_deleted_audits_folder_is_audit_history_missing(archive):
+    assert verify_archive(archive).ok
+    shutil.rmtree(archive / "audits")
+    catalog.rebuild(archive)
+    report = verify_archive(archive, record=False)
+    assert [(p.path, p.problem) for p in report.problems] == [(anchors.LOG_LOCATION, "missing")]
+    assert "audit history missing" in format_report(report)
+
+
+def test_an_archive_from_before_anchoring_is_anchored_on_request(archive, capsys):
+    (archive / anchors.LOG_LOCATION).unlink()  # as an archive written before the log existed
+    assert main(["verify", "--archive", str(archive), "--no-record"]) == 1
+    assert "--anchor-existing" in capsys.readouterr().out
+    assert main(["verify", "--archive", str(archive), "--no-record", "--anchor-existing"]) == 0
+    out = capsys.readouterr().out
+    assert "ANCHORED 2 bag(s)" in out
+    assert [json.loads(line)["event"] for line in log_lines(archive)] == ["anchored-existing"] * 2
+    assert main(["verify", "--archive", str(archive), "--no-record"]) == 0
+    # From now on a laundered change is caught.
+    remanifest(sorted((archive / "captures").iterdir())[0], performer="someone else")
+    assert main(["verify", "--archive", str(archive), "--no-record"]) == 1
+    assert "REMANIFESTED" in capsys.readouterr().out
+
+
+def test_anchor_existing_does_not_anchor_a_bag_that_fails(archive):
+    (archive / anchors.LOG_LOCATION).unlink()
+    package = sorted((archive / "captures").iterdir())[0]
+    flip_byte(package / "data" / "original" / "trial01.c3d")
+    report = verify_archive(archive, record=False, anchor_existing=True)
+    assert report.anchored == [f"captures/{sorted((archive / 'captures').iterdir())[1].name}"]
+    assert (f"captures/{package.name}", "unanchored") in problems_of(report)
+
+
+def test_a_bag_the_log_does_not_know_is_unanchored(archive):
+    package = sorted((archive / "captures").iterdir())[0]
+    lines = [line for line in log_lines(archive) if json.loads(line)["capture_id"] != package.name]
+    # A log rewritten without the bag, its chain made whole again, as a careful hand would.
+    entry = json.loads(lines[0])
+    entry["prev_sha256"] = "0" * 64
+    (archive / anchors.LOG_LOCATION).write_bytes(json.dumps(entry, sort_keys=True, separators=(",", ":")).encode() + b"\n")
+    report = verify_archive(archive, record=False)
+    assert problems_of(report) == {(f"captures/{package.name}", "unanchored")}
+
+
+def test_an_anchored_bag_gone_from_disk_and_catalog_is_missing(archive):
+    package = sorted((archive / "captures").iterdir())[0]
+    shutil.rmtree(package)
+    catalog.rebuild(archive)  # the catalog forgets it; the log does not
+    report = verify_archive(archive, record=False)
+    assert [(p.path, p.problem) for p in report.problems] == [(f"captures/{package.name}", "missing")]

@@ -114,6 +114,9 @@ def test_requeue_archives_a_file_todays_code_accepts_and_records_the_run(monkeyp
     rows = {r["sha256"]: r for r in catalog.load(root)["captures"].to_pylist()}
     assert rows[sha]["status"] == "archived"
     assert not list((root / ".staging").iterdir())
+    # The anchor log says how the bag came to be: quarantined first, archived by a requeue.
+    last = json.loads((root / "audits" / "anchors.jsonl").read_text().splitlines()[-1])
+    assert (last["capture_id"], last["event"]) == (package.name, "requeued")
 
 
 def test_requeue_keeps_a_still_refused_file_quarantined_with_the_new_reason(monkeypatch, tmp_path):

@@ -13,7 +13,8 @@ made or changed the bag: a bag whose files agree with manifests that are not the
 anchored ones was ``remanifested`` (a change laundered through new manifests); a bag
 with no anchor is ``unanchored``; a log line edited, deleted or inserted breaks the
 ``chain``; a catalog whose hashes disagree with the log is a ``catalog`` problem. The audit (when, what was checked, what
-failed, how long the anchor log was) is filed in the catalog.
+failed, how long the anchor log was) is filed in the catalog; an audit that cannot be
+filed (a read-only or full disk) still returns its result, saying what was not written.
 """
 
 from __future__ import annotations
@@ -283,7 +284,14 @@ def _catalog_tables(root: Path) -> tuple[dict[str, Any] | None, str | None]:
     brought up to date on disk, why not."""
     if not (root / catalog.CATALOG_FILE).exists():
         return None, None
-    return catalog.load(root), None
+    try:
+        return catalog.load(root), None
+    except OSError as exc:
+        # A full disk or a quota stops the catalog folding its journal into the tables;
+        # the audit goes on against the same catalog, assembled in memory.
+        with archive_lock(root, shared=True):
+            tables = catalog._current_in_memory(root)
+        return tables, f"the catalog was not brought up to date on disk ({_reason(exc)}); checked as assembled in memory"
 
 
 def _catalogued(tables: dict[str, Any] | None) -> dict[str, str | None]:
@@ -375,7 +383,7 @@ def verify_archive(root: str | Path, *, processes: int = 1, record: bool = True,
     no anchor yet and passed (an archive from before anchoring), listed in
     ``anchored``. ``processes`` > 1 hashes a bag's files in parallel. The report's
     ``ok`` is False when anything changed, is missing, extra, unanchored or
-    inconsistent; anchors that could not be written are in ``not_written``.
+    inconsistent; what could not be written is in ``not_written``, never raised.
     """
     root = Path(root).resolve()
     started = _now()
@@ -439,7 +447,10 @@ def verify_archive(root: str | Path, *, processes: int = 1, record: bool = True,
     report.seconds = time.perf_counter() - clock
     report.finished_utc = _iso(_now())
     if record:
-        catalog.record_audit(root, report.to_dict())
+        try:
+            catalog.record_audit(root, report.to_dict())
+        except OSError as exc:
+            report.not_written.append(f"the audit record under {root / catalog.AUDITS_DIR}: {_reason(exc)}")
     return report
 
 

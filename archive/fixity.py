@@ -12,7 +12,8 @@ Each bag's tagmanifest is held against its last line in the anchor log
 made or changed the bag: a bag whose files agree with manifests that are not the
 anchored ones was ``remanifested`` (a change laundered through new manifests); a bag
 with no anchor is ``unanchored``; a log line edited, deleted or inserted breaks the
-``chain``; a catalog whose hashes disagree with the log is a ``catalog`` problem. The audit (when, what was checked, what
+``chain``; a catalog whose hashes disagree with the log, or whose rows disagree with
+the folders on disk, is a ``catalog`` problem. The audit (when, what was checked, what
 failed, how long the anchor log was) is filed in the catalog; an audit that cannot be
 filed (a read-only or full disk) still returns its result, saying what was not written.
 """
@@ -46,7 +47,8 @@ class FixityProblem:
     ``changed``, ``missing``, ``extra``, ``invalid`` (not a readable bag or log line),
     ``remanifested`` (agrees with manifests that are not the anchored ones),
     ``unanchored`` (a bag the anchor log does not know), ``chain`` (a log line not
-    chained to the one before) or ``catalog`` (the catalog disagrees with the log). With ``found`` alone, ``found`` says what is wrong."""
+    chained to the one before) or ``catalog`` (the catalog disagrees with the disk or
+    the log). With ``found`` alone, ``found`` says what is wrong."""
 
     location: str
     path: str
@@ -69,7 +71,7 @@ _MEANING = {
                     "laundered through new manifests (the anchored hashes are in " + LOG_LOCATION + ")",
     "unanchored": "a bag the anchor log does not know: put in place outside the pipeline, or the log lost lines",
     "chain": "a line of the anchor log was edited, deleted or inserted",
-    "catalog": "the catalog disagrees with the anchor log (e.g. rebuilt from a changed bag)",
+    "catalog": "the catalog disagrees with the disk or the anchor log (e.g. rebuilt from a changed bag)",
 }
 
 
@@ -302,6 +304,27 @@ def _catalogued(tables: dict[str, Any] | None) -> dict[str, str | None]:
     return dict(zip(table.column("location").to_pylist(), table.column("tagmanifest_sha256").to_pylist(), strict=True))
 
 
+def _disk_catalog_differences(root: Path) -> list[str]:
+    """What the folders on disk and the catalog disagree on, one ``<location>: <what>``
+    line each: a bag under ``captures/`` without a catalog row, a catalog row whose
+    folder is not on disk. Kept whole in one function so the catalog's own comparison
+    can take its place."""
+    captures = root / "captures"
+    bags = sorted(p.name for p in captures.iterdir() if p.is_dir()) if captures.is_dir() else []
+    tables, _ = _catalog_tables(root)
+    if tables is None:
+        return [f"{catalog.CATALOG_FILE}: missing, so the {len(bags)} bag(s) under captures/ have no catalog row "
+                "(`mocap-archive catalog --rebuild` makes it)"] if bags else []
+    rows = {r["location"]: r["status"] for r in tables["captures"].to_pylist()}
+    differences = [f"captures/{name}: a bag on disk with no catalog row" for name in bags
+                   if f"captures/{name}" not in rows]
+    for location, status in sorted(rows.items(), key=lambda r: str(r[0])):
+        if not location or not (root / location).is_dir():
+            held = "bag" if status == "archived" else "folder"
+            differences.append(f"{location}: a catalog row ({status}) with no {held} on disk")
+    return differences
+
+
 def _current_anchor(log: AnchorLog, item: Path) -> Anchor | None:
     """The bag's last anchor, re-reading the log when it seems not to match: a writer
     may have anchored the bag after this audit first read the log."""
@@ -374,7 +397,7 @@ def verify_archive(root: str | Path, *, processes: int = 1, record: bool = True,
                    anchor_existing: bool = False) -> FixityReport:
     """Re-hash every bag under ``captures/`` and every original kept under
     ``quarantine/`` and ``failed/``; hold each bag against its anchor, the anchor log
-    against its chain, and the catalog against the log.
+    against its chain, and the catalog against both the disk and the log.
 
     Each item is checked under the archive's shared lock (writers wait for one item at
     most, never for the whole audit). With ``record`` the audit is filed in the catalog
@@ -440,6 +463,12 @@ def verify_archive(root: str | Path, *, processes: int = 1, record: bool = True,
         log.refresh()
         against = _catalog_against_log(log, _catalogued(_catalog_tables(root)[0]))
     report.problems += against
+    for difference in _disk_catalog_differences(root):
+        location, sep, what = difference.partition(": ")
+        if not sep:
+            location, what = catalog.CATALOG_FILE, difference
+        if location not in missing:  # a missing package is named already
+            report.problems.append(FixityProblem(location, location, "catalog", found=what))
     if anchor_existing:
         _anchor_existing(root, report, unanchored)
         log.refresh()

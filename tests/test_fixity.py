@@ -305,3 +305,27 @@ def test_an_anchored_bag_gone_from_disk_and_catalog_is_missing(archive):
     catalog.rebuild(archive)  # the catalog forgets it; the log does not
     report = verify_archive(archive, record=False)
     assert [(p.path, p.problem) for p in report.problems] == [(f"captures/{package.name}", "missing")]
+
+
+# -- the catalog against the disk --------------------------------------------------------
+
+def test_a_bag_without_a_catalog_row_fails_the_audit(archive):
+    package = archive_capture(archive, "trial03", content=b"third trial" * 30)  # never catalogued
+    report = verify_archive(archive, record=False)
+    assert [(p.location, p.problem) for p in report.problems] == [(f"captures/{package.name}", "catalog")]
+    assert "no catalog row" in format_report(report)
+
+
+def test_a_catalog_row_without_its_quarantine_folder_is_named_once(archive):
+    folder = next((archive / "quarantine").iterdir())
+    shutil.rmtree(folder)
+    report = verify_archive(archive, record=False)
+    assert [(p.path, p.problem) for p in report.problems] == [(f"quarantine/{folder.name}", "missing")]
+
+
+def test_an_archive_whose_catalog_is_gone_fails_the_audit(archive):
+    for name in catalog.SCHEMAS:
+        catalog.table_path(archive, name).unlink()
+    report = verify_archive(archive, record=False)
+    assert [(p.location, p.problem) for p in report.problems] == [(catalog.CATALOG_FILE, "catalog")]
+    assert "2 bag(s) under captures/ have no catalog row" in format_report(report)

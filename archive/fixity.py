@@ -467,8 +467,11 @@ def verify_archive(root: str | Path, *, processes: int = 1, record: bool = True,
         location, sep, what = difference.partition(": ")
         if not sep:
             location, what = catalog.CATALOG_FILE, difference
-        if location not in missing:  # a missing package is named already
-            report.problems.append(FixityProblem(location, location, "catalog", found=what))
+        if location in missing:
+            continue  # named already as a missing package
+        if location.startswith("captures/") and location not in report.checked and (root / location).exists():
+            continue  # moved in after this audit began: its catalog entry may be on its way
+        report.problems.append(FixityProblem(location, location, "catalog", found=what))
     if anchor_existing:
         _anchor_existing(root, report, unanchored)
         log.refresh()

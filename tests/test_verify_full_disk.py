@@ -75,7 +75,8 @@ def test_verify_on_a_full_disk_reports_its_result_and_exits_3(full_archive, caps
     assert main(["verify", "--archive", str(full_archive)]) == EXIT_RECORD_NOT_WRITTEN
     captured = capsys.readouterr()
     assert "OK: 3 packages" in captured.out, captured.out
-    assert "NOT WRITTEN the catalog was not brought up to date on disk (No space left on device)" in captured.out
+    (note,) = [line for line in captured.out.splitlines() if line.startswith("NOT WRITTEN")]
+    assert note.startswith("NOT WRITTEN the catalog was not brought up to date on disk") and "No space left" in note
     assert "audit record could not be written" in captured.err and "No space left on device" in captured.err
     assert "Traceback" not in captured.err
     # Nothing was lost: the catalog's pending entry waits for a disk with room.

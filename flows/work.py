@@ -277,7 +277,8 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
     # capture. The entry waits while the package is still in staging.
     catalog.journal_capture(archive_root, job["capture_id"], staging=staged.staging_dir)
     try:
-        target = store.commit(staged, record)
+        # The commit anchors the bag; a requeue says so in the anchor log.
+        target = store.commit(staged, record, event=job.get("anchor_event", "archived"))
     except FileExistsError:
         store.discard(staged)
         return {**result, "status": "duplicate", "warnings": [*result["warnings"], "archived meanwhile by another writer"]}

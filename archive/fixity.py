@@ -304,27 +304,6 @@ def _catalogued(tables: dict[str, Any] | None) -> dict[str, str | None]:
     return dict(zip(table.column("location").to_pylist(), table.column("tagmanifest_sha256").to_pylist(), strict=True))
 
 
-def _disk_catalog_differences(root: Path) -> list[str]:
-    """What the folders on disk and the catalog disagree on, one ``<location>: <what>``
-    line each: a bag under ``captures/`` without a catalog row, a catalog row whose
-    folder is not on disk. Kept whole in one function so the catalog's own comparison
-    can take its place."""
-    captures = root / "captures"
-    bags = sorted(p.name for p in captures.iterdir() if p.is_dir()) if captures.is_dir() else []
-    tables, _ = _catalog_tables(root)
-    if tables is None:
-        return [f"{catalog.CATALOG_FILE}: missing, so the {len(bags)} bag(s) under captures/ have no catalog row "
-                "(`mocap-archive catalog --rebuild` makes it)"] if bags else []
-    rows = {r["location"]: r["status"] for r in tables["captures"].to_pylist()}
-    differences = [f"captures/{name}: a bag on disk with no catalog row" for name in bags
-                   if f"captures/{name}" not in rows]
-    for location, status in sorted(rows.items(), key=lambda r: str(r[0])):
-        if not location or not (root / location).is_dir():
-            held = "bag" if status == "archived" else "folder"
-            differences.append(f"{location}: a catalog row ({status}) with no {held} on disk")
-    return differences
-
-
 def _current_anchor(log: AnchorLog, item: Path) -> Anchor | None:
     """The bag's last anchor, re-reading the log when it seems not to match: a writer
     may have anchored the bag after this audit first read the log."""
@@ -463,7 +442,7 @@ def verify_archive(root: str | Path, *, processes: int = 1, record: bool = True,
         log.refresh()
         against = _catalog_against_log(log, _catalogued(_catalog_tables(root)[0]))
     report.problems += against
-    for difference in _disk_catalog_differences(root):
+    for difference in catalog.disk_catalog_differences(root):
         location, sep, what = difference.partition(": ")
         if not sep:
             location, what = catalog.CATALOG_FILE, difference

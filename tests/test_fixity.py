@@ -145,6 +145,7 @@ def test_originals_kept_for_a_retry_are_checked_too(tmp_path):
     source.write_bytes(b"processing broke on this one" * 5)
     staged = store.stage_original(source)
     folder = store.quarantine_staged(staged, {"status": "error", "errors": ["internal"]}, failed=True)
+    catalog.record_quarantine(root, staged.sha256, failed=True)  # as the ingest does
     assert folder.parent.name == "failed"
     assert verify_archive(root, record=False).checked == [f"failed/{folder.name}"]
     flip_byte(folder / "retry.c3d")
@@ -313,7 +314,7 @@ def test_a_bag_without_a_catalog_row_fails_the_audit(archive):
     package = archive_capture(archive, "trial03", content=b"third trial" * 30)  # never catalogued
     report = verify_archive(archive, record=False)
     assert [(p.location, p.problem) for p in report.problems] == [(f"captures/{package.name}", "catalog")]
-    assert "no catalog row" in format_report(report)
+    assert "on disk that the catalog does not list" in format_report(report)
 
 
 def test_a_catalog_row_without_its_quarantine_folder_is_named_once(archive):
@@ -328,4 +329,4 @@ def test_an_archive_whose_catalog_is_gone_fails_the_audit(archive):
         catalog.table_path(archive, name).unlink()
     report = verify_archive(archive, record=False)
     assert [(p.location, p.problem) for p in report.problems] == [(catalog.CATALOG_FILE, "catalog")]
-    assert "2 bag(s) under captures/ have no catalog row" in format_report(report)
+    assert "missing, unreadable or torn" in format_report(report)

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING
+from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MEASURED, ORIGIN_MISSING
 
 POINT_KIND_MARKER = "marker"
 # Non-marker kinds follow the C3D POINT group's label lists (Vicon model outputs).
@@ -18,6 +18,22 @@ def marker_indices_of(point_kinds: tuple[str, ...] | list[str]) -> np.ndarray:
     """Indices ``(n_markers,)`` int64 of the points of kind ``marker`` (physical or
     virtual markers, not model outputs)."""
     return np.array([i for i, k in enumerate(point_kinds) if k == POINT_KIND_MARKER], dtype=np.int64)
+
+
+def flagged_as_missing(positions: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Samples the recorder flagged invalid, turned into missing ones for computing.
+
+    positions ``(n_frames, n_points, 3)`` float64 metres, lab frame; origin
+    ``(n_frames, n_points)`` uint8 codes. Returns ``(positions, origin)`` where every
+    ``ORIGIN_FLAGGED`` sample is NaN and ``ORIGIN_MISSING``: a flagged coordinate is
+    kept in the archive but never used as a measurement. The inputs themselves are
+    returned when no sample is flagged (no copy).
+    """
+    flagged = np.asarray(origin) == ORIGIN_FLAGGED
+    if not flagged.any():
+        return positions, origin
+    return (np.where(flagged[..., None], np.nan, positions),
+            np.where(flagged, ORIGIN_MISSING, origin).astype(np.uint8))
 
 
 @dataclass(frozen=True)
@@ -31,7 +47,9 @@ class Capture:
         missing. Points whose ``point_kinds`` entry is not ``"marker"`` (model outputs
         such as joint angles or forces) keep their raw C3D values and units.
     origin
-        uint8 ``(n_frames, n_points)``: ``ORIGIN_MEASURED`` or ``ORIGIN_MISSING``.
+        uint8 ``(n_frames, n_points)``: ``ORIGIN_MEASURED`` or ``ORIGIN_MISSING``, and
+        ``ORIGIN_FLAGGED`` where an ingest admitted a sample the recorder flagged
+        invalid (its coordinates as stored, finite, never a measurement).
     residuals
         float32 ``(n_frames, n_points)``: the residual as stored in the file (C3D
         convention: negative means invalid), NaN when the reader gives none.
@@ -45,6 +63,14 @@ class Capture:
     parameters
         Every C3D parameter as JSON-serialisable data:
         ``{group: {param: {"type", "description", "value"}}}``.
+    missing_rule_counts
+        How many samples each missing rule caught (``nan``, ``negative_residual``,
+        ``exact_zero``) and in all (``missing``). Where ingest examined the coordinates
+        the recorder flagged invalid (when admitting them, or when no marker sample is
+        measured) it adds, over marker samples: ``flagged`` (residual < 0),
+        ``flagged_plausible``, and the sentinels ``flagged_zero``, ``flagged_nonfinite``,
+        ``flagged_outside_lab``, ``flagged_shared``; ``flagged_admitted`` counts those
+        coded ``ORIGIN_FLAGGED``.
     """
 
     positions: np.ndarray
@@ -92,8 +118,8 @@ class Capture:
         missing = self.origin == ORIGIN_MISSING
         if not np.array_equal(missing, np.isnan(p).any(axis=2)):
             raise ValueError("origin MISSING must coincide exactly with NaN positions")
-        if not np.isin(self.origin, (ORIGIN_MEASURED, ORIGIN_MISSING)).all():
-            raise ValueError("a capture carries only measured or missing samples")
+        if not np.isin(self.origin, (ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_FLAGGED)).all():
+            raise ValueError("a capture carries only measured, missing or flagged samples")
         if self.analog is not None:
             if self.analog.ndim != 2 or len(self.analog_labels) != self.analog.shape[0]:
                 raise ValueError("analog must be (n_channels, n_samples) with one label each")

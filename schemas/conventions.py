@@ -6,8 +6,18 @@ Arrays
     coordinates, never 0.
 Per-sample origin
     A uint8 ``(n_frames, n_points)`` companion says where each sample came from, with
-    the codes below. Ingest produces only ``MEASURED`` and ``MISSING``; gap filling adds
-    the others. A code other than ``MEASURED`` is never a measurement.
+    the codes below. Ingest produces ``MEASURED`` and ``MISSING``, and ``FLAGGED`` only
+    when told to admit the samples the recorder flagged invalid (see below); gap
+    filling adds the others. A code other than ``MEASURED`` is never a measurement.
+Flagged samples
+    A sample whose C3D residual is negative was flagged invalid by the recorder. It is
+    missing by default. With the explicit override ``--accept-flagged-samples`` ingest
+    keeps the coordinates of those that are plausible (finite, not (0, 0, 0), inside
+    the lab volume, not shared with another point of the frame) under ``FLAGGED``; the
+    rest stay missing. Gap filling, skeleton calibration and the solver treat
+    ``FLAGGED`` as missing: a filler may fill over such a sample (the fill gets its
+    method's code), and one left unfilled keeps the recorder's coordinates and
+    ``FLAGGED``; the ingested capture keeps them either way.
 Units
     Metres and seconds everywhere inside the pipeline and in the archive. The C3D unit
     (POINT:UNITS) is converted at ingest only.
@@ -32,6 +42,7 @@ ORIGIN_RIGID3: Final = 3
 ORIGIN_RIGID_LS: Final = 4
 ORIGIN_PCA: Final = 5
 ORIGIN_COMBINED: Final = 6
+ORIGIN_FLAGGED: Final = 254
 ORIGIN_MISSING: Final = 255
 
 ORIGIN_NAMES: Final[dict[int, str]] = {
@@ -42,8 +53,29 @@ ORIGIN_NAMES: Final[dict[int, str]] = {
     ORIGIN_RIGID_LS: "rigid-ls",
     ORIGIN_PCA: "pca",
     ORIGIN_COMBINED: "combined",
+    ORIGIN_FLAGGED: "flagged-invalid",
     ORIGIN_MISSING: "missing",
 }
+ORIGIN_FLAGGED_MEANING: Final = "flagged invalid by the recorder (residual < 0); coordinates as stored, never measured"
+# A flagged coordinate farther than this from the lab origin (on any axis) lies outside
+# any optical capture volume (the largest, sports halls, span a few tens of metres): a
+# sentinel such as 1e9, not a position.
+FLAGGED_LAB_HALF_EXTENT_M: Final = 25.0
+# The override that admits flagged samples, as the command line spells it and provenance records it.
+ACCEPT_FLAGGED_OPTION: Final = "--accept-flagged-samples"
+
+
+def documented_origin_names(flagged_present: bool) -> dict[int, str]:
+    """The origin-code table a derived file carries: every code, less ``FLAGGED`` when
+    none of the file's samples holds it.
+
+    Flagged samples exist only where an ingest admitted them; leaving the code out
+    elsewhere keeps every other capture's files byte-for-byte what their version keys
+    say they are.
+    """
+    if flagged_present:
+        return dict(ORIGIN_NAMES)
+    return {code: name for code, name in ORIGIN_NAMES.items() if code != ORIGIN_FLAGGED}
 
 LENGTH_UNIT: Final = "m"
 TIME_UNIT: Final = "s"

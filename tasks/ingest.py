@@ -7,6 +7,13 @@ file or returns an empty one. What was read is then held against what the file i
 declares (``tasks.c3d_header``): a file cut short, or with a rate, scale or frame count
 no capture could have, is refused with the numbers, before it can pass for a shorter or
 stranger capture.
+
+Samples the recorder flagged invalid (residual < 0) are missing. ezc3d writes NaN over
+their coordinates; the ``c3d`` reader keeps them as stored. Where they matter (an ingest
+told to admit them, ``--accept-flagged-samples``, or a capture with no measured marker
+sample, whose refusal should say what the file holds) they are read with the ``c3d``
+reader and sorted into plausible coordinates and sentinels (``classify_flagged``).
+Admitted, the plausible ones are coded ``ORIGIN_FLAGGED``, never measured.
 """
 
 from __future__ import annotations
@@ -22,14 +29,22 @@ import sys
 import tempfile
 import threading
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from schemas.capture import POINT_KIND_MARKER, Capture
-from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, UNIT_TO_METRES
+from schemas.conventions import (
+    ACCEPT_FLAGGED_OPTION,
+    FLAGGED_LAB_HALF_EXTENT_M,
+    ORIGIN_FLAGGED,
+    ORIGIN_MEASURED,
+    ORIGIN_MISSING,
+    ORIGIN_NAMES,
+    UNIT_TO_METRES,
+)
 from schemas.errors import (
     C3DBadValue,
     C3DReaderCrash,
@@ -92,6 +107,9 @@ class RawRead:
     first_frame: int
     analog_rate: float
     parameters: dict[str, Any]
+    # Whether ``points`` holds the coordinates stored under a negative residual: the
+    # c3d reader keeps them, ezc3d writes NaN over them.
+    keeps_flagged: bool = False
 
     @property
     def is_empty(self) -> bool:
@@ -298,6 +316,7 @@ def parse_isolated(
         first_frame=meta["first_frame"],
         analog_rate=meta["analog_rate"],
         parameters=meta["parameters"],
+        keeps_flagged=reader == "c3d",
     )
 
 
@@ -359,6 +378,48 @@ def read_with_fallback(
             raise C3DReaderMemory(path, reason, judges_file=bool(judged)) from exc
         raise type(failure or exc)(path, reason) from exc
     return raw, notes
+
+
+# Two readers of the same float32 (or scaled int16) coordinates differ by float32
+# rounding at most: a larger difference means they did not read the same data.
+READERS_AGREE_RELATIVE = 1e-6
+
+
+def recover_flagged_coordinates(path: str | Path, raw: RawRead, *, timeout_s: float = DEFAULT_TIMEOUT_S,
+                                strict: bool = True) -> tuple[RawRead, list[str]]:
+    """The coordinates stored under negative residuals, which ezc3d reads as NaN.
+
+    The file is read again with the ``c3d`` reader, which keeps them. Its coordinates
+    replace those of the flagged samples only, and only when both readers read the
+    same frames and points and agree on every sample neither flags. Returns the read
+    (``keeps_flagged`` True) and a note; when the ``c3d`` reader refuses the file or
+    disagrees, the read as given and a note saying why (the flagged samples then stay
+    missing). With ``strict``, a reader stopped by our own bounds raises as the first
+    read would (the file is not judged, it is tried again); otherwise that too is a note.
+    """
+    flagged = raw.residuals < 0
+    what = f"the coordinates of the {int(flagged.sum())} samples flagged invalid by the recorder"
+    try:
+        other = parse_isolated(path, "c3d", timeout_s=timeout_s)
+    except C3DReadError as exc:
+        if strict and not exc.judges_file:
+            raise
+        return raw, [f"{what} could not be read: {exc.reason}; they stay missing"]
+    if other.points.shape != raw.points.shape:
+        return raw, [f"{what} could not be read: {other.reader} read {other.points.shape[:2]} frames and "
+                     f"points where {raw.reader} read {raw.points.shape[:2]}; they stay missing"]
+    both = (~flagged & ~(other.residuals < 0) & np.isfinite(raw.points).all(axis=2)
+            & np.isfinite(other.points).all(axis=2))
+    ours, theirs = raw.points[both], other.points[both]
+    if ours.size:
+        worst = float((np.abs(ours - theirs) / np.maximum(1.0, np.abs(ours))).max())
+        if worst > READERS_AGREE_RELATIVE:
+            return raw, [f"{what} could not be read: {other.reader} and {raw.reader} disagree on the samples "
+                         f"neither flags (by up to {worst:.3g} relative); they stay missing"]
+    points = raw.points.copy()
+    points[flagged] = other.points[flagged]
+    return replace(raw, points=points, keeps_flagged=True), [
+        f"{what} were read with {other.reader} ({raw.reader} reads them as NaN)"]
 
 
 def _number(value: Any) -> float | None:
@@ -593,6 +654,102 @@ def missing_mask(points: np.ndarray, residuals: np.ndarray) -> tuple[np.ndarray,
     return missing, counts
 
 
+@dataclass(frozen=True)
+class FlaggedSamples:
+    """The samples a recorder flagged invalid (residual < 0), sorted by their coordinates.
+
+    Every field is bool ``(n_frames, n_points)``. ``plausible``: finite, not (0, 0, 0),
+    every coordinate within ``FLAGGED_LAB_HALF_EXTENT_M`` of the lab origin, and not
+    the coordinates of another point of the same frame. The rest are sentinels, each
+    counted under the first of ``zero``, ``nonfinite``, ``outside_lab``, ``shared``
+    (two markers never occupy one point: a value written for several is a marker
+    code, not a position) that applies.
+    """
+
+    flagged: np.ndarray
+    plausible: np.ndarray
+    zero: np.ndarray
+    nonfinite: np.ndarray
+    outside_lab: np.ndarray
+    shared: np.ndarray
+
+    def counts(self) -> dict[str, int]:
+        """Per-class sample counts, keyed as in ``Capture.missing_rule_counts``."""
+        return {"flagged": int(self.flagged.sum()), "flagged_plausible": int(self.plausible.sum()),
+                "flagged_zero": int(self.zero.sum()), "flagged_nonfinite": int(self.nonfinite.sum()),
+                "flagged_outside_lab": int(self.outside_lab.sum()), "flagged_shared": int(self.shared.sum())}
+
+
+def classify_flagged(points: np.ndarray, residuals: np.ndarray) -> FlaggedSamples:
+    """Sort the samples flagged by a negative residual into plausible and sentinel.
+
+    points ``(n_frames, n_points, 3)`` metres, lab frame, as stored (the coordinates
+    under a negative residual included, NaN where the file holds none); residuals
+    ``(n_frames, n_points)``. See :class:`FlaggedSamples` for the rule.
+    """
+    flagged = np.asarray(residuals < 0)
+    finite = np.isfinite(points).all(axis=2)
+    zero = flagged & finite & (points == 0.0).all(axis=2)
+    nonfinite = flagged & ~finite
+    inside = finite & (np.abs(np.where(finite[..., None], points, 0.0)) <= FLAGGED_LAB_HALF_EXTENT_M).all(axis=2)
+    outside_lab = flagged & finite & ~zero & ~inside
+    # Whether another point of the frame (measured or flagged) has the very same
+    # coordinates: a sort of (frame, x, y, z) rows finds the repeats.
+    candidates = finite & ~(points == 0.0).all(axis=2)
+    frames, columns = np.nonzero(candidates)
+    repeated = np.zeros(flagged.shape, dtype=bool)
+    if frames.size:
+        rows = np.column_stack([frames.astype(np.float64), points[frames, columns]])
+        _, inverse, counts = np.unique(rows, axis=0, return_inverse=True, return_counts=True)
+        repeated[frames, columns] = counts[inverse.reshape(-1)] > 1
+    shared = flagged & inside & ~zero & repeated
+    plausible = flagged & inside & ~zero & ~repeated
+    return FlaggedSamples(flagged, plausible, zero, nonfinite, outside_lab, shared)
+
+
+def flagged_wanted(raw: RawRead, accept_flagged_samples: bool) -> bool:
+    """Whether ingest has to look at the coordinates under negative residuals: when
+    told to admit them, or when no marker sample is measured (the refusal then says
+    what the flagged samples hold). Only marker points count."""
+    if raw.is_empty or not (raw.residuals < 0).any():
+        return False
+    labels_raw = raw_point_labels(raw.parameters, raw.points.shape[1])
+    is_marker = np.array([k == POINT_KIND_MARKER for k in point_kinds_from_parameters(raw.parameters, labels_raw)],
+                         dtype=bool)
+    if not is_marker.any() or not (raw.residuals[:, is_marker] < 0).any():
+        return False
+    if accept_flagged_samples:
+        return True
+    missing, _ = missing_mask(raw.points[:, is_marker], raw.residuals[:, is_marker])
+    return bool(missing.all())
+
+
+def _triple(values: np.ndarray) -> str:
+    return "(" + ", ".join(f"{float(v):g}" for v in values) + ")"
+
+
+def describe_flagged(found: FlaggedSamples, stored: np.ndarray, unit: str, admitted: bool) -> str:
+    """One sentence on the flagged samples for the capture's warnings: the counts, the
+    most frequent sentinel values (``stored`` ``(n_frames, n_points, 3)`` in the file's
+    ``unit``) and what became of the plausible ones."""
+    c = found.counts()
+    sentinel = found.flagged & ~found.plausible
+    examples = ""
+    if sentinel.any():
+        values, counts = np.unique(stored[sentinel], axis=0, return_counts=True)
+        order = np.argsort(-counts, kind="stable")[:3]
+        examples = "; sentinel values: " + ", ".join(f"{_triple(values[k])} {unit} x {int(counts[k])}" for k in order)
+    code = f"{ORIGIN_FLAGGED} {ORIGIN_NAMES[ORIGIN_FLAGGED]}"
+    fate = (f"admitted by {ACCEPT_FLAGGED_OPTION} as {code}, never as measured" if admitted else
+            f"left missing ({ACCEPT_FLAGGED_OPTION} would admit them as {code}, never as measured)")
+    return (f"the recorder flagged {c['flagged']} marker samples invalid (residual < 0): "
+            f"{c['flagged_plausible']} carry plausible coordinates (finite, within "
+            f"{FLAGGED_LAB_HALF_EXTENT_M:g} m of the lab origin, no other point's), "
+            f"{c['flagged'] - c['flagged_plausible']} sentinel values ({c['flagged_zero']} at (0, 0, 0), "
+            f"{c['flagged_nonfinite']} not finite, {c['flagged_outside_lab']} outside the lab, "
+            f"{c['flagged_shared']} another point's){examples}; the plausible ones are {fate}")
+
+
 def infer_unit_scale(points: np.ndarray) -> tuple[str, float] | None:
     """Guess the unit of human-scale capture data from its spread.
 
@@ -656,26 +813,54 @@ def analog_labels_of(parameters: dict[str, Any], n_channels: int) -> list[str]:
     return cleaned
 
 
-def capture_from_raw(raw: RawRead, *, source_path: str, source_sha256: str, processor: str, notes: Sequence[str] = ()) -> Capture:
-    """Convert a reader's output to the project's conventions (metres, NaN, labels)."""
+def capture_from_raw(raw: RawRead, *, source_path: str, source_sha256: str, processor: str, notes: Sequence[str] = (),
+                     accept_flagged_samples: bool = False) -> Capture:
+    """Convert a reader's output to the project's conventions (metres, NaN, labels).
+
+    Samples flagged invalid (residual < 0) are missing. Where the read holds their
+    coordinates and they matter (``flagged_wanted``), they are sorted
+    (``classify_flagged``) and counted in ``missing_rule_counts``; with
+    ``accept_flagged_samples`` the plausible ones of marker points keep their
+    coordinates, coded ``ORIGIN_FLAGGED``.
+    """
     n_points = raw.points.shape[1]
     labels_raw = raw_point_labels(raw.parameters, n_points)
     labels, subjects, label_notes = clean_labels(labels_raw)
     kinds = point_kinds_from_parameters(raw.parameters, labels_raw)
     missing, counts = missing_mask(raw.points, raw.residuals)
     is_marker = np.array([k == POINT_KIND_MARKER for k in kinds], dtype=bool)
+    look_at_flagged = raw.keeps_flagged and flagged_wanted(raw, accept_flagged_samples)
     # Unit inference looks at every stored coordinate, residual aside: some systems
     # (SIMI) flag every sample with residual -1 yet store real coordinates.
     every_marker = bool(is_marker.all())
+    stored = raw.points
+    if look_at_flagged:
+        # A flagged sentinel such as 1e9 would make the body look kilometres wide; a
+        # value beyond the lab even in millimetres is no coordinate in any unit.
+        far = (raw.residuals < 0) & (np.abs(np.nan_to_num(raw.points)) > FLAGGED_LAB_HALF_EXTENT_M * 1e3).any(axis=2)
+        if far.any():
+            stored = np.where(far[..., None], np.nan, raw.points)
     declared, factor, inferred, unit_warning = unit_scale(
-        raw.parameters, raw.points if every_marker else raw.points[:, is_marker])
+        raw.parameters, stored if every_marker else stored[:, is_marker])
     positions = np.where(missing[..., None], np.nan, raw.points)
     if every_marker:
         positions *= factor  # the same products, without a copy out and back
     else:
         positions[:, is_marker] *= factor
     origin = np.where(missing, ORIGIN_MISSING, ORIGIN_MEASURED).astype(np.uint8)
-    warnings = list(notes) + label_notes + ([unit_warning] if unit_warning else [])
+    flagged_notes: list[str] = []
+    if look_at_flagged:
+        found = classify_flagged(raw.points[:, is_marker] * factor, raw.residuals[:, is_marker])
+        counts.update(found.counts())
+        if accept_flagged_samples:
+            admit = np.zeros(missing.shape, dtype=bool)
+            admit[:, is_marker] = found.plausible
+            positions[admit] = raw.points[admit] * factor
+            origin[admit] = ORIGIN_FLAGGED
+            counts["flagged_admitted"] = int(admit.sum())
+        flagged_notes.append(describe_flagged(found, raw.points[:, is_marker], declared or "file units",
+                                              accept_flagged_samples))
+    warnings = list(notes) + label_notes + ([unit_warning] if unit_warning else []) + flagged_notes
     analog = raw.analog if raw.analog.size else None
     rate = point_rate_of(raw)
     return Capture(
@@ -725,12 +910,15 @@ def check_declared(path: str | Path, raw: RawRead) -> list[str]:
 
 
 def read_c3d(path: str | Path, *, timeout_s: float = DEFAULT_TIMEOUT_S, tolerant: bool = False,
-             source_path: str | None = None, sha256: str | None = None) -> Capture:
+             source_path: str | None = None, sha256: str | None = None,
+             accept_flagged_samples: bool = False) -> Capture:
     """Read one C3D file into a :class:`Capture`, the reader isolated in a child process.
 
     ``source_path`` is what the carrier records as its source (default: ``path`` as
     given), e.g. where the original lies in its package rather than where it was read;
     ``sha256`` the file's, when the caller has just verified it (default: hashed here).
+    ``accept_flagged_samples`` admits the plausible samples the recorder flagged
+    invalid, coded ``ORIGIN_FLAGGED`` (see ``capture_from_raw``).
     Raises a :class:`~schemas.errors.C3DReadError` subclass naming the file when no
     reader can parse it.
     """
@@ -744,7 +932,11 @@ def read_c3d(path: str | Path, *, timeout_s: float = DEFAULT_TIMEOUT_S, tolerant
         raise C3DBadValue(path, "; ".join(stored))
     raw, notes = read_with_fallback(path, timeout_s=timeout_s, tolerant=tolerant)
     notes = notes + check_declared(path, raw)
+    if not raw.keeps_flagged and flagged_wanted(raw, accept_flagged_samples):
+        # Admitted samples must not depend on a reader stopped by the clock: strict then.
+        raw, more = recover_flagged_coordinates(path, raw, timeout_s=timeout_s, strict=accept_flagged_samples)
+        notes = notes + more
     return capture_from_raw(
         raw, source_path=str(path) if source_path is None else source_path, source_sha256=sha,
-        processor=processor_type(path), notes=notes,
+        processor=processor_type(path), notes=notes, accept_flagged_samples=accept_flagged_samples,
     )

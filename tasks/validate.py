@@ -2,6 +2,11 @@
 
 The report is plain JSON-serialisable data. Errors send a capture to quarantine;
 warnings travel with it into the archive.
+
+A sample the recorder flagged invalid and ingest admitted (``ORIGIN_FLAGGED``) is not a
+measurement: it counts with the missing samples in gaps and fractions, stays out of
+the jump and frozen-marker checks, and is counted on its own under ``flagged``. A
+capture with no measured marker sample is refused unless flagged samples were admitted.
 """
 
 from __future__ import annotations
@@ -11,8 +16,14 @@ from typing import Any
 
 import numpy as np
 
-from schemas.capture import Capture
-from schemas.conventions import ORIGIN_MISSING
+from schemas.capture import Capture, flagged_as_missing
+from schemas.conventions import (
+    ACCEPT_FLAGGED_OPTION,
+    FLAGGED_LAB_HALF_EXTENT_M,
+    ORIGIN_FLAGGED,
+    ORIGIN_MEASURED,
+    ORIGIN_NAMES,
+)
 
 ALGORITHM_VERSION = "1.0.0"
 
@@ -66,6 +77,19 @@ def marker_speeds(positions: np.ndarray, rate: float) -> np.ndarray:
     return np.linalg.norm(np.diff(positions, axis=0), axis=2) * rate
 
 
+def flagged_summary(counts: dict[str, int]) -> str:
+    """What ingest found under the recorder's invalid flags, from a capture's
+    ``missing_rule_counts``; empty when it did not look."""
+    if "flagged" not in counts:
+        return ""
+    flagged, plausible = counts["flagged"], counts.get("flagged_plausible", 0)
+    return (f"of the {flagged} marker samples the recorder flagged invalid (residual < 0), {plausible} carry "
+            f"finite, plausible coordinates (within {FLAGGED_LAB_HALF_EXTENT_M:g} m of the lab origin, no other "
+            f"point's) and {flagged - plausible} sentinel values ({counts.get('flagged_zero', 0)} at (0, 0, 0), "
+            f"{counts.get('flagged_nonfinite', 0)} not finite, {counts.get('flagged_outside_lab', 0)} outside "
+            f"the lab such as 1e9, {counts.get('flagged_shared', 0)} another point's)")
+
+
 def validate_capture(
     capture: Capture,
     *,
@@ -92,20 +116,34 @@ def validate_capture(
             "message": f"units not declared; inferred scale {capture.unit_scale:g} m per unit",
         })
 
-    missing = capture.origin == ORIGIN_MISSING
+    # Not measured: missing, or flagged invalid by the recorder and admitted.
+    missing = capture.origin != ORIGIN_MEASURED
+    flagged = capture.origin == ORIGIN_FLAGGED
     marker_missing = missing[:, markers] if markers.size else np.zeros((n_frames, 0), bool)
     n_marker_samples = int(marker_missing.size)
     n_missing = int(marker_missing.sum())
+    n_flagged = int(flagged[:, markers].sum()) if markers.size else 0
+    counts = capture.missing_rule_counts
     if n_frames and markers.size and n_missing == n_marker_samples:
-        counts = capture.missing_rule_counts
-        errors.append({
-            "code": "no-measured-samples",
-            "message": (
-                f"every one of {n_marker_samples} marker samples is missing "
-                f"(NaN: {counts.get('nan', 0)}, residual < 0: {counts.get('negative_residual', 0)}, "
-                f"exactly zero: {counts.get('exact_zero', 0)})"
-            ),
-        })
+        found = flagged_summary(counts)
+        rules = (f"NaN: {counts.get('nan', 0)}, residual < 0: {counts.get('negative_residual', 0)}, "
+                 f"exactly zero: {counts.get('exact_zero', 0)}")
+        if n_flagged:
+            warnings.append({
+                "code": "no-measured-samples",
+                "message": (f"no marker sample is measured: {n_flagged} of {n_marker_samples} are flagged invalid "
+                            f"by the recorder, admitted by {ACCEPT_FLAGGED_OPTION} as {ORIGIN_FLAGGED} "
+                            f"{ORIGIN_NAMES[ORIGIN_FLAGGED]}, the rest missing ({rules})"),
+            })
+        else:
+            advice = (f"; {ACCEPT_FLAGGED_OPTION} archives the plausible ones coded {ORIGIN_FLAGGED} "
+                      f"{ORIGIN_NAMES[ORIGIN_FLAGGED]}, never as measured"
+                      if counts.get("flagged_plausible", 0) else "")
+            errors.append({
+                "code": "no-measured-samples",
+                "message": (f"every one of {n_marker_samples} marker samples is missing ({rules})"
+                            + (f"; {found}{advice}" if found else "")),
+            })
     elif n_frames and not markers.size and n_points:
         errors.append({"code": "no-markers", "message": "every point is a model output; no markers"})
 
@@ -125,8 +163,10 @@ def validate_capture(
 
     jumps: list[dict[str, Any]] = []
     frozen: list[dict[str, Any]] = []
+    # Jumps and frozen markers are judged on measured samples only.
+    measured_positions = flagged_as_missing(capture.positions, capture.origin)[0] if n_flagged else capture.positions
     if n_frames > 1 and markers.size and capture.rate > 0:
-        speeds = marker_speeds(capture.positions[:, markers], capture.rate)
+        speeds = marker_speeds(measured_positions[:, markers], capture.rate)
         fast_frames, fast_columns = np.nonzero(np.nan_to_num(speeds, nan=0.0) > max_speed_m_s)
         order = np.argsort(-speeds[fast_frames, fast_columns])
         for k in order[:MAX_LISTED_EVENTS]:
@@ -142,7 +182,7 @@ def validate_capture(
             })
         min_frozen = max(3, round(frozen_seconds * capture.rate))
         for index in markers:
-            for s, n in runs_of_equal(capture.positions[:, index]):
+            for s, n in runs_of_equal(measured_positions[:, index]):
                 if n >= min_frozen:
                     frozen.append({"marker": labels[index], "start": s, "length": n})
         if frozen:
@@ -165,7 +205,10 @@ def validate_capture(
                 "code": "expected-markers-absent",
                 "message": f"{len(label_report['missing'])} expected markers absent: {', '.join(label_report['missing'][:10])}",
             })
-    counts = capture.missing_rule_counts
+    report_flagged = {"flagged": {
+        "samples": n_flagged, "origin_code": ORIGIN_FLAGGED, "admitted_by": ACCEPT_FLAGGED_OPTION,
+        "note": "flagged invalid by the recorder; coordinates as stored, counted with the missing samples, "
+                "never as measured"}} if n_flagged else {}
 
     return {
         "algorithm_version": ALGORITHM_VERSION,
@@ -196,6 +239,7 @@ def validate_capture(
             "longest_gap": longest,
             "per_marker": per_marker,
         },
+        **report_flagged,
         "jumps": jumps,
         "frozen": frozen[:MAX_LISTED_EVENTS],
         "parameters": {"max_speed_m_s": max_speed_m_s, "frozen_seconds": frozen_seconds},

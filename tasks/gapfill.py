@@ -6,6 +6,12 @@ it (``schemas.conventions``): 1 linear, 2 spline, 3 rigid-3, 4 rigid-LS, 5 PCA,
 6 combined (a weighted blend of several methods); 0 stays measured and 255 marks a
 sample left missing. Measured samples are returned bit-identical.
 
+Flagged samples (``ORIGIN_FLAGGED``, 254: the recorder flagged them invalid and ingest
+admitted their coordinates) are missing to the fillers: given the ``origin`` codes, only
+samples coded measured are read, a flagged sample is a gap like any other, and a fill
+over it gets its method's code. One left unfilled keeps the recorder's coordinates and
+its code 254, so the archive still shows what the recorder stored there.
+
 Methods
     ``linear``, ``spline``
         Interpolation along the marker's own path; interior gaps only, each with a
@@ -51,7 +57,7 @@ from typing import Any
 
 import numpy as np
 
-from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_NAMES
+from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MEASURED, ORIGIN_MISSING, documented_origin_names
 from tasks.gapfill_auto import fill_auto, fill_auto_trial
 from tasks.gapfill_context import DEFAULT_PARAMETERS, FillContext, GapOutcome, merged_parameters
 from tasks.gapfill_gaps import Gap, find_gaps, missing_mask
@@ -82,6 +88,7 @@ def fill_gaps(
     rate: float,
     reference: np.ndarray | None = None,
     method: str = "auto",
+    origin: np.ndarray | None = None,
     **params: Any,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Fill the gaps of one trial.
@@ -98,6 +105,11 @@ def fill_gaps(
         rigidly together.
     method
         One of ``linear``, ``spline``, ``rigid3``, ``rigid_ls``, ``pca``, ``auto``.
+    origin
+        Optional uint8 ``(n_frames, n_points)`` codes of ``positions``. Only samples
+        coded ``ORIGIN_MEASURED`` are measurements: any other (``ORIGIN_FLAGGED`` above
+        all, finite though it is) is missing to the fillers. None: every finite sample
+        is measured.
     params
         Overrides of ``DEFAULT_PARAMETERS`` (an unknown name raises TypeError).
 
@@ -107,12 +119,12 @@ def fill_gaps(
         float64 ``(n_frames, n_points, 3)`` metres; NaN where left unfilled.
     origin
         uint8 ``(n_frames, n_points)``: 0 measured, a method code where filled, 255
-        left missing.
+        left missing, 254 a flagged sample left unfilled (its coordinates kept).
     """
-    filled, origin, _ = fill_gaps_with_report(
-        positions, rate=rate, reference=reference, method=method, **params
+    filled, codes, _ = fill_gaps_with_report(
+        positions, rate=rate, reference=reference, method=method, origin=origin, **params
     )
-    return filled, origin
+    return filled, codes
 
 
 def fill_gaps_with_report(
@@ -121,13 +133,25 @@ def fill_gaps_with_report(
     rate: float,
     reference: np.ndarray | None = None,
     method: str = "auto",
+    origin: np.ndarray | None = None,
     **params: Any,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """``fill_gaps`` plus its provenance record (see ``gapfill_record``)."""
+    given = np.asarray(positions)
+    flagged = None
+    if origin is not None:
+        origin = np.asarray(origin)
+        if origin.shape != given.shape[:2] or origin.dtype != np.uint8:
+            raise ValueError(f"origin must be uint8 {given.shape[:2]}, got {origin.dtype} {origin.shape}")
+        flagged = origin == ORIGIN_FLAGGED
+        unmeasured = origin != ORIGIN_MEASURED
+        if unmeasured.any():
+            # The fillers see NaN wherever there is no measurement, whatever is stored.
+            positions = np.where(unmeasured[..., None], np.nan, given)
     ctx = _context(positions, rate, reference, params)
     filler = _filler(method)
     filled = ctx.positions.copy()
-    origin = np.where(ctx.measured, ORIGIN_MEASURED, ORIGIN_MISSING).astype(np.uint8)
+    codes = np.where(ctx.measured, ORIGIN_MEASURED, ORIGIN_MISSING).astype(np.uint8)
     filled[~ctx.measured] = np.nan
     gaps = find_gaps(~ctx.measured)
     if method == "auto":
@@ -138,8 +162,17 @@ def fill_gaps_with_report(
     for outcome in outcomes:
         if outcome.values is not None:
             filled[outcome.gap.frames, outcome.gap.marker] = outcome.values
-            origin[outcome.gap.frames, outcome.gap.marker] = outcome.origin
-    return filled, origin, gapfill_record(method, ctx, outcomes)
+            codes[outcome.gap.frames, outcome.gap.marker] = outcome.origin
+    kept = 0
+    if flagged is not None and flagged.any():
+        # A flagged sample no method filled shows the recorder's coordinates, coded as such.
+        keep = flagged & (codes == ORIGIN_MISSING)
+        filled[keep] = given[keep]
+        codes[keep] = ORIGIN_FLAGGED
+        kept = int(keep.sum())
+    record = gapfill_record(method, ctx, outcomes, flagged=int(flagged.sum()) if flagged is not None else 0,
+                            flagged_kept=kept)
+    return filled, codes, record
 
 
 def _finite_or_refused(outcome: GapOutcome) -> GapOutcome:
@@ -150,15 +183,21 @@ def _finite_or_refused(outcome: GapOutcome) -> GapOutcome:
     return GapOutcome(outcome.gap, None, ORIGIN_MISSING, outcome.method, reason)
 
 
-def gapfill_record(method: str, ctx: FillContext, outcomes: list[GapOutcome]) -> dict[str, Any]:
+def gapfill_record(method: str, ctx: FillContext, outcomes: list[GapOutcome], *, flagged: int = 0,
+                   flagged_kept: int = 0) -> dict[str, Any]:
     """JSON-serialisable provenance: method, parameters and one entry per gap.
 
     Each gap entry gives the marker index, first missing frame, length in frames,
     where it lies (``interior``, ``leading``, ``trailing`` or ``whole``), the method that
     filled it and its origin code, or ``null`` and the reason it was left missing.
+    ``flagged`` samples (``ORIGIN_FLAGGED``) were gaps to the fillers; ``flagged_kept``
+    of them were left unfilled with the recorder's coordinates. Both are recorded only
+    when there were any.
     """
     gaps = [_gap_entry(outcome) for outcome in outcomes]
     filled_by = Counter(entry["method"] for entry in gaps if entry["filled"])
+    flagged_record = {"flagged": {"samples": flagged, "treated_as": "missing", "left_unfilled": flagged_kept,
+                                  "origin_code": ORIGIN_FLAGGED}} if flagged else {}
     return {
         "stage": "gapfill",
         "algorithm_version": ALGORITHM_VERSION,
@@ -166,7 +205,7 @@ def gapfill_record(method: str, ctx: FillContext, outcomes: list[GapOutcome]) ->
         "parameters": {k: _jsonable(v) for k, v in ctx.parameters.items()},
         "rate_hz": float(ctx.rate),
         "reference_frames": 0 if ctx.reference is None else int(ctx.reference.shape[0]),
-        "origin_codes": {str(code): name for code, name in ORIGIN_NAMES.items()},
+        "origin_codes": {str(code): name for code, name in documented_origin_names(flagged_kept > 0).items()},
         "summary": {
             "gaps": len(gaps),
             "gaps_filled": sum(entry["filled"] for entry in gaps),
@@ -175,6 +214,7 @@ def gapfill_record(method: str, ctx: FillContext, outcomes: list[GapOutcome]) ->
             "samples_unfilled": sum(entry["length"] for entry in gaps if not entry["filled"]),
             "gaps_by_method": dict(sorted(filled_by.items())),
         },
+        **flagged_record,
         "gaps": gaps,
     }
 

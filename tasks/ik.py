@@ -53,6 +53,10 @@ trusted votes alone. Only a cluster posed by measured markers measures a femoral
 missing. A joint that read a filled sample keeps its code in ``joint_origin`` (the
 highest, if several), or rigid-ls where the sample was replaced by its cluster's
 prediction.
+
+Samples the recorder flagged invalid (origin 254, ``ORIGIN_FLAGGED``: coordinates as
+stored, admitted at ingest) are missing to the solver: they are set to NaN before
+anything reads them, as if the marker had not been seen.
 """
 
 from __future__ import annotations
@@ -63,7 +67,7 @@ from typing import Any
 
 import numpy as np
 
-from schemas.capture import Capture
+from schemas.capture import Capture, flagged_as_missing
 from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_RIGID_LS
 from schemas.markerset import MarkerSet, load_markerset
 from schemas.motion import MotionResult
@@ -279,8 +283,9 @@ def solve_motion(
 
     positions ``(F, P, 3)`` metres, lab frame, NaN where missing (gap-filled or not);
     labels ``(P,)``; origin ``(F, P)`` uint8 per-sample codes (None: NaN is missing,
-    the rest measured; filled samples are trusted as the module docstring says); rate
-    Hz; capsule_pull in [0, 1] (see the module docstring).
+    the rest measured; filled samples are trusted as the module docstring says; flagged
+    samples, code 254, are missing: pass ``origin`` whenever ``positions`` may hold
+    them); rate Hz; capsule_pull in [0, 1] (see the module docstring).
     ``markerset`` defaults to the shipped definition the calibration names.
     ``prefer_clusters``: a segment with three or more visible markers takes its frame's
     rotation from their rigid fit rather than the formula (less noise, same axes).
@@ -312,6 +317,8 @@ def solve_motion(
     """
     if not 0.0 <= capsule_pull <= 1.0:
         raise ValueError("capsule_pull must be in [0, 1]")
+    if origin is not None:
+        positions, origin = flagged_as_missing(positions, np.asarray(origin))
     ms = markerset or load_markerset(calibration.skeleton.markerset)
     static_calibration = calibration
     if trial_rounds is None:

@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from schemas.capture import flagged_as_missing
 from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_RIGID_LS
 from schemas.markerset import (
     InFrame,
@@ -468,7 +469,8 @@ def calibrate_skeleton(
     """Calibrate ``ms`` on a static trial.
 
     static_positions ``(F, P, 3)`` metres, lab frame, NaN where missing; labels
-    ``(P,)``; static_origin ``(F, P)`` uint8 or None. ``measurements`` (from
+    ``(P,)``; static_origin ``(F, P)`` uint8 or None (samples coded 254, flagged
+    invalid by the recorder, are missing to the calibration). ``measurements`` (from
     ``subject_measurements``) move width-defined joint centres; None uses the
     definition's offsets. Offsets and marker coordinates are averaged in the segment
     frames over every frame where they are defined, so a little postural sway does not
@@ -476,6 +478,8 @@ def calibrate_skeleton(
     are the reference pose). Raises ``ValueError`` when a joint or its frame is never
     defined (for example, the trial lacks the set's markers).
     """
+    if static_origin is not None:
+        static_positions, static_origin = flagged_as_missing(static_positions, np.asarray(static_origin))
     markers, _ = select_markers(static_positions, tuple(labels), ms.labels, static_origin)
     centres, rotations = measured_centres(ms, markers)
     adjust: dict[str, np.ndarray] = {}

@@ -64,8 +64,10 @@ def _run_batch(command: str, flow_name: str, folder: Path, total: int, args: arg
     batch_flow = getattr(pipeline, flow_name)
     with run_api() as api, ProgressBar(total):
         print(f"mocap-archive {command}: {what}, run {folder.name}, Prefect API {api.url}", file=sys.stderr)
+        # An override is a flow parameter only when given (ingest's --accept-flagged-samples).
+        overrides = {"accept_flagged_samples": True} if getattr(args, "accept_flagged_samples", False) else {}
         batch_flow(run_folder=str(folder), archive_root=str(args.archive.resolve()), run_name=folder.name,
-                   dask_workers=args.dask_workers, dask_address=args.dask_address)
+                   dask_workers=args.dask_workers, dask_address=args.dask_address, **overrides)
     return read_results(folder)
 
 
@@ -399,6 +401,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("paths", nargs="+", help="C3D files or folders (searched recursively)")
     p.add_argument("--archive", required=True, type=Path, help=ARCHIVE_HELP + "; created when absent")
     p.add_argument("--json", action="store_true", help="print one JSON array, one object per file")
+    p.add_argument("--accept-flagged-samples", action="store_true",
+                   help="archive the samples the recorder flagged invalid (residual < 0) whose coordinates are "
+                        "plausible, coded 254 flagged-invalid, never as measured; recorded in provenance")
     _add_worker_options(p)
     p.set_defaults(func=cmd_ingest)
 

@@ -135,12 +135,15 @@ def release_after_static(unit: dict[str, Any], static_result: dict[str, Any], ar
 
 
 def run_units(folder: Path, archive_root: str, unit_task, release: Callable, digest: RunDigest, *,
-              dask_workers: int = 0, dask_address: str | None = None) -> dict[str, Any]:
+              dask_workers: int = 0, dask_address: str | None = None,
+              overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Every unit of ``folder/inputs.jsonl`` through ``unit_task`` on one executor.
 
     Called inside a flow. Keeps at most the executor's slots plus one units in flight,
     appends each result to ``folder/results.jsonl``, folds the catalog journal in
-    every ``CATALOG_FOLD_INTERVAL_S``. Returns the run's summary (also written to
+    every ``CATALOG_FOLD_INTERVAL_S``. ``overrides`` (the run's explicit departures
+    from the archive's rules, such as ``accept_flagged_samples``) are given to every
+    unit and recorded in the summary. Returns the run's summary (also written to
     ``folder/summary.json``)."""
     logger = get_run_logger()
     flow_run_id = str(get_run_context().flow_run.id)
@@ -166,6 +169,8 @@ def run_units(folder: Path, archive_root: str, unit_task, release: Callable, dig
                         continue
                     if unit is None:
                         break
+                    if overrides:
+                        unit = {**unit, **overrides}
                     future = unit_task.submit(unit, archive_root, flow_run_id, _unit_label(unit))
                     future.add_done_callback(lambda f, u=unit: finished.put((u, f)))
                     in_flight += 1
@@ -190,6 +195,8 @@ def run_units(folder: Path, archive_root: str, unit_task, release: Callable, dig
                "seconds": round(time.perf_counter() - started, 3), "executor_start_s": round(executor_start_s, 3),
                "executor": executor.description,
                "slots": executor.slots, "flow_run_id": flow_run_id, "results": str(log.path)}
+    if overrides:
+        summary["overrides"] = dict(overrides)
     write_json_atomic(folder / batches.SUMMARY, summary)
     return summary
 
@@ -209,9 +216,12 @@ def _result_of(unit: dict[str, Any], future, archive_root: str) -> dict[str, Any
 @flow(name="archive-batch", flow_run_name="batch-{run_name}", log_prints=True,
       task_runner=ThreadPoolTaskRunner(max_workers=MAX_IN_FLIGHT))
 def archive_batch(run_folder: str, archive_root: str, run_name: str = "", dask_workers: int = 0,
-                  dask_address: str | None = None) -> dict[str, Any]:
+                  dask_address: str | None = None, accept_flagged_samples: bool = False) -> dict[str, Any]:
     """Archive every capture listed in ``run_folder/inputs.jsonl``; returns a summary,
-    the results being in ``run_folder/results.jsonl``."""
+    the results being in ``run_folder/results.jsonl``. ``accept_flagged_samples``
+    (``--accept-flagged-samples``) admits, in every capture, the plausible samples the
+    recorder flagged invalid, coded 254 and never as measured; each capture's
+    provenance records it."""
     logger = get_run_logger()
     store = ArchiveStore(archive_root)
     swept = store.sweep_staging()
@@ -221,8 +231,11 @@ def archive_batch(run_folder: str, archive_root: str, run_name: str = "", dask_w
         logger.warning("interrupted bag update: %s", line)
     catalog.apply_journal(archive_root)
     digest = RunDigest()
+    if accept_flagged_samples:
+        logger.warning("samples flagged invalid by the recorder are admitted (--accept-flagged-samples)")
     summary = run_units(Path(run_folder), archive_root, archive_capture_task, release_after_static, digest,
-                        dask_workers=dask_workers, dask_address=dask_address)
+                        dask_workers=dask_workers, dask_address=dask_address,
+                        overrides={"accept_flagged_samples": True} if accept_flagged_samples else None)
     counts = summary["counts"]
     logger.info("%d captures: %s", summary["units"], ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
     digest.log(logger)
@@ -231,20 +244,21 @@ def archive_batch(run_folder: str, archive_root: str, run_name: str = "", dask_w
 
 
 def archive_paths(paths: list[str], archive_root: str, dask_workers: int = 0,
-                  dask_address: str | None = None) -> list[dict[str, Any]]:
+                  dask_address: str | None = None, accept_flagged_samples: bool = False) -> list[dict[str, Any]]:
     """Every C3D under ``paths`` through the pipeline; one result per input file.
 
     Each is archived, quarantined, a duplicate, or failed (our side broke; the original
     is kept under ``failed/`` and retried next time). With ``dask_workers`` > 0 the
     captures run on a local Dask cluster of that many worker processes, with
     ``dask_address`` on an existing scheduler; otherwise one at a time in this process.
-    Nothing to ingest returns at once, without Prefect.
+    ``accept_flagged_samples`` as for ``archive_batch``. Nothing to ingest returns at
+    once, without Prefect.
     """
     folder, _ = batches.plan_ingest(paths, archive_root)
     if folder is None:
         return []
     archive_batch(run_folder=str(folder), archive_root=str(Path(archive_root).resolve()), run_name=folder.name,
-                  dask_workers=dask_workers, dask_address=dask_address)
+                  dask_workers=dask_workers, dask_address=dask_address, accept_flagged_samples=accept_flagged_samples)
     return batches.read_results(folder)
 
 

@@ -26,8 +26,12 @@ def plan_capture(package: Path) -> dict[str, Any]:
     latest = latest_version_key(record)
     stored_chain = record["derived"][latest]["chain"]
     stored = record["derived"][latest].get("parameters", {})
+    # An override given at ingest stays with the capture: it is the archive's decision
+    # on that file, not a setting of the code.
     parameters = stages.stage_parameters(markerset=record.get("markerset"), sha256=record["sha256"],
-                                         static_sha256=stored.get("gapfill", {}).get("reference_sha256"))
+                                         static_sha256=stored.get("gapfill", {}).get("reference_sha256"),
+                                         accept_flagged_samples=bool(
+                                             stored.get("ingest", {}).get("accept_flagged_samples")))
     chain = stages.stage_chain(parameters)
     new_key = version_key(record["sha256"], chain)
     names = [rec["stage"] for rec in chain]

@@ -98,8 +98,12 @@ def _filed(store: ArchiveStore, result: dict[str, Any], sha: str) -> bool:
     return False
 
 
-def requeue_one(store: ArchiveStore, sha: str, run_name: str) -> dict[str, Any]:
-    """Judge one quarantined original again; its result, with the earlier verdict."""
+def requeue_one(store: ArchiveStore, sha: str, run_name: str, *,
+                accept_flagged_samples: bool = False) -> dict[str, Any]:
+    """Judge one quarantined original again; its result, with the earlier verdict.
+    ``accept_flagged_samples`` as for ingest: the samples the recorder flagged invalid
+    are admitted, coded 254 (a capture quarantined for having no measured sample may
+    then be archived)."""
     folder = contained_path(store.quarantine, sha)
     report = _report(folder)
     previous = _reason(report)
@@ -120,6 +124,8 @@ def requeue_one(store: ArchiveStore, sha: str, run_name: str) -> dict[str, Any]:
     role = report.get("role")
     job = {"path": report.get("path") or original.name, "read_from": str(held / original.name),
            "session": report.get("session") or {"kind": "loose"}, "role": "loose"}
+    if accept_flagged_samples:
+        job["accept_flagged_samples"] = True
     result = work.archive_capture(job, str(store.root))
     if role == "dynamic":
         result["warnings"] = [*result.get("warnings", []),
@@ -141,11 +147,14 @@ def requeue_one(store: ArchiveStore, sha: str, run_name: str) -> dict[str, Any]:
 
 
 def requeue(archive_root: str | Path, sha256s: list[str] | None = None, *,
-            all_quarantined: bool = False) -> tuple[Path | None, list[dict[str, Any]]]:
+            all_quarantined: bool = False, accept_flagged_samples: bool = False
+            ) -> tuple[Path | None, list[dict[str, Any]]]:
     """Judge quarantined originals again: those named by ``sha256s``, or every one with
     ``all_quarantined``. Returns the run folder (None when there was nothing to do)
     and one result per original, as ingest gives them plus ``previous_status`` and
-    ``previous_reason``. An sha256 not in quarantine gets status ``not-found``."""
+    ``previous_reason``. An sha256 not in quarantine gets status ``not-found``.
+    ``accept_flagged_samples`` is passed to every capture (see ``requeue_one``) and
+    recorded in the run's summary."""
     store = ArchiveStore(archive_root)
     restore_interrupted(store.root)
     chosen = quarantined_sha256s(store.root) if all_quarantined else list(dict.fromkeys(sha256s or []))
@@ -162,16 +171,18 @@ def requeue(archive_root: str | Path, sha256s: list[str] | None = None, *,
             if not re.fullmatch(r"[0-9a-f]{64}", sha):
                 result = {"sha256": sha, "status": "not-found", "errors": [f"{sha!r} is not a sha256"]}
             else:
-                result = requeue_one(store, sha, folder.name)
+                result = requeue_one(store, sha, folder.name, accept_flagged_samples=accept_flagged_samples)
             result["index"] = unit["index"]
             log.append(result)
             results.append(result)
     finally:
         log.close()
         catalog.apply_journal(store.root)
-    write_json_atomic(folder / batches.SUMMARY, {
-        "run": folder.name, "kind": "requeue", "units": total, "counts": log.counts,
-        "seconds": round(time.perf_counter() - started, 3), "executor": "in-process", "results": str(log.path)})
+    summary = {"run": folder.name, "kind": "requeue", "units": total, "counts": log.counts,
+               "seconds": round(time.perf_counter() - started, 3), "executor": "in-process", "results": str(log.path)}
+    if accept_flagged_samples:
+        summary["overrides"] = {"accept_flagged_samples": True}
+    write_json_atomic(folder / batches.SUMMARY, summary)
     return folder, results
 
 

@@ -22,8 +22,14 @@ from archive.carriers import load_capture, load_carrier, load_fields, save_captu
 from archive.motion_parquet import write_motion_archive
 from archive.store import write_json_atomic
 from schemas import tables
-from schemas.capture import Capture, marker_indices_of
-from schemas.conventions import ORIGIN_MISSING
+from schemas.capture import Capture, flagged_as_missing, marker_indices_of
+from schemas.conventions import (
+    ACCEPT_FLAGGED_OPTION,
+    ORIGIN_FLAGGED,
+    ORIGIN_FLAGGED_MEANING,
+    ORIGIN_MEASURED,
+    ORIGIN_MISSING,
+)
 from schemas.markerset import available_markersets, load_markerset, markerset_sha256
 from schemas.provenance import build_provenance, stage_record, version_key
 from schemas.tables import MarkerSamples
@@ -103,15 +109,21 @@ GAPFILL_PARAMETERS = {"method": "auto"}
 MOTION_PARAMETERS = {"capsule_pull": 0.0}
 
 
-def stage_parameters(*, markerset: str | None, sha256: str, static_sha256: str | None) -> dict[str, dict[str, Any]]:
+def stage_parameters(*, markerset: str | None, sha256: str, static_sha256: str | None,
+                     accept_flagged_samples: bool = False) -> dict[str, dict[str, Any]]:
     """Every stage's parameters for one capture, as today's pipeline sets them.
 
     ``static_sha256`` names the session's static trial (the gap filler's reference and
     the skeleton's calibration), None when the capture is its own reference. The one
     definition both the first run and re-processing use, so "stale" means a real change.
+    ``accept_flagged_samples`` (the override ``--accept-flagged-samples``) is an ingest
+    parameter only when given, so that every other capture keeps its version key.
     """
+    ingest = {"timeout_s": INGEST_TIMEOUT_S, "readers": ["ezc3d", "c3d"]}
+    if accept_flagged_samples:
+        ingest["accept_flagged_samples"] = True
     return {
-        "ingest": {"timeout_s": INGEST_TIMEOUT_S, "readers": ["ezc3d", "c3d"]},
+        "ingest": ingest,
         "validate": {"max_speed_m_s": validate.DEFAULT_MAX_SPEED_M_S,
                      "frozen_seconds": validate.DEFAULT_FROZEN_SECONDS},
         "gapfill": {**GAPFILL_PARAMETERS, "reference_sha256": static_sha256},
@@ -123,8 +135,10 @@ def stage_parameters(*, markerset: str | None, sha256: str, static_sha256: str |
 
 def capture_provenance(*, sha256: str, original_name: str, parameters: dict[str, dict[str, Any]],
                        markerset: str | None, reader: str | None, session: dict[str, Any] | None,
-                       flow_run_id: str | None) -> dict[str, Any]:
-    """The provenance of one derived version: chain, its key, per-stage keys, software."""
+                       flow_run_id: str | None, work: Path | None = None) -> dict[str, Any]:
+    """The provenance of one derived version: chain, its key, per-stage keys, software,
+    and the overrides it was made under (``note_overrides``; ``work`` holds its ingested
+    capture, when there is one yet)."""
     chain = stage_chain(parameters)
     provenance = build_provenance(
         source_sha256=sha256, source_name=original_name, chain=chain, reader=reader, flow_run_id=flow_run_id,
@@ -132,7 +146,24 @@ def capture_provenance(*, sha256: str, original_name: str, parameters: dict[str,
         markerset={"name": markerset, "sha256": parameters["skeleton"]["markerset_sha256"]} if markerset else None,
     )
     provenance["stage_keys"] = prefix_keys(sha256, chain)
+    if work is not None:
+        note_overrides(provenance, parameters, work)
     return provenance
+
+
+def note_overrides(provenance: dict[str, Any], parameters: dict[str, dict[str, Any]], work: Path) -> None:
+    """Record in ``provenance`` the overrides of the archive's rules its capture was
+    ingested under: which option, and how many samples it admitted (read from the
+    capture in ``work``). A capture made without one gets no ``overrides`` key."""
+    if not parameters.get("ingest", {}).get("accept_flagged_samples"):
+        return
+    counts = load_fields(work, "capture", ("missing_rule_counts",))["missing_rule_counts"]
+    provenance["overrides"] = [{
+        "option": ACCEPT_FLAGGED_OPTION, "stage": "ingest", "parameter": "accept_flagged_samples",
+        "samples_admitted": int(counts.get("flagged_admitted", 0)),
+        "samples_flagged": int(counts.get("flagged", 0)),
+        "origin_code": ORIGIN_FLAGGED, "meaning": ORIGIN_FLAGGED_MEANING,
+    }]
 
 
 def stage_chain(parameters: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
@@ -166,13 +197,16 @@ def run_gapfill(work: Path, reference: Capture | None, parameters: dict[str, Any
         labels = capture["labels"]
         markers = marker_indices_of(capture["point_kinds"])
         positions = capture["positions"][:, markers]
+        codes = capture["origin"][:, markers]
         ref = None
         if reference is not None and reference.labels == labels:
-            ref = np.asarray(reference.positions)[:, markers]
+            # The reference's flagged samples are no measurement either.
+            ref = flagged_as_missing(np.asarray(reference.positions), np.asarray(reference.origin))[0][:, markers]
         status, failure = "done", ""
         try:
             filled, origin, report = gapfill.fill_gaps_with_report(
-                positions, rate=capture["rate"], reference=ref, method=parameters.get("method", "auto")
+                positions, rate=capture["rate"], reference=ref, method=parameters.get("method", "auto"),
+                origin=codes,
             )
         except (ValueError, np.linalg.LinAlgError) as exc:
             # A filler that breaks on this data leaves every gap open rather than
@@ -187,8 +221,9 @@ def run_gapfill(work: Path, reference: Capture | None, parameters: dict[str, Any
              "report": report},
             work, "gapfill",
         )
-        before = int((capture["origin"][:, markers] == ORIGIN_MISSING).sum())
-        after = int((origin == ORIGIN_MISSING).sum())
+        # Not measured before (missing or flagged); not filled after.
+        before = int((codes != ORIGIN_MEASURED).sum())
+        after = int(np.isin(origin, (ORIGIN_MISSING, ORIGIN_FLAGGED)).sum())
         note = failure or f"{before - after} of {before} missing samples filled"
         return status, note, {
             "missing_before": before, "missing_after": after, "reference": report["reference"]}
@@ -284,15 +319,20 @@ def _guarded(fn) -> StageOutcome:
 
 
 def run_ingest(original: Path, work: Path, timeout_s: float, sha256: str | None = None,
-               ) -> tuple[Capture, StageOutcome]:
+               accept_flagged_samples: bool = False) -> tuple[Capture, StageOutcome]:
     """Parse the archived original; ``sha256``, when the caller has just verified the
-    copy against it, spares hashing the file once more."""
+    copy against it, spares hashing the file once more. ``accept_flagged_samples``
+    admits the plausible samples the recorder flagged invalid, coded 254."""
     started = time.perf_counter()
     # Where the original lies in its package, not the staging folder it was read from.
     capture = ingest_stage.read_c3d(original, timeout_s=timeout_s, source_path=f"data/original/{original.name}",
-                                    sha256=sha256)
+                                    sha256=sha256, accept_flagged_samples=accept_flagged_samples)
     save_capture(capture, work)
-    return capture, StageOutcome("done", time.perf_counter() - started, capture.reader)
+    summary = None
+    if accept_flagged_samples:
+        summary = {"accept_flagged_samples": True,
+                   "flagged_admitted": int(capture.missing_rule_counts.get("flagged_admitted", 0))}
+    return capture, StageOutcome("done", time.perf_counter() - started, capture.reader, summary)
 
 
 def run_report(work: Path, title: str | None = None, facts: dict[str, Any] | None = None) -> StageOutcome:
@@ -320,7 +360,9 @@ def run_named_stage(name: str, work: Path, context: dict[str, Any]) -> StageOutc
     directory or None), ``markerset``, ``parameters`` (per stage) and ``provenance``."""
     static_work = Path(context["static_work"]) if context.get("static_work") else None
     if name == "ingest":
-        return run_ingest(Path(context["original"]), work, context["parameters"]["ingest"]["timeout_s"])[1]
+        ingest = context["parameters"]["ingest"]
+        return run_ingest(Path(context["original"]), work, ingest["timeout_s"],
+                          accept_flagged_samples=bool(ingest.get("accept_flagged_samples")))[1]
     if name == "validate":
         return run_validate(work)[1]
     if name == "gapfill":

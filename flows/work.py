@@ -135,16 +135,18 @@ def archive_original(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
 
 def ingest(job: dict[str, Any]) -> dict[str, Any]:
     """Parse the archived copy in a child process and fix the derivation chain."""
+    accept_flagged = bool(job.get("accept_flagged_samples"))
     try:
         capture, outcome = stages.run_ingest(Path(job["original"]), Path(job["work"]), stages.INGEST_TIMEOUT_S,
-                                             sha256=job["sha256"])
+                                             sha256=job["sha256"], accept_flagged_samples=accept_flagged)
     except InputFileError as exc:
         if not exc.judges_file:
             raise  # our bound stopped the reader: failed/, retried, never quarantined
         return {**job, "error": {**exc.to_dict(), "path": job["path"], "message": f"{job['path']}: {exc.reason}"}}
     markerset = stages.detect_markerset(capture.labels, job.get("session", {}).get("marker_set"))
     parameters = stages.stage_parameters(markerset=markerset, sha256=job["sha256"],
-                                         static_sha256=job.get("static_sha256"))
+                                         static_sha256=job.get("static_sha256"),
+                                         accept_flagged_samples=accept_flagged)
     job = {**job, "reader": capture.reader, "markerset": markerset, "parameters": parameters,
            "frames": capture.n_frames, "points": capture.n_points, "rate": capture.rate}
     return _record(job, "ingest", outcome)
@@ -184,7 +186,7 @@ def export(job: dict[str, Any], flow_run_id: str | None) -> dict[str, Any]:
     provenance = stages.capture_provenance(
         sha256=job["sha256"], original_name=Path(job["original"]).name, parameters=job["parameters"],
         markerset=job.get("markerset"), reader=job.get("reader"), session=job.get("session"),
-        flow_run_id=flow_run_id)
+        flow_run_id=flow_run_id, work=Path(job["work"]))
     job = {**job, "provenance": provenance}
     return _record(job, "export", stages.run_export(Path(job["work"]), provenance))
 
@@ -323,7 +325,10 @@ def archive_capture(job: dict[str, Any], archive_root: str, flow_run_id: str | N
 
     ``job``: ``path`` (the file as the user gave it), ``session`` (its fields),
     ``role`` (static, dynamic or loose) and, for a dynamic trial, ``static_work`` (the
-    static trial's archived derived directory), ``static_sha256``, ``static_capture_id``.
+    static trial's archived derived directory), ``static_sha256``, ``static_capture_id``;
+    ``accept_flagged_samples`` True admits the samples the recorder flagged invalid
+    (the override ``--accept-flagged-samples``, recorded in the ingest parameters and
+    the provenance).
     Never raises for one capture's trouble: a refusal is a quarantined result, a failure
     on our side a failed one with the original under ``failed/``.
     """
@@ -411,9 +416,14 @@ def reprocess_capture(plan: dict[str, Any], archive_root: str, flow_run_id: str 
                    "markerset": record.get("markerset"), "parameters": plan["parameters"],
                    "provenance": provenance, "title": f"QC report: {Path(record['original']).name}",
                    "facts": {"capture id": plan["capture_id"], "version key": plan["new_key"]}}
+        if "ingest" in plan["reuse"]:
+            stages.note_overrides(provenance, plan["parameters"], work)
         with single_threaded_numerics():
             for name in plan["rerun"]:
                 stage_log[name] = stage_log_entry(stages.run_named_stage(name, work, context))
+                if name == "ingest":
+                    # Known once the capture is read again: what the override admitted.
+                    stages.note_overrides(provenance, plan["parameters"], work)
         provenance["stages"] = stage_log
         write_json_atomic(work / "provenance.json", provenance)
         entry = {"chain": plan["chain"], "parameters": plan["parameters"], "created_utc": provenance["created_utc"],

@@ -149,7 +149,8 @@ def markers_table(markers: MarkerSamples, provenance: dict[str, Any]) -> pa.Tabl
     """One row per (frame, point), point-major, with the file metadata attached.
 
     x, y, z are the nearest float32 to the given metres, on no grid: measured samples
-    keep the C3D's own resolution, and gap-filled ones (``origin`` 1-6) are stored alike.
+    keep the C3D's own resolution, and gap-filled ones (``origin`` 1-6) and flagged ones
+    (254, the recorder's coordinates) are stored alike.
     """
     f, p = markers.n_frames, markers.n_points
     frame, time = _frame_time(f, p, markers.rate)

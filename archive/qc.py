@@ -57,7 +57,7 @@ from matplotlib.transforms import Affine2D, Bbox
 from archive.carriers import load_capture
 from archive.motion_parquet import read_motion_archive
 from archive.store import atomic_path, contained_path, safe_component
-from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_NAMES
+from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_NAMES
 from schemas.motion import MotionResult
 
 QC_FILE = "qc.html"
@@ -66,7 +66,7 @@ PX_PER_PT = DPI / 72
 # One colour per origin code; measured is quiet so that fills and holes stand out.
 ORIGIN_COLOURS: dict[int, str] = {
     0: "#d5dbe0", 1: "#1f77b4", 2: "#17becf", 3: "#2ca02c", 4: "#bcbd22", 5: "#9467bd",
-    6: "#ff7f0e", 255: "#d62728",
+    6: "#ff7f0e", ORIGIN_FLAGGED: "#e377c2", 255: "#d62728",
 }
 UNKNOWN_COLOUR = "#000000"
 # matplotlib's default colour cycle, for the bones.
@@ -723,9 +723,10 @@ _PALETTE = (np.array([to_rgb(ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR)) for code 
 
 
 def _code_rank(codes: np.ndarray) -> np.ndarray:
-    """How much a sample's code has to be seen: missing 3, unknown 2, filled 1,
-    measured 0."""
-    known_fill = np.isin(codes, [c for c in ORIGIN_COLOURS if c not in (ORIGIN_MEASURED, ORIGIN_MISSING)])
+    """How much a sample's code has to be seen: missing 3, flagged invalid by the
+    recorder or unknown 2, filled 1, measured 0."""
+    not_fills = (ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_FLAGGED)
+    known_fill = np.isin(codes, [c for c in ORIGIN_COLOURS if c not in not_fills])
     return np.select([codes == ORIGIN_MISSING, codes == ORIGIN_MEASURED, known_fill], [3, 0, 1], default=2)
 
 
@@ -755,12 +756,13 @@ def worst_gaps(q: QCInputs, limit: int) -> list[tuple[int, int, int]]:
     frames, longest first."""
     if q.filled is None or q.filled_origin is None:
         raise Unavailable("no gap-filled positions in this derived version")
-    was_missing = q.origin == ORIGIN_MISSING if q.origin is not None else q.filled_origin != ORIGIN_MEASURED
+    # Not measured as ingested: missing, or flagged invalid by the recorder.
+    was_missing = q.origin != ORIGIN_MEASURED if q.origin is not None else q.filled_origin != ORIGIN_MEASURED
     found = []
     for marker in range(was_missing.shape[1]):
         for start, stop in _runs(was_missing[:, marker]):
             codes = q.filled_origin[start:stop, marker]
-            if ((codes != ORIGIN_MEASURED) & (codes != ORIGIN_MISSING)).any():
+            if (~np.isin(codes, (ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_FLAGGED))).any():
                 found.append((stop - start, marker, start, stop))
     found.sort(key=lambda g: (-g[0], g[1], g[2]))
     return [(m, a, b) for _, m, a, b in found[:limit]]
@@ -793,7 +795,9 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
     gaps = worst_gaps(q, limit)
     if not gaps or q.filled is None or q.filled_origin is None:
         raise Unavailable("gap filling filled no samples (no gaps, or none fillable)")
-    measured_pos = q.positions if q.positions is not None else np.where(
+    # Measured samples only: a flagged one keeps coordinates but is no measurement.
+    measured_pos = np.where((q.origin == ORIGIN_MEASURED)[..., None], q.positions, np.nan) if (
+        q.positions is not None and q.origin is not None) else np.where(
         (q.filled_origin == ORIGIN_MEASURED)[..., None], q.filled, np.nan)
     t = _times(q.filled.shape[0], q.rate)
     # One row of three panels per gap, each row with its own time window; the time axis
@@ -869,7 +873,7 @@ def _gap_window(q: QCInputs, gap: tuple[int, int, int]) -> tuple[int, int, list[
     pad = max(stop - start, int(0.5 * q.rate))
     lo, hi = max(0, start - pad), min(q.filled_origin.shape[0], stop + pad)
     codes = q.filled_origin[lo:hi, marker]
-    return lo, hi, sorted(set(codes[(codes != ORIGIN_MEASURED) & (codes != ORIGIN_MISSING)].tolist()))
+    return lo, hi, sorted(set(codes[~np.isin(codes, (ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_FLAGGED))].tolist()))
 
 
 def _motion(q: QCInputs) -> MotionResult:
@@ -1182,9 +1186,12 @@ def _facts_table(facts: Mapping[str, Any]) -> str:
     return f"<table class='facts'>{rows}</table>"
 
 
-def _legend_table() -> str:
+def _legend_table(flagged: bool = False) -> str:
+    """The origin codes; ``flagged`` (254) only on the page of a capture that holds
+    such samples, so that every other page stays as its version made it."""
     rows = "".join(f"<tr><td><span class='swatch' style='background:{c}'></span>{code}</td>"
-                   f"<td>{html.escape(ORIGIN_NAMES.get(code, str(code)))}</td></tr>" for code, c in ORIGIN_COLOURS.items())
+                   f"<td>{html.escape(ORIGIN_NAMES.get(code, str(code)))}</td></tr>"
+                   for code, c in ORIGIN_COLOURS.items() if flagged or code != ORIGIN_FLAGGED)
     return f"<table class='legend'><tr><th>origin code</th><th>meaning</th></tr>{rows}</table>"
 
 
@@ -1210,6 +1217,10 @@ def _summary(q: QCInputs) -> dict[str, Any]:
     for key, origin in (("missing as ingested", q.origin), ("missing after gap filling", q.filled_origin)):
         if origin is not None:
             facts[key] = f"{100 * float((origin == ORIGIN_MISSING).mean()):.2f} %" if origin.size else "no samples"
+    for key, origin in (("flagged invalid by the recorder, as ingested", q.origin),
+                        ("flagged invalid by the recorder, unfilled", q.filled_origin)):
+        if origin is not None and origin.size and (origin == ORIGIN_FLAGGED).any():
+            facts[key] = f"{100 * float((origin == ORIGIN_FLAGGED).mean()):.2f} % (code 254, never measured)"
     if q.motion is not None:
         facts["joints"] = q.motion.skeleton.n_joints
     return facts
@@ -1225,10 +1236,11 @@ def render_qc_html(q: QCInputs, *, title: str = "QC report", facts: Mapping[str,
     if q.rate <= 0:
         raise ValueError("rate must be positive (Hz)")
     head = {**(facts or {}), **_summary(q)}
+    flagged = any(a is not None and (a == ORIGIN_FLAGGED).any() for a in (q.origin, q.filled_origin))
     sections = "".join(_section(anchor, heading, draw, q) for anchor, heading, draw in SECTIONS)
     return ("<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
             f"<title>{html.escape(title)}</title><style>{_STYLE}</style></head><body>"
-            f"<h1>{html.escape(title)}</h1>{_facts_table(head)}<h2>Origin codes</h2>{_legend_table()}"
+            f"<h1>{html.escape(title)}</h1>{_facts_table(head)}<h2>Origin codes</h2>{_legend_table(flagged)}"
             f"{sections}</body></html>\n")
 
 

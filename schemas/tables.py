@@ -28,7 +28,9 @@ markers
     relative resolution as the C3D's own float32 millimetres),
     ``residual`` float32 (as stored in the C3D; NaN when the reader gave none),
     ``origin`` uint8 (``schemas.conventions`` codes: 0 measured, 1-6 filled by a
-    method, 255 missing).
+    method, 254 flagged invalid by the recorder and admitted at ingest with
+    ``--accept-flagged-samples``: the recorder's coordinates, never a measurement,
+    255 missing).
 joints
     one row per (frame, joint), joint-major: ``frame``, ``time``, ``joint`` string,
     ``x, y, z`` float32 world position, ``qx, qy, qz, qw`` float32 rotation relative to

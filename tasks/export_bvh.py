@@ -48,7 +48,7 @@ from typing import Any, Final
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from schemas.conventions import ORIGIN_MEASURED, ORIGIN_NAMES
+from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MEASURED, documented_origin_names
 from schemas.motion import MotionResult, forward_kinematics
 
 ALGORITHM_VERSION: Final = "1.0.0"
@@ -258,7 +258,8 @@ def bvh_document(
         "position_channels_replace_offset": True,
         "socket_translation": socket_translation,
         "socket_joints": [sk.joint_names[j] for j in sockets],
-        "origin_codes": {str(k): v for k, v in ORIGIN_NAMES.items()},
+        "origin_codes": {str(k): v for k, v in documented_origin_names(
+            bool((motion.joint_origin == ORIGIN_FLAGGED).any())).items()},
         "not_measured": {
             sk.joint_names[j]: runs for j in range(n_joints) if (runs := origin_runs(motion.joint_origin[:, j]))
         },

@@ -6,8 +6,9 @@ Layout
     ``k``: the skeleton's joints in index order, then the markers. ``R, G, B`` are the
     point's ``x, y, z`` in metres in the frame the header states (by default +Y up,
     ``tasks.export_bvh.LAB_TO_Y_UP``: X = lab x, Y = lab z, Z = -lab y); ``A`` is the
-    sample's origin code (0 measured, 1-6 filled by a method, 255 missing, as in
-    ``schemas.conventions``), so no texel passes a fill or a gap off as a measurement.
+    sample's origin code (0 measured, 1-6 filled by a method, 254 flagged invalid by the
+    recorder, 255 missing, as in ``schemas.conventions``), so no texel passes a fill, a
+    flagged sample or a gap off as a measurement.
     A missing sample is NaN in ``R, G, B``.
 Header attributes (``mocap/`` prefix)
     ``rate`` (Hz) and ``frames``, ``points`` and ``point_kinds`` (string vectors),
@@ -26,7 +27,7 @@ from typing import Any, Final
 import numpy as np
 import OpenEXR
 
-from schemas.conventions import ORIGIN_NAMES
+from schemas.conventions import ORIGIN_FLAGGED, documented_origin_names
 from schemas.motion import MotionResult
 from schemas.tables import MarkerSamples
 from tasks.export_bvh import LAB_TO_Y_UP
@@ -82,6 +83,7 @@ def motion_texture(
         names += markers.labels
         kinds += [KIND_MARKER] * markers.n_points
     xyz = (np.concatenate(blocks, axis=1) @ c.T).astype(np.float32)
+    codes = documented_origin_names(any((o == ORIGIN_FLAGGED).any() for o in origins))
     origin = np.concatenate(origins, axis=1).astype(np.float32)
     rate = float(sources[0].rate)
     first_frame = int(sources[0].first_frame)
@@ -98,7 +100,7 @@ def motion_texture(
         "rows": "frames, from frame 0 at the top",
         "columns": "points: joints in skeleton order, then markers",
         "channels": {"R": "x", "G": "y", "B": "z", "A": "origin code"},
-        "origin_codes": {str(k): v for k, v in ORIGIN_NAMES.items()},
+        "origin_codes": {str(k): v for k, v in codes.items()},
     }
     attributes = {
         "rate": rate,
@@ -109,7 +111,7 @@ def motion_texture(
         "length_unit": "m",
         "axes": exact["axes"],
         "lab_to_export": " ".join(repr(float(v)) for v in c.reshape(-1)),
-        "origin_codes": ", ".join(f"{k}={v}" for k, v in ORIGIN_NAMES.items()),
+        "origin_codes": ", ".join(f"{k}={v}" for k, v in codes.items()),
         "metadata": json.dumps(exact, sort_keys=True),
         "provenance": json.dumps(provenance or {}, sort_keys=True, allow_nan=False),
     }

@@ -37,7 +37,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from schemas.conventions import ORIGIN_MISSING, ORIGIN_NAMES
+from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MISSING, documented_origin_names
 from schemas.motion import MotionResult
 from schemas.tables import MarkerSamples
 from tasks.export_bvh import LAB_TO_Y_UP, MOVING_JOINT_TOLERANCE, hold_unsolved, origin_runs
@@ -334,7 +334,8 @@ def gltf_asset(
             nodes.append(node)
             scene_nodes.append(node_index)
             animate(node_index, "translation", tracks[:, p])
-            present = (markers.origin[:, p] != ORIGIN_MISSING).astype(np.float64)
+            # A flagged sample is hidden like a missing one: it is no measurement.
+            present = (~np.isin(markers.origin[:, p], (ORIGIN_MISSING, ORIGIN_FLAGGED))).astype(np.float64)
             if not present.all():
                 animate(node_index, "scale", np.repeat(present[:, None], 3, axis=1), "STEP")
 
@@ -344,7 +345,8 @@ def gltf_asset(
             "generator": f"mocap-archive export_gltf {ALGORITHM_VERSION}",
             "extras": {
                 "provenance": provenance or {},
-                "origin_codes": {str(k): v for k, v in ORIGIN_NAMES.items()},
+                "origin_codes": {str(k): v for k, v in documented_origin_names(
+                    markers is not None and bool((markers.origin == ORIGIN_FLAGGED).any())).items()},
                 "axes": axes_description(c),
                 "lab_to_export": c.tolist(),
                 "rate": motion.rate,

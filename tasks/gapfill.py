@@ -57,7 +57,12 @@ from typing import Any
 
 import numpy as np
 
-from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MEASURED, ORIGIN_MISSING, documented_origin_names
+from schemas.conventions import (
+    ORIGIN_FLAGGED,
+    ORIGIN_MEASURED,
+    ORIGIN_MISSING,
+    documented_origin_names,
+)
 from tasks.gapfill_auto import fill_auto, fill_auto_trial
 from tasks.gapfill_context import DEFAULT_PARAMETERS, FillContext, GapOutcome, merged_parameters
 from tasks.gapfill_gaps import Gap, find_gaps, missing_mask

@@ -87,7 +87,7 @@ def flagged_summary(counts: dict[str, int]) -> str:
             f"finite, plausible coordinates (within {FLAGGED_LAB_HALF_EXTENT_M:g} m of the lab origin, no other "
             f"point's) and {flagged - plausible} sentinel values ({counts.get('flagged_zero', 0)} at (0, 0, 0), "
             f"{counts.get('flagged_nonfinite', 0)} not finite, {counts.get('flagged_outside_lab', 0)} outside "
-            f"the lab such as 1e9, {counts.get('flagged_shared', 0)} another point's)")
+            f"the lab (such as ±1e9), {counts.get('flagged_shared', 0)} another point's)")
 
 
 def validate_capture(

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 import ezc3d
 import numpy as np
+
+from tasks.c3d_header import read_layout
 
 
 def write_c3d(
@@ -46,3 +49,19 @@ def body_like(n_frames: int = 50, n_points: int = 6, seed: int = 0, scale: float
     t = np.arange(n_frames)[:, None, None] / 100.0
     sway = 0.05 * np.sin(2 * np.pi * 0.5 * t + rng.uniform(0, 2 * np.pi, size=(1, n_points, 3)))
     return (base[None] + sway + [1.0, 2.0, 0.0]) * scale
+
+
+def flag_invalid(path: Path, flagged: np.ndarray) -> Path:
+    """Mark samples invalid (residual < 0) in place, keeping their stored coordinates, as
+    some systems (SIMI) write them; ``path`` a float, Intel C3D as :func:`write_c3d`
+    writes it, ``flagged`` bool ``(n_frames, n_points)``."""
+    layout = read_layout(path)
+    assert layout is not None and layout.scale < 0 and layout.processor == "Intel"
+    data = bytearray(path.read_bytes())
+    frame_bytes = layout.frame_bytes()
+    for frame, point in zip(*np.nonzero(flagged), strict=True):
+        # The fourth word of a float point: camera mask and residual, -1.0 marks invalid.
+        at = layout.data_offset + int(frame) * frame_bytes + (int(point) * 4 + 3) * 4
+        data[at:at + 4] = struct.pack("<f", -1.0)
+    path.write_bytes(bytes(data))
+    return path

@@ -292,6 +292,8 @@ def test_giant_is_quarantined_by_default_and_archived_with_the_override(prefect_
     # Nothing measured, nothing to fill from: every flagged sample stays as the recorder stored it.
     capture = load_capture(derived)
     np.testing.assert_array_equal(load_carrier(derived, "gapfill")["origin"], capture.origin)
+    page = (derived / "qc.html").read_text()
+    assert "flagged-invalid" in page and "flagged invalid by the recorder, as ingested" in page
     validation = json.loads((derived / "validation.json").read_text())
     assert validation["flagged"]["samples"] == plausible and validation["status"] == "ok"
     summary = json.loads(next((archive / "runs").glob("*/summary.json")).read_text())

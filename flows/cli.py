@@ -342,7 +342,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def cmd_requeue(args: argparse.Namespace) -> int:
     from flows.requeue import requeue_command
 
-    return requeue_command(args.archive, args.sha256, args.all_quarantined, args.json)
+    return requeue_command(args.archive, args.sha256, args.all_quarantined, args.json,
+                           accept_flagged_samples=args.accept_flagged_samples)
 
 
 def _add_worker_options(p: argparse.ArgumentParser) -> None:
@@ -471,6 +472,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--archive", required=True, type=Path, help=ARCHIVE_HELP)
     p.add_argument("sha256", nargs="*", help="sha256 of each quarantined original to judge again")
     p.add_argument("--all-quarantined", action="store_true", help="every quarantined original")
+    p.add_argument("--accept-flagged-samples", action="store_true",
+                   help="archive samples the recorder flagged invalid whose coordinates are plausible, "
+                        "coded flagged-invalid (254), never as measured; recorded in provenance")
     p.add_argument("--json", action="store_true", help=JSON_HELP)
     p.set_defaults(func=cmd_requeue)
 

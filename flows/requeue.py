@@ -186,7 +186,8 @@ def requeue(archive_root: str | Path, sha256s: list[str] | None = None, *,
     return folder, results
 
 
-def requeue_command(archive: Path, sha256s: list[str], all_quarantined: bool, as_json: bool) -> int:
+def requeue_command(archive: Path, sha256s: list[str], all_quarantined: bool, as_json: bool, *,
+                    accept_flagged_samples: bool = False) -> int:
     """``mocap-archive requeue``: print the results; exit 0 when every original was
     filed (archived, quarantined or duplicate), 1 when one failed on our side, 2 when
     the archive or an sha256 was not found."""
@@ -196,7 +197,8 @@ def requeue_command(archive: Path, sha256s: list[str], all_quarantined: bool, as
     if not sha256s and not all_quarantined:
         print("mocap-archive requeue: name quarantined sha256s or give --all-quarantined", file=sys.stderr)
         return 2
-    folder, results = requeue(archive, sha256s, all_quarantined=all_quarantined)
+    folder, results = requeue(archive, sha256s, all_quarantined=all_quarantined,
+                              accept_flagged_samples=accept_flagged_samples)
     if as_json:
         json.dump([{k: r.get(k) for k in (*work.RESULT_KEYS, "previous_status", "previous_reason")}
                    for r in results], sys.stdout, indent=2)

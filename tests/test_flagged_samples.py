@@ -324,3 +324,20 @@ def test_cli_passes_the_override_to_the_ingest_flow(monkeypatch, tmp_path: Path)
     seen.clear()
     cli.main(["ingest", str(tmp_path / "t.c3d"), "--archive", str(tmp_path / "b"), "--json"])
     assert "accept_flagged_samples" not in seen
+
+
+def test_requeue_command_passes_the_override(monkeypatch, tmp_path: Path) -> None:
+    from flows import cli, requeue
+
+    seen: list[dict] = []
+
+    def fake_requeue(archive, sha256s, **kwargs):
+        seen.append(kwargs)
+        return None, []
+
+    monkeypatch.setattr(requeue, "requeue", fake_requeue)
+    (tmp_path / "a" / "captures").mkdir(parents=True)
+    sha = "0" * 64
+    cli.main(["requeue", "--archive", str(tmp_path / "a"), sha, "--accept-flagged-samples", "--json"])
+    cli.main(["requeue", "--archive", str(tmp_path / "a"), sha, "--json"])
+    assert [k.get("accept_flagged_samples") for k in seen] == [True, False]

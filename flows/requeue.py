@@ -108,8 +108,12 @@ def _session_again(session: dict[str, Any]) -> dict[str, Any]:
     return read_session(folder, [folder])
 
 
-def requeue_one(store: ArchiveStore, sha: str, run_name: str) -> dict[str, Any]:
-    """Judge one quarantined original again; its result, with the earlier verdict."""
+def requeue_one(store: ArchiveStore, sha: str, run_name: str, *,
+                accept_flagged_samples: bool = False) -> dict[str, Any]:
+    """Judge one quarantined original again; its result, with the earlier verdict.
+    ``accept_flagged_samples`` as for ingest: the samples the recorder flagged invalid
+    are admitted, coded 254 (a capture quarantined for having no measured sample may
+    then be archived)."""
     folder = contained_path(store.quarantine, sha)
     report = _report(folder)
     previous = _reason(report)
@@ -131,6 +135,8 @@ def requeue_one(store: ArchiveStore, sha: str, run_name: str) -> dict[str, Any]:
     job = {"path": report.get("path") or original.name, "read_from": str(held / original.name),
            "session": _session_again(report.get("session") or {"kind": "loose"}), "role": "loose",
            "anchor_event": "requeued"}
+    if accept_flagged_samples:
+        job["accept_flagged_samples"] = True
     result = work.archive_capture(job, str(store.root))
     if role == "dynamic":
         result["warnings"] = [*result.get("warnings", []),
@@ -152,11 +158,14 @@ def requeue_one(store: ArchiveStore, sha: str, run_name: str) -> dict[str, Any]:
 
 
 def requeue(archive_root: str | Path, sha256s: list[str] | None = None, *,
-            all_quarantined: bool = False) -> tuple[Path | None, list[dict[str, Any]]]:
+            all_quarantined: bool = False, accept_flagged_samples: bool = False
+            ) -> tuple[Path | None, list[dict[str, Any]]]:
     """Judge quarantined originals again: those named by ``sha256s``, or every one with
     ``all_quarantined``. Returns the run folder (None when there was nothing to do)
     and one result per original, as ingest gives them plus ``previous_status`` and
-    ``previous_reason``. An sha256 not in quarantine gets status ``not-found``."""
+    ``previous_reason``. An sha256 not in quarantine gets status ``not-found``.
+    ``accept_flagged_samples`` is passed to every capture (see ``requeue_one``) and
+    recorded in the run's summary."""
     store = ArchiveStore(archive_root)
     restore_interrupted(store.root)
     chosen = quarantined_sha256s(store.root) if all_quarantined else list(dict.fromkeys(sha256s or []))
@@ -173,20 +182,23 @@ def requeue(archive_root: str | Path, sha256s: list[str] | None = None, *,
             if not re.fullmatch(r"[0-9a-f]{64}", sha):
                 result = {"sha256": sha, "status": "not-found", "errors": [f"{sha!r} is not a sha256"]}
             else:
-                result = requeue_one(store, sha, folder.name)
+                result = requeue_one(store, sha, folder.name, accept_flagged_samples=accept_flagged_samples)
             result["index"] = unit["index"]
             log.append(result)
             results.append(result)
     finally:
         log.close()
         catalog.apply_journal(store.root)
-    write_json_atomic(folder / batches.SUMMARY, {
-        "run": folder.name, "kind": "requeue", "units": total, "counts": log.counts,
-        "seconds": round(time.perf_counter() - started, 3), "executor": "in-process", "results": str(log.path)})
+    summary = {"run": folder.name, "kind": "requeue", "units": total, "counts": log.counts,
+               "seconds": round(time.perf_counter() - started, 3), "executor": "in-process", "results": str(log.path)}
+    if accept_flagged_samples:
+        summary["overrides"] = {"accept_flagged_samples": True}
+    write_json_atomic(folder / batches.SUMMARY, summary)
     return folder, results
 
 
-def requeue_command(archive: Path, sha256s: list[str], all_quarantined: bool, as_json: bool) -> int:
+def requeue_command(archive: Path, sha256s: list[str], all_quarantined: bool, as_json: bool, *,
+                    accept_flagged_samples: bool = False) -> int:
     """``mocap-archive requeue``: print the results; exit 0 when every original was
     filed (archived, quarantined or duplicate), 1 when one failed on our side, 2 when
     the archive or an sha256 was not found."""
@@ -196,7 +208,8 @@ def requeue_command(archive: Path, sha256s: list[str], all_quarantined: bool, as
     if not sha256s and not all_quarantined:
         print("mocap-archive requeue: name quarantined sha256s or give --all-quarantined", file=sys.stderr)
         return 2
-    folder, results = requeue(archive, sha256s, all_quarantined=all_quarantined)
+    folder, results = requeue(archive, sha256s, all_quarantined=all_quarantined,
+                              accept_flagged_samples=accept_flagged_samples)
     if as_json:
         json.dump([{k: r.get(k) for k in (*work.RESULT_KEYS, "previous_status", "previous_reason")}
                    for r in results], sys.stdout, indent=2)

@@ -20,7 +20,12 @@ from archive.bagging import (
 )
 from archive.fixity import format_report, verify_archive
 from archive.store import ArchiveStore
-from tests.test_bagging import all_files, archive_capture, derived_files
+from tests.test_bagging import (
+    all_files,
+    archive_capture,
+    cut_swap_between_its_two_renames,
+    derived_files,
+)
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -137,20 +142,7 @@ def test_a_derived_version_whose_anchor_fails_is_swapped_back(tmp_path, monkeypa
 def test_a_swap_completed_by_recovery_is_anchored(tmp_path, monkeypatch):
     root = tmp_path / "arch"
     package = archive_capture(root)
-    real_rename = os.rename
-    monkeypatch.setattr(bagging, "_exchange", lambda a, b: False)
-
-    def rename_then_die(src, dst):
-        if Path(dst) == package and Path(src).name == "bag":
-            raise SystemExit("killed")
-        real_rename(src, dst)
-
-    monkeypatch.setattr(bagging.os, "rename", rename_then_die)
-    outputs = root / ".staging" / "work-new"
-    derived_files(outputs)
-    with pytest.raises(SystemExit):
-        add_derived_version(root, package.name, outputs, "v-0000000000000002")
-    monkeypatch.setattr(bagging.os, "rename", real_rename)
+    cut_swap_between_its_two_renames(root, package, monkeypatch)
     done = recover_interrupted_updates(root)
     assert any("anchored" in line for line in done), done
     assert entries(root)[-1]["tagmanifest_sha256"] == tagmanifest_sha256(package)

@@ -184,14 +184,13 @@ def test_an_update_killed_before_the_swap_leaves_the_bag_as_it_was(tmp_path, mon
     assert is_valid_bag(package)
 
 
-def test_a_swap_cut_between_its_two_renames_is_completed_by_recovery(tmp_path, monkeypatch):
-    root = tmp_path / "arch"
-    package = archive_capture(root)
+def cut_swap_between_its_two_renames(root: Path, package: Path, monkeypatch) -> None:
+    """Add a derived version to ``package`` whose fallback swap is killed between its
+    two renames: the clone never reaches ``captures/``."""
     real_rename = os.rename
     monkeypatch.setattr(bagging, "_exchange", lambda a, b: False)
 
     def rename_then_die(src, dst):
-        # The second rename of the fallback swap (clone into captures/) never happens.
         if Path(dst) == package and Path(src).name == "bag":
             raise SystemExit("killed")
         real_rename(src, dst)
@@ -202,6 +201,12 @@ def test_a_swap_cut_between_its_two_renames_is_completed_by_recovery(tmp_path, m
     with pytest.raises(SystemExit):
         add_derived_version(root, package.name, outputs, "v-0000000000000002")
     monkeypatch.setattr(bagging.os, "rename", real_rename)
+
+
+def test_a_swap_cut_between_its_two_renames_is_completed_by_recovery(tmp_path, monkeypatch):
+    root = tmp_path / "arch"
+    package = archive_capture(root)
+    cut_swap_between_its_two_renames(root, package, monkeypatch)
     assert not package.exists()
     done = recover_interrupted_updates(root)
     assert any("completed" in line for line in done)

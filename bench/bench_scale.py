@@ -302,8 +302,7 @@ def main() -> None:
             if args.skip_migration and args.migration_from:
                 earlier = json.loads(args.migration_from.read_text())
                 facts["migration"] = {**earlier["migration"], "from": str(args.migration_from),
-                                      "date": earlier.get("date") or time.strftime(
-                                          "%Y-%m-%d %H:%M", time.gmtime(args.migration_from.stat().st_mtime))}
+                                      "date": earlier.get("date", "an earlier run")}
             if not args.skip_migration:
                 inbox = migration_inbox(work, args.migration_files, args.migration_seconds)
                 run = ingest([inbox], work / "arch-migration", address2)

@@ -890,14 +890,14 @@ def capture_from_raw(raw: RawRead, *, source_path: str, source_sha256: str, proc
     )
 
 
-def check_declared(path: str | Path, raw: RawRead) -> list[str]:
-    """Hold a read against what the file declares; returns notes for the warnings.
+def check_declared(path: str | Path, raw: RawRead, layout: C3DLayout | None) -> list[str]:
+    """Hold a read against what the file declares (``layout``, from :func:`read_layout`
+    of the same file); returns notes for the warnings.
 
     Raises :class:`C3DBadValue` for a non-finite, negative or absurd header or parameter
     number, :class:`C3DTruncated` for a file holding fewer frames than it declares; each
     names the file and the numbers.
     """
-    layout = read_layout(path)
     bad = bad_value_problems(raw)
     if bad:
         raise C3DBadValue(path, "; ".join(bad))
@@ -931,12 +931,12 @@ def read_c3d(path: str | Path, *, timeout_s: float = DEFAULT_TIMEOUT_S, tolerant
     if stored:
         raise C3DBadValue(path, "; ".join(stored))
     raw, notes = read_with_fallback(path, timeout_s=timeout_s, tolerant=tolerant)
-    notes = notes + check_declared(path, raw)
+    notes = notes + check_declared(path, raw, layout)
     if not raw.keeps_flagged and flagged_wanted(raw, accept_flagged_samples):
         # Admitted samples must not depend on a reader stopped by the clock: strict then.
         raw, more = recover_flagged_coordinates(path, raw, timeout_s=timeout_s, strict=accept_flagged_samples)
         notes = notes + more
     return capture_from_raw(
         raw, source_path=str(path) if source_path is None else source_path, source_sha256=sha,
-        processor=processor_type(path), notes=notes, accept_flagged_samples=accept_flagged_samples,
+        processor=layout.processor if layout is not None else processor_type(path), notes=notes, accept_flagged_samples=accept_flagged_samples,
     )

@@ -9,11 +9,15 @@ Files under the archive root::
     catalog/pieces.parquet          pieces, likewise
     catalog/audits.parquet          fixity audits: when, how much was checked, how many failed
     catalog/fixity_problems.parquet each file an audit found changed, missing or extra
+    catalog/segments/*.json         rows folded in since the tables were written (see below)
+    catalog/journal/*.json          captures moved in whose rows are not folded in yet
     audits/<audit_id>.json          the audit records themselves (what was checked, what failed)
     .archive.lock                   the writers' lock
 
 Everything in the catalog is derived from the bags, the quarantine folders and the
-audit records, so :func:`rebuild` restores it, equal, from those alone. Each table is
+audit records, so :func:`rebuild` restores it, equal, from those alone. The tables
+plus the segments of their generation are the catalog: a fold appends a segment, and
+the tables are written afresh once the segments hold a quarter of their rows. Each table is
 written through a temporary file and a rename, and all tables of one write carry the
 same ``catalog_generation`` tag: a reader that finds tags from different writes (a
 writer killed half-way) rebuilds instead of reading a mixed catalog. Writers hold the
@@ -456,13 +460,15 @@ def rebuild(root: str | Path) -> dict[str, pa.Table]:
         covered = [(path, entry) for path, entry in _pending(root) if _settled(root, entry)]
         tables = build(root)
         _write_tables(root, tables)
+        _remove_segments(root)
         for path, _ in covered:
             path.unlink(missing_ok=True)
     return tables
 
 
-def _read_tables(root: Path) -> dict[str, pa.Table] | None:
-    """The stored tables, or None when any is missing, unreadable or of another write."""
+def _stored(root: Path) -> tuple[dict[str, pa.Table], str] | None:
+    """The stored tables and their generation tag, or None when any is missing,
+    unreadable or of another write."""
     tables, generations = {}, set()
     for name in SCHEMAS:
         try:
@@ -472,7 +478,38 @@ def _read_tables(root: Path) -> dict[str, pa.Table] | None:
             return None
         generations.add((table.schema.metadata or {}).get(_GENERATION_KEY))
         tables[name] = table.replace_schema_metadata(None)
-    return tables if len(generations) == 1 and None not in generations else None
+    if len(generations) != 1 or None in generations:
+        return None
+    return tables, generations.pop().decode()
+
+
+def _stored_generation(root: Path) -> str | None:
+    """The generation tag all stored tables share, read from their footers only (what a
+    fold needs, without reading rows); None when any is missing, unreadable or of
+    another write."""
+    generations = set()
+    for name in SCHEMAS:
+        try:
+            generations.add((pq.read_metadata(table_path(root, name)).metadata or {}).get(_GENERATION_KEY))
+        except (OSError, pa.ArrowException):
+            return None
+    if len(generations) != 1 or None in generations:
+        return None
+    return generations.pop().decode()
+
+
+def _read_tables(root: Path) -> dict[str, pa.Table] | None:
+    """The catalog as stored: the tables with the segments folded since they were
+    written applied; None when the tables are missing, unreadable or torn."""
+    stored = _stored(root)
+    if stored is None:
+        return None
+    tables, generation = stored
+    ops = _segment_ops(root, generation)
+    if not ops:
+        return tables
+    captures, derived = _resolve(tables["captures"].to_pylist(), tables["derived"].to_pylist(), ops)
+    return assemble(captures, derived, read_audits(root))
 
 
 def load(root: str | Path) -> dict[str, pa.Table]:
@@ -486,7 +523,7 @@ def load(root: str | Path) -> dict[str, pa.Table]:
     if not is_writable(root):
         # Nothing can be folded or rebuilt on disk: the same answer, assembled in memory.
         with archive_lock(root, shared=True):
-            return _current_in_memory(root)
+            return current_in_memory(root)
     if has_pending(root):
         apply_journal(root)
     with archive_lock(root, shared=True):
@@ -497,23 +534,25 @@ def load(root: str | Path) -> dict[str, pa.Table]:
     return tables
 
 
-def _current_in_memory(root: Path) -> dict[str, pa.Table]:
+def current_in_memory(root: str | Path) -> dict[str, pa.Table]:
     """The catalog as :func:`load` would leave it, without writing anything: the stored
-    tables with pending journal entries folded in, or built from the archive."""
+    tables with pending journal entries folded in, or built from the archive. The
+    caller holds the archive lock (shared is enough)."""
+    root = Path(root).resolve()
     tables = _read_tables(root)
     if tables is None:
         return build(root)
     entries = _pending(root)
     if not entries:
         return tables
-    captures, derived = tables["captures"].to_pylist(), tables["derived"].to_pylist()
-    for _, entry in entries:
-        captures, derived = _fold(root, captures, derived, entry["kind"], entry["name"])
+    ops = [_op_from_disk(root, entry["kind"], entry["name"]) for _, entry in entries]
+    captures, derived = _resolve(tables["captures"].to_pylist(), tables["derived"].to_pylist(), ops)
     return assemble(captures, derived, read_audits(root))
 
 
 def _update(root: Path, drop: Callable[[dict[str, Any]], bool], add_captures: list[dict[str, Any]],
             add_derived: list[dict[str, Any]], drop_derived: Callable[[dict[str, Any]], bool]) -> None:
+    """Write every table afresh with rows dropped and added (the segments folded in)."""
     with archive_lock(root):
         current = _read_tables(root)
         if current is None:
@@ -522,6 +561,7 @@ def _update(root: Path, drop: Callable[[dict[str, Any]], bool], add_captures: li
         captures = [r for r in current["captures"].to_pylist() if not drop(r)] + add_captures
         derived = [r for r in current["derived"].to_pylist() if not drop_derived(r)] + add_derived
         _write_tables(root, assemble(captures, derived, read_audits(root)))
+        _remove_segments(root)
 
 
 def record_capture(root: str | Path, capture_id: str) -> None:
@@ -619,45 +659,156 @@ def has_pending(root: str | Path) -> bool:
     return folder.is_dir() and any(folder.glob("*.json"))
 
 
-def _fold(root: Path, captures: list[dict[str, Any]], derived: list[dict[str, Any]], kind: str, name: str,
-          ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    """The catalog rows with one journal entry's location re-read from disk."""
+# -- segments: the rows of each fold, appended beside the tables ---------------------
+#
+# A fold does not rewrite the tables: it writes the rows it re-read from disk as one
+# segment under catalog/segments/, a JSON file of operations applied in order after the
+# tables (drop the rows a key names, then add rows). Its cost is that of its own
+# entries, whatever the size of the archive. Readers apply the segments whose
+# base_generation is the tables' generation tag. Once the segments hold a quarter as
+# many captures as the tables (and at least COMPACT_MIN_ROWS), a fold writes the tables
+# afresh with them and removes them: each rewrite of n rows comes after n/4 appended
+# ones, so the rewrites cost a constant per appended capture. A writer killed between
+# the new tables and the removal leaves segments of an older generation, which every
+# reader ignores and the next writer removes.
+
+SEGMENTS_DIR = ("catalog", "segments")
+SEGMENT_FORMAT = "mocap-archive catalog segment"
+COMPACT_MIN_ROWS = 64
+COMPACT_SHARE = 0.25
+_SEGMENT_NAME = re.compile(r"^(\d{20})-(\d+)-[0-9a-f]{8}\.json$")
+
+
+def segments_path(root: str | Path) -> Path:
+    return Path(root).resolve().joinpath(*SEGMENTS_DIR)
+
+
+def _segment_files(root: Path) -> list[tuple[Path, int]]:
+    """The segment files in the order they were written, each with its row count (in
+    its name, so that deciding on a rewrite reads no segment)."""
+    folder = root.joinpath(*SEGMENTS_DIR)
+    if not folder.is_dir():
+        return []
+    found = []
+    for path in folder.iterdir():
+        match = _SEGMENT_NAME.match(path.name)
+        if match:
+            found.append((path, int(match.group(2))))
+    return sorted(found, key=lambda f: f[0].name)
+
+
+def _segment_ops(root: Path, generation: str) -> list[dict[str, Any]]:
+    """The operations of every segment folded onto tables of ``generation``, in order."""
+    ops: list[dict[str, Any]] = []
+    for path, _ in _segment_files(root):
+        try:
+            segment = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise CatalogError(f"{path}: unreadable catalog segment ({exc}); "
+                               "`mocap-archive catalog --rebuild` rebuilds the catalog from the archive") from exc
+        if segment.get("base_generation") == generation:
+            ops.extend(segment["ops"])
+    return ops
+
+
+def _remove_segments(root: Path) -> None:
+    for path, _ in _segment_files(root):
+        path.unlink(missing_ok=True)
+
+
+def _op_from_disk(root: Path, kind: str, name: str) -> dict[str, Any]:
+    """What one journal entry changes in the catalog, re-read from disk as it is now:
+    the keys of the rows it replaces and the rows that replace them."""
+    op: dict[str, Any] = {"kind": kind, "name": name, "drop_capture_ids": [], "drop_sha256": [],
+                          "drop_locations": [], "captures": [], "derived": []}
     if kind == "capture":
         package = contained_path(root / "captures", safe_component(name))
         if not package.is_dir():
-            return captures, derived
+            return op
         row, rows = capture_rows(package)
         # A row of the same content elsewhere (failed/, retried and now archived) goes too.
-        captures = [r for r in captures if not (r["capture_id"] == package.name or (
-            row["sha256"] is not None and r["sha256"] == row["sha256"]))] + [row]
-        return captures, [r for r in derived if r["capture_id"] != package.name] + rows
+        op.update(drop_capture_ids=[package.name], drop_sha256=[row["sha256"]] if row["sha256"] else [],
+                  captures=[row], derived=rows)
+        return op
     folder = contained_path(root / ("failed" if kind == "failed" else "quarantine"), safe_component(name))
-    captures = [r for r in captures if r["location"] != f"{folder.parent.name}/{folder.name}"]
+    op["drop_locations"] = [f"{folder.parent.name}/{folder.name}"]
     if folder.is_dir():
-        captures.append(quarantine_row(folder, "failed" if kind == "failed" else "quarantined"))
-    return captures, derived
+        op["captures"] = [quarantine_row(folder, "failed" if kind == "failed" else "quarantined")]
+    return op
+
+
+def _resolve(captures: list[dict[str, Any]], derived: list[dict[str, Any]], ops: list[dict[str, Any]],
+             ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The catalog rows after ``ops`` (in order): each op drops the capture rows whose
+    capture_id, sha256 or location it names and the derived rows of those capture ids,
+    then adds its rows. One pass over the tables' rows, whatever the number of ops."""
+    # Backwards: an op's rows survive unless a later op drops them.
+    dropped_ids: set[str] = set()
+    dropped_shas: set[str] = set()
+    dropped_locations: set[str] = set()
+
+    def survives(row: dict[str, Any]) -> bool:
+        return not (row.get("capture_id") in dropped_ids or row.get("sha256") in dropped_shas
+                    or row.get("location") in dropped_locations)
+
+    added: list[dict[str, Any]] = []
+    added_derived: list[dict[str, Any]] = []
+    for op in reversed(ops):
+        added.extend(r for r in op["captures"] if survives(r))
+        added_derived.extend(r for r in op["derived"] if r.get("capture_id") not in dropped_ids)
+        dropped_ids.update(op["drop_capture_ids"])
+        dropped_shas.update(op["drop_sha256"])
+        dropped_locations.update(op["drop_locations"])
+    kept = [r for r in captures if survives(r)]
+    kept_derived = [r for r in derived if r.get("capture_id") not in dropped_ids]
+    return kept + added, kept_derived + added_derived
+
+
+def _write_segment(root: Path, generation: str, ops: list[dict[str, Any]]) -> Path:
+    n_rows = sum(len(op["captures"]) for op in ops)
+    path = root.joinpath(*SEGMENTS_DIR) / f"{time.time_ns():020d}-{n_rows}-{uuid.uuid4().hex[:8]}.json"
+    write_json_atomic(path, {"format": SEGMENT_FORMAT, "schema_version": SCHEMA_VERSION,
+                             "base_generation": generation, "ops": ops}, indent=None)
+    return path
+
+
+def _rewrite_due(root: Path) -> bool:
+    """Whether the segments hold enough rows for the tables to be written afresh."""
+    segment_rows = sum(n for _, n in _segment_files(root))
+    if segment_rows < COMPACT_MIN_ROWS:
+        return False
+    try:
+        table_rows = pq.read_metadata(table_path(root, "captures")).num_rows
+    except (OSError, pa.ArrowException):
+        return True
+    return segment_rows >= COMPACT_SHARE * table_rows
+
+
+def compact(root: str | Path) -> None:
+    """Write the tables afresh with every segment folded in, and remove the segments."""
+    _update(Path(root).resolve(), lambda r: False, [], [], lambda r: False)
 
 
 def apply_journal(root: str | Path) -> int:
-    """Fold every pending journal entry into the catalog in one write; returns how many.
+    """Fold every pending journal entry into the catalog; returns how many.
 
     Each entry is re-read from the archive as it is now (a failed original archived
-    since is gone from ``failed/`` and its row with it)."""
+    since is gone from ``failed/`` and its row with it). The rows go into one new
+    segment; the tables are written afresh only when the segments are due for it."""
     root = Path(root).resolve()
     with archive_lock(root):
         # An entry written before its move waits until the move is done or abandoned.
         entries = [(path, entry) for path, entry in _pending(root) if _settled(root, entry)]
         if not entries:
             return 0
-        current = _read_tables(root)
-        if current is None:
+        generation = _stored_generation(root)
+        if generation is None:
             rebuild(root)
         else:
-            captures = current["captures"].to_pylist()
-            derived = current["derived"].to_pylist()
-            for _, entry in entries:
-                captures, derived = _fold(root, captures, derived, entry["kind"], entry["name"])
-            _write_tables(root, assemble(captures, derived, read_audits(root)))
+            ops = [_op_from_disk(root, entry["kind"], entry["name"]) for _, entry in entries]
+            _write_segment(root, generation, ops)
+            if _rewrite_due(root):
+                compact(root)
         for path, _ in entries:
             path.unlink(missing_ok=True)
         return len(entries)
@@ -700,13 +851,12 @@ _LOCATION_KIND = {"captures": "capture", "quarantine": "quarantine", "failed": "
 
 
 def _stored_locations(root: Path) -> set[str] | None:
-    """The locations the stored captures table lists; None when there is no readable
-    one (the next reader rebuilds the catalog from the archive anyway)."""
-    try:
-        table = pq.ParquetFile(table_path(root, "captures")).read(columns=["location"])
-    except (OSError, pa.ArrowException):
+    """The locations the stored catalog lists; None when there is no readable one (the
+    next reader rebuilds the catalog from the archive anyway)."""
+    tables = _read_tables(root)
+    if tables is None:
         return None
-    return {loc for loc in table.column("location").to_pylist() if loc}
+    return {loc for loc in tables["captures"].column("location").to_pylist() if loc}
 
 
 def _pending_locations(root: Path) -> set[str]:
@@ -763,9 +913,8 @@ def disk_catalog_differences(root: str | Path) -> list[str]:
                 return []
             return [f"{CATALOG_FILE}: missing, unreadable or torn between two writes; "
                     "`mocap-archive catalog --rebuild` rebuilds it from the archive"]
-        captures, derived = tables["captures"].to_pylist(), tables["derived"].to_pylist()
-        for _, entry in _pending(root):
-            captures, derived = _fold(root, captures, derived, entry["kind"], entry["name"])
+        ops = [_op_from_disk(root, entry["kind"], entry["name"]) for _, entry in _pending(root)]
+        captures, _ = _resolve(tables["captures"].to_pylist(), [], ops)
     listed = {row["location"]: row for row in captures if row.get("location")}
     problems = []
     for location in sorted(set(disk) - set(listed)):

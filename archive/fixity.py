@@ -292,7 +292,7 @@ def _catalog_tables(root: Path) -> tuple[dict[str, Any] | None, str | None]:
         # A full disk or a quota stops the catalog folding its journal into the tables;
         # the audit goes on against the same catalog, assembled in memory.
         with archive_lock(root, shared=True):
-            tables = catalog._current_in_memory(root)
+            tables = catalog.current_in_memory(root)
         return tables, f"the catalog was not brought up to date on disk ({_reason(exc)}); checked as assembled in memory"
 
 

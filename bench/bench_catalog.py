@@ -6,14 +6,22 @@ One real capture is archived (a short generated trial, no Prefect). The catalog 
 filled with ``N - 1`` more rows copied from its own (each with its own capture id,
 location and sha256: the tables are what an archive of N captures holds, the bags
 behind the copies are not), and appending the real capture again is timed: its
-journal entry (what a worker writes) and the fold of that entry into the tables (what
-the flow does every few seconds and at the end of a run). Each figure is the median
-of ``--repeats`` appends; the ratio is against the smallest size, in the same run.
+journal entry (what a worker writes) and the fold of that entry into the catalog (what
+the flow does every few seconds and at the end of a run: one segment appended). Each
+figure is the median of ``--repeats`` appends; the ratio is against the smallest size,
+in the same run.
+
+Two more figures per size: the fold when the segments are one row short of being
+written into the tables (the most segments a fold ever lists), and that rewrite
+itself, which comes once per ``max(COMPACT_MIN_ROWS, COMPACT_SHARE * N)`` appended
+rows; "amortised" adds its share to each append. ``load`` is what a reader pays with
+those segments pending (it reads every row, so it grows with the archive).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import shutil
 import statistics
 import sys
@@ -68,11 +76,40 @@ def measure(sizes: list[int], repeats: int) -> dict[int, dict[str, float]]:
                 folded = catalog.apply_journal(root)
                 fold_s.append(time.perf_counter() - started)
                 assert folded == 1
-            rows = catalog.load(root)["captures"].num_rows
-            assert rows == size, (rows, size)
-            out[size] = {"journal_s": statistics.median(journal_s), "fold_s": statistics.median(fold_s)}
+            assert catalog.load(root)["captures"].num_rows == size
+            # The segments one row short of a rewrite: copies of the last one.
+            due_rows = max(catalog.COMPACT_MIN_ROWS, math.ceil(catalog.COMPACT_SHARE * size))
+            files = catalog._segment_files(root)
+            last = files[-1][0]
+            for k in range(due_rows - 1 - len(files)):
+                (last.parent / f"{time.time_ns():020d}-1-{k:08x}.json").write_bytes(last.read_bytes())
+            started = time.perf_counter()
+            assert catalog.load(root)["captures"].num_rows == size
+            load_s = time.perf_counter() - started
+            catalog.journal_capture(root, result["capture_id"])
+            with catalog.archive_lock(root):  # the fold without its rewrite: the segment alone
+                files_before = len(catalog._segment_files(root))
+                started = time.perf_counter()
+                entries = [e for _, e in catalog._pending(root)]
+                ops = [catalog._op_from_disk(root, e["kind"], e["name"]) for e in entries]
+                catalog._write_segment(root, catalog._stored_generation(root), ops)
+                due = catalog._rewrite_due(root)
+                full_fold_s = time.perf_counter() - started
+                for path, _ in catalog._pending(root):
+                    path.unlink()
+            assert due and files_before == due_rows - 1
+            started = time.perf_counter()
+            catalog.compact(root)
+            rewrite_s = time.perf_counter() - started
+            assert not catalog._segment_files(root)
+            assert catalog.load(root)["captures"].num_rows == size
+            out[size] = {"journal_s": statistics.median(journal_s), "fold_s": statistics.median(fold_s),
+                         "full_fold_s": full_fold_s, "rewrite_s": rewrite_s, "rewrite_every": due_rows,
+                         "amortised_s": statistics.median(journal_s) + statistics.median(fold_s)
+                         + rewrite_s / due_rows, "load_s": load_s}
             print(f"{size} captures: journal {out[size]['journal_s'] * 1000:.2f} ms, "
-                  f"fold {out[size]['fold_s'] * 1000:.1f} ms", file=sys.stderr)
+                  f"fold {out[size]['fold_s'] * 1000:.1f} ms, rewrite {rewrite_s * 1000:.0f} ms "
+                  f"every {due_rows}", file=sys.stderr)
         return out
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -88,13 +125,16 @@ def main() -> None:
     base = figures[min(figures)]
     lines = ["# Catalog append cost", "",
              f"`.venv/bin/python bench/bench_catalog.py` ({time.strftime('%Y-%m-%d')}, median of {args.repeats} "
-             "appends of one capture to a catalog of that many rows)", "",
-             "| captures in the catalog | journal entry (ms) | against the smallest | fold into the tables (ms) "
-             "| against the smallest |",
-             "|---:|---:|---:|---:|---:|"]
+             "appends of one capture to a catalog of that many rows; ratios against the smallest size)", "",
+             "| captures | journal entry (ms) | fold: one segment (ms) | fold, segments one row short of a rewrite "
+             "(ms) | rewrite of the tables (ms) | rewrite every | amortised append (ms) | load with those "
+             "segments (ms) |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for size, f in sorted(figures.items()):
-        lines.append(f"| {size} | {f['journal_s'] * 1000:.2f} | {f['journal_s'] / base['journal_s']:.2f}x | "
-                     f"{f['fold_s'] * 1000:.1f} | {f['fold_s'] / base['fold_s']:.2f}x |")
+        def cell(key: str, digits: int = 1, f: dict[str, float] = f) -> str:
+            return f"{f[key] * 1000:.{digits}f} ({f[key] / base[key]:.2f}x)"
+        lines.append(f"| {size} | {cell('journal_s', 2)} | {cell('fold_s')} | {cell('full_fold_s')} | "
+                     f"{cell('rewrite_s', 0)} | {f['rewrite_every']} | {cell('amortised_s')} | {cell('load_s', 0)} |")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:

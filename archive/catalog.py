@@ -109,16 +109,18 @@ def archive_lock(root: str | Path, *, shared: bool = False) -> Iterator[None]:
         os.close(fd)
 
 
-_NOT_WRITABLE = (errno.EROFS, errno.EACCES, errno.EPERM)
+# Why a reader may not be able to create the lock file: the root cannot be written, or
+# the disk (or the quota) has no room for one more file.
+_NOT_WRITABLE = (errno.EROFS, errno.EACCES, errno.EPERM, errno.ENOSPC, errno.EDQUOT)
 _unlocked_roots: set[Path] = set()
 
 
 def _open_lock_file(root: Path, *, shared: bool) -> int | None:
     """The lock file's descriptor; None when a reader may go without one.
 
-    A reader on a root it cannot write (a read-only mount, an auditor's account) opens
-    an existing lock file read-only: flock works on any open file, so it still waits
-    for writers using the same root through a writable path. Without a lock file no
+    A reader on a root it cannot write (a read-only mount, an auditor's account, a full
+    disk) opens an existing lock file read-only: flock works on any open file, so it
+    still waits for writers using the same root through a writable path. Without a lock file no
     writer has ever used the root (writers create it before anything else), so the
     reader goes on unlocked and says so once.
     """
@@ -133,7 +135,8 @@ def _open_lock_file(root: Path, *, shared: bool) -> int | None:
     except FileNotFoundError:
         if root not in _unlocked_roots:
             _unlocked_roots.add(root)
-            _log.warning("%s is not writable and has no %s: reading it without the archive lock", root, LOCK_NAME)
+            _log.warning("%s has no %s and none can be made there: reading it without the archive lock",
+                         root, LOCK_NAME)
         return None
 
 

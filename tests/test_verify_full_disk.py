@@ -7,7 +7,9 @@ root). Without the mount the test fails, never skips.
 from __future__ import annotations
 
 import errno
+import itertools
 import os
+import shutil
 import subprocess
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -123,3 +125,32 @@ def test_a_record_that_cannot_be_filed_does_not_stop_the_audit(tmp_path, monkeyp
     report = verify_archive(root)
     assert report.ok and report.not_written == [
         f"the audit record under {root.resolve() / 'audits'}: No space left on device"]
+
+
+def test_an_archive_without_its_lock_file_on_a_disk_with_no_inode_left_is_audited(tmp_path, capsys):
+    """A copy made without its dotfiles onto a full disk: the lock file cannot be made,
+    and none exists, so no writer uses the root; the audit reads it unlocked."""
+    source = tmp_path / "source"
+    archive_capture(source, "trial01")
+    catalog.rebuild(source)
+    mountpoint = tmp_path / "disk"
+    mountpoint.mkdir()
+    mounted = _run("mount", "-t", "tmpfs", "-o", "size=8m,nr_inodes=200", "tmpfs", str(mountpoint))
+    if mounted.returncode != 0:
+        pytest.fail(f"cannot mount a tmpfs at {mountpoint}: {mounted.stderr.strip()}", pytrace=False)
+    try:
+        root = mountpoint / "arch"
+        shutil.copytree(source, root, ignore=shutil.ignore_patterns(catalog.LOCK_NAME))
+        for i in itertools.count():  # take every inode left
+            try:
+                (mountpoint / f"f{i}").touch()
+            except OSError as exc:
+                assert exc.errno == errno.ENOSPC, exc
+                break
+        assert main(["verify", "--archive", str(root), "--no-record"]) == 0
+        captured = capsys.readouterr()
+        assert "OK: 1 package" in captured.out, captured.out + captured.err
+        assert not (root / catalog.LOCK_NAME).exists()
+    finally:
+        if _run("umount", str(mountpoint)).returncode != 0:
+            _run("umount", "-l", str(mountpoint))

@@ -515,6 +515,16 @@ def _read_tables(root: Path) -> dict[str, pa.Table] | None:
     return assemble(captures, derived, read_audits(root))
 
 
+def _current_rows(root: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]] | None:
+    """The capture and derived rows of the catalog as stored (segments applied), not yet
+    assembled into tables; None as for :func:`_read_tables`."""
+    stored = _stored(root)
+    if stored is None:
+        return None
+    tables, generation = stored
+    return _resolve(tables["captures"].to_pylist(), tables["derived"].to_pylist(), _segment_ops(root, generation))
+
+
 def load(root: str | Path) -> dict[str, pa.Table]:
     """The catalog's tables, consistent with one another.
 
@@ -557,12 +567,12 @@ def _update(root: Path, drop: Callable[[dict[str, Any]], bool], add_captures: li
             add_derived: list[dict[str, Any]], drop_derived: Callable[[dict[str, Any]], bool]) -> None:
     """Write every table afresh with rows dropped and added (the segments folded in)."""
     with archive_lock(root):
-        current = _read_tables(root)
+        current = _current_rows(root)
         if current is None:
             rebuild(root)
             return
-        captures = [r for r in current["captures"].to_pylist() if not drop(r)] + add_captures
-        derived = [r for r in current["derived"].to_pylist() if not drop_derived(r)] + add_derived
+        captures = [r for r in current[0] if not drop(r)] + add_captures
+        derived = [r for r in current[1] if not drop_derived(r)] + add_derived
         _write_tables(root, assemble(captures, derived, read_audits(root)))
         _remove_segments(root)
 
@@ -714,7 +724,24 @@ def _segment_ops(root: Path, generation: str) -> list[dict[str, Any]]:
     return ops
 
 
+SEGMENT_COUNT_FILE = "rows.json"
+
+
+def _segment_rows(root: Path, generation: str) -> int:
+    """How many capture rows the segments of ``generation`` hold: from the running count
+    each fold keeps, so that deciding on a rewrite lists no folder; counted from the
+    segments' names when the count is missing or of another generation."""
+    try:
+        count = json.loads(root.joinpath(*SEGMENTS_DIR, SEGMENT_COUNT_FILE).read_text())
+        if count.get("base_generation") == generation and isinstance(count.get("rows"), int):
+            return count["rows"]
+    except (OSError, ValueError, AttributeError):
+        pass
+    return sum(n for _, n in _segment_files(root))
+
+
 def _remove_segments(root: Path) -> None:
+    root.joinpath(*SEGMENTS_DIR, SEGMENT_COUNT_FILE).unlink(missing_ok=True)
     for path, _ in _segment_files(root):
         path.unlink(missing_ok=True)
 
@@ -767,17 +794,23 @@ def _resolve(captures: list[dict[str, Any]], derived: list[dict[str, Any]], ops:
     return kept + added, kept_derived + added_derived
 
 
-def _write_segment(root: Path, generation: str, ops: list[dict[str, Any]]) -> Path:
+def _write_segment(root: Path, generation: str, ops: list[dict[str, Any]]) -> int:
+    """Append ``ops`` as a segment onto tables of ``generation``; returns how many capture
+    rows the segments hold now."""
     n_rows = sum(len(op["captures"]) for op in ops)
-    path = root.joinpath(*SEGMENTS_DIR) / f"{time.time_ns():020d}-{n_rows}-{uuid.uuid4().hex[:8]}.json"
-    write_json_atomic(path, {"format": SEGMENT_FORMAT, "schema_version": SCHEMA_VERSION,
-                             "base_generation": generation, "ops": ops}, indent=None)
-    return path
+    total = _segment_rows(root, generation) + n_rows
+    folder = root.joinpath(*SEGMENTS_DIR)
+    write_json_atomic(folder / f"{time.time_ns():020d}-{n_rows}-{uuid.uuid4().hex[:8]}.json",
+                      {"format": SEGMENT_FORMAT, "schema_version": SCHEMA_VERSION,
+                       "base_generation": generation, "ops": ops}, indent=None)
+    # A count left behind by a kill here is low by one segment: the rewrite comes later.
+    write_json_atomic(folder / SEGMENT_COUNT_FILE, {"base_generation": generation, "rows": total}, indent=None)
+    return total
 
 
-def _rewrite_due(root: Path) -> bool:
-    """Whether the segments hold enough rows for the tables to be written afresh."""
-    segment_rows = sum(n for _, n in _segment_files(root))
+def _rewrite_due(root: Path, segment_rows: int) -> bool:
+    """Whether segments holding ``segment_rows`` capture rows are enough for the tables
+    to be written afresh."""
     if segment_rows < COMPACT_MIN_ROWS:
         return False
     try:
@@ -809,8 +842,7 @@ def apply_journal(root: str | Path) -> int:
             rebuild(root)
         else:
             ops = [_op_from_disk(root, entry["kind"], entry["name"]) for _, entry in entries]
-            _write_segment(root, generation, ops)
-            if _rewrite_due(root):
+            if _rewrite_due(root, _write_segment(root, generation, ops)):
                 compact(root)
         for path, _ in entries:
             path.unlink(missing_ok=True)

@@ -21,6 +21,7 @@ those segments pending (it reads every row, so it grows with the archive).
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import shutil
 import statistics
@@ -62,7 +63,9 @@ def measure(sizes: list[int], repeats: int) -> dict[int, dict[str, float]]:
         real_derived = tables["derived"].to_pylist()
         audits = catalog.read_audits(root)
         out: dict[int, dict[str, float]] = {}
-        for size in sizes:
+        # The first size is measured twice and the first pass dropped: it pays for the
+        # imports and caches every later one finds warm.
+        for size in [min(sizes), *sizes]:
             copies, copied_derived = _copies(real_derived, real_captures, size - 1)
             with catalog.archive_lock(root):
                 catalog._write_tables(root, catalog.assemble(real_captures + copies, real_derived + copied_derived,
@@ -83,6 +86,9 @@ def measure(sizes: list[int], repeats: int) -> dict[int, dict[str, float]]:
             last = files[-1][0]
             for k in range(due_rows - 1 - len(files)):
                 (last.parent / f"{time.time_ns():020d}-1-{k:08x}.json").write_bytes(last.read_bytes())
+            generation = catalog._stored_generation(root)
+            (last.parent / catalog.SEGMENT_COUNT_FILE).write_text(
+                json.dumps({"base_generation": generation, "rows": due_rows - 1}))
             started = time.perf_counter()
             assert catalog.load(root)["captures"].num_rows == size
             load_s = time.perf_counter() - started
@@ -92,8 +98,7 @@ def measure(sizes: list[int], repeats: int) -> dict[int, dict[str, float]]:
                 started = time.perf_counter()
                 entries = [e for _, e in catalog._pending(root)]
                 ops = [catalog._op_from_disk(root, e["kind"], e["name"]) for e in entries]
-                catalog._write_segment(root, catalog._stored_generation(root), ops)
-                due = catalog._rewrite_due(root)
+                due = catalog._rewrite_due(root, catalog._write_segment(root, catalog._stored_generation(root), ops))
                 full_fold_s = time.perf_counter() - started
                 for path, _ in catalog._pending(root):
                     path.unlink()
@@ -102,11 +107,14 @@ def measure(sizes: list[int], repeats: int) -> dict[int, dict[str, float]]:
             catalog.compact(root)
             rewrite_s = time.perf_counter() - started
             assert not catalog._segment_files(root)
+            started = time.perf_counter()
             assert catalog.load(root)["captures"].num_rows == size
+            bare_load_s = time.perf_counter() - started
             out[size] = {"journal_s": statistics.median(journal_s), "fold_s": statistics.median(fold_s),
                          "full_fold_s": full_fold_s, "rewrite_s": rewrite_s, "rewrite_every": due_rows,
                          "amortised_s": statistics.median(journal_s) + statistics.median(fold_s)
-                         + rewrite_s / due_rows, "load_s": load_s}
+                         + rewrite_s / due_rows, "load_s": load_s,
+                         "bare_load_s": bare_load_s}
             print(f"{size} captures: journal {out[size]['journal_s'] * 1000:.2f} ms, "
                   f"fold {out[size]['fold_s'] * 1000:.1f} ms, rewrite {rewrite_s * 1000:.0f} ms "
                   f"every {due_rows}", file=sys.stderr)
@@ -128,13 +136,14 @@ def main() -> None:
              "appends of one capture to a catalog of that many rows; ratios against the smallest size)", "",
              "| captures | journal entry (ms) | fold: one segment (ms) | fold, segments one row short of a rewrite "
              "(ms) | rewrite of the tables (ms) | rewrite every | amortised append (ms) | load with those "
-             "segments (ms) |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "segments (ms) | load, no segment (ms) |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for size, f in sorted(figures.items()):
         def cell(key: str, digits: int = 1, f: dict[str, float] = f) -> str:
             return f"{f[key] * 1000:.{digits}f} ({f[key] / base[key]:.2f}x)"
         lines.append(f"| {size} | {cell('journal_s', 2)} | {cell('fold_s')} | {cell('full_fold_s')} | "
-                     f"{cell('rewrite_s', 0)} | {f['rewrite_every']} | {cell('amortised_s')} | {cell('load_s', 0)} |")
+                     f"{cell('rewrite_s', 0)} | {f['rewrite_every']} | {cell('amortised_s')} | {cell('load_s', 0)} | "
+                     f"{cell('bare_load_s', 0)} |")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:

@@ -4,6 +4,7 @@ segments hold a quarter of their rows; whatever happens, the catalog equals a re
 
 from __future__ import annotations
 
+import json
 import random
 import shutil
 from pathlib import Path
@@ -31,6 +32,10 @@ def _add_and_fold(root: Path, i: int) -> str:
     return package.name
 
 
+def _segments(root: Path) -> list[Path]:
+    return [path for path, _ in catalog._segment_files(root)]
+
+
 def _sorted(table):
     return table.sort_by([(k, "ascending") for k in table.column_names if k not in ("fixity_checked_utc",)])
 
@@ -47,7 +52,7 @@ def test_a_fold_appends_a_segment_and_leaves_the_tables_alone(tmp_path):
     before = {name: catalog.table_path(root, name).read_bytes() for name in catalog.SCHEMAS}
     new = _add_and_fold(root, 0)
     assert {name: catalog.table_path(root, name).read_bytes() for name in catalog.SCHEMAS} == before
-    (segment,) = catalog.segments_path(root).iterdir()
+    (segment,) = _segments(root)
     assert segment.name.split("-")[1] == "1"  # its row count, in its name
     _, rows = catalog.query(root, "SELECT capture_id FROM captures ORDER BY capture_id")
     assert new in {r[0] for r in rows} and len(rows) == 4
@@ -68,7 +73,7 @@ def test_a_fold_reads_no_row_of_the_tables(tmp_path, monkeypatch):
     _add_and_fold(root, 0)
     _add_and_fold(root, 1)
     monkeypatch.undo()
-    assert len(list(catalog.segments_path(root).iterdir())) == 2
+    assert len(_segments(root)) == 2
     _assert_equals_rebuild(root)
 
 
@@ -80,8 +85,24 @@ def test_the_tables_are_written_afresh_once_segments_hold_a_quarter_of_their_row
     _add_and_fold(root, 0)  # 1 row in segments: not yet
     assert catalog.table_path(root, "captures").read_bytes() == first
     _add_and_fold(root, 1)  # 2 rows = a quarter of 8: the tables are rewritten
-    assert not list(catalog.segments_path(root).iterdir())
+    assert not _segments(root)
     assert pq.read_metadata(catalog.table_path(root, "captures")).num_rows == 10
+    _assert_equals_rebuild(root)
+
+
+def test_the_running_count_decides_the_rewrite_and_is_recounted_when_lost(tmp_path, monkeypatch):
+    monkeypatch.setattr(catalog, "COMPACT_MIN_ROWS", 3)
+    root = tmp_path / "arch"
+    _archive_with(root, 4)
+    _add_and_fold(root, 0)
+    count = catalog.segments_path(root) / catalog.SEGMENT_COUNT_FILE
+    assert json.loads(count.read_text())["rows"] == 1
+    _add_and_fold(root, 1)
+    assert json.loads(count.read_text())["rows"] == 2
+    count.unlink()  # lost: the next fold counts the segments' names instead
+    _add_and_fold(root, 2)
+    assert not _segments(root) and not count.exists()
+    assert pq.read_metadata(catalog.table_path(root, "captures")).num_rows == 7
     _assert_equals_rebuild(root)
 
 
@@ -98,7 +119,7 @@ def test_segments_left_by_a_writer_killed_after_rewriting_the_tables_are_ignored
     with pytest.raises(KeyboardInterrupt):
         catalog.compact(root)
     monkeypatch.undo()
-    stale = list(catalog.segments_path(root).iterdir())
+    stale = _segments(root)
     assert len(stale) == 2
     # The rewritten tables hold their rows; the segments name the older generation,
     # so no reader applies them again.
@@ -106,7 +127,7 @@ def test_segments_left_by_a_writer_killed_after_rewriting_the_tables_are_ignored
     assert catalog.load(root)["captures"].num_rows == 4
     _assert_equals_rebuild(root)
     catalog.rebuild(root)
-    assert not list(catalog.segments_path(root).iterdir())
+    assert not _segments(root)
 
 
 def test_a_quarantined_original_and_its_later_archive_are_folded_in_order(tmp_path):
@@ -120,7 +141,7 @@ def test_a_quarantined_original_and_its_later_archive_are_folded_in_order(tmp_pa
     shutil.rmtree(folder)
     catalog.journal_quarantine(root, folder.name)
     catalog.apply_journal(root)
-    assert len(list(catalog.segments_path(root).iterdir())) == 2
+    assert len(_segments(root)) == 2
     _assert_equals_rebuild(root)
 
 
@@ -128,7 +149,7 @@ def test_an_unreadable_segment_is_named(tmp_path):
     root = tmp_path / "arch"
     _archive_with(root, 1)
     _add_and_fold(root, 0)
-    (segment,) = catalog.segments_path(root).iterdir()
+    (segment,) = _segments(root)
     segment.write_text("{ not json")
     with pytest.raises(CatalogError, match=segment.name):
         catalog.load(root)

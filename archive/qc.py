@@ -54,7 +54,7 @@ from matplotlib.path import Path as MplPath
 from matplotlib.ticker import MaxNLocator
 from matplotlib.transforms import Affine2D, Bbox
 
-from archive.carriers import load_capture
+from archive.carriers import has_carrier, load_capture
 from archive.motion_parquet import read_motion_archive
 from archive.store import atomic_path, contained_path, safe_component
 from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_NAMES
@@ -1264,7 +1264,7 @@ def _align(labels: Sequence[str], other: Sequence[str], array: np.ndarray) -> np
 
 
 def inputs_from_derived(directory: str | Path) -> tuple[QCInputs, dict[str, str]]:
-    """QC inputs from a derived directory: the capture carrier (``capture.npz/json``),
+    """QC inputs from a derived directory: the capture carrier (``archive.carriers``),
     and where present the Parquet motion archive (``markers.parquet`` gap-filled,
     ``joints/skeleton/quality.parquet``). Returns the inputs and notes on what could not
     be read (each section then says it is not available)."""
@@ -1274,7 +1274,7 @@ def inputs_from_derived(directory: str | Path) -> tuple[QCInputs, dict[str, str]
     rate = 0.0
     positions = origin = filled = filled_origin = None
     motion = None
-    if (directory / "capture.npz").is_file():
+    if has_carrier(directory, "capture"):
         try:
             capture = load_capture(directory)
             keep = capture.marker_indices

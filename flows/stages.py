@@ -18,7 +18,15 @@ from typing import Any
 import numpy as np
 
 from archive import qc
-from archive.carriers import load_capture, load_carrier, load_fields, save_capture, save_carrier
+from archive.carriers import (
+    CARRIER_FORMAT,
+    carrier_files,
+    load_capture,
+    load_carrier,
+    load_fields,
+    save_capture,
+    save_carrier,
+)
 from archive.motion_parquet import write_motion_archive
 from archive.store import write_json_atomic
 from schemas import tables
@@ -58,6 +66,13 @@ def embedded_provenance(provenance: dict[str, Any]) -> dict[str, Any]:
     return kept
 
 
+def carrier_version(algorithm_version: str) -> str:
+    """A carrier-writing stage's version: its algorithm's, plus the carrier format it
+    writes, so that a derived version of carriers in an older format is re-made (in
+    today's format) by a re-process."""
+    return f"{algorithm_version}+carrier-{CARRIER_FORMAT}"
+
+
 @dataclass(frozen=True)
 class StageSpec:
     name: str
@@ -66,11 +81,11 @@ class StageSpec:
 
 
 STAGES: tuple[StageSpec, ...] = (
-    StageSpec("ingest", ingest_stage.ALGORITHM_VERSION, ("capture.npz", "capture.json")),
+    StageSpec("ingest", carrier_version(ingest_stage.ALGORITHM_VERSION), carrier_files("capture")),
     StageSpec("validate", validate.ALGORITHM_VERSION, ("validation.json",)),
-    StageSpec("gapfill", gapfill.ALGORITHM_VERSION, ("gapfill.npz", "gapfill.json")),
-    StageSpec("skeleton", skeleton.ALGORITHM_VERSION, ("calibration.npz", "calibration.json")),
-    StageSpec("motion", ik.ALGORITHM_VERSION, ("motion.npz", "motion.json")),
+    StageSpec("gapfill", carrier_version(gapfill.ALGORITHM_VERSION), carrier_files("gapfill")),
+    StageSpec("skeleton", carrier_version(skeleton.ALGORITHM_VERSION), carrier_files("calibration")),
+    StageSpec("motion", carrier_version(ik.ALGORITHM_VERSION), carrier_files("motion")),
     StageSpec(
         "export",
         # The Parquet schema is part of what the export stage makes: a new schema version

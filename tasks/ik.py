@@ -67,6 +67,7 @@ from typing import Any
 
 import numpy as np
 
+from schemas.calibration import HIP_CHAINS, SHOULDER_CHAINS, SOCKET_CHAINS, SkeletonCalibration
 from schemas.capture import Capture, flagged_as_missing
 from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_RIGID_LS
 from schemas.markerset import MarkerSet, load_markerset
@@ -91,11 +92,7 @@ from tasks.skeleton import (
 )
 from tasks.skeleton import (
     FILLED_WEIGHT,
-    HIP_CHAINS,
-    SHOULDER_CHAINS,
-    SOCKET_CHAINS,
     TRIAL_PRIOR_SAMPLES,
-    SkeletonCalibration,
     complete_markers,
     fit_calibration,
     formula_dependencies,
@@ -761,7 +758,8 @@ def _trial_provenance(
         if fitted is static:
             return {"rounds": 0}
         # Only the femoral heads moved: the result's markers are carried by this one.
-        return {"rounds": 0, "hip_heads": head_calibration or {}, "calibration": fitted.to_dict()}
+        return {"rounds": 0, "hip_heads": head_calibration or {},
+                "calibration": fitted.to_dict(algorithm_version=SKELETON_VERSION)}
     offsets = np.asarray(fitted.skeleton.offsets) - np.asarray(static.skeleton.offsets)
     markers = fitted.marker_local - static.marker_local
     return {
@@ -771,7 +769,7 @@ def _trial_provenance(
         "static_segment_lengths_m": [float(v) for v in static.skeleton.segment_lengths],
         # The refitted calibration itself: what predicts this result's markers
         # (``SkeletonCalibration.from_dict``), where the static one no longer does.
-        "calibration": fitted.to_dict(),
+        "calibration": fitted.to_dict(algorithm_version=SKELETON_VERSION),
     }
 
 

@@ -8,9 +8,10 @@ from __future__ import annotations
 
 from functools import lru_cache
 
+from schemas.calibration import SkeletonCalibration
 from schemas.markerset import MarkerSet, load_markerset
 from synthetic.session import SessionOptions, Trial, generate_trial
-from tasks.skeleton import SkeletonCalibration, calibrate_skeleton
+from tasks.skeleton import calibrate_skeleton
 
 
 @lru_cache(maxsize=8)

@@ -110,7 +110,7 @@ def test_a_new_stage_version_redoes_that_stage_and_later_ones_only(archived, mon
         old, new = package / "data/derived" / entry["previous"], package / "data/derived" / entry["version_key"]
         assert old.is_dir() and new.is_dir() and old != new
         # Reused outputs are the very same files, not recomputed copies.
-        assert os.stat(old / "gapfill.npz").st_ino == os.stat(new / "gapfill.npz").st_ino
+        assert os.stat(old / "gapfill.arrays.parquet").st_ino == os.stat(new / "gapfill.arrays.parquet").st_ino
         assert (new / "motion.bvh").stat().st_size > 0
         provenance = json.loads((new / "provenance.json").read_text())
         motion = next(c for c in provenance["chain"] if c["stage"] == "motion")

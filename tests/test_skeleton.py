@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from schemas.calibration import SkeletonCalibration
 from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING
 from schemas.markerset import evaluate_markerset, load_markerset
 from synthetic.body import JOINT_NAMES
@@ -15,7 +16,6 @@ from tasks.ingest import read_c3d
 from tasks.skeleton import (
     DEFAULT_MARKER_DIAMETER,
     MIN_CLUSTER_SPREAD,
-    SkeletonCalibration,
     calibrate_skeleton,
     joint_order,
     marker_dependencies,
@@ -121,7 +121,7 @@ def test_dependencies_name_the_markers_behind_a_joint():
 
 def test_calibration_round_trips_through_json(dense_static):
     _, _, cal = dense_static
-    again = SkeletonCalibration.from_dict(json.loads(json.dumps(cal.to_dict())))
+    again = SkeletonCalibration.from_dict(json.loads(json.dumps(cal.to_dict(algorithm_version="test"))))
     np.testing.assert_array_equal(again.skeleton.offsets, cal.skeleton.offsets)
     np.testing.assert_array_equal(again.marker_local, cal.marker_local)
     assert again.skeleton.joint_names == cal.skeleton.joint_names

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
+from schemas.calibration import SOCKET_CHAINS, SkeletonCalibration
 from schemas.conventions import ORIGIN_MEASURED, ORIGIN_MISSING
 from schemas.markerset import MarkerSet, load_markerset, markerset_text
 from schemas.motion import forward_kinematics
@@ -16,8 +17,6 @@ from tasks.ik import calibrate_on_trial, predicted_markers, solve_capture, solve
 from tasks.ingest import read_c3d
 from tasks.kinematics import compose_rotations, quaternions_to_matrices
 from tasks.skeleton import (
-    SOCKET_CHAINS,
-    SkeletonCalibration,
     calibrate_skeleton,
     subject_measurements,
 )
@@ -69,10 +68,10 @@ def test_a_marker_may_only_follow_a_child_of_its_segments_joint():
 
 def test_calibration_round_trip_keeps_the_anchors(pig_session):
     _, _, _, calibration = pig_session
-    again = SkeletonCalibration.from_dict(calibration.to_dict())
+    again = SkeletonCalibration.from_dict(calibration.to_dict(algorithm_version="test"))
     np.testing.assert_array_equal(again.marker_anchor, calibration.marker_anchor)
     # A calibration stored before anchors existed: every marker rides its own segment.
-    old = calibration.to_dict()
+    old = calibration.to_dict(algorithm_version="test")
     del old["marker_anchor"]
     np.testing.assert_array_equal(SkeletonCalibration.from_dict(old).marker_anchor, calibration.marker_joint)
 

@@ -1,13 +1,20 @@
 """The QC report of one capture: a self-contained HTML page with embedded plots.
 
-Sections (each says ``not available: <why>`` when its inputs are absent, so the page
-works on an ingest-only capture and on a fully processed one alike):
+The page opens with the QC verdict (pass / warn / fail against the thresholds of
+``schemas/qc_thresholds.py``, with its reasons; :mod:`archive.qc_verdict`), written
+beside it as ``qc.json`` for other readers, and the stages' record (a skipped stage
+says why). Sections (each says ``not available: <why>`` when its inputs are absent,
+with the skipped stage's reason when there is one, so the page works on an
+ingest-only capture and on a fully processed one alike):
 
-``gap-map``            every marker over time: measured, filled (colour per method), missing
+``gap-map``            every marker over time: measured, filled (colour per method),
+                       missing; markers, unlabelled trajectories and a modelling
+                       package's virtual points in groups of their own
 ``filled-vs-measured`` the longest filled gaps: x, y, z of the filled samples against the
                        measured ones around them
 ``bone-lengths``       each solved bone's deviation from its calibrated length, the worst
-                       bone per frame and the marker reconstruction RMS
+                       bone per frame (when the solver's rigid bones deviate at all)
+                       and the marker reconstruction RMS
 ``hip-displacement``   each hip's (and shoulder's) distance from its capsule point over time
 ``joint-angles``       Euler angles of the main joints, in each joint's declared order
 ``skeleton-poses``     a few frames of the solved skeleton drawn in the lab frame
@@ -56,11 +63,15 @@ from matplotlib.transforms import Affine2D, Bbox
 
 from archive.carriers import load_capture
 from archive.motion_parquet import read_motion_archive
-from archive.store import atomic_path, contained_path, safe_component
+from archive.qc_verdict import capture_measures, judge
+from archive.store import atomic_path, contained_path, safe_component, write_json_atomic
 from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_NAMES
 from schemas.motion import MotionResult
+from schemas.point_groups import GROUP_TITLES, GROUPS, body_marker_mask, point_group
 
 QC_FILE = "qc.html"
+# The verdict and its measures, for readers other than people (the catalog, the browser).
+QC_RECORD_FILE = "qc.json"
 DPI = 80
 PX_PER_PT = DPI / 72
 # One colour per origin code; measured is quiet so that fills and holes stand out.
@@ -538,8 +549,11 @@ class _Panel:
                               alpha=alpha, clip=self.inside)
 
     def frame(self, *, xticks: bool = True, xlabels: bool = True, yticks: bool = True,
-              ylabels: bool = True, x_nbins: int | None = None, y_nbins: int | None = None) -> None:
-        """The frame, ticks outside it and their labels (:func:`ticks`)."""
+              ylabels: bool = True, x_nbins: int | None = None, y_nbins: int | None = None,
+              top_labels: bool = False) -> None:
+        """The frame, ticks outside it and their labels (:func:`ticks`); with
+        ``top_labels`` the time ticks are labelled above the frame too (a tall image
+        is read from its top)."""
         c = self.canvas
         c.rule(self.left, self.top, self.right + 1, self.top + 1)
         c.rule(self.left, self.bottom, self.right + 1, self.bottom + 1)
@@ -554,6 +568,9 @@ class _Panel:
                 c.rule(col, self.bottom + 1, col + 1, self.bottom + 1 + length)
                 if xlabels:
                     c.text(col + 0.5, self.bottom + 1 + pad, text, TICK_PT, ha="center", va="top")
+                if top_labels:
+                    c.rule(col, self.top - length, col + 1, self.top)
+                    c.text(col + 0.5, self.top - pad, text, TICK_PT, ha="center", va="bottom")
         if yticks:
             values = ticks(*self.ylim, self.bottom - self.top, TICK_PT * 2, nbins=y_nbins)
             for v, text in zip(values, tick_labels(values), strict=True):
@@ -639,28 +656,6 @@ def draw_legend(canvas: _Canvas, x: float, y: float, keys: Sequence[_Key], size:
     return (x, y, x + width, y + height)
 
 
-def best_legend_place(panel: _Panel, size: tuple[int, int], curves: Sequence[tuple[np.ndarray, np.ndarray]]
-                      ) -> tuple[float, float]:
-    """The top-left corner for a legend of ``size`` (w, h) pixels inside ``panel``
-    where it hides the fewest samples of ``curves`` ((x, y) data), matplotlib's
-    ``loc='best'`` candidates in its order (first on a tie)."""
-    w, h = size
-    pad = round(0.5 * _px(8))
-    lx, rx = panel.left + 1 + pad, panel.right - pad - w
-    cx = (panel.left + panel.right - w) / 2
-    ty, by = panel.top + 1 + pad, panel.bottom - pad - h
-    cy = (panel.top + panel.bottom - h) / 2
-    places = [(rx, ty), (lx, ty), (lx, by), (rx, by), (rx, cy), (lx, cy), (rx, cy), (cx, by), (cx, ty), (cx, cy)]
-    xs = np.concatenate([panel.x(x) for x, _ in curves]) if curves else np.zeros(0)
-    ys = np.concatenate([panel.y(y) for _, y in curves]) if curves else np.zeros(0)
-    best, best_count = places[0], None
-    for px, py in places:
-        count = int(((xs >= px) & (xs <= px + w) & (ys >= py) & (ys <= py + h)).sum())
-        if best_count is None or count < best_count:
-            best, best_count = (px, py), count
-    return best
-
-
 # -- data helpers ----------------------------------------------------------------------
 
 def _times(n_frames: int, rate: float) -> np.ndarray:
@@ -682,38 +677,83 @@ def _final_origin(q: QCInputs) -> np.ndarray:
 
 # -- sections ---------------------------------------------------------------------------
 
+# The gap map's rows: beyond MAP_DENSE_ROWS markers, rows MAP_DENSE_ROW_IN tall with
+# labels of MAP_DENSE_LABEL_PT, the smallest that stay legible at the page's 80 dpi.
+MAP_DENSE_ROWS = 40
+MAP_ROW_IN, MAP_DENSE_ROW_IN = 0.14, 0.16
+MAP_LABEL_PT, MAP_DENSE_LABEL_PT = 8.0, 7.5
+MAP_GROUP_GAP_IN = 0.45  # between two groups of rows, room for the next group's heading
+MAP_TOP_LABELS_ROWS = 60  # a map taller than this is labelled in time above too
+
+
+def map_groups(labels: Sequence[str]) -> list[tuple[str, list[int]]]:
+    """The gap map's groups of rows: (group, point indices in their order) for the
+    markers, the unlabelled trajectories and a model's virtual points
+    (:func:`schemas.point_groups.point_group`), the empty ones left out."""
+    members: dict[str, list[int]] = {g: [] for g in GROUPS}
+    for i, label in enumerate(labels):
+        members[point_group(label)].append(i)
+    return [(g, idx) for g, idx in members.items() if idx]
+
+
 def gap_map(q: QCInputs) -> Plot:
-    """Marker x time image coloured by origin code, with a legend of the codes shown."""
+    """Marker x time images coloured by origin code, one per group of points (markers,
+    unlabelled trajectories, virtual points), with a legend of the codes shown."""
     origin = _final_origin(q)
     n_frames, n_points = origin.shape
     if origin.size == 0:
         raise Unavailable(f"no samples to map ({n_frames} frames, {n_points} points)")
-    label_size = 6.0 if n_points > 40 else 8.0
+    dense = n_points > MAP_DENSE_ROWS
+    label_size = MAP_DENSE_LABEL_PT if dense else MAP_LABEL_PT
+    row_px = _inches(MAP_DENSE_ROW_IN if dense else MAP_ROW_IN)
     names = [_label(s) for s in q.labels]
-    canvas = _Canvas(_inches(11), _inches(max(3.0, 0.14 * n_points + 1.2)))
+    groups = map_groups(q.labels)
+    headed = len(groups) > 1
+    top_labels = n_points > MAP_TOP_LABELS_ROWS
+    top, bottom_margin, gap_px = _inches(0.45), _inches(0.55), _inches(MAP_GROUP_GAP_IN)
+    # Under the title: the first group's heading, then the time labels above the map.
+    top += (_inches(0.25) if headed else 0) + (_inches(0.2) if top_labels else 0)
+    # A few markers get taller rows, filling the smallest image.
+    spare = _inches(3.0) - top - bottom_margin - (len(groups) - 1) * gap_px
+    row_px = max(row_px, spare // n_points)
+    rows_px = n_points * row_px + (len(groups) - 1) * gap_px
+    canvas = _Canvas(_inches(11), max(_inches(3.0), top + rows_px + bottom_margin))
     # Room for the longest name (measured) and the tick gap.
     longest = max((canvas.text_size(n, label_size)[0] for n in names), default=0)
     left = min(round(_px(TICK_LENGTH_PT + TICK_PAD_PT)) + longest + _inches(0.1), _inches(3.5))
     right = canvas.width - _inches(2.0)
-    top, bottom = _inches(0.45), canvas.height - _inches(0.55)
     duration = n_frames / q.rate
-    panel = _Panel(canvas, left, top, right, bottom, (0.0, duration), (n_points - 0.5, -0.5))
-    # The map is painted inside the frame at screen resolution (see _map_pixels).
-    canvas.paint(panel.inside, lambda height, width: _map_pixels(origin, height, width))
-    panel.frame(yticks=False)
-    panel.xlabel("time (s)")
-    # Marker names left of their rows, in place of tick labels.
     gap = round(_px(TICK_PAD_PT + 1))
-    for row, name in enumerate(names):
-        canvas.text(panel.left - gap, float(panel.y(row)), name, label_size, ha="right", va="center")
-    present = set(np.unique(origin).tolist())
+    y = top
+    panels = []
+    for k, (group, idx) in enumerate(groups):
+        panel = _Panel(canvas, left, y, right, y + len(idx) * row_px, (0.0, duration), (len(idx) - 0.5, -0.5))
+        codes = origin[:, idx]
+        # The map is painted inside the frame at screen resolution (see _map_pixels).
+        canvas.paint(panel.inside, lambda height, width, codes=codes: _map_pixels(codes, height, width))
+        last = k == len(groups) - 1
+        panel.frame(yticks=False, xlabels=last, top_labels=k == 0 and top_labels)
+        if headed:
+            heading_y = panel.top - (_inches(0.2) if k == 0 and top_labels else 0) - _px(4)
+            canvas.text(panel.left, heading_y, f"{GROUP_TITLES[group]}: {len(idx)}", 9.0, ha="left", va="bottom")
+        # Names left of their rows, in place of tick labels.
+        for row, i in enumerate(idx):
+            canvas.text(panel.left - gap, float(panel.y(row)), names[i], label_size, ha="right", va="center")
+        panels.append(panel)
+        y = panel.bottom + gap_px
+    panels[-1].xlabel("time (s)")
+    present = sorted(set(np.unique(origin).tolist()))
+    # Only the codes the map holds: a "missing" key where nothing is missing would say otherwise.
     keys = [_Key(f"{c} {ORIGIN_NAMES.get(c, 'unknown')}", ORIGIN_COLOURS.get(c, UNKNOWN_COLOUR), patch=True)
-            for c in sorted(present | {ORIGIN_MEASURED, ORIGIN_MISSING})]
-    draw_legend(canvas, panel.right + _inches(0.1), panel.top, keys, 8.0, title="origin")
+            for c in present]
+    draw_legend(canvas, panels[0].right + _inches(0.1), panels[0].top, keys, 8.0, title="origin")
     stage = "after gap filling" if q.filled_origin is not None else "as ingested (not gap-filled)"
-    panel.title(f"Samples per marker over time, {stage}")
-    counts = {ORIGIN_NAMES.get(c, str(c)): int((origin == c).sum()) for c in sorted(present)}
+    canvas.text((left + right + 1) / 2, _inches(0.45) - _px(TITLE_PAD_PT), f"Samples per marker over time, {stage}",
+                TITLE_PT, ha="center", va="bottom")
+    counts = {ORIGIN_NAMES.get(c, str(c)): int((origin == c).sum()) for c in present}
     caption = "; ".join(f"{k}: {v} samples ({100 * v / origin.size:.2f} %)" for k, v in counts.items())
+    if headed:
+        caption += ". Rows in groups: " + "; ".join(f"{GROUP_TITLES[g]}: {len(idx)}" for g, idx in groups)
     return Plot(canvas.png(), f"Gap map of {n_points} markers over {duration:.1f} s", caption)
 
 
@@ -819,7 +859,7 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
 def _gap_row(canvas: _Canvas, panels: Sequence[_Panel], q: QCInputs, measured_pos: np.ndarray, t: np.ndarray,
              gap: tuple[int, int, int], last: bool) -> None:
     """x, y, z of one gap's marker over a window around the gap: measured, and filled
-    per method, the gap shaded; a legend of the methods in the last panel."""
+    per method, the gap shaded; a legend of the methods on the row's title line."""
     assert q.filled is not None and q.filled_origin is not None
     marker, start, stop = gap
     lo, hi, methods = _gap_window(q, gap)
@@ -828,7 +868,6 @@ def _gap_row(canvas: _Canvas, panels: Sequence[_Panel], q: QCInputs, measured_po
     # Each frame owns the half frame either side of its time, so a one-frame gap is
     # shaded one frame wide rather than not at all.
     half = 0.5 / q.rate
-    curves: list[tuple[np.ndarray, np.ndarray]] = []
     for k, (panel, axis) in enumerate(zip(panels, "xyz", strict=True)):
         measured = measured_pos[lo:hi, marker, k] * 1000
         filled = {code: np.where(codes == code, q.filled[lo:hi, marker, k] * 1000, np.nan) for code in methods}
@@ -846,16 +885,16 @@ def _gap_row(canvas: _Canvas, panels: Sequence[_Panel], q: QCInputs, measured_po
         panel.ylabel(f"{axis} (mm)", left=0.6)
         if last:
             panel.xlabel("time (s)")
-        if k == 2:
-            curves = [(window, measured), *((window, v) for v in filled.values())]
     panels[0].title(f"{_label(q.labels[marker])}: gap of {(stop - start) / q.rate:.2f} s at {t[start]:.2f} s",
                     9.0, loc="left")
-    # The row's legend names that row's methods only, placed where it hides least.
+    # The row's legend names that row's methods only, on the row's title line, right of
+    # the title: inside a panel it would hide samples (the curves fill the panels).
     keys = [_Key("measured", "black", 1.2)] + [
         _Key(f"filled: {ORIGIN_NAMES.get(code, code)}", ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR), 1.6,
              dashes=_dashes(1.6), dot=True) for code in methods]
-    size = legend_size(canvas, keys, 7.0)
-    draw_legend(canvas, *best_legend_place(panels[2], size, curves), keys, 7.0)
+    width, height = legend_size(canvas, keys, 7.0, ncols=len(keys))
+    draw_legend(canvas, panels[-1].right + 1 - width, panels[0].top - height, keys, 7.0, ncols=len(keys),
+                frame=False)
 
 
 def isolated_samples(mask: np.ndarray) -> np.ndarray:
@@ -928,12 +967,20 @@ def _varying_bones(m: MotionResult) -> tuple[list[tuple[str, np.ndarray]], list[
 
 
 def bone_lengths(q: QCInputs) -> Plot:
-    """Per-bone deviation from the calibrated length over time, the worst bone per frame,
-    and the marker reconstruction RMS."""
+    """Per-bone deviation from the calibrated length over time, the solver's largest
+    deviation per frame (when there is one to see) and the marker reconstruction RMS."""
     m = _motion(q)
     t = m.times
     varying, held = _varying_bones(m)
-    canvas, (bones, worst, rms) = _time_panels(3, 2.0, left=1.0, right=1.6, top=0.35, gap=0.3, bottom=0.55)
+    finite = m.bone_length_deviation[np.isfinite(m.bone_length_deviation)]
+    largest = float(finite.max()) * 1000 if finite.size else float("nan")
+    # The solver poses rigid bones from their calibrated offsets (FK) and two-bone IK
+    # keeps both lengths, so outside the sockets the deviation is rounding: a panel
+    # of it would be a flat line at zero. It is drawn only when it is not.
+    solver_panel = bool(finite.size) and largest >= STABLE_BONE_MM
+    canvas, panels = _time_panels(3 if solver_panel else 2, 2.0, left=1.0, right=1.6, top=0.35, gap=0.3,
+                                  bottom=0.55)
+    bones, rms = panels[0], panels[-1]
     colours = [CYCLE[k % len(CYCLE)] for k in range(len(varying))]
     curves = [(deviation, colour, 0.8) for (_, deviation), colour in zip(varying, colours, strict=True)]
     _time_panel(bones, t, curves, False, "length - calibrated (mm)", 0.5)
@@ -944,17 +991,24 @@ def bone_lengths(q: QCInputs) -> Plot:
     else:
         bones.note(f"every bone held within {STABLE_BONE_MM} mm of its calibrated length")
     bones.title("Bone-length stability: bones that vary, against their calibrated length")
-    _time_panel(worst, t, [(m.bone_length_deviation * 1000, "#d62728", 1.0)], False,
-                "solver's largest\ndeviation (mm)", 0.5)
+    if solver_panel:
+        _time_panel(panels[1], t, [(m.bone_length_deviation * 1000, "#d62728", 1.0)], False,
+                    "solver's largest\ndeviation (mm)", 0.5)
     _time_panel(rms, t, [(m.marker_rms * 1000, "#1f77b4", 1.0)], True, "marker RMS (mm)", 0.5)
-    finite = m.bone_length_deviation[np.isfinite(m.bone_length_deviation)]
-    largest = float(finite.max()) * 1000 if finite.size else float("nan")
     solved_rms = m.marker_rms[np.isfinite(m.marker_rms)]
-    caption = ("Top: bones whose length varies (joints that move in a socket, such as the hips, do so "
-               "by design); middle: the solver's largest bone-length deviation per frame; bottom: "
-               "markers predicted from the solved skeleton against the measured ones. "
-               f"Largest deviation {largest:.3g} mm; median marker RMS "
-               f"{float(np.median(solved_rms)) * 1000 if solved_rms.size else float('nan'):.2f} mm.")
+    median_rms = float(np.median(solved_rms)) * 1000 if solved_rms.size else float("nan")
+    caption = "Top: bones whose length varies (joints that move in a socket, such as the hips, do so by design); "
+    if solver_panel:
+        caption += (f"middle: the solver's largest deviation of a bone outside the sockets per frame (largest "
+                    f"{largest:.3g} mm); ")
+    elif finite.size:
+        caption += ("the solver keeps every bone outside the sockets at its calibrated length by construction "
+                    f"(largest deviation over the trial {largest:.2g} mm), so there is no deviation over time to "
+                    "plot; ")
+    else:
+        caption += "no bone outside the sockets was solved in any frame; "
+    caption += ("bottom: markers predicted from the solved skeleton against the measured ones, median "
+                f"{median_rms:.2f} mm.")
     if held:
         caption += f" Held within {STABLE_BONE_MM} mm of their calibrated length throughout: {', '.join(held)}."
     return Plot(canvas.png(), "Bone-length deviation and marker RMS over time", caption)
@@ -1178,7 +1232,19 @@ body { font-family: sans-serif; margin: 2em; max-width: 1100px; color: #222; }
 table { border-collapse: collapse; } td, th { padding: 2px 10px; text-align: left; border-bottom: 1px solid #ddd; }
 img { max-width: 100%; border: 1px solid #eee; } .na { color: #8a5300; background: #fff6e5; padding: .5em; }
 .swatch { display: inline-block; width: 1em; height: 1em; vertical-align: middle; margin-right: .4em; }
+.verdict { padding: .6em 1em; margin: 1em 0; border-left: .5em solid; } .verdict h2 { margin: 0 0 .3em; }
+.verdict-pass { background: #eaf6ea; border-color: #2ca02c; } .verdict-warn { background: #fff6e0; border-color: #e6a700; }
+.verdict-fail { background: #fdeaea; border-color: #d62728; } .verdict-unknown { background: #f0f0f0; border-color: #888; }
 """
+# The stages each section draws on, in chain order: a section that is not available
+# says why when one of them was skipped or failed.
+SECTION_STAGES: dict[str, tuple[str, ...]] = {
+    "filled-vs-measured": ("gapfill",),
+    "bone-lengths": ("skeleton", "motion"),
+    "hip-displacement": ("skeleton", "motion"),
+    "joint-angles": ("skeleton", "motion"),
+    "skeleton-poses": ("skeleton", "motion"),
+}
 
 
 def _facts_table(facts: Mapping[str, Any]) -> str:
@@ -1195,13 +1261,27 @@ def _legend_table(flagged: bool = False) -> str:
     return f"<table class='legend'><tr><th>origin code</th><th>meaning</th></tr>{rows}</table>"
 
 
-def _section(anchor: str, heading: str, draw: Callable[[QCInputs], Plot], q: QCInputs) -> str:
+def stage_reason(anchor: str, stage_log: Mapping[str, Any] | None) -> str | None:
+    """Why the stages behind section ``anchor`` made nothing, from the capture's stage
+    log (stage name to ``{"status", "note"}``): the first skipped or failed one, as
+    ``"the skeleton stage was skipped: <its note>"``; None when none was."""
+    for stage in SECTION_STAGES.get(anchor, ()):
+        entry = (stage_log or {}).get(stage)
+        if isinstance(entry, Mapping) and entry.get("status") in ("skipped", "failed"):
+            note = f": {entry['note']}" if entry.get("note") else ""
+            return f"the {stage} stage {'was skipped' if entry['status'] == 'skipped' else 'failed'}{note}"
+    return None
+
+
+def _section(anchor: str, heading: str, draw: Callable[[QCInputs], Plot], q: QCInputs,
+             stage_log: Mapping[str, Any] | None = None) -> str:
     try:
         plot = draw(q)
         body = (f"<figure><img src='data:image/png;base64,{plot.png_base64}' alt='{html.escape(plot.alt)}'>"
                 f"<figcaption>{html.escape(plot.caption)}</figcaption></figure>")
     except Unavailable as why:
-        body = f"<p class='na'>not available: {html.escape(str(why))}</p>"
+        reason = stage_reason(anchor, stage_log)
+        body = f"<p class='na'>not available: {html.escape(str(why))}{html.escape(f' ({reason})' if reason else '')}</p>"
     except Exception as exc:  # a bad input must cost one section, never the report
         body = f"<p class='na'>not available: the plot failed ({html.escape(type(exc).__name__)}: {html.escape(str(exc))})</p>"
     return f"<section id='{anchor}'><h2>{html.escape(heading)}</h2>{body}</section>"
@@ -1226,22 +1306,84 @@ def _summary(q: QCInputs) -> dict[str, Any]:
     return facts
 
 
-def render_qc_html(q: QCInputs, *, title: str = "QC report", facts: Mapping[str, Any] | None = None) -> str:
+def qc_measures(q: QCInputs) -> dict[str, float | None]:
+    """The QC verdict's measures of ``q`` (:func:`archive.qc_verdict.capture_measures`):
+    the origin codes after gap filling (as ingested when there was none) of the
+    markers on the body, the solved motion's marker RMS and bones."""
+    origin = q.filled_origin if q.filled_origin is not None else q.origin
+    m = q.motion
+    return capture_measures(
+        rate=q.rate, filled_origin=origin, body_markers=np.array(body_marker_mask(q.labels), bool),
+        marker_rms=None if m is None else m.marker_rms,
+        world_positions=None if m is None else m.world_positions,
+        parents=None if m is None else m.skeleton.parents)
+
+
+def qc_record(q: QCInputs) -> dict[str, Any]:
+    """What ``qc.json`` holds: ``verdict`` (pass, warn, fail, or None when nothing
+    could be measured), ``reasons``, ``measures`` (value, unit, thresholds and level of
+    each) and ``thresholds_version``."""
+    measures = qc_measures(q)
+    return judge(measures).to_dict(measures)
+
+
+def _measure_row(m: Mapping[str, Any]) -> str:
+    value = "-" if m["value"] is None else f"{m['value']:.3g}"
+    cells = (m["label"], value, m["unit"], f"{m['warn_above']:g}", f"{m['fail_above']:g}", m["level"] or "not measured")
+    return "<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in cells) + "</tr>"
+
+
+def _verdict_block(record: Mapping[str, Any]) -> str:
+    verdict = record.get("verdict")
+    rows = "".join(_measure_row(m) for m in record["measures"].values())
+    reasons = "".join(f"<li>{html.escape(r)}</li>" for r in record["reasons"])
+    return (f"<div id='qc-verdict' class='verdict verdict-{verdict or 'unknown'}'>"
+            f"<h2>QC verdict: {html.escape(verdict or 'unknown (nothing could be measured)')}</h2>"
+            f"<ul>{reasons}</ul><table class='measures'><tr><th>measure</th><th>value</th><th>unit</th>"
+            f"<th>warn above</th><th>fail above</th><th>level</th></tr>{rows}</table>"
+            f"<p>Thresholds declared in <code>schemas/qc_thresholds.py</code> (version "
+            f"{html.escape(str(record['thresholds_version']))}); the verdict is the worst level. Shares and "
+            "filled runs count the markers on the body, not unlabelled trajectories nor a modelling "
+            "package's virtual points.</p></div>")
+
+
+def _stages_table(stage_log: Mapping[str, Any] | None) -> str:
+    """Each stage's status and note as the pipeline recorded them (a skipped stage
+    says why); nothing when no log was given."""
+    rows = []
+    for name, entry in (stage_log or {}).items():
+        if not isinstance(entry, Mapping):
+            continue
+        note = entry.get("note") or (f"from {entry['from']}" if entry.get("from") else "")
+        cells = (name, entry.get("status", ""), note)
+        rows.append("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in cells) + "</tr>")
+    if not rows:
+        return ""
+    return ("<h2>Stages</h2><table class='stages'><tr><th>stage</th><th>status</th><th>note</th></tr>"
+            f"{''.join(rows)}</table>")
+
+
+def render_qc_html(q: QCInputs, *, title: str = "QC report", facts: Mapping[str, Any] | None = None,
+                   stage_log: Mapping[str, Any] | None = None, record: Mapping[str, Any] | None = None) -> str:
     """The QC page for ``q`` as one self-contained HTML string.
 
+    The QC verdict (``record``, :func:`qc_record` of ``q`` when not given) heads it;
     ``facts`` (capture id, sha256, version key, session fields ...) are shown in a
-    table at the top, escaped. Every section of :data:`SECTIONS` appears, with its
-    image or a ``not available: ...`` note.
+    table under it, escaped; ``stage_log`` (stage name to its recorded ``status`` and
+    ``note``) is listed, and a section whose stage was skipped or failed gives the
+    reason. Every section of :data:`SECTIONS` appears, with its image or a
+    ``not available: ...`` note.
     """
     if q.rate <= 0:
         raise ValueError("rate must be positive (Hz)")
     head = {**(facts or {}), **_summary(q)}
     flagged = any(a is not None and (a == ORIGIN_FLAGGED).any() for a in (q.origin, q.filled_origin))
-    sections = "".join(_section(anchor, heading, draw, q) for anchor, heading, draw in SECTIONS)
+    verdict = _verdict_block(record if record is not None else qc_record(q))
+    sections = "".join(_section(anchor, heading, draw, q, stage_log) for anchor, heading, draw in SECTIONS)
     return ("<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
             f"<title>{html.escape(title)}</title><style>{_STYLE}</style></head><body>"
-            f"<h1>{html.escape(title)}</h1>{_facts_table(head)}<h2>Origin codes</h2>{_legend_table(flagged)}"
-            f"{sections}</body></html>\n")
+            f"<h1>{html.escape(title)}</h1>{verdict}{_facts_table(head)}{_stages_table(stage_log)}"
+            f"<h2>Origin codes</h2>{_legend_table(flagged)}{sections}</body></html>\n")
 
 
 def write_qc_html(path: str | Path, text: str) -> Path:
@@ -1309,11 +1451,14 @@ def _json_fields(path: Path) -> dict[str, Any]:
     return data if isinstance(data, dict) else {}
 
 
-def write_qc_report(directory: str | Path, *, title: str | None = None, facts: Mapping[str, Any] | None = None) -> Path:
-    """Render ``<directory>/qc.html`` from the files in a derived directory (see
-    :func:`inputs_from_derived`); returns its path. ``facts`` (capture id, version key,
-    session fields ...) head the page; the source sha256 and reader come from the
-    files. Call it on a directory still in staging, before bagging."""
+def write_qc_report(directory: str | Path, *, title: str | None = None, facts: Mapping[str, Any] | None = None,
+                    stage_log: Mapping[str, Any] | None = None) -> Path:
+    """Render ``<directory>/qc.html`` and write the verdict to ``<directory>/qc.json``
+    (:func:`qc_record`) from the files in a derived directory (see
+    :func:`inputs_from_derived`); returns the page's path. ``facts`` (capture id,
+    version key, session fields ...) head the page; the source sha256 and reader come
+    from the files; ``stage_log`` is the stages' record so far (why a stage was
+    skipped). Call it on a directory still in staging, before bagging."""
     directory = Path(directory)
     q, notes = inputs_from_derived(directory)
     provenance, carrier = _json_fields(directory / "provenance.json"), _json_fields(directory / "capture.json")
@@ -1327,7 +1472,10 @@ def write_qc_report(directory: str | Path, *, title: str | None = None, facts: M
     if carrier.get("reader"):
         head["reader"] = carrier["reader"]
     head.update({**(facts or {}), **notes})
-    page = render_qc_html(q, title=title or f"QC report: {directory.name}", facts=head)
+    record = qc_record(q)
+    page = render_qc_html(q, title=title or f"QC report: {directory.name}", facts=head, stage_log=stage_log,
+                          record=record)
+    write_json_atomic(directory / QC_RECORD_FILE, record)
     return write_qc_html(directory / QC_FILE, page)
 
 

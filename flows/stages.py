@@ -9,6 +9,7 @@ reuse the files of every stage whose chain is unchanged. Prefect wraps these in
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -37,7 +38,7 @@ from tasks import export_bvh, export_exr, export_gltf, gapfill, ik, skeleton, va
 from tasks import ingest as ingest_stage
 
 # The QC page is derived like any output: a change in its rendering is a new version.
-QC_VERSION = "1.3.0"
+QC_VERSION = "1.4.0"
 # A marker set applies to a capture when this share of its labels is present.
 MARKERSET_MIN_COVERAGE = 0.9
 
@@ -80,7 +81,7 @@ STAGES: tuple[StageSpec, ...] = (
         ("markers.parquet", "joints.parquet", "skeleton.parquet", "quality.parquet",
          "motion.bvh", "motion.glb", "motion.exr", "exports.json"),
     ),
-    StageSpec("report", QC_VERSION, (qc.QC_FILE,)),
+    StageSpec("report", QC_VERSION, (qc.QC_FILE, qc.QC_RECORD_FILE)),
 )
 STAGE_NAMES = tuple(s.name for s in STAGES)
 STAGE_BY_NAME = {s.name: s for s in STAGES}
@@ -335,9 +336,21 @@ def run_ingest(original: Path, work: Path, timeout_s: float, sha256: str | None 
     return capture, StageOutcome("done", time.perf_counter() - started, capture.reader, summary)
 
 
-def run_report(work: Path, title: str | None = None, facts: dict[str, Any] | None = None) -> StageOutcome:
-    """The QC page, from the files already in the derived directory."""
-    return _guarded(lambda: ("done", str(qc.write_qc_report(work, title=title, facts=facts).name), None))
+def run_report(work: Path, title: str | None = None, facts: dict[str, Any] | None = None,
+               stage_log: dict[str, Any] | None = None) -> StageOutcome:
+    """The QC page and verdict, from the files already in the derived directory and the
+    stages' record so far (``stage_log``: why a stage was skipped)."""
+    def go():
+        page = qc.write_qc_report(work, title=title, facts=facts, stage_log=stage_log)
+        verdict = json_verdict(work / qc.QC_RECORD_FILE)
+        return "done", f"{page.name}, {qc.QC_RECORD_FILE}: {verdict or 'no verdict'}", {"qc_verdict": verdict}
+
+    return _guarded(go)
+
+
+def json_verdict(path: Path) -> str | None:
+    """The ``verdict`` of a written ``qc.json``."""
+    return json.loads(path.read_text()).get("verdict")
 
 
 def run_validate(work: Path, source_path: str | None = None,
@@ -357,7 +370,8 @@ def run_validate(work: Path, source_path: str | None = None,
 def run_named_stage(name: str, work: Path, context: dict[str, Any]) -> StageOutcome:
     """Run one stage by name; ``context`` holds what the stage needs beyond ``work``:
     ``original`` (the archived C3D), ``static_work`` (the static trial's derived
-    directory or None), ``markerset``, ``parameters`` (per stage) and ``provenance``."""
+    directory or None), ``markerset``, ``parameters`` (per stage), ``provenance`` and,
+    for the report, ``stage_log`` (the stages' record so far)."""
     static_work = Path(context["static_work"]) if context.get("static_work") else None
     if name == "ingest":
         ingest = context["parameters"]["ingest"]
@@ -375,5 +389,5 @@ def run_named_stage(name: str, work: Path, context: dict[str, Any]) -> StageOutc
     if name == "export":
         return run_export(work, context["provenance"])
     if name == "report":
-        return run_report(work, context.get("title"), context.get("facts"))
+        return run_report(work, context.get("title"), context.get("facts"), context.get("stage_log"))
     raise KeyError(f"unknown stage {name!r}")

@@ -224,7 +224,7 @@ def export(job: dict[str, Any], flow_run_id: str | None) -> dict[str, Any]:
 def qc_report(job: dict[str, Any]) -> dict[str, Any]:
     facts = {"capture id": job["capture_id"], "version key": job["provenance"]["version_key"]}
     title = f"QC report: {displayable(Path(job['path']).name)}"
-    return _record(job, "report", stages.run_report(Path(job["work"]), title, facts))
+    return _record(job, "report", stages.run_report(Path(job["work"]), title, facts, job.get("stages")))
 
 
 def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
@@ -458,7 +458,8 @@ def reprocess_capture(plan: dict[str, Any], archive_root: str, flow_run_id: str 
         context = {"original": str(package_dir / record["original"]), "static_work": static_work,
                    "markerset": record.get("markerset"), "parameters": plan["parameters"],
                    "provenance": provenance, "title": f"QC report: {Path(record['original']).name}",
-                   "facts": {"capture id": plan["capture_id"], "version key": plan["new_key"]}}
+                   "facts": {"capture id": plan["capture_id"], "version key": plan["new_key"]},
+                   "stage_log": stage_log}
         if "ingest" in plan["reuse"]:
             stages.note_overrides(provenance, plan["parameters"], work)
         with single_threaded_numerics():

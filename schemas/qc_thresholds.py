@@ -4,7 +4,9 @@ Each measure is a number the pipeline computes for every processed capture; a ca
 passes a measure at or below its ``warn_above``, warns above it, fails above
 ``fail_above``. The capture's verdict is its worst measure's; a measure that could not
 be taken (no solved skeleton, no gap filling) is named in the reasons and judges
-nothing. The values were chosen on generated sessions (clean and occluded) and the
+nothing. Shares and runs count the markers on the body only, not unlabelled
+trajectories nor a modelling package's virtual points (``schemas.point_groups``).
+The values were chosen on generated sessions (clean and occluded) and the
 real files of the test corpus; the README's conventions table lists them.
 """
 
@@ -46,13 +48,13 @@ QC_THRESHOLDS: Final[tuple[QCThreshold, ...]] = (
     QCThreshold("bone_length_swing_mm", "largest bone-length swing", "mm", 20.0, 80.0),
     # Marker samples that are gap-filled rather than measured (1-2 % on generated
     # occluded takes; a BTS take with many one-frame dropouts 19 %).
-    QCThreshold("filled_percent", "share of marker samples filled", "%", 5.0, 25.0),
+    QCThreshold("filled_percent", "share of body-marker samples filled", "%", 5.0, 25.0),
     # The longest run of filled samples on one marker: beyond a second a fill is a
     # reconstruction of movement nobody measured (generated occluded takes hide an
     # elbow marker for 3-4 s; the real corpus's longest fill is 0.75 s).
-    QCThreshold("longest_fill_s", "longest filled run on one marker", "s", 1.0, 5.0),
+    QCThreshold("longest_fill_s", "longest filled run on one body marker", "s", 1.0, 5.0),
     # Samples still missing after gap filling (or flagged by the recorder, never
     # measured): the Codamotion take keeps 25 % of its samples open.
-    QCThreshold("unfilled_percent", "share of marker samples left missing", "%", 2.0, 20.0),
+    QCThreshold("unfilled_percent", "share of body-marker samples left missing", "%", 2.0, 20.0),
 )
 QC_THRESHOLD_BY_MEASURE: Final[dict[str, QCThreshold]] = {t.measure: t for t in QC_THRESHOLDS}

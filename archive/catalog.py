@@ -158,6 +158,8 @@ SCHEMAS: dict[str, pa.Schema] = {
         ("latest_created_utc", _S), ("bagging_date", _S), ("payload_bytes", _I64),
         ("payload_files", _I32), ("tagmanifest_sha256", _S), ("quarantine_reason", _S), ("fixity_status", _S),
         ("fixity_checked_utc", _S),
+        # The latest derived version's QC verdict (its qc.json): pass, warn, fail; NULL unknown.
+        ("qc_verdict", _S),
     ]),
     "derived": pa.schema([
         ("capture_id", _S), ("version_key", _S), ("created_utc", _S), ("stages", _S),
@@ -309,8 +311,16 @@ def capture_rows(package: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
         # inside the bag covers, so a fixity audit can name it when it changes.
         "tagmanifest_sha256": sha256_of_file(tagmanifest) if (tagmanifest := package / "tagmanifest-sha256.txt").is_file() else None,
         "quarantine_reason": None,
+        "qc_verdict": latest and _qc_verdict(package / "data" / "derived" / latest["version_key"]),
     }
     return row, derived
+
+
+def _qc_verdict(version: Path) -> str | None:
+    """The verdict a derived version's ``qc.json`` records; None when it has none (a
+    version made before the verdict existed) or an unknown word."""
+    verdict = _read_json(version / "qc.json").get("verdict")
+    return verdict if verdict in ("pass", "warn", "fail") else None
 
 
 def _reason(report: dict[str, Any]) -> str | None:

@@ -4,6 +4,7 @@ section by section, escaping names, and found from the archive."""
 from __future__ import annotations
 
 import base64
+import dataclasses
 import io
 import re
 from concurrent.futures import ThreadPoolExecutor
@@ -454,3 +455,66 @@ def test_isolated_samples_are_the_lone_true_runs_including_at_the_ends() -> None
     mask = np.array([True, False, True, True, False, True, False, False, True])
     assert qc.isolated_samples(mask).tolist() == [True, False, False, False, False, True, False, False, True]
     assert not qc.isolated_samples(np.zeros(0, bool)).size
+
+
+def _decoded(plot: qc.Plot) -> np.ndarray:
+    """A plot's pixels, ``(H, W, 3)`` 0-255 ints."""
+    return (imread(io.BytesIO(base64.b64decode(plot.png_base64)))[..., :3] * 255).round().astype(int)
+
+
+def _has_colour(pixels: np.ndarray, colour: str) -> bool:
+    rgb = [int(colour[i:i + 2], 16) for i in (1, 3, 5)]
+    return bool(np.all(pixels == rgb, axis=2).any())
+
+
+def test_the_gap_map_keys_only_the_codes_it_holds():
+    origin = np.zeros((500, 3), np.uint8)
+    origin[100:140, 1] = 1  # filled, nothing missing
+    pixels = _decoded(qc.gap_map(QCInputs(("a", "b", "c"), 100.0, origin=origin, filled_origin=origin)))
+    assert _has_colour(pixels, qc.ORIGIN_COLOURS[1])
+    assert not _has_colour(pixels, qc.ORIGIN_COLOURS[ORIGIN_MISSING])
+    origin[300, 2] = ORIGIN_MISSING
+    assert _has_colour(_decoded(qc.gap_map(QCInputs(("a", "b", "c"), 100.0, origin=origin))),
+                       qc.ORIGIN_COLOURS[ORIGIN_MISSING])
+
+
+def test_virtual_and_unlabelled_points_are_mapped_apart_with_legible_rows():
+    labels = ("LASI", "PELO", "*12", "RASI", "LHJC", "CentreOfMass", *(f"M{k}" for k in range(60)))
+    assert qc.map_groups(labels) == [("marker", [0, 3, *range(6, 66)]), ("unlabelled", [2]),
+                                     ("virtual", [1, 4, 5])]
+    origin = np.zeros((200, len(labels)), np.uint8)
+    plot = qc.gap_map(QCInputs(labels, 100.0, origin=origin))
+    assert "markers: 62" in plot.caption and "unlabelled trajectories (no marker name): 1" in plot.caption
+    assert "virtual points computed by a modelling package (not measured): 3" in plot.caption
+    # Past 40 rows, each row is at least its label's line tall: the image grows with them.
+    assert _decoded(plot).shape[0] >= len(labels) * qc._inches(qc.MAP_DENSE_ROW_IN)
+    assert qc.MAP_DENSE_ROW_IN * qc.DPI >= 1.2 * qc._px(qc.MAP_DENSE_LABEL_PT)
+
+
+def test_the_solver_s_deviation_is_drawn_only_when_there_is_one(processed):
+    *_, motion = processed
+    assert np.nanmax(motion.bone_length_deviation) * 1000 < qc.STABLE_BONE_MM  # rigid bones by construction
+    q = QCInputs(tuple(processed[0].labels), motion.rate, motion=motion)
+    flat = qc.bone_lengths(q)
+    assert "no deviation over time to plot" in flat.caption and "middle" not in flat.caption
+    deviating = dataclasses.replace(motion, bone_length_deviation=np.linspace(0, 0.002, motion.n_frames))
+    drawn = qc.bone_lengths(QCInputs(q.labels, motion.rate, motion=deviating))
+    assert "middle: the solver's largest deviation" in drawn.caption and "largest 2 mm" in drawn.caption
+    assert _decoded(drawn).shape[0] - _decoded(flat).shape[0] == qc._inches(2.0) + qc._inches(0.3)
+
+
+def test_a_skipped_stage_s_reason_is_shown_where_its_sections_are_empty(processed):
+    trial, *_ = processed
+    log = {"ingest": {"status": "done", "note": "ezc3d"},
+           "skeleton": {"status": "skipped", "note": "labels match no known marker set"},
+           "motion": {"status": "skipped", "note": "no skeleton calibration"},
+           "gapfill": {"status": "reused", "from": "v-0000000000000001"}}
+    page = render_qc_html(QCInputs(tuple(trial.labels), trial.rate, trial.positions, trial.origin), stage_log=log)
+    found = sections(page)
+    for anchor in ("bone-lengths", "hip-displacement", "joint-angles", "skeleton-poses"):
+        assert "(the skeleton stage was skipped: labels match no known marker set)" in found[anchor]
+    assert "stage was" not in found["filled-vs-measured"] and "stage was" not in found["gap-map"]
+    assert "<tr><td>skeleton</td><td>skipped</td><td>labels match no known marker set</td></tr>" in page
+    assert "<tr><td>gapfill</td><td>reused</td><td>from v-0000000000000001</td></tr>" in page
+    assert "<h2>Stages</h2>" not in render_qc_html(QCInputs(tuple(trial.labels), trial.rate, trial.positions,
+                                                            trial.origin))

@@ -49,10 +49,10 @@ QC_THRESHOLDS: Final[tuple[QCThreshold, ...]] = (
     # Marker samples that are gap-filled rather than measured (1-2 % on generated
     # occluded takes; a BTS take with many one-frame dropouts 19 %).
     QCThreshold("filled_percent", "share of body-marker samples filled", "%", 5.0, 25.0),
-    # The longest run of filled samples on one marker: beyond a second a fill is a
-    # reconstruction of movement nobody measured (generated occluded takes hide an
-    # elbow marker for 3-4 s; the real corpus's longest fill is 0.75 s).
-    QCThreshold("longest_fill_s", "longest filled run on one body marker", "s", 1.0, 5.0),
+    # The longest run of filled samples on one marker: beyond two seconds a fill is a
+    # reconstruction of movement nobody measured, worth a look (the demo's occluded
+    # takes fill 1-3.3 s, the real corpus's longest fill is 0.75 s).
+    QCThreshold("longest_fill_s", "longest filled run on one body marker", "s", 2.0, 5.0),
     # Samples still missing after gap filling (or flagged by the recorder, never
     # measured): the Codamotion take keeps 25 % of its samples open.
     QCThreshold("unfilled_percent", "share of body-marker samples left missing", "%", 2.0, 20.0),

@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from archive import catalog
 from archive.bagging import add_derived_version
-from archive.qc import QC_RECORD_FILE, QCInputs, qc_record, render_qc_html
+from archive.qc import QC_FILE, QC_RECORD_FILE, QCInputs, qc_record, render_qc_html
 from archive.qc_verdict import (
     bone_length_swing,
     capture_measures,
@@ -22,6 +23,7 @@ from archive.qc_verdict import (
     measure_level,
 )
 from archive.store import write_json_atomic
+from flows import stages
 from schemas.conventions import (
     ORIGIN_COMBINED,
     ORIGIN_FLAGGED,
@@ -198,3 +200,43 @@ def test_the_thresholds_are_the_ones_the_readme_lists():
     readme = (REPO / "README.md").read_text()
     for t in QC_THRESHOLDS:
         assert f"| {t.label} ({t.unit}) | {t.warn_above:g} | {t.fail_above:g} |" in readme, t.measure
+
+
+def _through_the_stages(path: Path, work: Path) -> tuple[dict, str, stages.StageOutcome]:
+    """A real C3D taken through the file-to-file stages as the pipeline runs them, no
+    static trial; its qc.json, its page and the report stage's outcome."""
+    work.mkdir()
+    capture, ingested = stages.run_ingest(path, work, stages.INGEST_TIMEOUT_S)
+    markerset = stages.detect_markerset(capture.labels)
+    outcomes = {"ingest": ingested, "validate": stages.run_validate(work)[1],
+                "gapfill": stages.run_gapfill(work, None, stages.GAPFILL_PARAMETERS),
+                "skeleton": stages.run_skeleton(work, None, markerset),
+                "motion": stages.run_motion(work, markerset, stages.MOTION_PARAMETERS),
+                "export": stages.run_export(work, {"version_key": "v-test"})}
+    log = {name: {"status": o.status, "note": o.note} for name, o in outcomes.items()}
+    report = stages.run_report(work, stage_log=log)
+    return json.loads((work / QC_RECORD_FILE).read_text()), (work / QC_FILE).read_text(), report
+
+
+def test_a_real_plug_in_gait_take_is_judged_on_its_body_markers(shared_c3d, tmp_path):
+    record, page, report = _through_the_stages(shared_c3d / "pycgm" / "Movement_trial.c3d", tmp_path / "work")
+    assert report.status == "done" and report.summary == {"qc_verdict": record["verdict"]}
+    measures = {k: m["value"] for k, m in record["measures"].items()}
+    # Its fills and holes are on unlabelled trajectories only; its 39 markers are all measured.
+    assert measures["filled_percent"] == 0.0 and measures["unfilled_percent"] == 0.0
+    assert 1.0 < measures["marker_rms_median_mm"] < 10.0
+    assert 2.0 < measures["bone_length_swing_mm"] < 20.0
+    assert record["verdict"] == "pass", record["reasons"]
+    assert "Rows in groups: markers: 39; unlabelled trajectories (no marker name): 42; virtual points " \
+           "computed by a modelling package (not measured): 78" in page
+    assert "<div id='qc-verdict' class='verdict verdict-pass'>" in page
+
+
+def test_a_take_of_no_known_marker_set_says_why_it_has_no_skeleton(shared_c3d, tmp_path):
+    record, page, _ = _through_the_stages(shared_c3d / "c3d-org" / "bigparlove.c3d", tmp_path / "work")
+    assert "(the skeleton stage was skipped: labels match no known marker set)" in page
+    assert record["measures"]["marker_rms_median_mm"]["value"] is None
+    assert "median marker RMS: not measured" in record["reasons"]
+    # Judged on its samples alone: its 31 markers are measured throughout.
+    assert record["measures"]["unfilled_percent"]["value"] == 0.0
+    assert record["verdict"] == "pass", record["reasons"]

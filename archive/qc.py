@@ -793,19 +793,21 @@ def _map_pixels(origin: np.ndarray, height: int, width: int) -> np.ndarray:
 
 def worst_gaps(q: QCInputs, limit: int) -> list[tuple[int, int, int]]:
     """The longest gaps that gap filling filled at least in part: (marker, start, stop)
-    frames, longest first."""
+    frames, those of markers on the body first (an unlabelled trajectory or a model's
+    virtual point is nobody's marker), longest first."""
     if q.filled is None or q.filled_origin is None:
         raise Unavailable("no gap-filled positions in this derived version")
     # Not measured as ingested: missing, or flagged invalid by the recorder.
     was_missing = q.origin != ORIGIN_MEASURED if q.origin is not None else q.filled_origin != ORIGIN_MEASURED
+    body = body_marker_mask(q.labels) if len(q.labels) == was_missing.shape[1] else [True] * was_missing.shape[1]
     found = []
     for marker in range(was_missing.shape[1]):
         for start, stop in _runs(was_missing[:, marker]):
             codes = q.filled_origin[start:stop, marker]
             if (~np.isin(codes, (ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_FLAGGED))).any():
-                found.append((stop - start, marker, start, stop))
-    found.sort(key=lambda g: (-g[0], g[1], g[2]))
-    return [(m, a, b) for _, m, a, b in found[:limit]]
+                found.append((not body[marker], stop - start, marker, start, stop))
+    found.sort(key=lambda g: (g[0], -g[1], g[2], g[3]))
+    return [(m, a, b) for _, _, m, a, b in found[:limit]]
 
 
 def _dashes(lw: float) -> tuple[float, float]:

@@ -518,3 +518,14 @@ def test_a_skipped_stage_s_reason_is_shown_where_its_sections_are_empty(processe
     assert "<tr><td>gapfill</td><td>reused</td><td>from v-0000000000000001</td></tr>" in page
     assert "<h2>Stages</h2>" not in render_qc_html(QCInputs(tuple(trial.labels), trial.rate, trial.positions,
                                                             trial.origin))
+
+
+def test_the_worst_gaps_of_body_markers_come_before_longer_ones_of_unlabelled_trajectories():
+    origin = np.zeros((300, 3), np.uint8)
+    origin[10:200, 0] = ORIGIN_MISSING  # "*12": long
+    origin[50:60, 1] = ORIGIN_MISSING   # "LASI": short
+    origin[100:130, 2] = ORIGIN_MISSING  # "PELO": a model's point
+    filled_origin = np.where(origin == ORIGIN_MISSING, 1, ORIGIN_MEASURED).astype(np.uint8)
+    filled = np.zeros((300, 3, 3))
+    q = QCInputs(("*12", "LASI", "PELO"), 100.0, filled.copy(), origin, filled, filled_origin)
+    assert qc.worst_gaps(q, 3) == [(1, 50, 60), (0, 10, 200), (2, 100, 130)]

@@ -491,6 +491,8 @@ def _stored(root: Path) -> tuple[dict[str, pa.Table], str] | None:
             return None
         generations.add((table.schema.metadata or {}).get(_GENERATION_KEY))
         tables[name] = table.replace_schema_metadata(None)
+        if not tables[name].schema.equals(SCHEMAS[name]):
+            return None  # written by a version of the catalog with other columns
     if len(generations) != 1 or None in generations:
         return None
     return tables, generations.pop().decode()
@@ -503,9 +505,12 @@ def _stored_generation(root: Path) -> str | None:
     generations = set()
     for name in SCHEMAS:
         try:
-            generations.add((pq.read_metadata(table_path(root, name)).metadata or {}).get(_GENERATION_KEY))
+            metadata = pq.read_metadata(table_path(root, name))
         except (OSError, pa.ArrowException):
             return None
+        if not metadata.schema.to_arrow_schema().remove_metadata().equals(SCHEMAS[name]):
+            return None
+        generations.add((metadata.metadata or {}).get(_GENERATION_KEY))
     if len(generations) != 1 or None in generations:
         return None
     return generations.pop().decode()
@@ -956,7 +961,7 @@ def disk_catalog_differences(root: str | Path) -> list[str]:
         if tables is None:
             if not disk:
                 return []
-            return [f"{CATALOG_FILE}: missing, unreadable or torn between two writes; "
+            return [f"{CATALOG_FILE}: missing, unreadable, of an older layout or torn between two writes; "
                     "`mocap-archive catalog --rebuild` rebuilds it from the archive"]
         ops = [_op_from_disk(root, entry["kind"], entry["name"]) for _, entry in _pending(root)]
         captures, _ = _resolve(tables["captures"].to_pylist(), [], ops)

@@ -194,3 +194,17 @@ def test_resolving_all_ops_at_once_equals_applying_them_one_by_one(seed):
         return sorted(map(repr, rows))
 
     assert key(got[0]) == key(want[0]) and key(got[1]) == key(want[1])
+
+
+def test_tables_of_an_older_layout_are_rebuilt_with_todays_columns(tmp_path):
+    """A catalog written before a column was added (here: without qc_verdict) is not
+    read as it is: a query naming the new column would fail on it."""
+    root = tmp_path / "arch"
+    _archive_with(root, 2)
+    path = catalog.table_path(root, "captures")
+    old = pq.read_table(path)
+    pq.write_table(old.drop_columns(["qc_verdict"]).replace_schema_metadata(old.schema.metadata), path)
+    assert catalog._stored_generation(root) is None
+    columns, rows = catalog.query(root, "SELECT capture_id, qc_verdict FROM captures")
+    assert columns == ["capture_id", "qc_verdict"] and len(rows) == 2
+    assert "qc_verdict" in pq.read_schema(path).names

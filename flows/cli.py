@@ -333,6 +333,18 @@ def cmd_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_browse(args: argparse.Namespace) -> int:
+    from flows.browse import serve
+
+    return serve(args.archive, args.port)
+
+
+def cmd_site(args: argparse.Namespace) -> int:
+    from flows.browse import build_site
+
+    return build_site(args.archive, args.out)
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from flows.demo import run_demo
 
@@ -364,6 +376,7 @@ server unless PREFECT_API_URL points at a real one."""
 
 ARCHIVE_HELP = "archive root folder (holds captures/, quarantine/, catalog.parquet)"
 JSON_HELP = "print JSON on stdout instead of a table (logs stay on stderr)"
+BROWSE_PORT = 8765
 
 
 def version_text() -> str:
@@ -449,6 +462,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("capture_id", help="a capture id as ingest printed it (a quarantined one too) or a sha256")
     p.add_argument("--open", action="store_true", help="also open it in a browser")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("browse", help="serve the catalogue and a page per capture on 127.0.0.1 (read-only)")
+    p.add_argument("--archive", required=True, type=Path, help=ARCHIVE_HELP)
+    p.add_argument("--port", type=int, default=BROWSE_PORT, help="port on 127.0.0.1; 0 takes a free one (default: %(default)s)")
+    p.set_defaults(func=cmd_browse)
+
+    p = sub.add_parser("site", help="write the browse pages as a static site that works from file://")
+    p.add_argument("--archive", required=True, type=Path, help=ARCHIVE_HELP)
+    p.add_argument("--out", required=True, type=Path, help="folder for the site (new, empty, or an earlier site's)")
+    p.set_defaults(func=cmd_site)
 
     p = sub.add_parser("compare", help="compare the dense72 skeleton with its core30 subset on one take")
     p.add_argument("static", type=Path, help="static trial C3D")

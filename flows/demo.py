@@ -65,7 +65,7 @@ def run_demo(out: Path, *, seed: int = 2003, n_trials: int = 9) -> int:
     session = write_session(inbox, seed=seed, n_trials=n_trials)
     with run_api():
         results = archive_paths(paths=[str(inbox)], archive_root=str(out / "archive"))
-    from flows.cli import print_results_table
+    from flows.cli import BROWSE_PORT, print_results_table
 
     print_results_table(results)
     archive = out / "archive"
@@ -90,5 +90,7 @@ def run_demo(out: Path, *, seed: int = 2003, n_trials: int = 9) -> int:
     print(f"  .venv/bin/mocap-archive query --archive {archive} \"SELECT performer, piece, COUNT(*) FROM captures GROUP BY ALL\"")
     print(f"  .venv/bin/mocap-archive verify --archive {archive}")
     print(f"  .venv/bin/mocap-archive reprocess --archive {archive} --dry-run")
+    print(f"\nbrowse the archive (catalogue, a 3-D player per capture) at http://127.0.0.1:{BROWSE_PORT}/:")
+    print(f"  .venv/bin/mocap-archive browse --archive {archive}")
     ok = all(r["status"] == "archived" for r in results) and audit.ok
     return 0 if ok else 1

@@ -77,6 +77,16 @@ def documented_origin_names(flagged_present: bool) -> dict[int, str]:
         return dict(ORIGIN_NAMES)
     return {code: name for code, name in ORIGIN_NAMES.items() if code != ORIGIN_FLAGGED}
 
+# One display colour per origin code (RGB hex), for every view that draws samples (the
+# archive browser's markers, timeline and legend). Measured is quiet so that fills and
+# holes stand out; a code not listed is drawn in ORIGIN_UNKNOWN_COLOUR.
+ORIGIN_COLOURS: Final[dict[int, str]] = {
+    ORIGIN_MEASURED: "#d5dbe0", ORIGIN_LINEAR: "#1f77b4", ORIGIN_SPLINE: "#17becf",
+    ORIGIN_RIGID3: "#2ca02c", ORIGIN_RIGID_LS: "#bcbd22", ORIGIN_PCA: "#9467bd",
+    ORIGIN_COMBINED: "#ff7f0e", ORIGIN_FLAGGED: "#e377c2", ORIGIN_MISSING: "#d62728",
+}
+ORIGIN_UNKNOWN_COLOUR: Final = "#000000"
+
 LENGTH_UNIT: Final = "m"
 TIME_UNIT: Final = "s"
 QUATERNION_ORDER: Final = "xyzw"

@@ -270,7 +270,8 @@ def catalogue_data(root: Path, tables: Mapping[str, Any], file_href: FileHref) -
 # -- a capture -------------------------------------------------------------------------
 
 def _versions(package: Path, record: dict[str, Any]) -> list[tuple[str, Path, dict[str, Any]]]:
-    """Each derived version ``(key, folder, provenance)``, oldest first."""
+    """Each derived version ``(key, folder, provenance)``, oldest first (in the order of
+    the capture record's ``sequence``, as :func:`archive.store.latest_version_key`)."""
     derived = package / "data" / "derived"
     entries = record.get("derived") if isinstance(record.get("derived"), dict) else {}
     versions = []
@@ -280,8 +281,9 @@ def _versions(package: Path, record: dict[str, Any]) -> list[tuple[str, Path, di
         if "chain" not in provenance and "chain" in entry:
             provenance["chain"] = entry["chain"]
         provenance.setdefault("created_utc", entry.get("created_utc"))
-        versions.append((folder.name, folder, provenance))
-    return sorted(versions, key=lambda v: (str(v[2].get("created_utc") or ""), v[0]))
+        order = (entry.get("sequence", 0), str(provenance.get("created_utc") or ""), folder.name)
+        versions.append((order, (folder.name, folder, provenance)))
+    return [v for _, v in sorted(versions, key=lambda item: item[0])]
 
 
 def _files(root: Path, folder: Path, page: str, file_href: FileHref) -> list[dict[str, Any]]:

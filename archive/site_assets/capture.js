@@ -2,7 +2,7 @@
 // code, the timeline, QC, provenance, derived versions and files.
 "use strict";
 (function () {
-  const { el, text, table, link, bytes, decode } = window.MocapPage;
+  const { el, text, table, flat, link, bytes, decode } = window.MocapPage;
   const D = window.MOCAP_CAPTURE;
   const hook = { ready: false, errors: [], captureId: D.capture_id };
   window.__mocap = hook;
@@ -62,13 +62,13 @@
 
   function chainTable(chain, stages) {
     return table(["stage", "version", "parameters", "note"], chain.map((s) => [
-      s.stage, s.algorithm_version, el("pre", {}, JSON.stringify(s.parameters || {}, null, 1)),
+      s.stage, s.algorithm_version, el("pre", {}, flat(s.parameters || {}, "").join("\n") || "(none)"),
       text(((stages || {})[s.stage] || {}).note)]));
   }
   (function provenance() {
     const p = D.provenance;
     const box = document.getElementById("provenance");
-    box.append(table(["", ""], [
+    box.append(table(null, [
       ["reader", text(p.reader)],
       ["original", link(p.original_href, text(p.original_file))],
       ["original sha256", el("code", {}, text(p.original_sha256))],
@@ -281,7 +281,7 @@
     if (root) {
       const p = root.getWorldPosition(new THREE.Vector3());
       controls.target.copy(p);
-      camera.position.set(p.x + 2.2, p.y + 0.6, p.z + 2.2);
+      camera.position.set(p.x + 1.8, p.y + 0.5, p.z + 1.8);
     }
     hook.ready = true;
   }

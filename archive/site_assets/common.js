@@ -20,11 +20,18 @@ window.MocapPage = (function () {
   }
   function table(headers, rows) {
     const t = el("table", {});
-    t.append(el("thead", {}, el("tr", {}, ...headers.map((h) => el("th", {}, h)))));
+    if (headers) t.append(el("thead", {}, el("tr", {}, ...headers.map((h) => el("th", {}, h)))));
     const body = el("tbody", {});
     for (const r of rows) body.append(el("tr", {}, ...r.map((c) => (c instanceof Node && c.tagName === "TD") ? c : el("td", {}, c))));
     t.append(body);
     return t;
+  }
+  // Nested parameters as one "a.b = value" line each.
+  function flat(value, prefix) {
+    if (value && typeof value === "object" && !Array.isArray(value) && Object.keys(value).length) {
+      return Object.keys(value).sort().flatMap((k) => flat(value[k], (prefix ? prefix + "." : "") + k));
+    }
+    return prefix ? [`${prefix} = ${JSON.stringify(value)}`] : [];
   }
   function link(href, label) { return href ? el("a", { href }, label) : label; }
   function bytes(n) {
@@ -38,5 +45,5 @@ window.MocapPage = (function () {
     for (let i = 0; i < raw.length; i++) out[i] = raw.charCodeAt(i);
     return out;
   }
-  return { el, text, table, link, bytes, decode };
+  return { el, text, table, flat, link, bytes, decode };
 })();

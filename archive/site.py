@@ -77,14 +77,6 @@ class SiteFile:
 
 # -- small helpers -------------------------------------------------------------------
 
-def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}
-    return data if isinstance(data, dict) else {}
-
-
 def _jsonable(value: Any) -> Any:
     """Catalog cells as JSON: NaN and infinities become None."""
     if isinstance(value, float) and not np.isfinite(value):
@@ -145,10 +137,22 @@ def chain_changes(before: list[dict[str, Any]], after: list[dict[str, Any]]) -> 
     return changes
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    """(start, stop) of each run of True in a 1-D mask."""
-    edges = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
-    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist(), strict=True))
+def longest_runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The longest run of True in each column of ``mask`` ``(F, P)``: its length and
+    first frame, each ``(P,)`` (length 0 and start 0 where a column has none; the
+    earliest of equally long runs)."""
+    m = np.asarray(mask, dtype=bool)
+    n_frames, n_points = m.shape
+    padded = np.zeros((n_frames + 2, n_points), dtype=np.int8)
+    padded[1:-1] = m
+    edges = np.diff(padded, axis=0)
+    lengths, starts = np.zeros(n_points, dtype=np.int64), np.zeros(n_points, dtype=np.int64)
+    for k in range(n_points):
+        begin, end = np.flatnonzero(edges[:, k] == 1), np.flatnonzero(edges[:, k] == -1)
+        if begin.size:
+            best = int(np.argmax(end - begin))
+            lengths[k], starts[k] = end[best] - begin[best], begin[best]
+    return lengths, starts
 
 
 def origin_legend() -> list[dict[str, Any]]:
@@ -185,11 +189,11 @@ def sample_summary(origin: np.ndarray, labels: tuple[str, ...], rate: float) -> 
     total = max(codes.size, 1)
     filled = (codes != ORIGIN_MEASURED) & (codes != ORIGIN_MISSING) & (codes != ORIGIN_FLAGGED)
     longest = {"frames": 0, "seconds": 0.0, "marker": None, "start_frame": None}
-    for k in range(codes.shape[1] if codes.ndim == 2 else 0):
-        for start, stop in _runs(filled[:, k]):
-            if stop - start > longest["frames"]:
-                longest = {"frames": stop - start, "seconds": (stop - start) / rate, "marker": labels[k],
-                           "start_frame": start}
+    lengths, starts = longest_runs(filled)
+    if lengths.size and lengths.max() > 0:
+        k = int(np.argmax(lengths))
+        longest = {"frames": int(lengths[k]), "seconds": float(lengths[k] / rate), "marker": labels[k],
+                   "start_frame": int(starts[k])}
     per_code = {ORIGIN_NAMES.get(int(c), str(int(c))): int(n) for c, n in zip(*np.unique(codes, return_counts=True),
                                                                                strict=True)}
     return {
@@ -276,7 +280,7 @@ def _versions(package: Path, record: dict[str, Any]) -> list[tuple[str, Path, di
     entries = record.get("derived") if isinstance(record.get("derived"), dict) else {}
     versions = []
     for folder in sorted(p for p in derived.iterdir() if p.is_dir()) if derived.is_dir() else []:
-        provenance = _read_json(folder / "provenance.json")
+        provenance = catalog._read_json(folder / "provenance.json")
         entry = entries.get(folder.name) or {}
         if "chain" not in provenance and "chain" in entry:
             provenance["chain"] = entry["chain"]
@@ -303,7 +307,7 @@ def capture_data(root: Path, capture_id: str, row: Mapping[str, Any], file_href:
     if not (package / "capture.json").is_file():
         raise SiteError(f"{package}: not an archived capture (no capture.json)")
     page = capture_page(capture_id)
-    record = _read_json(package / "capture.json")
+    record = catalog._read_json(package / "capture.json")
     versions = _versions(package, record)
     listed = []
     previous: list[dict[str, Any]] | None = None
@@ -355,7 +359,7 @@ def capture_data(root: Path, capture_id: str, row: Mapping[str, Any], file_href:
 
 def _motion_data(folder: Path) -> dict[str, Any]:
     """Markers, gap map, per-frame series and QC numbers of one derived version."""
-    out: dict[str, Any] = {"validation": _read_json(folder / "validation.json")}
+    out: dict[str, Any] = {"validation": catalog._read_json(folder / "validation.json")}
     markers_path = folder / "markers.parquet"
     if not markers_path.is_file():
         out["markers"] = None
@@ -395,7 +399,7 @@ def glb_script(root: Path, capture_id: str) -> bytes:
     """The latest derived version's ``motion.glb`` as a script setting ``window.MOCAP_GLB``
     to its base64 text."""
     package = root / "captures" / capture_id
-    versions = _versions(package, _read_json(package / "capture.json"))
+    versions = _versions(package, catalog._read_json(package / "capture.json"))
     if not versions or not (versions[-1][1] / "motion.glb").is_file():
         return b"window.MOCAP_GLB = null;\n"
     encoded = base64.b64encode((versions[-1][1] / "motion.glb").read_bytes()).decode("ascii")

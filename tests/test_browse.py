@@ -211,6 +211,11 @@ def test_joint_positions_and_marker_colours_match_the_archive(browser, server, d
 
     assert w.page.evaluate(f"window.__mocap.markerOrigin({label!r}, {frame})") == code
     assert w.page.evaluate(f"window.__mocap.markerColour({label!r}, {frame})") == ORIGIN_COLOURS[code]
+    # ... and so is what the screen shows at its centre (8-bit rounding of the colour
+    # conversion allowed).
+    drawn = w.page.evaluate(f"window.__mocap.markerPixel({label!r}, {frame})")
+    assert drawn is not None, f"{label} is not in view at frame {frame}"
+    assert max(abs(int(drawn[i:i + 2], 16) - int(ORIGIN_COLOURS[code][i:i + 2], 16)) for i in (1, 3, 5)) <= 2, drawn
     m = read_markers(version / "markers.parquet")
     measured = m.labels[int(np.flatnonzero(m.origin[frame] == ORIGIN_MEASURED)[0])]
     assert w.page.evaluate(f"window.__mocap.markerColour({measured!r}, {frame})") == ORIGIN_COLOURS[ORIGIN_MEASURED]

@@ -313,6 +313,29 @@
       markerMesh.getColorAt(p, colour);
       return "#" + colour.getHexString();
     },
+    // The colour drawn on screen at a marker's centre, with the skeleton hidden so that
+    // no bone covers it; null when the marker is not drawn or lies outside the view.
+    markerPixel(label, frame) {
+      const p = labelIndex.get(label);
+      if (p === undefined) throw new Error("no marker " + label);
+      hook.setFrame(frame);
+      const lab = labPosition(frame, p);
+      if (lab === null || origin[frame * nPoints + p] === 255) return null;
+      const e = toExport(lab);
+      const ndc = new THREE.Vector3(e[0], e[1], e[2]).project(camera);
+      if (Math.abs(ndc.x) > 1 || Math.abs(ndc.y) > 1 || ndc.z > 1) return null;
+      const shown = skin.map((o) => o.visible);
+      for (const o of skin) o.visible = false;
+      renderer.render(scene, camera);
+      const gl = renderer.getContext();
+      const x = Math.round((ndc.x + 1) / 2 * gl.drawingBufferWidth);
+      const y = Math.round((ndc.y + 1) / 2 * gl.drawingBufferHeight);
+      const px = new Uint8Array(4);
+      gl.readPixels(x, y, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, px);
+      skin.forEach((o, i) => { o.visible = shown[i]; });
+      renderer.render(scene, camera);
+      return "#" + [px[0], px[1], px[2]].map((v) => v.toString(16).padStart(2, "0")).join("");
+    },
   });
 
   // -- timeline: gap map and hip displacement, current frame marked -------------------

@@ -474,10 +474,10 @@ def static_file_href(root: Path, out: Path) -> FileHref:
 def write_site(root: str | Path, out: str | Path) -> list[Path]:
     """Write the static site of archive ``root`` into folder ``out``; returns the files.
 
-    ``out`` must be new or empty, or a site this function wrote before (it holds
-    ``index.html`` and ``assets/browse.css`` and nothing else than site files); it may
-    not lie inside the archive. Links to the archive's files are relative, so the site
-    works from ``file://`` while the archive stays where it is.
+    ``out`` must be new or empty, or hold an earlier site (its ``index.html`` and
+    ``assets/browse.css``), whose files are then written again; it may not lie inside
+    the archive. Links to the archive's files are relative, so the site works from
+    ``file://`` while the archive stays where it is.
     """
     root, out = Path(root).resolve(), Path(out).resolve()
     if not (root / "captures").is_dir() and not (root / catalog.CATALOG_FILE).is_file():

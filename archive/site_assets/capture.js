@@ -176,6 +176,8 @@
 
   // Markers from markers.parquet, one instance each, in the glTF's frame.
   let markerMesh = null;
+  // Lab -> glTF axes; the glTF's own (asset extras) replaces this default, which is the
+  // glTF export's (tasks/export_bvh.py LAB_TO_Y_UP), used for captures with markers only.
   let labToExport = [[1, 0, 0], [0, 0, 1], [0, -1, 0]];
   const toExport = (v) => labToExport.map((r) => r[0] * v[0] + r[1] * v[1] + r[2] * v[2]);
   const toLab = (v) => [0, 1, 2].map((j) => labToExport[0][j] * v[0] + labToExport[1][j] * v[1] + labToExport[2][j] * v[2]);
@@ -232,6 +234,8 @@
   document.getElementById("speed").addEventListener("change", (e) => { state.speed = Number(e.target.value); });
   slider.addEventListener("input", () => { play(false); setFrame(Number(slider.value)); });
   document.getElementById("show-skeleton").addEventListener("change", (e) => { for (const s of skin) s.visible = e.target.checked; });
+  document.getElementById("recentre").addEventListener("click", () => frameView(state.frame));
+  document.getElementById("orbit").addEventListener("change", (e) => { controls.autoRotate = e.target.checked; });
   document.getElementById("show-markers").addEventListener("change", (e) => { if (markerMesh) markerMesh.visible = e.target.checked; });
 
   let last = performance.now();
@@ -248,26 +252,29 @@
     requestAnimationFrame(tick);
   }
 
-  function onLoad(gltf) {
-    const extras = (gltf.asset && gltf.asset.extras) || {};
-    if (Array.isArray(extras.lab_to_export)) labToExport = extras.lab_to_export;
-    if (extras.rate) state.rate = Number(extras.rate);
-    const json = gltf.parser.json;
-    gltf.scene.traverse((o) => {
-      const a = gltf.parser.associations.get(o);
-      if (!a || a.nodes === undefined) return;
-      const name = json.nodes[a.nodes].name || "";
-      // The markers are drawn from markers.parquet, coloured by origin code.
-      if (name.startsWith("marker:")) o.visible = false;
-      else if (o.isSkinnedMesh || o.isMesh || json.nodes[a.nodes].mesh !== undefined) skin.push(o);
-      else joints.set(name, o);
-    });
-    scene.add(gltf.scene);
-    if (gltf.animations.length) {
-      mixer = new THREE.AnimationMixer(gltf.scene);
-      action = mixer.clipAction(gltf.animations[0]);
-      action.play();
-      if (!M) state.nFrames = Math.round(gltf.animations[0].duration * state.rate) + 1;
+  // The scene once the glTF is parsed; gltf null for a capture with markers only.
+  function start(gltf) {
+    if (gltf) {
+      const extras = (gltf.asset && gltf.asset.extras) || {};
+      if (Array.isArray(extras.lab_to_export)) labToExport = extras.lab_to_export;
+      if (extras.rate) state.rate = Number(extras.rate);
+      const json = gltf.parser.json;
+      gltf.scene.traverse((o) => {
+        const a = gltf.parser.associations.get(o);
+        if (!a || a.nodes === undefined) return;
+        const name = json.nodes[a.nodes].name || "";
+        // The markers are drawn from markers.parquet, coloured by origin code.
+        if (name.startsWith("marker:")) o.visible = false;
+        else if (o.isSkinnedMesh || o.isMesh || json.nodes[a.nodes].mesh !== undefined) skin.push(o);
+        else joints.set(name, o);
+      });
+      scene.add(gltf.scene);
+      if (gltf.animations.length) {
+        mixer = new THREE.AnimationMixer(gltf.scene);
+        action = mixer.clipAction(gltf.animations[0]);
+        action.play();
+        if (!M) state.nFrames = Math.round(gltf.animations[0].duration * state.rate) + 1;
+      }
     }
     if (M) {
       markerMesh = new THREE.InstancedMesh(new THREE.SphereGeometry(0.014, 10, 8),
@@ -277,13 +284,32 @@
     }
     slider.max = String(state.nFrames - 1);
     setFrame(0);
-    const root = joints.get("root");
-    if (root) {
-      const p = root.getWorldPosition(new THREE.Vector3());
-      controls.target.copy(p);
-      camera.position.set(p.x + 1.8, p.y + 0.5, p.z + 1.8);
-    }
+    frameView(0);
     hook.ready = true;
+  }
+  // Aim the camera at the body at `frame`: the box of its joints and drawn markers, each
+  // axis trimmed to the 5th-95th percentile so that a stray point does not widen it.
+  function frameView(frame) {
+    const points = [...joints.values()].map((o) => o.getWorldPosition(new THREE.Vector3()));
+    for (let p = 0; p < nPoints; p++) {
+      const lab = labPosition(frame, p);
+      if (lab === null || origin[frame * nPoints + p] === 255) continue;
+      points.push(new THREE.Vector3(...toExport(lab)));
+    }
+    if (!points.length) return;
+    const trimmed = (axis) => {
+      const v = points.map((q) => q[axis]).sort((a, b) => a - b);
+      return [v[Math.floor(0.05 * (v.length - 1))], v[Math.ceil(0.95 * (v.length - 1))]];
+    };
+    const [x, y, z] = ["x", "y", "z"].map(trimmed);
+    const centre = new THREE.Vector3((x[0] + x[1]) / 2, (y[0] + y[1]) / 2, (z[0] + z[1]) / 2);
+    const radius = Math.max(0.5 * Math.hypot(x[1] - x[0], y[1] - y[0], z[1] - z[0]), 0.3);
+    const distance = 1.15 * radius / Math.sin((camera.fov * Math.PI) / 360);
+    const direction = new THREE.Vector3(1, 0.3, 1).normalize();
+    controls.target.copy(centre);
+    camera.position.copy(centre).addScaledVector(direction, distance);
+    camera.far = Math.max(200, 4 * distance);
+    camera.updateProjectionMatrix();
   }
 
   // Test and scripting hook: positions in the lab frame, metres.
@@ -386,7 +412,7 @@
     const top = values.length ? Math.max(...values, 0.1) : 1;
     ctx.fillStyle = "#1c2329";
     ctx.fillText("hip displacement", 4, curveTop + 10);
-    ctx.fillText(`0 – ${top.toFixed(1)} mm`, 4, curveTop + 24);
+    if (sides.length) ctx.fillText(`0 – ${top.toFixed(1)} mm`, 4, curveTop + 24);
     sides.forEach(([k, c, side], n) => {
       ctx.fillStyle = c;
       ctx.fillText(side, 4 + n * 40, curveTop + 38);
@@ -428,10 +454,14 @@
 
   window.addEventListener("resize", resize);
   resize();
-  if (!D.has_glb || !window.MOCAP_GLB) {
-    fail("This capture has no motion.glb (no skeleton was solved); nothing to play.");
-    return;
+  if (D.has_glb && window.MOCAP_GLB) {
+    new GLTFLoader().parse(decode(window.MOCAP_GLB).buffer, "", start, (e) => fail("motion.glb: " + e.message));
+  } else if (M) {
+    document.getElementById("skeleton-note").textContent =
+      "No skeleton was solved for this capture (no motion.glb): the player shows its markers only.";
+    start(null);
+  } else {
+    fail("This capture has neither motion.glb nor markers.parquet: nothing to play.");
   }
-  new GLTFLoader().parse(decode(window.MOCAP_GLB).buffer, "", onLoad, (e) => fail("motion.glb: " + e.message));
   requestAnimationFrame(tick);
 })();

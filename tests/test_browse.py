@@ -349,3 +349,25 @@ def test_the_verdict_filter_follows_the_catalog_columns(browser, server, archive
     assert w.page.is_visible("#f-qc_verdict") == has_verdict
     assert ("QC verdict" in w.page.inner_text("#captures thead")) == has_verdict
     assert w.errors == []
+
+
+def test_positions_reach_the_page_to_the_millimetre_with_gaps_kept():
+    import base64
+
+    from archive.site import INT16_MISSING, encode_positions
+
+    rng = np.random.default_rng(5)
+    p = rng.uniform(-3.0, 3.0, size=(20, 4, 3))
+    p[3, 1] = np.nan
+    small = encode_positions(p)
+    assert small["encoding"] == "int16"
+    decoded = np.frombuffer(base64.b64decode(small["data"]), "<i2").reshape(p.shape)
+    assert (decoded[3, 1] == INT16_MISSING).all()
+    finite = np.isfinite(p)
+    assert np.abs(decoded[finite] * small["scale"] - p[finite]).max() <= 0.0005
+    # A coordinate beyond the int16 range of millimetres: float32 metres instead.
+    p[0, 0, 0] = 40.0
+    wide = encode_positions(p)
+    assert wide["encoding"] == "float32"
+    back = np.frombuffer(base64.b64decode(wide["data"]), "<f4").reshape(p.shape)
+    assert np.isnan(back[3, 1]).all() and np.abs(back[finite] - p[finite]).max() < 1e-5

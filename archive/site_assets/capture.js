@@ -87,7 +87,8 @@
     const box = document.getElementById("versions");
     D.versions.slice().reverse().forEach((v) => {
       box.append(el("h3", { id: "version-" + v.version_key }, `${v.version_key} (${text(v.created_utc)})`));
-      box.append(el("p", { class: "note" }, v.chain.map((s) => `${s.stage}@${s.algorithm_version}`).join(" > ")));
+      box.append(el("p", { class: "note" }, v.chain.map((s) => `${s.stage}@${s.algorithm_version}`).join(" > "),
+        v.qc_href ? " · " : null, v.qc_href ? link(v.qc_href, "QC page") : null));
       if (v.changes === null) {
         box.append(el("p", {}, "The first derived version."));
       } else if (!v.changes.length) {

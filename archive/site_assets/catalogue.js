@@ -20,8 +20,9 @@
   captureColumns.push(["versions", (r) => text(r.n_derived)]);
   captureColumns.push(["reason", (r) => text(r.quarantine_reason)]);
 
-  document.getElementById("summary").textContent =
-    `${data.captures.length} originals in ${data.sessions.length} sessions, from ${data.archive}`;
+  const count = (n, one, many) => `${n} ${n === 1 ? one : many}`;
+  document.getElementById("summary").textContent = `${count(data.captures.length, "original", "originals")} ` +
+    `(${count(data.sessions.length, "session", "sessions")} archived), from ${data.archive}`;
   if (hasVerdict) document.getElementById("f-qc-label").hidden = false;
 
   for (const key of selects) {

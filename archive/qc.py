@@ -65,7 +65,14 @@ from archive.carriers import has_carrier, load_capture
 from archive.motion_parquet import read_motion_archive
 from archive.qc_verdict import capture_measures, judge
 from archive.store import atomic_path, contained_path, safe_component, write_json_atomic
-from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_NAMES
+from schemas.conventions import (
+    ORIGIN_COLOURS,
+    ORIGIN_FLAGGED,
+    ORIGIN_MEASURED,
+    ORIGIN_MISSING,
+    ORIGIN_NAMES,
+    ORIGIN_UNKNOWN_COLOUR,
+)
 from schemas.motion import MotionResult
 from schemas.point_groups import GROUP_TITLES, GROUPS, body_marker_mask, point_group
 
@@ -74,12 +81,6 @@ QC_FILE = "qc.html"
 QC_RECORD_FILE = "qc.json"
 DPI = 80
 PX_PER_PT = DPI / 72
-# One colour per origin code; measured is quiet so that fills and holes stand out.
-ORIGIN_COLOURS: dict[int, str] = {
-    0: "#d5dbe0", 1: "#1f77b4", 2: "#17becf", 3: "#2ca02c", 4: "#bcbd22", 5: "#9467bd",
-    6: "#ff7f0e", ORIGIN_FLAGGED: "#e377c2", 255: "#d62728",
-}
-UNKNOWN_COLOUR = "#000000"
 # matplotlib's default colour cycle, for the bones.
 CYCLE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
          "#bcbd22", "#17becf")
@@ -744,7 +745,7 @@ def gap_map(q: QCInputs) -> Plot:
     panels[-1].xlabel("time (s)")
     present = sorted(set(np.unique(origin).tolist()))
     # Only the codes the map holds: a "missing" key where nothing is missing would say otherwise.
-    keys = [_Key(f"{c} {ORIGIN_NAMES.get(c, 'unknown')}", ORIGIN_COLOURS.get(c, UNKNOWN_COLOUR), patch=True)
+    keys = [_Key(f"{c} {ORIGIN_NAMES.get(c, 'unknown')}", ORIGIN_COLOURS.get(c, ORIGIN_UNKNOWN_COLOUR), patch=True)
             for c in present]
     draw_legend(canvas, panels[0].right + _inches(0.1), panels[0].top, keys, 8.0, title="origin")
     stage = "after gap filling" if q.filled_origin is not None else "as ingested (not gap-filled)"
@@ -758,7 +759,7 @@ def gap_map(q: QCInputs) -> Plot:
 
 
 # The RGB of each origin code (index 256: a code beyond uint8), as 0-255.
-_PALETTE = (np.array([to_rgb(ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR)) for code in range(257)]) * 255
+_PALETTE = (np.array([to_rgb(ORIGIN_COLOURS.get(code, ORIGIN_UNKNOWN_COLOUR)) for code in range(257)]) * 255
             ).round().astype(np.uint8)
 
 
@@ -878,7 +879,7 @@ def _gap_row(canvas: _Canvas, panels: Sequence[_Panel], q: QCInputs, measured_po
         panel.xspan(t[start] - half, t[stop - 1] + half, "#f3e5ab", alpha=0.5)
         panel.line(window, measured, "black", 1.2)
         for code, values in filled.items():
-            colour = ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR)
+            colour = ORIGIN_COLOURS.get(code, ORIGIN_UNKNOWN_COLOUR)
             panel.line(window, values, colour, 1.6, dashes=_dashes(1.6))
             # A line needs two samples: a lone filled sample gets a dot, or it would not show.
             alone = isolated_samples(codes == code)
@@ -892,7 +893,7 @@ def _gap_row(canvas: _Canvas, panels: Sequence[_Panel], q: QCInputs, measured_po
     # The row's legend names that row's methods only, on the row's title line, right of
     # the title: inside a panel it would hide samples (the curves fill the panels).
     keys = [_Key("measured", "black", 1.2)] + [
-        _Key(f"filled: {ORIGIN_NAMES.get(code, code)}", ORIGIN_COLOURS.get(code, UNKNOWN_COLOUR), 1.6,
+        _Key(f"filled: {ORIGIN_NAMES.get(code, code)}", ORIGIN_COLOURS.get(code, ORIGIN_UNKNOWN_COLOUR), 1.6,
              dashes=_dashes(1.6), dot=True) for code in methods]
     width, height = legend_size(canvas, keys, 7.0, ncols=len(keys))
     draw_legend(canvas, panels[-1].right + 1 - width, panels[0].top - height, keys, 7.0, ncols=len(keys),

@@ -1,12 +1,13 @@
 """OpenEXR motion texture: world positions of joints and markers as a float32 image.
 
 Layout
-    One scanline image, ZIP compressed (lossless), channels ``R, G, B, A``, all
-    float32. Row ``i`` (from the top, increasing y) is frame ``i``; column ``k`` is point
+    One scanline image, ZIP compressed (lossless), channels ``R, G, B, A`` and
+    ``origin``, all float32. Row ``i`` (from the top, increasing y) is frame ``i``; column ``k`` is point
     ``k``: the skeleton's joints in index order, then the markers. ``R, G, B`` are the
     point's ``x, y, z`` in metres in the frame the header states (by default +Y up,
-    ``tasks.export_bvh.LAB_TO_Y_UP``: X = lab x, Y = lab z, Z = -lab y); ``A`` is the
-    sample's origin code (0 measured, 1-6 filled by a method, 254 flagged invalid by the
+    ``tasks.export_bvh.LAB_TO_Y_UP``: X = lab x, Y = lab z, Z = -lab y); ``A`` is 1
+    everywhere, so image tools show every texel opaque; ``origin`` is the sample's
+    origin code (0 measured, 1-6 filled by a method, 254 flagged invalid by the
     recorder, 255 missing, as in ``schemas.conventions``), so no texel passes a fill, a
     flagged sample or a gap off as a measurement.
     A missing sample is NaN in ``R, G, B``.
@@ -32,10 +33,12 @@ from schemas.motion import MotionResult
 from schemas.tables import MarkerSamples
 from tasks.export_bvh import LAB_TO_Y_UP
 
-ALGORITHM_VERSION: Final = "1.0.0"
+# 1.1.0: the origin code moved from A into a channel of its own; A is 1.
+ALGORITHM_VERSION: Final = "1.1.0"
 PREFIX: Final = "mocap/"
 KIND_JOINT: Final = "joint"
 KIND_MARKER: Final = "marker"
+ORIGIN_CHANNEL: Final = "origin"
 
 
 @dataclass(frozen=True)
@@ -99,7 +102,7 @@ def motion_texture(
         "lab_to_export": c.tolist(),
         "rows": "frames, from frame 0 at the top",
         "columns": "points: joints in skeleton order, then markers",
-        "channels": {"R": "x", "G": "y", "B": "z", "A": "origin code"},
+        "channels": {"R": "x", "G": "y", "B": "z", "A": "1 (opaque)", ORIGIN_CHANNEL: "origin code"},
         "origin_codes": {str(k): v for k, v in codes.items()},
     }
     attributes = {
@@ -119,12 +122,13 @@ def motion_texture(
 
 
 def write_texture(texture: MotionTexture, path: Path, *, num_threads: int = 1) -> None:
-    """Write ``texture`` to ``path`` as a scanline EXR (ZIP, float32 RGBA)."""
+    """Write ``texture`` to ``path`` as a scanline EXR (ZIP, float32 RGBA and origin)."""
     header: dict[str, Any] = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     header.update({PREFIX + k: v for k, v in texture.attributes.items()})
     # Each channel a contiguous copy: the bindings misread strided views.
     channels = {name: np.ascontiguousarray(texture.xyz[..., k], dtype=np.float32) for k, name in enumerate("RGB")}
-    channels["A"] = np.ascontiguousarray(texture.origin, dtype=np.float32)
+    channels["A"] = np.ones(texture.origin.shape, dtype=np.float32)
+    channels[ORIGIN_CHANNEL] = np.ascontiguousarray(texture.origin, dtype=np.float32)
     with OpenEXR.File(header, channels, num_threads=num_threads) as exr:
         exr.write(str(path))
 
@@ -151,7 +155,7 @@ def read_texture(path: Path) -> MotionTexture:
         attributes = {k[len(PREFIX) :]: v for k, v in exr.header().items() if k.startswith(PREFIX)}
         channels = exr.channels()
         xyz = np.stack([np.array(channels[c].pixels) for c in "RGB"], axis=-1)
-        origin = np.array(channels["A"].pixels)
+        origin = np.array(channels[ORIGIN_CHANNEL].pixels)
     return MotionTexture(
         xyz=xyz,
         origin=origin,

@@ -16,17 +16,23 @@ from tests.test_export_fixtures import make_markers, make_motion
 
 
 def read_raw(path) -> tuple[np.ndarray, dict]:
-    """RGBA ``(F, N, 4)`` float32 and the header, with nothing of ours in between."""
+    """RGBA and the ``origin`` channel ``(F, N, 5)`` float32 and the header, with
+    nothing of ours in between."""
     with OpenEXR.File(str(path)) as exr:
         header = dict(exr.header())
-        rgba = np.array(exr.channels()["RGBA"].pixels)
-    return rgba, header
+        channels = exr.channels()
+        assert set(channels) == {"RGBA", "origin"}
+        rgba = np.array(channels["RGBA"].pixels)
+        origin = np.array(channels["origin"].pixels)
+    return np.concatenate([rgba, origin[..., None]], axis=2), header
 
 
 def expected_rgba(motion, markers) -> np.ndarray:
+    """R, G, B, A = 1, origin: what the file's five channels hold."""
     xyz = np.concatenate([motion.world_positions, markers.positions], axis=1) @ LAB_TO_Y_UP.T
     origin = np.concatenate([motion.joint_origin, markers.origin], axis=1)
-    return np.concatenate([xyz.astype(np.float32), origin[..., None].astype(np.float32)], axis=2)
+    return np.concatenate([xyz.astype(np.float32), np.ones(origin.shape + (1,), dtype=np.float32),
+                           origin[..., None].astype(np.float32)], axis=2)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -40,7 +46,7 @@ def test_pixels_are_bit_exact_float32_and_attributes_equal(tmp_path, seed):
     meta = write_exr(motion, path, markers=markers, provenance=prov)
     rgba, header = read_raw(path)
     expected = expected_rgba(motion, markers)
-    assert rgba.dtype == np.float32 and rgba.shape == (n_frames, motion.skeleton.n_joints + markers.n_points, 4)
+    assert rgba.dtype == np.float32 and rgba.shape == (n_frames, motion.skeleton.n_joints + markers.n_points, 5)
     np.testing.assert_array_equal(rgba.view(np.uint32), expected.view(np.uint32))
     points = list(motion.skeleton.joint_names) + list(markers.labels)
     assert header["mocap/points"] == points
@@ -61,9 +67,11 @@ def test_missing_samples_are_nan_with_origin_255(tmp_path):
     rgba, _ = read_raw(path)
     missing = markers.origin == ORIGIN_MISSING
     assert missing.any()
-    assert np.isnan(rgba[missing][:, :3]).all() and (rgba[missing][:, 3] == 255).all()
+    assert np.isnan(rgba[missing][:, :3]).all() and (rgba[missing][:, 4] == 255).all()
     assert np.isfinite(rgba[~missing]).all()
-    np.testing.assert_array_equal(rgba[..., 3], markers.origin.astype(np.float32))
+    np.testing.assert_array_equal(rgba[..., 4], markers.origin.astype(np.float32))
+    # Measured, filled and missing texels alike are opaque.
+    np.testing.assert_array_equal(rgba[..., 3], np.ones(markers.origin.shape, dtype=np.float32))
 
 
 def test_strided_inputs_are_written_correctly(tmp_path):

@@ -1,0 +1,186 @@
+"""OpenSim exports: markers as a TRC file, joint angles as a MOT file.
+
+TRC (``markers.trc``, OpenSim's marker file, tab separated, ``\\n`` endings)
+    Header rows: ``PathFileType 4 (X/Y/Z) <name>``; the keys ``DataRate CameraRate
+    NumFrames NumMarkers Units OrigDataRate OrigDataStartFrame OrigNumFrames`` and
+    their values (``Units`` the export unit, millimetres by default;
+    ``OrigDataStartFrame`` the C3D number of the first frame); ``Frame# Time`` and the
+    marker names, each over its three columns; ``X1 Y1 Z1 X2 ...``; then one row per
+    frame: the C3D frame number, the time in seconds from the first frame, and each
+    marker's coordinates. Coordinates are in OpenSim's ground frame, Y up
+    (:data:`tasks.export_bvh.LAB_TO_Y_UP`: X = lab x, Y = lab z, Z = -lab y). The
+    samples are the archive's gap-filled markers; a missing sample (origin 255, or a
+    flagged one left unfilled, 254) is an empty field, which OpenSim reads as NaN. TRC
+    has no per-sample flags: which samples are filled is in ``markers.parquet`` and in
+    the metadata this module returns (the runs of each marker's non-measured frames).
+MOT (``motion.mot``, OpenSim's storage file, tab separated)
+    Header ``<name>``, ``version=1``, ``nRows``, ``nColumns``, ``inDegrees=yes``,
+    ``endheader``; then the column names and one row per frame. Columns: ``time``
+    (seconds from the first frame), the root's translation ``<root>_tx, _ty, _tz``
+    (metres, lab frame: OpenSim's convention keeps translations in metres in a file
+    in degrees), then for every joint its three Euler angles in degrees, named
+    ``<joint>_<axis>`` and listed in the joint's declared rotation order
+    (``Skeleton.rotation_orders``, scipy's intrinsic sequences: for ``"ZXY"`` the
+    columns are ``_z, _x, _y`` and the joint's rotation relative to its parent is
+    ``Rz(z) Rx(x) Ry(y)`` about the axes of the parent segment's frame, as
+    ``schemas.motion`` defines them). Angles are ``MotionResult.euler_deg``: continuous
+    over frames (not wrapped to +-180). An unsolved joint sample (origin 255) is NaN.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+
+from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MISSING, documented_origin_names
+from schemas.motion import MotionResult
+from schemas.tables import MarkerSamples
+from tasks.export_bvh import LAB_TO_Y_UP, origin_runs
+
+ALGORITHM_VERSION: Final = "1.0.0"
+UNIT_PER_METRE: Final[dict[str, float]] = {"mm": 1000.0, "cm": 100.0, "m": 1.0}
+DEFAULT_TRC_UNIT: Final = "mm"
+TRC_KEYS: Final = ("DataRate", "CameraRate", "NumFrames", "NumMarkers", "Units", "OrigDataRate",
+                   "OrigDataStartFrame", "OrigNumFrames")
+AXES_Y_UP: Final = "Y up; X = lab x, Y = lab z, Z = -lab y"
+
+
+@dataclass(frozen=True)
+class TextExport:
+    """A text file and what the archive records about it."""
+
+    text: str
+    metadata: dict[str, Any]
+
+    def encode(self) -> bytes:
+        return self.text.encode("utf-8")
+
+
+def _check_names(names: tuple[str, ...] | list[str], what: str) -> None:
+    bad = [n for n in names if not n or any(c in n for c in "\t\r\n")]
+    if bad:
+        raise ValueError(f"{what} names must be non-empty and hold no tab or line break: {bad[:3]}")
+
+
+def _number(value: float) -> str:
+    return "" if not np.isfinite(value) else f"{value:.6f}"
+
+
+def trc_document(
+    markers: MarkerSamples,
+    *,
+    name: str = "markers.trc",
+    unit: str = DEFAULT_TRC_UNIT,
+    lab_to_export: np.ndarray = LAB_TO_Y_UP,
+) -> TextExport:
+    """The TRC file of ``markers`` (positions ``(F, P, 3)`` metres, lab frame),
+    written in ``unit`` and the ``lab_to_export`` frame (module docstring)."""
+    if unit not in UNIT_PER_METRE:
+        raise ValueError(f"unit must be one of {sorted(UNIT_PER_METRE)}, got {unit!r}")
+    if not markers.rate > 0:
+        raise ValueError("a TRC needs a positive frame rate")
+    _check_names(markers.labels, "marker")
+    c = np.asarray(lab_to_export, dtype=np.float64)
+    invalid = np.isin(markers.origin, (ORIGIN_MISSING, ORIGIN_FLAGGED))
+    xyz = np.where(invalid[..., None], np.nan, markers.positions) @ c.T * UNIT_PER_METRE[unit]
+    n_frames, n_points = markers.n_frames, markers.n_points
+    rate = f"{markers.rate:.6f}"
+    values = (rate, rate, str(n_frames), str(n_points), unit, rate, str(markers.first_frame), str(n_frames))
+    lines = [
+        f"PathFileType\t4\t(X/Y/Z)\t{name}",
+        "\t".join(TRC_KEYS),
+        "\t".join(values),
+        "\t".join(["Frame#", "Time"] + [f"{label}\t\t" for label in markers.labels]).rstrip("\t"),
+        "\t".join(["", ""] + [f"X{k}\tY{k}\tZ{k}" for k in range(1, n_points + 1)]),
+        "",
+    ]
+    flat = xyz.reshape(n_frames, -1)
+    for i in range(n_frames):
+        row = [str(markers.first_frame + i), f"{i / markers.rate:.8f}"] + [_number(v) for v in flat[i]]
+        lines.append("\t".join(row))
+    metadata = {
+        "format": "trc",
+        "algorithm_version": ALGORITHM_VERSION,
+        "unit": unit,
+        "unit_per_metre": UNIT_PER_METRE[unit],
+        "axes": AXES_Y_UP if np.array_equal(c, LAB_TO_Y_UP) else "lab_to_export applied",
+        "lab_to_export": c.tolist(),
+        "rate": float(markers.rate),
+        "first_frame": int(markers.first_frame),
+        "frames": n_frames,
+        "columns": "Frame# (C3D number), Time (s from the first frame), X Y Z per marker",
+        "missing": "empty field (origin 255, or 254 left unfilled)",
+        "origin_codes": {str(k): v for k, v in documented_origin_names(bool((markers.origin == ORIGIN_FLAGGED).any())).items()},
+        "not_measured": {markers.labels[p]: runs for p in range(n_points) if (runs := origin_runs(markers.origin[:, p]))},
+    }
+    return TextExport("\n".join(lines) + "\n", metadata)
+
+
+def mot_columns(motion: MotionResult) -> list[str]:
+    """The MOT's column names after ``time``: the root's translation, then each joint's
+    angles in its declared order."""
+    sk = motion.skeleton
+    _check_names(sk.joint_names, "joint")
+    root = sk.joint_names[0]
+    columns = [f"{root}_tx", f"{root}_ty", f"{root}_tz"]
+    for name, order in zip(sk.joint_names, sk.rotation_orders, strict=True):
+        columns += [f"{name}_{axis.lower()}" for axis in order]
+    return columns
+
+
+def mot_values(motion: MotionResult) -> np.ndarray:
+    """``(F, 3 + 3 J)`` float64: root translation (metres, lab frame), then every
+    joint's Euler angles (degrees, declared order); NaN where unsolved."""
+    unsolved = motion.joint_origin == ORIGIN_MISSING
+    angles = np.where(unsolved[..., None], np.nan, motion.euler_deg)
+    root = np.where(unsolved[:, :1], np.nan, motion.root_translation)
+    return np.concatenate([root, angles.reshape(motion.n_frames, -1)], axis=1)
+
+
+def mot_document(motion: MotionResult, *, name: str = "motion.mot") -> TextExport:
+    """The MOT file of ``motion`` (module docstring: its columns and their meaning)."""
+    if not motion.rate > 0:
+        raise ValueError("a MOT needs a positive frame rate")
+    columns = ["time", *mot_columns(motion)]
+    data = np.concatenate([motion.times[:, None], mot_values(motion)], axis=1)
+    lines = [name, "version=1", f"nRows={motion.n_frames}", f"nColumns={len(columns)}", "inDegrees=yes",
+             "endheader", "\t".join(columns)]
+    for row in data:
+        lines.append("\t".join([f"{row[0]:.8f}"] + [("NaN" if not np.isfinite(v) else f"{v:.6f}") for v in row[1:]]))
+    sk = motion.skeleton
+    metadata = {
+        "format": "mot",
+        "algorithm_version": ALGORITHM_VERSION,
+        "columns": columns,
+        "time": "seconds from the first frame",
+        "first_frame": int(motion.first_frame),
+        "translation": f"{sk.joint_names[0]}_tx/_ty/_tz: root translation, metres, lab frame",
+        "rotation": ("intrinsic Euler angles in degrees, columns <joint>_<axis> in the joint's declared order; "
+                     "the joint's rotation relative to its parent is the product in that order"),
+        "rotation_orders": dict(zip(sk.joint_names, sk.rotation_orders, strict=True)),
+        "continuous": "angles unwrapped over frames, not wrapped to +-180",
+        "missing": "NaN where the joint was not solved (origin 255)",
+        "origin_codes": {str(k): v for k, v in documented_origin_names(
+            bool((motion.joint_origin == ORIGIN_FLAGGED).any())).items()},
+        "not_measured": {
+            sk.joint_names[j]: runs for j in range(sk.n_joints) if (runs := origin_runs(motion.joint_origin[:, j]))
+        },
+    }
+    return TextExport("\n".join(lines) + "\n", metadata)
+
+
+def write_trc(markers: MarkerSamples, path: Path, **options: Any) -> dict[str, Any]:
+    """Write :func:`trc_document` to ``path``; returns its metadata."""
+    document = trc_document(markers, name=Path(path).name, **options)
+    Path(path).write_bytes(document.encode())
+    return document.metadata
+
+
+def write_mot(motion: MotionResult, path: Path) -> dict[str, Any]:
+    """Write :func:`mot_document` to ``path``; returns its metadata."""
+    document = mot_document(motion, name=Path(path).name)
+    Path(path).write_bytes(document.encode())
+    return document.metadata

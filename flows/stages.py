@@ -42,7 +42,17 @@ from schemas.conventions import (
 from schemas.markerset import available_markersets, load_markerset, markerset_sha256
 from schemas.provenance import build_provenance, stage_record, version_key
 from schemas.tables import MarkerSamples
-from tasks import export_bvh, export_exr, export_gltf, gapfill, ik, skeleton, validate
+from tasks import (
+    export_bvh,
+    export_c3d,
+    export_exr,
+    export_gltf,
+    export_opensim,
+    gapfill,
+    ik,
+    skeleton,
+    validate,
+)
 from tasks import ingest as ingest_stage
 
 # The QC page is derived like any output: a change in its rendering is a new version.
@@ -74,6 +84,17 @@ def carrier_version(algorithm_version: str) -> str:
     return f"{algorithm_version}+carrier-{CARRIER_FORMAT}"
 
 
+# The exports for biomechanics tools and the BVH for readers that take position
+# channels on the root only.
+C3D_FILE = "markers.c3d"
+TRC_FILE = "markers.trc"
+MOT_FILE = "motion.mot"
+BVH_ROOT_ONLY_FILE = "motion_root_only.bvh"
+BVH_ROOT_ONLY_VERSION = "1"
+BVH_ROOT_ONLY_DROPS = ("the hip and shoulder displacement: the joints that move in their socket are held at "
+                       "their rest offset (position channels on the root only); motion.bvh keeps it")
+
+
 @dataclass(frozen=True)
 class StageSpec:
     name: str
@@ -92,9 +113,12 @@ STAGES: tuple[StageSpec, ...] = (
         # The Parquet schema is part of what the export stage makes: a new schema version
         # makes archived exports stale just as a new writer version does.
         "+".join((export_bvh.ALGORITHM_VERSION, export_gltf.ALGORITHM_VERSION, export_exr.ALGORITHM_VERSION,
-                  f"parquet-{tables.SCHEMA_VERSION}", f"provenance-{EMBEDDED_PROVENANCE_VERSION}")),
+                  f"parquet-{tables.SCHEMA_VERSION}", f"provenance-{EMBEDDED_PROVENANCE_VERSION}",
+                  f"c3d-{export_c3d.ALGORITHM_VERSION}", f"opensim-{export_opensim.ALGORITHM_VERSION}",
+                  f"bvh-root-only-{BVH_ROOT_ONLY_VERSION}")),
         ("markers.parquet", "joints.parquet", "skeleton.parquet", "quality.parquet",
-         "motion.bvh", "motion.glb", "motion.exr", "exports.json"),
+         "motion.bvh", "motion.glb", "motion.exr", "exports.json",
+         C3D_FILE, TRC_FILE, MOT_FILE, BVH_ROOT_ONLY_FILE),
     ),
     StageSpec("report", QC_VERSION, (qc.QC_FILE, qc.QC_RECORD_FILE)),
 )
@@ -297,7 +321,8 @@ def run_export(work: Path, provenance: dict[str, Any]) -> StageOutcome:
     def go():
         # The gap-filled markers with the capture's residuals and timing (what
         # ``marker_samples_from_capture`` gives, without reading the raw positions).
-        capture = load_fields(work, "capture", ("labels", "point_kinds", "residuals", "rate", "first_frame"))
+        capture = load_fields(work, "capture", ("labels", "point_kinds", "residuals", "rate", "first_frame",
+                                                "units_declared", "unit_scale"))
         filled = load_carrier(work, "gapfill")
         keep = marker_indices_of(capture["point_kinds"])
         markers = MarkerSamples(
@@ -316,11 +341,38 @@ def run_export(work: Path, provenance: dict[str, Any]) -> StageOutcome:
             meta["bvh"] = export_bvh.write_bvh(motion, work / "motion.bvh")
             meta["gltf"] = export_gltf.write_gltf(motion, work / "motion.glb", markers=markers,
                                                   provenance=provenance_in_files)
-        write_json_atomic(work / "exports.json", meta)
         files = meta["parquet"] + ["motion.exr"] + (["motion.bvh", "motion.glb"] if motion else [])
+        files += write_biomechanics_exports(work, markers, motion, capture, meta)
+        write_json_atomic(work / "exports.json", meta)
         return "done", ", ".join(files), {"files": files}
 
     return _guarded(go)
+
+
+def write_biomechanics_exports(work: Path, markers: MarkerSamples, motion: Any, capture: dict[str, Any],
+                               meta: dict[str, Any]) -> list[str]:
+    """The gap-filled C3D, the TRC and, with a motion, the MOT and the root-only BVH
+    into ``work``; their metadata into ``meta``. Returns the names written.
+
+    A C3D the format cannot hold (more runs of filled samples than a parameter section
+    has room for) is recorded in ``meta`` with the reason instead of failing the stage.
+    """
+    written = []
+    try:
+        meta["c3d"] = export_c3d.write_c3d(markers, work / C3D_FILE, units_declared=capture["units_declared"],
+                                           unit_scale=float(capture["unit_scale"]))
+        written.append(C3D_FILE)
+    except export_c3d.C3dExportError as exc:
+        meta["c3d"] = {"format": "c3d", "not_written": str(exc)}
+    meta["trc"] = export_opensim.write_trc(markers, work / TRC_FILE)
+    written.append(TRC_FILE)
+    if motion is not None:
+        meta["mot"] = export_opensim.write_mot(motion, work / MOT_FILE)
+        root_only = export_bvh.write_bvh(motion, work / BVH_ROOT_ONLY_FILE,
+                                         socket_translation=export_bvh.SOCKET_REST)
+        meta["bvh_root_only"] = {**root_only, "file": BVH_ROOT_ONLY_FILE, "drops": BVH_ROOT_ONLY_DROPS}
+        written += [MOT_FILE, BVH_ROOT_ONLY_FILE]
+    return written
 
 
 def _guarded(fn) -> StageOutcome:

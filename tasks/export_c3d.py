@@ -13,13 +13,15 @@ What the file holds
       recorder flagged invalid (origin code 254) stays invalid here too. Residual 0
       alone does not tell a fill from a measurement: the ``ORIGIN`` group does.
     * ``ORIGIN``: the per-sample origin codes of ``schemas.conventions``.
-      ``CODES`` (INTEGER) and ``NAMES`` (CHAR) are the code table; every sample not
-      in a run is ``DEFAULT`` (0, measured). ``RUNS``, ``RUNS2``, ``RUNS3`` ... (REAL,
-      ``(4, n)`` with n <= 255, the ``LABELS2`` way of passing C3D's 255-per-dimension
-      limit) list the runs of samples that are not measured, one column each:
-      point (1-based index into ``POINT:LABELS``), first frame (the C3D frame number,
-      as the header counts), number of frames, origin code. ``RUN_COUNT`` says how
-      many columns there are in all.
+      ``CODES`` and ``NAMES`` (CHAR) are the code table; every sample not in a run is
+      ``DEFAULT`` (0, measured). ``RUNS``, ``RUNS2``, ``RUNS3`` ... (``(4, n)`` with
+      n <= 255, the ``LABELS2`` way of passing C3D's 255-per-dimension limit) list the
+      runs of samples that are not measured, one column each: point (1-based index
+      into ``POINT:LABELS``), first frame (the C3D frame number, as the header counts),
+      number of frames, origin code; ``RUN_ROWS`` names those rows. ``RUN_COUNT`` says
+      how many columns there are in all. Numbers are REAL (ezc3d's type for numbers
+      from Python; exact for integers up to 2**24, so for any frame number), and each
+      parameter's description says what it holds.
 
 Readers
     ezc3d and py-c3d agree on the coordinates, on residual 0 and on invalid samples.
@@ -162,15 +164,17 @@ def c3d_document(
     c3d["header"]["points"]["first_frame"] = markers.first_frame - 1
 
     table = documented_origin_names(bool((markers.origin == ORIGIN_FLAGGED).any()))
-    c3d.add_parameter(ORIGIN_GROUP, "CODES", [int(k) for k in table])
-    c3d.add_parameter(ORIGIN_GROUP, "NAMES", list(table.values()))
-    c3d.add_parameter(ORIGIN_GROUP, "DEFAULT", [ORIGIN_MEASURED])
-    c3d.add_parameter(ORIGIN_GROUP, "RUN_COUNT", [int(runs.shape[1])])
+    add = c3d.add_parameter
+    add(ORIGIN_GROUP, "CODES", np.array([float(k) for k in table]), "origin codes, named in NAMES")
+    add(ORIGIN_GROUP, "NAMES", list(table.values()), "meaning of each code in CODES")
+    add(ORIGIN_GROUP, "DEFAULT", np.array([float(ORIGIN_MEASURED)]), "code of every sample in no run")
+    add(ORIGIN_GROUP, "RUN_COUNT", np.array([float(runs.shape[1])]), "columns of RUNS, RUNS2, ... in all")
     for k, name in enumerate(names):
         block = runs[:, k * MAX_DIMENSION : (k + 1) * MAX_DIMENSION]
-        # An empty REAL parameter is not written by every library: no runs is one zero column.
-        c3d.add_parameter(ORIGIN_GROUP, name, block if block.shape[1] else np.zeros((4, 1)))
-    c3d.add_parameter(ORIGIN_GROUP, "RUN_ROWS", ["point", "first_frame", "frames", "code"])
+        # A parameter needs one element at least: no runs is one zero column (RUN_COUNT 0).
+        add(ORIGIN_GROUP, name, block if block.shape[1] else np.zeros((4, 1)),
+            "runs of samples not measured: point, first frame, frames, code")
+    add(ORIGIN_GROUP, "RUN_ROWS", ["point", "first_frame", "frames", "code"], "rows of RUNS")
     return c3d
 
 

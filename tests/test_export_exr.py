@@ -31,7 +31,7 @@ def expected_rgba(motion, markers) -> np.ndarray:
     """R, G, B, A = 1, origin: what the file's five channels hold."""
     xyz = np.concatenate([motion.world_positions, markers.positions], axis=1) @ LAB_TO_Y_UP.T
     origin = np.concatenate([motion.joint_origin, markers.origin], axis=1)
-    return np.concatenate([xyz.astype(np.float32), np.ones(origin.shape + (1,), dtype=np.float32),
+    return np.concatenate([xyz.astype(np.float32), np.ones((*origin.shape, 1), dtype=np.float32),
                            origin[..., None].astype(np.float32)], axis=2)
 
 

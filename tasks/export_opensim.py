@@ -10,7 +10,8 @@ TRC (``markers.trc``, OpenSim's marker file, tab separated, ``\\n`` endings)
     marker's coordinates. Coordinates are in OpenSim's ground frame, Y up
     (:data:`tasks.export_bvh.LAB_TO_Y_UP`: X = lab x, Y = lab z, Z = -lab y). The
     samples are the archive's gap-filled markers; a missing sample (origin 255, or a
-    flagged one left unfilled, 254) is an empty field, which OpenSim reads as NaN. TRC
+    flagged one left unfilled, 254) is ``NaN`` (not an empty field: OpenSim's reader
+    drops empty fields at the end of a row and then refuses it). TRC
     has no per-sample flags: which samples are filled is in ``markers.parquet`` and in
     the metadata this module returns (the runs of each marker's non-measured frames).
 MOT (``motion.mot``, OpenSim's storage file, tab separated)
@@ -24,7 +25,12 @@ MOT (``motion.mot``, OpenSim's storage file, tab separated)
     columns are ``_z, _x, _y`` and the joint's rotation relative to its parent is
     ``Rz(z) Rx(x) Ry(y)`` about the axes of the parent segment's frame, as
     ``schemas.motion`` defines them). Angles are ``MotionResult.euler_deg``: continuous
-    over frames (not wrapped to +-180). An unsolved joint sample (origin 255) is NaN.
+    over frames (not wrapped to +-180). OpenSim's ``Storage`` (the reader of its GUI
+    and of most tools) stops reading a row at ``NaN`` and drops the rows after it, so
+    an unsolved joint sample (origin 255) holds the joint's last solved value (zero
+    angles, and the root at the lab origin, before the first), as in the BVH; the
+    metadata lists those runs per joint (``not_measured``), so the archive says which
+    MOT values are no solution.
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ import numpy as np
 from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MISSING, documented_origin_names
 from schemas.motion import MotionResult
 from schemas.tables import MarkerSamples
-from tasks.export_bvh import LAB_TO_Y_UP, origin_runs
+from tasks.export_bvh import LAB_TO_Y_UP, hold_unsolved, origin_runs
 
 ALGORITHM_VERSION: Final = "1.0.0"
 UNIT_PER_METRE: Final[dict[str, float]] = {"mm": 1000.0, "cm": 100.0, "m": 1.0}
@@ -66,7 +72,7 @@ def _check_names(names: tuple[str, ...] | list[str], what: str) -> None:
 
 
 def _number(value: float) -> str:
-    return "" if not np.isfinite(value) else f"{value:.6f}"
+    return "NaN" if not np.isfinite(value) else f"{value:.6f}"
 
 
 def trc_document(
@@ -112,7 +118,7 @@ def trc_document(
         "first_frame": int(markers.first_frame),
         "frames": n_frames,
         "columns": "Frame# (C3D number), Time (s from the first frame), X Y Z per marker",
-        "missing": "empty field (origin 255, or 254 left unfilled)",
+        "missing": "NaN (origin 255, or 254 left unfilled)",
         "origin_codes": {str(k): v for k, v in documented_origin_names(bool((markers.origin == ORIGIN_FLAGGED).any())).items()},
         "not_measured": {markers.labels[p]: runs for p in range(n_points) if (runs := origin_runs(markers.origin[:, p]))},
     }
@@ -133,10 +139,11 @@ def mot_columns(motion: MotionResult) -> list[str]:
 
 def mot_values(motion: MotionResult) -> np.ndarray:
     """``(F, 3 + 3 J)`` float64: root translation (metres, lab frame), then every
-    joint's Euler angles (degrees, declared order); NaN where unsolved."""
+    joint's Euler angles (degrees, declared order); an unsolved sample holds the last
+    solved one (zeros before the first)."""
     unsolved = motion.joint_origin == ORIGIN_MISSING
-    angles = np.where(unsolved[..., None], np.nan, motion.euler_deg)
-    root = np.where(unsolved[:, :1], np.nan, motion.root_translation)
+    angles = hold_unsolved(np.where(unsolved[..., None], np.nan, motion.euler_deg), np.zeros(3))
+    root = hold_unsolved(np.where(unsolved[:, :1], np.nan, motion.root_translation), np.zeros(3))
     return np.concatenate([root, angles.reshape(motion.n_frames, -1)], axis=1)
 
 
@@ -149,7 +156,7 @@ def mot_document(motion: MotionResult, *, name: str = "motion.mot") -> TextExpor
     lines = [name, "version=1", f"nRows={motion.n_frames}", f"nColumns={len(columns)}", "inDegrees=yes",
              "endheader", "\t".join(columns)]
     for row in data:
-        lines.append("\t".join([f"{row[0]:.8f}"] + [("NaN" if not np.isfinite(v) else f"{v:.6f}") for v in row[1:]]))
+        lines.append("\t".join([f"{row[0]:.8f}"] + [_number(v) for v in row[1:]]))
     sk = motion.skeleton
     metadata = {
         "format": "mot",
@@ -162,7 +169,7 @@ def mot_document(motion: MotionResult, *, name: str = "motion.mot") -> TextExpor
                      "the joint's rotation relative to its parent is the product in that order"),
         "rotation_orders": dict(zip(sk.joint_names, sk.rotation_orders, strict=True)),
         "continuous": "angles unwrapped over frames, not wrapped to +-180",
-        "missing": "NaN where the joint was not solved (origin 255)",
+        "unsolved": "holds the joint's last solved value (zeros before the first); runs in not_measured",
         "origin_codes": {str(k): v for k, v in documented_origin_names(
             bool((motion.joint_origin == ORIGIN_FLAGGED).any())).items()},
         "not_measured": {

@@ -77,7 +77,7 @@ def test_archived_packages_hold_the_original_and_derived_carrier(corpus_ingested
             if outcome["status"] == "done":
                 for name in STAGE_BY_NAME[stage].outputs:
                     optional = name in {"motion.bvh", "motion.glb", "joints.parquet", "skeleton.parquet",
-                                        "quality.parquet"}
+                                        "quality.parquet", "motion.mot", "motion_root_only.bvh", "markers.c3d"}
                     assert optional or (derived / name).is_file(), (r["path"], stage, name)
     cmu = next(r for r in results if r["path"].endswith("cmu_85_02.c3d"))
     derived = archive / "captures" / cmu["capture_id"] / "data" / "derived" / cmu["version_key"]

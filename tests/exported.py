@@ -75,3 +75,13 @@ def export_generated(root: Path, seed: int = 5, trial_seconds: float = 3.0) -> E
     dynamic = next(p for p in trials if p != static)
     export_capture(static, root / "static")
     return export_capture(dynamic, root / "dynamic", static_work=root / "static", name=f"generated seed {seed}")
+
+
+GENERATED = "generated"
+# What the reader checks run on: the real files and one generated session.
+EXPORT_SET = (*REAL_FILES, GENERATED)
+
+
+def export_named(name: str, root: Path) -> Exported:
+    """``export_generated`` for ``GENERATED``, else ``export_real`` of that corpus file."""
+    return export_generated(root) if name == GENERATED else export_real(name, root)

@@ -22,17 +22,14 @@ from schemas.conventions import (
 )
 from schemas.tables import MarkerSamples
 from tasks.export_c3d import C3dExportError, c3d_document, origin_runs, original_unit, write_c3d
-from tests.exported import REAL_FILES, export_generated, export_real
+from tests.exported import EXPORT_SET, export_named
 
 TOLERANCE_M = 1e-5  # 0.01 mm
 
 
-@pytest.fixture(scope="module", params=[*REAL_FILES, "generated"])
+@pytest.fixture(scope="module", params=EXPORT_SET)
 def exported(request, tmp_path_factory):
-    root = tmp_path_factory.mktemp("c3d-export")
-    if request.param == "generated":
-        return export_generated(root)
-    return export_real(request.param, root)
+    return export_named(request.param, tmp_path_factory.mktemp("c3d-export"))
 
 
 def decode_runs(runs: np.ndarray, n_frames: int, n_points: int, first_frame: int) -> np.ndarray:

@@ -16,19 +16,16 @@ from archive.carriers import load_carrier
 from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MISSING
 from tasks.export_bvh import LAB_TO_Y_UP
 from tasks.export_opensim import mot_columns, write_mot, write_trc
-from tests.exported import REAL_FILES, export_generated, export_real
+from tests.exported import EXPORT_SET, REAL_FILES, export_named
 from tests.test_export_fixtures import make_markers, make_motion
 
 TOLERANCE_MM = 0.01
 TOLERANCE_DEG = 0.001
 
 
-@pytest.fixture(scope="module", params=[*REAL_FILES, "generated"])
+@pytest.fixture(scope="module", params=EXPORT_SET)
 def exported(request, tmp_path_factory):
-    root = tmp_path_factory.mktemp("opensim-export")
-    if request.param == "generated":
-        return export_generated(root)
-    return export_real(request.param, root)
+    return export_named(request.param, tmp_path_factory.mktemp("opensim-export"))
 
 
 def opensim_markers(path) -> tuple[np.ndarray, list[str], dict[str, str], np.ndarray]:

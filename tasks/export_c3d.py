@@ -55,11 +55,14 @@ ORIGIN_GROUP: Final = "ORIGIN"
 # C3D stores each parameter dimension in one byte.
 MAX_DIMENSION: Final = 255
 # The parameter section's length is one byte of 512-byte blocks in its own header;
-# py-c3d stops reading past it. What the ORIGIN runs may use of it (the POINT labels
-# and the code table take the rest).
+# py-c3d stops reading past it. The ORIGIN runs get what is left after a reserve for
+# everything else (POINT with 255 labels of 20 characters, the code table, ezc3d's
+# defaults take under 8 kB; 16 blocks leave room for longer labels).
 PARAMETER_SECTION_BYTES: Final = 255 * 512
-_RUN_BYTES: Final = 4 * 4
-_RUNS_PER_PARAMETER_OVERHEAD: Final = 40
+OTHER_PARAMETERS_RESERVE_BYTES: Final = 16 * 512
+RUN_BYTES: Final = 4 * 4  # one column of four REALs
+# A parameter's own record: name, offsets, type, dimensions and description.
+PARAMETER_RECORD_BYTES: Final = 80
 CANONICAL_UNITS: Final[dict[float, str]] = {1e-3: "mm", 1e-2: "cm", 1.0: "m"}
 
 
@@ -138,8 +141,8 @@ def c3d_document(
         raise C3dExportError(f"{path_for_errors}: C3D frames count from 1, got first frame {markers.first_frame}")
     runs = origin_runs(markers.origin, markers.first_frame)
     names = run_parameter_names(runs.shape[1])
-    room = PARAMETER_SECTION_BYTES - 16 * 512
-    needed = runs.shape[1] * _RUN_BYTES + len(names) * _RUNS_PER_PARAMETER_OVERHEAD
+    room = PARAMETER_SECTION_BYTES - OTHER_PARAMETERS_RESERVE_BYTES
+    needed = runs.shape[1] * RUN_BYTES + len(names) * PARAMETER_RECORD_BYTES
     if needed > room:
         raise C3dExportError(
             f"{path_for_errors}: {runs.shape[1]} runs of filled or missing samples need {needed} bytes of "

@@ -179,3 +179,23 @@ def test_more_runs_than_a_parameter_section_holds_are_refused():
 def test_an_unknown_unit_is_refused():
     with pytest.raises(C3dExportError, match="no C3D unit"):
         original_unit(None, 0.0254)
+
+
+def test_runs_near_the_bound_are_read_back_by_py_c3d(tmp_path):
+    # 7,400 runs over 255 points with long labels: near the most the writer accepts.
+    n_points, n_frames = 255, 61
+    origin = np.zeros((n_frames, n_points), dtype=np.uint8)
+    origin[1::2] = ORIGIN_RIGID3
+    origin[-2, 5:] = ORIGIN_MEASURED
+    labels = tuple(f"LongMarkerLabel_{i:03d}" for i in range(n_points))
+    markers = MarkerSamples(labels, np.zeros((n_frames, n_points, 3)), origin,
+                            np.zeros((n_frames, n_points), dtype=np.float32), 100.0, 1)
+    assert origin_runs(origin, 1).shape[1] == 7400
+    write_c3d(markers, tmp_path / "m.c3d", units_declared="mm", unit_scale=0.001)
+    with open(tmp_path / "m.c3d", "rb") as handle, warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "No analog data found in file.")
+        reader = c3d.Reader(handle)
+        names = ["RUNS"] + [f"RUNS{k}" for k in range(2, 2 + 7400 // 255)]
+        runs = np.concatenate([reader.get(f"ORIGIN:{n}").float_array.reshape(-1, 4) for n in names])[:7400].T
+        assert sum(1 for _ in reader.read_frames()) == n_frames
+    np.testing.assert_array_equal(decode_runs(runs, n_frames, n_points, 1), origin)

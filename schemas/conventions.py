@@ -26,7 +26,9 @@ Rotations
     joint's declared order; quaternions are scalar-last ``(x, y, z, w)`` unless a file
     format says otherwise.
 Export frames
-    glTF: +Y up, metres. BVH: Y up, unit recorded in the archive metadata. Applied at
+    glTF: +Y up, metres. BVH: Y up, unit recorded in the archive metadata. OpenSim TRC:
+    Y up, millimetres; MOT: angles in degrees, root translation in metres, lab frame.
+    Gap-filled C3D: the lab frame as recorded, in the original's unit. Applied at
     export only.
 """
 

@@ -19,6 +19,9 @@ from tasks.export_opensim import mot_columns, write_mot, write_trc
 from tests.exported import EXPORT_SET, REAL_FILES, export_named
 from tests.test_export_fixtures import make_markers, make_motion
 
+# OpenSim logs into ./opensim.log by default: keep its messages on the console only.
+opensim.Logger.removeFileSink()
+
 TOLERANCE_MM = 0.01
 TOLERANCE_DEG = 0.001
 

@@ -329,4 +329,4 @@ def test_an_archive_whose_catalog_is_gone_fails_the_audit(archive):
         catalog.table_path(archive, name).unlink()
     report = verify_archive(archive, record=False)
     assert [(p.location, p.problem) for p in report.problems] == [(catalog.CATALOG_FILE, "catalog")]
-    assert "missing, unreadable or torn" in format_report(report)
+    assert "missing, unreadable, of an older layout or torn" in format_report(report)

@@ -293,6 +293,13 @@ def capture_rows(package: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     else:
         n_files, n_bytes = _tree_size(package / "data")
     session_id = session.get("session_id", _first(info.get("Bag-Group-Identifier")))
+    # The marker set is the one the skeleton stage of the latest version ran with (a
+    # loose file's is detected, not declared); bags without that record keep the
+    # declared one.
+    chain = json.loads(latest["chain_json"]) if latest and latest["chain_json"] else []
+    skeleton_links = [link for link in chain if isinstance(link, dict) and link.get("stage") == "skeleton"]
+    declared_set = session.get("marker_set", _first(info.get("Marker-Set")))
+    marker_set = (skeleton_links[-1].get("parameters") or {}).get("markerset") if skeleton_links else declared_set
     row = {
         "sha256": _text(record.get("sha256", _first(info.get("Original-SHA256")))),
         "status": "archived",
@@ -306,7 +313,7 @@ def capture_rows(package: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
         "piece": _text(session.get("piece", _first(info.get("Piece")))),
         "capture_date": _text(session.get("date", _first(info.get("Capture-Date")))),
         "licence": _text(session.get("licence", session.get("license", _first(info.get("Licence"))))),
-        "marker_set": _text(session.get("marker_set", _first(info.get("Marker-Set")))),
+        "marker_set": _text(marker_set),
         "validation_status": _text(record.get("validation_status", latest and latest["validation_status"])),
         "n_derived": len(derived),
         "latest_version_key": latest and latest["version_key"],

@@ -9,7 +9,9 @@ delta-coded, then zstd level 6; names are dictionary-encoded. The four tables of
 captures of few markers solving many joints (the CMU set's 41) stay above it, also with
 the derived values as delta-coded DECIMALs (``bench/results_exports.md``). Every file
 carries the file-level key-value metadata every Parquet reader sees: ``provenance``
-(JSON), ``schema_version``, the units, rate, first frame and resolution. Each file is
+(JSON), ``schema_version``, the units, rate, first frame and resolution, and its own
+description (what each column means, its unit, frame and axes; the origin codes); the
+same keys are the Arrow schema's metadata, and pandas shows them as ``attrs``. Each file is
 written to a temporary name in its directory and renamed into place, so a reader never
 sees half a file. The reader returns the carriers the writer was given (values as
 stored: float32 widened to float64) and reads every version in
@@ -30,6 +32,7 @@ import pyarrow.parquet as pq
 from archive.store import atomic_path
 from schemas.capture import Capture
 from schemas.conventions import LENGTH_UNIT, QUATERNION_ORDER, TIME_UNIT
+from schemas.description import file_entry, origin_code_table
 from schemas.motion import MotionResult, Skeleton
 from schemas.tables import (
     GRIDDED_TABLES,
@@ -50,6 +53,8 @@ FILE_NAMES = {
     "quality": "quality.parquet",
 }
 COMPRESSION = "zstd"
+# Metadata kept in the footer alone (``read_file_metadata`` has them), not on the Arrow schema.
+FOOTER_ONLY_KEYS = frozenset({"motion_parameters"})
 # Level 6: 15 saves 4 % more for 5 times the time, 19 5 % for 14 times (bench/results_exports.md).
 COMPRESSION_LEVEL = 6
 _DICTIONARY_COLUMNS = ["point", "joint", "parent", "rotation_order"]
@@ -145,6 +150,52 @@ def _metadata(table: str, rate: float, first_frame: int, provenance: dict[str, A
     return meta
 
 
+# The metadata keys pandas also shows (``DataFrame.attrs``), parsed where they hold JSON.
+_ATTRS_TEXT = ("table", "schema_version", "description", "rows", "length_unit", "time_unit", "frame",
+               "quaternion_order", "markerset")
+_ATTRS_JSON = ("provenance", "columns", "origin_codes", "resolution", "undescribed_columns")
+
+
+def described(table: pa.Table) -> pa.Table:
+    """``table`` with its description added to its metadata, from the registry
+    (:mod:`schemas.description`): ``description`` and ``rows`` (what the file and one
+    row hold), ``columns`` (JSON: per column its meaning, unit, frame, axes, code
+    table), ``origin_codes`` (JSON, for tables with an ``origin`` column) and
+    ``pandas``, the key pandas reads ``DataFrame.attrs`` from (its ``attributes``:
+    these keys, the provenance and the timing, as JSON values). A column the registry
+    does not describe is named under ``undescribed_columns``.
+    """
+    meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
+    entry = file_entry(FILE_NAMES[meta["table"]])
+    if entry is None:
+        raise KeyError(f"{FILE_NAMES[meta['table']]} has no entry in schemas/description.py")
+    columns, undescribed = {}, []
+    for name in table.column_names:
+        column = entry.column(name)
+        if column is None:
+            undescribed.append(name)
+            continue
+        columns[name] = {k: v for k, v in column.as_dict().items()
+                         if v is not None and k not in ("name", "dtype", "family")}
+    meta["description"] = entry.meaning
+    meta["rows"] = entry.rows or ""
+    meta["columns"] = json.dumps(columns, sort_keys=True, separators=(",", ":"))
+    if "origin" in table.column_names:
+        meta["origin_codes"] = json.dumps(origin_code_table(), sort_keys=True, separators=(",", ":"))
+    if undescribed:
+        meta["undescribed_columns"] = json.dumps(undescribed)
+    attributes: dict[str, Any] = {k: meta[k] for k in _ATTRS_TEXT if k in meta}
+    attributes |= {k: json.loads(meta[k]) for k in _ATTRS_JSON if k in meta}
+    attributes |= {"rate": float(meta["rate"]), "first_frame": int(meta["first_frame"]),
+                   "more": "every other key of the file's key-value metadata (names, solver parameters)"}
+    # The shape pyarrow gives this key (no index, columns as stored); pandas takes
+    # ``attributes`` for ``attrs``.
+    meta["pandas"] = json.dumps({"index_columns": [], "column_indexes": [], "columns": [],
+                                 "attributes": attributes, "creator": {"library": "mocap-archive"}},
+                                sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return table.replace_schema_metadata(meta)
+
+
 def markers_table(markers: MarkerSamples, provenance: dict[str, Any]) -> pa.Table:
     """One row per (frame, point), point-major, with the file metadata attached.
 
@@ -162,7 +213,7 @@ def markers_table(markers: MarkerSamples, provenance: dict[str, Any]) -> pa.Tabl
         _name_major(markers.origin)[:, 0],
     ]
     meta = _metadata("markers", markers.rate, markers.first_frame, provenance, names=json.dumps(list(markers.labels)))
-    return pa.Table.from_arrays(columns, schema=MARKERS.with_metadata(meta))
+    return described(pa.Table.from_arrays(columns, schema=MARKERS.with_metadata(meta)))
 
 
 def joints_table(motion: MotionResult, provenance: dict[str, Any]) -> pa.Table:
@@ -186,7 +237,7 @@ def joints_table(motion: MotionResult, provenance: dict[str, Any]) -> pa.Table:
         names=json.dumps(list(motion.skeleton.joint_names)),
         motion_parameters=json.dumps(jsonable(other_parameters(motion)), sort_keys=True, allow_nan=False),
     )
-    return pa.Table.from_arrays(columns, schema=JOINTS.with_metadata(meta))
+    return described(pa.Table.from_arrays(columns, schema=JOINTS.with_metadata(meta)))
 
 
 def skeleton_table(skeleton: Skeleton, provenance: dict[str, Any], rate: float, first_frame: int) -> pa.Table:
@@ -204,7 +255,7 @@ def skeleton_table(skeleton: Skeleton, provenance: dict[str, Any], rate: float, 
         np.asarray(skeleton.segment_lengths, dtype=np.float64),
     ]
     meta = _metadata("skeleton", rate, first_frame, provenance, markerset=skeleton.markerset)
-    return pa.Table.from_arrays(columns, schema=SKELETON.with_metadata(meta))
+    return described(pa.Table.from_arrays(columns, schema=SKELETON.with_metadata(meta)))
 
 
 def jsonable(value: Any) -> Any:
@@ -272,7 +323,8 @@ def quality_table(motion: MotionResult, provenance: dict[str, Any]) -> pa.Table:
             fields.append(pa.field(column, array.type))
     meta = _metadata("quality", motion.rate, motion.first_frame, provenance, per_frame_parameters=json.dumps(layout))
     schema = pa.schema(fields, metadata=meta)
-    return pa.Table.from_arrays([c if isinstance(c, pa.Array) else np.asarray(c) for c in columns], schema=schema)
+    return described(
+        pa.Table.from_arrays([c if isinstance(c, pa.Array) else np.asarray(c) for c in columns], schema=schema))
 
 
 # -- files --------------------------------------------------------------------------
@@ -301,11 +353,16 @@ def write_parquet(
         encodings |= {f.name: decimal_encoding for f in table.schema if pa.types.is_decimal(f.type)}
     if "frame" in names:
         encodings["frame"] = "DELTA_BINARY_PACKED"
-    # The key-value metadata goes into the footer once: left on the Arrow schema it would
-    # be stored a second time inside the serialised schema (ARROW:schema), doubling the
-    # provenance in every file.
+    # With the serialised Arrow schema (ARROW:schema) the metadata stays on it, so that
+    # Arrow and pandas readers see it as the table's own (``pq.read_table(...).schema
+    # .metadata``, ``pd.read_parquet(...).attrs``); the writer copies it into the
+    # footer's key-value metadata, which every other Parquet reader sees. Without that
+    # schema, the footer is its one place. The solver's parameters, no description of
+    # a column and the bulk of a joints file's metadata, stay in the footer only, not
+    # twice more (the serialised schema is base64).
     metadata = table.schema.metadata or {}
-    table = table.replace_schema_metadata(None)
+    footer_only = {k: v for k, v in metadata.items() if k.decode() in FOOTER_ONLY_KEYS or not store_schema}
+    table = table.replace_schema_metadata({k: v for k, v in metadata.items() if k not in footer_only} or None)
     with pq.ParquetWriter(
         sink,
         table.schema,
@@ -318,7 +375,8 @@ def write_parquet(
         store_schema=store_schema,
     ) as writer:
         writer.write_table(table)
-        writer.add_key_value_metadata(metadata)
+        if footer_only:
+            writer.add_key_value_metadata(footer_only)
 
 
 def write_table(table: pa.Table, path: Path) -> Path:

@@ -134,7 +134,7 @@ def requeue_one(store: ArchiveStore, sha: str, run_name: str, *,
     role = report.get("role")
     job = {"path": report.get("path") or original.name, "read_from": str(held / original.name),
            "session": _session_again(report.get("session") or {"kind": "loose"}), "role": "loose",
-           "anchor_event": "requeued"}
+           "anchor_event": "requeued", "delivered_inbox": report.get("inbox")}
     if accept_flagged_samples:
         job["accept_flagged_samples"] = True
     result = work.archive_capture(job, str(store.root))

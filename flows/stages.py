@@ -28,6 +28,7 @@ from archive.carriers import (
     save_capture,
     save_carrier,
 )
+from archive.description import write_description
 from archive.motion_parquet import write_motion_archive
 from archive.store import write_json_atomic
 from schemas import tables
@@ -39,6 +40,7 @@ from schemas.conventions import (
     ORIGIN_MEASURED,
     ORIGIN_MISSING,
 )
+from schemas.description import DESCRIPTION_VERSION, README_FILE, SCHEMA_FILE
 from schemas.markerset import available_markersets, load_markerset, markerset_sha256
 from schemas.provenance import build_provenance, stage_record, version_key
 from schemas.tables import MarkerSamples
@@ -65,15 +67,18 @@ MARKERSET_MIN_COVERAGE = 0.9
 # fields of one run (created_utc, flow_run_id), which stay in provenance.json beside
 # them, so that a derived file's bytes depend only on its inputs and stage versions
 # (a parallel and a sequential run write the same files).
-EMBEDDED_PROVENANCE_VERSION = "2"
-RUN_SPECIFIC_PROVENANCE_KEYS = ("created_utc", "flow_run_id", "stages")
+# Version 3: the session's paths relative to the inbox root; where the original was
+# delivered (``delivery``: its inbox path and host) is a fact of the run, kept out.
+EMBEDDED_PROVENANCE_VERSION = "3"
+RUN_SPECIFIC_PROVENANCE_KEYS = ("created_utc", "flow_run_id", "stages", "delivery")
 
 
 def embedded_provenance(provenance: dict[str, Any]) -> dict[str, Any]:
     """The provenance written into exported files: ``provenance`` less its run fields,
     with a note of where they are."""
     kept = {k: v for k, v in provenance.items() if k not in RUN_SPECIFIC_PROVENANCE_KEYS}
-    kept["run_record"] = "provenance.json beside this file (created_utc, flow_run_id, per-stage timings)"
+    kept["run_record"] = ("provenance.json beside this file (created_utc, flow_run_id, per-stage timings, "
+                          "delivery)")
     return kept
 
 
@@ -120,7 +125,9 @@ STAGES: tuple[StageSpec, ...] = (
          "motion.bvh", "motion.glb", "motion.exr", "exports.json",
          C3D_FILE, TRC_FILE, MOT_FILE, BVH_ROOT_ONLY_FILE),
     ),
-    StageSpec("report", QC_VERSION, (qc.QC_FILE, qc.QC_RECORD_FILE)),
+    # The report stage also writes the version's description of itself.
+    StageSpec("report", f"{QC_VERSION}+description-{DESCRIPTION_VERSION}",
+              (qc.QC_FILE, qc.QC_RECORD_FILE, README_FILE, SCHEMA_FILE)),
 )
 STAGE_NAMES = tuple(s.name for s in STAGES)
 STAGE_BY_NAME = {s.name: s for s in STAGES}
@@ -175,10 +182,12 @@ def stage_parameters(*, markerset: str | None, sha256: str, static_sha256: str |
 
 def capture_provenance(*, sha256: str, original_name: str, parameters: dict[str, dict[str, Any]],
                        markerset: str | None, reader: str | None, session: dict[str, Any] | None,
-                       flow_run_id: str | None, work: Path | None = None) -> dict[str, Any]:
+                       flow_run_id: str | None, work: Path | None = None,
+                       delivery: dict[str, Any] | None = None) -> dict[str, Any]:
     """The provenance of one derived version: chain, its key, per-stage keys, software,
     and the overrides it was made under (``note_overrides``; ``work`` holds its ingested
-    capture, when there is one yet)."""
+    capture, when there is one yet). ``delivery``: where the original came from, its
+    path relative to the inbox root and the host's label (never a machine path)."""
     chain = stage_chain(parameters)
     provenance = build_provenance(
         source_sha256=sha256, source_name=original_name, chain=chain, reader=reader, flow_run_id=flow_run_id,
@@ -186,6 +195,8 @@ def capture_provenance(*, sha256: str, original_name: str, parameters: dict[str,
         markerset={"name": markerset, "sha256": parameters["skeleton"]["markerset_sha256"]} if markerset else None,
     )
     provenance["stage_keys"] = prefix_keys(sha256, chain)
+    if delivery is not None:
+        provenance["delivery"] = delivery
     if work is not None:
         note_overrides(provenance, parameters, work)
     return provenance
@@ -403,14 +414,18 @@ def run_ingest(original: Path, work: Path, timeout_s: float, sha256: str | None 
     return capture, StageOutcome("done", time.perf_counter() - started, capture.reader, summary)
 
 
-def run_report(work: Path, title: str | None = None, facts: dict[str, Any] | None = None,
-               stage_log: dict[str, Any] | None = None) -> StageOutcome:
+def run_report(work: Path, provenance: dict[str, Any], title: str | None = None,
+               facts: dict[str, Any] | None = None, stage_log: dict[str, Any] | None = None) -> StageOutcome:
     """The QC page and verdict, from the files already in the derived directory and the
-    stages' record so far (``stage_log``: why a stage was skipped)."""
+    stages' record so far (``stage_log``: why a stage was skipped), then the directory's
+    description of itself (``README.md``, ``schema.json``; ``provenance`` gives its stage
+    chain), last so that it lists every file the stages wrote."""
     def go():
         page = qc.write_qc_report(work, title=title, facts=facts, stage_log=stage_log)
         verdict = json_verdict(work / qc.QC_RECORD_FILE)
-        return "done", f"{page.name}, {qc.QC_RECORD_FILE}: {verdict or 'no verdict'}", {"qc_verdict": verdict}
+        described = write_description(work, provenance)
+        files = ", ".join(p.name for p in (page, *described))
+        return "done", f"{files}, {qc.QC_RECORD_FILE}: {verdict or 'no verdict'}", {"qc_verdict": verdict}
 
     return _guarded(go)
 
@@ -456,5 +471,6 @@ def run_named_stage(name: str, work: Path, context: dict[str, Any]) -> StageOutc
     if name == "export":
         return run_export(work, context["provenance"])
     if name == "report":
-        return run_report(work, context.get("title"), context.get("facts"), context.get("stage_log"))
+        return run_report(work, context["provenance"], context.get("title"), context.get("facts"),
+                          context.get("stage_log"))
     raise KeyError(f"unknown stage {name!r}")

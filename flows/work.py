@@ -42,6 +42,7 @@ from flows import stages
 from flows.ingest import refusal_reason
 from schemas.errors import InputFileError, InputRefused, SessionFileError
 from schemas.hashing import sha256_of_file
+from schemas.provenance import host_label, inbox_relative, portable_session
 
 T = TypeVar("T")
 
@@ -182,8 +183,24 @@ def ingest(job: dict[str, Any]) -> dict[str, Any]:
     return _record(job, "ingest", outcome)
 
 
+def delivered_inbox(job: dict[str, Any]) -> str | None:
+    """The inbox root a capture was delivered under (``delivered_inbox``: recorded for
+    an original judged again after it left the inbox)."""
+    return job.get("inbox") or job.get("delivered_inbox")
+
+
+def delivered_path(job: dict[str, Any]) -> str:
+    """The capture's source path relative to its inbox root, as the archive records it."""
+    return displayable(inbox_relative(job["path"], delivered_inbox(job)))
+
+
+def archived_session(job: dict[str, Any]) -> dict[str, Any]:
+    """The job's session as the archive records it: its paths relative to the inbox."""
+    return portable_session(job.get("session"), delivered_inbox(job))
+
+
 def validate(job: dict[str, Any], expected_labels: list[str] | None = None) -> dict[str, Any]:
-    report, outcome = stages.run_validate(Path(job["work"]), source_path=displayable(job["path"]),
+    report, outcome = stages.run_validate(Path(job["work"]), source_path=delivered_path(job),
                                           expected_labels=expected_labels)
     job = _record({**job, "validation_status": report["status"],
                    "warnings": [w["message"] for w in report["warnings"]]}, "validate", outcome)
@@ -215,8 +232,9 @@ def export(job: dict[str, Any], flow_run_id: str | None) -> dict[str, Any]:
     # all carry this same record.
     provenance = stages.capture_provenance(
         sha256=job["sha256"], original_name=Path(job["original"]).name, parameters=job["parameters"],
-        markerset=job.get("markerset"), reader=job.get("reader"), session=job.get("session"),
-        flow_run_id=flow_run_id, work=Path(job["work"]))
+        markerset=job.get("markerset"), reader=job.get("reader"), session=archived_session(job),
+        flow_run_id=flow_run_id, work=Path(job["work"]),
+        delivery={"path": delivered_path(job), "host": host_label()})
     job = {**job, "provenance": provenance}
     return _record(job, "export", stages.run_export(Path(job["work"]), provenance))
 
@@ -224,7 +242,8 @@ def export(job: dict[str, Any], flow_run_id: str | None) -> dict[str, Any]:
 def qc_report(job: dict[str, Any]) -> dict[str, Any]:
     facts = {"capture id": job["capture_id"], "version key": job["provenance"]["version_key"]}
     title = f"QC report: {displayable(Path(job['path']).name)}"
-    return _record(job, "report", stages.run_report(Path(job["work"]), title, facts, job.get("stages")))
+    return _record(job, "report", stages.run_report(Path(job["work"]), job["provenance"], title, facts,
+                                                    job.get("stages")))
 
 
 def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
@@ -252,7 +271,8 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
         report = job["error"].get("report") or {"status": "error", "path": job["path"], "sha256": job["sha256"],
                                                 "errors": [job["error"]], "warnings": result["warnings"]}
         # Kept so that the original can be judged again later as the trial it was.
-        report = displayable_tree({**report, "session": job.get("session", {}), "role": job.get("role")})
+        report = displayable_tree({**report, "session": job.get("session", {}), "role": job.get("role"),
+                                   "inbox": delivered_inbox(job)})
         # Journaled ahead of the move: a kill right after it leaves the entry behind.
         catalog.journal_quarantine(archive_root, job["sha256"], staging=staged.staging_dir)
         where = store.quarantine_staged(staged, report)
@@ -266,8 +286,9 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
     work.rename(derived)
     record = {
         "capture_id": job["capture_id"], "sha256": job["sha256"],
-        "original": f"data/original/{Path(job['original']).name}", "source_path": displayable(job["path"]),
-        "session": job.get("session", {}), "role": job.get("role"), "markerset": job.get("markerset"),
+        "original": f"data/original/{Path(job['original']).name}", "source_path": delivered_path(job),
+        "source_host": host_label(),
+        "session": archived_session(job), "role": job.get("role"), "markerset": job.get("markerset"),
         "static_capture_id": job.get("static_capture_id"), "reader": job.get("reader"),
         "validation_status": job.get("validation_status"),
         "derived": {key: {"chain": chain, "parameters": job["parameters"], "created_utc": provenance["created_utc"],
@@ -423,6 +444,13 @@ def latest_derived_dir(package_dir: Path) -> Path:
     return package_dir / "data" / "derived" / latest_version_key(record)
 
 
+def _recorded_source(record: dict[str, Any]) -> str | None:
+    """A bag's recorded source path; of an absolute one (bags from before paths were
+    kept relative to the inbox) only the file name."""
+    source = record.get("source_path")
+    return inbox_relative(source, None) if isinstance(source, str) and Path(source).is_absolute() else source
+
+
 def reprocess_capture(plan: dict[str, Any], archive_root: str, flow_run_id: str | None = None) -> dict[str, Any]:
     """Redo the stale stages of one capture into a new derived directory (see
     ``flows.reprocess``); returns what was redone and reused."""
@@ -446,8 +474,10 @@ def reprocess_capture(plan: dict[str, Any], archive_root: str, flow_run_id: str 
             stage_log[name] = {"status": "reused", "from": plan["latest"]}
         provenance = stages.capture_provenance(
             sha256=record["sha256"], original_name=Path(record["original"]).name, parameters=plan["parameters"],
-            markerset=record.get("markerset"), reader=record.get("reader"), session=record.get("session"),
-            flow_run_id=flow_run_id)
+            markerset=record.get("markerset"), reader=record.get("reader"),
+            # A bag from before paths were kept relative keeps only the names.
+            session=portable_session(record.get("session"), None), flow_run_id=flow_run_id,
+            delivery={"path": _recorded_source(record), "host": record.get("source_host")})
         if provenance["chain"] != plan["chain"]:
             # A worker whose code is not the planner's would label its outputs with a
             # version it did not run: refuse instead (hosts of a pool on different code).

@@ -59,6 +59,18 @@ ORIGIN_NAMES: Final[dict[int, str]] = {
     ORIGIN_MISSING: "missing",
 }
 ORIGIN_FLAGGED_MEANING: Final = "flagged invalid by the recorder (residual < 0); coordinates as stored, never measured"
+# What each code says, in words, for the archive's own description of its files.
+ORIGIN_MEANINGS: Final[dict[int, str]] = {
+    ORIGIN_MEASURED: "measured by the capture system",
+    ORIGIN_LINEAR: "filled by linear interpolation across the gap",
+    ORIGIN_SPLINE: "filled by cubic spline interpolation across the gap",
+    ORIGIN_RIGID3: "filled from three rigid neighbours (the marker held in their frame: a dummy marker)",
+    ORIGIN_RIGID_LS: "filled from rigid neighbours by a least-squares fit of their frame",
+    ORIGIN_PCA: "filled by principal component analysis of the other markers",
+    ORIGIN_COMBINED: "filled by a weighted combination of several methods",
+    ORIGIN_FLAGGED: ORIGIN_FLAGGED_MEANING,
+    ORIGIN_MISSING: "missing: not measured and left unfilled (NaN coordinates)",
+}
 # A flagged coordinate farther than this from the lab origin (on any axis) lies outside
 # any optical capture volume (the largest, sports halls, span a few tens of metres): a
 # sentinel such as 1e9, not a position.

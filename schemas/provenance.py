@@ -5,12 +5,18 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import os
 import platform
+import socket
 from datetime import UTC, datetime
 from importlib import metadata
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 PROVENANCE_VERSION = "1"
+# Names the machine an original was delivered on, where a host name says too much or
+# too little (a cluster node's name); else the host name.
+HOST_LABEL_ENV = "MOCAP_ARCHIVE_HOST_LABEL"
 _LIBRARIES = ("mocap-archive", "numpy", "scipy", "ezc3d", "c3d", "pyarrow", "prefect", "openexr")
 
 
@@ -73,3 +79,36 @@ def build_provenance(
         "session": session or {},
         "created_utc": utc_now(),
     }
+
+
+def host_label() -> str:
+    """The label of this host as the archive records it: ``$MOCAP_ARCHIVE_HOST_LABEL``,
+    else the host name."""
+    return os.environ.get(HOST_LABEL_ENV) or socket.gethostname()
+
+
+def inbox_relative(path: str | Path, inbox: str | Path | None) -> str:
+    """``path`` as the archive records it: relative to the inbox root it was delivered
+    under (``/`` separators), never a machine's absolute path.
+
+    A path not under ``inbox`` (or with no inbox known) keeps only its file name; a
+    relative path is taken from the working directory, as the command line took it.
+    """
+    given = Path(path)
+    if inbox is not None:
+        root = Path(inbox)
+        for candidate in (Path(os.path.abspath(given)), given.resolve()):
+            for base in (root, root.resolve()):
+                if candidate.is_relative_to(base):
+                    return PurePosixPath(*candidate.relative_to(base).parts).as_posix() or "."
+    return given.name or "."
+
+
+def portable_session(session: dict[str, Any] | None, inbox: str | Path | None) -> dict[str, Any]:
+    """A session's fields with its folder and description file (``folder``, ``file``)
+    relative to the inbox root (:func:`inbox_relative`)."""
+    out = dict(session or {})
+    for key in ("folder", "file"):
+        if isinstance(out.get(key), str):
+            out[key] = inbox_relative(out[key], inbox)
+    return out

@@ -17,6 +17,8 @@ key-value metadata (visible to any Parquet reader, unlike Arrow field metadata):
 ``resolution``
     (2.0.0 on, joints and quality only: :data:`GRIDDED_TABLES`) JSON of the grid steps
     of :data:`RESOLUTION` the file's float values lie on.
+``description``, ``rows``, ``columns``, ``origin_codes``, ``pandas``
+    (2.1.0 on) the file's description of itself: see 2.1.0 below.
 
 Tables
 ------
@@ -70,6 +72,12 @@ patch for a change in how the same values are written.
     expecting doubles breaks) and the values are no longer the float64 bits. Files
     are smaller than the C3D they came from, but for captures of few markers solving
     many joints (``bench/results_exports.md``); ``archive.motion_parquet`` reads both.
+2.1.0
+    each file describes itself (``schemas.description``): metadata ``description``,
+    ``rows``, ``columns`` (per column: meaning, unit, frame, axes, code table),
+    ``origin_codes``, and ``pandas`` (whose ``attributes`` pandas shows as
+    ``DataFrame.attrs``); the metadata is also the Arrow schema's, inside the
+    serialised schema (``ARROW:schema``), so Arrow readers see it on the table.
 """
 
 from __future__ import annotations
@@ -82,9 +90,9 @@ import pyarrow as pa
 
 from schemas.conventions import ORIGIN_MISSING
 
-SCHEMA_VERSION: Final = "2.0.0"
+SCHEMA_VERSION: Final = "2.1.0"
 # Versions ``archive.motion_parquet`` reads; older archives stay readable.
-READABLE_SCHEMA_VERSIONS: Final = ("1.0.0", "2.0.0")
+READABLE_SCHEMA_VERSIONS: Final = ("1.0.0", "2.0.0", "2.1.0")
 
 # Grid steps of the derived values. Powers of two, so that a float32 holds each grid
 # point exactly (positions below 16 m, angles below 4096 degrees; beyond, the value is
@@ -185,6 +193,10 @@ METADATA_KEYS: Final = (
     "time_unit",
     "frame",
     "quaternion_order",
+    "description",
+    "rows",
+    "columns",
+    "pandas",
 )
 
 

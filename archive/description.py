@@ -1,0 +1,228 @@
+"""A derived version's description of itself: ``README.md`` for people and
+``schema.json`` for programs, built from the registry in :mod:`schemas.description`
+and from the files as they lie in the directory.
+
+Every file present is listed with its format, the step that wrote it and what it
+holds; every column of a Parquet table (read from the file's own schema), every array
+of an ``.npz`` (read from its own headers) and every channel of the EXR image with its
+meaning, unit, frame, axes and type. Beside them: the origin codes, the capture's C3D
+first frame and rate, the stage chain with each stage's version and parameters. A file
+or column the registry does not know is listed under ``undescribed`` rather than left
+out. Both files are written from what the directory holds, with nothing of one run
+(no time, no host), so two runs of the same chain describe it with the same bytes.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from archive.carriers import load_fields
+from archive.store import atomic_path, write_json_atomic
+from schemas.description import (
+    CONVENTIONS,
+    DESCRIPTION_VERSION,
+    README_FILE,
+    SCHEMA_FILE,
+    FileEntry,
+    file_entry,
+    origin_code_table,
+)
+
+# Written by the package step after the description: described as present.
+WRITTEN_AFTER = ("provenance.json",)
+
+
+def arrow_type_text(data_type: pa.DataType) -> str:
+    """A Parquet column's type as a reader needs it: dictionary-encoded names are strings."""
+    if pa.types.is_dictionary(data_type):
+        return f"{data_type.value_type} (dictionary-encoded)"
+    return str(data_type)
+
+
+def _npz_arrays(path: Path) -> list[tuple[str, str]]:
+    """``(name, "dtype (shape)")`` of every array of an ``.npz``, read from the headers only."""
+    out = []
+    with zipfile.ZipFile(path) as archive:
+        for member in sorted(archive.namelist()):
+            with archive.open(member) as stream:
+                version = np.lib.format.read_magic(stream)
+                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                               else np.lib.format.read_array_header_2_0)
+                shape, _, dtype = read_header(stream)
+            out.append((member.removesuffix(".npy"), f"{dtype.name} {tuple(shape)}"))
+    return out
+
+
+def _columns(directory: Path, entry: FileEntry) -> tuple[list[dict[str, Any]], list[str]]:
+    """The described columns of one file as present, and the names the registry lacks."""
+    path = directory / entry.name
+    if entry.name.endswith(".parquet"):
+        present = [(f.name, arrow_type_text(f.type)) for f in pq.read_schema(path)]
+    elif entry.name.endswith(".npz"):
+        present = _npz_arrays(path)
+    else:
+        return [c.as_dict() for c in entry.columns], []
+    described, missing = [], []
+    for name, dtype in present:
+        column = entry.column(name)
+        if column is None:
+            missing.append(name)
+            continue
+        record = {**column.as_dict(), "name": name, "dtype": dtype}
+        if record.pop("family", False):
+            # One column per element of a per-frame array: which array, which element.
+            record["element_of"] = column.name
+        described.append(record)
+    return described, missing
+
+
+def describe_directory(directory: Path, provenance: dict[str, Any]) -> dict[str, Any]:
+    """The ``schema.json`` content of the derived version in ``directory``.
+
+    ``provenance`` is the version's provenance record (its ``chain`` gives the stages'
+    versions and parameters); the capture's timing is read from its ingested capture.
+    """
+    directory = Path(directory)
+    # Dot files are a writer's temporary names, never part of a version.
+    present = {p.name for p in directory.iterdir() if p.is_file() and not p.name.startswith(".")}
+    names = sorted(present | {README_FILE, SCHEMA_FILE}
+                   | set(WRITTEN_AFTER))
+    files: dict[str, Any] = {}
+    undescribed: dict[str, Any] = {}
+    for name in names:
+        entry = file_entry(name)
+        if entry is None:
+            undescribed[name] = "no registry entry (schemas/description.py)"
+            continue
+        record = {"format": entry.format, "media_type": entry.media_type, "written_by": entry.written_by,
+                  "meaning": entry.meaning}
+        if entry.rows:
+            record["rows"] = entry.rows
+        if (directory / name).is_file():
+            columns, missing = _columns(directory, entry)
+            if missing:
+                undescribed[name] = {"columns": missing}
+        else:
+            columns = [c.as_dict() for c in entry.columns]
+        if columns:
+            record["columns"] = columns
+        files[name] = record
+    return {
+        "description_version": DESCRIPTION_VERSION,
+        "about": ("One derived version of one archived capture: every file here, its columns, the origin "
+                  "codes and the stages that made it. Readable with any JSON, Parquet, glTF, EXR or BVH "
+                  "reader; no program of the archive is needed."),
+        "capture": _capture_facts(directory, provenance),
+        "conventions": dict(CONVENTIONS),
+        "origin_codes": origin_code_table(),
+        "stages": [{"stage": s["stage"], "algorithm_version": s["algorithm_version"],
+                    "parameters": s.get("parameters", {})} for s in provenance.get("chain", [])],
+        "files": files,
+        "undescribed": undescribed,
+    }
+
+
+def _capture_facts(directory: Path, provenance: dict[str, Any]) -> dict[str, Any]:
+    source = provenance.get("source") or {}
+    facts: dict[str, Any] = {
+        "source_sha256": source.get("sha256"), "source_file": source.get("file"), "reader": source.get("reader"),
+        "version_key": provenance.get("version_key"), "markerset": (provenance.get("markerset") or {}).get("name"),
+    }
+    if (directory / "capture.json").is_file():
+        timing = load_fields(directory, "capture", ("first_frame", "rate"))
+        facts["first_frame"] = int(timing["first_frame"])
+        facts["first_frame_meaning"] = "the C3D frame number of frame 0 (C3D numbers frames from 1)"
+        facts["rate_hz"] = float(timing["rate"])
+    validation = directory / "validation.json"
+    if validation.is_file():
+        facts["frames"] = json.loads(validation.read_text()).get("frames")
+    return facts
+
+
+def _cell(value: Any) -> str:
+    text = "" if value is None else str(value)
+    return text.replace("|", "\\|").replace("\n", " ")
+
+
+def readme_text(schema: dict[str, Any]) -> str:
+    """``README.md`` from the ``schema.json`` content: the same facts, for a person."""
+    capture = schema["capture"]
+    lines = [
+        f"# Derived version {capture.get('version_key')}",
+        "",
+        schema["about"],
+        "",
+        "## The capture",
+        "",
+        *(f"- **{k}**: {_cell(v)}" for k, v in capture.items()),
+        "",
+        "## Conventions",
+        "",
+        *(f"- **{k}**: {v}" for k, v in schema["conventions"].items()),
+        "",
+        "## Origin codes",
+        "",
+        "Columns marked `origin` say where each sample came from:",
+        "",
+        "| code | name | meaning |",
+        "|---|---|---|",
+        *(f"| {code} | {entry['name']} | {_cell(entry['meaning'])} |" for code, entry in schema["origin_codes"].items()),
+        "",
+        "## Stages",
+        "",
+        "| stage | version | parameters |",
+        "|---|---|---|",
+        *(f"| {s['stage']} | {s['algorithm_version']} | `{_cell(json.dumps(s['parameters'], sort_keys=True))}` |"
+          for s in schema["stages"]),
+        "",
+        "## Files",
+        "",
+    ]
+    for name, entry in schema["files"].items():
+        lines += [f"### {name}", "", f"{entry['meaning']}.", "",
+                  f"- format: {entry['format']} (`{entry['media_type']}`)", f"- written by: {entry['written_by']}"]
+        if entry.get("rows"):
+            lines.append(f"- rows: {entry['rows']}")
+        lines.append("")
+        if entry.get("columns"):
+            lines += ["| column | type | unit | frame | axes | meaning |", "|---|---|---|---|---|---|"]
+            for c in entry["columns"]:
+                meaning = c["meaning"] + (f" ({c['index']})" if c.get("index") else "")
+                meaning += " (origin codes above)" if c.get("codes") == "origin" else ""
+                name_shown = f"{c['name']}[...]" if c.get("family") else c["name"]
+                lines.append(f"| `{name_shown}` | {_cell(c['dtype'])} | {_cell(c['unit'] or '-')} | "
+                             f"{_cell(c['frame'] or '-')} | {_cell(c['axes'] or '-')} | {_cell(meaning)} |")
+            lines.append("")
+    if schema["undescribed"]:
+        lines += ["## Not described", "", *(f"- {k}: {_cell(v)}" for k, v in schema["undescribed"].items()), ""]
+    lines += [
+        "## Reading without the archive's code",
+        "",
+        "```python",
+        "import duckdb, json",
+        "schema = json.load(open('schema.json'))",
+        "duckdb.sql(\"SELECT joint, frame, x, y, z, origin FROM 'joints.parquet'\")",
+        "duckdb.sql(\"SELECT key, value FROM parquet_kv_metadata('markers.parquet')\")",
+        "```",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def write_description(directory: Path, provenance: dict[str, Any]) -> tuple[Path, Path]:
+    """Write ``schema.json`` and ``README.md`` into ``directory``; their paths."""
+    directory = Path(directory)
+    schema = describe_directory(directory, provenance)
+    write_json_atomic(directory / SCHEMA_FILE, schema)
+    readme = directory / README_FILE
+    with atomic_path(readme, ".md") as tmp:
+        tmp.write_text(readme_text(schema), encoding="utf-8")
+    return directory / SCHEMA_FILE, readme
+

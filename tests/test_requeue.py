@@ -107,7 +107,9 @@ def test_requeue_archives_a_file_todays_code_accepts_and_records_the_run(monkeyp
     assert not (root / "quarantine" / sha).exists()
     package = root / "captures" / results[0]["capture_id"]
     record = json.loads((package / "capture.json").read_text())
-    assert record["sha256"] == sha and record["source_path"] == quarantined["path"]
+    # The source as delivered, relative to its inbox root (never the machine's path).
+    assert Path(quarantined["path"]).is_absolute()
+    assert record["sha256"] == sha and record["source_path"] == Path(quarantined["path"]).name
     recorded = [json.loads(line) for line in (folder / "results.jsonl").read_text().splitlines()]
     assert recorded[0]["status"] == "archived" and recorded[0]["previous_status"] == "quarantined"
     assert json.loads((folder / "summary.json").read_text())["counts"] == {"archived": 1}

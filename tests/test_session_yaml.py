@@ -222,7 +222,8 @@ def test_a_bad_session_is_quarantined_and_the_good_one_archived(name, tmp_path):
     for r in by_folder["good"]:
         record = json.loads((archive / "captures" / r["capture_id"] / "capture.json").read_text())
         assert record["session"]["kind"] == "session"
-        assert record["session"]["folder"] == str(inbox / "good")
+        # Relative to the inbox root: no machine path goes into a bag.
+        assert record["session"]["folder"] == "good"
         assert record["session"]["date"] == "2003-06-15"
         assert record["session"]["extra"] == {"kind": "loose", "folder": "/etc"}
     (bad,) = by_folder[name]
@@ -274,9 +275,9 @@ def test_names_that_are_not_utf8_are_read_as_they_are_and_shown_escaped(tmp_path
     assert "caf\\xe9" in result["path"]
     _strict_json(results)
     _, rows = catalog.query(tmp_path / "archive", "SELECT source_path FROM captures")
-    assert rows == [(displayable(trial),)]
+    assert rows == [("caf\\xe9/\\xff-trial.c3d",)]
     record = json.loads((tmp_path / "archive" / "captures" / result["capture_id"] / "capture.json").read_text())
-    assert record["session"]["folder"].endswith("caf\\xe9")
+    assert record["session"]["folder"] == "caf\\xe9"
 
 
 @pytest.mark.flow

@@ -238,3 +238,34 @@ def test_the_registry_names_each_file_once():
         families = [c.name for c in entry.columns if c.family]
         exact = [c.name for c in entry.columns if not c.family]
         assert len(exact) == len(set(exact)) and len(families) == len(set(families)), entry.name
+
+
+def test_the_description_is_in_the_bag_manifest(archived):
+    for bag in sorted((archived["root"] / "captures").iterdir()):
+        listed = {line.split(maxsplit=1)[1] for line in (bag / "manifest-sha256.txt").read_text().splitlines()}
+        for derived in bag.glob("data/derived/*"):
+            for name in (README_FILE, SCHEMA_FILE):
+                assert f"data/derived/{derived.name}/{name}" in listed
+
+
+def test_a_reprocessed_version_describes_itself_with_its_own_chain(archived, tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from flows import reprocess, stages
+
+    root = tmp_path / "archive"
+    shutil.copytree(archived["root"], root)
+    loose = next(r for r in archived["results"] if Path(r["path"]).name == "alone.c3d")
+    # A new report version: only the report stage reruns, every other file is reused.
+    monkeypatch.setattr(stages, "STAGES", tuple(
+        replace(s, version=s.version + "-next") if s.name == "report" else s for s in stages.STAGES))
+    plan = reprocess.plan_capture(root / "captures" / loose["capture_id"])
+    assert plan["rerun"] == ["report"]
+    work.reprocess_capture(plan, str(root))
+    derived = root / "captures" / loose["capture_id"] / "data" / "derived" / plan["new_key"]
+    schema = json.loads((derived / SCHEMA_FILE).read_text())
+    assert set(schema["files"]) == {p.name for p in derived.iterdir() if p.is_file()}
+    assert schema["undescribed"] == {}
+    assert schema["capture"]["version_key"] == plan["new_key"]
+    assert [s["algorithm_version"] for s in schema["stages"]] == [s["algorithm_version"] for s in plan["chain"]]
+    assert schema["stages"][-1]["algorithm_version"].endswith("-next")

@@ -4,7 +4,7 @@ and from the files as they lie in the directory.
 
 Every file present is listed with its format, the step that wrote it and what it
 holds; every column of a Parquet table (read from the file's own schema), every array
-of an ``.npz`` (read from its own headers) and every channel of the EXR image with its
+of a carrier's arrays file (read from its name, dtype and shape columns) and every channel of the EXR image with its
 meaning, unit, frame, axes and type. Beside them: the origin codes, the capture's C3D
 first frame and rate, the stage chain with each stage's version and parameters. A file
 or column the registry does not know is listed under ``undescribed`` rather than left
@@ -15,11 +15,9 @@ out. Both files are written from what the directory holds, with nothing of one r
 from __future__ import annotations
 
 import json
-import zipfile
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -46,29 +44,29 @@ def arrow_type_text(data_type: pa.DataType) -> str:
     return str(data_type)
 
 
-def _npz_arrays(path: Path) -> list[tuple[str, str]]:
-    """``(name, "dtype (shape)")`` of every array of an ``.npz``, read from the headers only."""
-    out = []
-    with zipfile.ZipFile(path) as archive:
-        for member in sorted(archive.namelist()):
-            with archive.open(member) as stream:
-                version = np.lib.format.read_magic(stream)
-                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                               else np.lib.format.read_array_header_2_0)
-                shape, _, dtype = read_header(stream)
-            out.append((member.removesuffix(".npy"), f"{dtype.name} {tuple(shape)}"))
-    return out
+def _carrier_arrays(path: Path, entry: FileEntry) -> tuple[list[dict[str, Any]], list[str]]:
+    """The arrays (rows) of a carrier's arrays file, described, and the names the
+    registry lacks; the values themselves are not read."""
+    table = pq.read_table(path, columns=["name", "dtype", "shape"])
+    described, missing = [], []
+    for row in table.to_pylist():
+        array = entry.array(row["name"])
+        if array is None:
+            missing.append(row["name"])
+            continue
+        record = {**array.as_dict(), "name": row["name"], "dtype": f"{row['dtype']} {tuple(row['shape'])}"}
+        if record.pop("family", False):
+            record["part_of"] = array.name
+        described.append(record)
+    return described, missing
 
 
 def _columns(directory: Path, entry: FileEntry) -> tuple[list[dict[str, Any]], list[str]]:
     """The described columns of one file as present, and the names the registry lacks."""
     path = directory / entry.name
-    if entry.name.endswith(".parquet"):
-        present = [(f.name, arrow_type_text(f.type)) for f in pq.read_schema(path)]
-    elif entry.name.endswith(".npz"):
-        present = _npz_arrays(path)
-    else:
+    if not entry.name.endswith(".parquet"):
         return [c.as_dict() for c in entry.columns], []
+    present = [(f.name, arrow_type_text(f.type)) for f in pq.read_schema(path)]
     described, missing = [], []
     for name, dtype in present:
         column = entry.column(name)
@@ -105,14 +103,21 @@ def describe_directory(directory: Path, provenance: dict[str, Any]) -> dict[str,
                   "meaning": entry.meaning}
         if entry.rows:
             record["rows"] = entry.rows
+        columns, arrays, missing = [c.as_dict() for c in entry.columns], [], {}
         if (directory / name).is_file():
-            columns, missing = _columns(directory, entry)
-            if missing:
-                undescribed[name] = {"columns": missing}
-        else:
-            columns = [c.as_dict() for c in entry.columns]
+            columns, missing_columns = _columns(directory, entry)
+            if missing_columns:
+                missing["columns"] = missing_columns
+            if entry.arrays:
+                arrays, missing_arrays = _carrier_arrays(directory / name, entry)
+                if missing_arrays:
+                    missing["arrays"] = missing_arrays
+        if missing:
+            undescribed[name] = missing
         if columns:
             record["columns"] = columns
+        if arrays:
+            record["arrays"] = arrays
         files[name] = record
     return {
         "description_version": DESCRIPTION_VERSION,
@@ -199,6 +204,14 @@ def readme_text(schema: dict[str, Any]) -> str:
                 name_shown = f"{c['name']}[...]" if c.get("family") else c["name"]
                 lines.append(f"| `{name_shown}` | {_cell(c['dtype'])} | {_cell(c['unit'] or '-')} | "
                              f"{_cell(c['frame'] or '-')} | {_cell(c['axes'] or '-')} | {_cell(meaning)} |")
+            lines.append("")
+        if entry.get("arrays"):
+            lines += ["Arrays (one per row):", "", "| array | type | unit | frame | axes | meaning |",
+                      "|---|---|---|---|---|---|"]
+            for a in entry["arrays"]:
+                meaning = a["meaning"] + (" (origin codes above)" if a.get("codes") == "origin" else "")
+                lines.append(f"| `{a['name']}` | {_cell(a['dtype'])} | {_cell(a['unit'] or '-')} | "
+                             f"{_cell(a['frame'] or '-')} | {_cell(a['axes'] or '-')} | {_cell(meaning)} |")
             lines.append("")
     if schema["undescribed"]:
         lines += ["## Not described", "", *(f"- {k}: {_cell(v)}" for k, v in schema["undescribed"].items()), ""]

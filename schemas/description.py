@@ -49,7 +49,7 @@ class Column:
     ``dtype`` is stated for arrays and channels; a Parquet column's type is read from
     the file itself. A column whose ``family`` is True stands for every column named
     ``name[i]`` or ``name[i,k]`` (one per element of a per-frame array), with
-    ``index`` saying what the indices are.
+    ``index`` saying what the indices are, or every array named ``name.<more>``.
     """
 
     name: str
@@ -63,7 +63,9 @@ class Column:
     index: str | None = None
 
     def matches(self, name: str) -> bool:
-        return name.startswith(self.name + "[") and name.endswith("]") if self.family else name == self.name
+        if not self.family:
+            return name == self.name
+        return (name.startswith(self.name + "[") and name.endswith("]")) or name.startswith(self.name + ".")
 
     def as_dict(self) -> dict[str, Any]:
         out = {"name": self.name, "meaning": self.meaning, "unit": self.unit, "frame": self.frame,
@@ -86,6 +88,12 @@ class FileEntry:
     meaning: str
     rows: str | None = None
     columns: tuple[Column, ...] = ()
+    arrays: tuple[Column, ...] = ()
+
+    def array(self, name: str) -> Column | None:
+        """The entry describing the array ``name`` of a carrier's arrays file."""
+        exact = [c for c in self.arrays if not c.family and c.matches(name)]
+        return exact[0] if exact else next((c for c in self.arrays if c.family and c.matches(name)), None)
 
     def column(self, name: str) -> Column | None:
         """The entry describing column ``name`` (an exact one before a family)."""
@@ -151,66 +159,88 @@ QUALITY_COLUMNS: Final = (
            LENGTH_UNIT, family=True, index=f"[side]: {_SIDE}"),
 )
 
+# numpy dtypes a carrier's arrays file may hold, one values column each.
+CARRIER_DTYPES: Final = ("bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
+                         "float16", "float32", "float64")
+CARRIER_ARRAY_COLUMNS: Final = (
+    Column("name", "the array's name (the rows are described under arrays)"),
+    Column("dtype", "the array's numpy dtype name: the values are in the column values_<dtype>"),
+    Column("shape", "the array's shape; reshape the values by it in row-major (C) order"),
+    *(Column(f"values_{d}", f"the values of an array of dtype {d}, flattened in row-major (C) order; null in "
+                            "the rows of arrays of another dtype (unit, frame, axes: the array's, under arrays)")
+      for d in CARRIER_DTYPES),
+)
+
 _F = "(n_frames"
 CAPTURE_ARRAYS: Final = (
-    Column("root.positions", "every point's position as ingested (NaN where missing); model outputs "
+    Column("positions", "every point's position as ingested (NaN where missing); model outputs "
                              "(points that are not markers) keep their raw C3D values and units",
            LENGTH_UNIT, LAB, LAB_AXES, dtype=f"float64 {_F}, n_points, 3)"),
-    Column("root.origin", ORIGIN_COLUMN_MEANING, codes="origin", dtype=f"uint8 {_F}, n_points)"),
-    Column("root.residuals", "residuals as stored in the C3D (negative: flagged invalid by the recorder)",
+    Column("origin", ORIGIN_COLUMN_MEANING, codes="origin", dtype=f"uint8 {_F}, n_points)"),
+    Column("residuals", "residuals as stored in the C3D (negative: flagged invalid by the recorder)",
            "C3D point unit", dtype=f"float32 {_F}, n_points)"),
+    Column("analog", "the analog channels as stored in the C3D (force plates, EMG), at analog_rate",
+           "each channel's own (capture.json: analog_labels and the C3D parameters ANALOG:UNITS)",
+           dtype="float64 (n_channels, n_samples)"),
 )
 GAPFILL_ARRAYS: Final = (
-    Column("root.positions", "marker positions after gap filling (NaN where left unfilled)", LENGTH_UNIT, LAB,
+    Column("positions", "marker positions after gap filling (NaN where left unfilled)", LENGTH_UNIT, LAB,
            LAB_AXES, dtype=f"float64 {_F}, n_markers, 3)"),
-    Column("root.origin", "origin code of every sample: measured, the filling method's code, or missing",
+    Column("origin", "origin code of every sample: measured, the filling method's code, or missing",
            codes="origin", dtype=f"uint8 {_F}, n_markers)"),
 )
 _SKELETON_ARRAYS = (
-    Column("root.skeleton.parents", "each joint's parent index (-1 for the root)", dtype="int64 (n_joints,)"),
-    Column("root.skeleton.offsets", "rest offset of each joint from its parent", LENGTH_UNIT, PARENT,
+    Column("skeleton.parents", "each joint's parent index (-1 for the root)", dtype="int64 (n_joints,)"),
+    Column("skeleton.offsets", "rest offset of each joint from its parent", LENGTH_UNIT, PARENT,
            "x, y, z of the parent's frame", dtype="float64 (n_joints, 3)"),
-    Column("root.skeleton.segment_lengths", "distance of each joint to its parent at rest", LENGTH_UNIT,
+    Column("skeleton.segment_lengths", "distance of each joint to its parent at rest", LENGTH_UNIT,
            dtype="float64 (n_joints,)"),
 )
 CALIBRATION_ARRAYS: Final = (
     *_SKELETON_ARRAYS,
-    Column("root.marker_joint", "index of the joint whose segment carries each marker",
+    Column("marker_joint", "index of the joint whose segment carries each marker",
            dtype="int64 (n_markers,)"),
-    Column("root.marker_local", "each marker's position in its segment's frame", LENGTH_UNIT,
+    Column("marker_local", "each marker's position in its segment's frame", LENGTH_UNIT,
            "the segment frame of marker_joint", "x, y, z of that segment's frame", dtype="float64 (n_markers, 3)"),
-    Column("root.marker_anchor", "index of the joint each marker's coordinates are anchored to (its segment's "
-                                 "joint unless the marker set says otherwise)", dtype="int64 (n_markers,)"),
+    Column("marker_anchor", "index of the joint whose centre each marker's coordinates are taken from: "
+                            "its segment's joint, or the child joint it follows (an acromion marker)",
+           dtype="int64 (n_markers,)"),
+    Column("centre_adjust", "per joint (centre_adjust.<joint>), the shift from the subject's measurements "
+                            "applied to the marker set's joint centre", LENGTH_UNIT, "the joint's own segment frame",
+           "x, y, z of that segment's frame", dtype="float64 (3,)", family=True),
 )
 MOTION_ARRAYS: Final = (
     *_SKELETON_ARRAYS,
-    Column("root.root_translation", "the root joint's position", LENGTH_UNIT, LAB, LAB_AXES,
+    Column("root_translation", "the root joint's position", LENGTH_UNIT, LAB, LAB_AXES,
            dtype=f"float64 {_F}, 3)"),
-    Column("root.local_rotations", "each joint's rotation relative to its parent", "1", PARENT, _QUATERNION_AXES,
+    Column("local_rotations", "each joint's rotation relative to its parent", "1", PARENT, _QUATERNION_AXES,
            dtype=f"float64 {_F}, n_joints, 4)"),
-    Column("root.local_translations", "each joint's translation from its parent", LENGTH_UNIT, PARENT,
+    Column("local_translations", "each joint's translation from its parent", LENGTH_UNIT, PARENT,
            "x, y, z of the parent's frame", dtype=f"float64 {_F}, n_joints, 3)"),
-    Column("root.world_positions", "joint centre positions", LENGTH_UNIT, LAB, LAB_AXES,
+    Column("world_positions", "joint centre positions", LENGTH_UNIT, LAB, LAB_AXES,
            dtype=f"float64 {_F}, n_joints, 3)"),
-    Column("root.euler_deg", "Euler angles of local_rotations in each joint's rotation order", "deg", PARENT,
+    Column("euler_deg", "Euler angles of local_rotations in each joint's rotation order", "deg", PARENT,
            "intrinsic angles in the joint's rotation_order", dtype=f"float64 {_F}, n_joints, 3)"),
-    Column("root.euler_singular", "true near gimbal lock", dtype=f"bool {_F}, n_joints)"),
-    Column("root.joint_origin", "origin code of each solved joint sample", codes="origin",
+    Column("euler_singular", "true near gimbal lock", dtype=f"bool {_F}, n_joints)"),
+    Column("joint_origin", "origin code of each solved joint sample", codes="origin",
            dtype=f"uint8 {_F}, n_joints)"),
-    Column("root.hip_displacement", "distance of each hip from its capsule point, left then right", LENGTH_UNIT,
+    Column("hip_displacement", "distance of each hip from its capsule point, left then right", LENGTH_UNIT,
            dtype=f"float64 {_F}, 2)"),
-    Column("root.shoulder_displacement", "distance of each shoulder from its capsule point, left then right",
+    Column("shoulder_displacement", "distance of each shoulder from its capsule point, left then right",
            LENGTH_UNIT, dtype=f"float64 {_F}, 2)"),
-    Column("root.marker_rms", "root mean square distance of predicted to given markers", LENGTH_UNIT,
+    Column("marker_rms", "root mean square distance of predicted to given markers", LENGTH_UNIT,
            dtype=f"float64 {_F},)"),
-    Column("root.bone_length_deviation", "largest deviation of a bone from its calibrated length", LENGTH_UNIT,
+    Column("bone_length_deviation", "largest deviation of a bone from its calibrated length", LENGTH_UNIT,
            dtype=f"float64 {_F},)"),
-    Column("root.parameters.hip_displacement_vectors", "solved hip minus capsule point, left then right",
+    Column("parameters.hip_displacement_vectors", "solved hip minus capsule point, left then right",
            LENGTH_UNIT, LAB, LAB_AXES, dtype=f"float64 {_F}, 2, 3)"),
-    Column("root.parameters.shoulder_displacement_vectors", "solved shoulder minus capsule point, left then right",
+    Column("parameters.shoulder_displacement_vectors", "solved shoulder minus capsule point, left then right",
            LENGTH_UNIT, LAB, LAB_AXES, dtype=f"float64 {_F}, 2, 3)"),
-    Column("root.parameters.hip_reach_residual", "the hip displacement plain capsule-aimed IK would give, left "
+    Column("parameters.hip_reach_residual", "the hip displacement plain capsule-aimed IK would give, left "
                                                  "then right", LENGTH_UNIT, dtype=f"float64 {_F}, 2)"),
+    Column("parameters.trial_calibration", "the calibration refitted on the trial itself (marker sets "
+           "declaring trial_calibration): the arrays of calibration.arrays.parquet under this prefix, with "
+           "the same meanings and units", family=True),
 )
 EXR_CHANNELS: Final = (
     Column("R", "x of the point (row: frame from the top; column: the joints in index order, then the "
@@ -224,29 +254,31 @@ EXR_CHANNELS: Final = (
 
 _PARQUET = ("Apache Parquet", "application/vnd.apache.parquet")
 _JSON = ("JSON (UTF-8)", "application/json")
-_CARRIER_JSON = ("the carrier's fields as JSON, its arrays in the .npz of the same name (NumPy arrays, "
-                 "stored without pickle)")
-_NPZ = ("NumPy .npz (zip of .npy arrays, no pickle)", "application/zip")
+_CARRIER_JSON = ('; content: the fields as plain JSON (structures as {"__type__", "fields"}, arrays as '
+                 '{"__array__": name}, held in the .arrays.parquet of the same name)')
+_ARRAYS_ROWS = "one per array: its name, dtype, shape and flattened values"
+
+
+def _carrier(name: str, stage: str, what: str, arrays: tuple[Column, ...]) -> tuple[FileEntry, FileEntry]:
+    return (
+        FileEntry(f"{name}.arrays.parquet", stage, *_PARQUET, f"the arrays of {what}", _ARRAYS_ROWS,
+                  CARRIER_ARRAY_COLUMNS, arrays),
+        FileEntry(f"{name}.json", stage, *_JSON, what + _CARRIER_JSON),
+    )
+
 
 FILES: Final[tuple[FileEntry, ...]] = (
-    FileEntry("capture.json", "ingest", *_JSON, "the capture as ingested: labels, point kinds, rate, first frame, "
-              "units, the C3D parameters, reader; " + _CARRIER_JSON),
-    FileEntry("capture.npz", "ingest", *_NPZ, "the arrays of the capture as ingested", "one array per column",
-              CAPTURE_ARRAYS),
+    *_carrier("capture", "ingest", "the capture as ingested: labels, point kinds, rate, first frame, units, "
+              "the C3D parameters, reader", CAPTURE_ARRAYS),
     FileEntry("validation.json", "validate", *_JSON, "the validation report: frames, rate, units, labels against "
               "the marker set, per-marker missing fraction and gaps, suspicious jumps, frozen markers, errors "
               "and warnings"),
-    FileEntry("gapfill.json", "gapfill", *_JSON, "the gap filler's per-gap report (method chosen, candidates, "
-              "validation) and the marker labels; " + _CARRIER_JSON),
-    FileEntry("gapfill.npz", "gapfill", *_NPZ, "the gap-filled markers", "one array per column", GAPFILL_ARRAYS),
-    FileEntry("calibration.json", "skeleton", *_JSON, "the skeleton calibrated on the static trial: joint names, "
-              "rotation orders, marker set, marker labels; " + _CARRIER_JSON),
-    FileEntry("calibration.npz", "skeleton", *_NPZ, "the arrays of the skeleton calibration",
-              "one array per column", CALIBRATION_ARRAYS),
-    FileEntry("motion.json", "motion", *_JSON, "the solved motion's fields and the solver's parameters "
-              "(trial calibration, knee hinges, hip head calibration, marker low-pass); " + _CARRIER_JSON),
-    FileEntry("motion.npz", "motion", *_NPZ, "the arrays of the solved motion", "one array per column",
-              MOTION_ARRAYS),
+    *_carrier("gapfill", "gapfill", "the gap-filled markers, their labels and the filler's per-gap report "
+              "(method chosen, candidates, validation)", GAPFILL_ARRAYS),
+    *_carrier("calibration", "skeleton", "the skeleton calibrated on the static trial: joint names, rotation "
+              "orders, marker set, each marker's segment and coordinates", CALIBRATION_ARRAYS),
+    *_carrier("motion", "motion", "the solved motion and the solver's parameters (trial calibration, knee "
+              "hinges, hip head calibration, marker low-pass)", MOTION_ARRAYS),
     FileEntry("markers.parquet", "export", *_PARQUET, "marker trajectories: measured, gap-filled (and how) or "
               "missing", "one per (frame, point), all frames of one point before the next", MARKER_COLUMNS),
     FileEntry("joints.parquet", "export", *_PARQUET, "the solved skeleton's joints over time",
@@ -269,6 +301,8 @@ FILES: Final[tuple[FileEntry, ...]] = (
               "glTF and EXR their unit, axes, frame mapping and checks"),
     FileEntry("qc.html", "report", "HTML page, images embedded", "text/html",
               "the quality-control page: coverage, gaps, fills and fit, for a person to look at"),
+    FileEntry("qc.json", "report", *_JSON, "the QC verdict for programs: verdict (pass, warn, fail or null), "
+              "its reasons, and each measure with its value, unit, thresholds and level"),
     FileEntry(README_FILE, "report", "Markdown text", "text/markdown",
               "this derived version described for a person: every file and column"),
     FileEntry(SCHEMA_FILE, "report", *_JSON, "this derived version described for a program: every file and "

@@ -80,12 +80,28 @@ def test_every_file_and_column_of_a_derived_version_is_described(archived):
             if name.endswith(".parquet"):
                 described = [c["name"] for c in schema["files"][name]["columns"]]
                 assert described == pq.read_schema(derived / name).names
-            if name.endswith(".npz"):
-                with np.load(derived / name) as arrays:
-                    assert sorted(c["name"] for c in schema["files"][name]["columns"]) == sorted(arrays.files)
+            if name.endswith(".arrays.parquet"):
+                stored = pq.read_table(derived / name, columns=["name"]).column("name").to_pylist()
+                assert [a["name"] for a in schema["files"][name]["arrays"]] == stored
+                assert all(a["meaning"] and "unit" in a for a in schema["files"][name]["arrays"])
         for name, entry in schema["files"].items():
             for column in entry.get("columns", []):
                 assert column["meaning"] and "unit" in column and column["dtype"], (name, column)
+
+
+def test_real_captures_are_described_in_full(shared_c3d, tmp_path):
+    # CMU's 41 markers (a set refitted on the trial) and Plug-in Gait with model
+    # outputs, analog channels and subject measurements that shift joint centres.
+    originals = [shared_c3d / "cmu" / "cmu_85_02.c3d", shared_c3d / "pycgm" / "Movement_trial.c3d"]
+    root = tmp_path / "archive"
+    archive_batch(originals, root)
+    for derived in derived_dirs(root):
+        schema = json.loads((derived / SCHEMA_FILE).read_text())
+        assert schema["undescribed"] == {}, derived.parent.parent.parent.name
+        assert set(schema["files"]) == {p.name for p in derived.iterdir() if p.is_file()}
+        for path in derived.parent.parent.parent.rglob("*"):
+            if path.is_file() and path.suffix != ".c3d":
+                assert str(shared_c3d).encode() not in _texts_inside(path), path
 
 
 def test_an_undescribed_file_or_column_is_named(archived, tmp_path):

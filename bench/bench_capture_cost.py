@@ -94,7 +94,7 @@ def _stage_calls(original: Path, work: Path, static_work: Path | None, meta: dic
 
     def report():
         facts = {"capture id": original.stem, "version key": state["provenance"]["version_key"]}
-        return stages.run_report(work, state["provenance"], f"QC report: {original.name}", facts)
+        return stages.run_report(work, f"QC report: {original.name}", facts, provenance=state["provenance"])
 
     calls = dict(ingest=ingest, validate=validate, gapfill=gapfill, skeleton=skeleton, motion=motion,
                  export=export, report=report)

@@ -414,16 +414,18 @@ def run_ingest(original: Path, work: Path, timeout_s: float, sha256: str | None 
     return capture, StageOutcome("done", time.perf_counter() - started, capture.reader, summary)
 
 
-def run_report(work: Path, provenance: dict[str, Any], title: str | None = None,
-               facts: dict[str, Any] | None = None, stage_log: dict[str, Any] | None = None) -> StageOutcome:
+def run_report(work: Path, title: str | None = None, facts: dict[str, Any] | None = None,
+               stage_log: dict[str, Any] | None = None, *, provenance: dict[str, Any] | None = None,
+               ) -> StageOutcome:
     """The QC page and verdict, from the files already in the derived directory and the
     stages' record so far (``stage_log``: why a stage was skipped), then the directory's
-    description of itself (``README.md``, ``schema.json``; ``provenance`` gives its stage
-    chain), last so that it lists every file the stages wrote."""
+    description of itself (``README.md``, ``schema.json``), last so that it lists every
+    file the stages wrote. ``provenance`` gives the description its stage chain; the
+    pipeline always passes it (without, the description names no stages)."""
     def go():
         page = qc.write_qc_report(work, title=title, facts=facts, stage_log=stage_log)
         verdict = json_verdict(work / qc.QC_RECORD_FILE)
-        described = write_description(work, provenance)
+        described = write_description(work, provenance or {})
         files = ", ".join(p.name for p in (page, *described))
         return "done", f"{files}, {qc.QC_RECORD_FILE}: {verdict or 'no verdict'}", {"qc_verdict": verdict}
 
@@ -471,6 +473,6 @@ def run_named_stage(name: str, work: Path, context: dict[str, Any]) -> StageOutc
     if name == "export":
         return run_export(work, context["provenance"])
     if name == "report":
-        return run_report(work, context["provenance"], context.get("title"), context.get("facts"),
-                          context.get("stage_log"))
+        return run_report(work, context.get("title"), context.get("facts"), context.get("stage_log"),
+                          provenance=context["provenance"])
     raise KeyError(f"unknown stage {name!r}")

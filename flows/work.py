@@ -242,8 +242,8 @@ def export(job: dict[str, Any], flow_run_id: str | None) -> dict[str, Any]:
 def qc_report(job: dict[str, Any]) -> dict[str, Any]:
     facts = {"capture id": job["capture_id"], "version key": job["provenance"]["version_key"]}
     title = f"QC report: {displayable(Path(job['path']).name)}"
-    return _record(job, "report", stages.run_report(Path(job["work"]), job["provenance"], title, facts,
-                                                    job.get("stages")))
+    return _record(job, "report", stages.run_report(Path(job["work"]), title, facts, job.get("stages"),
+                                                    provenance=job["provenance"]))
 
 
 def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:

@@ -4,8 +4,8 @@ and from the files as they lie in the directory.
 
 Every file present is listed with its format, the step that wrote it and what it
 holds; every column of a Parquet table (read from the file's own schema), every array
-of a carrier's arrays file (read from its name, dtype and shape columns) and every channel of the EXR image with its
-meaning, unit, frame, axes and type. Beside them: the origin codes, the capture's C3D
+of a carrier's arrays file (read from its name, dtype and shape columns) and every
+channel of the EXR image with its meaning, unit, frame, axes and type. Beside them: the origin codes, the capture's C3D
 first frame and rate, the stage chain with each stage's version and parameters. A file
 or column the registry does not know is listed under ``undescribed`` rather than left
 out. Both files are written from what the directory holds, with nothing of one run
@@ -90,8 +90,7 @@ def describe_directory(directory: Path, provenance: dict[str, Any]) -> dict[str,
     directory = Path(directory)
     # Dot files are a writer's temporary names, never part of a version.
     present = {p.name for p in directory.iterdir() if p.is_file() and not p.name.startswith(".")}
-    names = sorted(present | {README_FILE, SCHEMA_FILE}
-                   | set(WRITTEN_AFTER))
+    names = sorted(present | {README_FILE, SCHEMA_FILE} | set(WRITTEN_AFTER))
     files: dict[str, Any] = {}
     undescribed: dict[str, Any] = {}
     for name in names:

@@ -297,6 +297,22 @@ FILES: Final[tuple[FileEntry, ...]] = (
               "joint and marker positions as a texture: one row per frame, one column per point; header "
               "attributes under mocap/ (rate, first_frame, points, origin_codes, provenance)", "one per frame",
               EXR_CHANNELS),
+    FileEntry("motion_root_only.bvh", "export", "Biovision Hierarchy (BVH) text", "text/plain",
+              "the same motion for readers that refuse position channels below the root: only the root "
+              "translates; the joints that move in their socket are held at their rest offset (exports.json: "
+              "bvh_root_only, with the largest error that makes)"),
+    FileEntry("markers.c3d", "export", "C3D (float points)", "application/octet-stream",
+              "the gap-filled markers for biomechanics tools: lab frame as recorded, the original's unit, rate "
+              "and first frame; residual 0 on filled samples, -1 on missing ones; the ORIGIN parameter group "
+              "holds the origin codes (CODES, NAMES) and the runs of samples that are not measured"),
+    FileEntry("markers.trc", "export", "OpenSim TRC marker file (tab separated text)", "text/tab-separated-values",
+              "the gap-filled markers for OpenSim: one row per frame (C3D frame number, seconds from the first "
+              "frame, X Y Z per marker), Y up (X = lab x, Y = lab z, Z = -lab y), in the header's Units; NaN "
+              "where missing; which samples are filled is in markers.parquet and exports.json"),
+    FileEntry("motion.mot", "export", "OpenSim MOT storage file (tab separated text)", "text/tab-separated-values",
+              "the joint angles for OpenSim: time in seconds, the root translation in metres (lab frame), each "
+              "joint's Euler angles in degrees in its rotation order; an unsolved sample holds the last solved "
+              "value (exports.json lists those runs)"),
     FileEntry("exports.json", "export", *_JSON, "what the export stage wrote: the Parquet files, and for BVH, "
               "glTF and EXR their unit, axes, frame mapping and checks"),
     FileEntry("qc.html", "report", "HTML page, images embedded", "text/html",

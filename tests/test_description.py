@@ -100,7 +100,7 @@ def test_real_captures_are_described_in_full(shared_c3d, tmp_path):
         assert schema["undescribed"] == {}, derived.parent.parent.parent.name
         assert set(schema["files"]) == {p.name for p in derived.iterdir() if p.is_file()}
         for path in derived.parent.parent.parent.rglob("*"):
-            if path.is_file() and path.suffix != ".c3d":
+            if path.is_file() and path.parent.name != "original":
                 assert str(shared_c3d).encode() not in _texts_inside(path), path
 
 
@@ -206,7 +206,7 @@ def test_no_machine_path_enters_a_bag(archived):
     bags = sorted((root / "captures").iterdir())
     assert len(bags) == 3
     for bag in bags:
-        for path in sorted(p for p in bag.rglob("*") if p.is_file() and p.suffix != ".c3d"):
+        for path in sorted(p for p in bag.rglob("*") if p.is_file() and "original" not in p.relative_to(bag).parts):
             data = _texts_inside(path)
             for needle in needles:
                 assert needle.encode() not in data, f"{path.relative_to(root)} holds {needle}"

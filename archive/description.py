@@ -37,11 +37,18 @@ from schemas.description import (
 WRITTEN_AFTER = ("provenance.json",)
 
 
+# Arrow's names of the float types, as numpy and most readers call them.
+_FLOAT_NAMES = {"halffloat": "float16", "float": "float32", "double": "float64"}
+
+
 def arrow_type_text(data_type: pa.DataType) -> str:
-    """A Parquet column's type as a reader needs it: dictionary-encoded names are strings."""
+    """A Parquet column's type as a reader needs it: floats by their width,
+    dictionary-encoded names as strings, lists by their element type."""
     if pa.types.is_dictionary(data_type):
-        return f"{data_type.value_type} (dictionary-encoded)"
-    return str(data_type)
+        return f"{arrow_type_text(data_type.value_type)} (dictionary-encoded)"
+    if pa.types.is_list(data_type) or pa.types.is_large_list(data_type):
+        return f"list of {arrow_type_text(data_type.value_type)}"
+    return _FLOAT_NAMES.get(str(data_type), str(data_type))
 
 
 def _carrier_arrays(path: Path, entry: FileEntry) -> tuple[list[dict[str, Any]], list[str]]:

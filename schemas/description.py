@@ -259,26 +259,28 @@ _CARRIER_JSON = ('; content: the fields as plain JSON (structures as {"__type__"
 _ARRAYS_ROWS = "one per array: its name, dtype, shape and flattened values"
 
 
-def _carrier(name: str, stage: str, what: str, arrays: tuple[Column, ...]) -> tuple[FileEntry, FileEntry]:
+def _carrier(name: str, stage: str, subject: str, fields: str, arrays: tuple[Column, ...],
+             ) -> tuple[FileEntry, FileEntry]:
+    """The two files of one carrier: its arrays (a table) and its other fields (JSON)."""
     return (
-        FileEntry(f"{name}.arrays.parquet", stage, *_PARQUET, f"the arrays of {what}", _ARRAYS_ROWS,
+        FileEntry(f"{name}.arrays.parquet", stage, *_PARQUET, f"the arrays of {subject}", _ARRAYS_ROWS,
                   CARRIER_ARRAY_COLUMNS, arrays),
-        FileEntry(f"{name}.json", stage, *_JSON, what + _CARRIER_JSON),
+        FileEntry(f"{name}.json", stage, *_JSON, f"{subject}: {fields}{_CARRIER_JSON}"),
     )
 
 
 FILES: Final[tuple[FileEntry, ...]] = (
-    *_carrier("capture", "ingest", "the capture as ingested: labels, point kinds, rate, first frame, units, "
+    *_carrier("capture", "ingest", "the capture as ingested", "labels, point kinds, rate, first frame, units, "
               "the C3D parameters, reader", CAPTURE_ARRAYS),
     FileEntry("validation.json", "validate", *_JSON, "the validation report: frames, rate, units, labels against "
               "the marker set, per-marker missing fraction and gaps, suspicious jumps, frozen markers, errors "
               "and warnings"),
-    *_carrier("gapfill", "gapfill", "the gap-filled markers, their labels and the filler's per-gap report "
+    *_carrier("gapfill", "gapfill", "the gap-filled markers", "their labels and the filler's per-gap report "
               "(method chosen, candidates, validation)", GAPFILL_ARRAYS),
-    *_carrier("calibration", "skeleton", "the skeleton calibrated on the static trial: joint names, rotation "
-              "orders, marker set, each marker's segment and coordinates", CALIBRATION_ARRAYS),
-    *_carrier("motion", "motion", "the solved motion and the solver's parameters (trial calibration, knee "
-              "hinges, hip head calibration, marker low-pass)", MOTION_ARRAYS),
+    *_carrier("calibration", "skeleton", "the skeleton calibrated on the static trial", "joint names, "
+              "rotation orders, segments, marker set and labels", CALIBRATION_ARRAYS),
+    *_carrier("motion", "motion", "the solved motion", "the skeleton and the solver's parameters (trial "
+              "calibration, knee hinges, hip head calibration, marker low-pass)", MOTION_ARRAYS),
     FileEntry("markers.parquet", "export", *_PARQUET, "marker trajectories: measured, gap-filled (and how) or "
               "missing", "one per (frame, point), all frames of one point before the next", MARKER_COLUMNS),
     FileEntry("joints.parquet", "export", *_PARQUET, "the solved skeleton's joints over time",

@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from flows.console import BROWSE_PORT, print_results_table
+
 
 def _prefect_environment() -> None:
     # The archive machines are often offline: never phone home.
@@ -31,26 +33,6 @@ def _prefect_environment() -> None:
         # machine that took longer than Prefect's default 20 s and the run failed before
         # it began. A scheduled ingest should wait instead.
         os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
-
-
-def print_results_table(results: list[dict[str, Any]], out=sys.stdout) -> None:
-    width = max((len(r["path"]) for r in results), default=4)
-    width = min(width, 70)
-    print(f"{'file':{width}}  {'status':11}  {'reader':12}  {'frames':>6}  {'points':>6}  {'rate':>7}", file=out)
-    for r in results:
-        path = r["path"] if len(r["path"]) <= width else "..." + r["path"][-(width - 3):]
-        rate = f"{r['rate']:.2f}" if r.get("rate") else "-"
-        print(f"{path:{width}}  {r['status']:11}  {(r.get('reader') or '-'):12}  "
-              f"{r.get('frames') if r.get('frames') is not None else '-':>6}  "
-              f"{r.get('points') if r.get('points') is not None else '-':>6}  {rate:>7}", file=out)
-        for e in r.get("errors", []):
-            print(f"    error: {e}", file=out)
-    counts = {s: sum(r["status"] == s for r in results)
-              for s in ("archived", "quarantined", "duplicate", "failed", "refused")}
-    refused = f", {counts['refused']} refused (links out of the inbox, dangling or not files)" if counts["refused"] else ""
-    print(f"{len(results)} files: {counts['archived']} archived, {counts['quarantined']} quarantined, "
-          f"{counts['duplicate']} duplicates, {counts['failed']} failed (kept under failed/, retried next time)"
-          f"{refused}", file=out)
 
 
 def _run_batch(command: str, flow_name: str, folder: Path, total: int, args: argparse.Namespace,
@@ -376,7 +358,6 @@ server unless PREFECT_API_URL points at a real one."""
 
 ARCHIVE_HELP = "archive root folder (holds captures/, quarantine/, catalog.parquet)"
 JSON_HELP = "print JSON on stdout instead of a table (logs stay on stderr)"
-BROWSE_PORT = 8765
 
 
 def version_text() -> str:

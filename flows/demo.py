@@ -65,7 +65,7 @@ def run_demo(out: Path, *, seed: int = 2003, n_trials: int = 9) -> int:
     session = write_session(inbox, seed=seed, n_trials=n_trials)
     with run_api():
         results = archive_paths(paths=[str(inbox)], archive_root=str(out / "archive"))
-    from flows.cli import BROWSE_PORT, print_results_table
+    from flows.console import BROWSE_PORT, print_results_table
 
     print_results_table(results)
     archive = out / "archive"

@@ -57,6 +57,7 @@ import bagit
 
 from archive import anchors
 from archive.catalog import archive_lock
+from archive.layout import derived_root, derived_version, original_member
 from archive.store import contained_path, safe_component, write_json_atomic
 from schemas.errors import ChecksumMismatch, UnsafeNameError
 
@@ -225,7 +226,7 @@ def _declare_version(bag_dir: Path) -> None:
 def _check_original(bag: bagit.Bag, record: dict[str, Any]) -> None:
     """The manifest's hash of the original must be the record's sha256."""
     name = Path(str(record.get("original", ""))).name
-    entry = bag.entries.get(f"data/original/{name}")
+    entry = bag.entries.get(original_member(name))
     if entry is None:
         raise FileNotFoundError(f"{bag.path}: the original data/original/{name} is not in the bag")
     if entry["sha256"] != record.get("sha256"):
@@ -426,15 +427,15 @@ def add_derived_version(
         recover_interrupted_updates(root)
         package = contained_path(root / "captures", safe_component(capture_id))
         old_bag = bagit.Bag(str(package))
-        if (package / "data" / "derived" / version_key).exists():
+        if derived_version(package, version_key).exists():
             raise FileExistsError(f"{capture_id}: derived version {version_key} already archived")
         (root / ".staging").mkdir(exist_ok=True)
         work = Path(tempfile.mkdtemp(dir=root / ".staging", prefix=UPDATE_PREFIX))
         new = work / "bag"
         try:
             _clone_bag(package, new)
-            (new / "data" / "derived").mkdir(exist_ok=True)
-            os.rename(source_dir, new / "data" / "derived" / version_key)
+            derived_root(new).mkdir(exist_ok=True)
+            os.rename(source_dir, derived_version(new, version_key))
             record = json.loads((new / RECORD_NAME).read_text())
             record.setdefault("derived", {})[version_key] = entry or {}
             write_json_atomic(new / RECORD_NAME, record)
@@ -456,8 +457,8 @@ def add_derived_version(
                     _swap_back(work, package)
                     raise
         except BaseException:
-            staged_version = new / "data" / "derived" / version_key
-            if staged_version.is_dir() and package.is_dir() and not (package / "data" / "derived" / version_key).exists():
+            staged_version = derived_version(new, version_key)
+            if staged_version.is_dir() and package.is_dir() and not derived_version(package, version_key).exists():
                 # The swap did not happen: give the caller its outputs back.
                 os.rename(staged_version, source_dir)
             raise
@@ -466,4 +467,4 @@ def add_derived_version(
             # directory for recover_interrupted_updates rather than lose the bag.
             if package.is_dir():
                 shutil.rmtree(work, ignore_errors=True)
-    return package / "data" / "derived" / version_key
+    return derived_version(package, version_key)

@@ -47,6 +47,7 @@ import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from archive.layout import derived_root, derived_version
 from archive.store import (
     atomic_path,
     contained_path,
@@ -257,7 +258,7 @@ def derived_rows(package: Path, record: dict[str, Any]) -> list[dict[str, Any]]:
     """One row per ``data/derived/<version_key>/`` of a package."""
     rows = []
     entries = record.get("derived") if isinstance(record.get("derived"), dict) else {}
-    derived = package / "data" / "derived"
+    derived = derived_root(package)
     for version in sorted(p for p in derived.iterdir() if p.is_dir()) if derived.is_dir() else []:
         entry = entries.get(version.name) or {}
         provenance = _read_json(version / "provenance.json")
@@ -325,7 +326,7 @@ def capture_rows(package: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
         # inside the bag covers, so a fixity audit can name it when it changes.
         "tagmanifest_sha256": sha256_of_file(tagmanifest) if (tagmanifest := package / "tagmanifest-sha256.txt").is_file() else None,
         "quarantine_reason": None,
-        "qc_verdict": latest and _qc_verdict(package / "data" / "derived" / latest["version_key"]),
+        "qc_verdict": latest and _qc_verdict(derived_version(package, latest["version_key"])),
     }
     return row, derived
 

@@ -62,6 +62,7 @@ from matplotlib.ticker import MaxNLocator
 from matplotlib.transforms import Affine2D, Bbox
 
 from archive.carriers import has_carrier, load_capture
+from archive.layout import derived_root
 from archive.motion_parquet import read_motion_archive
 from archive.qc_verdict import capture_measures, judge
 from archive.store import atomic_path, contained_path, safe_component, write_json_atomic
@@ -1486,7 +1487,7 @@ def qc_report_path(root: str | Path, capture_id: str, version_key: str | None = 
     """The ``qc.html`` of an archived capture: of ``version_key``, or of the newest
     derived version that has one. Raises ``FileNotFoundError`` when there is none."""
     package = contained_path(Path(root).resolve() / "captures", safe_component(capture_id))
-    derived = package / "data" / "derived"
+    derived = derived_root(package)
     if version_key is not None:
         path = contained_path(derived, safe_component(version_key), QC_FILE)
         if not path.is_file():

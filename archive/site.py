@@ -35,6 +35,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from archive import catalog
+from archive.layout import derived_root
 from archive.motion_parquet import read_markers
 from archive.qc import column_codes
 from schemas.conventions import (
@@ -276,7 +277,7 @@ def catalogue_data(root: Path, tables: Mapping[str, Any], file_href: FileHref) -
 def _versions(package: Path, record: dict[str, Any]) -> list[tuple[str, Path, dict[str, Any]]]:
     """Each derived version ``(key, folder, provenance)``, oldest first (in the order of
     the capture record's ``sequence``, as :func:`archive.store.latest_version_key`)."""
-    derived = package / "data" / "derived"
+    derived = derived_root(package)
     entries = record.get("derived") if isinstance(record.get("derived"), dict) else {}
     versions = []
     for folder in sorted(p for p in derived.iterdir() if p.is_dir()) if derived.is_dir() else []:

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from archive import anchors
+from archive.layout import derived_root, original_dir
 from schemas.errors import ChecksumMismatch, UnsafeNameError
 from schemas.hashing import sha256_of_file
 
@@ -286,10 +287,10 @@ class ArchiveStore:
         owner_tmp = staging_dir / f"{OWNER_FILE}.tmp"
         owner_tmp.write_text(owner_line())
         os.rename(owner_tmp, staging_dir / OWNER_FILE)
-        original_dir = staging_dir / "data" / "original"
-        original_dir.mkdir(parents=True)
+        originals = original_dir(staging_dir)
+        originals.mkdir(parents=True)
         stem = safe_component(Path(source.name).stem)
-        original = original_dir / f"{stem}{source.suffix.lower() if source.suffix else '.c3d'}"
+        original = originals / f"{stem}{source.suffix.lower() if source.suffix else '.c3d'}"
         shutil.copyfile(source, original)
         actual = sha256_of_file(original)
         if actual != sha:
@@ -390,5 +391,5 @@ class ArchiveStore:
         return removed
 
     def derived_dir(self, package: Path, key: str) -> Path:
-        return contained_path(package, "data", "derived", safe_component(key))
+        return contained_path(derived_root(package), safe_component(key))
 

@@ -29,6 +29,7 @@ from archive.carriers import (
     save_carrier,
 )
 from archive.description import write_description
+from archive.layout import original_member
 from archive.motion_parquet import write_motion_archive
 from archive.store import write_json_atomic
 from schemas import tables
@@ -404,7 +405,7 @@ def run_ingest(original: Path, work: Path, timeout_s: float, sha256: str | None 
     admits the plausible samples the recorder flagged invalid, coded 254."""
     started = time.perf_counter()
     # Where the original lies in its package, not the staging folder it was read from.
-    capture = ingest_stage.read_c3d(original, timeout_s=timeout_s, source_path=f"data/original/{original.name}",
+    capture = ingest_stage.read_c3d(original, timeout_s=timeout_s, source_path=original_member(original.name),
                                     sha256=sha256, accept_flagged_samples=accept_flagged_samples)
     save_capture(capture, work)
     summary = None

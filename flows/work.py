@@ -30,6 +30,7 @@ from typing import Any, TypeVar
 
 from archive import bagging, catalog
 from archive.carriers import load_capture
+from archive.layout import derived_version, original_member
 from archive.store import (
     ArchiveStore,
     Staged,
@@ -281,12 +282,12 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
     chain, key = provenance["chain"], provenance["version_key"]
     work = Path(job["work"])
     write_json_atomic(work / "provenance.json", provenance)
-    derived = staged.staging_dir / "data" / "derived" / key
+    derived = derived_version(staged.staging_dir, key)
     derived.parent.mkdir(parents=True, exist_ok=True)
     work.rename(derived)
     record = {
         "capture_id": job["capture_id"], "sha256": job["sha256"],
-        "original": f"data/original/{Path(job['original']).name}", "source_path": delivered_path(job),
+        "original": original_member(Path(job["original"]).name), "source_path": delivered_path(job),
         "source_host": host_label(),
         "session": archived_session(job), "role": job.get("role"), "markerset": job.get("markerset"),
         "static_capture_id": job.get("static_capture_id"), "reader": job.get("reader"),
@@ -307,7 +308,7 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
         return {**result, "status": "duplicate", "warnings": [*result["warnings"], "archived meanwhile by another writer"]}
     store.clear_failed(job["sha256"])
     return {**result, "status": "archived", "package": str(target), "version_key": key,
-            "derived_dir": str(target / "data" / "derived" / key)}
+            "derived_dir": str(derived_version(target, key))}
 
 
 def _earlier_unjudged_tries(store: ArchiveStore, sha256: str | None) -> int:
@@ -441,7 +442,7 @@ def _link_or_copy(src: Path, dst: Path) -> None:
 
 def latest_derived_dir(package_dir: Path) -> Path:
     record = json.loads((package_dir / "capture.json").read_text())
-    return package_dir / "data" / "derived" / latest_version_key(record)
+    return derived_version(package_dir, latest_version_key(record))
 
 
 def _recorded_source(record: dict[str, Any]) -> str | None:
@@ -458,7 +459,7 @@ def reprocess_capture(plan: dict[str, Any], archive_root: str, flow_run_id: str 
     store = ArchiveStore(archive_root)
     package_dir = Path(plan["package"])
     record = json.loads((package_dir / "capture.json").read_text())
-    old_dir = package_dir / "data" / "derived" / plan["latest"]
+    old_dir = derived_version(package_dir, plan["latest"])
     static_work = None
     if plan.get("static_capture_id"):
         static_work = str(latest_derived_dir(store.capture_dir(plan["static_capture_id"])))

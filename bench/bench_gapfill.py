@@ -45,8 +45,7 @@ from scipy.interpolate import CubicSpline  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tasks.gapfill import fill_gaps  # noqa: E402
-from tasks.gapfill_rigid import pairwise_rigidity  # noqa: E402
+from tasks.gapfill import distance_spread, fill_gaps  # noqa: E402
 from tasks.ingest import read_c3d  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "c3d"
@@ -250,12 +249,15 @@ def gap_runs(column: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(steps == 1), np.flatnonzero(steps == -1), strict=True))
 
 
-def rigid_donors(holed: np.ndarray, marker: int, start: int, stop: int, rigidity, count: int = 3) -> list[int]:
-    """The ``count`` most rigid donors visible throughout ``[start-1, stop]``."""
+def rigid_donors(
+    holed: np.ndarray, marker: int, start: int, stop: int, spread: np.ndarray, count: int = 3
+) -> list[int]:
+    """The ``count`` most rigid donors visible throughout ``[start-1, stop]``, by the
+    ``(n_points, n_points)`` ``distance_spread`` (metres)."""
     frames = slice(max(start - 1, 0), min(stop + 1, holed.shape[0]))
     visible = ~np.isnan(holed[frames]).any(axis=(0, 2))
     visible[marker] = False
-    spread = np.where(visible, rigidity.distance_std[marker], np.inf)
+    spread = np.where(visible, spread[marker], np.inf)
     order = [int(i) for i in np.argsort(spread, kind="stable") if np.isfinite(spread[i])]
     return order[:count]
 
@@ -265,11 +267,11 @@ def peer_gapfill_rbt(holed: np.ndarray, rate: float, reference) -> np.ndarray:
     np.int = int  # type: ignore[attr-defined]  # noqa: NPY001 (gapfill 0.0.7 uses the removed alias)
     from gapfill import gapfill as gf
 
-    rigidity = pairwise_rigidity(holed, None)
+    spread = distance_spread(holed)
     filled = holed.copy()
     for marker in range(holed.shape[1]):
         for start, stop in gap_runs(np.isnan(holed[:, marker]).any(axis=1)):
-            donors = rigid_donors(holed, marker, start, stop, rigidity)
+            donors = rigid_donors(holed, marker, start, stop, spread)
             if len(donors) < 3:
                 continue
             target = holed[:, marker].copy()
@@ -288,11 +290,11 @@ def peer_ktk_cluster(holed: np.ndarray, rate: float, reference) -> np.ndarray:
     """
     import kineticstoolkit.lab as ktk
 
-    rigidity = pairwise_rigidity(holed, None)
+    spread = distance_spread(holed)
     filled = holed.copy()
     for marker in range(holed.shape[1]):
         for start, stop in gap_runs(np.isnan(holed[:, marker]).any(axis=1)):
-            donors = rigid_donors(holed, marker, start, stop, rigidity)
+            donors = rigid_donors(holed, marker, start, stop, spread)
             if len(donors) < 3:
                 continue
             members = [*donors, marker]
@@ -500,10 +502,10 @@ def _speed_positions(trial: Trial, rng: np.random.Generator) -> np.ndarray:
     repeats = int(np.ceil(n_frames / forth_back.shape[0]))
     motion = np.concatenate([forth_back] * repeats)[:n_frames]
     extra = []
-    rigidity = pairwise_rigidity(trial.positions, None)
+    spread = distance_spread(trial.positions)
     while motion.shape[1] + len(extra) < 72:
         anchor = int(rng.integers(trial.positions.shape[1]))
-        a, b = (int(i) for i in np.argsort(rigidity.distance_std[anchor])[:2])
+        a, b = (int(i) for i in np.argsort(spread[anchor])[:2])
         u, v = rng.uniform(0.1, 0.4, size=2)
         extra.append(motion[:, anchor] + u * (motion[:, a] - motion[:, anchor]) + v * (motion[:, b] - motion[:, anchor]))
     if not extra:

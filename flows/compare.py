@@ -26,8 +26,7 @@ from schemas.capture import Capture
 from schemas.errors import InputFileError
 from schemas.markerset import MarkerSet, available_markersets, load_markerset
 from schemas.motion import MotionResult
-from tasks.gapfill_gaps import find_gaps
-from tasks.gapfill_rigid import choose_triplet, pairwise_rigidity, support_frames, usable_neighbours
+from tasks.gapfill import find_gaps, rigid_triplets
 from tasks.ik import predicted_markers, solve_motion
 from tasks.ingest import read_c3d
 from tasks.kinematics import compose_rotations, quaternions_to_matrices
@@ -39,8 +38,6 @@ from tasks.skeleton import (
 )
 
 SPINE_JOINTS = ("lumbosacral", "thoracolumbar", "midthoracic", "upperthoracic", "cervicothoracic", "craniovertebral")
-# The gap filler's own default for how rigid a neighbour must be (metres, distance std).
-RIGID_MAX_DISTANCE_STD = 0.03
 
 
 class CompareInputError(InputFileError):
@@ -145,8 +142,9 @@ def gap_counts(ms: MarkerSet, capture: Capture) -> dict[str, int]:
 
     ``by_segment``: three other markers of the same segment (the definition's rigid
     neighbours) measured throughout the gap and its edge frames. ``by_rigidity``: the
-    gap filler's own choice, a non-collinear triplet among neighbours whose distance to
-    the marker varied by at most ``RIGID_MAX_DISTANCE_STD`` over the trial.
+    gap filler's own choice (``tasks.gapfill.rigid_triplets``): a non-collinear triplet
+    among neighbours whose distance to the marker varied by at most the rigid fills'
+    default over the trial.
     """
     markers, codes = select_markers(np.asarray(capture.positions), capture.labels, ms.labels,
                                     np.asarray(capture.origin))
@@ -154,15 +152,13 @@ def gap_counts(ms: MarkerSet, capture: Capture) -> dict[str, int]:
     measured = codes == 0
     gaps = [g for g in find_gaps(~measured) if present[g.marker]]
     segment_of = np.array([m.segment for m in ms.markers])
-    rigidity = pairwise_rigidity(markers, None)
-    by_segment = by_rigidity = 0
+    by_segment = 0
     for gap in gaps:
-        visible = measured[support_frames(gap)].all(axis=0)
+        visible = measured[gap.with_edge_frames].all(axis=0)
         mates = (segment_of == segment_of[gap.marker]) & visible
         mates[gap.marker] = False
         by_segment += int(mates.sum() >= 3)
-        candidates = usable_neighbours(measured, rigidity, gap, max_distance_std=RIGID_MAX_DISTANCE_STD)
-        by_rigidity += int(len(candidates) >= 3 and choose_triplet(candidates, rigidity, gap.marker) is not None)
+    by_rigidity = sum(trio is not None for trio in rigid_triplets(markers, measured, gaps))
     return {"gaps": len(gaps), "fillable_by_segment": by_segment, "fillable_by_rigidity": by_rigidity,
             "markers_absent": int((~present).sum())}
 

@@ -21,8 +21,7 @@ from schemas.conventions import (
     ORIGIN_RIGID_LS,
     ORIGIN_SPLINE,
 )
-from tasks.gapfill import ALGORITHM_VERSION, METHODS, fill_gaps, fill_gaps_with_report
-from tasks.gapfill_gaps import find_gaps
+from tasks.gapfill import ALGORITHM_VERSION, METHODS, fill_gaps, fill_gaps_with_report, find_gaps
 
 RATE_HZ = 100.0
 

@@ -7,31 +7,26 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from schemas.conventions import ORIGIN_LINEAR, ORIGIN_MISSING
-from tasks.gapfill import fill_gaps_with_report
-from tasks.gapfill_auto import (
+from tasks.gapfill import fill_gaps_with_report, find_gaps
+from tasks.gapfill.auto_decision import rigid_error_floor, rigid_error_floors, trust_limit_m
+from tasks.gapfill.auto_validation import (
+    MeasuredRuns,
     _artificial_gap,
-    _artificial_rigid_fills,
-    _MeasuredRuns,
     _training_share,
-    _validation_plan,
     _with_stand_in,
-    rigid_error_floor,
-    rigid_error_floors,
-    trust_limit_m,
+    artificial_rigid_fills,
+    validation_plan,
     validation_rows,
 )
-from tasks.gapfill_context import FillContext, merged_parameters
-from tasks.gapfill_gaps import Gap, find_gaps
-from tasks.gapfill_interp import interpolating_spline_fills, linear_fill, linear_fills, spline_fill
-from tasks.gapfill_methods import (
-    fill_rigid3,
-    fill_rigid_ls,
-    fill_rigid_ls_many,
-    fill_rigid_pca,
-    pca_settings,
-    rigid_values,
-)
-from tasks.gapfill_rigid import _cofactors, _svd_rotations, best_rotations
+from tasks.gapfill.context import FillContext
+from tasks.gapfill.frames import _cofactors, _svd_rotations, best_rotations
+from tasks.gapfill.gaps import Gap
+from tasks.gapfill.linear import linear_fill, linear_fills
+from tasks.gapfill.pca import pca_recipe
+from tasks.gapfill.rigid import fill_rigid3, fill_rigid_ls, fill_rigid_ls_many, rigid_values
+from tasks.gapfill.rigid_pca import fill_rigid_pca
+from tasks.gapfill.settings import GapFillSettings
+from tasks.gapfill.spline import interpolating_spline_fills, spline_fill
 from tests.test_gapfill import (
     RATE_HZ,
     assert_contract,
@@ -44,7 +39,7 @@ from tests.test_gapfill import (
 
 def context(holed: np.ndarray, **params) -> FillContext:
     measured = ~np.isnan(holed).any(axis=2)
-    return FillContext(holed, measured, RATE_HZ, None, merged_parameters(params))
+    return FillContext(holed, measured, RATE_HZ, None, GapFillSettings.from_parameters(params))
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -90,12 +85,12 @@ def test_fast_rotations_equal_the_svd_and_are_proper() -> None:
 
 def test_trust_limit_grows_with_gap_length_between_its_bounds() -> None:
     ctx = context(np.zeros((1000, 4, 3)))
-    p = ctx.parameters
+    auto = ctx.settings.auto
     limits = [trust_limit_m(ctx, Gap(0, 100, 100 + n, 1000)) for n in (5, 50, 100, 200, 600)]
     assert limits == sorted(limits)
-    assert limits[0] == pytest.approx(p["auto_min_expected_error_m"])
-    assert limits[-1] == pytest.approx(p["auto_max_expected_error_m"])
-    assert limits[2] == pytest.approx(p["auto_max_expected_error_per_s_m"] * 100 / RATE_HZ)
+    assert limits[0] == pytest.approx(auto.min_expected_error_m)
+    assert limits[-1] == pytest.approx(auto.max_expected_error_m)
+    assert limits[2] == pytest.approx(auto.max_expected_error_per_s_m * 100 / RATE_HZ)
 
 
 def test_rigid_error_floor_is_zero_for_the_truth_and_bounds_a_wrong_fill() -> None:
@@ -218,7 +213,7 @@ def test_local_frame_pca_maps_the_gap_back_with_the_gap_frames_own_rigid_fits() 
     holed[300:330, 5] = np.nan
     ctx = context(holed)
     gap = next(g for g in find_gaps(~ctx.measured) if g.marker == 0 and g.start == 200)
-    outcome = fill_rigid_pca(ctx, gap, pca_settings(ctx, 1.0, 16, 40.0))
+    outcome = fill_rigid_pca(ctx, gap, pca_recipe(ctx, 1.0, 16, 40.0))
     assert outcome.values is not None
     np.testing.assert_allclose(outcome.values, positions[200:260, 0], rtol=0, atol=1e-9)
 
@@ -238,7 +233,7 @@ def test_local_frame_pca_is_not_thrown_by_rounding_on_a_rigid_cluster(seed: int)
     for shift in (0.0, 1e-13):
         ctx = context(holed + shift * rng.standard_normal(holed.shape))
         gap = next(g for g in find_gaps(~ctx.measured) if g.marker == 0 and g.start == 200)
-        outcome = fill_rigid_pca(ctx, gap, pca_settings(ctx, 1.0, 16, 40.0))
+        outcome = fill_rigid_pca(ctx, gap, pca_recipe(ctx, 1.0, 16, 40.0))
         assert outcome.values is not None
         fills.append(outcome.values)
     assert np.abs(fills[1] - fills[0]).max() < 1e-11
@@ -260,7 +255,7 @@ def test_artificial_rigid_fills_in_one_batch_equal_the_cropped_trials_fills(name
     ctx = context(holed)
     gap = Gap(0, 200, 230, 500)
     trials = [(0, Gap(0, start, start + 30, 500)) for start in (166, 235)]
-    batched = _artificial_rigid_fills(ctx, [gap], trials, name, _MeasuredRuns(ctx.measured))
+    batched = artificial_rigid_fills(ctx, [gap], trials, name, MeasuredRuns(ctx.measured))
     single_fill = {"rigid_ls": fill_rigid_ls, "rigid3": fill_rigid3}[name]
     withheld = ~ctx.measured[199:231].all(axis=0)
     withheld[0] = False
@@ -272,7 +267,7 @@ def test_artificial_rigid_fills_in_one_batch_equal_the_cropped_trials_fills(name
         assert outcome.method == single.method and outcome.origin == single.origin
         # The batch fills only the frames where validation measures errors.
         rows = outcome.details.pop("rows")
-        np.testing.assert_array_equal(rows, validation_rows(30, ctx.parameters["auto_validation_rows"]))
+        np.testing.assert_array_equal(rows, validation_rows(30, ctx.settings.auto.validation_rows))
         assert rows.size < trial.length
         assert outcome.details == single.details
         np.testing.assert_allclose(outcome.values, single.values[rows], rtol=0, atol=1e-12)
@@ -401,15 +396,15 @@ def test_validation_plan_takes_the_nearest_measured_stretches_either_side() -> N
     holed[10:12, 0] = np.nan
     holed[40:50, 0] = np.nan
     gap = Gap(0, 40, 50, 100)
-    runs = _MeasuredRuns(~np.isnan(holed).any(axis=2))
-    assert _validation_plan(context(holed), gap, runs) == (10, [25, 55])
-    assert _validation_plan(context(holed, auto_validation_windows=3), gap, runs) == (10, [25, 55, 73])
+    runs = MeasuredRuns(~np.isnan(holed).any(axis=2))
+    assert validation_plan(context(holed), gap, runs) == (10, [25, 55])
+    assert validation_plan(context(holed, auto_validation_windows=3), gap, runs) == (10, [25, 55, 73])
     # Too little room for the gap's length either side: half of it.
     holed[60:100, 0] = np.nan
     holed[0:25, 0] = np.nan
     short = Gap(0, 40, 50, 100)
-    runs = _MeasuredRuns(~np.isnan(holed).any(axis=2))
-    assert _validation_plan(context(holed), short, runs) == (5, [30])
+    runs = MeasuredRuns(~np.isnan(holed).any(axis=2))
+    assert validation_plan(context(holed), short, runs) == (5, [30])
 
 
 def test_linear_fills_in_one_batch_equal_one_gap_at_a_time() -> None:

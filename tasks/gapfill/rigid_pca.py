@@ -13,43 +13,47 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.gapfill_gaps import Gap
-from tasks.gapfill_pca import (
+from schemas.conventions import ORIGIN_COMBINED
+from tasks.gapfill.context import FillContext
+from tasks.gapfill.frames import kabsch_frames, to_lab
+from tasks.gapfill.gaps import Gap
+from tasks.gapfill.neighbours import choose_triplet, rigid_candidates, rigidity_weights
+from tasks.gapfill.outcome import REASON_EDGE_INTERPOLATION, REASON_NO_TRIPLET, GapOutcome, unfilled
+from tasks.gapfill.pca import (
     MIN_TRAINING_FRAMES,
-    PcaSettings,
+    PcaRecipe,
     estimate_marker,
     thinning,
     usable_predictors,
 )
-from tasks.gapfill_rigid import kabsch_frames, to_lab
 
 
-def local_pca_fill(
+def rigid_pca_fill(
     positions: np.ndarray,
     measured: np.ndarray,
     gap: Gap,
     neighbours: np.ndarray,
     weights: np.ndarray,
-    settings: PcaSettings,
+    recipe: PcaRecipe,
     nearness: np.ndarray,
 ) -> np.ndarray | None:
     """Fill one interior gap from neighbours' frame plus PCA of local coordinates.
 
     ``positions`` ``(n_frames, n_points, 3)`` metres, ``measured`` ``(n_frames,
     n_points)``; ``neighbours`` indices measured throughout the gap and its edges, with
-    Kabsch ``weights``; ``settings.window_frames`` bounds the training window;
+    Kabsch ``weights``; ``recipe.window_frames`` bounds the training window;
     ``nearness`` ``(n_points,)`` metres ranks predictors. Returns ``(gap.length, 3)``
     metres, lab frame, or None when the PCA has too little to learn from.
     """
-    reach = settings.window_frames if settings.window_frames is not None else gap.n_frames
+    reach = recipe.window_frames if recipe.window_frames is not None else gap.n_frames
     lo, hi = max(gap.start - reach, 0), min(gap.stop + reach, gap.n_frames)
     # Only the training frames and the gap with its edge frames are needed in the local
     # frame; the gap's run stays contiguous so it is still one gap there.
-    columns = _columns(measured, gap, neighbours, nearness, settings.max_predictors)
+    columns = _columns(measured, gap, neighbours, nearness, recipe.max_predictors)
     frames = np.arange(lo, hi)
     window_measured = measured[lo:hi][:, columns]
     n_training = int(np.count_nonzero(window_measured.all(axis=1)))
-    keep = (frames % thinning(n_training, settings) == 0) | (
+    keep = (frames % thinning(n_training, recipe) == 0) | (
         (frames >= gap.start - 1) & (frames <= gap.stop)
     )
     frames = frames[keep]
@@ -74,7 +78,7 @@ def local_pca_fill(
     fitted = np.flatnonzero(fitted)
     block = positions[frames[fitted]][:, columns]
     rotations, origins = kabsch_frames(block[:, cluster], weights, positions[gap.start - 1, neighbours])
-    join = settings.join_edges
+    join = recipe.join_edges
     gap_rows = np.arange(first - 1, first + gap.length + 1) if join else np.arange(first, first + gap.length)
     at = np.searchsorted(fitted, np.r_[training, gap_rows])
     rotations, origins = rotations[at], origins[at]
@@ -83,7 +87,7 @@ def local_pca_fill(
     local = (points - origins[:, None, :]) @ rotations
     n_train = training.size
     edges = local[[n_train, -1], 0] if join else None
-    estimate = estimate_marker(local[:n_train], local[n_train:, 1:], settings, edges)
+    estimate = estimate_marker(local[:n_train], local[n_train:, 1:], recipe, edges)
     inside = slice(at.size - gap.length - int(join), at.size - int(join))
     return to_lab(rotations[inside], origins[inside], estimate)
 
@@ -107,3 +111,29 @@ def _columns(
     if max_predictors is not None:
         order = order[: max(max_predictors - neighbours.size, 0)]
     return np.r_[gap.marker, neighbours, others[order]]
+
+
+def fill_rigid_pca(ctx: FillContext, gap: Gap, recipe: PcaRecipe) -> GapOutcome:
+    """PCA of local coordinates in the rigid neighbours' frame (``rigid_pca_fill``).
+
+    Interior gaps only; it combines two methods, so its samples carry the combined
+    origin code.
+    """
+    candidates = rigid_candidates(ctx, gap, "rigid_pca")
+    if isinstance(candidates, GapOutcome):
+        return candidates
+    if not gap.is_interior:
+        return unfilled(gap, "rigid_pca", REASON_EDGE_INTERPOLATION)
+    neighbours = candidates[: ctx.settings.rigid.ls_max_neighbours]
+    if choose_triplet(neighbours, ctx.rigidity, gap.marker) is None:
+        return unfilled(gap, "rigid_pca", REASON_NO_TRIPLET)
+    weights = rigidity_weights(ctx.rigidity, gap.marker, neighbours)
+    nearness = ctx.rigidity.distance_mean[gap.marker]
+    values = rigid_pca_fill(
+        ctx.positions, ctx.measured, gap, neighbours, weights, recipe, nearness
+    )
+    if values is None:
+        return unfilled(gap, "rigid_pca", "too few training frames in the local frame")
+    return GapOutcome(
+        gap, values, ORIGIN_COMBINED, "rigid_pca", details={"neighbours": neighbours.tolist()}
+    )

@@ -46,6 +46,11 @@ class Gap:
         """The gap's frames as a slice along the time axis."""
         return slice(self.start, self.stop)
 
+    @property
+    def with_edge_frames(self) -> slice:
+        """The gap's frames plus the measured frame on each side that exists."""
+        return slice(max(self.start - 1, 0), min(self.stop + 1, self.n_frames))
+
 
 def missing_mask(positions: np.ndarray) -> np.ndarray:
     """Boolean ``(n_frames, n_points)``: True where any coordinate is NaN.

@@ -1,7 +1,7 @@
-"""Interpolation of one marker across one interior gap: linear and smoothing spline.
+"""Smoothing-spline interpolation of one marker across interior gaps.
 
-Both work on the marker's own trajectory only, so they suit short gaps. Neither
-extrapolates: a gap at either end of the trial is never filled here.
+It works on the marker's own trajectory only, so it suits short gaps, and never
+extrapolates: a gap at either end of the trial is refused. Metres, lab frame.
 """
 
 from __future__ import annotations
@@ -10,69 +10,16 @@ import numpy as np
 from scipy.interpolate import CubicSpline, make_smoothing_spline
 from scipy.linalg import lapack
 
-from tasks.gapfill_gaps import Gap, ramps
+from schemas.conventions import ORIGIN_SPLINE
+from tasks.gapfill.context import FillContext
+from tasks.gapfill.curves import edge_join_correction
+from tasks.gapfill.gaps import Gap
+from tasks.gapfill.outcome import REASON_EDGE_INTERPOLATION, GapOutcome, precheck, unfilled
 
 # make_smoothing_spline needs at least this many samples to fit.
 _MIN_SPLINE_SAMPLES = 5
 # LAPACK's tridiagonal solver: (sub-, main, super-diagonal, right-hand sides).
 _tridiagonal_solve = lapack.get_lapack_funcs("gtsv", (np.empty(1),))
-
-
-def linear_fill(trajectory: np.ndarray, gap: Gap) -> np.ndarray:
-    """Straight line from the last measured sample before the gap to the first after.
-
-    ``trajectory`` is one marker's ``(n_frames, 3)`` positions (metres, lab frame); the
-    gap must be interior. Returns ``(gap.length, 3)`` metres.
-    """
-    before = trajectory[gap.start - 1]
-    after = trajectory[gap.stop]
-    fraction = np.arange(1, gap.length + 1) / (gap.length + 1)
-    return before + fraction[:, None] * (after - before)
-
-
-def hermite_segment(
-    before: np.ndarray,
-    after: np.ndarray,
-    slope_before: np.ndarray | None,
-    slope_after: np.ndarray | None,
-    length: int,
-) -> np.ndarray:
-    """``length`` interior samples ``(length, 3)`` of a curve from ``before`` to ``after``.
-
-    ``before`` / ``after`` ``(3,)`` are the samples just outside the gap. With slopes
-    (change per frame, ``(3,)``) the curve is a cubic Hermite segment that meets both
-    with matching velocity; without, a straight line.
-    """
-    span = length + 1
-    fraction = (np.arange(1, length + 1) / span)[:, None]
-    line = before + fraction * (after - before)
-    if slope_before is None or slope_after is None:
-        return line
-    # Hermite basis for the tangent terms; the position terms reduce to the line
-    # plus the cubic's deviation from it.
-    h10 = fraction**3 - 2 * fraction**2 + fraction
-    h11 = fraction**3 - fraction**2
-    chord = (after - before) / span
-    return line + span * (h10 * (slope_before - chord) + h11 * (slope_after - chord))
-
-
-def edge_join_correction(
-    estimate_before: np.ndarray,
-    estimate_after: np.ndarray,
-    measured_before: np.ndarray,
-    measured_after: np.ndarray,
-    length: int,
-) -> np.ndarray:
-    """Offset ``(length, 3)`` that makes a gap estimate meet the measured path.
-
-    The estimate's miss at the last measured frame before the gap and at the first
-    after it (each ``(3,)`` metres) is faded linearly across the gap, so the filled path
-    runs into the measured samples on both sides without a step.
-    """
-    fraction = np.arange(1, length + 1) / (length + 1)
-    miss_before = measured_before - estimate_before
-    miss_after = measured_after - estimate_after
-    return (1.0 - fraction)[:, None] * miss_before + fraction[:, None] * miss_after
 
 
 def context_frames(measured: np.ndarray, gap: Gap, n_context: int) -> np.ndarray:
@@ -129,22 +76,6 @@ def spline_fill(
         at_edges[0], at_edges[1], trajectory[gap.start - 1], trajectory[gap.stop], gap.length
     )
     return estimate + correction
-
-
-def linear_fills(positions: np.ndarray, gaps: list[Gap]) -> list[np.ndarray]:
-    """``linear_fill`` of many interior gaps at once: gap ``g`` of column ``g.marker``
-    of ``positions`` ``(n_frames, n_points, 3)`` metres. Returns one ``(g.length, 3)``
-    array per gap, metres."""
-    if not gaps:
-        return []
-    lengths = np.array([g.length for g in gaps])
-    markers = np.array([g.marker for g in gaps])
-    before = positions[np.array([g.start - 1 for g in gaps]), markers]
-    after = positions[np.array([g.stop for g in gaps]), markers]
-    owner = np.repeat(np.arange(len(gaps)), lengths)
-    fraction = ((ramps(lengths) + 1) / (lengths + 1)[owner])[:, None]
-    values = before[owner] + fraction * (after - before)[owner]
-    return np.split(values, np.cumsum(lengths)[:-1])
 
 
 def interpolating_spline_fills(
@@ -253,58 +184,27 @@ def _spline_weights(length: int, offsets: np.ndarray) -> np.ndarray:
     return weights
 
 
-def short_gap_cubic(positions: np.ndarray, measured: np.ndarray, gaps: list[Gap]) -> list[np.ndarray | None]:
-    """Cubic through two measured samples either side of each short interior gap.
+def spline_outcome(gap: Gap, values: np.ndarray | None) -> GapOutcome:
+    """A spline fill's outcome, or the refusal where too few samples surround the gap."""
+    if values is None:
+        return unfilled(gap, "spline", "too few measured samples around the gap")
+    return GapOutcome(gap, values, ORIGIN_SPLINE, "spline")
 
-    The polynomial fill of optical systems' editors, vectorised over many gaps at once
-    because flicker of one or two frames is by far the most common gap. Where the
-    second sample on a side is not measured the fill is linear between the edge
-    samples. ``positions`` ``(n_frames, n_points, 3)`` metres, ``measured``
-    ``(n_frames, n_points)``. Returns one ``(gap.length, 3)`` array per gap (None for a
-    gap that is not interior).
-    """
-    interior = [g for g in gaps if g.is_interior]
-    if not interior:
-        return [None] * len(gaps)
-    marker = np.array([g.marker for g in interior])
-    start = np.array([g.start for g in interior])
-    stop = np.array([g.stop for g in interior])
-    n_frames = positions.shape[0]
-    nodes = np.stack([start - 2, start - 1, stop, stop + 1], axis=1)
-    inside = (nodes[:, 0] >= 0) & (nodes[:, 3] < n_frames)
-    clipped = np.clip(nodes, 0, n_frames - 1)
-    cubic_ok = inside & measured[clipped[:, 0], marker] & measured[clipped[:, 3], marker]
-    lengths = stop - start
-    owner = np.repeat(np.arange(len(interior)), lengths)
-    frame = start[owner] + ramps(lengths)
-    weights = _lagrange_weights(nodes[owner].astype(float), frame.astype(float))
-    linear = ~cubic_ok[owner]
-    span = (stop - start + 1)[owner][linear]
-    fraction = (frame[linear] - start[owner][linear] + 1) / span
-    weights[linear] = np.stack(
-        [np.zeros_like(fraction), 1 - fraction, fraction, np.zeros_like(fraction)], axis=1
+
+def fill_spline(ctx: FillContext, gap: Gap) -> GapOutcome:
+    """Smoothing-spline interpolation across an interior gap (see ``spline_fill``)."""
+    s = ctx.settings.spline
+    refusal = precheck(ctx, gap, "spline", s.max_gap_s)
+    if refusal is not None:
+        return refusal
+    if not gap.is_interior:
+        return unfilled(gap, "spline", REASON_EDGE_INTERPOLATION)
+    values = spline_fill(
+        ctx.positions[:, gap.marker],
+        ctx.measured[:, gap.marker],
+        gap,
+        rate=ctx.rate,
+        context_s=s.context_s,
+        smoothing=s.smoothing,
     )
-    samples = positions[clipped[owner], marker[owner, None]]
-    values = np.einsum("sk,skd->sd", weights, np.nan_to_num(samples))
-    pieces = np.split(values, np.cumsum(lengths)[:-1])
-    by_gap = {id(g): piece for g, piece in zip(interior, pieces, strict=True)}
-    return [by_gap.get(id(g)) for g in gaps]
-
-
-def has_cubic_support(measured: np.ndarray, gap: Gap) -> bool:
-    """True when two measured samples lie on each side of an interior gap (else the
-    short-gap fill is a straight line). ``measured`` is ``(n_frames, n_points)``."""
-    if gap.start < 2 or gap.stop + 1 >= gap.n_frames:
-        return False
-    column = measured[:, gap.marker]
-    return bool(column[gap.start - 2] and column[gap.stop + 1])
-
-
-def _lagrange_weights(nodes: np.ndarray, at: np.ndarray) -> np.ndarray:
-    """Weights ``(n, 4)`` of the cubic through four nodes ``(n, 4)`` evaluated at ``(n,)``."""
-    weights = np.ones_like(nodes)
-    for j in range(4):
-        for m in range(4):
-            if m != j:
-                weights[:, j] *= (at - nodes[:, m]) / (nodes[:, j] - nodes[:, m])
-    return weights
+    return spline_outcome(gap, values)

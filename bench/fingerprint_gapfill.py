@@ -54,7 +54,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "auto_every_long_candidate": {
         "method": "auto", "auto_long_candidates": ("rigid3", "rigid_ls4", "rigid_pca", "pca"),
     },
-    "auto_short_limits": {"method": "auto", "rigid_max_gap_s": 0.3, "auto_pca_training_rate_hz": None},
+    "auto_short_limits": {
+        "method": "auto", "rigid_max_gap_s": 0.3, "auto_pca_training_rate_hz": None,
+    },
 }
 
 
@@ -80,7 +82,10 @@ def benchmark_cases(gaps: int) -> Iterator[tuple[str, np.ndarray, dict[str, Any]
     the benchmark's lifted interpolation limits."""
     rng = np.random.default_rng(20261212)
     trials = [
-        *(bench.load_trial(path, name, reference=static) for path, name, static in bench.BENCHMARK_CAPTURES),
+        *(
+            bench.load_trial(path, name, reference=static)
+            for path, name, static in bench.BENCHMARK_CAPTURES
+        ),
         *bench.generated_trials(),
     ]
     patterns = bench.real_gap_patterns()
@@ -124,8 +129,8 @@ def generated_session_cases(folder: Path) -> Iterator[tuple[str, np.ndarray, dic
             same = capture.labels == static.labels
             for method in bench.OURS:
                 yield f"generated/{seed}/{path.stem}/{method}", np.asarray(capture.positions), {
-                    "rate": capture.rate, "reference": reference if same else None, "method": method,
-                    "origin": np.asarray(capture.origin),
+                    "rate": capture.rate, "reference": reference if same else None,
+                    "method": method, "origin": np.asarray(capture.origin),
                 }
 
 
@@ -151,7 +156,11 @@ def main(argv: list[str] | None = None) -> int:
     began = time.perf_counter()
     prints: dict[str, dict[str, str]] = {}
     with tempfile.TemporaryDirectory() as scratch:
-        cases = (real_occlusion_cases(), generated_session_cases(Path(scratch)), benchmark_cases(args.gaps))
+        cases = (
+            real_occlusion_cases(),
+            generated_session_cases(Path(scratch)),
+            benchmark_cases(args.gaps),
+        )
         for name, positions, kwargs in itertools.chain(*cases):
             prints[name] = fingerprint(positions, **kwargs)
     elapsed = time.perf_counter() - began

@@ -33,11 +33,12 @@ Methods
         and the two agree within ``auto_agreement_m`` only they (and up to
         ``auto_linear_max_gap_s`` the straight line) are weighed. Otherwise every
         applicable method (also the line for short gaps, and from ``auto_long_gap_s`` on
-        the dummy marker and both PCAs) is. Each is run on artificial gaps of the same length cut from the
-        marker's own measured frames next to the real gap, and its error measured at
-        ``auto_validation_rows`` frames spread over each. A candidate's expected error
-        is that validated error, or more where its fill of the real gap breaks the
-        marker's distances to its tightest neighbours (a lower bound on its error).
+        the dummy marker and both PCAs) is. Each is run on artificial gaps of the same
+        length cut from the marker's own measured frames next to the real gap, and its
+        error measured at ``auto_validation_rows`` frames spread over each. A
+        candidate's expected error is that validated error, or more where its fill of
+        the real gap breaks the marker's distances to its tightest neighbours (a lower
+        bound on its error).
         The best, or an inverse-variance blend of those close to the best, is used;
         the gap is left missing, with the reason in the record, when even the best is
         expected to be worse than a limit that grows with the gap's length
@@ -47,6 +48,17 @@ Methods
 Gaps that touch either end of the trial cannot be interpolated; they are filled only by
 rigid methods from tightly rigid neighbours, and only up to ``edge_max_gap_s``.
 With fewer than three usable neighbours the rigid methods do not fill.
+
+Every tunable has a default in ``DEFAULT_PARAMETERS`` and is passed to ``fill_gaps`` by
+its flat name (``rigid_carry``, ``auto_blend_within``); inside, they are typed settings,
+one group per method (``settings``).
+
+Inside the package, each method is one module holding its maths and its per-gap filler
+(``linear``, ``spline``, ``rigid`` for ``rigid3`` and ``rigid_ls``, ``pca``, and
+``rigid_pca``, the PCA of local coordinates in the rigid neighbours' frame that ``auto``
+weighs); ``neighbours`` chooses rigid neighbours, ``frames`` builds their local frames;
+``auto`` fills a trial from ``auto_candidates``, ``auto_validation`` and
+``auto_decision``, after ``flicker``. Only the names below are for use outside.
 """
 
 from tasks.gapfill.fill import METHODS, fill_gaps, fill_gaps_with_report

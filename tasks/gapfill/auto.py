@@ -140,16 +140,16 @@ def _fill_interior(ctx: FillContext, gaps: list[Gap], rigid: list[GapOutcome]) -
             artificial[i][name, trial.start] = outcome
     # The agreed gaps' errors and floors in one batch each (where artificial gaps fit).
     agreed = [i for i, real in enumerate(reals) if real.agreed and plans[i][1]]
-    agreed_expected = dict(
-        zip(agreed, agreed_errors(ctx, [(reals[i], plans[i], artificial[i]) for i in agreed]), strict=True)
-    )
+    expected = agreed_errors(ctx, [(reals[i], plans[i], artificial[i]) for i in agreed])
+    agreed_expected = dict(zip(agreed, expected, strict=True))
     agreed_floor = dict(zip(agreed, agreed_floors(ctx, [reals[i] for i in agreed]), strict=True))
     outcomes = []
     for i, real in enumerate(reals):
         if i in agreed_expected:
             outcome = decide(ctx, real.gap, real, agreed_expected[i], agreed_floor[i])
         else:
-            outcome = decide(ctx, real.gap, real, validated_errors(ctx, real, plans[i], artificial[i]))
+            validated = validated_errors(ctx, real, plans[i], artificial[i])
+            outcome = decide(ctx, real.gap, real, validated)
         if real.agreed:
             weighed = ", ".join(real.fillers)
             outcome.details["agreement"] = f"spline and rigid_ls agree: only {weighed} weighed"

@@ -70,7 +70,10 @@ def candidates(ctx: FillContext, gap: Gap) -> dict[str, Candidate]:
         chosen["linear"] = straight
     if gap.length >= ctx.seconds_to_frames(s.auto.long_gap_s):
         extra = {
-            "rigid3": fill_rigid3, "rigid_ls4": rigid_ls_few, "rigid_pca": rigid_pca, "pca": windowed_pca
+            "rigid3": fill_rigid3,
+            "rigid_ls4": rigid_ls_few,
+            "rigid_pca": rigid_pca,
+            "pca": windowed_pca,
         }
         chosen.update({n: extra[n] for n in s.auto.long_candidates})
     return chosen
@@ -83,6 +86,7 @@ def pca_window_s(ctx: FillContext, gap: Gap) -> float:
 
 
 def finite_outcome(outcome: GapOutcome) -> GapOutcome | None:
+    """The outcome where it is a fill with finite values throughout, else None."""
     if outcome.values is not None and np.isfinite(outcome.values).all():
         return outcome
     return None

@@ -166,7 +166,8 @@ def rigid_error_floors(ctx: FillContext, gaps: list[Gap], fills: list[np.ndarray
         neighbours = rigid_neighbours(ctx, gap, s.rigid.max_distance_std_m)[:most]
         # Only neighbours on the marker's own segment: a pair that merely varies little
         # over the trial may still part in a posture seen only inside the gap.
-        neighbours = neighbours[rigidity.distance_std[gap.marker, neighbours] <= s.auto.floor_max_std_m]
+        tight = rigidity.distance_std[gap.marker, neighbours] <= s.auto.floor_max_std_m
+        neighbours = neighbours[tight]
         index[i, : neighbours.size] = neighbours
         used[i, : neighbours.size] = True
     lengths = np.array([g.length for g in gaps])
@@ -176,7 +177,9 @@ def rigid_error_floors(ctx: FillContext, gaps: list[Gap], fills: list[np.ndarray
     mean = rigidity.distance_mean[marker[:, None], index[owner]]
     band = 3.0 * rigidity.distance_std[marker[:, None], index[owner]]
     values = np.concatenate(fills)
-    distance = np.linalg.norm(ctx.positions[frame[:, None], index[owner]] - values[:, None, :], axis=2)
+    distance = np.linalg.norm(
+        ctx.positions[frame[:, None], index[owner]] - values[:, None, :], axis=2
+    )
     excess = np.where(used[owner], np.clip(np.abs(distance - mean) - band, 0.0, None), 0.0)
     return np.bincount(owner, excess.max(axis=1), minlength=len(gaps)) / lengths
 
@@ -189,7 +192,9 @@ def agreed_floors(ctx: FillContext, reals: list[RealFills]) -> list[dict[str, fl
     ]
     floors: list[dict[str, float]] = [{} for _ in reals]
     if wanted:
-        values = rigid_error_floors(ctx, [o.gap for *_, o in wanted], [o.values for *_, o in wanted])
+        values = rigid_error_floors(
+            ctx, [o.gap for *_, o in wanted], [o.values for *_, o in wanted]
+        )
         for (g, name, _), floor in zip(wanted, values, strict=True):
             floors[g][name] = float(floor)
     return floors

@@ -83,7 +83,8 @@ def validated_errors(
             if attempt.values is None:
                 errors[name].append(np.inf)
                 continue
-            errors[name].append(float(np.linalg.norm(_at_rows(attempt, rows) - truth, axis=1).mean()))
+            miss = np.linalg.norm(_at_rows(attempt, rows) - truth, axis=1)
+            errors[name].append(float(miss.mean()))
     return {
         name: scale * float(np.mean(e)) for name, e in errors.items() if e and np.isfinite(e).all()
     }
@@ -193,7 +194,10 @@ def validation_rows(length: int, most: int) -> np.ndarray:
     # Up to twice as many frames as wanted, all of them: a few spread over a short gap
     # would miss its middle, where errors peak.
     spread = length > 2 * most
-    rows = ((np.arange(most) + 0.5) * length / most).astype(np.int64) if spread else np.arange(length)
+    if spread:
+        rows = ((np.arange(most) + 0.5) * length / most).astype(np.int64)
+    else:
+        rows = np.arange(length)
     rows.flags.writeable = False  # shared by every caller
     return rows
 
@@ -258,7 +262,8 @@ class MeasuredRuns:
         frames either side are all measured, as ranges ``first[k] <= s <= last[k]``,
         ascending."""
         if marker not in self.runs:
-            edges = np.flatnonzero(np.diff(np.concatenate(([0], self.measured[:, marker].view(np.int8), [0]))))
+            column = self.measured[:, marker].view(np.int8)
+            edges = np.flatnonzero(np.diff(np.concatenate(([0], column, [0]))))
             self.runs[marker] = edges[0::2], edges[1::2]  # run k is frames starts[k]:stops[k]
         starts, stops = self.runs[marker]
         first, last = starts + _VALIDATION_MARGIN, stops - _VALIDATION_MARGIN - length
@@ -302,7 +307,8 @@ def _validation_starts(
     if len(starts) >= wanted:
         return starts[:wanted]
     # Farther ones only when one side has none: every allowed frame, nearest first.
-    allowed = np.concatenate([np.arange(a, b + 1) for a, b in zip(first, last, strict=True)] or [[]])
+    ranges = [np.arange(a, b + 1) for a, b in zip(first, last, strict=True)]
+    allowed = np.concatenate(ranges or [[]])
     allowed = allowed.astype(np.int64)
     before = allowed[allowed <= latest_before]
     after = allowed[allowed >= earliest_after]

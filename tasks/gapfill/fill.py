@@ -91,7 +91,9 @@ def fill_gaps_with_report(
     if origin is not None:
         origin = np.asarray(origin)
         if origin.shape != given.shape[:2] or origin.dtype != np.uint8:
-            raise ValueError(f"origin must be uint8 {given.shape[:2]}, got {origin.dtype} {origin.shape}")
+            raise ValueError(
+                f"origin must be uint8 {given.shape[:2]}, got {origin.dtype} {origin.shape}"
+            )
         flagged = origin == ORIGIN_FLAGGED
         unmeasured = origin != ORIGIN_MEASURED
         if unmeasured.any():
@@ -119,8 +121,8 @@ def fill_gaps_with_report(
         filled[keep] = given[keep]
         codes[keep] = ORIGIN_FLAGGED
         kept = int(keep.sum())
-    record = gapfill_record(method, ctx, outcomes, flagged=int(flagged.sum()) if flagged is not None else 0,
-                            flagged_kept=kept)
+    n_flagged = int(flagged.sum()) if flagged is not None else 0
+    record = gapfill_record(method, ctx, outcomes, flagged=n_flagged, flagged_kept=kept)
     return filled, codes, record
 
 

@@ -11,7 +11,9 @@ import numpy as np
 from tasks.gapfill.gaps import Gap, ramps
 
 
-def short_gap_cubic(positions: np.ndarray, measured: np.ndarray, gaps: list[Gap]) -> list[np.ndarray | None]:
+def short_gap_cubic(
+    positions: np.ndarray, measured: np.ndarray, gaps: list[Gap]
+) -> list[np.ndarray | None]:
     """Cubic through two measured samples either side of each short interior gap.
 
     The polynomial fill of optical systems' editors, vectorised over many gaps at once

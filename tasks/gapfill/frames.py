@@ -76,7 +76,9 @@ def _svd_rotations(covariance: np.ndarray) -> np.ndarray:
     return v @ np.swapaxes(u, 1, 2)
 
 
-def _polar_rotations(covariance: np.ndarray, max_iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
+def _polar_rotations(
+    covariance: np.ndarray, max_iterations: int = 10
+) -> tuple[np.ndarray, np.ndarray]:
     """Orthogonal polar factors of ``H^T`` ``(n, 3, 3)`` and where they are the answer.
 
     Newton's iteration ``X <- (g X + X^-T / g) / 2`` with determinant scaling ``g``
@@ -124,7 +126,10 @@ def _cofactor_take() -> np.ndarray:
         return 3 * rows[row] + cols[col]
 
     return np.stack([
-        flat(shift_a, shift_a), flat(shift_b, shift_b), flat(shift_a, shift_b), flat(shift_b, shift_a)
+        flat(shift_a, shift_a),
+        flat(shift_b, shift_b),
+        flat(shift_a, shift_b),
+        flat(shift_b, shift_a),
     ])
 
 
@@ -166,7 +171,8 @@ def kabsch_frames_many(
     cluster = np.nan_to_num(cluster, nan=0.0)
     template = positions[edge[:, None], index]
     centroids = np.einsum("nk,nkd->nd", share[owner], cluster)
-    template_centred = (template - np.einsum("gk,gkd->gd", share, template)[:, None, :]) * share[:, :, None]
+    template_centroids = np.einsum("gk,gkd->gd", share, template)
+    template_centred = (template - template_centroids[:, None, :]) * share[:, :, None]
     covariance = np.einsum("nki,nkj->nij", template_centred[owner], cluster - centroids[:, None, :])
     return best_rotations(covariance), centroids
 

@@ -195,7 +195,9 @@ def rigid_neighbours(ctx: FillContext, gap: Gap, max_std: float) -> np.ndarray:
     every candidate method of a gap asks for them."""
     key = (gap.marker, gap.start, gap.stop, max_std)
     if key not in ctx.neighbours:
-        ctx.neighbours[key] = usable_neighbours(ctx.measured, ctx.rigidity, gap, max_distance_std=max_std)
+        ctx.neighbours[key] = usable_neighbours(
+            ctx.measured, ctx.rigidity, gap, max_distance_std=max_std
+        )
     return ctx.neighbours[key]
 
 

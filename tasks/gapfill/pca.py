@@ -233,7 +233,8 @@ def run_pca(ctx: FillContext, gap: Gap, recipe: PcaRecipe) -> GapOutcome:
     nearness = ctx.rigidity.distance_mean[gap.marker]
     values = pca_fill(ctx.positions, ctx.measured, gap, recipe, nearness)
     if values is None:
-        return unfilled(gap, "pca", "no marker measured throughout the gap, or too few training frames")
+        reason = "no marker measured throughout the gap, or too few training frames"
+        return unfilled(gap, "pca", reason)
     return GapOutcome(gap, values, ORIGIN_PCA, "pca")
 
 

@@ -27,8 +27,10 @@ def gapfill_record(method: str, ctx: FillContext, outcomes: list[GapOutcome], *,
     """
     gaps = [_gap_entry(outcome) for outcome in outcomes]
     filled_by = Counter(entry["method"] for entry in gaps if entry["filled"])
-    flagged_record = {"flagged": {"samples": flagged, "treated_as": "missing", "left_unfilled": flagged_kept,
-                                  "origin_code": ORIGIN_FLAGGED}} if flagged else {}
+    flagged_record = {"flagged": {
+        "samples": flagged, "treated_as": "missing", "left_unfilled": flagged_kept,
+        "origin_code": ORIGIN_FLAGGED,
+    }} if flagged else {}
     return {
         "stage": "gapfill",
         "algorithm_version": ALGORITHM_VERSION,
@@ -36,7 +38,9 @@ def gapfill_record(method: str, ctx: FillContext, outcomes: list[GapOutcome], *,
         "parameters": {k: _jsonable(v) for k, v in ctx.settings.parameters().items()},
         "rate_hz": float(ctx.rate),
         "reference_frames": 0 if ctx.reference is None else int(ctx.reference.shape[0]),
-        "origin_codes": {str(code): name for code, name in documented_origin_names(flagged_kept > 0).items()},
+        "origin_codes": {
+            str(code): name for code, name in documented_origin_names(flagged_kept > 0).items()
+        },
         "summary": {
             "gaps": len(gaps),
             "gaps_filled": sum(entry["filled"] for entry in gaps),

@@ -128,7 +128,9 @@ def _faded(slope: np.ndarray | None, fade: float) -> np.ndarray | None:
     return None if slope is None else slope * fade
 
 
-def _edge_slope(local: np.ndarray, edge_index: int, outward: int, n_frames: int) -> np.ndarray | None:
+def _edge_slope(
+    local: np.ndarray, edge_index: int, outward: int, n_frames: int
+) -> np.ndarray | None:
     """Local velocity (metres per frame) at a gap edge from measured frames beyond it."""
     if edge_index < 0 or edge_index >= local.shape[0] or np.isnan(local[edge_index]).any():
         return None
@@ -216,14 +218,21 @@ def rigid_fill_many(
         fade = np.exp(-lengths / recipe.slope_decay_frames)[:, None]
         slope_before = _edge_slopes(local, before, offsets, sizes, -1, reach) * fade
         slope_after = _edge_slopes(local, after, offsets, sizes, +1, reach) * fade
-    carried = _hermite_many(local_before, local_after, slope_before, slope_after, lengths, counts, wanted + 1)
+    carried = _hermite_many(
+        local_before, local_after, slope_before, slope_after, lengths, counts, wanted + 1
+    )
     inside = np.repeat(before + 1, counts) + ramps(counts)
     values = to_lab(rotations[inside], centroids[inside], carried)
     return np.split(values, np.cumsum(counts)[:-1])
 
 
 def _edge_slopes(
-    local: np.ndarray, edge: np.ndarray, offsets: np.ndarray, sizes: np.ndarray, outward: int, reach: int
+    local: np.ndarray,
+    edge: np.ndarray,
+    offsets: np.ndarray,
+    sizes: np.ndarray,
+    outward: int,
+    reach: int,
 ) -> np.ndarray:
     """``_edge_slope`` for many edges at once: ``(n_gaps, 3)``, NaN where none."""
     slopes = np.full((edge.size, 3), np.nan)
@@ -357,7 +366,10 @@ def rigid_values(
     if frame_kind == "triad":
         weights = [np.ones(3) for _ in gaps]
     else:
-        weights = [rigidity_weights(ctx.rigidity, g.marker, n) for g, n in zip(gaps, neighbours, strict=True)]
+        weights = [
+            rigidity_weights(ctx.rigidity, g.marker, n)
+            for g, n in zip(gaps, neighbours, strict=True)
+        ]
     if recipe.carry in ("hermite", "linear"):
         return rigid_fill_many(ctx.positions, ctx.measured, gaps, neighbours, weights, recipe, at)
     fills = [

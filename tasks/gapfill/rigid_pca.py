@@ -1,4 +1,4 @@
-"""Marker intercorrelations in a moving local frame: the rigid fit and PCA together.
+"""``rigid_pca``: marker intercorrelations in the rigid neighbours' moving frame.
 
 Over a long gap a marker drifts in the frame of its rigid neighbours (skin slides, and a
 neighbour on the next segment turns with the joint). That drift follows the posture,
@@ -6,7 +6,8 @@ and the posture shows in where the other markers sit in the same frame. So the w
 window around the gap is expressed in the neighbours' least-squares frame (lab-frame
 motion of the cluster removed), the marker's local path is predicted from the others by
 the principal-component fill, and the result is mapped back to the lab frame.
-Positions are metres.
+The combined filler weighs it for long gaps; its samples carry the combined origin
+code. Positions are metres.
 """
 
 from __future__ import annotations
@@ -62,7 +63,8 @@ def rigid_pca_fill(
     # A point has local coordinates only where the whole cluster is measured.
     local_measured = window_measured & window_measured[:, cluster].all(axis=1)[:, None]
     first = int(np.searchsorted(frames, gap.start))
-    predictors = usable_predictors(local_measured, Gap(0, first, first + gap.length, frames.size), 0)
+    local_gap = Gap(0, first, first + gap.length, frames.size)
+    predictors = usable_predictors(local_measured, local_gap, 0)
     if predictors.size == 0:
         return None
     chosen = np.r_[0, predictors]
@@ -77,9 +79,13 @@ def rigid_pca_fill(
     fitted[first - 1 : first + gap.length + 1] = True
     fitted = np.flatnonzero(fitted)
     block = positions[frames[fitted]][:, columns]
-    rotations, origins = kabsch_frames(block[:, cluster], weights, positions[gap.start - 1, neighbours])
+    template = positions[gap.start - 1, neighbours]
+    rotations, origins = kabsch_frames(block[:, cluster], weights, template)
     join = recipe.join_edges
-    gap_rows = np.arange(first - 1, first + gap.length + 1) if join else np.arange(first, first + gap.length)
+    if join:
+        gap_rows = np.arange(first - 1, first + gap.length + 1)
+    else:
+        gap_rows = np.arange(first, first + gap.length)
     at = np.searchsorted(fitted, np.r_[training, gap_rows])
     rotations, origins = rotations[at], origins[at]
     # local[n, p, :] = R[n].T @ (x[n, p] - o[n]), one small product per frame

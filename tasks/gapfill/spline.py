@@ -118,7 +118,8 @@ def interpolating_spline_fills(
         # The weights join the spline to the samples at both edges: a gap that is not a
         # whole run of missing frames has none there (spline_fill gives NaN for it).
         enough &= seen[:, n_context - 1] & seen[:, n_context]
-        members, frames, markers, seen = members[enough], frames[enough], markers[enough], seen[enough]
+        members, frames = members[enough], frames[enough]
+        markers, seen = markers[enough], seen[enough]
         layouts: dict[bytes, list[int]] = {}
         for row, key in enumerate(np.packbits(seen, axis=1)):
             layouts.setdefault(key.tobytes(), []).append(row)
@@ -162,7 +163,9 @@ def _spline_weights(length: int, offsets: np.ndarray) -> np.ndarray:
     # z: rows k and k + 1 of the system's inverse.
     *_, z, info = _tridiagonal_solve(below, diagonal, above, picks)
     if info != 0:
-        raise np.linalg.LinAlgError(f"spline system singular for context offsets {offsets.tolist()}")
+        raise np.linalg.LinAlgError(
+            f"spline system singular for context offsets {offsets.tolist()}"
+        )
     z = z.T  # (2, n)
     # Weight of each divided difference d_i = (y[i + 1] - y[i]) / h[i] in the slopes.
     on_difference = np.zeros((2, n - 1))

@@ -21,7 +21,17 @@ from schemas.conventions import (
     ORIGIN_RIGID_LS,
     ORIGIN_SPLINE,
 )
-from tasks.gapfill import ALGORITHM_VERSION, METHODS, fill_gaps, fill_gaps_with_report, find_gaps
+from tasks.gapfill import (
+    ALGORITHM_VERSION,
+    DEFAULT_PARAMETERS,
+    METHODS,
+    distance_spread,
+    fill_gaps,
+    fill_gaps_with_report,
+    find_gaps,
+    rigid_triplets,
+)
+from tasks.gapfill.settings import GapFillSettings
 
 RATE_HZ = 100.0
 
@@ -350,3 +360,43 @@ def test_auto_flicker_next_to_the_trial_start_is_a_straight_line() -> None:
     filled, origin = fill_gaps(holed, rate=RATE_HZ, method="auto")
     assert origin[1, 2] == ORIGIN_LINEAR and origin[50, 2] == ORIGIN_SPLINE
     np.testing.assert_allclose(filled[1, 2], 0.5 * (holed[0, 2] + holed[2, 2]))
+
+
+def test_every_tunable_by_its_flat_name_sets_one_typed_setting() -> None:
+    assert GapFillSettings().parameters() == DEFAULT_PARAMETERS
+    for name in DEFAULT_PARAMETERS:
+        marker = object()
+        settings = GapFillSettings.from_parameters({name: marker})
+        group, _, field = name.partition("_")
+        assert getattr(getattr(settings, group), field) is marker
+        changed = {k for k, v in settings.parameters().items() if v is not DEFAULT_PARAMETERS[k]}
+        assert changed == {name}
+
+
+def test_rigid_triplets_are_the_neighbours_the_dummy_marker_fill_uses() -> None:
+    rng = np.random.default_rng(5)
+    body = two_segment_body(rng, 300)
+    holed = body.copy()
+    holed[100:130, 0] = np.nan  # neighbours 1-4 seen throughout
+    holed[200:240, 5] = np.nan
+    holed[195:245, 6:9] = np.nan  # only one of marker 5's segment left
+    measured = ~np.isnan(holed).any(axis=2)
+    gaps = find_gaps(~measured)
+    trios = rigid_triplets(holed, measured, gaps)
+    _, _, record = fill_gaps_with_report(holed, rate=RATE_HZ, method="rigid3")
+    by_marker = dict(zip([g.marker for g in gaps], trios, strict=True))
+    assert set(by_marker[0]) <= {1, 2, 3, 4}
+    assert by_marker[5] is None
+    entry = next(e for e in record["gaps"] if e["marker"] == 0)
+    assert tuple(entry["neighbours"]) == by_marker[0]
+    assert not next(e for e in record["gaps"] if e["marker"] == 5)["filled"]
+
+
+def test_distance_spread_is_small_within_a_rigid_segment_only() -> None:
+    body = two_segment_body(np.random.default_rng(8), 400)
+    spread = distance_spread(body)
+    assert spread.shape == (10, 10)
+    assert np.isinf(np.diag(spread)).all()
+    within = spread[:5, :5][~np.eye(5, dtype=bool)]
+    assert within.max() < 1e-9
+    assert spread[:5, 5:].min() > 0.01

@@ -31,7 +31,6 @@ from tight neighbours, under the edge limits.
 
 from __future__ import annotations
 
-from schemas.conventions import ORIGIN_LINEAR, ORIGIN_SPLINE
 from tasks.gapfill.auto_candidates import (
     AGREED,
     BATCHED,
@@ -49,7 +48,7 @@ from tasks.gapfill.auto_validation import (
     validation_plan,
 )
 from tasks.gapfill.context import FillContext
-from tasks.gapfill.flicker import has_cubic_support, short_gap_cubic
+from tasks.gapfill.flicker import fill_flicker
 from tasks.gapfill.gaps import Gap
 from tasks.gapfill.outcome import REASON_NEVER_MEASURED, GapOutcome, unfilled
 from tasks.gapfill.rigid import fill_rigid_ls, fill_rigid_ls_many
@@ -67,15 +66,10 @@ def fill_auto_trial(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
     short = [g for g in gaps if g.is_interior and g.length <= short_max]
     outcomes: dict[int, GapOutcome] = {}
     positions, measured = ctx.positions.copy(), ctx.measured.copy()
-    for gap, values in zip(short, short_gap_cubic(ctx.positions, ctx.measured, short), strict=True):
-        if has_cubic_support(ctx.measured, gap):
-            outcome = GapOutcome(gap, values, ORIGIN_SPLINE, "spline")
-            outcome.details["selection"] = "short gap: cubic through two samples either side"
-        else:
-            outcome = GapOutcome(gap, values, ORIGIN_LINEAR, "linear")
-            outcome.details["selection"] = "short gap: too few samples for a cubic"
+    for outcome in fill_flicker(ctx, short):
+        gap = outcome.gap
         outcomes[id(gap)] = outcome
-        positions[gap.frames, gap.marker] = values
+        positions[gap.frames, gap.marker] = outcome.values
         measured[gap.frames, gap.marker] = True
     second = ctx.with_samples(positions, measured, ctx.reference)
     longer = [g for g in gaps if id(g) not in outcomes]

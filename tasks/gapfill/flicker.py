@@ -8,7 +8,25 @@ from __future__ import annotations
 
 import numpy as np
 
+from schemas.conventions import ORIGIN_LINEAR, ORIGIN_SPLINE
+from tasks.gapfill.context import FillContext
 from tasks.gapfill.gaps import Gap, ramps
+from tasks.gapfill.outcome import GapOutcome
+
+
+def fill_flicker(ctx: FillContext, gaps: list[Gap]) -> list[GapOutcome]:
+    """The outcomes of ``short_gap_cubic`` for short interior ``gaps``: coded spline
+    where two measured samples lie either side, linear where the fill is a line."""
+    outcomes = []
+    for gap, values in zip(gaps, short_gap_cubic(ctx.positions, ctx.measured, gaps), strict=True):
+        if has_cubic_support(ctx.measured, gap):
+            outcome = GapOutcome(gap, values, ORIGIN_SPLINE, "spline")
+            outcome.details["selection"] = "short gap: cubic through two samples either side"
+        else:
+            outcome = GapOutcome(gap, values, ORIGIN_LINEAR, "linear")
+            outcome.details["selection"] = "short gap: too few samples for a cubic"
+        outcomes.append(outcome)
+    return outcomes
 
 
 def short_gap_cubic(

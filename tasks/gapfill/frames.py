@@ -155,7 +155,6 @@ def to_lab(rotations: np.ndarray, origins: np.ndarray, local: np.ndarray) -> np.
     return np.einsum("nij,nj->ni", rotations, local) + origins
 
 
-
 def kabsch_frames_many(
     positions: np.ndarray,
     cluster: np.ndarray,

@@ -179,7 +179,6 @@ def _triangle_heights(ab: np.ndarray, bc: np.ndarray, ac: np.ndarray) -> np.ndar
     return np.where(np.isnan(heights), 0.0, heights)
 
 
-
 def rigidity_weights(rigidity: Rigidity, marker: int, neighbours: np.ndarray) -> np.ndarray:
     """Least-squares weights: inverse variance of each neighbour's distance to ``marker``.
 

@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from schemas.conventions import ORIGIN_LINEAR, ORIGIN_MISSING
-from tasks.gapfill import fill_gaps_with_report, find_gaps
+from tasks.gapfill import Gap, fill_gaps_with_report, find_gaps
 from tasks.gapfill.auto_decision import rigid_error_floor, rigid_error_floors, trust_limit_m
 from tasks.gapfill.auto_validation import (
     MeasuredRuns,
@@ -20,7 +20,6 @@ from tasks.gapfill.auto_validation import (
 )
 from tasks.gapfill.context import FillContext
 from tasks.gapfill.frames import _cofactors, _svd_rotations, best_rotations
-from tasks.gapfill.gaps import Gap
 from tasks.gapfill.linear import linear_fill, linear_fills
 from tasks.gapfill.pca import pca_recipe
 from tasks.gapfill.rigid import fill_rigid3, fill_rigid_ls, fill_rigid_ls_many, rigid_values

@@ -253,7 +253,8 @@ def make_package_bag(package_dir: str | Path, record: dict[str, Any], *, process
     top = {p.name for p in package_dir.iterdir()} - set(bookkeeping)
     inner = {p.name for p in payload.iterdir()} if payload.is_dir() else set()
     if not payload.is_dir() or top - {"data", RECORD_NAME} or inner - _PAYLOAD_TOP or "original" not in inner:
-        raise ValueError(f"{package_dir}: expected data/original, data/derived and capture.json only, found {sorted(top)}")
+        raise ValueError(f"{package_dir}: expected data/original, data/derived and capture.json only, "
+                         f"found {sorted(top)}")
     derived_keys = _derived_keys(payload)
     (package_dir / RECORD_NAME).unlink(missing_ok=True)
     for name in bookkeeping:
@@ -445,7 +446,8 @@ def add_derived_version(
             bag = bagit.Bag(str(new))
             changed = [p for p, h in old_bag.payload_entries().items() if bag.entries.get(p) != h]
             if changed:
-                raise BagUpdateError(f"{capture_id}: files differ from the archived manifest: {', '.join(sorted(changed))}")
+                raise BagUpdateError(f"{capture_id}: files differ from the archived manifest: "
+                                     f"{', '.join(sorted(changed))}")
             bag.validate(processes=processes, completeness_only=True)
             # Swap and anchor under the log's lock: a bag whose anchor could not be
             # written is swapped back, so the archived bag and its anchor never part.

@@ -324,7 +324,8 @@ def capture_rows(package: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
         "payload_files": n_files,
         # The catalog keeps the hash of each bag's tagmanifest, the one file no manifest
         # inside the bag covers, so a fixity audit can name it when it changes.
-        "tagmanifest_sha256": sha256_of_file(tagmanifest) if (tagmanifest := package / "tagmanifest-sha256.txt").is_file() else None,
+        "tagmanifest_sha256": (sha256_of_file(tagmanifest)
+                               if (tagmanifest := package / "tagmanifest-sha256.txt").is_file() else None),
         "quarantine_reason": None,
         "qc_verdict": latest and _qc_verdict(derived_version(package, latest["version_key"])),
     }
@@ -417,11 +418,13 @@ def _audit_tables(audits: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], l
             "n_problems": len(a.get("problems", [])), "ok": not a.get("problems"),
         })
         for p in a.get("problems", []):
-            problems.append({"audit_id": a["audit_id"], **{k: _text(p.get(k)) for k in SCHEMAS["fixity_problems"].names[1:]}})
+            problems.append({"audit_id": a["audit_id"],
+                             **{k: _text(p.get(k)) for k in SCHEMAS["fixity_problems"].names[1:]}})
     return rows, problems
 
 
-def assemble(captures: list[dict[str, Any]], derived: list[dict[str, Any]], audits: list[dict[str, Any]]) -> dict[str, pa.Table]:
+def assemble(captures: list[dict[str, Any]], derived: list[dict[str, Any]],
+             audits: list[dict[str, Any]]) -> dict[str, pa.Table]:
     """Every catalog table from captures rows, derived rows and audit records, sorted."""
     _apply_fixity(captures, audits)
     audit_rows, problem_rows = _audit_tables(audits)
@@ -1093,7 +1096,8 @@ def _cell(value: Any) -> str:
 
 def format_table(columns: list[str], rows: list[tuple[Any, ...]], *, max_width: int = 48) -> str:
     """Rows as an aligned plain-text table (cells cut to ``max_width`` characters)."""
-    cells = [[_cell(v) if len(_cell(v)) <= max_width else _cell(v)[: max_width - 3] + "..." for v in row] for row in rows]
+    cells = [[_cell(v) if len(_cell(v)) <= max_width else _cell(v)[: max_width - 3] + "..." for v in row]
+             for row in rows]
     widths = [max([len(c), *(len(r[i]) for r in cells)]) for i, c in enumerate(columns)]
     lines = ["  ".join(c.ljust(w) for c, w in zip(columns, widths, strict=True)).rstrip(),
              "  ".join("-" * w for w in widths)]

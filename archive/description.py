@@ -184,7 +184,8 @@ def readme_text(schema: dict[str, Any]) -> str:
         "",
         "| code | name | meaning |",
         "|---|---|---|",
-        *(f"| {code} | {entry['name']} | {_cell(entry['meaning'])} |" for code, entry in schema["origin_codes"].items()),
+        *(f"| {code} | {entry['name']} | {_cell(entry['meaning'])} |"
+          for code, entry in schema["origin_codes"].items()),
         "",
         "## Stages",
         "",

@@ -130,7 +130,8 @@ def _diagnose_bag(bag: bagit.Bag, location: str) -> list[FixityProblem]:
             with open(path, "rb") as handle:
                 found = hashlib.file_digest(handle, algorithm).hexdigest()
             if found != expected.lower():
-                problems.append(FixityProblem(location, f"{location}/{rel}", "changed", f"{algorithm}:{expected}", f"{algorithm}:{found}"))
+                problems.append(FixityProblem(location, f"{location}/{rel}", "changed", f"{algorithm}:{expected}",
+                                              f"{algorithm}:{found}"))
     return problems
 
 
@@ -167,7 +168,8 @@ def _tagmanifest_matches_catalog(package: Path, location: str, expected: str | N
     found = sha256_of_file(path)
     if found == expected:
         return []
-    return [FixityProblem(location, f"{location}/tagmanifest-sha256.txt", "changed", f"sha256:{expected}", f"sha256:{found}")]
+    return [FixityProblem(location, f"{location}/tagmanifest-sha256.txt", "changed", f"sha256:{expected}",
+                          f"sha256:{found}")]
 
 
 def _diagnose_unopenable(package: Path, location: str, error: str) -> list[FixityProblem]:
@@ -184,7 +186,8 @@ def _diagnose_unopenable(package: Path, location: str, error: str) -> list[Fixit
         if not path.is_file():
             problems.append(FixityProblem(location, f"{location}/{parts[1]}", "missing"))
         elif (found := sha256_of_file(path)) != parts[0].lower():
-            problems.append(FixityProblem(location, f"{location}/{parts[1]}", "changed", f"sha256:{parts[0]}", f"sha256:{found}"))
+            problems.append(FixityProblem(location, f"{location}/{parts[1]}", "changed", f"sha256:{parts[0]}",
+                                          f"sha256:{found}"))
     return problems or [FixityProblem(location, location, "invalid", "a BagIt bag", error)]
 
 
@@ -272,7 +275,8 @@ def check_quarantine(folder: Path, location: str) -> tuple[int, int, list[Fixity
         problems += [FixityProblem(location, f"{location}/{p.name}", "changed", f"sha256:{folder.name}", f"sha256:{h}")
                      for p, h in hashes.items()]
     else:
-        problems += [FixityProblem(location, f"{location}/{p.name}", "extra") for p, h in hashes.items() if h != folder.name]
+        problems += [FixityProblem(location, f"{location}/{p.name}", "extra")
+                     for p, h in hashes.items() if h != folder.name]
     return len(originals), sum(p.stat().st_size for p in originals), problems
 
 
@@ -293,7 +297,8 @@ def _catalog_tables(root: Path) -> tuple[dict[str, Any] | None, str | None]:
         # the audit goes on against the same catalog, assembled in memory.
         with archive_lock(root, shared=True):
             tables = catalog.current_in_memory(root)
-        return tables, f"the catalog was not brought up to date on disk ({_reason(exc)}); checked as assembled in memory"
+        return tables, (f"the catalog was not brought up to date on disk ({_reason(exc)}); "
+                        "checked as assembled in memory")
 
 
 def _catalogued(tables: dict[str, Any] | None) -> dict[str, str | None]:

@@ -430,7 +430,8 @@ def check_schema_version(meta: dict[str, str], path: Path) -> str:
     version = meta.get("schema_version", "")
     known = {v.split(".")[0] for v in READABLE_SCHEMA_VERSIONS}
     if version.split(".")[0] not in known:
-        raise ValueError(f"{path}: schema version {version!r} is not readable (reads {', '.join(READABLE_SCHEMA_VERSIONS)})")
+        raise ValueError(f"{path}: schema version {version!r} is not readable "
+                         f"(reads {', '.join(READABLE_SCHEMA_VERSIONS)})")
     return version
 
 
@@ -513,7 +514,8 @@ def read_skeleton(path: Path) -> Skeleton:
     """``skeleton.parquet`` back as :class:`~schemas.motion.Skeleton`."""
     table, meta, _ = _read_checked(path)
     names = [str(s) for s in table.column("joint").to_pylist()]
-    parents = np.array([-1 if p is None else names.index(p) for p in table.column("parent").to_pylist()], dtype=np.int64)
+    parents = np.array([-1 if p is None else names.index(p) for p in table.column("parent").to_pylist()],
+                       dtype=np.int64)
     offsets = np.stack([table.column(c).to_numpy() for c in ("offset_x", "offset_y", "offset_z")], axis=1)
     return Skeleton(
         joint_names=tuple(names),

@@ -268,7 +268,8 @@ class _Glyphs:
         pad_left = max([0, *(-x for _, x, _ in placed)])
         pad_top = max([0, *(-y for _, _, y in placed)])
         out_w = max(width, *(e[0] for e in extra)) if extra else width
-        out_h = max(ascent + descent + (len(lines) - 1) * spacing, *(e[1] for e in extra)) if extra else ascent + descent
+        out_h = (max(ascent + descent + (len(lines) - 1) * spacing, *(e[1] for e in extra)) if extra
+                 else ascent + descent)
         out = np.zeros((out_h + pad_top, out_w + pad_left), np.uint8)
         for image, x, y in placed:
             region = out[y + pad_top:y + pad_top + image.shape[0], x + pad_left:x + pad_left + image.shape[1]]
@@ -1215,7 +1216,8 @@ def skeleton_poses(q: QCInputs, n: int = 4) -> Plot:
     return Plot(canvas.png(), f"Skeleton poses at {len(frames)} frames",
                 "Solved joint positions in the lab frame at equal scale, seen from above the floor "
                 f"(elevation {POSE_ELEVATION:g} deg, azimuth {POSE_AZIMUTH:g} deg); left side blue, right side "
-                f"red; grey: the floor in {FLOOR_STEP:g} m squares; the lab x, y, z axes {2 * FLOOR_STEP:g} m long in red, "
+                f"red; grey: the floor in {FLOOR_STEP:g} m squares; "
+                f"the lab x, y, z axes {2 * FLOOR_STEP:g} m long in red, "
                 "green, blue.")
 
 
@@ -1237,8 +1239,10 @@ table { border-collapse: collapse; } td, th { padding: 2px 10px; text-align: lef
 img { max-width: 100%; border: 1px solid #eee; } .na { color: #8a5300; background: #fff6e5; padding: .5em; }
 .swatch { display: inline-block; width: 1em; height: 1em; vertical-align: middle; margin-right: .4em; }
 .verdict { padding: .6em 1em; margin: 1em 0; border-left: .5em solid; } .verdict h2 { margin: 0 0 .3em; }
-.verdict-pass { background: #eaf6ea; border-color: #2ca02c; } .verdict-warn { background: #fff6e0; border-color: #e6a700; }
-.verdict-fail { background: #fdeaea; border-color: #d62728; } .verdict-unknown { background: #f0f0f0; border-color: #888; }
+.verdict-pass { background: #eaf6ea; border-color: #2ca02c; } \
+.verdict-warn { background: #fff6e0; border-color: #e6a700; }
+.verdict-fail { background: #fdeaea; border-color: #d62728; } \
+.verdict-unknown { background: #f0f0f0; border-color: #888; }
 """
 # The stages each section draws on, in chain order: a section that is not available
 # says why when one of them was skipped or failed.
@@ -1285,9 +1289,11 @@ def _section(anchor: str, heading: str, draw: Callable[[QCInputs], Plot], q: QCI
                 f"<figcaption>{html.escape(plot.caption)}</figcaption></figure>")
     except Unavailable as why:
         reason = stage_reason(anchor, stage_log)
-        body = f"<p class='na'>not available: {html.escape(str(why))}{html.escape(f' ({reason})' if reason else '')}</p>"
+        body = (f"<p class='na'>not available: {html.escape(str(why))}"
+                f"{html.escape(f' ({reason})' if reason else '')}</p>")
     except Exception as exc:  # a bad input must cost one section, never the report
-        body = f"<p class='na'>not available: the plot failed ({html.escape(type(exc).__name__)}: {html.escape(str(exc))})</p>"
+        body = ("<p class='na'>not available: the plot failed "
+                f"({html.escape(type(exc).__name__)}: {html.escape(str(exc))})</p>")
     return f"<section id='{anchor}'><h2>{html.escape(heading)}</h2>{body}</section>"
 
 
@@ -1494,8 +1500,10 @@ def qc_report_path(root: str | Path, capture_id: str, version_key: str | None = 
             raise FileNotFoundError(f"no QC report for {capture_id} version {version_key}")
         return path
     record = json.loads((package / "capture.json").read_text()) if (package / "capture.json").is_file() else {}
-    created = {k: str(v.get("created_utc", "")) for k, v in (record.get("derived") or {}).items() if isinstance(v, dict)}
-    candidates = sorted((p for p in derived.glob(f"*/{QC_FILE}")), key=lambda p: (created.get(p.parent.name, ""), p.parent.name))
+    created = {k: str(v.get("created_utc", "")) for k, v in (record.get("derived") or {}).items()
+               if isinstance(v, dict)}
+    candidates = sorted((p for p in derived.glob(f"*/{QC_FILE}")),
+                        key=lambda p: (created.get(p.parent.name, ""), p.parent.name))
     if not candidates:
         raise FileNotFoundError(f"no QC report for {capture_id} under {derived}")
     return candidates[-1]

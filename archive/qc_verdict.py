@@ -59,7 +59,8 @@ def bone_length_swing(world_positions: np.ndarray, parents: Sequence[int]) -> fl
 
 
 def capture_measures(*, rate: float, filled_origin: np.ndarray | None = None,
-                     body_markers: np.ndarray | None = None, marker_rms: np.ndarray | None = None, world_positions: np.ndarray | None = None,
+                     body_markers: np.ndarray | None = None, marker_rms: np.ndarray | None = None,
+                     world_positions: np.ndarray | None = None,
                      parents: Sequence[int] | None = None) -> dict[str, float | None]:
     """The measures :data:`~schemas.qc_thresholds.QC_THRESHOLDS` judge, None where the
     capture has no input for them.
@@ -67,7 +68,8 @@ def capture_measures(*, rate: float, filled_origin: np.ndarray | None = None,
     rate Hz; filled_origin ``(F, P)`` uint8, the marker samples' origin codes after gap
     filling, of which only the columns ``body_markers`` ``(P,)`` bool count (markers
     on the body: not unlabelled trajectories nor a model's virtual points, see
-    ``schemas.point_groups``; all when None); marker_rms ``(F,)`` metres per frame (the solved skeleton's markers against
+    ``schemas.point_groups``; all when None); marker_rms ``(F,)`` metres per frame
+    (the solved skeleton's markers against
     the measured ones); world_positions ``(F, J, 3)`` metres with ``parents`` ``(J,)``,
     the solved joints. Returned in the thresholds' units: mm, percent, seconds.
     """

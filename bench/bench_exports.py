@@ -254,7 +254,8 @@ def layout_study(
             start = time.process_time()
             files = {name: parquet_file(t, **kw) for name, t in laid.items()}
             seconds.append(time.process_time() - start)
-        return {name: f.tell() for name, f in files.items()}, min(seconds), value_bytes(pq.read_metadata(files["joints"]), MOVING)
+        return ({name: f.tell() for name, f in files.items()}, min(seconds),
+                value_bytes(pq.read_metadata(files["joints"]), MOVING))
 
     layouts = {
         WRITTEN: lambda: sizes(),
@@ -517,7 +518,8 @@ def main() -> None:
         f"  DECIMALs); byte-stream-split decimals {ratio[BSS_DECIMALS]:.3f}, plain {ratio[NO_DELTA]:.3f}.",
         "  Powers of ten cannot match the binary grids: to promise no less, quaternions need 7",
         "  places (4.8 times finer than 2^-21) and angles 4 (2.4 times finer than 2^-12); with 6",
-        f"  places for quaternions {ratio[QUAT6]:.3f}, 3 for angles {ratio[EULER3]:.3f}, both less precise than promised.",
+        f"  places for quaternions {ratio[QUAT6]:.3f}, 3 for angles {ratio[EULER3]:.3f}, "
+        "both less precise than promised.",
         f"- no Arrow schema in the footers: {ratio[NO_SCHEMA]:.3f} "
         f"({sum(study_bytes[WRITTEN].values()) - sum(study_bytes[NO_SCHEMA].values())} B in four files); pyarrow then",
         "  reads the names as plain strings unless asked for dictionaries, a type change for readers",

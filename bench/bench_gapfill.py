@@ -328,7 +328,8 @@ def peer_ktk_cubic(holed: np.ndarray, rate: float, reference) -> np.ndarray:
     return np.stack([done.data[f"m{i}"][:, :3] for i in range(holed.shape[1])], axis=1)
 
 
-def _per_marker_interp(holed: np.ndarray, fit: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
+def _per_marker_interp(holed: np.ndarray,
+                       fit: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
     filled = holed.copy()
     frames = np.arange(holed.shape[0])
     for marker in range(holed.shape[1]):
@@ -507,7 +508,8 @@ def _speed_positions(trial: Trial, rng: np.random.Generator) -> np.ndarray:
         anchor = int(rng.integers(trial.positions.shape[1]))
         a, b = (int(i) for i in np.argsort(spread[anchor])[:2])
         u, v = rng.uniform(0.1, 0.4, size=2)
-        extra.append(motion[:, anchor] + u * (motion[:, a] - motion[:, anchor]) + v * (motion[:, b] - motion[:, anchor]))
+        extra.append(motion[:, anchor] + u * (motion[:, a] - motion[:, anchor])
+                     + v * (motion[:, b] - motion[:, anchor]))
     if not extra:
         return motion[:, :72]
     return np.concatenate([motion, np.stack(extra, axis=1)], axis=1)
@@ -623,7 +625,8 @@ def _plot(summary: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, len(groups), figsize=(4.2 * len(groups), 4), squeeze=False)
     for ax, (trial, kind) in zip(axes[0], groups, strict=True):
         lengths = sorted(s for t, k, s in summary if (t, k) == (trial, kind) and s is not None)
-        for method in ("auto", "rigid_ls", "pca", "peer_gapfill_rbt", "peer_gloersen_pca", "peer_paper_one_edge", "peer_cubic_spline"):
+        for method in ("auto", "rigid_ls", "pca", "peer_gapfill_rbt", "peer_gloersen_pca", "peer_paper_one_edge",
+                       "peer_cubic_spline"):
             means = [summary[(trial, kind, s)][method]["mean_mm"] for s in lengths]
             ax.plot(lengths, means, marker="o", label=method, linewidth=2.5 if method == "auto" else 1)
         ax.set_xscale("log")

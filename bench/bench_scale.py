@@ -435,7 +435,8 @@ def report(facts: dict, args: argparse.Namespace) -> list[str]:
         for name in ("ingest", "reprocess") for n in (1, 2)), ""]
     growth = facts["growth"]
     base = None
-    lines += ["## Cost growth (2 workers)", "", "| captures | wall (s) | s per capture | against 8 |", "|---:|---:|---:|---:|"]
+    lines += ["## Cost growth (2 workers)", "", "| captures | wall (s) | s per capture | against 8 |",
+              "|---:|---:|---:|---:|"]
     for count, g in sorted(growth.items(), key=lambda kv: int(kv[0])):
         per = g["wall"] / int(count)
         base = base or per
@@ -450,9 +451,11 @@ def report(facts: dict, args: argparse.Namespace) -> list[str]:
                   f"{m['inputs_bytes'] / 1e6:.1f} MB, read by the flow from disk",
                   f"- one catalog fold on the migrated archive ({m['files']} rows): {m['catalog_fold_s']:.2f} s"]
     lines += ["", "## Peak memory", "",
-              f"- worker processes (ru_maxrss): "
-              f"{'; '.join(f'{n} worker(s): ' + ', '.join(f'{v:.0f} MB' for v in vs) for n, vs in facts['worker_peak_rss_mb'].items())}",
-              f"- this process (flow, Prefect client, nine-trial session run in it): {facts['parent_peak_rss_mb']:.0f} MB"]
+              "- worker processes (ru_maxrss): "
+              + "; ".join(f"{n} worker(s): " + ", ".join(f"{v:.0f} MB" for v in vs)
+                          for n, vs in facts["worker_peak_rss_mb"].items()),
+              "- this process (flow, Prefect client, nine-trial session run in it): "
+              f"{facts['parent_peak_rss_mb']:.0f} MB"]
     return lines
 
 

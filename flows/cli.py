@@ -446,7 +446,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("browse", help="serve the catalogue and a page per capture on 127.0.0.1 (read-only)")
     p.add_argument("--archive", required=True, type=Path, help=ARCHIVE_HELP)
-    p.add_argument("--port", type=int, default=BROWSE_PORT, help="port on 127.0.0.1; 0 takes a free one (default: %(default)s)")
+    p.add_argument("--port", type=int, default=BROWSE_PORT,
+                   help="port on 127.0.0.1; 0 takes a free one (default: %(default)s)")
     p.set_defaults(func=cmd_browse)
 
     p = sub.add_parser("site", help="write the browse pages as a static site that works from file://")

@@ -268,7 +268,8 @@ def markdown_report(numbers: dict[str, Any]) -> str:
              f"Dynamic trial: {numbers['frames']} frames at {numbers['rate']:g} Hz.", "",
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
-    lines += ["", "## Joint-centre difference per joint (mm)", "", "| joint | median | p95 | max |", "|---|---|---|---|"]
+    lines += ["", "## Joint-centre difference per joint (mm)", "", "| joint | median | p95 | max |",
+              "|---|---|---|---|"]
     for name, s in numbers["joint_centre_difference"].items():
         lines.append(f"| {name} | {_mm(s['median'])} | {_mm(s['p95'])} | {_mm(s['max'])} |")
     lines += ["", *[f"![{p}]({p})" for p in numbers.get("plots", [])], ""]

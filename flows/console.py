@@ -24,7 +24,8 @@ def print_results_table(results: list[dict[str, Any]], out=sys.stdout) -> None:
             print(f"    error: {e}", file=out)
     counts = {s: sum(r["status"] == s for r in results)
               for s in ("archived", "quarantined", "duplicate", "failed", "refused")}
-    refused = f", {counts['refused']} refused (links out of the inbox, dangling or not files)" if counts["refused"] else ""
+    refused = (f", {counts['refused']} refused (links out of the inbox, dangling or not files)"
+               if counts["refused"] else "")
     print(f"{len(results)} files: {counts['archived']} archived, {counts['quarantined']} quarantined, "
           f"{counts['duplicate']} duplicates, {counts['failed']} failed (kept under failed/, retried next time)"
           f"{refused}", file=out)

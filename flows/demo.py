@@ -87,7 +87,8 @@ def run_demo(out: Path, *, seed: int = 2003, n_trials: int = 9) -> int:
     print("\ncatalog (mocap-archive query):")
     print(catalog.format_table(columns, rows))
     print("\ntry:")
-    print(f"  .venv/bin/mocap-archive query --archive {archive} \"SELECT performer, piece, COUNT(*) FROM captures GROUP BY ALL\"")
+    print(f"  .venv/bin/mocap-archive query --archive {archive} "
+          "\"SELECT performer, piece, COUNT(*) FROM captures GROUP BY ALL\"")
     print(f"  .venv/bin/mocap-archive verify --archive {archive}")
     print(f"  .venv/bin/mocap-archive reprocess --archive {archive} --dry-run")
     print(f"\nbrowse the archive (catalogue, a 3-D player per capture) at http://127.0.0.1:{BROWSE_PORT}/:")

@@ -305,7 +305,8 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
         target = store.commit(staged, record, event=job.get("anchor_event", "archived"))
     except FileExistsError:
         store.discard(staged)
-        return {**result, "status": "duplicate", "warnings": [*result["warnings"], "archived meanwhile by another writer"]}
+        return {**result, "status": "duplicate",
+                "warnings": [*result["warnings"], "archived meanwhile by another writer"]}
     store.clear_failed(job["sha256"])
     return {**result, "status": "archived", "package": str(target), "version_key": key,
             "derived_dir": str(derived_version(target, key))}

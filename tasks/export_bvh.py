@@ -212,7 +212,8 @@ def bvh_document(
             columns.append(translation)
             names += ["Xposition", "Yposition", "Zposition"]
         bvh_order = "".join(_AXES[target[_AXES.index(a)]] for a in sk.rotation_orders[j])
-        quats = hold_unsolved(np.asarray(motion.local_rotations[:, j], dtype=np.float64), np.array([0.0, 0.0, 0.0, 1.0]))
+        quats = hold_unsolved(np.asarray(motion.local_rotations[:, j], dtype=np.float64),
+                              np.array([0.0, 0.0, 0.0, 1.0]))
         # C R C^T for a proper rotation C: the same angle about the turned axis.
         turned = np.concatenate([quats[:, :3] @ c.T, quats[:, 3:]], axis=1)
         if n_frames:

@@ -98,7 +98,8 @@ def motion_texture(
         "points": list(names),
         "point_kinds": list(kinds),
         "length_unit": "m",
-        "axes": "+Y up; X = lab x, Y = lab z, Z = -lab y" if np.array_equal(c, LAB_TO_Y_UP) else "lab_to_export applied",
+        "axes": ("+Y up; X = lab x, Y = lab z, Z = -lab y" if np.array_equal(c, LAB_TO_Y_UP)
+                 else "lab_to_export applied"),
         "lab_to_export": c.tolist(),
         "rows": "frames, from frame 0 at the top",
         "columns": "points: joints in skeleton order, then markers",

@@ -133,7 +133,8 @@ def continuous_quaternions(quats: np.ndarray) -> np.ndarray:
     return q
 
 
-def bone_segments(motion: MotionResult, rest_world: np.ndarray, c: np.ndarray) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+def bone_segments(motion: MotionResult, rest_world: np.ndarray,
+                  c: np.ndarray) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
     """Bones as ``(owner, child_or_-1, start, end)`` in the export frame at rest."""
     sk = motion.skeleton
     has_child = np.zeros(sk.n_joints, dtype=bool)
@@ -293,7 +294,8 @@ def gltf_asset(
 
     def animate(node: int, path: str, values: np.ndarray, interpolation: str = "LINEAR") -> None:
         kind = "VEC4" if path == "rotation" else "VEC3"
-        samplers.append({"input": time_accessor, "output": builder.add(values.astype(np.float32), kind), "interpolation": interpolation})
+        samplers.append({"input": time_accessor, "output": builder.add(values.astype(np.float32), kind),
+                         "interpolation": interpolation})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": node, "path": path}})
 
     deviation = np.abs(motion.local_translations - sk.offsets).max(axis=(0, 2))
@@ -359,9 +361,11 @@ def gltf_asset(
         "meshes": meshes,
         "materials": [
             {"name": "body", "pbrMetallicRoughness": {"baseColorFactor": [0.8, 0.75, 0.7, 1.0], "metallicFactor": 0.0}},
-            {"name": "marker", "pbrMetallicRoughness": {"baseColorFactor": [0.9, 0.2, 0.1, 1.0], "metallicFactor": 0.0}},
+            {"name": "marker",
+             "pbrMetallicRoughness": {"baseColorFactor": [0.9, 0.2, 0.1, 1.0], "metallicFactor": 0.0}},
         ],
-        "skins": [{"name": "skeleton", "inverseBindMatrices": ibm_accessor, "skeleton": 0, "joints": list(range(n_joints))}],
+        "skins": [{"name": "skeleton", "inverseBindMatrices": ibm_accessor, "skeleton": 0,
+                   "joints": list(range(n_joints))}],
         "animations": [{"name": "motion", "samplers": samplers, "channels": channels}],
         "accessors": builder.accessors,
         "bufferViews": builder.views,

@@ -119,8 +119,10 @@ def trc_document(
         "frames": n_frames,
         "columns": "Frame# (C3D number), Time (s from the first frame), X Y Z per marker",
         "missing": "NaN (origin 255, or 254 left unfilled)",
-        "origin_codes": {str(k): v for k, v in documented_origin_names(bool((markers.origin == ORIGIN_FLAGGED).any())).items()},
-        "not_measured": {markers.labels[p]: runs for p in range(n_points) if (runs := origin_runs(markers.origin[:, p]))},
+        "origin_codes": {str(k): v for k, v in
+                         documented_origin_names(bool((markers.origin == ORIGIN_FLAGGED).any())).items()},
+        "not_measured": {markers.labels[p]: runs for p in range(n_points)
+                         if (runs := origin_runs(markers.origin[:, p]))},
     }
     return TextExport("\n".join(lines) + "\n", metadata)
 

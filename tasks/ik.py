@@ -616,7 +616,8 @@ def lowpass_measured(
         edges = np.flatnonzero(np.diff(np.concatenate([[0], measured[:, m].astype(np.int8), [0]])))
         for start, stop in zip(edges[::2], edges[1::2], strict=True):
             if stop - start >= MIN_LOWPASS_RUN:
-                out[start:stop, m] = filtfilt(b, a, out[start:stop, m], axis=0, padlen=min(3 * max(len(a), len(b)), stop - start - 1))
+                out[start:stop, m] = filtfilt(b, a, out[start:stop, m], axis=0,
+                                              padlen=min(3 * max(len(a), len(b)), stop - start - 1))
     return out
 
 
@@ -764,7 +765,8 @@ def _trial_provenance(
     markers = fitted.marker_local - static.marker_local
     return {
         **fitted.parameters.get("trial_fit", {}),
-        "offset_change_m": {n: [float(v) for v in d] for n, d in zip(fitted.skeleton.joint_names, offsets, strict=True)},
+        "offset_change_m": {n: [float(v) for v in d]
+                            for n, d in zip(fitted.skeleton.joint_names, offsets, strict=True)},
         "marker_change_rms_m": float(np.sqrt(np.nanmean(np.sum(markers**2, axis=1)))),
         "static_segment_lengths_m": [float(v) for v in static.skeleton.segment_lengths],
         # The refitted calibration itself: what predicts this result's markers
@@ -963,7 +965,8 @@ def _refine_subtrees(
         local.append(np.broadcast_to(np.eye(3) * FRAME_PRIOR_LENGTH, (n_frames, 3, 3)))
         world.append(np.swapaxes(rot, 1, 2) * FRAME_PRIOR_LENGTH)
         weights.append(np.full((n_frames, 3), FRAME_PRIOR_WEIGHT))
-        new_r = fit_rotation(np.concatenate(local, axis=1), np.concatenate(world, axis=1), np.concatenate(weights, axis=1))
+        new_r = fit_rotation(np.concatenate(local, axis=1), np.concatenate(world, axis=1),
+                             np.concatenate(weights, axis=1))
         ok = finite_rows(new_r, 2) & finite_rows(rot, 2)
         safe_rot = np.where(ok[:, None, None], rot, np.eye(3))
         delta = np.where(ok[:, None, None], new_r @ np.swapaxes(safe_rot, 1, 2), np.eye(3))

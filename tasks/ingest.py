@@ -938,5 +938,6 @@ def read_c3d(path: str | Path, *, timeout_s: float = DEFAULT_TIMEOUT_S, tolerant
         notes = notes + more
     return capture_from_raw(
         raw, source_path=str(path) if source_path is None else source_path, source_sha256=sha,
-        processor=layout.processor if layout is not None else processor_type(path), notes=notes, accept_flagged_samples=accept_flagged_samples,
+        processor=layout.processor if layout is not None else processor_type(path), notes=notes,
+        accept_flagged_samples=accept_flagged_samples,
     )

@@ -617,7 +617,8 @@ def fit_calibration(
         # Markers: each one's weighted mean position in its segment frame.
         rel = np.einsum("fmji,fmj->fmi", r_marker, x - p[:, anchor])
         count_local = w_local.sum(axis=0)
-        local = (np.einsum("fm,fmi->mi", w_local, rel) + prior_samples * local0) / (count_local + prior_samples)[:, None]
+        local = ((np.einsum("fm,fmi->mi", w_local, rel) + prior_samples * local0)
+                 / (count_local + prior_samples)[:, None])
         resid = (x - p[:, anchor] - np.einsum("fmij,mj->fmi", r_marker, local)) * w[..., None]
         for k in movable:
             members = moved_by[k]

@@ -159,7 +159,8 @@ def validate_capture(
         }
         for s, n in gaps:
             if n > longest["length"]:
-                longest = {"marker": labels[index], "start": s, "length": n, "seconds": n / capture.rate if capture.rate > 0 else 0.0}
+                longest = {"marker": labels[index], "start": s, "length": n,
+                           "seconds": n / capture.rate if capture.rate > 0 else 0.0}
 
     jumps: list[dict[str, Any]] = []
     frozen: list[dict[str, Any]] = []
@@ -188,7 +189,8 @@ def validate_capture(
         if frozen:
             warnings.append({
                 "code": "frozen-markers",
-                "message": f"{len({f['marker'] for f in frozen})} markers hold identical coordinates for {min_frozen} frames or more",
+                "message": f"{len({f['marker'] for f in frozen})} markers hold identical coordinates "
+                           f"for {min_frozen} frames or more",
             })
 
     label_report: dict[str, Any] = {
@@ -203,7 +205,8 @@ def validate_capture(
         if label_report["missing"]:
             warnings.append({
                 "code": "expected-markers-absent",
-                "message": f"{len(label_report['missing'])} expected markers absent: {', '.join(label_report['missing'][:10])}",
+                "message": f"{len(label_report['missing'])} expected markers absent: "
+                           f"{', '.join(label_report['missing'][:10])}",
             })
     report_flagged = {"flagged": {
         "samples": n_flagged, "origin_code": ORIGIN_FLAGGED, "admitted_by": ACCEPT_FLAGGED_OPTION,

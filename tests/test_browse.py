@@ -100,7 +100,8 @@ class Watched:
         self.page = browser.new_page(viewport={"width": 1280, "height": 1000})
         self.errors: list[str] = []
         self.requests: list[str] = []
-        self.page.on("console", lambda m: self.errors.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
+        self.page.on("console",
+                     lambda m: self.errors.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
         self.page.on("pageerror", lambda e: self.errors.append(f"uncaught: {e}"))
         self.page.on("requestfailed", lambda r: self.errors.append(f"failed to load {r.url}"))
         self.page.on("request", lambda r: self.requests.append(r.url))

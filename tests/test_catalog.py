@@ -99,7 +99,8 @@ def test_catalog_contents_and_queries(archive):
     _, rows = query(root, f"SELECT version_key, stages, validation_status FROM derived "
                           f"WHERE capture_id = '{packages['s1_trial01']}' ORDER BY version_key")
     assert rows == [("v-0000000000000001", "ingest@1.0.0", "ok"), ("v-0000000000000002", "gapfill@2.0.0", "warnings")]
-    _, rows = query(root, "SELECT status, count(*), min(fixity_status), max(fixity_status) FROM catalog GROUP BY status ORDER BY status")
+    _, rows = query(root, "SELECT status, count(*), min(fixity_status), max(fixity_status) FROM catalog "
+                          "GROUP BY status ORDER BY status")
     assert rows == [("archived", 4, "ok", "ok"), ("quarantined", 1, "ok", "ok")]
     _, rows = query(root, "SELECT count(*), sum(n_problems), count(*) FILTER (WHERE ok) FROM audits")
     assert rows == [(3, 1, 2)]
@@ -114,7 +115,8 @@ def test_catalog_contents_and_queries(archive):
 
 def test_formatters_print_a_table_and_json(archive):
     root, _ = archive
-    cols, rows = query(root, "SELECT capture_id, performer, n_derived FROM captures WHERE status = 'archived' ORDER BY capture_id")
+    cols, rows = query(root, "SELECT capture_id, performer, n_derived FROM captures WHERE status = 'archived' "
+                             "ORDER BY capture_id")
     text = format_table(cols, rows)
     lines = text.splitlines()
     assert lines[0].split() == ["capture_id", "performer", "n_derived"]
@@ -152,7 +154,8 @@ def test_a_catalog_mixed_from_two_writes_is_rebuilt_not_read(tmp_path):
     (root / catalog.TABLES_DIR / "derived.parquet").write_bytes(stale)
     tables = catalog.load(root)
     assert tables["derived"].num_rows == 2
-    generations = {pq.read_metadata(catalog.table_path(root, n)).metadata[b"catalog_generation"] for n in catalog.SCHEMAS}
+    generations = {pq.read_metadata(catalog.table_path(root, n)).metadata[b"catalog_generation"]
+                   for n in catalog.SCHEMAS}
     assert len(generations) == 1
 
 

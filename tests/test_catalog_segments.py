@@ -136,7 +136,8 @@ def test_a_quarantined_original_and_its_later_archive_are_folded_in_order(tmp_pa
     folder = quarantine_one(root)
     catalog.journal_quarantine(root, folder.name)
     catalog.apply_journal(root)
-    assert ("quarantined", f"quarantine/{folder.name}") in catalog.query(root, "SELECT status, location FROM captures")[1]
+    assert ("quarantined", f"quarantine/{folder.name}") in catalog.query(
+        root, "SELECT status, location FROM captures")[1]
     # The quarantine folder goes (requeued and archived elsewhere, say): its row goes.
     shutil.rmtree(folder)
     catalog.journal_quarantine(root, folder.name)
@@ -179,8 +180,10 @@ def test_resolving_all_ops_at_once_equals_applying_them_one_by_one(seed):
 
     def op():
         rows = [capture_row() for _ in range(rng.randint(0, 2))]
-        return {"drop_capture_ids": rng.sample(ids, rng.randint(0, 2)), "drop_sha256": rng.sample(shas, rng.randint(0, 1)),
-                "drop_locations": [r["location"] for r in rows] + [f"quarantine/{rng.choice(shas)}"] * rng.randint(0, 1),
+        return {"drop_capture_ids": rng.sample(ids, rng.randint(0, 2)),
+                "drop_sha256": rng.sample(shas, rng.randint(0, 1)),
+                "drop_locations": ([r["location"] for r in rows]
+                                   + [f"quarantine/{rng.choice(shas)}"] * rng.randint(0, 1)),
                 "captures": rows,
                 "derived": [{"capture_id": r["capture_id"], "v": rng.random()} for r in rows if r["capture_id"]]}
 

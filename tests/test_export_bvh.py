@@ -69,7 +69,8 @@ def test_unsolved_samples_are_held_and_listed(tmp_path):
     # A held rotation moves the joint's children, not the joint itself.
     chains_ok = np.ones_like(solved)
     for j in range(1, motion.skeleton.n_joints):
-        chains_ok[:, j] = chains_ok[:, motion.skeleton.parents[j]] & (motion.joint_origin[:, motion.skeleton.parents[j]] != ORIGIN_MISSING)
+        chains_ok[:, j] = (chains_ok[:, motion.skeleton.parents[j]]
+                           & (motion.joint_origin[:, motion.skeleton.parents[j]] != ORIGIN_MISSING))
     check = solved & chains_ok
     assert np.abs(positions[check] - motion.world_positions[check]).max() < TOLERANCE_M
     assert np.isfinite(positions).all()

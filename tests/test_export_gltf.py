@@ -32,7 +32,8 @@ def validate(path) -> dict:
         pytest.fail(f"node is not on PATH; {INSTALL_HINT}", pytrace=False)
     if not (VALIDATOR_DIR / "node_modules" / "gltf-validator" / "package.json").is_file():
         pytest.fail(f"gltf-validator is not installed in {VALIDATOR_DIR}; {INSTALL_HINT}", pytrace=False)
-    run = subprocess.run([node, str(VALIDATOR_DIR / "validate.js"), str(path)], capture_output=True, text=True, timeout=120)
+    run = subprocess.run([node, str(VALIDATOR_DIR / "validate.js"), str(path)], capture_output=True, text=True,
+                         timeout=120)
     assert run.returncode == 0, run.stderr
     return json.loads(run.stdout)
 
@@ -51,10 +52,12 @@ _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
 def accessor(gltf: pygltflib.GLTF2, index: int) -> np.ndarray:
     acc = gltf.accessors[index]
     view = gltf.bufferViews[acc.bufferView]
-    data = gltf.binary_blob() if gltf.buffers[view.buffer].uri is None else gltf.get_data_from_buffer_uri(gltf.buffers[view.buffer].uri)
+    data = (gltf.binary_blob() if gltf.buffers[view.buffer].uri is None
+            else gltf.get_data_from_buffer_uri(gltf.buffers[view.buffer].uri))
     start = (view.byteOffset or 0) + (acc.byteOffset or 0)
     width = _WIDTH[acc.type]
-    values = np.frombuffer(data, dtype=np.dtype(_DTYPES[acc.componentType]).newbyteorder("<"), count=acc.count * width, offset=start)
+    values = np.frombuffer(data, dtype=np.dtype(_DTYPES[acc.componentType]).newbyteorder("<"),
+                           count=acc.count * width, offset=start)
     return values.reshape(acc.count, width) if width > 1 else values
 
 
@@ -153,7 +156,8 @@ def test_skinned_vertices_follow_their_bones(tmp_path):
     rest = np.zeros((sk.n_joints, 3))
     for j in range(1, sk.n_joints):
         rest[j] = rest[sk.parents[j]] + C @ sk.offsets[j]
-    fk_p, fk_r = forward_kinematics(sk.parents, motion.root_translation, motion.local_rotations, motion.local_translations)
+    fk_p, fk_r = forward_kinematics(sk.parents, motion.root_translation, motion.local_rotations,
+                                    motion.local_translations)
     homogeneous = np.concatenate([vertices, np.ones((len(vertices), 1))], axis=1)
     for f in range(0, motion.n_frames, 7):
         world = world_matrices(gltf, f, tracks)
@@ -289,6 +293,7 @@ def test_any_proper_rotation_to_the_export_frame_keeps_the_poses(tmp_path):
     gltf = load(path)
     tracks = node_tracks(gltf)
     names = [n.name for n in gltf.nodes]
-    world = np.array([[world_matrices(gltf, f, tracks)[names.index(j)][:3, 3] for j in motion.skeleton.joint_names] for f in range(20)])
+    world = np.array([[world_matrices(gltf, f, tracks)[names.index(j)][:3, 3] for j in motion.skeleton.joint_names]
+                      for f in range(20)])
     assert np.abs(world @ turn - motion.world_positions).max() < TOLERANCE_M
     assert np.allclose(gltf.asset.extras["lab_to_export"], turn)

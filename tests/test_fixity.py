@@ -104,7 +104,8 @@ def test_the_audit_is_recorded_in_the_catalog(archive):
     second = verify_archive(archive)
     assert not second.ok
     assert (archive / "audits" / f"{second.audit_id}.json").is_file()
-    _, audits = catalog.query(archive, "SELECT audit_id, n_checked, n_problems, ok FROM audits ORDER BY started_utc, audit_id")
+    _, audits = catalog.query(archive, "SELECT audit_id, n_checked, n_problems, ok FROM audits "
+                                       "ORDER BY started_utc, audit_id")
     assert sorted(audits) == sorted([(first.audit_id, 3, 0, True), (second.audit_id, 3, 1, False)])
     _, problems = catalog.query(archive, "SELECT audit_id, path, problem FROM fixity_problems")
     assert problems == [(second.audit_id, f"captures/{package.name}/data/original/trial01.c3d", "changed")]
@@ -223,7 +224,8 @@ def test_every_commit_is_anchored_and_chained(archive):
     assert entries[1]["prev_sha256"] == hashlib.sha256(lines[0]).hexdigest()
     for entry in entries:
         package = archive / "captures" / entry["capture_id"]
-        assert entry["tagmanifest_sha256"] == hashlib.sha256((package / "tagmanifest-sha256.txt").read_bytes()).hexdigest()
+        assert entry["tagmanifest_sha256"] == hashlib.sha256(
+            (package / "tagmanifest-sha256.txt").read_bytes()).hexdigest()
         assert set(entry["tag_files"]) == {"bagit.txt", "bag-info.txt", "manifest-sha256.txt", "capture.json"}
 
 
@@ -295,7 +297,8 @@ def test_a_bag_the_log_does_not_know_is_unanchored(archive):
     # A log rewritten without the bag, its chain made whole again, as a careful hand would.
     entry = json.loads(lines[0])
     entry["prev_sha256"] = "0" * 64
-    (archive / anchors.LOG_LOCATION).write_bytes(json.dumps(entry, sort_keys=True, separators=(",", ":")).encode() + b"\n")
+    (archive / anchors.LOG_LOCATION).write_bytes(
+        json.dumps(entry, sort_keys=True, separators=(",", ":")).encode() + b"\n")
     report = verify_archive(archive, record=False)
     assert problems_of(report) == {(f"captures/{package.name}", "unanchored")}
 

@@ -115,7 +115,8 @@ def test_a_two_worker_cli_run_reports_to_the_one_configured_api(prefect_harness,
     assert [r["status"] for r in results] == ["archived"] * 6
     (run,) = list((tmp_path / "arch" / "runs").iterdir())
     with get_client(sync_client=True) as client:
-        flow_runs = client.read_flow_runs(flow_run_filter=FlowRunFilter(name=FlowRunFilterName(any_=[f"batch-{run.name}"])))
+        flow_runs = client.read_flow_runs(
+            flow_run_filter=FlowRunFilter(name=FlowRunFilterName(any_=[f"batch-{run.name}"])))
         assert len(flow_runs) == 1 and flow_runs[0].state.is_completed()
         # The batch's flow parameters are a folder, not the files: they do not grow with it.
         assert len(json.dumps(flow_runs[0].parameters)) < 1000

@@ -30,7 +30,8 @@ def _mutations(seed: int, n: int):
         if i % 3 == 0:
             data = data[: int(rng.integers(1, len(data)))]
         else:
-            for pos in rng.integers(0, min(len(data), 2048 if i % 3 == 1 else len(data)), size=int(rng.integers(1, 40))):
+            for pos in rng.integers(0, min(len(data), 2048 if i % 3 == 1 else len(data)),
+                                    size=int(rng.integers(1, 40))):
                 data[pos] = int(rng.integers(256))
         yield i, bytes(data)
 

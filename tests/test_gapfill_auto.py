@@ -77,7 +77,8 @@ def test_fast_rotations_equal_the_svd_and_are_proper() -> None:
     fast = best_rotations(covariance)
     np.testing.assert_allclose(fast, _svd_rotations(covariance), atol=1e-10)
     np.testing.assert_allclose(np.linalg.det(fast), 1.0, atol=1e-10)
-    np.testing.assert_allclose(fast[2:] @ np.swapaxes(fast[2:], 1, 2), np.broadcast_to(np.eye(3), (598, 3, 3)), atol=1e-10)
+    np.testing.assert_allclose(fast[2:] @ np.swapaxes(fast[2:], 1, 2), np.broadcast_to(np.eye(3), (598, 3, 3)),
+                               atol=1e-10)
     # With little noise the fit finds the applied rotations.
     assert np.abs(fast[2:] - truth[2:]).max() < 0.05
 

@@ -34,7 +34,8 @@ def solve_generated(markerset: str, options: SessionOptions, seed: int = SEED, t
 
 def joint_errors(result: MotionResult, dynamic) -> np.ndarray:
     """``(F, J)`` metres: solved joint centres against the generator's."""
-    truth = np.stack([dynamic.pose.joint_positions[:, JOINT_NAMES.index(n)] for n in result.skeleton.joint_names], axis=1)
+    truth = np.stack([dynamic.pose.joint_positions[:, JOINT_NAMES.index(n)] for n in result.skeleton.joint_names],
+                     axis=1)
     return np.linalg.norm(result.world_positions - truth, axis=2)
 
 
@@ -157,7 +158,8 @@ def test_motion_result_is_its_own_forward_kinematics(dense_clean):
     )
     np.testing.assert_allclose(world, result.world_positions, atol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(result.local_rotations, axis=2), 1.0, atol=1e-12)
-    fixed = [j for j, n in enumerate(result.skeleton.joint_names) if n not in ("hip_l", "hip_r", "shoulder_l", "shoulder_r")]
+    fixed = [j for j, n in enumerate(result.skeleton.joint_names)
+             if n not in ("hip_l", "hip_r", "shoulder_l", "shoulder_r")]
     np.testing.assert_allclose(
         result.local_translations[:, fixed[1:]],
         np.broadcast_to(result.skeleton.offsets[fixed[1:]], result.local_translations[:, fixed[1:]].shape),

@@ -91,7 +91,8 @@ def test_paper_formula_equals_atan2_away_from_singularities(x, y, z, order):
 
 def test_paper_formula_known_values():
     # A right-handed 30 degree turn about z is -30 degrees clockwise-positive.
-    np.testing.assert_allclose(np.degrees(euler_paper(euler_to_matrix(np.radians([[0, 0, 30]]), "XYZ"))), [[0, 0, -30]], atol=1e-12)
+    np.testing.assert_allclose(np.degrees(euler_paper(euler_to_matrix(np.radians([[0, 0, 30]]), "XYZ"))),
+                               [[0, 0, -30]], atol=1e-12)
     # X beyond 90 degrees needs the zz < 0 branch: X = 180 - asin(...).
     got = np.degrees(euler_paper(euler_to_matrix(np.radians([[150.0, 0, 0]]), "XYZ")))
     np.testing.assert_allclose(got, [[-150.0, 0, 0]], atol=1e-10)
@@ -163,7 +164,8 @@ def test_swing_is_the_smallest_rotation_onto_the_direction():
     b[1] = 2 * a[1]  # same direction
     m = swing_rotation(a, b)
     got = np.einsum("fij,fj->fi", m, a)
-    np.testing.assert_allclose(got / np.linalg.norm(got, axis=1, keepdims=True), b / np.linalg.norm(b, axis=1, keepdims=True), atol=1e-10)
+    np.testing.assert_allclose(got / np.linalg.norm(got, axis=1, keepdims=True),
+                               b / np.linalg.norm(b, axis=1, keepdims=True), atol=1e-10)
     np.testing.assert_allclose(np.einsum("fij,fkj->fik", m, m), np.broadcast_to(np.eye(3), m.shape), atol=1e-12)
     angle = np.arccos(np.clip((np.trace(m, axis1=1, axis2=2) - 1) / 2, -1, 1))
     between = np.arccos(np.clip(np.sum(a * b, 1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1), -1, 1))
@@ -290,11 +292,13 @@ def test_fit_rotation_shared_vectors_equal_the_per_frame_path():
     per_frame = fit_rotation(np.broadcast_to(local, world.shape).copy(), world, weights)
     np.testing.assert_allclose(shared, per_frame, atol=1e-12)
     np.testing.assert_allclose(weighted_cross_covariance(np.nan_to_num(world), local, weights),
-                               weighted_cross_covariance(np.nan_to_num(world), np.broadcast_to(local, world.shape), weights),
+                               weighted_cross_covariance(np.nan_to_num(world), np.broadcast_to(local, world.shape),
+                                                         weights),
                                atol=1e-12)
 
 
-@pytest.mark.parametrize("shape,axes", [((7, 5, 3), 1), ((7, 4, 3, 3), 2), ((6, 3, 3), 2), ((4, 0, 3), 1), ((4, 2, 0), 1)])
+@pytest.mark.parametrize("shape,axes",
+                         [((7, 5, 3), 1), ((7, 4, 3, 3), 2), ((6, 3, 3), 2), ((4, 0, 3), 1), ((4, 2, 0), 1)])
 def test_finite_and_nan_rows_give_numpys_reductions(shape, axes):
     values = np.random.default_rng(4).normal(size=shape)
     flat = values.reshape(-1)

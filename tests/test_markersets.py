@@ -115,7 +115,8 @@ def test_formulas_known_values() -> None:
     np.testing.assert_allclose(origin, [[2.0, 0.0, 0.5]])
     np.testing.assert_allclose(rotation[0], np.eye(3), atol=1e-12)
     offset = {"in_frame": "s", "offset": [0.5, 0.0, 0.0], "at": "A", "scale": ["A", "B"]}
-    joints = [*_tiny()["joints"], {"name": "k", "parent": "j", "segment": "t", "rotation_order": "YXZ", "centre": offset}]
+    joints = [*_tiny()["joints"],
+              {"name": "k", "parent": "j", "segment": "t", "rotation_order": "YXZ", "centre": offset}]
     segments = {**_tiny()["segments"], "t": {"origin": "k", "primary": {"axis": "y", "along": ["s", "y"]},
                                               "secondary": {"axis": "z", "from": "A", "to": "B"}}}
     ms2 = MarkerSet.model_validate(_tiny(joints=joints, segments=segments))

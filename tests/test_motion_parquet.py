@@ -178,7 +178,8 @@ def test_duckdb_values_equal_the_carriers(archive_dir):
     p = 5
     f = 17
     x, y, z, residual, time = con.execute(
-        f"SELECT x, y, z, residual, time FROM read_parquet('{paths['markers']}') WHERE point = 'M{p:02d}' AND frame = {f}"
+        f"SELECT x, y, z, residual, time FROM read_parquet('{paths['markers']}') "
+        f"WHERE point = 'M{p:02d}' AND frame = {f}"
     ).fetchone()
     expected = markers.positions[f, p].astype(np.float32)
     if np.isnan(expected).any():
@@ -213,7 +214,8 @@ def test_files_are_zstd_with_dictionary_names(archive_dir):
                 column = meta.row_group(rg).column(c)
                 assert column.compression == "ZSTD"
                 if column.path_in_schema in ("point", "joint", "parent", "rotation_order"):
-                    assert "RLE_DICTIONARY" in column.encodings or "PLAIN_DICTIONARY" in column.encodings, (table, column)
+                    assert ("RLE_DICTIONARY" in column.encodings
+                            or "PLAIN_DICTIONARY" in column.encodings), (table, column)
         schema = pq.read_schema(path).remove_metadata()
         assert pa.schema(list(schema)[: len(TABLES[table])]).equals(TABLES[table])
 
@@ -433,7 +435,8 @@ def test_on_grid_keeps_its_bound_beyond_float32s_exact_range(step):
     # Unwrapped Euler angles of 32 fouettes reach 11520 degrees; a root may travel past 16 m.
     rng = np.random.default_rng(7)
     limit = 2.0**24 * step
-    values = np.concatenate([rng.uniform(-limit, limit, 2000), rng.uniform(0.9, 8.0, 2000) * limit * rng.choice([-1, 1], 2000)])
+    values = np.concatenate([rng.uniform(-limit, limit, 2000),
+                             rng.uniform(0.9, 8.0, 2000) * limit * rng.choice([-1, 1], 2000)])
     stored = on_grid(values, step).astype(np.float64)
     assert_within(stored, values, grid_bound(values, step), f"step {step}")
     inside = np.abs(values) < limit

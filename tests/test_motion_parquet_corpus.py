@@ -63,7 +63,8 @@ def test_markers_archive_holds_the_ingested_values_to_float32_resolution(tmp_pat
     scale = point_scale(capture)
     if scale > 0:  # an integer C3D: its stored integers come back exactly
         step = scale * capture.unit_scale
-        np.testing.assert_array_equal(np.round(back.positions[finite] / step), np.round(markers.positions[finite] / step))
+        np.testing.assert_array_equal(np.round(back.positions[finite] / step),
+                                      np.round(markers.positions[finite] / step))
         assert np.abs(markers.positions[finite] / step - np.round(markers.positions[finite] / step)).max() < 1e-3
     np.testing.assert_array_equal(back.origin, markers.origin)
     np.testing.assert_array_equal(back.residuals, markers.residuals)

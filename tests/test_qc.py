@@ -112,7 +112,8 @@ def test_a_failing_plot_costs_its_section_only(processed, monkeypatch):
         raise ValueError("boom")
 
     monkeypatch.setattr(qc, "SECTIONS", (("gap-map", "Gap map", broken), qc.SECTIONS[2]))
-    page = render_qc_html(QCInputs(tuple(trial.labels), trial.rate, trial.positions, trial.origin, filled, origin, motion))
+    page = render_qc_html(QCInputs(tuple(trial.labels), trial.rate, trial.positions, trial.origin, filled, origin,
+                                   motion))
     found = dict(re.findall(r"<section id='([a-z-]+)'>(.*?)</section>", page, flags=re.S))
     assert "not available: the plot failed (ValueError: boom)" in found["gap-map"]
     assert len(images(found["bone-lengths"])) == 1

@@ -179,7 +179,8 @@ def test_a_marker_lost_for_the_whole_trial_leaves_the_rest_refitted(pig_session)
     knee = calibration.skeleton.index("knee_l")
     offsets = np.array(calibration.skeleton.offsets)
     offsets[knee] += np.array([0.0, 0.0, 0.02])  # a left thigh 2 cm short
-    skeleton = dataclasses.replace(calibration.skeleton, offsets=offsets, segment_lengths=np.linalg.norm(offsets, axis=1))
+    skeleton = dataclasses.replace(calibration.skeleton, offsets=offsets,
+                                   segment_lengths=np.linalg.norm(offsets, axis=1))
     wrong = dataclasses.replace(calibration, skeleton=skeleton)
     positions = dynamic.markers_measured.copy()
     positions[:, dynamic.labels.index("RTOE")] = np.nan  # the right foot unsolved throughout

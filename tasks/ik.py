@@ -62,7 +62,7 @@ anything reads them, as if the marker had not been seen.
 from __future__ import annotations
 
 import warnings
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -320,26 +320,74 @@ def solve_motion(
     static_calibration = calibration
     if trial_rounds is None:
         trial_rounds = TRIAL_ROUNDS if ms.trial_calibration else 0
-    refit_rounds = 0
-    if trial_rounds > 0:
-        calibration = calibrate_on_trial(
-            positions, labels, calibration, rounds=trial_rounds, max_frames=trial_frames, origin=origin,
-            markerset=ms, capsule_pull=capsule_pull, prefer_clusters=prefer_clusters,
-        )
-        # The rounds actually run: none when the trial gave nothing to refit from (the
-        # static calibration comes back as it was).
-        if calibration is not static_calibration:
-            refit_rounds = int(calibration.parameters["trial_fit"]["rounds"])
-    sk = calibration.skeleton
-    n_joints = sk.n_joints
-    index = {n: j for j, n in enumerate(sk.joint_names)}
-
+    calibration, refit_rounds = _refit_on_trial(
+        positions, labels, calibration, ms, origin, trial_rounds=trial_rounds, trial_frames=trial_frames,
+        capsule_pull=capsule_pull, prefer_clusters=prefer_clusters,
+    )
     wanted = calibration.marker_labels
     given, raw_codes = select_markers(positions, tuple(labels), wanted, origin)
     raw = lowpass_measured(given, raw_codes, rate, lowpass_hz)
     # Selected again (a copy) for the marker error at the end, rather than held
     # through the whole solve.
     del given
+    tracked = _track_markers(calibration, raw, raw_codes)
+    del raw
+    calibration = tracked.calibration
+    measured_p, measured_r, centre_trust, rotation_trust = _joint_targets(
+        ms, calibration, tracked, prefer_clusters=prefer_clusters)
+    tracked.cluster_rot = None  # spent: the largest array of the trial but one
+    tree = _solve_tree(calibration, tracked, measured_p, measured_r, centre_trust, rotation_trust,
+                       capsule_pull=capsule_pull, exact_bones=exact_bones, refine_sweeps=refine_sweeps)
+    del measured_r, measured_p, centre_trust, rotation_trust
+    # What the result needs of the tracking; the trial-sized rest is dropped here.
+    codes, predicted = tracked.codes, tracked.predicted
+    knee_hinges, head_calibration = tracked.knee_hinges, tracked.head_calibration
+    del tracked
+    return _motion_result(
+        calibration, static_calibration, tree, positions, labels, wanted, origin, raw_codes, codes, predicted,
+        knee_hinges, head_calibration, rate=rate, first_frame=first_frame, capsule_pull=capsule_pull,
+        lowpass_hz=lowpass_hz, refit_rounds=refit_rounds,
+    )
+
+
+def _refit_on_trial(
+    positions: np.ndarray, labels: tuple[str, ...] | list[str], calibration: SkeletonCalibration, ms: MarkerSet,
+    origin: np.ndarray | None, *, trial_rounds: int, trial_frames: int, capsule_pull: float, prefer_clusters: bool,
+) -> tuple[SkeletonCalibration, int]:
+    """Step 1 of :func:`solve_motion`: the calibration refitted to the trial (the static
+    one when ``trial_rounds`` is 0), and the rounds actually run."""
+    if trial_rounds <= 0:
+        return calibration, 0
+    refitted = calibrate_on_trial(
+        positions, labels, calibration, rounds=trial_rounds, max_frames=trial_frames, origin=origin,
+        markerset=ms, capsule_pull=capsule_pull, prefer_clusters=prefer_clusters,
+    )
+    # The rounds actually run: none when the trial gave nothing to refit from (the
+    # static calibration comes back as it was).
+    if refitted is calibration:
+        return refitted, 0
+    return refitted, int(refitted.parameters["trial_fit"]["rounds"])
+
+
+@dataclass
+class _TrackedMarkers:
+    """Step 2 of :func:`solve_motion`: the segment clusters posed over the trial and the
+    markers completed from them (``(F, M, 3)`` metres, lab frame, and their codes)."""
+
+    calibration: SkeletonCalibration  # with the hip heads placed at the capsules
+    head_calibration: dict[str, Any]
+    pose_measured: np.ndarray  # (F, J) bool: measured markers alone pose the segment
+    cluster_rot: np.ndarray | None  # (F, J, 3, 3), dropped once the targets are set
+    cluster_origin: np.ndarray  # (F, J, 3) metres
+    cluster_trust: np.ndarray  # (F, J)
+    knee_hinges: dict[str, Any]
+    markers: np.ndarray  # (F, M, 3) metres, completed
+    codes: np.ndarray  # (F, M) uint8 origin codes of ``markers``
+    predicted: np.ndarray  # (F, M) bool: predicted from a cluster
+    trust: np.ndarray  # (F, M) per-sample trust
+
+
+def _track_markers(calibration: SkeletonCalibration, raw: np.ndarray, raw_codes: np.ndarray) -> _TrackedMarkers:
     # A segment its measured markers pose ignores its filled samples and has them
     # predicted instead; elsewhere filled samples settle only what the measured leave
     # free, and a pose that needs them is trusted no more than they are.
@@ -350,20 +398,27 @@ def solve_motion(
     cluster_rot, cluster_origin = track_clusters(calibration, raw, fit_weights)
     knee_hinges = _hinge_knees(calibration, raw, fit_weights, pose_measured, cluster_rot, cluster_origin)
     calibration, head_calibration = _head_at_capsule(calibration, pose_measured, cluster_rot, cluster_origin)
-    sk = calibration.skeleton
     cluster_trust = np.where(pose_measured, 1.0, FILLED_WEIGHT)
     markers, codes = complete_markers(
         calibration, raw, raw_codes, cluster_rot, cluster_origin, measured=pose_measured
     )
-    # Each name below holds an (F, ...) array as large as the trial's markers; dropping
-    # it once it is spent keeps a long trial's peak near ten times its marker array.
-    del raw
     predicted = (codes == ORIGIN_RIGID_LS) & ((raw_codes == ORIGIN_MISSING) | (filled & on_measured))
     trust = _marker_trust(markers, codes, predicted & on_measured)
+    return _TrackedMarkers(calibration, head_calibration, pose_measured, cluster_rot, cluster_origin, cluster_trust,
+                           knee_hinges, markers, codes, predicted, trust)
+
+
+def _joint_targets(
+    ms: MarkerSet, calibration: SkeletonCalibration, tracked: _TrackedMarkers, *, prefer_clusters: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Step 3 of :func:`solve_motion`: each joint's measured centre ``(F, J, 3)`` metres
+    and segment rotation ``(F, J, 3, 3)``, lab frame, from the set's formulas or the
+    segment's cluster, whichever is better trusted; and the trust of each."""
+    sk = calibration.skeleton
+    markers, trust = tracked.markers, tracked.trust
+    cluster_rot, cluster_origin, cluster_trust = tracked.cluster_rot, tracked.cluster_origin, tracked.cluster_trust
     centres_by_name, rotations_by_segment = measured_centres(ms, markers, calibration.centre_adjust)
     centre_trust, frame_trust = _formula_trust(ms, calibration, trust)
-    n_frames = markers.shape[0]
-
     measured_p = np.stack([centres_by_name[n] for n in sk.joint_names], axis=1)
     measured_r = np.stack([rotations_by_segment[s] for s in calibration.segments], axis=1)
     del centres_by_name, rotations_by_segment
@@ -379,13 +434,35 @@ def solve_motion(
     if prefer_clusters:
         use_r |= has_cluster_r & (cluster_trust >= frame_trust)
     measured_r[use_r] = cluster_rot[use_r]
-    del cluster_rot
     rotation_trust = np.where(use_r, cluster_trust, frame_trust)
-
     measured_p, centre_trust = _marker_implied_centres(
         calibration, measured_p, measured_r, markers, centre_trust, rotation_trust, trust
     )
+    return measured_p, measured_r, centre_trust, rotation_trust
 
+
+@dataclass
+class _SolvedTree:
+    """Step 4 of :func:`solve_motion`: the joint tree solved parent before child."""
+
+    world_p: np.ndarray  # (F, J, 3) metres, lab frame
+    world_r: np.ndarray  # (F, J, 3, 3) segment rotations, lab frame
+    local_t: np.ndarray  # (F, J, 3) metres, in the parent's frame
+    capsules: np.ndarray  # (F, J, 3) metres: each socket joint's capsule point
+    reach_residual: dict[int, np.ndarray]  # socket joint -> (F,) metres
+    fallback_fraction: dict[int, float]  # socket joint -> share of frames aimed at the set's centre
+    extra_deps: dict[int, set[int]]  # joint -> markers a solved socket chain rests on
+
+
+def _solve_tree(
+    calibration: SkeletonCalibration, tracked: _TrackedMarkers, measured_p: np.ndarray, measured_r: np.ndarray,
+    centre_trust: np.ndarray, rotation_trust: np.ndarray, *, capsule_pull: float, exact_bones: bool,
+    refine_sweeps: int,
+) -> _SolvedTree:
+    sk = calibration.skeleton
+    n_frames, n_joints = measured_p.shape[0], sk.n_joints
+    index = {n: j for j, n in enumerate(sk.joint_names)}
+    markers, trust = tracked.markers, tracked.trust
     children = _children(sk.parents)
     sockets = {index[name]: chain for name, chain in SOCKET_CHAINS.items() if all(c in index for c in chain)}
     socket_set = set(sockets)
@@ -394,58 +471,19 @@ def solve_motion(
     world_r = np.full((n_frames, n_joints, 3, 3), np.nan)
     local_t = np.zeros((n_frames, n_joints, 3))
     target_p = measured_p.copy()
-    capsules = np.full((n_frames, n_joints, 3), np.nan)
-    reach_residual: dict[int, np.ndarray] = {}
-    fallback_fraction: dict[int, float] = {}
-    extra_deps: dict[int, set[int]] = {}
+    tree = _SolvedTree(world_p, world_r, local_t, np.full((n_frames, n_joints, 3), np.nan), {}, {}, {})
 
     world_p[:, 0] = measured_p[:, 0]
     for j in range(n_joints):
         parent = int(sk.parents[j])
         if parent >= 0:
-            parent_r = world_r[:, parent]
             if j in sockets:
-                root_name, middle_name, _ = sockets[j]
-                r, m = index[root_name], index[middle_name]
-                capsule = world_p[:, parent] + parent_r @ sk.offsets[j]
-                # Only measured markers measure the head: a cluster that needs filled
-                # samples to be posed counts as none.
-                no_cluster = ~(pose_measured[:, j] & np.isfinite(cluster_origin[:, j]).all(axis=1))
-                head = np.where(no_cluster[:, None], np.nan, cluster_origin[:, j])
-                # No cluster: the set's own centre (the capsule for a hip, a point
-                # carried by the acromion marker for most shoulders).
-                fallback = np.where(np.isfinite(measured_p[:, j]), measured_p[:, j], capsule)
-                head = np.where(no_cluster[:, None], fallback, head)
-                target = head + capsule_pull * (capsule - head)
-                lengths = (sk.segment_lengths[r], sk.segment_lengths[m])
-                # A measured head is the hip itself: aiming the chain from the ankle at
-                # it would add the shank's and the knee's errors along the thigh (the
-                # bench measured the head taken as it is better on every figure); the
-                # chain still gives the knee its target.
-                middle, _, _ = aimed_chain(measured_p[:, r], measured_p[:, m], target, *lengths)
-                end = target
-                # Without a cluster on the limb's upper segment the law-of-cosines IK
-                # takes the target (the capsule, or the set's own formula where that
-                # follows a marker on the joint, as an acromion marker does).
-                plain_middle, plain_end, _ = two_bone_ik(measured_p[:, r], target, measured_p[:, m], *lengths)
-                middle = np.where(no_cluster[:, None], plain_middle, middle)
-                end = np.where(no_cluster[:, None], plain_end, end)
-                _, _, reach = two_bone_ik(measured_p[:, r], capsule, measured_p[:, m], *lengths)
-                capsules[:, j] = capsule
-                reach_residual[j] = reach
-                fallback_fraction[j] = float(no_cluster.mean()) if n_frames else 0.0
-                target_p[:, j] = end
-                target_p[:, m] = middle
-                target_p[:, r] = measured_p[:, r]
-                chain_markers = set(calibration.cluster_markers(j).tolist())
-                for name in (root_name, middle_name):
-                    chain_markers |= set(calibration.joint_markers[index[name]])
-                for k in (j, m, r):
-                    extra_deps[k] = chain_markers
-                local_t[:, j] = np.einsum("fji,fj->fi", parent_r, end - world_p[:, parent])
+                end = _aim_socket(calibration, tracked, tree, target_p, measured_p, j, parent, sockets[j], index,
+                                  capsule_pull=capsule_pull)
+                local_t[:, j] = np.einsum("fji,fj->fi", world_r[:, parent], end - world_p[:, parent])
             else:
                 local_t[:, j] = sk.offsets[j]
-            world_p[:, j] = world_p[:, parent] + np.einsum("fij,fj->fi", parent_r, local_t[:, j])
+            world_p[:, j] = world_p[:, parent] + np.einsum("fij,fj->fi", world_r[:, parent], local_t[:, j])
         world_r[:, j] = _segment_rotation(
             j, calibration, measured_r[:, j], world_p[:, j], target_p, markers, children[j], socket_set,
             exact_bones, trust, rotation_trust[:, j], centre_trust,
@@ -455,8 +493,73 @@ def solve_motion(
 
     for _ in range(refine_sweeps):
         _refine_subtrees(calibration, world_p, world_r, markers, target_p, children, trust, centre_trust)
+    return tree
 
-    del measured_r, measured_p, target_p, markers, cluster_origin, trust, centre_trust, rotation_trust
+
+def _aim_socket(
+    calibration: SkeletonCalibration, tracked: _TrackedMarkers, tree: _SolvedTree, target_p: np.ndarray,
+    measured_p: np.ndarray, j: int, parent: int, chain: tuple[str, str, str], index: dict[str, int], *,
+    capsule_pull: float,
+) -> np.ndarray:
+    """Solve socket joint ``j`` (a hip or a shoulder) and its limb's two-bone chain:
+    sets the chain's targets in ``target_p`` and the socket's records in ``tree``;
+    returns the joint's solved centre ``(F, 3)`` metres, lab frame."""
+    sk = calibration.skeleton
+    root_name, middle_name, _ = chain
+    r, m = index[root_name], index[middle_name]
+    parent_r = tree.world_r[:, parent]
+    capsule = tree.world_p[:, parent] + parent_r @ sk.offsets[j]
+    # Only measured markers measure the head: a cluster that needs filled
+    # samples to be posed counts as none.
+    no_cluster = ~(tracked.pose_measured[:, j] & np.isfinite(tracked.cluster_origin[:, j]).all(axis=1))
+    head = np.where(no_cluster[:, None], np.nan, tracked.cluster_origin[:, j])
+    # No cluster: the set's own centre (the capsule for a hip, a point
+    # carried by the acromion marker for most shoulders).
+    fallback = np.where(np.isfinite(measured_p[:, j]), measured_p[:, j], capsule)
+    head = np.where(no_cluster[:, None], fallback, head)
+    target = head + capsule_pull * (capsule - head)
+    lengths = (sk.segment_lengths[r], sk.segment_lengths[m])
+    # A measured head is the hip itself: aiming the chain from the ankle at
+    # it would add the shank's and the knee's errors along the thigh (the
+    # bench measured the head taken as it is better on every figure); the
+    # chain still gives the knee its target.
+    middle, _, _ = aimed_chain(measured_p[:, r], measured_p[:, m], target, *lengths)
+    end = target
+    # Without a cluster on the limb's upper segment the law-of-cosines IK
+    # takes the target (the capsule, or the set's own formula where that
+    # follows a marker on the joint, as an acromion marker does).
+    plain_middle, plain_end, _ = two_bone_ik(measured_p[:, r], target, measured_p[:, m], *lengths)
+    middle = np.where(no_cluster[:, None], plain_middle, middle)
+    end = np.where(no_cluster[:, None], plain_end, end)
+    _, _, reach = two_bone_ik(measured_p[:, r], capsule, measured_p[:, m], *lengths)
+    tree.capsules[:, j] = capsule
+    tree.reach_residual[j] = reach
+    tree.fallback_fraction[j] = float(no_cluster.mean()) if len(no_cluster) else 0.0
+    target_p[:, j] = end
+    target_p[:, m] = middle
+    target_p[:, r] = measured_p[:, r]
+    chain_markers = set(calibration.cluster_markers(j).tolist())
+    for name in (root_name, middle_name):
+        chain_markers |= set(calibration.joint_markers[index[name]])
+    for k in (j, m, r):
+        tree.extra_deps[k] = chain_markers
+    return end
+
+
+def _motion_result(
+    calibration: SkeletonCalibration, static_calibration: SkeletonCalibration, tree: _SolvedTree,
+    positions: np.ndarray, labels: tuple[str, ...] | list[str], wanted: tuple[str, ...], origin: np.ndarray | None,
+    raw_codes: np.ndarray, codes: np.ndarray, predicted: np.ndarray, knee_hinges: dict[str, Any],
+    head_calibration: dict[str, Any], *, rate: float, first_frame: int, capsule_pull: float,
+    lowpass_hz: float | None, refit_rounds: int,
+) -> MotionResult:
+    """Step 5 of :func:`solve_motion`: rotations and angles from the solved tree, the
+    quality measures and the provenance, as one :class:`MotionResult`."""
+    sk = calibration.skeleton
+    index = {n: j for j, n in enumerate(sk.joint_names)}
+    world_p, world_r, local_t = tree.world_p, tree.world_r, tree.local_t
+    n_frames = world_p.shape[0]
+    socket_set = {index[name] for name, chain in SOCKET_CHAINS.items() if all(c in index for c in chain)}
     local_r = relative_rotations(world_r, sk.parents)
     quaternions = matrices_to_quaternions(local_r)
     euler_deg, singular, paper_gap = euler_angles(local_r, sk.rotation_orders)
@@ -465,18 +568,18 @@ def solve_motion(
     world_p[bad] = np.nan
     local_t[:, 0] = 0.0
 
-    hip_vec = _socket_vectors(HIP_CHAINS, index, world_p, capsules)
-    shoulder_vec = _socket_vectors(SHOULDER_CHAINS, index, world_p, capsules)
+    hip_vec = _socket_vectors(HIP_CHAINS, index, world_p, tree.capsules)
+    shoulder_vec = _socket_vectors(SHOULDER_CHAINS, index, world_p, tree.capsules)
     reach = np.full((n_frames, 2), np.nan)
     for side, name in enumerate(HIP_CHAINS):
-        if index.get(name) in reach_residual:
-            reach[:, side] = reach_residual[index[name]]
+        if index.get(name) in tree.reach_residual:
+            reach[:, side] = tree.reach_residual[index[name]]
 
     given = select_markers(positions, tuple(labels), wanted, origin)[0]
     marker_rms = marker_reconstruction_rms(calibration, world_p, world_r, given, raw_codes)
     del given
     bone_dev = bone_length_deviation(sk.parents, sk.segment_lengths, world_p, socket_set)
-    joint_origin = _joint_origin(calibration, codes, world_p, extra_deps)
+    joint_origin = _joint_origin(calibration, codes, world_p, tree.extra_deps)
 
     parameters: dict[str, Any] = {
         "ik_version": ALGORITHM_VERSION,
@@ -489,7 +592,7 @@ def solve_motion(
         "hip_displacement_vectors": hip_vec,
         "shoulder_displacement_vectors": shoulder_vec,
         "hip_reach_residual": reach,
-        "hip_target_from_capsule": [fallback_fraction.get(index.get(n, -1), float("nan")) for n in HIP_CHAINS],
+        "hip_target_from_capsule": [tree.fallback_fraction.get(index.get(n, -1), float("nan")) for n in HIP_CHAINS],
         "euler_paper_gap_deg": {n: float(g) for n, g in zip(sk.joint_names, paper_gap, strict=True)},
         "markers_predicted": int(predicted.sum()),
         "knee_hinges": knee_hinges,

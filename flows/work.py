@@ -212,18 +212,18 @@ def validate(job: dict[str, Any], expected_labels: list[str] | None = None) -> d
     return job
 
 
-def gap_fill(job: dict[str, Any]) -> dict[str, Any]:
+def gapfill(job: dict[str, Any]) -> dict[str, Any]:
     static_work = job.get("static_work")
     reference = load_capture(Path(static_work)) if static_work else None
     return _record(job, "gapfill", stages.run_gapfill(Path(job["work"]), reference, job["parameters"]["gapfill"]))
 
 
-def build_skeleton(job: dict[str, Any]) -> dict[str, Any]:
+def skeleton(job: dict[str, Any]) -> dict[str, Any]:
     static_work = Path(job["static_work"]) if job.get("static_work") else None
     return _record(job, "skeleton", stages.run_skeleton(Path(job["work"]), static_work, job["markerset"]))
 
 
-def solve_motion(job: dict[str, Any]) -> dict[str, Any]:
+def motion(job: dict[str, Any]) -> dict[str, Any]:
     outcome = stages.run_motion(Path(job["work"]), job["markerset"], job["parameters"]["motion"])
     return _record(job, "motion", outcome)
 
@@ -240,7 +240,7 @@ def export(job: dict[str, Any], flow_run_id: str | None) -> dict[str, Any]:
     return _record(job, "export", stages.run_export(Path(job["work"]), provenance))
 
 
-def qc_report(job: dict[str, Any]) -> dict[str, Any]:
+def report(job: dict[str, Any]) -> dict[str, Any]:
     facts = {"capture id": job["capture_id"], "version key": job["provenance"]["version_key"]}
     title = f"QC report: {displayable(Path(job['path']).name)}"
     return _record(job, "report", stages.run_report(Path(job["work"]), title, facts, job.get("stages"),
@@ -269,14 +269,14 @@ def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
                 "warnings": warnings}
     staged = Staged(Path(job["staging_dir"]), Path(job["original"]), job["sha256"], job["capture_id"])
     if "error" in job:
-        report = job["error"].get("report") or {"status": "error", "path": job["path"], "sha256": job["sha256"],
-                                                "errors": [job["error"]], "warnings": result["warnings"]}
+        refusal = job["error"].get("report") or {"status": "error", "path": job["path"], "sha256": job["sha256"],
+                                                 "errors": [job["error"]], "warnings": result["warnings"]}
         # Kept so that the original can be judged again later as the trial it was.
-        report = displayable_tree({**report, "session": job.get("session", {}), "role": job.get("role"),
-                                   "inbox": delivered_inbox(job)})
+        refusal = displayable_tree({**refusal, "session": job.get("session", {}), "role": job.get("role"),
+                                    "inbox": delivered_inbox(job)})
         # Journaled ahead of the move: a kill right after it leaves the entry behind.
         catalog.journal_quarantine(archive_root, job["sha256"], staging=staged.staging_dir)
-        where = store.quarantine_staged(staged, report)
+        where = store.quarantine_staged(staged, refusal)
         return {**result, "status": "quarantined", "errors": [job["error"]["message"]], "quarantine": str(where)}
     provenance = {**job["provenance"], "stages": job.get("stages", {})}
     chain, key = provenance["chain"], provenance["version_key"]
@@ -317,10 +317,10 @@ def _earlier_unjudged_tries(store: ArchiveStore, sha256: str | None) -> int:
     if not sha256:
         return 0
     try:
-        report = json.loads((store.failed / sha256 / "report.json").read_text())
+        failure = json.loads((store.failed / sha256 / "report.json").read_text())
     except (OSError, ValueError):
         return 0
-    tries = report.get("unjudged_tries") if isinstance(report, dict) else None
+    tries = failure.get("unjudged_tries") if isinstance(failure, dict) else None
     return tries if isinstance(tries, int) and tries > 0 else 0
 
 
@@ -355,21 +355,21 @@ def failure_result(job: dict[str, Any], staged_job: dict[str, Any] | None, archi
     if staged_job and staged_job.get("staging_dir") and Path(staged_job["original"]).exists():
         staged = Staged(Path(staged_job["staging_dir"]), Path(staged_job["original"]),
                         staged_job["sha256"], staged_job["capture_id"])
-        report = {"status": "error", "path": job["path"], "sha256": staged.sha256,
-                  "errors": [{"kind": kind, "path": job["path"], "message": message,
-                              "traceback": "".join(traceback.format_exception(exc))[-4000:]}], "warnings": [],
-                  "session": job.get("session", {}), "role": job.get("role")}
+        failure = {"status": "error", "path": job["path"], "sha256": staged.sha256,
+                   "errors": [{"kind": kind, "path": job["path"], "message": message,
+                               "traceback": "".join(traceback.format_exception(exc))[-4000:]}], "warnings": [],
+                   "session": job.get("session", {}), "role": job.get("role")}
         if unjudged:
-            report["unjudged_tries"] = tries
-        report = displayable_tree(report)
+            failure["unjudged_tries"] = tries
+        failure = displayable_tree(failure)
         if quarantine:
             catalog.journal_quarantine(archive_root, staged.sha256, staging=staged.staging_dir)
-            result["quarantine"] = str(store.quarantine_staged(staged, report))
+            result["quarantine"] = str(store.quarantine_staged(staged, failure))
             store.clear_failed(staged.sha256)
             catalog.journal_quarantine(archive_root, staged.sha256, failed=True)
             return displayable_tree(result)
         catalog.journal_quarantine(archive_root, staged.sha256, failed=True, staging=staged.staging_dir)
-        result["failed"] = str(store.quarantine_staged(staged, report, failed=True))
+        result["failed"] = str(store.quarantine_staged(staged, failure, failed=True))
     elif quarantine:
         result["status"] = "failed"  # nothing staged to quarantine: the source is left as it was
     return displayable_tree(result)
@@ -402,8 +402,8 @@ def archive_capture(job: dict[str, Any], archive_root: str, flow_run_id: str | N
             raise InputRefused(job["path"], job["refused"])
         with single_threaded_numerics():
             staged_job = _with_io_retries(lambda: archive_original(job, archive_root))
-            steps = (check_session, ingest, validate, gap_fill, build_skeleton, solve_motion,
-                     lambda j: export(j, flow_run_id), qc_report)
+            steps = (check_session, ingest, validate, gapfill, skeleton, motion,
+                     lambda j: export(j, flow_run_id), report)
             for step in steps:
                 if _passing(staged_job):
                     break

@@ -29,6 +29,7 @@ from archive import bagging, catalog
 from archive.store import ArchiveStore, displayable, write_json_atomic
 from flows import batches, progress, work
 from flows.executors import Executor, open_executor
+from flows.jobs import CaptureUnit
 
 # Executors of the runs in this process, by flow run id (which every task is given):
 # an executor holds a live cluster connection and is not a task parameter.
@@ -50,7 +51,7 @@ def _hand_to_worker(fn: Callable[..., dict[str, Any]], unit: dict[str, Any], arc
 
 
 @task(name="archive-capture", task_run_name="capture-{label}", cache_policy=NO_CACHE)
-def archive_capture_task(unit: dict[str, Any], archive_root: str, flow_run_id: str, label: str) -> dict[str, Any]:
+def archive_capture_task(unit: CaptureUnit, archive_root: str, flow_run_id: str, label: str) -> dict[str, Any]:
     """One capture through every stage on a worker slot; its result (small dict)."""
     result = _hand_to_worker(work.archive_capture, unit, archive_root, flow_run_id)
     logger = get_run_logger()
@@ -126,7 +127,7 @@ class RunDigest:
                                  description=title)
 
 
-def release_after_static(unit: dict[str, Any], static_result: dict[str, Any], archive_root: str) -> dict[str, Any]:
+def release_after_static(unit: CaptureUnit, static_result: dict[str, Any], archive_root: str) -> dict[str, Any]:
     """A dynamic trial made ready by its static trial: its calibration, if it has one."""
     static_work = work.static_work_of(static_result, archive_root) if static_result else None
     if not static_work:

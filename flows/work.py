@@ -41,6 +41,7 @@ from archive.store import (
 )
 from flows import stages
 from flows.ingest import refusal_reason
+from flows.jobs import CaptureJob, CaptureUnit
 from schemas.errors import InputFileError, InputRefused, SessionFileError
 from schemas.hashing import sha256_of_file
 from schemas.provenance import host_label, inbox_relative, portable_session
@@ -89,7 +90,7 @@ def _with_io_retries(fn: Callable[[], T]) -> T:
     raise AssertionError("unreachable")
 
 
-def _passing(job: dict[str, Any]) -> bool:
+def _passing(job: CaptureJob) -> bool:
     """True when a job has nothing more to do (duplicate, refused or failed)."""
     return "duplicate_of" in job or "error" in job
 
@@ -116,11 +117,11 @@ def _finite_or_none(value: Any) -> Any:
     return value
 
 
-def _record(job: dict[str, Any], stage: str, outcome: stages.StageOutcome) -> dict[str, Any]:
+def _record(job: CaptureJob, stage: str, outcome: stages.StageOutcome) -> CaptureJob:
     return {**job, "stages": {**job.get("stages", {}), stage: stage_log_entry(outcome)}}
 
 
-def archive_original(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
+def archive_original(job: CaptureJob, archive_root: str) -> CaptureJob:
     """Hash the source, recognise a duplicate, copy it into a staging package verified."""
     store = ArchiveStore(archive_root)
     if job.get("inbox"):
@@ -151,7 +152,7 @@ def archive_original(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
             "capture_id": staged.capture_id, "work": str(work)}
 
 
-def check_session(job: dict[str, Any]) -> dict[str, Any]:
+def check_session(job: CaptureJob) -> CaptureJob:
     """Refuse a trial whose session description was refused when the batch was planned.
 
     Run once the original is staged (hashed and copied), so the trial is quarantined
@@ -165,7 +166,7 @@ def check_session(job: dict[str, Any]) -> dict[str, Any]:
     return {**job, "error": {"kind": SessionFileError.kind, "path": path, "message": message}}
 
 
-def ingest(job: dict[str, Any]) -> dict[str, Any]:
+def ingest(job: CaptureJob) -> CaptureJob:
     """Parse the archived copy in a child process and fix the derivation chain."""
     accept_flagged = bool(job.get("accept_flagged_samples"))
     try:
@@ -184,23 +185,23 @@ def ingest(job: dict[str, Any]) -> dict[str, Any]:
     return _record(job, "ingest", outcome)
 
 
-def delivered_inbox(job: dict[str, Any]) -> str | None:
+def delivered_inbox(job: CaptureJob) -> str | None:
     """The inbox root a capture was delivered under (``delivered_inbox``: recorded for
     an original judged again after it left the inbox)."""
     return job.get("inbox") or job.get("delivered_inbox")
 
 
-def delivered_path(job: dict[str, Any]) -> str:
+def delivered_path(job: CaptureJob) -> str:
     """The capture's source path relative to its inbox root, as the archive records it."""
     return displayable(inbox_relative(job["path"], delivered_inbox(job)))
 
 
-def archived_session(job: dict[str, Any]) -> dict[str, Any]:
+def archived_session(job: CaptureJob) -> dict[str, Any]:
     """The job's session as the archive records it: its paths relative to the inbox."""
     return portable_session(job.get("session"), delivered_inbox(job))
 
 
-def validate(job: dict[str, Any], expected_labels: list[str] | None = None) -> dict[str, Any]:
+def validate(job: CaptureJob, expected_labels: list[str] | None = None) -> CaptureJob:
     report, outcome = stages.run_validate(Path(job["work"]), source_path=delivered_path(job),
                                           expected_labels=expected_labels)
     job = _record({**job, "validation_status": report["status"],
@@ -212,23 +213,23 @@ def validate(job: dict[str, Any], expected_labels: list[str] | None = None) -> d
     return job
 
 
-def gapfill(job: dict[str, Any]) -> dict[str, Any]:
+def gapfill(job: CaptureJob) -> CaptureJob:
     static_work = job.get("static_work")
     reference = load_capture(Path(static_work)) if static_work else None
     return _record(job, "gapfill", stages.run_gapfill(Path(job["work"]), reference, job["parameters"]["gapfill"]))
 
 
-def skeleton(job: dict[str, Any]) -> dict[str, Any]:
+def skeleton(job: CaptureJob) -> CaptureJob:
     static_work = Path(job["static_work"]) if job.get("static_work") else None
     return _record(job, "skeleton", stages.run_skeleton(Path(job["work"]), static_work, job["markerset"]))
 
 
-def motion(job: dict[str, Any]) -> dict[str, Any]:
+def motion(job: CaptureJob) -> CaptureJob:
     outcome = stages.run_motion(Path(job["work"]), job["markerset"], job["parameters"]["motion"])
     return _record(job, "motion", outcome)
 
 
-def export(job: dict[str, Any], flow_run_id: str | None) -> dict[str, Any]:
+def export(job: CaptureJob, flow_run_id: str | None) -> CaptureJob:
     # Made once per capture: the files written here, the QC page and provenance.json
     # all carry this same record.
     provenance = stages.capture_provenance(
@@ -240,14 +241,14 @@ def export(job: dict[str, Any], flow_run_id: str | None) -> dict[str, Any]:
     return _record(job, "export", stages.run_export(Path(job["work"]), provenance))
 
 
-def report(job: dict[str, Any]) -> dict[str, Any]:
+def report(job: CaptureJob) -> CaptureJob:
     facts = {"capture id": job["capture_id"], "version key": job["provenance"]["version_key"]}
     title = f"QC report: {displayable(Path(job['path']).name)}"
     return _record(job, "report", stages.run_report(Path(job["work"]), title, facts, job.get("stages"),
                                                     provenance=job["provenance"]))
 
 
-def package(job: dict[str, Any], archive_root: str) -> dict[str, Any]:
+def package(job: CaptureJob, archive_root: str) -> dict[str, Any]:
     """Move the finished package into ``captures/`` (or the original into quarantine).
 
     The catalog learns of it through its journal (``catalog.journal_capture``): one small
@@ -324,7 +325,7 @@ def _earlier_unjudged_tries(store: ArchiveStore, sha256: str | None) -> int:
     return tries if isinstance(tries, int) and tries > 0 else 0
 
 
-def failure_result(job: dict[str, Any], staged_job: dict[str, Any] | None, archive_root: str,
+def failure_result(job: CaptureJob, staged_job: CaptureJob | None, archive_root: str,
                    exc: BaseException) -> dict[str, Any]:
     """A capture whose processing broke unexpectedly: reported, its original kept under
     ``failed/`` for the next ingest to retry, never dropped.
@@ -375,7 +376,7 @@ def failure_result(job: dict[str, Any], staged_job: dict[str, Any] | None, archi
     return displayable_tree(result)
 
 
-def refused_result(job: dict[str, Any], exc: InputRefused) -> dict[str, Any]:
+def refused_result(job: CaptureJob, exc: InputRefused) -> dict[str, Any]:
     """An input not taken at all (a link out of the inbox, a dangling link): reported
     with the reason; nothing of it enters the archive."""
     return displayable_tree({"path": job["path"], "sha256": None, "status": "refused", "capture_id": None,
@@ -383,7 +384,7 @@ def refused_result(job: dict[str, Any], exc: InputRefused) -> dict[str, Any]:
                              "errors": [f"{job['path']}: {exc.reason}"], "warnings": [], "stages": {}})
 
 
-def archive_capture(job: dict[str, Any], archive_root: str, flow_run_id: str | None = None) -> dict[str, Any]:
+def archive_capture(job: CaptureUnit, archive_root: str, flow_run_id: str | None = None) -> dict[str, Any]:
     """One capture through every stage into the archive; returns its result.
 
     ``job``: ``path`` (the file as the user gave it), ``session`` (its fields),
@@ -396,7 +397,7 @@ def archive_capture(job: dict[str, Any], archive_root: str, flow_run_id: str | N
     on our side a failed one with the original under ``failed/``.
     """
     started = time.perf_counter()
-    staged_job: dict[str, Any] | None = None
+    staged_job: CaptureJob | None = None
     try:
         if job.get("refused"):
             raise InputRefused(job["path"], job["refused"])

@@ -71,8 +71,16 @@ def _check_names(names: tuple[str, ...] | list[str], what: str) -> None:
         raise ValueError(f"{what} names must be non-empty and hold no tab or line break: {bad[:3]}")
 
 
-def _number(value: float) -> str:
-    return "NaN" if not np.isfinite(value) else f"{value:.6f}"
+def _number_rows(values: np.ndarray) -> list[str]:
+    """Each row of ``values`` ``(F, N)`` as N tab-separated fields: six decimals, and
+    ``NaN`` for a value that is not finite. One format operation per row, not per value:
+    a trial's TRC holds hundreds of thousands of numbers."""
+    if values.shape[1] == 0:
+        return [""] * values.shape[0]
+    row_format = "\t".join(["%.6f"] * values.shape[1])
+    # Python prints every NaN as "nan" (and "%.6f" formats as f"{v:.6f}" does).
+    finite = np.where(np.isfinite(values), values, np.nan)
+    return [(row_format % tuple(row)).replace("nan", "NaN") for row in finite.tolist()]
 
 
 def trc_document(
@@ -103,10 +111,9 @@ def trc_document(
         "\t".join(["", ""] + [f"X{k}\tY{k}\tZ{k}" for k in range(1, n_points + 1)]),
         "",
     ]
-    flat = xyz.reshape(n_frames, -1)
-    for i in range(n_frames):
-        row = [str(markers.first_frame + i), f"{i / markers.rate:.8f}"] + [_number(v) for v in flat[i]]
-        lines.append("\t".join(row))
+    for i, numbers in enumerate(_number_rows(xyz.reshape(n_frames, -1))):
+        frame = [str(markers.first_frame + i), f"{i / markers.rate:.8f}"]
+        lines.append("\t".join(frame + ([numbers] if n_points else [])))
     metadata = {
         "format": "trc",
         "algorithm_version": ALGORITHM_VERSION,
@@ -157,8 +164,8 @@ def mot_document(motion: MotionResult, *, name: str = "motion.mot") -> TextExpor
     data = np.concatenate([motion.times[:, None], mot_values(motion)], axis=1)
     lines = [name, "version=1", f"nRows={motion.n_frames}", f"nColumns={len(columns)}", "inDegrees=yes",
              "endheader", "\t".join(columns)]
-    for row in data:
-        lines.append("\t".join([f"{row[0]:.8f}"] + [_number(v) for v in row[1:]]))
+    for time, numbers in zip(data[:, 0].tolist(), _number_rows(data[:, 1:]), strict=True):
+        lines.append(f"{time:.8f}\t{numbers}" if data.shape[1] > 1 else f"{time:.8f}")
     sk = motion.skeleton
     metadata = {
         "format": "mot",

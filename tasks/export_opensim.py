@@ -35,6 +35,7 @@ MOT (``motion.mot``, OpenSim's storage file, tab separated)
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -80,7 +81,8 @@ def _number_rows(values: np.ndarray) -> list[str]:
     row_format = "\t".join(["%.6f"] * values.shape[1])
     # Python prints every NaN as "nan" (and "%.6f" formats as f"{v:.6f}" does).
     finite = np.where(np.isfinite(values), values, np.nan)
-    return [(row_format % tuple(row)).replace("nan", "NaN") for row in finite.tolist()]
+    # Row by row: the whole array as Python floats would take four times its size.
+    return [(row_format % tuple(row.tolist())).replace("nan", "NaN") for row in finite]
 
 
 def trc_document(
@@ -92,6 +94,23 @@ def trc_document(
 ) -> TextExport:
     """The TRC file of ``markers`` (positions ``(F, P, 3)`` metres, lab frame),
     written in ``unit`` and the ``lab_to_export`` frame (module docstring)."""
+    lines, metadata = trc_lines(markers, name=name, unit=unit, lab_to_export=lab_to_export)
+    return TextExport("\n".join(lines) + "\n", metadata)
+
+
+# Frames formatted at a time when a TRC is written out: its text is never held whole.
+TRC_ROWS_PER_CHUNK: Final = 512
+
+
+def trc_lines(
+    markers: MarkerSamples,
+    *,
+    name: str = "markers.trc",
+    unit: str = DEFAULT_TRC_UNIT,
+    lab_to_export: np.ndarray = LAB_TO_Y_UP,
+) -> tuple[Iterator[str], dict[str, Any]]:
+    """:func:`trc_document`'s lines (without line ends), made as they are read, and its
+    metadata."""
     if unit not in UNIT_PER_METRE:
         raise ValueError(f"unit must be one of {sorted(UNIT_PER_METRE)}, got {unit!r}")
     if not markers.rate > 0:
@@ -103,7 +122,7 @@ def trc_document(
     n_frames, n_points = markers.n_frames, markers.n_points
     rate = f"{markers.rate:.6f}"
     values = (rate, rate, str(n_frames), str(n_points), unit, rate, str(markers.first_frame), str(n_frames))
-    lines = [
+    header = [
         f"PathFileType\t4\t(X/Y/Z)\t{name}",
         "\t".join(TRC_KEYS),
         "\t".join(values),
@@ -111,9 +130,15 @@ def trc_document(
         "\t".join(["", ""] + [f"X{k}\tY{k}\tZ{k}" for k in range(1, n_points + 1)]),
         "",
     ]
-    for i, numbers in enumerate(_number_rows(xyz.reshape(n_frames, -1))):
-        frame = [str(markers.first_frame + i), f"{i / markers.rate:.8f}"]
-        lines.append("\t".join(frame + ([numbers] if n_points else [])))
+    flat = xyz.reshape(n_frames, -1)
+
+    def lines() -> Iterator[str]:
+        yield from header
+        for start in range(0, n_frames, TRC_ROWS_PER_CHUNK):
+            for i, numbers in enumerate(_number_rows(flat[start:start + TRC_ROWS_PER_CHUNK]), start):
+                frame = [str(markers.first_frame + i), f"{i / markers.rate:.8f}"]
+                yield "\t".join(frame + ([numbers] if n_points else []))
+
     metadata = {
         "format": "trc",
         "algorithm_version": ALGORITHM_VERSION,
@@ -131,7 +156,7 @@ def trc_document(
         "not_measured": {markers.labels[p]: runs for p in range(n_points)
                          if (runs := origin_runs(markers.origin[:, p]))},
     }
-    return TextExport("\n".join(lines) + "\n", metadata)
+    return lines(), metadata
 
 
 def mot_columns(motion: MotionResult) -> list[str]:
@@ -189,10 +214,14 @@ def mot_document(motion: MotionResult, *, name: str = "motion.mot") -> TextExpor
 
 
 def write_trc(markers: MarkerSamples, path: Path, **options: Any) -> dict[str, Any]:
-    """Write :func:`trc_document` to ``path``; returns its metadata."""
-    document = trc_document(markers, name=Path(path).name, **options)
-    Path(path).write_bytes(document.encode())
-    return document.metadata
+    """Write :func:`trc_document` to ``path``, a chunk of frames at a time; returns its
+    metadata."""
+    lines, metadata = trc_lines(markers, name=Path(path).name, **options)
+    with open(path, "w", encoding="utf-8", newline="") as handle:
+        for line in lines:
+            handle.write(line)
+            handle.write("\n")
+    return metadata
 
 
 def write_mot(motion: MotionResult, path: Path) -> dict[str, Any]:

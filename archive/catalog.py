@@ -52,6 +52,7 @@ from archive.store import (
     atomic_path,
     contained_path,
     displayable,
+    read_json_object,
     safe_component,
     write_json_atomic,
 )
@@ -224,14 +225,6 @@ def _text(value: Any) -> str | None:
     return displayable(value)
 
 
-def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}
-    return data if isinstance(data, dict) else {}
-
-
 def _bag_info(package: Path) -> dict[str, Any]:
     try:
         return dict(bagit.Bag(str(package)).info)
@@ -261,7 +254,7 @@ def derived_rows(package: Path, record: dict[str, Any]) -> list[dict[str, Any]]:
     derived = derived_root(package)
     for version in sorted(p for p in derived.iterdir() if p.is_dir()) if derived.is_dir() else []:
         entry = entries.get(version.name) or {}
-        provenance = _read_json(version / "provenance.json")
+        provenance = read_json_object(version / "provenance.json")
         chain = entry.get("chain", provenance.get("chain"))
         n_files, n_bytes = _tree_size(version)
         rows.append({
@@ -270,7 +263,7 @@ def derived_rows(package: Path, record: dict[str, Any]) -> list[dict[str, Any]]:
             "created_utc": _text(entry.get("created_utc", provenance.get("created_utc"))),
             "stages": _stages(chain),
             "chain_json": json.dumps(chain, sort_keys=True) if chain is not None else None,
-            "validation_status": _text(_read_json(version / "validation.json").get("status")),
+            "validation_status": _text(read_json_object(version / "validation.json").get("status")),
             "has_qc": (version / "qc.html").is_file(),
             "files": n_files,
             "bytes": n_bytes,
@@ -283,7 +276,7 @@ def capture_rows(package: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
 
     Read from ``capture.json`` with ``bag-info.txt`` filling what the record lacks.
     """
-    record = _read_json(package / "capture.json")
+    record = read_json_object(package / "capture.json")
     info = _bag_info(package)
     session = record.get("session") if isinstance(record.get("session"), dict) else {}
     derived = derived_rows(package, record)
@@ -335,7 +328,7 @@ def capture_rows(package: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
 def _qc_verdict(version: Path) -> str | None:
     """The verdict a derived version's ``qc.json`` records; None when it has none (a
     version made before the verdict existed) or an unknown word."""
-    verdict = _read_json(version / "qc.json").get("verdict")
+    verdict = read_json_object(version / "qc.json").get("verdict")
     return verdict if verdict in ("pass", "warn", "fail") else None
 
 
@@ -348,7 +341,7 @@ def _reason(report: dict[str, Any]) -> str | None:
 def quarantine_row(folder: Path, status: str = "quarantined") -> dict[str, Any]:
     """The captures row of one ``quarantine/<sha256>/`` folder (or, with status
     ``failed``, of a ``failed/<sha256>/`` one: kept for the next ingest to retry)."""
-    report = _read_json(folder / "report.json")
+    report = read_json_object(folder / "report.json")
     originals = sorted(p.name for p in folder.iterdir() if p.is_file() and p.name != "report.json")
     n_files, n_bytes = _tree_size(folder)
     row = dict.fromkeys(SCHEMAS["captures"].names)
@@ -370,7 +363,7 @@ def quarantine_row(folder: Path, status: str = "quarantined") -> dict[str, Any]:
 def read_audits(root: Path) -> list[dict[str, Any]]:
     """Every fixity audit recorded under ``<root>/audits/``, oldest first."""
     folder = root / AUDITS_DIR
-    audits = [_read_json(p) for p in sorted(folder.glob("*.json"))] if folder.is_dir() else []
+    audits = [read_json_object(p) for p in sorted(folder.glob("*.json"))] if folder.is_dir() else []
     return sorted((a for a in audits if a.get("audit_id")), key=lambda a: (a.get("started_utc", ""), a["audit_id"]))
 
 

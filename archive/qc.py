@@ -65,7 +65,7 @@ from archive.carriers import has_carrier, load_capture
 from archive.layout import derived_root
 from archive.motion_parquet import read_motion_archive
 from archive.qc_verdict import capture_measures, judge
-from archive.store import atomic_path, contained_path, safe_component, write_json_atomic
+from archive.store import atomic_path, contained_path, read_json_object, safe_component, write_json_atomic
 from schemas.conventions import (
     ORIGIN_COLOURS,
     ORIGIN_FLAGGED,
@@ -1453,14 +1453,6 @@ def inputs_from_derived(directory: str | Path) -> tuple[QCInputs, dict[str, str]
     return QCInputs(labels, rate, positions, origin, filled, filled_origin, motion), notes
 
 
-def _json_fields(path: Path) -> dict[str, Any]:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}
-    return data if isinstance(data, dict) else {}
-
-
 def write_qc_report(directory: str | Path, *, title: str | None = None, facts: Mapping[str, Any] | None = None,
                     stage_log: Mapping[str, Any] | None = None) -> Path:
     """Render ``<directory>/qc.html`` and write the verdict to ``<directory>/qc.json``
@@ -1471,7 +1463,7 @@ def write_qc_report(directory: str | Path, *, title: str | None = None, facts: M
     skipped). Call it on a directory still in staging, before bagging."""
     directory = Path(directory)
     q, notes = inputs_from_derived(directory)
-    provenance, carrier = _json_fields(directory / "provenance.json"), _json_fields(directory / "capture.json")
+    provenance, carrier = read_json_object(directory / "provenance.json"), read_json_object(directory / "capture.json")
     head: dict[str, Any] = {}
     # The directory may still carry a working name in staging; only a key names a version.
     if directory.name.startswith("v-"):

@@ -38,6 +38,7 @@ from archive import catalog
 from archive.layout import derived_root
 from archive.motion_parquet import read_markers
 from archive.qc import column_codes
+from archive.store import read_json_object
 from schemas.conventions import (
     ORIGIN_COLOURS,
     ORIGIN_FLAGGED,
@@ -281,7 +282,7 @@ def _versions(package: Path, record: dict[str, Any]) -> list[tuple[str, Path, di
     entries = record.get("derived") if isinstance(record.get("derived"), dict) else {}
     versions = []
     for folder in sorted(p for p in derived.iterdir() if p.is_dir()) if derived.is_dir() else []:
-        provenance = catalog._read_json(folder / "provenance.json")
+        provenance = read_json_object(folder / "provenance.json")
         entry = entries.get(folder.name) or {}
         if "chain" not in provenance and "chain" in entry:
             provenance["chain"] = entry["chain"]
@@ -308,7 +309,7 @@ def capture_data(root: Path, capture_id: str, row: Mapping[str, Any], file_href:
     if not (package / "capture.json").is_file():
         raise SiteError(f"{package}: not an archived capture (no capture.json)")
     page = capture_page(capture_id)
-    record = catalog._read_json(package / "capture.json")
+    record = read_json_object(package / "capture.json")
     versions = _versions(package, record)
     listed = []
     previous: list[dict[str, Any]] | None = None
@@ -360,7 +361,7 @@ def capture_data(root: Path, capture_id: str, row: Mapping[str, Any], file_href:
 
 def _motion_data(folder: Path) -> dict[str, Any]:
     """Markers, gap map, per-frame series and QC numbers of one derived version."""
-    out: dict[str, Any] = {"validation": catalog._read_json(folder / "validation.json")}
+    out: dict[str, Any] = {"validation": read_json_object(folder / "validation.json")}
     markers_path = folder / "markers.parquet"
     if not markers_path.is_file():
         out["markers"] = None
@@ -400,7 +401,7 @@ def glb_script(root: Path, capture_id: str) -> bytes:
     """The latest derived version's ``motion.glb`` as a script setting ``window.MOCAP_GLB``
     to its base64 text."""
     package = root / "captures" / capture_id
-    versions = _versions(package, catalog._read_json(package / "capture.json"))
+    versions = _versions(package, read_json_object(package / "capture.json"))
     if not versions or not (versions[-1][1] / "motion.glb").is_file():
         return b"window.MOCAP_GLB = null;\n"
     encoded = base64.b64encode((versions[-1][1] / "motion.glb").read_bytes()).decode("ascii")

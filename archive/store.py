@@ -136,6 +136,16 @@ def atomic_path(path: Path, suffix: str = "") -> Iterator[Path]:
         raise
 
 
+def read_json_object(path: Path) -> dict[str, Any]:
+    """The JSON object in ``path``; empty when the file is missing, unreadable or holds
+    something else (what the catalog and the pages make of a damaged record)."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
 def write_json_atomic(path: Path, data: Any, *, indent: int | None = 2) -> None:
     """Write JSON to ``path`` through a temporary file and a rename; ``indent`` None
     writes one line (Python's C encoder: several times faster than an indented one)."""

@@ -668,7 +668,11 @@ def _settled(root: Path, entry: dict[str, Any]) -> bool:
         return True
     if os.path.lexists(_entry_location(root, entry)):
         return True
-    return not os.path.lexists(contained_path(root / ".staging", safe_component(staging)))
+    # The staging folder's own name, as mkdtemp made it: passed through safe_component,
+    # a name ending in "_" would lose it and the package would look gone.
+    if staging in ("", ".", "..") or "/" in staging or "\x00" in staging:
+        return True  # not a staging folder's name: no move of ours to wait for
+    return not os.path.lexists(root / ".staging" / staging)
 
 
 def _pending(root: Path) -> list[tuple[Path, dict[str, Any]]]:

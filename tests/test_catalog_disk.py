@@ -181,3 +181,17 @@ def test_disk_catalog_differences_without_a_catalog(tmp_path):
     archive_capture(root, "trial01")
     (line,) = catalog.disk_catalog_differences(root)
     assert line.startswith("catalog.parquet: missing")
+
+
+def test_an_entry_waits_for_a_staging_folder_whose_name_ends_in_an_underscore(tmp_path):
+    """mkdtemp draws names from letters, digits and "_": one in 37 ends in "_", which a
+    cleaned-up name would drop, making the package look gone before its move."""
+    root = tmp_path / "archive"
+    ArchiveStore(root)
+    catalog.rebuild(root)
+    staging = root / ".staging" / "pkg-abc123_"
+    staging.mkdir(parents=True)
+    entry = catalog.journal_capture(root, "trial-0123456789ab", staging=staging)
+    assert catalog.apply_journal(root) == 0 and entry.exists()
+    shutil.rmtree(staging)  # discarded: the move will never be
+    assert catalog.apply_journal(root) == 1 and not entry.exists()

@@ -433,6 +433,12 @@ def _file(path: str, content: Callable[[], bytes]) -> SiteFile:
     return SiteFile(path, content, _TYPES.get(Path(path).suffix, "application/octet-stream"))
 
 
+def asset_files() -> dict[str, SiteFile]:
+    """The pages' scripts and style sheet, the same for every archive (no catalog read)."""
+    return {f"assets/{name}": _file(f"assets/{name}", lambda n=name: _asset(n))
+            for name in (*PAGE_ASSETS, "mocap-three.js")}
+
+
 def site_files(root: str | Path, file_href: FileHref) -> dict[str, SiteFile]:
     """Every file of the site, keyed by site-relative path; contents made on demand.
 
@@ -443,9 +449,7 @@ def site_files(root: str | Path, file_href: FileHref) -> dict[str, SiteFile]:
     tables = catalog.load(root)
     rows = {r["capture_id"]: r for r in tables["captures"].to_pylist()
             if r.get("status") == "archived" and r.get("capture_id")}
-    assets = {f"assets/{name}": _file(f"assets/{name}", lambda n=name: _asset(n))
-              for name in (*PAGE_ASSETS, "mocap-three.js")}
-    files = dict(assets)
+    files = asset_files()
     files["index.html"] = _file("index.html", lambda: _template(
         "catalogue.html", title=html.escape(f"Archive catalogue: {root.name}"), assets="assets/"))
     files["catalogue-data.js"] = _file("catalogue-data.js", lambda: _script(

@@ -18,7 +18,7 @@ from typing import Final
 from urllib.parse import unquote, urlsplit
 
 from archive import catalog
-from archive.site import SiteError, SiteFile, relative_href, site_files, write_site
+from archive.site import SiteError, SiteFile, asset_files, relative_href, site_files, write_site
 
 HOST: Final = "127.0.0.1"
 # The archive folders whose files a page links to.
@@ -63,6 +63,8 @@ def archive_file(root: Path, url_path: str) -> Path | None:
 def make_handler(root: Path) -> type[BaseHTTPRequestHandler]:
     """A request handler serving archive ``root``'s pages and files, read-only."""
 
+    assets = asset_files()
+
     class Handler(BaseHTTPRequestHandler):
         server_version = "mocap-archive-browse"
 
@@ -88,7 +90,9 @@ def make_handler(root: Path) -> type[BaseHTTPRequestHandler]:
                 self._send(HTTPStatus.OK, found.read_bytes(), kind, head=head)
                 return
             try:
-                item: SiteFile | None = site_files(root, served_file_href).get(unquote(path))
+                # The assets (three.js among them) need no catalog: only pages read it.
+                wanted = unquote(path)
+                item: SiteFile | None = assets.get(wanted) or site_files(root, served_file_href).get(wanted)
                 body = item.content() if item else None
             except (SiteError, catalog.CatalogError) as exc:
                 self._send(HTTPStatus.INTERNAL_SERVER_ERROR, f"{exc}\n".encode(), "text/plain; charset=utf-8",

@@ -48,6 +48,7 @@ def _copies(rows: list[dict], key_rows: list[dict], n: int) -> tuple[list[dict],
 def measure(sizes: list[int], repeats: int) -> dict[int, dict[str, float]]:
     from archive import catalog
     from flows import batches, work
+    from flows.jobs import CaptureUnit
     from synthetic.session import write_session
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-catalog-"))
@@ -55,7 +56,7 @@ def measure(sizes: list[int], repeats: int) -> dict[int, dict[str, float]]:
         session = write_session(tmp / "inbox", seed=31, n_trials=1, trial_seconds=0.5, static_seconds=0.5)
         root = tmp / "archive"
         unit = next(batches.ingest_units([str(session)]))
-        result = work.archive_capture(unit, str(root))
+        result = work.archive_capture(CaptureUnit.from_json(unit), str(root))
         assert result["status"] == "archived", result
         catalog.apply_journal(root)
         tables = catalog.load(root)

@@ -118,6 +118,7 @@ def raw_scaling(work: Path, n_files: int = 24, seconds: float = 4.0) -> dict:
     from concurrent.futures import ProcessPoolExecutor
 
     from flows import work as units
+    from flows.jobs import CaptureUnit
 
     inbox = migration_inbox(work, n_files, seconds, name="raw")
     files = sorted(inbox.glob("*.c3d"))
@@ -125,10 +126,10 @@ def raw_scaling(work: Path, n_files: int = 24, seconds: float = 4.0) -> dict:
     units_s: dict[int, list[float]] = {}
     for i, n in enumerate((1, 2, 1, 2)):
         with ProcessPoolExecutor(n) as pool:
-            jobs = [{"path": str(files[0]), "session": {}, "role": "loose"}] * n
+            jobs = [CaptureUnit(path=str(files[0]), session={}, role="loose")] * n
             list(pool.map(units.archive_capture, jobs, [str(work / f"raw-warm{i}-{k}") for k in range(n)]))
             started = time.perf_counter()
-            jobs = [{"path": str(f), "session": {}, "role": "loose"} for f in files]
+            jobs = [CaptureUnit(path=str(f), session={}, role="loose") for f in files]
             results = list(pool.map(units.archive_capture, jobs, [str(work / f"raw-arch{i}")] * len(jobs)))
             walls.setdefault(n, []).append(time.perf_counter() - started)
             units_s.setdefault(n, []).append(sum(r["seconds"] for r in results))

@@ -337,7 +337,7 @@ def cmd_requeue(args: argparse.Namespace) -> int:
     from flows.requeue import requeue_command
 
     return requeue_command(args.archive, args.sha256, args.all_quarantined, args.json,
-                           accept_flagged_samples=args.accept_flagged_samples)
+                           accept_flagged_samples=args.accept_flagged_samples, inbox=args.inbox)
 
 
 def _add_worker_options(p: argparse.ArgumentParser) -> None:
@@ -480,6 +480,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--archive", required=True, type=Path, help=ARCHIVE_HELP)
     p.add_argument("sha256", nargs="*", help="sha256 of each quarantined original to judge again")
     p.add_argument("--all-quarantined", action="store_true", help="every quarantined original")
+    p.add_argument("--inbox", type=Path, default=None,
+                   help="the inbox the originals were delivered under: a refused session.yaml is read again "
+                        "from its folder there (the archive keeps paths relative to the inbox)")
     p.add_argument("--accept-flagged-samples", action="store_true",
                    help="archive samples the recorder flagged invalid whose coordinates are plausible, "
                         "coded flagged-invalid (254), never as measured; recorded in provenance")

@@ -29,7 +29,7 @@ from archive import bagging, catalog
 from archive.store import ArchiveStore, displayable, write_json_atomic
 from flows import batches, progress, work
 from flows.executors import Executor, open_executor
-from flows.jobs import CaptureUnit
+from flows.jobs import CaptureResult, CaptureUnit, JobRecordError, ReprocessPlan
 
 # Executors of the runs in this process, by flow run id (which every task is given):
 # an executor holds a live cluster connection and is not a task parameter.
@@ -45,13 +45,13 @@ def _unit_label(unit: dict[str, Any]) -> str:
     return displayable(Path(unit.get("path") or unit.get("package") or unit["key"]).name)[:80]
 
 
-def _hand_to_worker(fn: Callable[..., dict[str, Any]], unit: dict[str, Any], archive_root: str,
-                    flow_run_id: str) -> dict[str, Any]:
+def _hand_to_worker(fn: Callable[..., CaptureResult], unit: CaptureUnit | ReprocessPlan, archive_root: str,
+                    flow_run_id: str) -> CaptureResult:
     return _EXECUTORS[flow_run_id].submit(fn, unit, archive_root, flow_run_id).result()
 
 
 @task(name="archive-capture", task_run_name="capture-{label}", cache_policy=NO_CACHE)
-def archive_capture_task(unit: CaptureUnit, archive_root: str, flow_run_id: str, label: str) -> dict[str, Any]:
+def archive_capture_task(unit: CaptureUnit, archive_root: str, flow_run_id: str, label: str) -> CaptureResult:
     """One capture through every stage on a worker slot; its result (small dict)."""
     result = _hand_to_worker(work.archive_capture, unit, archive_root, flow_run_id)
     logger = get_run_logger()
@@ -127,8 +127,8 @@ class RunDigest:
                                  description=title)
 
 
-def release_after_static(unit: CaptureUnit, static_result: dict[str, Any], archive_root: str) -> dict[str, Any]:
-    """A dynamic trial made ready by its static trial: its calibration, if it has one."""
+def release_after_static(unit: dict[str, Any], static_result: CaptureResult, archive_root: str) -> dict[str, Any]:
+    """A dynamic trial's record made ready by its static trial: its calibration, if it has one."""
     static_work = work.static_work_of(static_result, archive_root) if static_result else None
     if not static_work:
         return unit
@@ -136,10 +136,13 @@ def release_after_static(unit: CaptureUnit, static_result: dict[str, Any], archi
             "static_capture_id": static_result.get("capture_id")}
 
 
-def run_units(folder: Path, archive_root: str, unit_task, release: Callable, digest: RunDigest, *,
-              dask_workers: int = 0, dask_address: str | None = None,
+def run_units(folder: Path, archive_root: str, unit_task, unit_type: type[CaptureUnit] | type[ReprocessPlan],
+              release: Callable, digest: RunDigest, *, dask_workers: int = 0, dask_address: str | None = None,
               overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Every unit of ``folder/inputs.jsonl`` through ``unit_task`` on one executor.
+
+    The queue orders the records of ``inputs.jsonl``; each is given to its task as a
+    ``unit_type`` (``flows.jobs``), typed at the boundary.
 
     Called inside a flow. Keeps at most the executor's slots plus one units in flight,
     appends each result to ``folder/results.jsonl``, folds the catalog journal in
@@ -171,17 +174,26 @@ def run_units(folder: Path, archive_root: str, unit_task, release: Callable, dig
                         continue
                     if unit is None:
                         break
-                    if overrides:
-                        unit = {**unit, **overrides}
-                    future = unit_task.submit(unit, archive_root, flow_run_id, _unit_label(unit))
-                    future.add_done_callback(lambda f, u=unit: finished.put((u, f)))
+                    try:
+                        job = unit_type.from_json({**unit, **overrides} if overrides else unit)
+                    except JobRecordError as exc:  # a run folder written by other code
+                        result = {"path": unit.get("path"), "capture_id": unit.get("capture_id"),
+                                  "status": "failed", "index": unit.get("index"),
+                                  "errors": [f"{folder / batches.INPUTS}: record {unit.get('index')}: {exc}"]}
+                        total += 1
+                        units.done(unit, result)
+                        log.append(result)
+                        digest.add(result)
+                        continue
+                    future = unit_task.submit(job, archive_root, flow_run_id, _unit_label(unit))
+                    future.add_done_callback(lambda f, u=unit, j=job: finished.put((u, j, f)))
                     in_flight += 1
                 if in_flight == 0:
                     break
-                unit, future = finished.get()
+                unit, job, future = finished.get()
                 in_flight -= 1
                 total += 1
-                result = _result_of(unit, future, archive_root)
+                result = _result_of(job, future, archive_root)
                 result["index"] = unit.get("index")
                 units.done(unit, result)
                 log.append(result)
@@ -203,16 +215,16 @@ def run_units(folder: Path, archive_root: str, unit_task, release: Callable, dig
     return summary
 
 
-def _result_of(unit: dict[str, Any], future, archive_root: str) -> dict[str, Any]:
+def _result_of(job: CaptureUnit | ReprocessPlan, future, archive_root: str) -> CaptureResult:
     """A unit's result; a task that raised (a worker lost, a bug of ours) is recorded
     as failed with the original kept, never dropped."""
     try:
         return future.result()
     except Exception as exc:
-        if unit.get("package"):  # a re-processing plan: the archived versions are untouched
-            return {"capture_id": unit.get("capture_id"), "status": "failed",
-                    "errors": [f"{unit['capture_id']}: internal error: {type(exc).__name__}: {exc}"]}
-        return work.failure_result(unit, None, archive_root, exc)
+        if isinstance(job, ReprocessPlan):  # the archived versions are untouched
+            return {"capture_id": job.capture_id, "status": "failed",
+                    "errors": [f"{job.capture_id}: internal error: {type(exc).__name__}: {exc}"]}
+        return work.failure_result(job, None, archive_root, exc)
 
 
 @flow(name="archive-batch", flow_run_name="batch-{run_name}", log_prints=True,
@@ -235,8 +247,8 @@ def archive_batch(run_folder: str, archive_root: str, run_name: str = "", dask_w
     digest = RunDigest()
     if accept_flagged_samples:
         logger.warning("samples flagged invalid by the recorder are admitted (--accept-flagged-samples)")
-    summary = run_units(Path(run_folder), archive_root, archive_capture_task, release_after_static, digest,
-                        dask_workers=dask_workers, dask_address=dask_address,
+    summary = run_units(Path(run_folder), archive_root, archive_capture_task, CaptureUnit, release_after_static,
+                        digest, dask_workers=dask_workers, dask_address=dask_address,
                         overrides={"accept_flagged_samples": True} if accept_flagged_samples else None)
     counts = summary["counts"]
     logger.info("%d captures: %s", summary["units"], ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
@@ -272,7 +284,7 @@ def _release_reprocess(unit: dict[str, Any], _static_result: dict[str, Any], _ar
 
 
 @task(name="reprocess-capture", task_run_name="reprocess-{label}", cache_policy=NO_CACHE)
-def reprocess_capture_task(plan: dict[str, Any], archive_root: str, flow_run_id: str, label: str) -> dict[str, Any]:
+def reprocess_capture_task(plan: ReprocessPlan, archive_root: str, flow_run_id: str, label: str) -> CaptureResult:
     """Redo the stale stages of one capture on a worker slot."""
     result = _hand_to_worker(work.reprocess_capture, plan, archive_root, flow_run_id)
     get_run_logger().info("%s: %s -> %s (%.1f s)", label, result["previous"], result["version_key"],
@@ -287,7 +299,8 @@ def reprocess_batch(run_folder: str, archive_root: str, run_name: str = "", dask
     """Redo every plan listed in ``run_folder/inputs.jsonl``; returns a summary, the
     results being in ``run_folder/results.jsonl``."""
     digest = RunDigest()
-    summary = run_units(Path(run_folder), archive_root, reprocess_capture_task, _release_reprocess, digest,
+    summary = run_units(Path(run_folder), archive_root, reprocess_capture_task, ReprocessPlan, _release_reprocess,
+                        digest,
                         dask_workers=dask_workers, dask_address=dask_address)
     get_run_logger().info("re-processed %d captures: %s", summary["units"], summary["counts"])
     digest.publish(Path(run_folder), summary, f"Re-process run {run_name or Path(run_folder).name}")

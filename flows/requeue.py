@@ -32,6 +32,7 @@ from archive import catalog
 from archive.store import ArchiveStore, contained_path, write_json_atomic
 from flows import batches, work
 from flows.ingest import read_session
+from flows.jobs import CaptureUnit
 from schemas.hashing import sha256_of_file
 
 HOLDING_PREFIX = "requeue-"
@@ -99,21 +100,31 @@ def _filed(store: ArchiveStore, result: dict[str, Any], sha: str) -> bool:
     return False
 
 
-def _session_again(session: dict[str, Any]) -> dict[str, Any]:
+def _session_again(session: dict[str, Any], inbox: Path | None) -> tuple[dict[str, Any], str | None]:
     """A session whose description was refused is read again from its folder, where
-    staff may have put it right since; any other is taken as recorded."""
-    folder = Path(str(session.get("folder") or ""))
-    if session.get("kind") != "invalid" or not folder.is_absolute() or not folder.is_dir():
-        return session
-    return read_session(folder, [folder])
+    staff may have put it right since; any other is taken as recorded. The report keeps
+    the folder relative to the inbox, so it is read again only when ``inbox`` is given
+    (reports of earlier versions kept it absolute). Returns the session and, when it
+    could not be read again, a warning saying why."""
+    if session.get("kind") != "invalid":
+        return session, None
+    recorded = Path(str(session.get("folder") or ""))
+    folder = recorded if recorded.is_absolute() else (inbox / recorded if inbox is not None else None)
+    if folder is None:
+        return session, "its session description was refused: give --inbox DIR to read it again from the inbox"
+    if not folder.is_dir():
+        return session, f"its session folder {folder} is gone: the description was not read again"
+    again = read_session(folder, [inbox if inbox is not None and not recorded.is_absolute() else folder])
+    return again, None
 
 
 def requeue_one(store: ArchiveStore, sha: str, run_name: str, *,
-                accept_flagged_samples: bool = False) -> dict[str, Any]:
+                accept_flagged_samples: bool = False, inbox: Path | None = None) -> dict[str, Any]:
     """Judge one quarantined original again; its result, with the earlier verdict.
     ``accept_flagged_samples`` as for ingest: the samples the recorder flagged invalid
     are admitted, coded 254 (a capture quarantined for having no measured sample may
-    then be archived)."""
+    then be archived). ``inbox``: the inbox root it was delivered under, where a
+    refused session description is read again."""
     folder = contained_path(store.quarantine, sha)
     report = _report(folder)
     previous = _reason(report)
@@ -132,12 +143,19 @@ def requeue_one(store: ArchiveStore, sha: str, run_name: str, *,
     held = holding / HELD
     os.rename(folder, held)
     role = report.get("role")
-    job = {"path": report.get("path") or original.name, "read_from": str(held / original.name),
-           "session": _session_again(report.get("session") or {"kind": "loose"}), "role": "loose",
-           "anchor_event": "requeued", "delivered_inbox": report.get("inbox")}
-    if accept_flagged_samples:
-        job["accept_flagged_samples"] = True
-    result = work.archive_capture(job, str(store.root))
+    session, unread = _session_again(report.get("session") or {"kind": "loose"}, inbox)
+    recorded_path = report.get("path") or original.name
+    if report.get("inbox") or Path(recorded_path).is_absolute():  # a report of an earlier version
+        where = {"delivered_inbox": report.get("inbox")}
+    elif inbox is not None:  # judged as if delivered again under the inbox
+        where, recorded_path = {"delivered_inbox": str(inbox)}, str(inbox / recorded_path)
+    else:
+        where = {"delivered_as": recorded_path}
+    unit = CaptureUnit(path=recorded_path, read_from=str(held / original.name), session=session, role="loose",
+                       anchor_event="requeued", accept_flagged_samples=accept_flagged_samples, **where)
+    result = work.archive_capture(unit, str(store.root))
+    if unread:
+        result["warnings"] = [*result.get("warnings", []), unread]
     if role == "dynamic":
         result["warnings"] = [*result.get("warnings", []),
                               "judged again on its own: its session's static trial was not used"]
@@ -158,14 +176,14 @@ def requeue_one(store: ArchiveStore, sha: str, run_name: str, *,
 
 
 def requeue(archive_root: str | Path, sha256s: list[str] | None = None, *,
-            all_quarantined: bool = False, accept_flagged_samples: bool = False
+            all_quarantined: bool = False, accept_flagged_samples: bool = False, inbox: Path | None = None
             ) -> tuple[Path | None, list[dict[str, Any]]]:
     """Judge quarantined originals again: those named by ``sha256s``, or every one with
     ``all_quarantined``. Returns the run folder (None when there was nothing to do)
     and one result per original, as ingest gives them plus ``previous_status`` and
     ``previous_reason``. An sha256 not in quarantine gets status ``not-found``.
     ``accept_flagged_samples`` is passed to every capture (see ``requeue_one``) and
-    recorded in the run's summary."""
+    recorded in the run's summary; ``inbox`` as for ``requeue_one``."""
     store = ArchiveStore(archive_root)
     restore_interrupted(store.root)
     chosen = quarantined_sha256s(store.root) if all_quarantined else list(dict.fromkeys(sha256s or []))
@@ -182,7 +200,8 @@ def requeue(archive_root: str | Path, sha256s: list[str] | None = None, *,
             if not re.fullmatch(r"[0-9a-f]{64}", sha):
                 result = {"sha256": sha, "status": "not-found", "errors": [f"{sha!r} is not a sha256"]}
             else:
-                result = requeue_one(store, sha, folder.name, accept_flagged_samples=accept_flagged_samples)
+                result = requeue_one(store, sha, folder.name, accept_flagged_samples=accept_flagged_samples,
+                                     inbox=inbox)
             result["index"] = unit["index"]
             log.append(result)
             results.append(result)
@@ -198,7 +217,7 @@ def requeue(archive_root: str | Path, sha256s: list[str] | None = None, *,
 
 
 def requeue_command(archive: Path, sha256s: list[str], all_quarantined: bool, as_json: bool, *,
-                    accept_flagged_samples: bool = False) -> int:
+                    accept_flagged_samples: bool = False, inbox: Path | None = None) -> int:
     """``mocap-archive requeue``: print the results; exit 0 when every original was
     filed (archived, quarantined or duplicate), 1 when one failed on our side, 2 when
     the archive or an sha256 was not found."""
@@ -208,8 +227,11 @@ def requeue_command(archive: Path, sha256s: list[str], all_quarantined: bool, as
     if not sha256s and not all_quarantined:
         print("mocap-archive requeue: name quarantined sha256s or give --all-quarantined", file=sys.stderr)
         return 2
+    if inbox is not None and not inbox.is_dir():
+        print(f"mocap-archive requeue: --inbox {inbox} is not a folder", file=sys.stderr)
+        return 2
     folder, results = requeue(archive, sha256s, all_quarantined=all_quarantined,
-                              accept_flagged_samples=accept_flagged_samples)
+                              accept_flagged_samples=accept_flagged_samples, inbox=inbox)
     if as_json:
         json.dump([{k: r.get(k) for k in (*work.RESULT_KEYS, "previous_status", "previous_reason")}
                    for r in results], sys.stdout, indent=2)

@@ -23,8 +23,9 @@ def main(source: str, archive: str, where: str) -> None:
 
     os.rename = rename_then_die
     from flows import work
+    from flows.jobs import CaptureUnit
 
-    work.archive_capture({"path": source, "session": {"kind": "loose"}, "role": "loose"}, archive)
+    work.archive_capture(CaptureUnit(path=source, session={"kind": "loose"}, role="loose"), archive)
     sys.exit(3)  # the move never happened
 
 

@@ -14,6 +14,7 @@ from archive import catalog
 from archive.bagging import make_package_bag
 from archive.store import ArchiveStore
 from flows import work
+from flows.jobs import CaptureUnit
 from tests.c3d_files import body_like, write_c3d
 from tests.conftest import REPO
 from tests.kill_after_move_child import KILLED_EXIT
@@ -48,7 +49,7 @@ def test_a_writer_killed_right_after_the_move_into_captures_loses_no_catalog_row
     assert catalog.disk_catalog_differences(archive) == []
     assert not catalog.has_pending(archive)
     # Ingesting the file again finds it archived, listed once.
-    result = work.archive_capture({"path": str(source), "session": {"kind": "loose"}, "role": "loose"},
+    result = work.archive_capture(CaptureUnit(path=str(source), session={"kind": "loose"}, role="loose"),
                                   str(archive))
     assert result["status"] == "duplicate" and result["capture_id"] == package.name
     assert not any("listed again" in w for w in result["warnings"])
@@ -81,7 +82,7 @@ def test_ingest_lists_again_a_duplicate_the_catalog_lost(kind, tmp_path):
     else:
         source.write_bytes(b"refused bytes " * 40)
     archive = tmp_path / "archive"
-    job = {"path": str(source), "session": {"kind": "loose"}, "role": "loose"}
+    job = CaptureUnit(path=str(source), session={"kind": "loose"}, role="loose")
     first = work.archive_capture(job, str(archive))
     assert first["status"] == kind
     catalog.apply_journal(archive)

@@ -21,6 +21,7 @@ from archive import catalog
 from archive.carriers import load_fields
 from archive.motion_parquet import read_file_metadata, read_markers, read_motion
 from flows import batches, work
+from flows.jobs import CaptureUnit, ReprocessPlan
 from schemas.conventions import ORIGIN_NAMES
 from schemas.description import FILES, README_FILE, SCHEMA_FILE, file_entry
 from schemas.provenance import inbox_relative, portable_session
@@ -39,7 +40,7 @@ def archive_batch(paths: list[Path], root: Path) -> list[dict]:
         if lead is not None:
             unit = {**unit, "static_work": lead["derived_dir"], "static_sha256": lead["sha256"],
                     "static_capture_id": lead["capture_id"]}
-        result = work.archive_capture(unit, str(root))
+        result = work.archive_capture(CaptureUnit.from_json(unit), str(root))
         assert result["status"] == "archived", result
         if unit.get("leads"):
             statics[unit["key"]] = result
@@ -277,7 +278,7 @@ def test_a_reprocessed_version_describes_itself_with_its_own_chain(archived, tmp
         replace(s, version=s.version + "-next") if s.name == "report" else s for s in stages.STAGES))
     plan = reprocess.plan_capture(root / "captures" / loose["capture_id"])
     assert plan["rerun"] == ["report"]
-    work.reprocess_capture(plan, str(root))
+    work.reprocess_capture(ReprocessPlan.from_json(plan), str(root))
     derived = root / "captures" / loose["capture_id"] / "data" / "derived" / plan["new_key"]
     schema = json.loads((derived / SCHEMA_FILE).read_text())
     assert set(schema["files"]) == {p.name for p in derived.iterdir() if p.is_file()}

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from flows.jobs import CaptureUnit
 from flows.work import MAX_UNJUDGED_TRIES, archive_capture
 from schemas.capture import Capture
 from schemas.errors import C3DReadError
@@ -164,7 +165,7 @@ def _judged(tmp_path: Path, name: str, data: bytes) -> dict:
     path = inbox / f"{name}.c3d"
     path.write_bytes(data)
     before = _outside_archive(tmp_path, archive)
-    job = {"path": str(path), "session": {"kind": "loose"}, "role": "loose"}
+    job = CaptureUnit(path=str(path), session={"kind": "loose"}, role="loose")
     result = archive_capture(job, str(archive))
     for _ in range(MAX_UNJUDGED_TRIES - 1):
         # A reader that never finishes this file is not judged on one try; it is on the

@@ -11,6 +11,7 @@ import pytest
 
 from flows import batches
 from flows.ingest import discover_c3d_files, find_c3d_files
+from flows.jobs import CaptureUnit
 from flows.work import archive_capture
 from tests.conftest import shared_c3d_dir
 
@@ -61,7 +62,7 @@ def test_refused_inputs_are_results_of_the_run_and_nothing_of_them_is_copied(inb
     folder, total = batches.plan_ingest([str(inbox)], root)
     units = list(batches.read_lines(folder / batches.INPUTS))
     assert total == len(units) == 7
-    results = {Path(u["path"]).name: archive_capture(u, str(root)) for u in units}
+    results = {Path(u["path"]).name: archive_capture(CaptureUnit.from_json(u), str(root)) for u in units}
     assert {n: r["status"] for n, r in results.items()} == {
         "link.c3d": "refused", "out.C3D": "refused", "dangling.c3d": "refused", "linked-folder": "refused",
         "pipe.c3d": "refused", "trial.c3d": "archived", "inside.c3d": "duplicate"}
@@ -79,6 +80,6 @@ def test_a_link_swapped_after_planning_is_refused_when_it_runs(inbox, tmp_path):
     (unit,) = batches.read_lines(folder / batches.INPUTS)
     (inbox / "inside.c3d").unlink()
     os.symlink(tmp_path / "elsewhere" / "private.c3d", inbox / "inside.c3d")
-    result = archive_capture(unit, str(root))
+    result = archive_capture(CaptureUnit.from_json(unit), str(root))
     assert result["status"] == "refused" and "outside the folder" in result["errors"][0]
     assert not list((root / "captures").iterdir())

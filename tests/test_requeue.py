@@ -10,6 +10,7 @@ import pytest
 
 from archive import catalog
 from flows.cli import main
+from flows.jobs import CaptureUnit
 from flows.requeue import requeue
 from flows.work import MAX_UNJUDGED_TRIES, archive_capture
 from schemas.errors import C3DReaderTimeout
@@ -28,8 +29,8 @@ def _inbox_copy(tmp_path: Path, source: str = SMALL) -> Path:
     return path
 
 
-def _job(path: Path) -> dict:
-    return {"path": str(path), "session": {"kind": "loose"}, "role": "loose"}
+def _job(path: Path) -> CaptureUnit:
+    return CaptureUnit(path=str(path), session={"kind": "loose"}, role="loose")
 
 
 @pytest.fixture
@@ -57,6 +58,10 @@ def test_a_stalled_reader_sends_the_file_to_failed_and_the_next_ingest_archives_
     assert "not judged" in first["errors"][0] and "did not finish within 1 s" in first["errors"][0]
     assert (root / "failed" / first["sha256"] / path.name).is_file()
     assert not (root / "quarantine" / first["sha256"]).exists()
+    # Kept without this machine's paths: the message and traceback name the file as delivered.
+    report_text = (root / "failed" / first["sha256"] / "report.json").read_text()
+    assert str(tmp_path) not in report_text and json.loads(report_text)["path"] == path.name
+    assert json.loads(report_text)["errors"][0]["message"].startswith(f"{path.name}: not judged")
     stalled_reader.undo()
     second = archive_capture(_job(path), str(root))
     assert second["status"] == "archived", second["errors"]

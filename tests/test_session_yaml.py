@@ -21,6 +21,7 @@ from archive.store import displayable
 from flows import work
 from flows.batches import ingest_units
 from flows.ingest import read_session, read_session_file
+from flows.jobs import CaptureUnit
 from schemas.errors import SessionFileError
 from schemas.session import MAX_SESSION_FILE_BYTES, parse_session_yaml
 from tests.c3d_files import body_like, write_c3d
@@ -200,7 +201,7 @@ def _run_batch(inbox: Path, archive: Path) -> list[dict[str, Any]]:
             prior = done[unit["after"]]
             unit = {**unit, "static_work": work.static_work_of(prior, str(archive)),
                     "static_sha256": prior.get("sha256"), "static_capture_id": prior.get("capture_id")}
-        result = work.archive_capture(unit, str(archive))
+        result = work.archive_capture(CaptureUnit.from_json(unit), str(archive))
         if unit.get("leads"):
             done[unit["key"]] = result
         results.append(result)
@@ -254,7 +255,7 @@ def test_a_session_without_a_static_trial_or_whose_static_is_not_in_the_batch_sa
     assert "no static_trial" in units["no_static"]["session_warnings"][0]
     assert units["partial"]["role"] == "loose"
     assert "is not in this batch" in units["partial"]["session_warnings"][0]
-    result = work.archive_capture(units["no_static"], str(tmp_path / "archive"))
+    result = work.archive_capture(CaptureUnit.from_json(units["no_static"]), str(tmp_path / "archive"))
     assert result["status"] == "archived"
     assert any("no static_trial" in w for w in result["warnings"])
 
@@ -312,18 +313,33 @@ def test_the_command_archives_the_good_session_and_reports_every_bad_one_in_json
     assert catalog.disk_catalog_differences(archive) == []
 
 
-def test_requeue_reads_a_refused_description_again(tmp_path):
+def test_requeue_reads_a_refused_description_again_from_the_inbox_it_is_given(tmp_path):
     from flows.requeue import requeue
 
     inbox = _inbox(tmp_path, ["unknown_marker_set"])
     archive = tmp_path / "archive"
     (refused,) = [r for r in _run_batch(inbox, archive) if r["status"] == "quarantined"]
-    # Unchanged, it is refused again with the same reason.
-    _, (again,) = requeue(archive, [refused["sha256"]])
-    assert again["status"] == "quarantined" and "unknown marker set" in again["errors"][0]
+    # The report names no path of this machine: the inbox is not recorded.
+    report_text = (archive / "quarantine" / refused["sha256"] / "report.json").read_text()
+    assert str(tmp_path) not in report_text
+    report = json.loads(report_text)
+    assert report["path"] == "unknown_marker_set/static.c3d" and report["session"]["folder"] == "unknown_marker_set"
+    assert "inbox" not in report and report["source_host"]
+    assert report["errors"][0]["message"].startswith("unknown_marker_set/static.c3d: ")
+    # Without the inbox the description cannot be read again: refused as recorded, saying so.
     (inbox / "unknown_marker_set" / "session.yaml").write_text("performer: P06\n")
-    _, (fixed,) = requeue(archive, [refused["sha256"]])
+    _, (blind,) = requeue(archive, [refused["sha256"]])
+    assert blind["status"] == "quarantined" and "unknown marker set" in blind["errors"][0]
+    assert any("give --inbox DIR" in w for w in blind["warnings"]), blind["warnings"]
+    (inbox / "unknown_marker_set" / "session.yaml").write_text("performer: P06\nmarker_set: nonsense\n")
+    _, (again,) = requeue(archive, [refused["sha256"]], inbox=inbox)
+    assert again["status"] == "quarantined" and "unknown marker set" in again["errors"][0]
+    assert str(tmp_path) not in (archive / "quarantine" / refused["sha256"] / "report.json").read_text()
+    (inbox / "unknown_marker_set" / "session.yaml").write_text("performer: P06\n")
+    _, (fixed,) = requeue(archive, [refused["sha256"]], inbox=inbox)
     assert fixed["status"] == "archived", fixed
     record = json.loads((archive / "captures" / fixed["capture_id"] / "capture.json").read_text())
     assert record["session"]["kind"] == "session" and record["session"]["performer"] == "P06"
+    assert record["session"]["folder"] == "unknown_marker_set"
+    assert record["source_path"] == "unknown_marker_set/static.c3d"
     assert catalog.disk_catalog_differences(archive) == []

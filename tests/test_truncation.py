@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from flows.jobs import CaptureUnit
 from flows.work import archive_capture
 from schemas.errors import C3DTruncated
 from tasks.c3d_header import read_layout
@@ -36,7 +37,7 @@ def test_a_cut_file_is_refused_naming_declared_and_read_frames(tmp_path):
 
 def test_a_cut_file_is_quarantined_with_the_reason(tmp_path):
     path = _cut(tmp_path, "cmu/cmu_85_02.c3d", 324345)
-    result = archive_capture({"path": str(path), "session": {"kind": "loose"}, "role": "loose"},
+    result = archive_capture(CaptureUnit(path=str(path), session={"kind": "loose"}, role="loose"),
                              str(tmp_path / "archive"))
     assert result["status"] == "quarantined"
     assert "810 frames, 480 were read" in result["errors"][0] and str(path) in result["errors"][0]
@@ -50,7 +51,7 @@ def test_every_twentieth_of_a_file_is_quarantined_never_archived(tmp_path, sourc
     outcomes = {}
     for percent in CUTS_PERCENT:
         path = _cut(tmp_path, source, size * percent // 100)
-        result = archive_capture({"path": str(path), "session": {"kind": "loose"}, "role": "loose"}, archive)
+        result = archive_capture(CaptureUnit(path=str(path), session={"kind": "loose"}, role="loose"), archive)
         outcomes[percent] = result["status"]
         assert result["status"] == "quarantined", (percent, result["status"], result["errors"])
         assert result["errors"] and str(path) in result["errors"][0]

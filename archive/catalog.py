@@ -843,9 +843,14 @@ def _rewrite_due(root: Path, segment_rows: int) -> bool:
     return segment_rows >= COMPACT_SHARE * table_rows
 
 
-def compact(root: str | Path) -> None:
-    """Write the tables afresh with every segment folded in, and remove the segments."""
-    _update(Path(root).resolve(), lambda r: False, [], [], lambda r: False)
+def compact(root: str | Path) -> int:
+    """Write the tables afresh with every segment folded in, and remove the segments;
+    returns how many segment files there were."""
+    root = Path(root).resolve()
+    with archive_lock(root):
+        segments = len(_segment_files(root))
+        _update(root, lambda r: False, [], [], lambda r: False)
+    return segments
 
 
 def apply_journal(root: str | Path) -> int:

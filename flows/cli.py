@@ -206,8 +206,14 @@ def cmd_catalog(args: argparse.Namespace) -> int:
         for name, table in sorted(tables.items()):
             print(f"{name}: {table.num_rows} rows")
         return 0
+    if args.compact and not catalog.is_writable(args.archive):
+        print(f"mocap-archive catalog: {args.archive} is not writable here: nothing compacted", file=sys.stderr)
+        return 2
     # Without --rebuild: bring the catalog up to date cheaply and say what is in it.
     folded = catalog.apply_journal(args.archive) if catalog.is_writable(args.archive) else 0
+    if args.compact:
+        segments = catalog.compact(args.archive)
+        print(f"tables written afresh: {segments} segment{'' if segments == 1 else 's'} folded in")
     tables = catalog.load(args.archive)
     captures = tables["captures"].to_pylist()
     print(f"catalog of {args.archive.resolve()}")
@@ -433,9 +439,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("catalog", help="summarise the catalog, or rebuild it from the bags alone")
     p.add_argument("--archive", required=True, type=Path, help=ARCHIVE_HELP)
-    p.add_argument("--rebuild", action="store_true",
-                   help="rebuild every table from the bags, quarantine and audit records (default: fold "
-                        "pending entries in and print a summary)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--rebuild", action="store_true",
+                      help="rebuild every table from the bags, quarantine and audit records (default: fold "
+                           "pending entries in and print a summary)")
+    mode.add_argument("--compact", action="store_true",
+                      help="fold pending entries in, then write the tables afresh with every segment "
+                           "(catalog/segments/) folded in, so that catalog.parquet read on its own is complete")
     p.set_defaults(func=cmd_catalog)
 
     p = sub.add_parser("report", help="print the path of a capture's QC report")

@@ -211,3 +211,22 @@ def test_tables_of_an_older_layout_are_rebuilt_with_todays_columns(tmp_path):
     columns, rows = catalog.query(root, "SELECT capture_id, qc_verdict FROM captures")
     assert columns == ["capture_id", "qc_verdict"] and len(rows) == 2
     assert "qc_verdict" in pq.read_schema(path).names
+
+
+def test_catalog_compact_leaves_a_table_file_complete_on_its_own(tmp_path, capsys):
+    from flows.cli import main
+
+    root = tmp_path / "arch"
+    _archive_with(root, 3)
+    added = {_add_and_fold(root, i) for i in range(2)}
+    on_its_own = pq.read_table(catalog.table_path(root, "captures")).column("capture_id").to_pylist()
+    assert not added & set(on_its_own)  # behind, until the segments are folded into it
+    assert main(["catalog", "--archive", str(root), "--compact"]) == 0
+    assert "2 segments folded in" in capsys.readouterr().out
+    assert not _segments(root)
+    on_its_own = pq.read_table(catalog.table_path(root, "captures")).column("capture_id").to_pylist()
+    assert added <= set(on_its_own) and len(on_its_own) == 5
+    _assert_equals_rebuild(root)
+    with pytest.raises(SystemExit) as both:  # one or the other
+        main(["catalog", "--archive", str(root), "--compact", "--rebuild"])
+    assert both.value.code == 2

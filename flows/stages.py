@@ -349,12 +349,14 @@ def run_export(work: Path, provenance: dict[str, Any]) -> StageOutcome:
         meta: dict[str, Any] = {"parquet": sorted(p.name for p in written.values())}
         meta["exr"] = export_exr.write_exr(motion, work / "motion.exr", markers=markers,
                                            provenance=provenance_in_files)
+        # Both BVH files (this one and the root-only one) from one set of angles.
+        bvh = export_bvh.BvhChannels(motion) if motion is not None else None
         if motion is not None:
-            meta["bvh"] = export_bvh.write_bvh(motion, work / "motion.bvh")
+            meta["bvh"] = export_bvh.write_document(bvh.document(export_bvh.SOCKET_CHANNELS), work / "motion.bvh")
             meta["gltf"] = export_gltf.write_gltf(motion, work / "motion.glb", markers=markers,
                                                   provenance=provenance_in_files)
         files = meta["parquet"] + ["motion.exr"] + (["motion.bvh", "motion.glb"] if motion else [])
-        files += write_biomechanics_exports(work, markers, motion, capture, meta)
+        files += write_biomechanics_exports(work, markers, motion, capture, meta, bvh=bvh)
         write_json_atomic(work / "exports.json", meta)
         return "done", ", ".join(files), {"files": files}
 
@@ -362,9 +364,10 @@ def run_export(work: Path, provenance: dict[str, Any]) -> StageOutcome:
 
 
 def write_biomechanics_exports(work: Path, markers: MarkerSamples, motion: Any, capture: dict[str, Any],
-                               meta: dict[str, Any]) -> list[str]:
+                               meta: dict[str, Any], bvh: export_bvh.BvhChannels | None = None) -> list[str]:
     """The gap-filled C3D, the TRC and, with a motion, the MOT and the root-only BVH
-    into ``work``; their metadata into ``meta``. Returns the names written.
+    into ``work``; their metadata into ``meta``. Returns the names written. ``bvh``:
+    the motion's BVH channels when they are made already (for ``motion.bvh``).
 
     A C3D the format cannot hold (more runs of filled samples than a parameter section
     has room for) is recorded in ``meta`` with the reason instead of failing the stage.
@@ -380,8 +383,8 @@ def write_biomechanics_exports(work: Path, markers: MarkerSamples, motion: Any, 
     written.append(TRC_FILE)
     if motion is not None:
         meta["mot"] = export_opensim.write_mot(motion, work / MOT_FILE)
-        root_only = export_bvh.write_bvh(motion, work / BVH_ROOT_ONLY_FILE,
-                                         socket_translation=export_bvh.SOCKET_REST)
+        channels = bvh if bvh is not None else export_bvh.BvhChannels(motion)
+        root_only = export_bvh.write_document(channels.document(export_bvh.SOCKET_REST), work / BVH_ROOT_ONLY_FILE)
         meta["bvh_root_only"] = {**root_only, "file": BVH_ROOT_ONLY_FILE, "drops": BVH_ROOT_ONLY_DROPS}
         written += [MOT_FILE, BVH_ROOT_ONLY_FILE]
     return written

@@ -50,6 +50,7 @@ from scipy.spatial.transform import Rotation
 
 from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MEASURED, documented_origin_names
 from schemas.motion import MotionResult, forward_kinematics
+from tasks.decimal_text import FixedPointText
 
 ALGORITHM_VERSION: Final = "1.0.0"
 
@@ -121,7 +122,35 @@ def continuous_euler(rotations: Rotation, order: str, n_frames: int) -> np.ndarr
     flip = np.concatenate([np.zeros((1, first.shape[1]), dtype=bool), cross < same])
     use_second = (np.cumsum(flip, axis=0) % 2).astype(bool)
     chosen = np.where(use_second[..., None], second, first)
-    return np.unwrap(chosen, period=360.0, axis=0)
+    return unwrap_turns(chosen)
+
+
+def unwrap_turns(angles: np.ndarray) -> np.ndarray:
+    """``np.unwrap(angles, period=360.0, axis=0)`` (degrees), the same values, with the
+    correction worked out only at the steps of half a turn or more (the others add 0)."""
+    step = np.diff(angles, axis=0)
+    large = ~(np.abs(step) < 180.0)
+    jump = step[large]
+    wrapped = np.mod(jump + 180.0, 360.0) - 180.0
+    # A step of exactly half a turn keeps its sign, as numpy's unwrap keeps it.
+    wrapped[(wrapped == -180.0) & (jump > 0)] = 180.0
+    correction = np.zeros_like(step)
+    correction[large] = wrapped - jump
+    out = np.array(angles, dtype=np.float64)
+    out[1:] = angles[1:] + correction.cumsum(axis=0)
+    return out
+
+
+def socket_joints(motion: MotionResult) -> list[int]:
+    """The joints below the root whose local translation leaves their rest offset by
+    more than :data:`MOVING_JOINT_TOLERANCE` (metres) in some frame (a NaN sample
+    counts as none)."""
+    if not motion.n_frames:
+        return []
+    offset = motion.local_translations - motion.skeleton.offsets
+    # The largest |offset| per joint, without an array of absolute values.
+    deviation = np.maximum(offset.max(axis=0), -offset.min(axis=0)).max(axis=1)
+    return [j for j in range(1, motion.skeleton.n_joints) if deviation[j] > MOVING_JOINT_TOLERANCE]
 
 
 def hold_unsolved(values: np.ndarray, fallback: np.ndarray) -> np.ndarray:
@@ -131,21 +160,46 @@ def hold_unsolved(values: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     ok = np.isfinite(values).all(axis=-1)
     if ok.all():
         return values
-    frames = np.arange(len(values)).reshape((-1,) + (1,) * (ok.ndim - 1))
-    last = np.maximum.accumulate(np.where(ok, frames, -1), axis=0)
-    held = np.take_along_axis(values, np.maximum(last, 0)[..., None], axis=0)
-    return np.where((last >= 0)[..., None], held, fallback)
+    n_frames, width = values.shape[0], values.shape[-1]
+    out = np.array(values, dtype=np.result_type(values, fallback)).reshape(n_frames, -1, width)
+    # Only the columns with a sample to hold are worked on.
+    ok = ok.reshape(n_frames, -1)
+    gaps = np.flatnonzero(~ok.all(axis=0))
+    frames = np.arange(n_frames)[:, None]
+    last = np.maximum.accumulate(np.where(ok[:, gaps], frames, -1), axis=0)
+    held = np.take_along_axis(out[:, gaps], np.maximum(last, 0)[..., None], axis=0)
+    out[:, gaps] = np.where((last >= 0)[..., None], held, fallback)
+    return out.reshape(values.shape)
 
 
 def origin_runs(origin: np.ndarray) -> list[list[int]]:
     """Runs ``[start_frame, length, code]`` of samples that are not ``ORIGIN_MEASURED``."""
-    runs = []
-    change = np.flatnonzero(np.diff(origin.astype(np.int16), prepend=-1, append=-1))
-    for start, stop in itertools.pairwise(change):
-        code = int(origin[start])
-        if code != ORIGIN_MEASURED:
-            runs.append([int(start), int(stop - start), code])
-    return runs
+    return origin_runs_by_column(np.asarray(origin).reshape(-1, 1))[0]
+
+
+def column_runs(origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The runs of samples that are not ``ORIGIN_MEASURED`` in every column of
+    ``origin`` ``(F, N)`` uint8 codes: column, start frame, length and code, int64
+    ``(n_runs,)`` each, columns in order and runs in time within a column."""
+    codes = np.ascontiguousarray(np.asarray(origin).T)
+    n_columns, n_frames = codes.shape
+    starts = np.ones(codes.shape, dtype=bool)
+    starts[:, 1:] = codes[:, 1:] != codes[:, :-1]
+    at = np.flatnonzero(starts)
+    # Every column's first frame starts a run, so a run ends where the next one starts.
+    length = np.diff(at, append=n_columns * n_frames)
+    column, start = np.divmod(at, max(n_frames, 1))
+    code = codes.reshape(-1)[at].astype(np.int64)
+    kept = code != ORIGIN_MEASURED
+    return column[kept], start[kept], length[kept], code[kept]
+
+
+def origin_runs_by_column(origin: np.ndarray) -> list[list[list[int]]]:
+    """:func:`origin_runs` of each column of ``origin`` ``(F, N)``."""
+    column, start, length, code = column_runs(origin)
+    rows = np.stack([start, length, code], axis=1).tolist()
+    bounds = np.concatenate([[0], np.cumsum(np.bincount(column, minlength=np.shape(origin)[1]))]).tolist()
+    return [rows[a:b] for a, b in itertools.pairwise(bounds)]
 
 
 def _depth_first(parents: np.ndarray) -> list[int]:
@@ -158,6 +212,137 @@ def _depth_first(parents: np.ndarray) -> list[int]:
         order.append(j)
         stack.extend(reversed(children.get(j, [])))
     return order
+
+
+class BvhChannels:
+    """What the BVH variants of one motion share, computed once: the rest offsets, the
+    joints that move in their socket, each joint's rotation angles and the translations
+    of the root and of those joints (``unit``, ``lab_to_export`` axes), and the runs of
+    samples that are not measurements. :meth:`document` makes one variant."""
+
+    def __init__(self, motion: MotionResult, unit: str = DEFAULT_UNIT,
+                 lab_to_export: np.ndarray = LAB_TO_Y_UP) -> None:
+        if unit not in UNIT_SCALE:
+            raise ValueError(f"unit must be one of {sorted(UNIT_SCALE)}, got {unit!r}")
+        if not motion.rate > 0:
+            raise ValueError("a BVH needs a positive frame rate")
+        self.motion, self.unit = motion, unit
+        self.scale = scale = UNIT_SCALE[unit]
+        self.c = c = np.asarray(lab_to_export, dtype=np.float64)
+        target, _ = axis_mapping(c)
+        sk = motion.skeleton
+        n_frames, n_joints = motion.n_frames, sk.n_joints
+        self.offsets = sk.offsets @ c.T * scale
+        local_t = motion.local_translations
+        self.sockets = socket_joints(motion)
+        self.translations: dict[int, np.ndarray] = {}
+        for j in [0, *self.sockets]:
+            source = motion.root_translation if j == 0 else local_t[:, j]
+            self.translations[j] = hold_unsolved(np.asarray(source, dtype=np.float64), sk.offsets[j]) @ c.T * scale
+        self.orders = ["".join(_AXES[target[_AXES.index(a)]] for a in sk.rotation_orders[j]) for j in range(n_joints)]
+        turned = np.empty((n_frames, n_joints, 4))
+        for j in range(n_joints):
+            quats = hold_unsolved(np.asarray(motion.local_rotations[:, j], dtype=np.float64),
+                                  np.array([0.0, 0.0, 0.0, 1.0]))
+            # C R C^T for a proper rotation C: the same angle about the turned axis.
+            turned[:, j] = np.concatenate([quats[:, :3] @ c.T, quats[:, 3:]], axis=1)
+        self.angles = np.zeros((n_frames, n_joints, 3))
+        if n_frames:
+            # One decomposition for all the joints of one rotation order.
+            for order in sorted(set(self.orders)):
+                joints = [j for j in range(n_joints) if self.orders[j] == order]
+                rotations = Rotation.from_quat(turned[:, joints].reshape(-1, 4))
+                self.angles[:, joints] = continuous_euler(rotations, order, n_frames)
+        self.not_measured = {
+            joint: runs for joint, runs in zip(sk.joint_names, origin_runs_by_column(motion.joint_origin), strict=True)
+            if runs
+        }
+        # The motion section of the variant with every socket's channels; the others
+        # are its rows without some columns. Per joint, where its columns start.
+        blocks: list[np.ndarray] = []
+        self.column_at: dict[tuple[str, int], int] = {}
+        for j in _depth_first(sk.parents):
+            if j in self.translations:
+                self.column_at[("position", j)] = 3 * len(blocks)
+                blocks.append(self.translations[j])
+            self.column_at[("rotation", j)] = 3 * len(blocks)
+            blocks.append(self.angles[:, j])
+        self.motion_text = FixedPointText(np.concatenate(blocks, axis=1), 6)
+
+    def document(self, socket_translation: str = SOCKET_CHANNELS) -> BvhExport:
+        """The BVH file with ``socket_translation`` (:func:`bvh_document`)."""
+        if socket_translation not in (SOCKET_CHANNELS, SOCKET_REST):
+            raise ValueError(f"socket_translation must be {SOCKET_CHANNELS!r} or {SOCKET_REST!r}")
+        motion, c, scale = self.motion, self.c, self.scale
+        sk = motion.skeleton
+        n_frames, n_joints = motion.n_frames, sk.n_joints
+        offsets = self.offsets
+        moving = self.sockets if socket_translation == SOCKET_CHANNELS else []
+        columns: list[int] = []
+        channels: dict[str, list[str]] = {}
+        lines = ["HIERARCHY"]
+        order = _depth_first(sk.parents)
+        depth = {0: 0}
+        children = {j: [k for k in range(n_joints) if sk.parents[k] == j] for j in range(n_joints)}
+        for j in order:
+            if j:
+                depth[j] = depth[int(sk.parents[j])] + 1
+            pad = "\t" * depth[j]
+            lines.append(f"{pad}{'ROOT' if j == 0 else 'JOINT'} {sk.joint_names[j]}")
+            lines.append(f"{pad}{{")
+            offset = np.zeros(3) if j == 0 else offsets[j]
+            lines.append(f"{pad}\tOFFSET {offset[0]:.6f} {offset[1]:.6f} {offset[2]:.6f}")
+            names: list[str] = []
+            if j == 0 or j in moving:
+                columns += range(self.column_at[("position", j)], self.column_at[("position", j)] + 3)
+                names += ["Xposition", "Yposition", "Zposition"]
+            columns += range(self.column_at[("rotation", j)], self.column_at[("rotation", j)] + 3)
+            names += [f"{a}rotation" for a in self.orders[j]]
+            channels[sk.joint_names[j]] = names
+            lines.append(f"{pad}\tCHANNELS {len(names)} {' '.join(names)}")
+            if not children[j]:
+                own = offsets[j] if np.linalg.norm(offsets[j]) > 0 else np.array([0.0, 0.05 * scale, 0.0])
+                end = 0.25 * own
+                lines += [
+                    f"{pad}\tEnd Site",
+                    f"{pad}\t{{",
+                    f"{pad}\t\tOFFSET {end[0]:.6f} {end[1]:.6f} {end[2]:.6f}",
+                    f"{pad}\t}}",
+                ]
+                # Close this joint and every ancestor whose last child this branch ends.
+                k = j
+                while True:
+                    lines.append("\t" * depth[k] + "}")
+                    parent = int(sk.parents[k])
+                    if parent < 0 or children[parent][-1] != k:
+                        break
+                    k = parent
+        lines += ["MOTION", f"Frames: {n_frames}", f"Frame Time: {1.0 / motion.rate:.8f}"]
+        rows = self.motion_text.rows(columns, separator=" ")
+        text = "\n".join(lines) + "\n" + rows.decode("ascii")
+        metadata = {
+            "format": "bvh",
+            "algorithm_version": ALGORITHM_VERSION,
+            "unit": self.unit,
+            "unit_per_metre": scale,
+            "axes": ("Y up; X = lab x, Y = lab z, Z = -lab y" if np.array_equal(c, LAB_TO_Y_UP)
+                     else "lab_to_export applied"),
+            "lab_to_export": c.tolist(),
+            "rotation": "intrinsic Euler angles in degrees, the channel order of each joint",
+            "frame_time": 1.0 / motion.rate,
+            "frames": n_frames,
+            "channels": channels,
+            "position_channel_joints": [sk.joint_names[j] for j in moving],
+            "position_channels_replace_offset": True,
+            "socket_translation": socket_translation,
+            "socket_joints": [sk.joint_names[j] for j in self.sockets],
+            "origin_codes": {str(k): v for k, v in documented_origin_names(
+                bool((motion.joint_origin == ORIGIN_FLAGGED).any())).items()},
+            "not_measured": self.not_measured,
+        }
+        if socket_translation == SOCKET_REST:
+            metadata["rest_approximation_max_error_m"] = rest_approximation_error(motion)
+        return BvhExport(text, metadata)
 
 
 def bvh_document(
@@ -174,100 +359,9 @@ def bvh_document(
     readers that take position channels on the root only; the metadata then gives the
     largest resulting joint position error, ``rest_approximation_max_error_m``).
     """
-    if unit not in UNIT_SCALE:
-        raise ValueError(f"unit must be one of {sorted(UNIT_SCALE)}, got {unit!r}")
     if socket_translation not in (SOCKET_CHANNELS, SOCKET_REST):
         raise ValueError(f"socket_translation must be {SOCKET_CHANNELS!r} or {SOCKET_REST!r}")
-    if not motion.rate > 0:
-        raise ValueError("a BVH needs a positive frame rate")
-    scale = UNIT_SCALE[unit]
-    c = np.asarray(lab_to_export, dtype=np.float64)
-    target, _ = axis_mapping(c)
-    sk = motion.skeleton
-    n_frames, n_joints = motion.n_frames, sk.n_joints
-    offsets = sk.offsets @ c.T * scale
-    local_t = motion.local_translations
-    deviation = np.abs(local_t - sk.offsets).max(axis=(0, 2)) if n_frames else np.zeros(n_joints)
-    sockets = [j for j in range(1, n_joints) if deviation[j] > MOVING_JOINT_TOLERANCE]
-    moving = sockets if socket_translation == SOCKET_CHANNELS else []
-
-    columns: list[np.ndarray] = []
-    channels: dict[str, list[str]] = {}
-    lines = ["HIERARCHY"]
-    order = _depth_first(sk.parents)
-    depth = {0: 0}
-    children = {j: [k for k in range(n_joints) if sk.parents[k] == j] for j in range(n_joints)}
-    for j in order:
-        if j:
-            depth[j] = depth[int(sk.parents[j])] + 1
-        pad = "\t" * depth[j]
-        lines.append(f"{pad}{'ROOT' if j == 0 else 'JOINT'} {sk.joint_names[j]}")
-        lines.append(f"{pad}{{")
-        offset = np.zeros(3) if j == 0 else offsets[j]
-        lines.append(f"{pad}\tOFFSET {offset[0]:.6f} {offset[1]:.6f} {offset[2]:.6f}")
-        names: list[str] = []
-        if j == 0 or j in moving:
-            source = motion.root_translation if j == 0 else local_t[:, j]
-            translation = hold_unsolved(np.asarray(source, dtype=np.float64), sk.offsets[j]) @ c.T * scale
-            columns.append(translation)
-            names += ["Xposition", "Yposition", "Zposition"]
-        bvh_order = "".join(_AXES[target[_AXES.index(a)]] for a in sk.rotation_orders[j])
-        quats = hold_unsolved(np.asarray(motion.local_rotations[:, j], dtype=np.float64),
-                              np.array([0.0, 0.0, 0.0, 1.0]))
-        # C R C^T for a proper rotation C: the same angle about the turned axis.
-        turned = np.concatenate([quats[:, :3] @ c.T, quats[:, 3:]], axis=1)
-        if n_frames:
-            columns.append(continuous_euler(Rotation.from_quat(turned), bvh_order, n_frames)[:, 0])
-        else:
-            columns.append(np.zeros((0, 3)))
-        names += [f"{a}rotation" for a in bvh_order]
-        channels[sk.joint_names[j]] = names
-        lines.append(f"{pad}\tCHANNELS {len(names)} {' '.join(names)}")
-        if not children[j]:
-            own = offsets[j] if np.linalg.norm(offsets[j]) > 0 else np.array([0.0, 0.05 * scale, 0.0])
-            end = 0.25 * own
-            lines += [
-                f"{pad}\tEnd Site",
-                f"{pad}\t{{",
-                f"{pad}\t\tOFFSET {end[0]:.6f} {end[1]:.6f} {end[2]:.6f}",
-                f"{pad}\t}}",
-            ]
-            # Close this joint and every ancestor whose last child this branch ends.
-            k = j
-            while True:
-                lines.append("\t" * depth[k] + "}")
-                parent = int(sk.parents[k])
-                if parent < 0 or children[parent][-1] != k:
-                    break
-                k = parent
-    data = np.concatenate(columns, axis=1) if columns else np.zeros((n_frames, 0))
-    lines += ["MOTION", f"Frames: {n_frames}", f"Frame Time: {1.0 / motion.rate:.8f}"]
-    row = " ".join(["%.6f"] * data.shape[1])
-    lines += [row % tuple(values) for values in data.tolist()]
-    metadata = {
-        "format": "bvh",
-        "algorithm_version": ALGORITHM_VERSION,
-        "unit": unit,
-        "unit_per_metre": scale,
-        "axes": "Y up; X = lab x, Y = lab z, Z = -lab y" if np.array_equal(c, LAB_TO_Y_UP) else "lab_to_export applied",
-        "lab_to_export": c.tolist(),
-        "rotation": "intrinsic Euler angles in degrees, the channel order of each joint",
-        "frame_time": 1.0 / motion.rate,
-        "frames": n_frames,
-        "channels": channels,
-        "position_channel_joints": [sk.joint_names[j] for j in moving],
-        "position_channels_replace_offset": True,
-        "socket_translation": socket_translation,
-        "socket_joints": [sk.joint_names[j] for j in sockets],
-        "origin_codes": {str(k): v for k, v in documented_origin_names(
-            bool((motion.joint_origin == ORIGIN_FLAGGED).any())).items()},
-        "not_measured": {
-            sk.joint_names[j]: runs for j in range(n_joints) if (runs := origin_runs(motion.joint_origin[:, j]))
-        },
-    }
-    if socket_translation == SOCKET_REST:
-        metadata["rest_approximation_max_error_m"] = rest_approximation_error(motion)
-    return BvhExport("\n".join(lines) + "\n", metadata)
+    return BvhChannels(motion, unit, lab_to_export).document(socket_translation)
 
 
 def rest_approximation_error(motion: MotionResult) -> float:
@@ -284,6 +378,10 @@ def rest_approximation_error(motion: MotionResult) -> float:
 def write_bvh(motion: MotionResult, path: Path, **options: Any) -> dict[str, Any]:
     """Write :func:`bvh_document` to ``path`` (bytes as written, ``\\n`` endings);
     returns its metadata."""
-    document = bvh_document(motion, **options)
+    return write_document(bvh_document(motion, **options), path)
+
+
+def write_document(document: BvhExport, path: Path) -> dict[str, Any]:
+    """Write ``document`` to ``path`` (bytes as written); returns its metadata."""
     Path(path).write_bytes(document.encode())
     return document.metadata

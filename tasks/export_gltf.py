@@ -40,7 +40,7 @@ import numpy as np
 from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MISSING, documented_origin_names
 from schemas.motion import MotionResult
 from schemas.tables import MarkerSamples
-from tasks.export_bvh import LAB_TO_Y_UP, MOVING_JOINT_TOLERANCE, hold_unsolved, origin_runs
+from tasks.export_bvh import LAB_TO_Y_UP, hold_unsolved, origin_runs_by_column, socket_joints
 
 ALGORITHM_VERSION: Final = "1.0.0"
 
@@ -254,6 +254,7 @@ def gltf_asset(
         rest_world[j] = rest_world[int(sk.parents[j])] + rest_offsets[j]
 
     nodes: list[dict[str, Any]] = []
+    joint_runs = origin_runs_by_column(motion.joint_origin)
     for j, name in enumerate(sk.joint_names):
         node: dict[str, Any] = {"name": name}
         if np.any(rest_offsets[j]):
@@ -261,9 +262,8 @@ def gltf_asset(
         children = [k for k in range(n_joints) if sk.parents[k] == j]
         if children:
             node["children"] = children
-        runs = origin_runs(motion.joint_origin[:, j])
-        if runs:
-            node["extras"] = {"not_measured": runs}
+        if joint_runs[j]:
+            node["extras"] = {"not_measured": joint_runs[j]}
         nodes.append(node)
 
     # Skinned mesh in the bind (rest) pose, export frame.
@@ -298,14 +298,14 @@ def gltf_asset(
                          "interpolation": interpolation})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": node, "path": path}})
 
-    deviation = np.abs(motion.local_translations - sk.offsets).max(axis=(0, 2))
+    sockets = set(socket_joints(motion))
     identity = np.array([0.0, 0.0, 0.0, 1.0])
     for j in range(n_joints):
         quats = hold_unsolved(np.asarray(motion.local_rotations[:, j], dtype=np.float64), identity)
         # Conjugating by the axis change: q' = (C v, w) for a proper rotation C.
         quats = np.concatenate([quats[:, :3] @ c.T, quats[:, 3:]], axis=1)
         animate(j, "rotation", continuous_quaternions(quats))
-        if j == 0 or deviation[j] > MOVING_JOINT_TOLERANCE:
+        if j == 0 or j in sockets:
             source = motion.root_translation if j == 0 else motion.local_translations[:, j]
             animate(j, "translation", hold_unsolved(np.asarray(source, dtype=np.float64), sk.offsets[j]) @ c.T)
 
@@ -327,19 +327,21 @@ def gltf_asset(
             }
         )
         tracks = hold_unsolved(markers.positions, np.zeros(3)) @ c.T
+        marker_runs = origin_runs_by_column(markers.origin)
+        # A flagged sample is hidden like a missing one: it is no measurement.
+        present = ~np.isin(markers.origin, (ORIGIN_MISSING, ORIGIN_FLAGGED))
+        hidden = ~present.all(axis=0)
         for p, label in enumerate(markers.labels):
             node_index = len(nodes)
             node = {"name": f"marker:{label}", "mesh": 1}
-            runs = origin_runs(markers.origin[:, p])
-            if runs:
-                node["extras"] = {"not_measured": runs}
+            if marker_runs[p]:
+                node["extras"] = {"not_measured": marker_runs[p]}
             nodes.append(node)
             scene_nodes.append(node_index)
             animate(node_index, "translation", tracks[:, p])
-            # A flagged sample is hidden like a missing one: it is no measurement.
-            present = (~np.isin(markers.origin[:, p], (ORIGIN_MISSING, ORIGIN_FLAGGED))).astype(np.float64)
-            if not present.all():
-                animate(node_index, "scale", np.repeat(present[:, None], 3, axis=1), "STEP")
+            if hidden[p]:
+                scale = present[:, p].astype(np.float64)
+                animate(node_index, "scale", np.repeat(scale[:, None], 3, axis=1), "STEP")
 
     document: dict[str, Any] = {
         "asset": {

@@ -14,11 +14,14 @@ from schemas.conventions import ORIGIN_MISSING, ORIGIN_RIGID3
 from schemas.motion import MotionResult, Skeleton, forward_kinematics
 from tasks.export_bvh import (
     LAB_TO_Y_UP,
+    BvhChannels,
     bvh_document,
     continuous_euler,
     export_rotation_order,
     hold_unsolved,
     origin_runs,
+    origin_runs_by_column,
+    unwrap_turns,
     write_bvh,
 )
 from tests.test_export_fixtures import make_motion
@@ -209,3 +212,38 @@ def test_rest_sockets_for_root_only_readers_pose_as_stated_in_pybvh(tmp_path):
 def test_socket_translation_must_be_known():
     with pytest.raises(ValueError):
         bvh_document(make_motion(seed=1, n_frames=3), socket_translation="ignore")
+
+
+def test_the_runs_of_every_column_at_once_are_each_column_s_runs():
+    rng = np.random.default_rng(8)
+    for n_frames in (0, 1, 2, 37):
+        origin = rng.choice(np.array([0, 0, 0, 3, ORIGIN_MISSING], dtype=np.uint8), (n_frames, 6))
+        assert origin_runs_by_column(origin) == [origin_runs(origin[:, k]) for k in range(6)]
+
+
+def test_holding_many_columns_at_once_holds_each_column():
+    rng = np.random.default_rng(9)
+    values = rng.normal(size=(40, 5, 3))
+    values[rng.random((40, 5)) < 0.2] = np.nan
+    values[:, 2] = rng.normal(size=(40, 3))  # a column without gaps
+    fallback = np.array([7.0, 8.0, 9.0])
+    held = hold_unsolved(values, fallback)
+    for k in range(5):
+        assert held[:, k].tobytes() == hold_unsolved(values[:, k], fallback).tobytes()
+
+
+def test_unwrapping_turns_is_numpy_s_unwrap_bit_for_bit():
+    rng = np.random.default_rng(10)
+    walks = np.cumsum(rng.normal(0.0, 90.0, (300, 4, 3)), axis=0)
+    half_turns = np.round(rng.uniform(-4, 4, (300, 4, 3))) * 180.0
+    for angles in (walks, half_turns, rng.uniform(-720.0, 720.0, (50, 2, 3))):
+        assert unwrap_turns(angles).tobytes() == np.unwrap(angles, period=360.0, axis=0).tobytes()
+
+
+def test_both_variants_from_shared_channels_are_the_documents_made_alone():
+    motion = make_motion(seed=3, n_frames=80, unsolved=10)
+    shared = BvhChannels(motion)
+    for choice in ("channels", "rest"):
+        alone = bvh_document(motion, socket_translation=choice)
+        made = shared.document(choice)
+        assert made.text == alone.text and made.metadata == alone.metadata

@@ -45,7 +45,8 @@ import numpy as np
 from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MISSING, documented_origin_names
 from schemas.motion import MotionResult
 from schemas.tables import MarkerSamples
-from tasks.export_bvh import LAB_TO_Y_UP, hold_unsolved, origin_runs
+from tasks.decimal_text import fixed_point_rows
+from tasks.export_bvh import LAB_TO_Y_UP, hold_unsolved, origin_runs_by_column
 
 ALGORITHM_VERSION: Final = "1.0.0"
 UNIT_PER_METRE: Final[dict[str, float]] = {"mm": 1000.0, "cm": 100.0, "m": 1.0}
@@ -72,17 +73,8 @@ def _check_names(names: tuple[str, ...] | list[str], what: str) -> None:
         raise ValueError(f"{what} names must be non-empty and hold no tab or line break: {bad[:3]}")
 
 
-def _number_rows(values: np.ndarray) -> list[str]:
-    """Each row of ``values`` ``(F, N)`` as N tab-separated fields: six decimals, and
-    ``NaN`` for a value that is not finite. One format operation per row, not per value:
-    a trial's TRC holds hundreds of thousands of numbers."""
-    if values.shape[1] == 0:
-        return [""] * values.shape[0]
-    row_format = "\t".join(["%.6f"] * values.shape[1])
-    # Python prints every NaN as "nan" (and "%.6f" formats as f"{v:.6f}" does).
-    finite = np.where(np.isfinite(values), values, np.nan)
-    # Row by row: the whole array as Python floats would take four times its size.
-    return [(row_format % tuple(row.tolist())).replace("nan", "NaN") for row in finite]
+# What TRC and MOT write for a value that is not finite (OpenSim reads ``NaN``).
+NON_FINITE_TEXT: Final = ("NaN", "NaN", "NaN")
 
 
 def trc_document(
@@ -94,23 +86,24 @@ def trc_document(
 ) -> TextExport:
     """The TRC file of ``markers`` (positions ``(F, P, 3)`` metres, lab frame),
     written in ``unit`` and the ``lab_to_export`` frame (module docstring)."""
-    lines, metadata = trc_lines(markers, name=name, unit=unit, lab_to_export=lab_to_export)
-    return TextExport("\n".join(lines) + "\n", metadata)
+    header, rows, metadata = trc_parts(markers, name=name, unit=unit, lab_to_export=lab_to_export)
+    return TextExport(header + b"".join(rows).decode("ascii"), metadata)
 
 
 # Frames formatted at a time when a TRC is written out: its text is never held whole.
 TRC_ROWS_PER_CHUNK: Final = 512
 
 
-def trc_lines(
+def trc_parts(
     markers: MarkerSamples,
     *,
     name: str = "markers.trc",
     unit: str = DEFAULT_TRC_UNIT,
     lab_to_export: np.ndarray = LAB_TO_Y_UP,
-) -> tuple[Iterator[str], dict[str, Any]]:
-    """:func:`trc_document`'s lines (without line ends), made as they are read, and its
-    metadata."""
+) -> tuple[str, Iterator[bytes], dict[str, Any]]:
+    """:func:`trc_document`'s header (its lines up to the data, each ended by ``\\n``),
+    its data rows as ASCII chunks of :data:`TRC_ROWS_PER_CHUNK` frames, made as they are
+    read, and its metadata."""
     if unit not in UNIT_PER_METRE:
         raise ValueError(f"unit must be one of {sorted(UNIT_PER_METRE)}, got {unit!r}")
     if not markers.rate > 0:
@@ -131,13 +124,16 @@ def trc_lines(
         "",
     ]
     flat = xyz.reshape(n_frames, -1)
+    # The frame number (C3D numbering), the time from the first frame, the coordinates.
+    decimals = [0, 8] + [6] * flat.shape[1]
 
-    def lines() -> Iterator[str]:
-        yield from header
+    def rows() -> Iterator[bytes]:
         for start in range(0, n_frames, TRC_ROWS_PER_CHUNK):
-            for i, numbers in enumerate(_number_rows(flat[start:start + TRC_ROWS_PER_CHUNK]), start):
-                frame = [str(markers.first_frame + i), f"{i / markers.rate:.8f}"]
-                yield "\t".join(frame + ([numbers] if n_points else []))
+            chunk = flat[start:start + TRC_ROWS_PER_CHUNK]
+            frames = np.arange(start, start + len(chunk), dtype=np.float64)
+            table = np.concatenate([(markers.first_frame + frames)[:, None], (frames / markers.rate)[:, None],
+                                    chunk], axis=1)
+            yield fixed_point_rows(table, decimals, non_finite=NON_FINITE_TEXT)
 
     metadata = {
         "format": "trc",
@@ -153,10 +149,10 @@ def trc_lines(
         "missing": "NaN (origin 255, or 254 left unfilled)",
         "origin_codes": {str(k): v for k, v in
                          documented_origin_names(bool((markers.origin == ORIGIN_FLAGGED).any())).items()},
-        "not_measured": {markers.labels[p]: runs for p in range(n_points)
-                         if (runs := origin_runs(markers.origin[:, p]))},
+        "not_measured": {label: runs for label, runs in
+                         zip(markers.labels, origin_runs_by_column(markers.origin), strict=True) if runs},
     }
-    return lines(), metadata
+    return "\n".join(header) + "\n", rows(), metadata
 
 
 def mot_columns(motion: MotionResult) -> list[str]:
@@ -189,8 +185,8 @@ def mot_document(motion: MotionResult, *, name: str = "motion.mot") -> TextExpor
     data = np.concatenate([motion.times[:, None], mot_values(motion)], axis=1)
     lines = [name, "version=1", f"nRows={motion.n_frames}", f"nColumns={len(columns)}", "inDegrees=yes",
              "endheader", "\t".join(columns)]
-    for time, numbers in zip(data[:, 0].tolist(), _number_rows(data[:, 1:]), strict=True):
-        lines.append(f"{time:.8f}\t{numbers}" if data.shape[1] > 1 else f"{time:.8f}")
+    # The times (frame / rate, a positive rate) are finite: NaN text is for the values.
+    rows = fixed_point_rows(data, [8] + [6] * (data.shape[1] - 1), non_finite=NON_FINITE_TEXT)
     sk = motion.skeleton
     metadata = {
         "format": "mot",
@@ -207,20 +203,21 @@ def mot_document(motion: MotionResult, *, name: str = "motion.mot") -> TextExpor
         "origin_codes": {str(k): v for k, v in documented_origin_names(
             bool((motion.joint_origin == ORIGIN_FLAGGED).any())).items()},
         "not_measured": {
-            sk.joint_names[j]: runs for j in range(sk.n_joints) if (runs := origin_runs(motion.joint_origin[:, j]))
+            joint: runs for joint, runs in zip(sk.joint_names, origin_runs_by_column(motion.joint_origin), strict=True)
+            if runs
         },
     }
-    return TextExport("\n".join(lines) + "\n", metadata)
+    return TextExport("\n".join(lines) + "\n" + rows.decode("ascii"), metadata)
 
 
 def write_trc(markers: MarkerSamples, path: Path, **options: Any) -> dict[str, Any]:
     """Write :func:`trc_document` to ``path``, a chunk of frames at a time; returns its
     metadata."""
-    lines, metadata = trc_lines(markers, name=Path(path).name, **options)
-    with open(path, "w", encoding="utf-8", newline="") as handle:
-        for line in lines:
-            handle.write(line)
-            handle.write("\n")
+    header, rows, metadata = trc_parts(markers, name=Path(path).name, **options)
+    with open(path, "wb") as handle:
+        handle.write(header.encode("utf-8"))
+        for chunk in rows:
+            handle.write(chunk)
     return metadata
 
 

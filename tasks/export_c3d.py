@@ -23,6 +23,16 @@ What the file holds
       from Python; exact for integers up to 2**24, so for any frame number), and each
       parameter's description says what it holds.
 
+Writing
+    The bytes are ezc3d's (``c3d_document(...).write``), without the object ezc3d makes
+    of every sample before it writes: ezc3d writes a probe file of the same points and
+    parameters with three frames, whose header and parameter section are kept with the
+    three numbers that count frames set for the trial (header last frame,
+    ``POINT:FRAMES``, ``ROTATION:DATA_START``), and the point records are made with numpy
+    in ezc3d's layout, checked against the probe's own. A file outside what is checked
+    (more than 32767 frames, a last frame past 65535, a sample ezc3d's writing is not
+    known for) is written by ezc3d whole.
+
 Readers
     ezc3d and py-c3d agree on the coordinates, on residual 0 and on invalid samples.
     They read the fourth word of a float-format point differently: ezc3d writes the
@@ -33,7 +43,8 @@ Readers
 
 from __future__ import annotations
 
-import itertools
+import struct
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -49,6 +60,7 @@ from schemas.conventions import (
     documented_origin_names,
 )
 from schemas.tables import MarkerSamples
+from tasks.export_bvh import column_runs
 
 ALGORITHM_VERSION: Final = "1.0.0"
 ORIGIN_GROUP: Final = "ORIGIN"
@@ -96,15 +108,8 @@ def origin_runs(origin: np.ndarray, first_frame: int) -> np.ndarray:
 
     origin ``(n_frames, n_points)`` uint8 codes. Points in order, runs in time.
     """
-    columns: list[tuple[int, int, int, int]] = []
-    for p in range(origin.shape[1]):
-        codes = origin[:, p].astype(np.int16)
-        change = np.flatnonzero(np.diff(codes, prepend=-1, append=-1))
-        for start, stop in itertools.pairwise(change):
-            code = int(codes[start])
-            if code != ORIGIN_MEASURED:
-                columns.append((p + 1, first_frame + int(start), int(stop - start), code))
-    return np.array(columns, dtype=np.float64).reshape(-1, 4).T
+    column, start, length, code = column_runs(origin)
+    return np.stack([column + 1, first_frame + start, length, code]).astype(np.float64)
 
 
 def run_parameter_names(n_runs: int) -> list[str]:
@@ -125,16 +130,9 @@ def written_residuals(markers: MarkerSamples) -> np.ndarray:
     return np.where(invalid, -1.0, np.where(measured, kept, 0.0))
 
 
-def c3d_document(
-    markers: MarkerSamples,
-    unit: C3dUnit,
-    *,
-    path_for_errors: str = "the C3D export",
-) -> ezc3d.c3d:
-    """The ezc3d object of ``markers`` (module docstring: what it holds).
-
-    markers: positions ``(F, P, 3)`` metres, lab frame; written in ``unit``.
-    """
+def checked_runs(markers: MarkerSamples, path_for_errors: str = "the C3D export") -> np.ndarray:
+    """:func:`origin_runs` of ``markers``, after the checks that the C3D can hold them
+    (a positive rate, frames from 1, room in the parameter section)."""
     if not markers.rate > 0:
         raise C3dExportError(f"{path_for_errors}: a C3D needs a positive frame rate, got {markers.rate}")
     if markers.first_frame < 1:
@@ -147,9 +145,38 @@ def c3d_document(
         raise C3dExportError(
             f"{path_for_errors}: {runs.shape[1]} runs of filled or missing samples need {needed} bytes of "
             f"C3D parameters, more than the {room} a parameter section holds")
-    invalid = np.isin(markers.origin, (ORIGIN_MISSING, ORIGIN_FLAGGED))
-    xyz = np.where(invalid[..., None], np.nan, markers.positions) / unit.metres
-    points = np.ones((4, markers.n_points, markers.n_frames))
+    return runs
+
+
+def c3d_document(
+    markers: MarkerSamples,
+    unit: C3dUnit,
+    *,
+    path_for_errors: str = "the C3D export",
+) -> ezc3d.c3d:
+    """The ezc3d object of ``markers`` (module docstring: what it holds).
+
+    markers: positions ``(F, P, 3)`` metres, lab frame; written in ``unit``.
+    """
+    return _document(markers, unit, checked_runs(markers, path_for_errors))
+
+
+def _document(markers: MarkerSamples, unit: C3dUnit, runs: np.ndarray, frames: np.ndarray | None = None,
+              residuals: np.ndarray | None = None) -> ezc3d.c3d:
+    """:func:`c3d_document` of every frame, or with ``frames`` ``(K, P)`` (frame index
+    per record and point) of K frames made of those samples; the parameters (``runs``,
+    the code table) are those of all the frames. ``residuals``: the
+    :func:`written_residuals` of ``markers``, when they are known."""
+    residuals = written_residuals(markers) if residuals is None else residuals
+    positions, origin = markers.positions, markers.origin
+    if frames is not None:
+        positions = np.take_along_axis(positions, frames[..., None], axis=0)
+        origin = np.take_along_axis(origin, frames, axis=0)
+        residuals = np.take_along_axis(residuals, frames, axis=0)
+    n_frames = len(origin)
+    invalid = np.isin(origin, (ORIGIN_MISSING, ORIGIN_FLAGGED))
+    xyz = np.where(invalid[..., None], np.nan, positions) / unit.metres
+    points = np.ones((4, markers.n_points, n_frames))
     points[:3] = np.transpose(xyz, (2, 1, 0))
 
     c3d = ezc3d.c3d()
@@ -160,13 +187,14 @@ def c3d_document(
     c3d["parameters"]["POINT"]["SCALE"]["value"] = np.array([-1.0])
     c3d["data"]["points"] = points
     c3d["data"]["meta_points"] = {
-        "residuals": written_residuals(markers).T[None],
-        "camera_masks": np.zeros((7, markers.n_points, markers.n_frames), dtype=bool),
+        "residuals": residuals.T[None],
+        "camera_masks": np.zeros((7, markers.n_points, n_frames), dtype=bool),
     }
     # ezc3d counts header frames from 0; the C3D stores them from 1.
     c3d["header"]["points"]["first_frame"] = markers.first_frame - 1
 
     table = documented_origin_names(bool((markers.origin == ORIGIN_FLAGGED).any()))
+    names = run_parameter_names(runs.shape[1])
     add = c3d.add_parameter
     add(ORIGIN_GROUP, "CODES", np.array([float(k) for k in table]), "origin codes, named in NAMES")
     add(ORIGIN_GROUP, "NAMES", list(table.values()), "meaning of each code in CODES")
@@ -181,6 +209,135 @@ def c3d_document(
     return c3d
 
 
+# -- the file, ezc3d's bytes without ezc3d's per-sample objects -----------------------
+# ezc3d builds one object per sample before it writes (most of a trial's export time).
+# The header and parameters are taken from ezc3d's file of a few probe frames (same
+# points and parameters), with the three numbers that count frames set for all of
+# them; the point records are made with numpy as ezc3d writes them (float format,
+# Intel byte order), and the probe's records, ezc3d's own, are the check that they
+# are. Where anything is not as expected the whole file is left to ezc3d.
+BLOCK_BYTES: Final = 512
+RECORD_BYTES: Final = 16  # x, y, z, then camera mask and residual, each a float32
+# The fourth word of a missing sample: the float -1.0.
+MISSING_WORD: Final = -1.0
+_INT16_MAX: Final = 32767
+
+
+def point_records(markers: MarkerSamples, unit: C3dUnit, residuals: np.ndarray) -> np.ndarray | None:
+    """The C3D point records of ``markers`` as ezc3d writes them, float32 ``(F, P, 4)``,
+    or None where its writing is not known here (a valid sample with a coordinate that
+    is not a finite float32, a residual past 31 bits). ``residuals``:
+    :func:`written_residuals`."""
+    invalid = residuals < 0
+    if (residuals >= 2**31).any():
+        return None
+    records = np.empty((markers.n_frames, markers.n_points, 4), dtype="<f4")
+    # The coordinates ezc3d is given (NaN where invalid), divided alike.
+    records[..., :3] = markers.positions / unit.metres
+    records[invalid, :3] = 0.0
+    if not np.isfinite(records[..., :3]).all():
+        return None
+    # ezc3d's fourth word: the float of (residual / |scale| as an integer, its low byte)
+    # * 256 + camera mask (none here); scale is -1.
+    records[..., 3] = (residuals.astype(np.int64) & 0xFF) * 256
+    records[invalid, 3] = MISSING_WORD
+    return records
+
+
+def probe_frames(residuals: np.ndarray) -> np.ndarray:
+    """The samples of the probe file, frame indices ``(3, P)``: per point its first
+    sample, the one of its largest written residual, and a missing or flagged one (its
+    smallest residual when it has none). ``residuals``: :func:`written_residuals`."""
+    return np.stack([np.zeros(residuals.shape[1], dtype=np.int64), np.argmax(residuals, axis=0),
+                     np.argmin(residuals, axis=0)])
+
+
+def _int16_parameter(section: bytes, group_name: str, name: str) -> int | None:
+    """Offset in ``section`` (a C3D parameter section, Intel) of the value of the scalar
+    int16 parameter ``group_name:name``, or None."""
+    groups: dict[int, str] = {}
+    at = 4
+    while at + 4 <= len(section):
+        length, ident = struct.unpack_from("<bb", section, at)
+        if length == 0:
+            return None
+        length = abs(length)
+        label = section[at + 2:at + 2 + length].decode("ascii", "replace")
+        link = at + 2 + length
+        (step,) = struct.unpack_from("<h", section, link)
+        if ident < 0:
+            groups[-ident] = label
+        elif groups.get(ident) == group_name and label == name:
+            kind, dimensions = struct.unpack_from("<bB", section, link + 2)
+            return link + 4 if kind == 2 and dimensions == 0 else None
+        if step <= 0:
+            return None
+        at = link + step
+    return None
+
+
+def data_blocks(data_bytes: int) -> int:
+    """The 512-byte blocks ezc3d gives a data section of ``data_bytes``: it pads to the
+    start of the next block, a whole block when the data end on a boundary."""
+    return data_bytes // BLOCK_BYTES + 1
+
+
+def _file_head(probe: bytes, n_probe_frames: int, n_points: int, n_frames: int, first_frame: int) -> bytes | None:
+    """The header and parameter section of the C3D of ``n_frames`` frames, from
+    ``probe``, ezc3d's file of the same points and parameters with ``n_probe_frames``;
+    None when ``probe`` is not laid out as expected or a count does not fit its field."""
+    if len(probe) < BLOCK_BYTES:
+        return None
+    (parameters_block,) = struct.unpack_from("<B", probe, 0)
+    (data_start,) = struct.unpack_from("<H", probe, 16)
+    parameters_start = (parameters_block - 1) * BLOCK_BYTES
+    head_bytes = (data_start - 1) * BLOCK_BYTES
+    probe_blocks = data_blocks(n_probe_frames * n_points * RECORD_BYTES)
+    blocks = data_blocks(n_frames * n_points * RECORD_BYTES)
+    last_frame = first_frame + n_frames - 1
+    if (len(probe) != head_bytes + probe_blocks * BLOCK_BYTES or not 0 < parameters_start < head_bytes
+            or struct.unpack_from("<H", probe, 8)[0] != first_frame + n_probe_frames - 1
+            or last_frame > 0xFFFF or n_frames > _INT16_MAX or data_start + blocks > _INT16_MAX):
+        return None
+    head = bytearray(probe[:head_bytes])
+    section = bytes(head[parameters_start:])
+    counts = {("POINT", "FRAMES"): (n_probe_frames, n_frames),
+              ("ROTATION", "DATA_START"): (data_start + probe_blocks, data_start + blocks)}
+    for (group_name, name), (in_probe, value) in counts.items():
+        at = _int16_parameter(section, group_name, name)
+        if at is None or struct.unpack_from("<h", section, at)[0] != in_probe:
+            return None
+        struct.pack_into("<h", head, parameters_start + at, value)
+    struct.pack_into("<H", head, 8, last_frame)
+    return bytes(head)
+
+
+def write_c3d_file(markers: MarkerSamples, unit: C3dUnit, runs: np.ndarray, path: Path) -> None:
+    """Write the C3D of ``markers`` (``runs`` from :func:`checked_runs`) to ``path``:
+    the bytes ``c3d_document(...).write`` writes."""
+    path = Path(path)
+    residuals = written_residuals(markers)
+    records = point_records(markers, unit, residuals) if markers.n_frames else None
+    head = None
+    if records is not None:
+        frames = probe_frames(residuals)
+        # In the system's temporary folder: never a stray file in the archive's.
+        with tempfile.NamedTemporaryFile(prefix="c3d-probe-", suffix=".c3d") as probe_file:
+            _document(markers, unit, runs, frames, residuals).write(probe_file.name)
+            probe = Path(probe_file.name).read_bytes()
+        head = _file_head(probe, len(frames), markers.n_points, markers.n_frames, markers.first_frame)
+        expected = np.take_along_axis(records, frames[..., None], axis=0).tobytes()
+        if head is not None and probe[len(head):len(head) + len(expected)] != expected:
+            head = None
+    if head is None:
+        _document(markers, unit, runs, residuals=residuals).write(str(path))
+        return
+    with open(path, "wb") as handle:
+        handle.write(head)
+        handle.write(records.tobytes())
+        handle.write(b"\0" * (data_blocks(records.nbytes) * BLOCK_BYTES - records.nbytes))
+
+
 def write_c3d(
     markers: MarkerSamples,
     path: Path,
@@ -192,9 +349,8 @@ def write_c3d(
     (``units_declared`` and ``unit_scale`` as ingest recorded them); returns what the
     archive records of it."""
     unit = original_unit(units_declared, unit_scale)
-    document = c3d_document(markers, unit, path_for_errors=str(path))
-    document.write(str(path))
-    runs = origin_runs(markers.origin, markers.first_frame)
+    runs = checked_runs(markers, str(path))
+    write_c3d_file(markers, unit, runs, path)
     return {
         "format": "c3d",
         "algorithm_version": ALGORITHM_VERSION,

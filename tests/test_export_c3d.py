@@ -21,7 +21,15 @@ from schemas.conventions import (
     ORIGIN_RIGID3,
 )
 from schemas.tables import MarkerSamples
-from tasks.export_c3d import C3dExportError, c3d_document, origin_runs, original_unit, write_c3d
+from tasks.export_c3d import (
+    C3dExportError,
+    c3d_document,
+    origin_runs,
+    original_unit,
+    point_records,
+    write_c3d,
+    written_residuals,
+)
 from tests.exported import EXPORT_SET, export_named
 
 TOLERANCE_M = 1e-5  # 0.01 mm
@@ -199,3 +207,40 @@ def test_runs_near_the_bound_are_read_back_by_py_c3d(tmp_path):
         runs = np.concatenate([reader.get(f"ORIGIN:{n}").float_array.reshape(-1, 4) for n in names])[:7400].T
         assert sum(1 for _ in reader.read_frames()) == n_frames
     np.testing.assert_array_equal(decode_runs(runs, n_frames, n_points, 1), origin)
+
+
+def varied_markers(n_frames: int, n_points: int, first_frame: int, seed: int) -> MarkerSamples:
+    """Markers with every kind of sample the writer meets: measured with small and
+    large residuals (past a byte, past 16 bits, none stored), filled, flagged (with the
+    recorder's coordinates) and missing, and measured ones at exactly (0, 0, 0)."""
+    rng = np.random.default_rng(seed)
+    positions = rng.normal(0.0, 1.5, (n_frames, n_points, 3))
+    origin = np.zeros((n_frames, n_points), dtype=np.uint8)
+    origin[rng.random(origin.shape) < 0.08] = ORIGIN_RIGID3
+    origin[rng.random(origin.shape) < 0.05] = ORIGIN_FLAGGED
+    origin[rng.random(origin.shape) < 0.08] = ORIGIN_MISSING
+    positions[origin == ORIGIN_MISSING] = np.nan
+    positions[(rng.random(origin.shape) < 0.03) & (origin == ORIGIN_MEASURED)] = 0.0
+    residuals = rng.uniform(0.0, 4.0, origin.shape).astype(np.float32)
+    residuals[rng.random(origin.shape) < 0.03] = 300.0
+    residuals[rng.random(origin.shape) < 0.03] = 40000.0
+    residuals[rng.random(origin.shape) < 0.03] = np.nan
+    labels = tuple(f"Marker_{i:03d}" for i in range(n_points))
+    return MarkerSamples(labels, positions, origin, residuals, 120.0, first_frame)
+
+
+@pytest.mark.parametrize(("n_frames", "n_points", "first_frame"), [
+    (1, 3, 1), (32, 8, 7), (300, 40, 1), (64, 16, 65000),  # 32 x 8 records end on a block boundary
+    (100, 4, 65500),  # a last frame past 65535: written by ezc3d whole
+])
+@pytest.mark.parametrize(("declared", "scale"), [("mm", 0.001), ("m", 1.0)])
+def test_the_file_is_the_bytes_ezc3d_writes(tmp_path, n_frames, n_points, first_frame, declared, scale):
+    markers = varied_markers(n_frames, n_points, first_frame, seed=n_frames + n_points)
+    write_c3d(markers, tmp_path / "written.c3d", units_declared=declared, unit_scale=scale)
+    c3d_document(markers, original_unit(declared, scale)).write(str(tmp_path / "ezc3d.c3d"))
+    expected = (tmp_path / "ezc3d.c3d").read_bytes()
+    assert (tmp_path / "written.c3d").read_bytes() == expected
+    # The point records numpy makes are ezc3d's data section.
+    records = point_records(markers, original_unit(declared, scale), written_residuals(markers)).tobytes()
+    data_start = (int.from_bytes(expected[16:18], "little") - 1) * 512
+    assert expected[data_start:data_start + len(records)] == records

@@ -185,16 +185,29 @@ class _ArraysOnDemand:
         self.path = directory / (f"{name}{LEGACY_ARRAYS_SUFFIX}" if self.legacy else stored["arrays_file"])
         self.rows = {} if self.legacy else {n: i for i, n in enumerate(stored["arrays"])}
         self.file: Any = None
+        self.table: pa.Table | None = None
+
+    def read_all(self) -> None:
+        """Read every array's row at once (for a reader that wants them all): one read
+        of the file decodes them several times faster than a read a row group."""
+        if not self.legacy and self.rows:
+            self.table = pq.ParquetFile(self.path).read(use_threads=False)
 
     def __getitem__(self, key: str) -> np.ndarray:
-        if self.file is None:
-            self.file = np.load(self.path) if self.legacy else pq.ParquetFile(self.path)
-        if self.legacy:
+        if self.table is not None:
+            row = self.table.slice(self.rows[key], 1)
+        elif self.legacy:
+            if self.file is None:
+                self.file = np.load(self.path)
             return self.file[key]
-        row = self.file.read_row_group(self.rows[key])
+        else:
+            if self.file is None:
+                self.file = pq.ParquetFile(self.path)
+            row = self.file.read_row_group(self.rows[key], use_threads=False)
         dtype = np.dtype(row.column("dtype")[0].as_py())
         shape = tuple(row.column("shape")[0].as_py())
-        values = row.column(f"values_{dtype.name}").combine_chunks().flatten()
+        column = row.column(f"values_{dtype.name}")
+        values = (column.chunk(0) if column.num_chunks == 1 else column.combine_chunks()).flatten()
         # A copy: stages may write into what they read, as they could with .npz arrays.
         return np.array(values.to_numpy(zero_copy_only=False), dtype=dtype).reshape(shape)
 
@@ -222,6 +235,7 @@ def load_carrier(directory: Path, name: str) -> Any:
     """Read a carrier written by :func:`save_carrier`, or one of format 1."""
     stored, content = _stored(directory, name)
     arrays = _ArraysOnDemand(directory, name, stored)
+    arrays.read_all()
     try:
         return _decode(content, arrays, directory / f"{name}.json")
     finally:

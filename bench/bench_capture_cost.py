@@ -3,7 +3,8 @@
     .venv/bin/python bench/bench_capture_cost.py [--trials 9] [--trial-seconds 12]
         [--peak-seconds 60] [--no-rss] [--out bench/results_capture_cost.md]
 
-In one process and without Prefect: generates a session (``write_session``), reads
+In one process and without Prefect: runs every stage once on a 2 s session (untimed:
+what a worker process pays once), generates a session (``write_session``), reads
 every file once with a bare ``ezc3d.c3d(path)`` (the baseline, best of three passes),
 then runs each stage function of ``flows/stages.py`` in sequence per trial, as the
 pipeline runs them (the static trial first, then each dynamic trial with the static
@@ -163,6 +164,21 @@ def _run_capture(original: Path, work: Path, static_work: Path | None, meta: dic
         _check(name, outcome, original)
 
 
+def _warm_up(root: Path, seed: int) -> float:
+    """Every stage once on a 2 s session, untimed in the figures: what a worker process
+    pays once, not per trial (the libraries' lazy imports such as scipy.signal and
+    matplotlib, the reader server's start), as the bare read is measured warm too.
+    Returns its seconds."""
+    started = time.perf_counter()
+    session = write_session(root / "inbox-warm", seed=seed, n_trials=1, trial_seconds=2.0)
+    static, dynamics, meta = _trial_files(session)
+    seconds = {n: 0.0 for n in STAGE_ORDER}
+    _run_capture(static, root / "warm" / static.stem, None, meta, seconds)
+    _run_capture(dynamics[0], root / "warm" / dynamics[0].stem, root / "warm" / static.stem, meta, seconds,
+                 sha256_of_file(static))
+    return time.perf_counter() - started
+
+
 def _memory_trial(root: Path, seed: int, seconds: float, rss: bool) -> dict[str, Any]:
     """tracemalloc and RSS peaks per stage for one dynamic trial of ``seconds``."""
     session = write_session(root / "inbox-peak", seed=seed, n_trials=1, trial_seconds=seconds)
@@ -232,6 +248,7 @@ def measure_capture_cost(*, trials: int = 9, trial_seconds: float = 12.0, seed: 
 
 def _measure(root: Path, *, trials: int, trial_seconds: float, seed: int, peak_seconds: float | None,
              rss: bool, blas_threads: int | None) -> dict[str, Any]:
+    warm_up_s = _warm_up(root, seed + 2)
     session = write_session(root / "inbox", seed=seed, n_trials=trials, trial_seconds=trial_seconds)
     static, dynamics, meta = _trial_files(session)
     files = [static, *dynamics]
@@ -246,7 +263,7 @@ def _measure(root: Path, *, trials: int, trial_seconds: float, seed: int, peak_s
     without_report = total - seconds["report"]
     result: dict[str, Any] = {
         "blas_threads": blas_threads, "trials": trials, "trial_seconds": trial_seconds, "seed": seed,
-        "files": len(files),
+        "files": len(files), "warm_up_s": warm_up_s,
         "read_s": read_s, "seconds": seconds, "total_s": total, "total_without_report_s": without_report,
         "ratio": total / read_s, "ratio_without_report": without_report / read_s,
     }
@@ -265,6 +282,8 @@ def format_markdown(r: dict[str, Any], command: str, elapsed_s: float) -> str:
         "",
         f"- BLAS threads while the stages run: {r['blas_threads'] or 'as the libraries chose'} "
         "(the bare read uses none)",
+        f"- first, every stage once on a 2 s session, not counted below: {r['warm_up_s']:.2f} s (what a worker "
+        "pays once: the libraries' lazy imports, the reader server's start)",
         f"- bare ezc3d read of the same {r['files']} files (best of 3): **{r['read_s']:.3f} s**",
         f"- all stages: {r['total_s']:.2f} s; pipeline / read = **{r['ratio']:.1f}x**",
         f"- without the QC report: {r['total_without_report_s']:.2f} s; pipeline / read = "

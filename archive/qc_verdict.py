@@ -30,13 +30,12 @@ def longest_run(mask: np.ndarray) -> int:
     mask = np.asarray(mask, bool)
     if mask.size == 0:
         return 0
-    # Per column, the length of the current run at each frame; its maximum is the longest.
-    run = np.zeros(mask.shape[1], np.int64)
-    best = 0
-    for row in mask:
-        run = np.where(row, run + 1, 0)
-        best = max(best, int(run.max()))
-    return best
+    # The columns end to end, each closed by a False, so that no run crosses into the
+    # next; then every run's start and end at once rather than a step per frame.
+    closed = np.zeros((mask.shape[1], mask.shape[0] + 1), np.int8)
+    closed[:, :-1] = mask.T
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], closed.ravel(), [0]))))
+    return int((edges[1::2] - edges[::2]).max()) if edges.size else 0
 
 
 def bone_length_swing(world_positions: np.ndarray, parents: Sequence[int]) -> float:

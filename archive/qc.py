@@ -41,6 +41,7 @@ PNG rows are left unfiltered (:func:`png_bytes`).
 from __future__ import annotations
 
 import base64
+import functools
 import html
 import json
 import math
@@ -61,11 +62,12 @@ from matplotlib.path import Path as MplPath
 from matplotlib.ticker import MaxNLocator
 from matplotlib.transforms import Affine2D, Bbox
 
-from archive.carriers import has_carrier, load_capture
+from archive.carriers import has_carrier, load_fields
 from archive.layout import derived_root
 from archive.motion_parquet import read_motion_archive
 from archive.qc_verdict import capture_measures, judge
 from archive.store import atomic_path, contained_path, read_json_object, safe_component, write_json_atomic
+from schemas.capture import marker_indices_of
 from schemas.conventions import (
     ORIGIN_COLOURS,
     ORIGIN_FLAGGED,
@@ -148,20 +150,31 @@ def png_bytes(pixels: np.ndarray, level: int = 3) -> bytes:
     the same bytes. Plots are mostly flat colour, which zlib packs better as it is than
     after the per-row filters that PNG encoders try (matplotlib's and Pillow's):
     smaller images in a quarter of the time."""
-    height, width, _ = pixels.shape
-    rows = np.zeros((height, 1 + 3 * width), np.uint8)  # each row: its filter byte, then RGB
-    rows[:, 1:] = pixels.reshape(height, 3 * width)
+    rows, view = _png_rows(*pixels.shape[:2])
+    view[...] = pixels
+    return _png_of_rows(rows, level)
+
+
+def _png_rows(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Zeroed PNG rows ``(height, 1 + 3 width)`` uint8, each its filter byte (0, none)
+    then its RGB, and their pixels ``(height, width, 3)`` as a view into them: an image
+    composed in the view is encoded with no copy of its pixels."""
+    rows = np.zeros((height, 1 + 3 * width), np.uint8)
+    view = rows[:, 1:].view()
+    view.shape = (height, width, 3)  # raises rather than copies, should a view not do
+    return rows, view
+
+
+def _png_of_rows(rows: np.ndarray, level: int = 3) -> bytes:
+    """The PNG of rows made by :func:`_png_rows`."""
+    height, width = rows.shape[0], (rows.shape[1] - 1) // 3
 
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
 
     header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8 bits, truecolour
     return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header)
-            + chunk(b"IDAT", zlib.compress(rows.tobytes(), level)) + chunk(b"IEND", b""))
-
-
-def _encode_png(pixels: np.ndarray) -> str:
-    return base64.b64encode(png_bytes(pixels)).decode("ascii")
+            + chunk(b"IDAT", zlib.compress(rows, level)) + chunk(b"IEND", b""))
 
 
 def _rgb(colour: str | Sequence[float]) -> np.ndarray:
@@ -410,7 +423,21 @@ class _Canvas:
 
     def pixels(self) -> np.ndarray:
         """The finished image, ``(height, width, 3)`` uint8."""
-        out = np.array(np.asarray(self.agg.buffer_rgba())[..., :3])
+        return self._composed()[1]
+
+    def png(self) -> str:
+        """The finished image as a base64 PNG (:func:`png_bytes`)."""
+        return base64.b64encode(_png_of_rows(self._composed()[0])).decode("ascii")
+
+    def _composed(self) -> tuple[np.ndarray, np.ndarray]:
+        """The finished image composed in PNG rows (:func:`_png_rows`): the rows and
+        the pixels' view into them."""
+        rows, out = _png_rows(self.height, self.width)
+        rgba = np.asarray(self.agg.buffer_rgba())
+        # Channel by channel: numpy copies one byte of four in long runs far faster than
+        # it copies the three-byte pixels of ``rgba[..., :3]`` (a third of the time).
+        for k in range(3):
+            out[..., k] = rgba[..., k]
         for (left, top, right, bottom), paint in self.paints:
             if bottom > top and right > left:
                 out[top:bottom, left:right] = paint(bottom - top, right - left)
@@ -424,10 +451,7 @@ class _Canvas:
             cover = mask[y0 - top:y1 - top, x0 - left:x1 - left, None] * np.float32(1 / 255)
             region = out[y0:y1, x0:x1]
             region[...] = (region + (colour - region) * cover + 0.5).astype(np.uint8)
-        return out
-
-    def png(self) -> str:
-        return _encode_png(self.pixels())
+        return rows, out
 
 
 # -- axes -------------------------------------------------------------------------------
@@ -461,6 +485,16 @@ def tick_labels(values: np.ndarray) -> list[str]:
     else:
         out = [f"{v:.{decimals}f}" for v in values]
     return [(text.lstrip("-") if float(text) == 0 else text).replace("-", "\u2212") for text in out]
+
+
+@functools.lru_cache(maxsize=1024)
+def _labelled_ticks(low: float, high: float, length_px: float, spacing_pt: float, nbins: int | None
+                    ) -> tuple[tuple[float, ...], tuple[str, ...]]:
+    """:func:`ticks` and their :func:`tick_labels`, kept: the panels of one image mostly
+    share their time axis, and the locator and the labels' search for their decimals
+    were a tenth of drawing a page."""
+    values = ticks(low, high, length_px, spacing_pt, nbins=nbins)
+    return tuple(float(v) for v in values), tuple(tick_labels(values))
 
 
 def data_limits(*series: np.ndarray, margin: float = 0.05) -> tuple[float, float]:
@@ -565,8 +599,8 @@ class _Panel:
         length = round(_px(TICK_LENGTH_PT))
         pad = length + _px(TICK_PAD_PT)
         if xticks:
-            values = ticks(*self.xlim, self.right - self.left, TICK_PT * 3, nbins=x_nbins)
-            for v, text in zip(values, tick_labels(values), strict=True):
+            values, labels = _labelled_ticks(*self.xlim, self.right - self.left, TICK_PT * 3, x_nbins)
+            for v, text in zip(values, labels, strict=True):
                 col = int(self.x(v))
                 c.rule(col, self.bottom + 1, col + 1, self.bottom + 1 + length)
                 if xlabels:
@@ -575,8 +609,8 @@ class _Panel:
                     c.rule(col, self.top - length, col + 1, self.top)
                     c.text(col + 0.5, self.top - pad, text, TICK_PT, ha="center", va="bottom")
         if yticks:
-            values = ticks(*self.ylim, self.bottom - self.top, TICK_PT * 2, nbins=y_nbins)
-            for v, text in zip(values, tick_labels(values), strict=True):
+            values, labels = _labelled_ticks(*self.ylim, self.bottom - self.top, TICK_PT * 2, y_nbins)
+            for v, text in zip(values, labels, strict=True):
                 row = int(self.y(v))
                 c.rule(self.left - length, row, self.left, row + 1)
                 if ylabels:
@@ -779,11 +813,21 @@ def column_codes(origin: np.ndarray, width: int) -> np.ndarray:
     (missing over unknown over filled over measured, the higher code on a tie). A gap of
     one frame thus keeps its column however many frames share it; with fewer frames
     than columns, each frame spans several."""
-    codes = np.asarray(origin, dtype=np.int64)
-    index = np.where((codes >= 0) & (codes < 256), codes, 256)
-    score = _code_rank(codes) * 512 + index
-    starts = (np.arange(width) * codes.shape[0]) // width
-    return np.maximum.reduceat(score, starts, axis=0) % 512
+    origin = np.asarray(origin)
+    starts = (np.arange(width) * origin.shape[0]) // width
+    if origin.dtype == np.uint8:
+        # Every code a capture holds: each sample's score looked up (as 16-bit integers,
+        # a quarter of the memory the reduction reads) instead of computed.
+        score = _UINT8_SCORES[origin]
+    else:
+        codes = origin.astype(np.int64)
+        index = np.where((codes >= 0) & (codes < 256), codes, 256)
+        score = _code_rank(codes) * 512 + index
+    return np.maximum.reduceat(score, starts, axis=0).astype(np.int64) % 512
+
+
+# ``column_codes``' score of each uint8 code: its rank (``_code_rank``) then the code.
+_UINT8_SCORES = (_code_rank(np.arange(256)) * 512 + np.arange(256)).astype(np.int16)
 
 
 def _map_pixels(origin: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -791,7 +835,9 @@ def _map_pixels(origin: np.ndarray, height: int, width: int) -> np.ndarray:
     to right, each pixel column summarising its frames (:func:`column_codes`)."""
     n_points = origin.shape[1]
     rows = ((np.arange(height) + 0.5) * n_points / height).astype(np.intp)
-    return _PALETTE[column_codes(origin, width)[:, rows].T]
+    # Coloured once per marker and column, then each marker's row repeated down its
+    # pixel rows: the palette is looked up P times per column rather than ``height``.
+    return _PALETTE[column_codes(origin, width).T][rows]
 
 
 def worst_gaps(q: QCInputs, limit: int) -> list[tuple[int, int, int]]:
@@ -1428,11 +1474,18 @@ def inputs_from_derived(directory: str | Path) -> tuple[QCInputs, dict[str, str]
     motion = None
     if has_carrier(directory, "capture"):
         try:
-            capture = load_capture(directory)
-            keep = capture.marker_indices
-            labels = tuple(capture.labels[i] for i in keep)
-            rate = capture.rate
-            positions, origin = capture.positions[:, keep], capture.origin[:, keep]
+            # The fields the page draws, not the whole capture: its residuals, analog
+            # channels and C3D parameters were a third of the report's reading.
+            capture = load_fields(directory, "capture", ("labels", "point_kinds", "rate", "positions", "origin"))
+            all_positions, all_origin = capture["positions"], capture["origin"]
+            n_points = len(capture["labels"])
+            if all_positions.shape[1:] != (n_points, 3) or all_origin.shape != all_positions.shape[:2]:
+                raise ValueError(f"positions {all_positions.shape} and origin {all_origin.shape} do not match "
+                                 f"{n_points} labels")
+            keep = marker_indices_of(capture["point_kinds"])
+            labels = tuple(capture["labels"][i] for i in keep)
+            rate = float(capture["rate"])
+            positions, origin = all_positions[:, keep], all_origin[:, keep]
         except Exception as exc:
             notes["capture carrier"] = f"unreadable: {type(exc).__name__}: {exc}"
     if any((directory / f).is_file() for f in ("markers.parquet", "joints.parquet")):

@@ -86,6 +86,8 @@ from tasks.kinematics import (
     quaternions_to_matrices,
     relative_rotations,
     rows_times,
+    squared_norms,
+    vector_norms,
 )
 from tasks.skeleton import (
     ALGORITHM_VERSION as SKELETON_VERSION,
@@ -173,7 +175,7 @@ def two_bone_ik(
     """
     root = np.asarray(root, dtype=np.float64)
     to_target = np.asarray(target, dtype=np.float64) - root
-    distance = np.linalg.norm(to_target, axis=-1)
+    distance = vector_norms(to_target)
     shortest = abs(root_length - end_length)
     longest = root_length + end_length
     reach = np.clip(distance, shortest, longest)
@@ -186,15 +188,15 @@ def two_bone_ik(
     height = np.sqrt(np.clip(root_length**2 - along**2, 0.0, None))
     to_pole = np.asarray(pole, dtype=np.float64) - root
     side = to_pole - np.sum(to_pole * u, axis=-1, keepdims=True) * u
-    side_norm = np.linalg.norm(side, axis=-1)
+    side_norm = vector_norms(side)
     # A pole on the root-end line gives no bending plane: any perpendicular will do.
     not_parallel = np.where(np.abs(u[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
     fallback = np.cross(u, not_parallel)
     side = np.where((side_norm < 1e-9)[..., None], fallback, side)
     with np.errstate(invalid="ignore", divide="ignore"):
-        side = side / np.linalg.norm(side, axis=-1, keepdims=True)
+        side = side / vector_norms(side)[..., None]
     middle = root + u * along[..., None] + side * height[..., None]
-    residual = np.linalg.norm(end - (root + to_target), axis=-1)
+    residual = vector_norms(end - (root + to_target))
     return middle, end, residual
 
 
@@ -219,12 +221,12 @@ def aimed_chain(
     root = np.asarray(root, dtype=np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):
         first = middle - root
-        first = first / np.linalg.norm(first, axis=-1, keepdims=True)
+        first = first / vector_norms(first)[..., None]
         solved_middle = root + root_length * first
         second = target - solved_middle
-        second = second / np.linalg.norm(second, axis=-1, keepdims=True)
+        second = second / vector_norms(second)[..., None]
     end = solved_middle + end_length * second
-    return solved_middle, end, np.linalg.norm(end - target, axis=-1)
+    return solved_middle, end, vector_norms(end - target)
 
 
 def _children(parents: np.ndarray) -> list[list[int]]:
@@ -610,8 +612,8 @@ def _motion_result(
         euler_deg=euler_deg,
         euler_singular=singular,
         joint_origin=joint_origin,
-        hip_displacement=np.linalg.norm(hip_vec, axis=2),
-        shoulder_displacement=np.linalg.norm(shoulder_vec, axis=2),
+        hip_displacement=vector_norms(hip_vec),
+        shoulder_displacement=vector_norms(shoulder_vec),
         marker_rms=marker_rms,
         bone_length_deviation=bone_dev,
         parameters=parameters,
@@ -832,7 +834,7 @@ def _head_at_capsule(
         # The thigh's long axis (toward the knee) in the pelvis frame; 0 degrees hangs down.
         down = np.einsum("fji,fj->fi", pelvis_r[frames], thigh_r[frames] @ offsets[knee])
         with np.errstate(invalid="ignore", divide="ignore"):
-            cos = -down[:, 2] / np.linalg.norm(down, axis=1)
+            cos = -down[:, 2] / vector_norms(down)
         quiet = frames[np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) < QUIET_ELEVATION_DEG]
         record[hip_name] = {"quiet_frames": len(quiet), "static_frames": static_frames, "change_m": [0.0, 0.0, 0.0]}
         if not len(quiet):
@@ -1133,7 +1135,7 @@ def marker_reconstruction_rms(
         carried = rows_times(calibration.marker_local[members], np.swapaxes(world_r[:, j], 1, 2))
         carried += world_p[:, a, None, :]
         carried -= markers[:, members]
-        err2[:, members] = np.sum(carried**2, axis=2)
+        err2[:, members] = squared_norms(carried)
     use = (codes == ORIGIN_MEASURED) & np.isfinite(err2)
     count = use.sum(axis=1)
     total = np.where(use, err2, 0.0).sum(axis=1)
@@ -1151,7 +1153,7 @@ def bone_length_deviation(
     if not bones:
         return out
     idx = np.array(bones)
-    solved = np.linalg.norm(world_p[:, idx] - world_p[:, parents[idx]], axis=2)
+    solved = vector_norms(world_p[:, idx] - world_p[:, parents[idx]])
     dev = np.abs(solved - lengths[idx][None, :])
     finite = np.isfinite(dev)
     if finite.any():

@@ -52,6 +52,24 @@ def nan_rows(values: np.ndarray) -> np.ndarray:
         out |= np.isnan(values[..., k])
     return out
 
+
+def squared_norms(vectors: np.ndarray) -> np.ndarray:
+    """``(...)`` squared Euclidean lengths of ``vectors`` ``(..., k)`` (k a few: points,
+    quaternions): the same values as ``np.sum(vectors**2, axis=-1)``, which numpy adds
+    over a short axis in order, here as whole-array operations (a reduction over a
+    trailing axis of three costs several times as much)."""
+    total = vectors[..., 0] * vectors[..., 0]
+    for k in range(1, vectors.shape[-1]):
+        total += vectors[..., k] * vectors[..., k]
+    return total
+
+
+def vector_norms(vectors: np.ndarray) -> np.ndarray:
+    """``(...)`` Euclidean lengths of ``vectors`` ``(..., k)``: the same values as
+    ``np.linalg.norm(vectors, axis=-1)`` (see :func:`squared_norms`)."""
+    return np.sqrt(squared_norms(vectors))
+
+
 def _order_axes(order: str) -> tuple[int, int, int, float]:
     """Axis indices (i, j, k) of a Tait-Bryan order and its parity (+1 cyclic, -1 not)."""
     if len(order) != 3 or set(order.upper()) != {"X", "Y", "Z"}:
@@ -218,7 +236,7 @@ def matrices_to_quaternions(matrices: np.ndarray) -> np.ndarray:
     q[sel, 0] = (r[sel, 2, 1] - r[sel, 1, 2]) / t
     q[sel, 1] = (r[sel, 0, 2] - r[sel, 2, 0]) / t
     q[sel, 2] = (r[sel, 1, 0] - r[sel, 0, 1]) / t
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q /= vector_norms(q)[:, None]
     q *= np.where(q[:, 3:4] < 0.0, -1.0, 1.0)
     q[~finite_rows(r, 2)] = np.nan
     return q.reshape(*shape, 4)
@@ -261,22 +279,26 @@ def weighted_cross_covariance(world: np.ndarray, local: np.ndarray, weights: np.
     return out
 
 
-def _cofactor(m: np.ndarray) -> np.ndarray:
+def _cofactor(m: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Cofactor matrices ``(3, 3, F)`` (``det(m) * inv(m).T``) of m ``(3, 3, F)``,
-    element by element; the frame axis last keeps every element contiguous."""
+    element by element; the frame axis last keeps every element contiguous. Written
+    into ``out`` ``(3, 3, F)`` when given (not ``m`` itself)."""
     a, b, c = m[0, 0], m[0, 1], m[0, 2]
     d, e, f = m[1, 0], m[1, 1], m[1, 2]
     g, h, i = m[2, 0], m[2, 1], m[2, 2]
-    out = np.empty_like(m)
-    out[0, 0] = e * i - f * h
-    out[0, 1] = f * g - d * i
-    out[0, 2] = d * h - e * g
-    out[1, 0] = c * h - b * i
-    out[1, 1] = a * i - c * g
-    out[1, 2] = b * g - a * h
-    out[2, 0] = b * f - c * e
-    out[2, 1] = c * d - a * f
-    out[2, 2] = a * e - b * d
+    if out is None:
+        out = np.empty_like(m)
+    product = np.empty_like(a)
+    # Each entry is p * q - u * v, formed in place (no temporary per product).
+    for (row, col), (p, q, u, v) in (
+        ((0, 0), (e, i, f, h)), ((0, 1), (f, g, d, i)), ((0, 2), (d, h, e, g)),
+        ((1, 0), (c, h, b, i)), ((1, 1), (a, i, c, g)), ((1, 2), (b, g, a, h)),
+        ((2, 0), (b, f, c, e)), ((2, 1), (c, d, a, f)), ((2, 2), (a, e, b, d)),
+    ):
+        entry = out[row, col]
+        np.multiply(p, q, out=entry)
+        np.multiply(u, v, out=product)
+        entry -= product
     return out
 
 
@@ -313,12 +335,21 @@ def nearest_rotation(m: np.ndarray) -> np.ndarray:
     idx = np.flatnonzero(newton)
     if len(idx) < len(det):
         y, cof, det = y[:, :, idx], cof[:, :, idx], det[idx]
+    # The iteration runs in three buffers, in place: the same arithmetic as
+    # y_next = 0.5 * (gamma * y + cof / (gamma * det)) with no trial-sized temporaries,
+    # which on long trials halves its time (it is most of every rotation fit).
+    y_next = np.empty_like(y)
     for _ in range(40):
         gamma = det ** (-1.0 / 3.0)
-        y_next = 0.5 * (gamma * y + cof / (gamma * det))
-        change = np.abs(y_next - y).max() if len(idx) else 0.0
-        y = y_next
-        cof = _cofactor(y)
+        np.divide(cof, gamma * det, out=cof)
+        np.multiply(y, gamma, out=y_next)
+        y_next += cof
+        y_next *= 0.5
+        np.subtract(y_next, y, out=cof)  # cof is spent: the step, for its size
+        np.abs(cof, out=cof)
+        change = cof.max() if len(idx) else 0.0
+        y, y_next = y_next, y
+        _cofactor(y, out=cof)
         det = _first_row_det(y, cof)
         # Newton converges quadratically: after a step of 1e-8 the next would move y
         # by about 1e-16, so it is not taken.
@@ -397,10 +428,10 @@ def swing_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):
-        ua = a / np.linalg.norm(a, axis=-1, keepdims=True)
-        ub = b / np.linalg.norm(b, axis=-1, keepdims=True)
+        ua = a / vector_norms(a)[..., None]
+        ub = b / vector_norms(b)[..., None]
     axis = np.cross(ua, ub)
-    s = np.linalg.norm(axis, axis=-1)
+    s = vector_norms(axis)
     c = np.sum(ua * ub, axis=-1)
     angle = np.arctan2(s, c)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -409,7 +440,7 @@ def swing_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     not_parallel = np.where(np.abs(ua[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
     perp = np.cross(ua, not_parallel)
     with np.errstate(invalid="ignore", divide="ignore"):
-        perp = perp / np.linalg.norm(perp, axis=-1, keepdims=True)
+        perp = perp / vector_norms(perp)[..., None]
     unit_axis = np.where((s < 1e-12)[..., None], perp, unit_axis)
     return _axis_angle_matrix(unit_axis, angle)
 
@@ -566,7 +597,7 @@ def hinged_pair_fit(
         normal = np.swapaxes(scaled, 1, 2) @ scaled
         gradient = (np.swapaxes(scaled, 1, 2) @ (residual * root_weights[..., None]).reshape(n_frames, -1, 1))[..., 0]
         step = -np.linalg.solve(normal + 1e-12 * np.eye(7), gradient[..., None])[..., 0]
-        size = np.linalg.norm(step[:, :3], axis=1)
+        size = vector_norms(step[:, :3])
         with np.errstate(invalid="ignore", divide="ignore"):
             unit = step[:, :3] / size[:, None]
         unit = np.where((size > 0)[:, None], unit, [1.0, 0.0, 0.0])

@@ -65,7 +65,7 @@ from matplotlib.transforms import Affine2D, Bbox
 from archive.carriers import has_carrier, load_fields
 from archive.layout import derived_root
 from archive.motion_parquet import read_motion_archive
-from archive.qc_verdict import capture_measures, judge
+from archive.qc_verdict import capture_measures, fill_mask, judge
 from archive.store import atomic_path, contained_path, read_json_object, safe_component, write_json_atomic
 from schemas.capture import marker_indices_of
 from schemas.conventions import (
@@ -178,8 +178,19 @@ def _png_of_rows(rows: np.ndarray, level: int = 3) -> bytes:
 
 
 def _rgb(colour: str | Sequence[float]) -> np.ndarray:
-    """``colour`` (a matplotlib colour) as three 0-255 floats."""
-    return np.asarray(to_rgb(colour)) * 255
+    """``colour`` (a matplotlib colour) as three 0-255 floats (read-only)."""
+    try:
+        return _known_rgb(colour)
+    except TypeError:  # an unhashable colour (a list): converted each time
+        return np.asarray(to_rgb(colour)) * 255
+
+
+@functools.lru_cache(maxsize=256)
+def _known_rgb(colour: str | tuple[float, ...]) -> np.ndarray:
+    # A page names a few dozen colours thousands of times (every rule and text).
+    rgb = np.asarray(to_rgb(colour)) * 255
+    rgb.flags.writeable = False
+    return rgb
 
 
 def _px(points: float) -> float:
@@ -849,11 +860,11 @@ def worst_gaps(q: QCInputs, limit: int) -> list[tuple[int, int, int]]:
     # Not measured as ingested: missing, or flagged invalid by the recorder.
     was_missing = q.origin != ORIGIN_MEASURED if q.origin is not None else q.filled_origin != ORIGIN_MEASURED
     body = body_marker_mask(q.labels) if len(q.labels) == was_missing.shape[1] else [True] * was_missing.shape[1]
+    filled = fill_mask(q.filled_origin)
     found = []
     for marker in range(was_missing.shape[1]):
         for start, stop in _runs(was_missing[:, marker]):
-            codes = q.filled_origin[start:stop, marker]
-            if (~np.isin(codes, (ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_FLAGGED))).any():
+            if filled[start:stop, marker].any():
                 found.append((not body[marker], stop - start, marker, start, stop))
     found.sort(key=lambda g: (g[0], -g[1], g[2], g[3]))
     return [(m, a, b) for _, _, m, a, b in found[:limit]]
@@ -1458,7 +1469,9 @@ def _align(labels: Sequence[str], other: Sequence[str], array: np.ndarray) -> np
     lookup = {name: i for i, name in enumerate(other)}
     if not all(name in lookup for name in labels):
         return None
-    return array[:, [lookup[name] for name in labels]]
+    order = [lookup[name] for name in labels]
+    # In the same order already (as the pipeline writes them): the array as it is.
+    return array if order == list(range(array.shape[1])) else array[:, order]
 
 
 def inputs_from_derived(directory: str | Path) -> tuple[QCInputs, dict[str, str]]:

@@ -40,7 +40,6 @@ import pyarrow.parquet as pq
 from archive.store import atomic_path, write_json_atomic
 from schemas.capture import Capture
 from schemas.carrier_types import CARRIER_TYPES, LEGACY_CLASS_PATHS, TYPE_NAMES
-from schemas.hashing import sha256_of_file
 
 CARRIER_FORMAT: Final = 2
 ARRAYS_SUFFIX: Final = ".arrays.parquet"
@@ -157,8 +156,10 @@ def _list_array(items: list[pa.Array | None], value_type: pa.DataType) -> pa.Arr
     return pa.ListArray.from_arrays(pa.array(offsets, pa.int32()), values, mask=pa.array(mask, pa.bool_()))
 
 
-def save_carrier(carrier: Any, directory: Path, name: str) -> dict[str, str]:
-    """Write a carrier under ``directory`` (format 2); returns a reference (paths and hash)."""
+def save_carrier(carrier: Any, directory: Path, name: str) -> None:
+    """Write a carrier under ``directory`` (format 2): ``<name>.json`` and its arrays file.
+
+    No hash is taken here: the bag's manifest hashes every file once it is packaged."""
     directory.mkdir(parents=True, exist_ok=True)
     arrays: dict[str, np.ndarray] = {}
     content = _encode(carrier, arrays, "")
@@ -173,7 +174,6 @@ def save_carrier(carrier: Any, directory: Path, name: str) -> dict[str, str]:
     # encoding was a tenth of a trial's JSON time when indented.
     write_json_atomic(directory / json_file, {"carrier_format": CARRIER_FORMAT, "arrays_file": arrays_file,
                                               "arrays": list(arrays), "content": content}, indent=None)
-    return {"dir": str(directory), "name": name, "arrays_sha256": sha256_of_file(directory / arrays_file)}
 
 
 class _ArraysOnDemand:
@@ -261,9 +261,9 @@ def load_fields(directory: Path, name: str, fields: tuple[str, ...] | list[str])
         arrays.close()
 
 
-def save_capture(capture: Capture, directory: Path, name: str = "capture") -> dict[str, str]:
+def save_capture(capture: Capture, directory: Path, name: str = "capture") -> None:
     """Write a :class:`Capture` under ``directory``."""
-    return save_carrier(capture, directory, name)
+    save_carrier(capture, directory, name)
 
 
 def load_capture(directory: Path, name: str = "capture") -> Capture:

@@ -19,7 +19,7 @@ from tasks.gapfill.auto_validation import (
     validation_rows,
 )
 from tasks.gapfill.context import FillContext
-from tasks.gapfill.frames import _cofactors, _svd_rotations, best_rotations
+from tasks.gapfill.frames import _cofactors, _polar_rotations, _svd_rotations, best_rotations
 from tasks.gapfill.linear import linear_fill, linear_fills
 from tasks.gapfill.pca import pca_recipe
 from tasks.gapfill.rigid import fill_rigid3, fill_rigid_ls, fill_rigid_ls_many, rigid_values
@@ -186,16 +186,58 @@ def test_stand_in_context_holds_the_given_fill_and_keeps_the_artificial_gap_miss
     np.testing.assert_array_equal(stood.positions[other], plain.positions[other])
 
 
-def test_cofactors_match_the_fancy_indexed_formula_bit_for_bit() -> None:
-    # The polar iteration's einsum reductions add in an order that depends on the
-    # cofactors' strides; the faster gather must keep both values and strides, or the
-    # combined filler's output would move in the last bits.
-    x = np.random.default_rng(3).normal(size=(257, 3, 3))
+def _fancy_cofactors(x: np.ndarray) -> np.ndarray:
     a, b = x[:, [1, 2, 0], :], x[:, [2, 0, 1], :]
-    expected = a[:, :, [1, 2, 0]] * b[:, :, [2, 0, 1]] - a[:, :, [2, 0, 1]] * b[:, :, [1, 2, 0]]
-    found = _cofactors(x)
-    assert np.array_equal(found, expected)
+    return a[:, :, [1, 2, 0]] * b[:, :, [2, 0, 1]] - a[:, :, [2, 0, 1]] * b[:, :, [1, 2, 0]]
+
+
+def _polar_on_matrices(covariance: np.ndarray, max_iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """The Newton iteration of ``_polar_rotations`` written on (n, 3, 3) arrays, with
+    fancy-indexed cofactors and einsum determinants: the arithmetic the rotations'
+    last bits were first fixed by."""
+    norm = np.sqrt(np.einsum("nij,nij->n", covariance, covariance))
+    x = np.swapaxes(covariance, 1, 2) / np.where(norm > 0, norm, 1.0)[:, None, None]
+    usable = np.einsum("ij,ij->i", x[:, 0], _fancy_cofactors(x)[:, 0]) > 1e-9
+    x[~usable] = np.eye(3)
+    change = np.full(x.shape[0], np.inf)
+    for _ in range(max_iterations):
+        cofactors = _fancy_cofactors(x)
+        det = np.einsum("ij,ij->i", x[:, 0], cofactors[:, 0])
+        scale = np.abs(det) ** (-1.0 / 3.0)
+        step = 0.5 * (scale[:, None, None] * x + cofactors / (scale * det)[:, None, None])
+        change = np.abs(step - x).max(axis=(1, 2))
+        x = step
+        if change.max() < 1e-14:
+            break
+    return x, usable & (change < 1e-12)
+
+
+def test_cofactors_of_matrices_held_as_rows_match_the_fancy_indexed_formula() -> None:
+    x = np.random.default_rng(3).normal(size=(257, 3, 3))
+    rows = np.ascontiguousarray(x.reshape(257, 9).T)
+    found = _cofactors(rows).T.reshape(257, 3, 3)
+    assert np.array_equal(found, _fancy_cofactors(x))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_polar_rotations_on_rows_keep_the_matrix_iteration_bit_for_bit(seed: int) -> None:
+    # The iteration runs on nine long rows for speed; the rotations, their strides
+    # (which later products' summation order can follow) and the convergence flags
+    # must be the matrix iteration's exactly, or the fills would move in the last bits.
+    rng = np.random.default_rng(seed)
+    rotations = Rotation.random(600, random_state=seed).as_matrix()
+    covariance = np.concatenate([
+        rotations * rng.uniform(1e-6, 1.0, size=(600, 1, 3)) + 1e-4 * rng.normal(size=(600, 3, 3)),
+        rng.normal(size=(300, 3, 3)),  # a third of these would fit better as reflections
+        rng.normal(size=(50, 3, 1)) * rng.normal(size=(50, 1, 3)),  # rank one: degenerate
+        np.zeros((10, 3, 3)),
+    ])
+    expected, expected_converged = _polar_on_matrices(covariance)
+    found, converged = _polar_rotations(covariance)
+    assert found.tobytes() == expected.tobytes()
     assert found.strides == expected.strides
+    assert np.array_equal(converged, expected_converged)
+    assert not converged.all() and converged[:600].all()
 
 
 def test_local_frame_pca_maps_the_gap_back_with_the_gap_frames_own_rigid_fits() -> None:

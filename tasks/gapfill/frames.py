@@ -85,59 +85,60 @@ def _polar_rotations(
     (Higham 1986); it keeps the sign of ``det X``, so only ``det H > 0`` yields the
     proper rotation the SVD would give.
     """
+    n = covariance.shape[0]
     norm = np.sqrt(np.einsum("nij,nij->n", covariance, covariance))
     x = np.swapaxes(covariance, 1, 2) / np.where(norm > 0, norm, 1.0)[:, None, None]
-    usable = _determinants(x) > 1e-9
-    x[~usable] = np.eye(3)
-    change = np.full(x.shape[0], np.inf)
+    # Iterated on nine rows of n numbers, entry (i, j) of every matrix in row 3 i + j:
+    # each step is then elementwise along long rows, where on (n, 3, 3) arrays numpy's
+    # inner loops run over three numbers at a time.
+    rows = np.ascontiguousarray(x.reshape(n, 9).T)
+    usable = _determinants(rows, _cofactors(rows)) > 1e-9
+    rows[:, ~usable] = np.eye(3).reshape(9, 1)
+    change = np.full(n, np.inf)
     for _ in range(max_iterations):
-        cofactors = _cofactors(x)
-        det = np.einsum("ij,ij->i", x[:, 0], cofactors[:, 0])
+        cofactors = _cofactors(rows)
+        det = _determinants(rows, cofactors)
         scale = np.abs(det) ** (-1.0 / 3.0)
-        step = 0.5 * (scale[:, None, None] * x + cofactors / (scale * det)[:, None, None])
-        change = np.abs(step - x).max(axis=(1, 2))
-        x = step
+        step = 0.5 * (scale * rows + cofactors / (scale * det))
+        change = np.abs(step - rows).max(axis=0)
+        rows = step
         if change.max() < 1e-14:
             break
-    return x, usable & (change < 1e-12)
+    # Each matrix column-major in memory, as the iteration on (n, 3, 3) arrays left it:
+    # the products later taken with the rotations add in an order that can depend on
+    # their strides.
+    rotations = np.empty((n, 3, 3)).swapaxes(1, 2)
+    rotations[...] = rows.reshape(3, 3, n).transpose(2, 0, 1)
+    return rotations, usable & (change < 1e-12)
 
 
-def _cofactors(x: np.ndarray) -> np.ndarray:
-    """Cofactor matrices ``(n, 3, 3)``: row ``i`` is the cross product of the other two
-    rows, so that ``X^-T = C / det X``."""
-    # Gathered from the transposed, flattened matrices, one contiguous row per entry,
-    # not by two fancy indexings per factor; built column-major per matrix so the
-    # result has the strides the fancy indexing gave, and the einsum reductions over it
-    # add in the same order.
-    rows = np.ascontiguousarray(x.reshape(x.shape[0], 9).T)
+def _cofactors(rows: np.ndarray) -> np.ndarray:
+    """Cofactors of matrices held as rows ``(9, n)`` (entry ``(i, j)`` of each in row
+    ``3 i + j``), in the same layout: cofactor row ``i`` is the cross product of the
+    other two rows of the matrix, so that ``X^-T = C / det X``."""
     take = _COFACTOR_TAKE
-    products = rows[take[0]] * rows[take[1]] - rows[take[2]] * rows[take[3]]
-    return products.reshape(3, 3, x.shape[0]).transpose(2, 1, 0)
+    return rows[take[0]] * rows[take[1]] - rows[take[2]] * rows[take[3]]
 
 
 def _cofactor_take() -> np.ndarray:
-    """Flat indices into a 3x3 matrix of the four factors of each cofactor entry,
-    entries in column-major order."""
-    shift_a, shift_b = np.array([1, 2, 0]), np.array([2, 0, 1])
-    row, col = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
-    row, col = row.T.ravel(), col.T.ravel()
+    """``(4, 9)``: for each entry ``3 i + j`` of a 3x3 matrix, the flat indices of the
+    four entries its cofactor is made of, ``C = x[0] x[1] - x[2] x[3]``."""
+    row, col = np.divmod(np.arange(9), 3)
 
-    def flat(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        return 3 * rows[row] + cols[col]
+    def flat(row_shift: int, col_shift: int) -> np.ndarray:
+        return 3 * ((row + row_shift) % 3) + (col + col_shift) % 3
 
-    return np.stack([
-        flat(shift_a, shift_a),
-        flat(shift_b, shift_b),
-        flat(shift_a, shift_b),
-        flat(shift_b, shift_a),
-    ])
+    return np.stack([flat(1, 1), flat(2, 2), flat(1, 2), flat(2, 1)])
 
 
 _COFACTOR_TAKE = _cofactor_take()
 
 
-def _determinants(x: np.ndarray) -> np.ndarray:
-    return np.einsum("ij,ij->i", x[:, 0], _cofactors(x)[:, 0])
+def _determinants(rows: np.ndarray, cofactors: np.ndarray) -> np.ndarray:
+    """``(n,)`` determinants of matrices held as rows ``(9, n)``, from their cofactors:
+    the first row's entries times its cofactors, added left to right, as numpy's einsum
+    adds them over the (n, 3, 3) layout."""
+    return (rows[0] * cofactors[0] + rows[1] * cofactors[1]) + rows[2] * cofactors[2]
 
 
 def _unit(vectors: np.ndarray) -> np.ndarray:

@@ -21,6 +21,7 @@ from tasks.gapfill.auto_validation import (
 from tasks.gapfill.context import FillContext
 from tasks.gapfill.frames import _cofactors, _polar_rotations, _svd_rotations, best_rotations
 from tasks.gapfill.linear import linear_fill, linear_fills
+from tasks.gapfill.neighbours import pairwise_rigidity
 from tasks.gapfill.pca import pca_recipe
 from tasks.gapfill.rigid import fill_rigid3, fill_rigid_ls, fill_rigid_ls_many, rigid_values
 from tasks.gapfill.rigid_pca import fill_rigid_pca
@@ -238,6 +239,56 @@ def test_polar_rotations_on_rows_keep_the_matrix_iteration_bit_for_bit(seed: int
     assert found.strides == expected.strides
     assert np.array_equal(converged, expected_converged)
     assert not converged.all() and converged[:600].all()
+
+
+def _rigidity_by_pairs(positions: np.ndarray, reference: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """``pairwise_rigidity``'s (distance_std, distance_mean) written plainly on the
+    (frames, points, xyz) arrays as given: an einsum for the distances, sums over
+    frames of the (frames, pairs) arrays. Their summation orders follow the memory
+    layout, and fixed the statistics' last bits."""
+    sample = positions[:: max(1, int(np.ceil(positions.shape[0] / 400)))]
+    if reference is not None:
+        sample = np.concatenate([sample, reference[:: max(1, int(np.ceil(reference.shape[0] / 100)))]])
+    n_points = sample.shape[1]
+    std, mean = np.full((n_points, n_points), np.inf), np.full((n_points, n_points), np.nan)
+    for point in range(n_points - 1):
+        offsets = sample[:, point + 1 :] - sample[:, point : point + 1]
+        distances = np.sqrt(np.einsum("fpd,fpd->fp", offsets, offsets))
+        seen = ~np.isnan(distances)
+        shared = seen.sum(axis=0)
+        enough = shared >= 10
+        if not enough.any():
+            continue
+        average = np.where(seen, distances, 0.0).sum(axis=0)[enough] / shared[enough]
+        spread = np.where(seen[:, enough], distances[:, enough] - average, 0.0)
+        others = point + 1 + np.flatnonzero(enough)
+        mean[point, others] = mean[others, point] = average
+        std[point, others] = std[others, point] = np.sqrt((spread**2).sum(axis=0) / shared[enough])
+    self_seen = np.flatnonzero((~np.isnan(sample).any(axis=2)).sum(axis=0) >= 10)
+    mean[self_seen, self_seen] = 0.0
+    np.fill_diagonal(std, np.inf)
+    return std, mean
+
+
+@pytest.mark.parametrize("layout", ["frames, points, xyz", "points, frames, xyz", "xyz, points, frames"])
+@pytest.mark.parametrize("with_reference", [False, True])
+def test_pairwise_rigidity_keeps_the_plain_computation_bit_for_bit(layout: str, with_reference: bool) -> None:
+    # The statistics rank a gap's neighbours; they must be the plain computation's to
+    # the last bit on every memory layout (a marker subset of a capture comes points
+    # first), or fills would move.
+    rng = np.random.default_rng(8)
+    positions = rng.normal(size=(900, 23, 3)) * 0.3 + rng.normal(size=(1, 23, 3))
+    positions[rng.random((900, 23)) < 0.3] = np.nan
+    positions[:, 5] = np.nan  # never seen
+    positions[rng.random(900) < 0.99, 6] = np.nan  # seen in too few frames
+    order = {"frames, points, xyz": (0, 1, 2), "points, frames, xyz": (1, 0, 2), "xyz, points, frames": (2, 1, 0)}
+    axes = order[layout]
+    laid_out = np.ascontiguousarray(positions.transpose(axes)).transpose(np.argsort(axes))
+    reference = rng.normal(size=(150, 23, 3)) if with_reference else None
+    found = pairwise_rigidity(laid_out, reference)
+    std, mean = _rigidity_by_pairs(laid_out, reference)
+    assert found.distance_std.tobytes() == std.tobytes()
+    assert found.distance_mean.tobytes() == mean.tobytes()
 
 
 def test_local_frame_pca_maps_the_gap_back_with_the_gap_frames_own_rigid_fits() -> None:

@@ -66,24 +66,50 @@ def pairwise_rigidity(
     n_points = sample.shape[1]
     distance_std = np.full((n_points, n_points), np.inf)
     distance_mean = np.full((n_points, n_points), np.nan)
+    # The statistics keep the last bits they had when computed on the (frames, points,
+    # xyz) array as laid out in memory, where numpy's einsum and sums add in orders that
+    # follow the layout: the three squares x and z then y where xyz is the innermost
+    # axis (else x, y, z), and the distances over frames one after the other where
+    # frames are outer to points (else pairwise). A trial's neighbours stay as they were.
+    magnitude = np.abs(sample.strides)
+    xyz_innermost = magnitude[2] < min(magnitude[0], magnitude[1])
+    frames_innermost = magnitude[0] < magnitude[1]
+    second, third = (2, 1) if xyz_innermost else (1, 2)
+    # (xyz, points, frames): a point's offsets to all later ones, and every pair's sums
+    # over frames, then run along contiguous rows.
+    by_axis = np.ascontiguousarray(sample.transpose(2, 1, 0))
+    # Room for the first point's pairs, reused by every later point's fewer ones.
+    squares_room = np.empty((3, max(n_points - 1, 0), sample.shape[0]))
+    distances_room = np.empty(squares_room.shape[1:])
+    unseen_room = np.empty(squares_room.shape[1:], dtype=bool)
     # Each pair once, from its lower-numbered point: the statistics are symmetric.
     for point in range(n_points - 1):
-        offsets = sample[:, point + 1 :] - sample[:, point : point + 1]
-        distances = np.sqrt(np.einsum("fpd,fpd->fp", offsets, offsets))
-        seen = ~np.isnan(distances)
-        shared = seen.sum(axis=0)
+        squares = squares_room[:, : n_points - 1 - point]
+        np.subtract(by_axis[:, point + 1 :], by_axis[:, point : point + 1], out=squares)
+        np.multiply(squares, squares, out=squares)
+        distances = distances_room[: n_points - 1 - point]
+        np.add(squares[0], squares[second], out=distances)
+        np.add(distances, squares[third], out=distances)
+        np.sqrt(distances, out=distances)
+        unseen = np.isnan(distances, out=unseen_room[: n_points - 1 - point])
+        shared = sample.shape[0] - unseen.sum(axis=1)
         enough = shared >= min_shared_frames
         if not enough.any():
             continue
-        # nanmean and nanstd, two-pass, without their per-call overhead
-        zeroed = np.where(seen, distances, 0.0)
-        mean = zeroed.sum(axis=0)[enough] / shared[enough]
-        spread = np.where(seen[:, enough], distances[:, enough] - mean, 0.0)
+        # nanmean and nanstd, two-pass, in place. A row's sum is pairwise; frame after
+        # frame is the sum down the columns of a (frames, pairs) copy. The spreads were
+        # always summed pairwise.
+        np.copyto(distances, 0.0, where=unseen)
+        totals = distances.sum(axis=1) if frames_innermost else np.ascontiguousarray(distances.T).sum(axis=0)
+        if not enough.all():
+            distances, unseen, totals, shared = distances[enough], unseen[enough], totals[enough], shared[enough]
+        mean = totals / shared
+        np.subtract(distances, mean[:, None], out=distances)
+        np.copyto(distances, 0.0, where=unseen)
+        np.multiply(distances, distances, out=distances)
         others = point + 1 + np.flatnonzero(enough)
         distance_mean[point, others] = distance_mean[others, point] = mean
-        distance_std[point, others] = distance_std[others, point] = np.sqrt(
-            (spread**2).sum(axis=0) / shared[enough]
-        )
+        distance_std[point, others] = distance_std[others, point] = np.sqrt(distances.sum(axis=1) / shared)
     # A point is at distance 0 from itself wherever it is seen often enough.
     self_seen = (~np.isnan(sample).any(axis=2)).sum(axis=0) >= min_shared_frames
     distance_mean[np.flatnonzero(self_seen), np.flatnonzero(self_seen)] = 0.0

@@ -26,7 +26,7 @@ from tasks.gapfill.pca import pca_recipe
 from tasks.gapfill.rigid import fill_rigid3, fill_rigid_ls, fill_rigid_ls_many, rigid_values
 from tasks.gapfill.rigid_pca import fill_rigid_pca
 from tasks.gapfill.settings import GapFillSettings
-from tasks.gapfill.spline import interpolating_spline_fills, spline_fill
+from tasks.gapfill.spline import _layout_weights, _spline_weights, interpolating_spline_fills, spline_fill
 from tests.test_gapfill import (
     RATE_HZ,
     assert_contract,
@@ -289,6 +289,14 @@ def test_pairwise_rigidity_keeps_the_plain_computation_bit_for_bit(layout: str, 
     std, mean = _rigidity_by_pairs(laid_out, reference)
     assert found.distance_std.tobytes() == std.tobytes()
     assert found.distance_mean.tobytes() == mean.tobytes()
+
+
+def test_spline_weights_of_a_layout_are_remembered_read_only() -> None:
+    offsets = np.r_[-30:0, 12:42]
+    first = _layout_weights(12, offsets.tobytes())
+    assert _layout_weights(12, offsets.tobytes()) is first
+    assert not first.flags.writeable
+    assert np.array_equal(first, _spline_weights(12, offsets))
 
 
 def test_local_frame_pca_maps_the_gap_back_with_the_gap_frames_own_rigid_fits() -> None:

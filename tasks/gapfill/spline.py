@@ -6,6 +6,8 @@ extrapolates: a gap at either end of the trial is refused. Metres, lab frame.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from scipy.interpolate import CubicSpline, make_smoothing_spline
 from scipy.linalg import lapack
@@ -93,8 +95,8 @@ def interpolating_spline_fills(
     its joining correction included, is linear in the context samples: the fill is a
     ``(gap.length, n_context)`` matrix times them. That matrix depends only on where
     the measured context frames lie relative to the gap, which is the same for most
-    gaps of one length, so it is found once per layout (``_spline_weights``) and
-    applied to every gap with that layout. Equal to ``spline_fill`` within rounding
+    gaps of one length, so it is found once per layout (``_spline_weights``,
+    remembered from call to call) and applied to every gap with that layout. Equal to ``spline_fill`` within rounding
     (1e-14 m on random gaps). Returns one ``(gap.length, 3)`` array
     per gap, metres, or None where too few samples surround it or an edge sample is
     missing.
@@ -125,11 +127,21 @@ def interpolating_spline_fills(
             layouts.setdefault(key.tobytes(), []).append(row)
         for rows in layouts.values():
             layout = seen[rows[0]]
-            weights = _spline_weights(int(length), offsets[layout])
+            weights = _layout_weights(int(length), offsets[layout].astype(np.int64).tobytes())
             samples = trajectories[frames[rows][:, layout], markers[rows][:, None]]
             for i, fill in zip(members[rows], weights @ samples, strict=True):
                 results[i] = fill
     return results
+
+
+@functools.lru_cache(maxsize=256)
+def _layout_weights(length: int, offsets: bytes) -> np.ndarray:
+    """``_spline_weights`` for the int64 ``offsets`` given as bytes, remembered: gaps of
+    one length share a few layouts (most often every context frame measured), in one
+    trial's real and artificial gaps and from trial to trial."""
+    weights = _spline_weights(length, np.frombuffer(offsets, dtype=np.int64))
+    weights.flags.writeable = False  # shared by every caller
+    return weights
 
 
 def _spline_weights(length: int, offsets: np.ndarray) -> np.ndarray:

@@ -60,6 +60,8 @@ def validated_errors(
     withheld = ~ctx.measured[gap.with_edge_frames].all(axis=0)
     withheld[gap.marker] = False
     errors: dict[str, list[float]] = {name: [] for name in fillers}
+    # (name, place in its errors, the fill's miss at the rows): measured in one batch below
+    misses: list[tuple[str, int, np.ndarray]] = []
     length, starts = plan
     scale = gap.length / length
     rows = validation_rows(length, ctx.settings.auto.validation_rows)
@@ -83,8 +85,14 @@ def validated_errors(
             if attempt.values is None:
                 errors[name].append(np.inf)
                 continue
-            miss = np.linalg.norm(_at_rows(attempt, rows) - truth, axis=1)
-            errors[name].append(float(miss.mean()))
+            misses.append((name, len(errors[name]), _at_rows(attempt, rows) - truth))
+            errors[name].append(np.nan)
+    if misses:
+        # Each artificial gap's mean 3-D miss over its rows, the same norms and means as
+        # one gap at a time.
+        means = np.linalg.norm(np.stack([miss for *_, miss in misses]), axis=2).mean(axis=1)
+        for (name, place, _), mean in zip(misses, means, strict=True):
+            errors[name][place] = float(mean)
     return {
         name: scale * float(np.mean(e)) for name, e in errors.items() if e and np.isfinite(e).all()
     }

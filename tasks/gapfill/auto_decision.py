@@ -180,7 +180,7 @@ def rigid_error_floors(ctx: FillContext, gaps: list[Gap], fills: list[np.ndarray
     distance = np.linalg.norm(
         ctx.positions[frame[:, None], index[owner]] - values[:, None, :], axis=2
     )
-    excess = np.where(used[owner], np.clip(np.abs(distance - mean) - band, 0.0, None), 0.0)
+    excess = np.where(used[owner], np.maximum(np.abs(distance - mean) - band, 0.0), 0.0)
     return np.bincount(owner, excess.max(axis=1), minlength=len(gaps)) / lengths
 
 

@@ -201,7 +201,7 @@ def _triangle_heights(ab: np.ndarray, bc: np.ndarray, ac: np.ndarray) -> np.ndar
     half = (ab + bc + ac) / 2.0
     area_sq = half * (half - ab) * (half - bc) * (half - ac)
     with np.errstate(invalid="ignore"):
-        heights = 2.0 * np.sqrt(np.clip(area_sq, 0.0, None)) / np.maximum(np.maximum(ab, bc), ac)
+        heights = 2.0 * np.sqrt(np.maximum(area_sq, 0.0)) / np.maximum(np.maximum(ab, bc), ac)
     return np.where(np.isnan(heights), 0.0, heights)
 
 

@@ -84,7 +84,7 @@ def pca_fill(
         predictors = np.sort(predictors[order[: recipe.max_predictors]])
     if predictors.size == 0:
         return None
-    columns = np.r_[gap.marker, predictors]
+    columns = np.concatenate(([gap.marker], predictors))
     training = lo + np.flatnonzero(window_measured[:, columns].all(axis=1))
     stride = thinning(training.size, recipe)
     if stride > 1:
@@ -141,7 +141,7 @@ def usable_predictors(window_measured: np.ndarray, gap: Gap, lo: int) -> np.ndar
     with_marker = window_measured[window_measured[:, gap.marker]]
     # A predictor missing often would shrink the training set for every other one.
     if with_marker.size:
-        mostly_there = np.count_nonzero(with_marker, axis=0) / with_marker.shape[0] >= 0.9
+        mostly_there = with_marker.sum(axis=0) / with_marker.shape[0] >= 0.9
     else:
         mostly_there = in_gap
     chosen = in_gap & mostly_there
@@ -197,10 +197,13 @@ def _marker_weights(train: np.ndarray, recipe: PcaRecipe) -> np.ndarray:
     return weights
 
 
+_SMALLEST_NORMAL = np.finfo(float).tiny
+
+
 def _components_kept(variances: np.ndarray, variance_kept: float, n_rows: int) -> int:
     """How many of the largest of the increasing ``variances`` to keep."""
-    descending = np.clip(variances[::-1], 0.0, None)
-    share = np.cumsum(descending) / max(descending.sum(), np.finfo(float).tiny)
+    descending = np.maximum(variances[::-1], 0.0)
+    share = np.cumsum(descending) / max(descending.sum(), _SMALLEST_NORMAL)
     kept = int(np.searchsorted(share, variance_kept) + 1)
     return max(1, min(kept, descending.size, n_rows // 3))
 

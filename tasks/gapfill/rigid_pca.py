@@ -67,7 +67,7 @@ def rigid_pca_fill(
     predictors = usable_predictors(local_measured, local_gap, 0)
     if predictors.size == 0:
         return None
-    chosen = np.r_[0, predictors]
+    chosen = np.concatenate(([0], predictors))
     training = np.flatnonzero(local_measured[:, chosen].all(axis=1))
     if training.size < MIN_TRAINING_FRAMES:
         return None
@@ -86,7 +86,7 @@ def rigid_pca_fill(
         gap_rows = np.arange(first - 1, first + gap.length + 1)
     else:
         gap_rows = np.arange(first, first + gap.length)
-    at = np.searchsorted(fitted, np.r_[training, gap_rows])
+    at = np.searchsorted(fitted, np.concatenate((training, gap_rows)))
     rotations, origins = rotations[at], origins[at]
     # local[n, p, :] = R[n].T @ (x[n, p] - o[n]), one small product per frame
     points = block[at] if chosen.size == columns.size else block[at][:, chosen]
@@ -116,7 +116,7 @@ def _columns(
     order = np.argsort(np.where(np.isnan(ranked), np.inf, ranked), kind="stable")
     if max_predictors is not None:
         order = order[: max(max_predictors - neighbours.size, 0)]
-    return np.r_[gap.marker, neighbours, others[order]]
+    return np.concatenate(([gap.marker], neighbours, others[order]))
 
 
 def fill_rigid_pca(ctx: FillContext, gap: Gap, recipe: PcaRecipe) -> GapOutcome:

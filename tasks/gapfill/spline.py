@@ -110,7 +110,7 @@ def interpolating_spline_fills(
         starts = np.array([gaps[i].start for i in members])
         markers = np.array([gaps[i].marker for i in members])
         # Each gap's context window as one row: n_context frames, the gap, n_context.
-        offsets = np.r_[-n_context:0, length : length + n_context]
+        offsets = np.concatenate((np.arange(-n_context, 0), np.arange(length, length + n_context)))
         frames = starts[:, None] + offsets
         inside = (frames >= 0) & (frames < n_frames)
         seen = inside & measured[np.clip(frames, 0, n_frames - 1), markers[:, None]]

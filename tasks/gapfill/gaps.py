@@ -58,7 +58,9 @@ def missing_mask(positions: np.ndarray) -> np.ndarray:
     ``positions`` is ``(n_frames, n_points, 3)``; a sample with any NaN coordinate is
     treated as missing as a whole.
     """
-    return np.isnan(positions).any(axis=2)
+    # Three elementwise tests, not a reduction over an axis of three: numpy's reductions
+    # pay per call of their inner loop, here one per sample.
+    return np.isnan(positions[..., 0]) | np.isnan(positions[..., 1]) | np.isnan(positions[..., 2])
 
 
 def find_gaps(missing: np.ndarray) -> list[Gap]:

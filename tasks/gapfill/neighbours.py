@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from tasks.gapfill.gaps import Gap
+from tasks.gapfill.gaps import Gap, missing_mask
 from tasks.gapfill.outcome import (
     REASON_EDGE_LOOSE,
     REASON_EDGE_TOO_LONG,
@@ -111,7 +111,7 @@ def pairwise_rigidity(
         distance_mean[point, others] = distance_mean[others, point] = mean
         distance_std[point, others] = distance_std[others, point] = np.sqrt(distances.sum(axis=1) / shared)
     # A point is at distance 0 from itself wherever it is seen often enough.
-    self_seen = (~np.isnan(sample).any(axis=2)).sum(axis=0) >= min_shared_frames
+    self_seen = (~missing_mask(sample)).sum(axis=0) >= min_shared_frames
     distance_mean[np.flatnonzero(self_seen), np.flatnonzero(self_seen)] = 0.0
     np.fill_diagonal(distance_std, np.inf)
     return Rigidity(distance_std, distance_mean)

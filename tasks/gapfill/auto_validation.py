@@ -93,9 +93,12 @@ def validated_errors(
         means = np.linalg.norm(np.stack([miss for *_, miss in misses]), axis=2).mean(axis=1)
         for (name, place, _), mean in zip(misses, means, strict=True):
             errors[name][place] = float(mean)
-    return {
-        name: scale * float(np.mean(e)) for name, e in errors.items() if e and np.isfinite(e).all()
-    }
+    if not starts or not errors:
+        return {}
+    # (candidate, artificial gap): each row's mean as np.mean of the row alone gives it
+    table = np.array(list(errors.values()))
+    means, finite = table.mean(axis=1), np.isfinite(table).all(axis=1)
+    return {name: scale * float(mean) for name, mean, ok in zip(errors, means, finite, strict=True) if ok}
 
 
 def agreed_errors(

@@ -165,6 +165,15 @@ def run_units(folder: Path, archive_root: str, unit_task, unit_type: type[Captur
         _EXECUTORS[flow_run_id] = executor
         window = min(MAX_IN_FLIGHT, executor.slots + (1 if executor.kind != "in-process" else 0))
         in_flight = 0
+
+        def finish(unit: dict[str, Any], result: CaptureResult) -> None:
+            nonlocal total
+            total += 1
+            result["index"] = unit.get("index")
+            units.done(unit, result)
+            log.append(result)
+            digest.add(result)
+
         last_fold = time.monotonic()
         try:
             while True:
@@ -177,13 +186,9 @@ def run_units(folder: Path, archive_root: str, unit_task, unit_type: type[Captur
                     try:
                         job = unit_type.from_json({**unit, **overrides} if overrides else unit)
                     except JobRecordError as exc:  # a run folder written by other code
-                        result = {"path": unit.get("path"), "capture_id": unit.get("capture_id"),
-                                  "status": "failed", "index": unit.get("index"),
-                                  "errors": [f"{folder / batches.INPUTS}: record {unit.get('index')}: {exc}"]}
-                        total += 1
-                        units.done(unit, result)
-                        log.append(result)
-                        digest.add(result)
+                        finish(unit, {"path": unit.get("path"), "capture_id": unit.get("capture_id"),
+                                      "status": "failed",
+                                      "errors": [f"{folder / batches.INPUTS}: record {unit.get('index')}: {exc}"]})
                         continue
                     future = unit_task.submit(job, archive_root, flow_run_id, _unit_label(unit))
                     future.add_done_callback(lambda f, u=unit, j=job: finished.put((u, j, f)))
@@ -192,12 +197,7 @@ def run_units(folder: Path, archive_root: str, unit_task, unit_type: type[Captur
                     break
                 unit, job, future = finished.get()
                 in_flight -= 1
-                total += 1
-                result = _result_of(job, future, archive_root)
-                result["index"] = unit.get("index")
-                units.done(unit, result)
-                log.append(result)
-                digest.add(result)
+                finish(unit, _result_of(job, future, archive_root))
                 if time.monotonic() - last_fold > CATALOG_FOLD_INTERVAL_S:
                     catalog.apply_journal(archive_root)
                     last_fold = time.monotonic()
@@ -300,8 +300,7 @@ def reprocess_batch(run_folder: str, archive_root: str, run_name: str = "", dask
     results being in ``run_folder/results.jsonl``."""
     digest = RunDigest()
     summary = run_units(Path(run_folder), archive_root, reprocess_capture_task, ReprocessPlan, _release_reprocess,
-                        digest,
-                        dask_workers=dask_workers, dask_address=dask_address)
+                        digest, dask_workers=dask_workers, dask_address=dask_address)
     get_run_logger().info("re-processed %d captures: %s", summary["units"], summary["counts"])
     digest.publish(Path(run_folder), summary, f"Re-process run {run_name or Path(run_folder).name}")
     return summary

@@ -222,7 +222,7 @@ def portable_report(report: dict[str, Any], job: CaptureUnit, staged: Staged, ar
 
 def archived_session(job: CaptureUnit) -> dict[str, Any]:
     """The job's session as the archive records it: its paths relative to the inbox."""
-    if job.delivered_as is not None and job.delivered_inbox is None:
+    if job.delivered_as is not None:
         return dict(job.session or {})  # taken back from a report that keeps it relative already
     return portable_session(job.session, delivered_inbox(job))
 
@@ -272,6 +272,11 @@ def report(job: CaptureJob) -> CaptureJob:
                                                     provenance=job.provenance))
 
 
+def _staged(job: CaptureJob) -> Staged:
+    """The staging package ``archive_original`` made for ``job``."""
+    return Staged(Path(job.staging_dir), Path(job.original), job.sha256, job.capture_id)
+
+
 def package(job: CaptureJob, archive_root: str) -> CaptureResult:
     """Move the finished package into ``captures/`` (or the original into quarantine).
 
@@ -293,7 +298,7 @@ def package(job: CaptureJob, archive_root: str) -> CaptureResult:
             warnings.append(f"{job.catalog_restored} was missing from the catalog: listed again")
         return {**result, "status": "duplicate", "capture_id": earlier if status == "archived" else None,
                 "warnings": warnings}
-    staged = Staged(Path(job.staging_dir), Path(job.original), job.sha256, job.capture_id)
+    staged = _staged(job)
     if job.error is not None:
         refusal = job.error.get("report") or {"status": "error", "path": job.path, "sha256": job.sha256,
                                               "errors": [job.error], "warnings": result["warnings"]}
@@ -378,8 +383,7 @@ def failure_result(job: CaptureUnit, staged_job: CaptureJob | None, archive_root
               "capture_id": None, "reader": None, "frames": None, "points": None, "rate": None,
               "errors": [message], "warnings": [], "stages": staged_job.stages if staged_job else {}}
     if staged_job and staged_job.staging_dir and Path(staged_job.original).exists():
-        staged = Staged(Path(staged_job.staging_dir), Path(staged_job.original), staged_job.sha256,
-                        staged_job.capture_id)
+        staged = _staged(staged_job)
         failure = {"status": "error", "path": job.path, "sha256": staged.sha256,
                    "errors": [{"kind": kind, "path": job.path, "message": message,
                                "traceback": "".join(traceback.format_exception(exc))[-4000:]}], "warnings": [],

@@ -60,6 +60,7 @@ from schemas.conventions import (
     documented_origin_names,
 )
 from schemas.tables import MarkerSamples
+from tasks.c3d_header import parameter_records
 from tasks.export_bvh import column_runs
 
 ALGORITHM_VERSION: Final = "1.0.0"
@@ -255,24 +256,9 @@ def probe_frames(residuals: np.ndarray) -> np.ndarray:
 def _int16_parameter(section: bytes, group_name: str, name: str) -> int | None:
     """Offset in ``section`` (a C3D parameter section, Intel) of the value of the scalar
     int16 parameter ``group_name:name``, or None."""
-    groups: dict[int, str] = {}
-    at = 4
-    while at + 4 <= len(section):
-        length, ident = struct.unpack_from("<bb", section, at)
-        if length == 0:
-            return None
-        length = abs(length)
-        label = section[at + 2:at + 2 + length].decode("ascii", "replace")
-        link = at + 2 + length
-        (step,) = struct.unpack_from("<h", section, link)
-        if ident < 0:
-            groups[-ident] = label
-        elif groups.get(ident) == group_name and label == name:
-            kind, dimensions = struct.unpack_from("<bB", section, link + 2)
-            return link + 4 if kind == 2 and dimensions == 0 else None
-        if step <= 0:
-            return None
-        at = link + step
+    for record in parameter_records(section, "Intel"):
+        if record.group == group_name and record.name == name:
+            return record.data_offset if record.kind == 2 and record.dims == () else None
     return None
 
 

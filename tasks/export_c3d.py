@@ -61,7 +61,7 @@ from schemas.conventions import (
 )
 from schemas.tables import MarkerSamples
 from tasks.c3d_header import parameter_records
-from tasks.export_bvh import column_runs
+from tasks.unmeasured_samples import column_runs
 
 ALGORITHM_VERSION: Final = "1.0.0"
 ORIGIN_GROUP: Final = "ORIGIN"

@@ -40,7 +40,8 @@ import numpy as np
 from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MISSING, documented_origin_names
 from schemas.motion import MotionResult
 from schemas.tables import MarkerSamples
-from tasks.export_bvh import LAB_TO_Y_UP, hold_unsolved, origin_runs_by_column, socket_joints
+from tasks.export_bvh import LAB_TO_Y_UP, socket_joints
+from tasks.unmeasured_samples import hold_unsolved, origin_runs_by_column
 
 ALGORITHM_VERSION: Final = "1.0.0"
 

@@ -46,7 +46,8 @@ from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MISSING, documented_origi
 from schemas.motion import MotionResult
 from schemas.tables import MarkerSamples
 from tasks.decimal_text import fixed_point_rows
-from tasks.export_bvh import LAB_TO_Y_UP, hold_unsolved, origin_runs_by_column
+from tasks.export_bvh import LAB_TO_Y_UP
+from tasks.unmeasured_samples import hold_unsolved, origin_runs_by_column
 
 ALGORITHM_VERSION: Final = "1.0.0"
 UNIT_PER_METRE: Final[dict[str, float]] = {"mm": 1000.0, "cm": 100.0, "m": 1.0}

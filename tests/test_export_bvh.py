@@ -10,7 +10,7 @@ import pybvh
 import pytest
 from scipy.spatial.transform import Rotation
 
-from schemas.conventions import ORIGIN_MISSING, ORIGIN_RIGID3
+from schemas.conventions import ORIGIN_MISSING
 from schemas.motion import MotionResult, Skeleton, forward_kinematics
 from tasks.export_bvh import (
     LAB_TO_Y_UP,
@@ -18,9 +18,6 @@ from tasks.export_bvh import (
     bvh_document,
     continuous_euler,
     export_rotation_order,
-    hold_unsolved,
-    origin_runs,
-    origin_runs_by_column,
     unwrap_turns,
     write_bvh,
 )
@@ -168,27 +165,11 @@ def test_angles_of_a_seeded_motion_are_continuous(tmp_path):
     assert step < 20.0  # degrees or centimetres per frame at 120 Hz; a wrap would be ~360
 
 
-def test_origin_runs_known_values():
-    origin = np.array([0, 0, 3, 3, 0, 255, 255, 255, 0], dtype=np.uint8)
-    assert origin_runs(origin) == [[2, 2, ORIGIN_RIGID3], [5, 3, ORIGIN_MISSING]]
-    assert origin_runs(np.zeros(4, dtype=np.uint8)) == []
-
-
 def test_a_motion_without_frames_is_a_hierarchy_with_an_empty_motion_section():
     doc = bvh_document(make_motion(seed=1, n_frames=0))
     lines = doc.text.split("\n")
     assert lines[lines.index("MOTION") + 1] == "Frames: 0"
     assert lines[-1] == "" and lines[-2].startswith("Frame Time:")
-
-
-def test_hold_unsolved_known_values():
-    nan = [np.nan] * 3
-    track = np.array([nan, [1.0, 2, 3], nan, [4.0, 5, 6]])
-    np.testing.assert_array_equal(
-        hold_unsolved(track, np.array([9.0, 9, 9])), [[9, 9, 9], [1, 2, 3], [1, 2, 3], [4, 5, 6]]
-    )
-    two = np.stack([track, track[::-1]], axis=1)
-    np.testing.assert_array_equal(hold_unsolved(two, np.zeros(3))[:, 1], [[4, 5, 6], [4, 5, 6], [1, 2, 3], [1, 2, 3]])
 
 
 def test_rest_sockets_for_root_only_readers_pose_as_stated_in_pybvh(tmp_path):
@@ -212,24 +193,6 @@ def test_rest_sockets_for_root_only_readers_pose_as_stated_in_pybvh(tmp_path):
 def test_socket_translation_must_be_known():
     with pytest.raises(ValueError):
         bvh_document(make_motion(seed=1, n_frames=3), socket_translation="ignore")
-
-
-def test_the_runs_of_every_column_at_once_are_each_column_s_runs():
-    rng = np.random.default_rng(8)
-    for n_frames in (0, 1, 2, 37):
-        origin = rng.choice(np.array([0, 0, 0, 3, ORIGIN_MISSING], dtype=np.uint8), (n_frames, 6))
-        assert origin_runs_by_column(origin) == [origin_runs(origin[:, k]) for k in range(6)]
-
-
-def test_holding_many_columns_at_once_holds_each_column():
-    rng = np.random.default_rng(9)
-    values = rng.normal(size=(40, 5, 3))
-    values[rng.random((40, 5)) < 0.2] = np.nan
-    values[:, 2] = rng.normal(size=(40, 3))  # a column without gaps
-    fallback = np.array([7.0, 8.0, 9.0])
-    held = hold_unsolved(values, fallback)
-    for k in range(5):
-        assert held[:, k].tobytes() == hold_unsolved(values[:, k], fallback).tobytes()
 
 
 def test_unwrapping_turns_is_numpy_s_unwrap_bit_for_bit():

@@ -710,20 +710,38 @@ def lowpass_measured(
         return out
     # Imported here: scipy.signal takes half a second to import, and planning a
     # re-process (which imports this module for its version) should answer at once.
-    from scipy.signal import butter, filtfilt
+    from scipy.signal import butter, lfilter_zi
 
     b, a = butter(2, cutoff_hz / (0.5 * rate))
+    # The filter's step-response state, once: scipy's filtfilt recomputes it per call,
+    # two fifths of a call on a stretch of a few hundred frames.
+    zi = lfilter_zi(b, a)
+    pad = 3 * max(len(a), len(b))
     measured = (codes == ORIGIN_MEASURED) & finite_rows(out)
     whole = measured.all(axis=0)
     if whole.any():
-        out[:, whole] = filtfilt(b, a, out[:, whole], axis=0)
+        out[:, whole] = filtfilt_odd(b, a, zi, out[:, whole], pad)
     for m in np.flatnonzero(~whole & measured.any(axis=0)):
         edges = np.flatnonzero(np.diff(np.concatenate([[0], measured[:, m].astype(np.int8), [0]])))
         for start, stop in zip(edges[::2], edges[1::2], strict=True):
             if stop - start >= MIN_LOWPASS_RUN:
-                out[start:stop, m] = filtfilt(b, a, out[start:stop, m], axis=0,
-                                              padlen=min(3 * max(len(a), len(b)), stop - start - 1))
+                out[start:stop, m] = filtfilt_odd(b, a, zi, out[start:stop, m], min(pad, stop - start - 1))
     return out
+
+
+def filtfilt_odd(b: np.ndarray, a: np.ndarray, zi: np.ndarray, x: np.ndarray, padlen: int) -> np.ndarray:
+    """Zero-phase filtering of ``x`` ``(n, ...)`` along its first axis: what
+    ``scipy.signal.filtfilt(b, a, x, axis=0, padlen=padlen)`` returns, bit for bit (odd
+    extension of ``padlen`` samples at each end, the forward and backward passes
+    started from ``zi`` = ``lfilter_zi(b, a)`` scaled by the first sample), with
+    ``zi`` given rather than recomputed. ``0 < padlen < n``; a new array."""
+    from scipy.signal import lfilter
+
+    ext = np.concatenate((2 * x[:1] - x[padlen:0:-1], x, 2 * x[-1:] - x[-2:-(padlen + 2):-1]), axis=0)
+    zi = zi.reshape((-1,) + (1,) * (x.ndim - 1))
+    y, _ = lfilter(b, a, ext, axis=0, zi=zi * ext[:1])
+    y, _ = lfilter(b, a, y[::-1], axis=0, zi=zi * y[-1:])
+    return y[::-1][padlen:-padlen]
 
 
 def _hinge_knees(

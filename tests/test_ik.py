@@ -335,3 +335,19 @@ def test_lowpass_keeps_gaps_and_fills_and_removes_noise():
         after = np.sqrt(np.mean((out[inner, m] - path[inner]) ** 2))
         assert after < 0.6 * before
     np.testing.assert_array_equal(lowpass_measured(markers, codes, 120.0, None), markers)
+
+
+def test_zero_phase_filter_with_its_state_given_is_scipy_filtfilt_bit_for_bit():
+    from scipy.signal import butter, filtfilt, lfilter_zi
+
+    from tasks.ik import filtfilt_odd
+
+    rng = np.random.default_rng(31)
+    for case in range(60):
+        b, a = butter(2, rng.uniform(0.02, 0.9))
+        n = int(rng.integers(2, 400))
+        x = rng.normal(size=(n,) if case % 3 == 0 else (n, int(rng.integers(1, 4)), 3)) * 10 ** rng.uniform(-3, 3)
+        padlen = int(rng.integers(1, min(9, n - 1) + 1)) if n > 2 else 1
+        expected = filtfilt(b, a, x, axis=0, padlen=padlen)
+        got = filtfilt_odd(b, a, lfilter_zi(b, a), x, padlen)
+        assert got.shape == x.shape and got.tobytes() == expected.tobytes(), (case, n, padlen)

@@ -37,8 +37,9 @@ from schemas.description import (
 WRITTEN_AFTER = ("provenance.json",)
 
 
-# Arrow's names of the float types, as numpy and most readers call them.
-_FLOAT_NAMES = {"halffloat": "float16", "float": "float32", "double": "float64"}
+# Arrow's names of the float types, as numpy and most readers call them, and of the
+# binary type of 64-bit offsets, which Parquet stores as any binary.
+_ARROW_NAMES = {"halffloat": "float16", "float": "float32", "double": "float64", "large_binary": "binary"}
 
 
 def arrow_type_text(data_type: pa.DataType) -> str:
@@ -48,15 +49,18 @@ def arrow_type_text(data_type: pa.DataType) -> str:
         return f"{arrow_type_text(data_type.value_type)} (dictionary-encoded)"
     if pa.types.is_list(data_type) or pa.types.is_large_list(data_type):
         return f"list of {arrow_type_text(data_type.value_type)}"
-    return _FLOAT_NAMES.get(str(data_type), str(data_type))
+    return _ARROW_NAMES.get(str(data_type), str(data_type))
 
 
 def _carrier_arrays(path: Path, entry: FileEntry) -> tuple[list[dict[str, Any]], list[str]]:
-    """The arrays (rows) of a carrier's arrays file, described, and the names the
-    registry lacks; the values themselves are not read."""
-    table = pq.read_table(path, columns=["name", "dtype", "shape"])
+    """The arrays of a carrier's arrays file, described, and the names the registry
+    lacks; only the name, dtype and shape columns are read, never the values."""
+    table = pq.ParquetFile(path).read(columns=["name", "dtype", "shape"], use_threads=False)
     described, missing = [], []
-    for row in table.to_pylist():
+    rows = table.to_pylist()
+    for i, row in enumerate(rows):
+        if i and row["name"] == rows[i - 1]["name"]:
+            continue  # an array split over consecutive rows (format 3) is one array
         array = entry.array(row["name"])
         if array is None:
             missing.append(row["name"])
@@ -226,10 +230,14 @@ def readme_text(schema: dict[str, Any]) -> str:
         "## Reading without the archive's code",
         "",
         "```python",
-        "import duckdb, json",
+        "import duckdb, json, numpy",
         "schema = json.load(open('schema.json'))",
         "duckdb.sql(\"SELECT joint, frame, x, y, z, origin FROM 'joints.parquet'\")",
         "duckdb.sql(\"SELECT key, value FROM parquet_kv_metadata('markers.parquet')\")",
+        "# a carrier's array (one row; an array of more than 256 MiB: join its rows' values in order)",
+        "(dtype, shape, values), = duckdb.sql(\"SELECT dtype, shape, values FROM 'motion.arrays.parquet' "
+        "WHERE name = 'world_positions'\").fetchall()",
+        "world_positions = numpy.frombuffer(values, numpy.dtype(dtype).newbyteorder('<')).reshape(shape)",
         "```",
         "",
     ]

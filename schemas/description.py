@@ -159,15 +159,22 @@ QUALITY_COLUMNS: Final = (
            LENGTH_UNIT, family=True, index=f"[side]: {_SIDE}"),
 )
 
-# numpy dtypes a carrier's arrays file may hold, one values column each.
+# numpy dtypes a carrier's arrays file may hold (format 2: one values column each).
 CARRIER_DTYPES: Final = ("bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
                          "float16", "float32", "float64")
 CARRIER_ARRAY_COLUMNS: Final = (
-    Column("name", "the array's name (the rows are described under arrays)"),
-    Column("dtype", "the array's numpy dtype name: the values are in the column values_<dtype>"),
-    Column("shape", "the array's shape; reshape the values by it in row-major (C) order"),
-    *(Column(f"values_{d}", f"the values of an array of dtype {d}, flattened in row-major (C) order; null in "
-                            "the rows of arrays of another dtype (unit, frame, axes: the array's, under arrays)")
+    Column("name", "the array's name (the rows are described under arrays); an array of more than 256 MiB "
+                   "spans consecutive rows of the same name, its bytes split over them in order"),
+    Column("dtype", "the array's numpy dtype name (" + ", ".join(CARRIER_DTYPES) + "): the kind and width "
+                    "of each element of values"),
+    Column("shape", "the array's shape (empty for a single value); the values hold its product of elements"),
+    Column("values", "the array's elements as raw bytes: little-endian, in row-major (C) order, each of the "
+                     "dtype's width (integers two's complement, floats IEEE 754, bool one byte, 0 or 1); "
+                     "uncompressed (unit, frame, axes: the array's, under arrays)"),
+    # Carriers of format 2, written before the values were stored as bytes.
+    *(Column(f"values_{d}", f"(carrier format 2) the values of an array of dtype {d}, flattened in row-major (C) "
+                            "order; null in the rows of arrays of another dtype (unit, frame, axes: the array's, "
+                            "under arrays)")
       for d in CARRIER_DTYPES),
 )
 
@@ -256,7 +263,7 @@ _PARQUET = ("Apache Parquet", "application/vnd.apache.parquet")
 _JSON = ("JSON (UTF-8)", "application/json")
 _CARRIER_JSON = ('; content: the fields as plain JSON (structures as {"__type__", "fields"}, arrays as '
                  '{"__array__": name}, held in the .arrays.parquet of the same name)')
-_ARRAYS_ROWS = "one per array: its name, dtype, shape and flattened values"
+_ARRAYS_ROWS = "one per array, in the order of the JSON's arrays: its name, dtype, shape and values"
 
 
 def _carrier(name: str, stage: str, subject: str, fields: str, arrays: tuple[Column, ...],

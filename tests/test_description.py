@@ -82,7 +82,7 @@ def test_every_file_and_column_of_a_derived_version_is_described(archived):
                 described = [c["name"] for c in schema["files"][name]["columns"]]
                 assert described == pq.read_schema(derived / name).names
             if name.endswith(".arrays.parquet"):
-                stored = pq.read_table(derived / name, columns=["name"]).column("name").to_pylist()
+                stored = list(dict.fromkeys(pq.read_table(derived / name, columns=["name"]).column("name").to_pylist()))
                 assert [a["name"] for a in schema["files"][name]["arrays"]] == stored
                 assert all(a["meaning"] and "unit" in a for a in schema["files"][name]["arrays"])
         for name, entry in schema["files"].items():

@@ -32,7 +32,9 @@ with antialiasing, and everything else is numpy on its pixels: frames and ticks 
 one-pixel rules at whole pixels; tick places come from matplotlib's ``MaxNLocator``;
 text is composed from glyph bitmaps rendered once per character and size with
 FreeType (matplotlib's ``FT2Font``, the DejaVu Sans it ships), so that a label costs a
-few array copies rather than a FreeType layout; the gap map is computed at screen
+few array copies rather than a FreeType layout, and a text on white (most are) is kept
+as its pixels, so that the labels a page repeats cost one copy each; the canvas's white
+is set in the renderer's buffer, not rasterised; the gap map is computed at screen
 resolution; curves longer than a few points per pixel column are cut to each column's
 first, lowest, highest and last point (:func:`decimate`), so a spike stays; and the
 PNG rows are left unfiltered (:func:`png_bytes`).
@@ -149,17 +151,21 @@ def png_bytes(pixels: np.ndarray, level: int = 3) -> bytes:
     type 0), with no chunk but the image's (no time, no text): the same pixels give
     the same bytes. Plots are mostly flat colour, which zlib packs better as it is than
     after the per-row filters that PNG encoders try (matplotlib's and Pillow's):
-    smaller images in a quarter of the time."""
+    smaller images in a quarter of the time. Level 3 is where zlib's time turns up over
+    the report's figures: levels 1 and 2 gain about 5 % of it for 3 to 5 % larger images,
+    level 4 costs 70 % more for 4 % smaller ones."""
     rows, view = _png_rows(*pixels.shape[:2])
     view[...] = pixels
     return _png_of_rows(rows, level)
 
 
 def _png_rows(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Zeroed PNG rows ``(height, 1 + 3 width)`` uint8, each its filter byte (0, none)
-    then its RGB, and their pixels ``(height, width, 3)`` as a view into them: an image
-    composed in the view is encoded with no copy of its pixels."""
-    rows = np.zeros((height, 1 + 3 * width), np.uint8)
+    """PNG rows ``(height, 1 + 3 width)`` uint8, each its filter byte (0, none) then its
+    RGB, and their pixels ``(height, width, 3)`` as a view into them: an image composed
+    in the view is encoded with no copy of its pixels. The pixels are left as the
+    allocator gives them: the caller writes every one."""
+    rows = np.empty((height, 1 + 3 * width), np.uint8)
+    rows[:, 0] = 0
     view = rows[:, 1:].view()
     view.shape = (height, width, 3)  # raises rather than copies, should a view not do
     return rows, view
@@ -208,8 +214,9 @@ class _Glyphs:
     character and size. One instance (:data:`GLYPHS`) serves every image of the process:
     a glyph depends only on the font file, the character and the size, so the bitmaps a
     page drew are the ones the next page needs (tick digits, axis names, legends). The
-    cache of whole texts is bounded (:attr:`max_masks`); a lock makes it safe for the
-    threads of one process to draw at once (FreeType's face is not).
+    caches of whole texts (their coverage, and their pixels on white) are bounded
+    (:attr:`max_masks` each); a lock makes it safe for the threads of one process to
+    draw at once (FreeType's face is not).
 
     A glyph is placed at the pen position rounded to a whole pixel and the pen advances
     by the glyph's unhinted width, which is what matplotlib's own layout does; a run of
@@ -220,6 +227,7 @@ class _Glyphs:
         self.units = float(self.font.units_per_EM)
         self.glyphs: dict[tuple[str, float], tuple[np.ndarray, int, int, float]] = {}
         self.masks: dict[tuple[str, float], np.ndarray] = {}
+        self.inked: dict[tuple[str, float, int, bytes], np.ndarray] = {}
         self.max_masks = max_masks
         self.size = -1.0
         self.lock = threading.RLock()
@@ -276,6 +284,26 @@ class _Glyphs:
             self.masks[key] = found
         return found
 
+    def on_white(self, text: str, size: float, rotation: int, colour: np.ndarray) -> np.ndarray:
+        """``(h, w, 3)`` uint8: ``text`` at ``size`` points turned by ``rotation`` (0 or
+        90) in ``colour`` (three 0-255 floats) laid on white (:func:`_blend`). Most of a
+        page's texts sit on white, and a page repeats them (tick labels, names, axes):
+        kept, a text costs a copy rather than a blend."""
+        key = (text, size, rotation, colour.tobytes())
+        found = self.inked.get(key)
+        if found is not None:
+            return found
+        mask = self.mask(text, size)
+        if rotation == 90:
+            mask = np.rot90(mask)
+        found = _blend(np.full((*mask.shape, 3), 255, np.uint8), mask, colour)
+        found.flags.writeable = False
+        with self.lock:
+            if len(self.inked) >= self.max_masks:
+                self.inked.clear()
+            self.inked[key] = found
+        return found
+
     def _compose(self, text: str, size: float) -> np.ndarray:
         ascent, descent, spacing = self.metrics(size)
         lines = text.split("\n")
@@ -313,6 +341,13 @@ class _Glyphs:
 GLYPHS = _Glyphs()
 
 
+def _blend(region: np.ndarray, coverage: np.ndarray, colour: np.ndarray) -> np.ndarray:
+    """``(h, w, 3)`` uint8 ``region`` with ``colour`` (three 0-255 floats) laid over it by
+    ``coverage`` ``(h, w)`` uint8 (255: all colour), rounded to the nearest level."""
+    cover = coverage[..., None] * np.float32(1 / 255)
+    return (region + (colour - region) * cover + 0.5).astype(np.uint8)
+
+
 # -- the canvas -------------------------------------------------------------------------
 
 def _aligned(x: float, y: float, w: int, h: int, ha: str, va: str) -> tuple[int, int]:
@@ -337,8 +372,10 @@ class _Canvas:
         self.glyphs = GLYPHS
         self.paints: list[tuple[tuple[int, int, int, int], Callable[[int, int], np.ndarray]]] = []
         self.rules: list[tuple[int, int, int, int, np.ndarray]] = []
-        self.texts: list[tuple[int, int, np.ndarray, np.ndarray]] = []
-        self.fill_rect(0, 0, self.width, self.height, "white")
+        self.texts: list[tuple[int, int, np.ndarray, np.ndarray, tuple[str, float, int]]] = []
+        # Opaque white, set in the buffer (Agg starts it transparent): what a white
+        # rectangle over the canvas leaves, without rasterising one.
+        np.asarray(self.agg.buffer_rgba()).view(np.uint32).fill(0xFFFFFFFF)
 
     def _gc(self, colour: Any, lw: float = 1.0, *, dashes: Sequence[float] | None = None,
             clip: tuple[float, float, float, float] | None = None, alpha: float | None = None,
@@ -424,7 +461,7 @@ class _Canvas:
             y -= self.glyphs.metrics(size)[0]
             va = "top"
         left, top = _aligned(x, y, w, h, ha, va)
-        self.texts.append((left, top, mask, _rgb(colour)))
+        self.texts.append((left, top, mask, _rgb(colour), (text, size, rotation)))
         return (left, top, left + w, top + h)
 
     def text_size(self, text: str, size: float) -> tuple[int, int]:
@@ -454,14 +491,16 @@ class _Canvas:
                 out[top:bottom, left:right] = paint(bottom - top, right - left)
         for x0, y0, x1, y1, colour in self.rules:
             out[max(y0, 0):max(y1, 0), max(x0, 0):max(x1, 0)] = colour
-        for left, top, mask, colour in self.texts:
+        for left, top, mask, colour, (text, size, rotation) in self.texts:
             x0, y0 = max(left, 0), max(top, 0)
             x1, y1 = min(left + mask.shape[1], self.width), min(top + mask.shape[0], self.height)
             if x1 <= x0 or y1 <= y0:
                 continue
-            cover = mask[y0 - top:y1 - top, x0 - left:x1 - left, None] * np.float32(1 / 255)
             region = out[y0:y1, x0:x1]
-            region[...] = (region + (colour - region) * cover + 0.5).astype(np.uint8)
+            if region.shape[:2] == mask.shape and region.min() == 255:
+                region[...] = self.glyphs.on_white(text, size, rotation, colour)
+            else:
+                region[...] = _blend(region, mask[y0 - top:y1 - top, x0 - left:x1 - left], colour)
         return rows, out
 
 
@@ -1498,7 +1537,11 @@ def inputs_from_derived(directory: str | Path) -> tuple[QCInputs, dict[str, str]
             keep = marker_indices_of(capture["point_kinds"])
             labels = tuple(capture["labels"][i] for i in keep)
             rate = float(capture["rate"])
-            positions, origin = all_positions[:, keep], all_origin[:, keep]
+            if np.array_equal(keep, np.arange(n_points)):
+                # Every point a marker (as most captures are): the arrays as they are.
+                positions, origin = all_positions, all_origin
+            else:
+                positions, origin = all_positions[:, keep], all_origin[:, keep]
         except Exception as exc:
             notes["capture carrier"] = f"unreadable: {type(exc).__name__}: {exc}"
     if any((directory / f).is_file() for f in ("markers.parquet", "joints.parquet")):

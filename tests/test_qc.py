@@ -195,6 +195,19 @@ def test_qc_html_from_a_derived_directory_and_found_in_the_archive(processed, tm
         qc_report_path(root, staged.capture_id, "../../../etc/passwd")
 
 
+def test_the_inputs_from_a_derived_directory_leave_model_outputs_out(processed, tmp_path):
+    trial, *_ = processed
+    kinds = ("angle", *trial.point_kinds[1:])
+    for point_kinds, keep in ((trial.point_kinds, np.arange(len(trial.labels))),
+                              (kinds, np.arange(1, len(trial.labels)))):
+        derived = tmp_path / f"v-{len(keep)}"
+        save_capture(dataclasses.replace(trial, point_kinds=point_kinds), derived)
+        q, notes = qc.inputs_from_derived(derived)
+        assert notes == {} and q.labels == tuple(trial.labels[i] for i in keep)
+        np.testing.assert_array_equal(q.positions, trial.positions[:, keep])
+        np.testing.assert_array_equal(q.origin, trial.origin[:, keep])
+
+
 def test_an_empty_directory_is_refused(tmp_path):
     with pytest.raises(FileNotFoundError):
         write_qc_report(tmp_path)
@@ -327,6 +340,58 @@ def test_painting_a_panel_fills_its_inside_and_keeps_its_frame():
         assert pixels[r, c].max() < 100, (r, c)
 
 
+def _draw_a_small_figure(canvas: qc._Canvas) -> None:
+    """Curves, a translucent span, a paint, a frame with its tick labels, and texts on
+    white, turned, coloured and straddling the paint's edge."""
+    panel = qc._Panel(canvas, 50, 10, 170, 70, xlim=(0.0, 1.0), ylim=(0.0, 1.0))
+    panel.xspan(0.2, 0.43, "#f3e5ab", alpha=0.5)
+    x = np.linspace(0.0, 1.0, 50)
+    panel.line(x, 0.5 + 0.4 * np.sin(9 * x), "#1f77b4", 1.0)
+    panel.line(x, 0.5 + 0.3 * np.cos(7 * x), "#d62728", 1.6, dashes=qc._dashes(1.6))
+    canvas.paint((110, 76, 150, 92), lambda height, width: np.full((height, width, 3), (90, 160, 30), np.uint8))
+    panel.frame()
+    panel.ylabel("up (mm)", 0.35)
+    canvas.text(102, 84, "on the paint", 8.0, ha="left", va="center")
+    canvas.text(4, 100, "red", 9.0, "#d62728", ha="left", va="center")
+    canvas.text(178, 2, "cut off", 9.0, ha="left", va="top")
+
+
+def test_a_canvas_gives_the_pixels_of_agg_s_white_fill_and_of_blending_every_text(monkeypatch):
+    monkeypatch.setattr(qc, "GLYPHS", qc._Glyphs())
+    width, height = 200, 110
+    canvas = qc._Canvas(width, height)
+    _draw_a_small_figure(canvas)
+    pixels = canvas.pixels()
+    # The reference: Agg's white rectangle over its transparent start, then every paint,
+    # rule and text laid over the renderer's RGB, each text blended with what it covers.
+    reference = qc._Canvas(width, height)
+    reference.agg = qc.RendererAgg(width, height, qc.DPI)
+    reference.fill_rect(0, 0, width, height, "white")
+    _draw_a_small_figure(reference)
+    expected = np.asarray(reference.agg.buffer_rgba())[..., :3].copy()
+    for (left, top, right, bottom), paint in reference.paints:
+        expected[top:bottom, left:right] = paint(bottom - top, right - left)
+    for x0, y0, x1, y1, colour in reference.rules:
+        expected[max(y0, 0):max(y1, 0), max(x0, 0):max(x1, 0)] = colour
+    for left, top, mask, colour, _ in reference.texts:
+        x0, y0 = max(left, 0), max(top, 0)
+        x1, y1 = min(left + mask.shape[1], width), min(top + mask.shape[0], height)
+        cover = mask[y0 - top:y1 - top, x0 - left:x1 - left, None] * np.float32(1 / 255)
+        region = expected[y0:y1, x0:x1]
+        region[...] = (region + (colour - region) * cover + 0.5).astype(np.uint8)
+    np.testing.assert_array_equal(pixels, expected)
+    # Texts wholly on white came from the kept ones; the text over the paint's edge and
+    # the one cut by the image's edge were blended where they lie.
+    kept = {key[:3] for key in qc.GLYPHS.inked}
+    assert ("red", 9.0, 0) in kept and ("up (mm)", 9.0, 90) in kept
+    assert ("on the paint", 8.0, 0) not in kept and ("cut off", 9.0, 0) not in kept
+    assert not (pixels[76:92, 110:150] == (90, 160, 30)).all()  # the text is on the paint
+    # Drawn again from the kept texts: the same pixels.
+    again = qc._Canvas(width, height)
+    _draw_a_small_figure(again)
+    np.testing.assert_array_equal(again.pixels(), pixels)
+
+
 def test_text_sits_on_one_baseline_and_turns_to_read_upwards():
     glyphs = qc._Glyphs()
     ascent, descent, _ = glyphs.metrics(10.0)
@@ -406,7 +471,7 @@ def test_the_shared_glyph_cache_changes_no_pixel_and_serves_threads(processed, m
     assert render_qc_html(q, title="synthetic_s7_trial01") == warm
     monkeypatch.setattr(qc, "GLYPHS", qc._Glyphs(max_masks=3))
     assert render_qc_html(q, title="synthetic_s7_trial01") == warm
-    assert len(qc.GLYPHS.masks) <= 3
+    assert len(qc.GLYPHS.masks) <= 3 and 0 < len(qc.GLYPHS.inked) <= 3
     # Threads drawing at once from one cold cache (FreeType's face is shared).
     monkeypatch.setattr(qc, "GLYPHS", qc._Glyphs())
     titles = [f"page {k}" for k in range(4)]

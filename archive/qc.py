@@ -512,9 +512,17 @@ def ticks(low: float, high: float, length_px: float, spacing_pt: float, *, nbins
     ``spacing_pt`` points of axis at most), inside the view only."""
     lo, hi = sorted((float(low), float(high)))
     bins = nbins if nbins is not None else max(1, min(9, int(length_px / PX_PER_PT // spacing_pt)))
-    locs = MaxNLocator(nbins=bins, steps=[1, 2, 2.5, 5, 10]).tick_values(lo, hi)
+    locs = _locator(bins).tick_values(lo, hi)
     slack = (hi - lo) * 1e-9
     return locs[(locs >= lo - slack) & (locs <= hi + slack)]
+
+
+@functools.lru_cache(maxsize=64)
+def _locator(bins: int) -> MaxNLocator:
+    # Made once per number of bins: building one (its steps checked and scaled) cost
+    # more than placing the ticks. With a whole number of bins it reads no axis and
+    # keeps no state between calls, so one serves every panel and thread.
+    return MaxNLocator(nbins=bins, steps=[1, 2, 2.5, 5, 10])
 
 
 def tick_labels(values: np.ndarray) -> list[str]:
@@ -524,7 +532,15 @@ def tick_labels(values: np.ndarray) -> list[str]:
     values = np.asarray(values, float)
     decimals = 0
     scale = float(np.max(np.abs(values))) if values.size else 1.0
-    while decimals < 8 and not np.allclose(np.round(values, decimals), values, rtol=0, atol=1e-9 * max(scale, 1e-300)):
+    tolerance = 1e-9 * max(scale, 1e-300)
+
+    def exact_at(digits: int) -> bool:
+        # ``np.allclose(rounded, values, rtol=0, atol=tolerance)`` without its checks
+        # and broadcasting, which were most of the labels' cost.
+        rounded = np.round(values, digits)
+        return bool(np.all((rounded == values) | (np.abs(rounded - values) <= tolerance)))
+
+    while decimals < 8 and not exact_at(decimals):
         decimals += 1
     if decimals > 4:
         # Tiny steps: significant digits rather than a row of zeros.
@@ -936,10 +952,9 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
     gaps = worst_gaps(q, limit)
     if not gaps or q.filled is None or q.filled_origin is None:
         raise Unavailable("gap filling filled no samples (no gaps, or none fillable)")
-    # Measured samples only: a flagged one keeps coordinates but is no measurement.
-    measured_pos = np.where((q.origin == ORIGIN_MEASURED)[..., None], q.positions, np.nan) if (
-        q.positions is not None and q.origin is not None) else np.where(
-        (q.filled_origin == ORIGIN_MEASURED)[..., None], q.filled, np.nan)
+    # The measured samples: as ingested, else those gap filling kept.
+    measured_from = (q.positions, q.origin) if q.positions is not None and q.origin is not None else (
+        q.filled, q.filled_origin)
     t = _times(q.filled.shape[0], q.rate)
     # One row of three panels per gap, each row with its own time window; the time axis
     # is labelled under the last.
@@ -949,7 +964,7 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
     for row, gap in enumerate(gaps):
         last = row == len(gaps) - 1
         panels = _row_panels(canvas, y + row_top, axes_h, 3, left=0.85, right=0.15, wspace=0.85)
-        _gap_row(canvas, panels, q, measured_pos, t, gap, last)
+        _gap_row(canvas, panels, q, measured_from, t, gap, last)
         y += row_top + axes_h + row_bottom
     caption = ", ".join(f"{q.labels[m]} ({(b - a) / q.rate:.2f} s)" for m, a, b in gaps)
     return Plot(canvas.png(), f"Filled against measured trajectories around the {len(gaps)} longest gaps",
@@ -957,10 +972,11 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
                 "(a dot: a lone filled sample).")
 
 
-def _gap_row(canvas: _Canvas, panels: Sequence[_Panel], q: QCInputs, measured_pos: np.ndarray, t: np.ndarray,
-             gap: tuple[int, int, int], last: bool) -> None:
-    """x, y, z of one gap's marker over a window around the gap: measured, and filled
-    per method, the gap shaded; a legend of the methods on the row's title line."""
+def _gap_row(canvas: _Canvas, panels: Sequence[_Panel], q: QCInputs, measured_from: tuple[np.ndarray, np.ndarray],
+             t: np.ndarray, gap: tuple[int, int, int], last: bool) -> None:
+    """x, y, z of one gap's marker over a window around the gap: measured (of
+    ``measured_from``, positions ``(F, P, 3)`` and their origin codes ``(F, P)``), and
+    filled per method, the gap shaded; a legend of the methods on the row's title line."""
     assert q.filled is not None and q.filled_origin is not None
     marker, start, stop = gap
     lo, hi, methods = _gap_window(q, gap)
@@ -969,8 +985,11 @@ def _gap_row(canvas: _Canvas, panels: Sequence[_Panel], q: QCInputs, measured_po
     # Each frame owns the half frame either side of its time, so a one-frame gap is
     # shaded one frame wide rather than not at all.
     half = 0.5 / q.rate
+    positions, origin = measured_from
+    # Measured samples only: a flagged one keeps coordinates but is no measurement.
+    measured_xyz = np.where((origin[lo:hi, marker] == ORIGIN_MEASURED)[:, None], positions[lo:hi, marker], np.nan)
     for k, (panel, axis) in enumerate(zip(panels, "xyz", strict=True)):
-        measured = measured_pos[lo:hi, marker, k] * 1000
+        measured = measured_xyz[:, k] * 1000
         filled = {code: np.where(codes == code, q.filled[lo:hi, marker, k] * 1000, np.nan) for code in methods}
         panel.xlim = data_limits(window)
         panel.ylim = data_limits(measured, *filled.values())

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 from matplotlib.image import imread
-from matplotlib.ticker import AutoLocator
+from matplotlib.ticker import AutoLocator, MaxNLocator
 from PIL import Image
 
 from archive import qc
@@ -515,6 +515,22 @@ def test_ticks_are_located_inside_the_view_only_and_where_matplotlib_puts_them(l
     assert len(ours) >= 2
     assert (len(everywhere) > len(ours)) == beyond  # matplotlib's own went beyond the view
     np.testing.assert_array_equal(ours, everywhere[(everywhere >= low) & (everywhere <= high)])
+
+
+def test_the_shared_locators_place_ticks_as_fresh_ones_and_labels_take_allclose_s_decimals():
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        scale = 10.0 ** rng.uniform(-6, 5)
+        low = rng.normal() * scale * rng.choice([0.0, 1.0, 100.0])
+        high = low + abs(rng.normal()) * scale
+        bins = int(rng.integers(1, 10))
+        fresh = MaxNLocator(nbins=bins, steps=[1, 2, 2.5, 5, 10]).tick_values(low, high)
+        np.testing.assert_array_equal(qc._locator(bins).tick_values(low, high), fresh)
+        tolerance = 1e-9 * max(float(np.abs(fresh).max()), 1e-300)
+        decimals = next((d for d in range(8) if np.allclose(np.round(fresh, d), fresh, rtol=0, atol=tolerance)), 8)
+        if decimals <= 4:
+            fractions = [label.partition(".")[2] for label in qc.tick_labels(fresh)]
+            assert {len(f) for f in fractions} == {decimals}, (fresh, fractions)
 
 
 def test_isolated_samples_are_the_lone_true_runs_including_at_the_ends() -> None:

@@ -32,7 +32,9 @@ with antialiasing, and everything else is numpy on its pixels: frames and ticks 
 one-pixel rules at whole pixels; tick places come from matplotlib's ``MaxNLocator``;
 text is composed from glyph bitmaps rendered once per character and size with
 FreeType (matplotlib's ``FT2Font``, the DejaVu Sans it ships), so that a label costs a
-few array copies rather than a FreeType layout; the gap map is computed at screen
+few array copies rather than a FreeType layout, and a text on white (most are) is kept
+as its pixels, so that the labels a page repeats cost one copy each; the canvas's white
+is set in the renderer's buffer, not rasterised; the gap map is computed at screen
 resolution; curves longer than a few points per pixel column are cut to each column's
 first, lowest, highest and last point (:func:`decimate`), so a spike stays; and the
 PNG rows are left unfiltered (:func:`png_bytes`).
@@ -149,17 +151,21 @@ def png_bytes(pixels: np.ndarray, level: int = 3) -> bytes:
     type 0), with no chunk but the image's (no time, no text): the same pixels give
     the same bytes. Plots are mostly flat colour, which zlib packs better as it is than
     after the per-row filters that PNG encoders try (matplotlib's and Pillow's):
-    smaller images in a quarter of the time."""
+    smaller images in a quarter of the time. Level 3 is where zlib's time turns up over
+    the report's figures: levels 1 and 2 gain about 5 % of it for 3 to 5 % larger images,
+    level 4 costs 70 % more for 4 % smaller ones."""
     rows, view = _png_rows(*pixels.shape[:2])
     view[...] = pixels
     return _png_of_rows(rows, level)
 
 
 def _png_rows(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Zeroed PNG rows ``(height, 1 + 3 width)`` uint8, each its filter byte (0, none)
-    then its RGB, and their pixels ``(height, width, 3)`` as a view into them: an image
-    composed in the view is encoded with no copy of its pixels."""
-    rows = np.zeros((height, 1 + 3 * width), np.uint8)
+    """PNG rows ``(height, 1 + 3 width)`` uint8, each its filter byte (0, none) then its
+    RGB, and their pixels ``(height, width, 3)`` as a view into them: an image composed
+    in the view is encoded with no copy of its pixels. The pixels are left as the
+    allocator gives them: the caller writes every one."""
+    rows = np.empty((height, 1 + 3 * width), np.uint8)
+    rows[:, 0] = 0
     view = rows[:, 1:].view()
     view.shape = (height, width, 3)  # raises rather than copies, should a view not do
     return rows, view
@@ -208,8 +214,9 @@ class _Glyphs:
     character and size. One instance (:data:`GLYPHS`) serves every image of the process:
     a glyph depends only on the font file, the character and the size, so the bitmaps a
     page drew are the ones the next page needs (tick digits, axis names, legends). The
-    cache of whole texts is bounded (:attr:`max_masks`); a lock makes it safe for the
-    threads of one process to draw at once (FreeType's face is not).
+    caches of whole texts (their coverage, and their pixels on white) are bounded
+    (:attr:`max_masks` each); a lock makes it safe for the threads of one process to
+    draw at once (FreeType's face is not).
 
     A glyph is placed at the pen position rounded to a whole pixel and the pen advances
     by the glyph's unhinted width, which is what matplotlib's own layout does; a run of
@@ -220,6 +227,7 @@ class _Glyphs:
         self.units = float(self.font.units_per_EM)
         self.glyphs: dict[tuple[str, float], tuple[np.ndarray, int, int, float]] = {}
         self.masks: dict[tuple[str, float], np.ndarray] = {}
+        self.inked: dict[tuple[str, float, int, bytes], np.ndarray] = {}
         self.max_masks = max_masks
         self.size = -1.0
         self.lock = threading.RLock()
@@ -276,6 +284,26 @@ class _Glyphs:
             self.masks[key] = found
         return found
 
+    def on_white(self, text: str, size: float, rotation: int, colour: np.ndarray) -> np.ndarray:
+        """``(h, w, 3)`` uint8: ``text`` at ``size`` points turned by ``rotation`` (0 or
+        90) in ``colour`` (three 0-255 floats) laid on white (:func:`_blend`). Most of a
+        page's texts sit on white, and a page repeats them (tick labels, names, axes):
+        kept, a text costs a copy rather than a blend."""
+        key = (text, size, rotation, colour.tobytes())
+        found = self.inked.get(key)
+        if found is not None:
+            return found
+        mask = self.mask(text, size)
+        if rotation == 90:
+            mask = np.rot90(mask)
+        found = _blend(np.full((*mask.shape, 3), 255, np.uint8), mask, colour)
+        found.flags.writeable = False
+        with self.lock:
+            if len(self.inked) >= self.max_masks:
+                self.inked.clear()
+            self.inked[key] = found
+        return found
+
     def _compose(self, text: str, size: float) -> np.ndarray:
         ascent, descent, spacing = self.metrics(size)
         lines = text.split("\n")
@@ -313,6 +341,13 @@ class _Glyphs:
 GLYPHS = _Glyphs()
 
 
+def _blend(region: np.ndarray, coverage: np.ndarray, colour: np.ndarray) -> np.ndarray:
+    """``(h, w, 3)`` uint8 ``region`` with ``colour`` (three 0-255 floats) laid over it by
+    ``coverage`` ``(h, w)`` uint8 (255: all colour), rounded to the nearest level."""
+    cover = coverage[..., None] * np.float32(1 / 255)
+    return (region + (colour - region) * cover + 0.5).astype(np.uint8)
+
+
 # -- the canvas -------------------------------------------------------------------------
 
 def _aligned(x: float, y: float, w: int, h: int, ha: str, va: str) -> tuple[int, int]:
@@ -337,8 +372,10 @@ class _Canvas:
         self.glyphs = GLYPHS
         self.paints: list[tuple[tuple[int, int, int, int], Callable[[int, int], np.ndarray]]] = []
         self.rules: list[tuple[int, int, int, int, np.ndarray]] = []
-        self.texts: list[tuple[int, int, np.ndarray, np.ndarray]] = []
-        self.fill_rect(0, 0, self.width, self.height, "white")
+        self.texts: list[tuple[int, int, np.ndarray, np.ndarray, tuple[str, float, int]]] = []
+        # Opaque white, set in the buffer (Agg starts it transparent): what a white
+        # rectangle over the canvas leaves, without rasterising one.
+        np.asarray(self.agg.buffer_rgba()).view(np.uint32).fill(0xFFFFFFFF)
 
     def _gc(self, colour: Any, lw: float = 1.0, *, dashes: Sequence[float] | None = None,
             clip: tuple[float, float, float, float] | None = None, alpha: float | None = None,
@@ -424,7 +461,7 @@ class _Canvas:
             y -= self.glyphs.metrics(size)[0]
             va = "top"
         left, top = _aligned(x, y, w, h, ha, va)
-        self.texts.append((left, top, mask, _rgb(colour)))
+        self.texts.append((left, top, mask, _rgb(colour), (text, size, rotation)))
         return (left, top, left + w, top + h)
 
     def text_size(self, text: str, size: float) -> tuple[int, int]:
@@ -454,14 +491,16 @@ class _Canvas:
                 out[top:bottom, left:right] = paint(bottom - top, right - left)
         for x0, y0, x1, y1, colour in self.rules:
             out[max(y0, 0):max(y1, 0), max(x0, 0):max(x1, 0)] = colour
-        for left, top, mask, colour in self.texts:
+        for left, top, mask, colour, (text, size, rotation) in self.texts:
             x0, y0 = max(left, 0), max(top, 0)
             x1, y1 = min(left + mask.shape[1], self.width), min(top + mask.shape[0], self.height)
             if x1 <= x0 or y1 <= y0:
                 continue
-            cover = mask[y0 - top:y1 - top, x0 - left:x1 - left, None] * np.float32(1 / 255)
             region = out[y0:y1, x0:x1]
-            region[...] = (region + (colour - region) * cover + 0.5).astype(np.uint8)
+            if region.shape[:2] == mask.shape and region.min() == 255:
+                region[...] = self.glyphs.on_white(text, size, rotation, colour)
+            else:
+                region[...] = _blend(region, mask[y0 - top:y1 - top, x0 - left:x1 - left], colour)
         return rows, out
 
 
@@ -473,9 +512,17 @@ def ticks(low: float, high: float, length_px: float, spacing_pt: float, *, nbins
     ``spacing_pt`` points of axis at most), inside the view only."""
     lo, hi = sorted((float(low), float(high)))
     bins = nbins if nbins is not None else max(1, min(9, int(length_px / PX_PER_PT // spacing_pt)))
-    locs = MaxNLocator(nbins=bins, steps=[1, 2, 2.5, 5, 10]).tick_values(lo, hi)
+    locs = _locator(bins).tick_values(lo, hi)
     slack = (hi - lo) * 1e-9
     return locs[(locs >= lo - slack) & (locs <= hi + slack)]
+
+
+@functools.lru_cache(maxsize=64)
+def _locator(bins: int) -> MaxNLocator:
+    # Made once per number of bins: building one (its steps checked and scaled) cost
+    # more than placing the ticks. With a whole number of bins it reads no axis and
+    # keeps no state between calls, so one serves every panel and thread.
+    return MaxNLocator(nbins=bins, steps=[1, 2, 2.5, 5, 10])
 
 
 def tick_labels(values: np.ndarray) -> list[str]:
@@ -485,7 +532,15 @@ def tick_labels(values: np.ndarray) -> list[str]:
     values = np.asarray(values, float)
     decimals = 0
     scale = float(np.max(np.abs(values))) if values.size else 1.0
-    while decimals < 8 and not np.allclose(np.round(values, decimals), values, rtol=0, atol=1e-9 * max(scale, 1e-300)):
+    tolerance = 1e-9 * max(scale, 1e-300)
+
+    def exact_at(digits: int) -> bool:
+        # ``np.allclose(rounded, values, rtol=0, atol=tolerance)`` without its checks
+        # and broadcasting, which were most of the labels' cost.
+        rounded = np.round(values, digits)
+        return bool(np.all((rounded == values) | (np.abs(rounded - values) <= tolerance)))
+
+    while decimals < 8 and not exact_at(decimals):
         decimals += 1
     if decimals > 4:
         # Tiny steps: significant digits rather than a row of zeros.
@@ -897,10 +952,9 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
     gaps = worst_gaps(q, limit)
     if not gaps or q.filled is None or q.filled_origin is None:
         raise Unavailable("gap filling filled no samples (no gaps, or none fillable)")
-    # Measured samples only: a flagged one keeps coordinates but is no measurement.
-    measured_pos = np.where((q.origin == ORIGIN_MEASURED)[..., None], q.positions, np.nan) if (
-        q.positions is not None and q.origin is not None) else np.where(
-        (q.filled_origin == ORIGIN_MEASURED)[..., None], q.filled, np.nan)
+    # The measured samples: as ingested, else those gap filling kept.
+    measured_from = (q.positions, q.origin) if q.positions is not None and q.origin is not None else (
+        q.filled, q.filled_origin)
     t = _times(q.filled.shape[0], q.rate)
     # One row of three panels per gap, each row with its own time window; the time axis
     # is labelled under the last.
@@ -910,7 +964,7 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
     for row, gap in enumerate(gaps):
         last = row == len(gaps) - 1
         panels = _row_panels(canvas, y + row_top, axes_h, 3, left=0.85, right=0.15, wspace=0.85)
-        _gap_row(canvas, panels, q, measured_pos, t, gap, last)
+        _gap_row(canvas, panels, q, measured_from, t, gap, last)
         y += row_top + axes_h + row_bottom
     caption = ", ".join(f"{q.labels[m]} ({(b - a) / q.rate:.2f} s)" for m, a, b in gaps)
     return Plot(canvas.png(), f"Filled against measured trajectories around the {len(gaps)} longest gaps",
@@ -918,10 +972,11 @@ def filled_vs_measured(q: QCInputs, limit: int = 4) -> Plot:
                 "(a dot: a lone filled sample).")
 
 
-def _gap_row(canvas: _Canvas, panels: Sequence[_Panel], q: QCInputs, measured_pos: np.ndarray, t: np.ndarray,
-             gap: tuple[int, int, int], last: bool) -> None:
-    """x, y, z of one gap's marker over a window around the gap: measured, and filled
-    per method, the gap shaded; a legend of the methods on the row's title line."""
+def _gap_row(canvas: _Canvas, panels: Sequence[_Panel], q: QCInputs, measured_from: tuple[np.ndarray, np.ndarray],
+             t: np.ndarray, gap: tuple[int, int, int], last: bool) -> None:
+    """x, y, z of one gap's marker over a window around the gap: measured (of
+    ``measured_from``, positions ``(F, P, 3)`` and their origin codes ``(F, P)``), and
+    filled per method, the gap shaded; a legend of the methods on the row's title line."""
     assert q.filled is not None and q.filled_origin is not None
     marker, start, stop = gap
     lo, hi, methods = _gap_window(q, gap)
@@ -930,8 +985,11 @@ def _gap_row(canvas: _Canvas, panels: Sequence[_Panel], q: QCInputs, measured_po
     # Each frame owns the half frame either side of its time, so a one-frame gap is
     # shaded one frame wide rather than not at all.
     half = 0.5 / q.rate
+    positions, origin = measured_from
+    # Measured samples only: a flagged one keeps coordinates but is no measurement.
+    measured_xyz = np.where((origin[lo:hi, marker] == ORIGIN_MEASURED)[:, None], positions[lo:hi, marker], np.nan)
     for k, (panel, axis) in enumerate(zip(panels, "xyz", strict=True)):
-        measured = measured_pos[lo:hi, marker, k] * 1000
+        measured = measured_xyz[:, k] * 1000
         filled = {code: np.where(codes == code, q.filled[lo:hi, marker, k] * 1000, np.nan) for code in methods}
         panel.xlim = data_limits(window)
         panel.ylim = data_limits(measured, *filled.values())
@@ -1498,7 +1556,11 @@ def inputs_from_derived(directory: str | Path) -> tuple[QCInputs, dict[str, str]
             keep = marker_indices_of(capture["point_kinds"])
             labels = tuple(capture["labels"][i] for i in keep)
             rate = float(capture["rate"])
-            positions, origin = all_positions[:, keep], all_origin[:, keep]
+            if np.array_equal(keep, np.arange(n_points)):
+                # Every point a marker (as most captures are): the arrays as they are.
+                positions, origin = all_positions, all_origin
+            else:
+                positions, origin = all_positions[:, keep], all_origin[:, keep]
         except Exception as exc:
             notes["capture carrier"] = f"unreadable: {type(exc).__name__}: {exc}"
     if any((directory / f).is_file() for f in ("markers.parquet", "joints.parquet")):

@@ -1,17 +1,19 @@
 """What one capture costs in the pipeline's stages, against a bare ezc3d read of it.
 
     .venv/bin/python bench/bench_capture_cost.py [--trials 9] [--trial-seconds 12]
-        [--peak-seconds 60] [--no-rss] [--out bench/results_capture_cost.md]
+        [--peak-seconds 60] [--no-rss] [--rounds 3] [--out bench/results_capture_cost.md]
 
 In one process and without Prefect: runs every stage once on a 2 s session (untimed:
-what a worker process pays once), generates a session (``write_session``), reads
-every file once with a bare ``ezc3d.c3d(path)`` (the baseline, best of three passes),
-then runs each stage function of ``flows/stages.py`` in sequence per trial, as the
-pipeline runs them (the static trial first, then each dynamic trial with the static
-trial's work folder). Reports per-stage seconds, the ratio pipeline / read with and
-without the QC report, and, for one 60 s dynamic trial (72 markers, 120 Hz), the
-tracemalloc peak of each stage call against the size of the trial's float64 marker
-array, and the resident-memory peak of each stage run in a fresh forked child.
+what a worker process pays once), generates a session (``write_session``), reads every
+file once with a bare ``ezc3d.c3d(path)`` (the baseline, best of three passes), then
+runs each stage function of ``flows/stages.py`` in sequence per trial, as the pipeline
+runs them (the static trial first, then each dynamic trial with the static trial's work
+folder). The read and the stages are measured ``--rounds`` times (3), each round the
+read then the stages, and the round of the median ratio is reported. Reports per-stage
+seconds, the ratio pipeline / read with and without the QC report, and, for one 60 s
+dynamic trial (72 markers, 120 Hz), the tracemalloc peak of each stage call against the
+size of the trial's float64 marker array, and the resident-memory peak of each stage run
+in a fresh forked child.
 
 ``measure_capture_cost(...)`` returns the figures as a dict for other benchmarks.
 """
@@ -224,7 +226,8 @@ def _memory_trial(root: Path, seed: int, seconds: float, rss: bool) -> dict[str,
 
 def measure_capture_cost(*, trials: int = 9, trial_seconds: float = 12.0, seed: int = 2003,
                          peak_seconds: float | None = 60.0, rss: bool = True,
-                         work_dir: Path | None = None, blas_threads: int | None = 1) -> dict[str, Any]:
+                         work_dir: Path | None = None, blas_threads: int | None = 1,
+                         rounds: int = 1) -> dict[str, Any]:
     """Time every stage on a generated session against a bare ezc3d read.
 
     Returns ``seconds`` per stage (summed over the session's trials), ``read_s`` (the
@@ -234,31 +237,45 @@ def measure_capture_cost(*, trials: int = 9, trial_seconds: float = 12.0, seed: 
     folder is used and removed. ``blas_threads`` holds the BLAS and OpenMP pools to
     that many threads while the stages run, as the pipeline's workers do
     (``flows/work.py``: one thread per capture); None leaves them as they are.
+    ``rounds``: the read and the stages are measured that many times, each round the
+    read then the stages; the figures are the round of the median ratio, and
+    ``round_ratios`` every round's (on a shared machine one round's read and stages
+    see the same load, where a best-of over the whole run would mix loads).
     """
     root = Path(work_dir) if work_dir else Path(tempfile.mkdtemp(prefix="bench-capture-cost-"))
     limits = threadpool_limits(limits=blas_threads) if blas_threads else contextlib.nullcontext()
     try:
         with limits:
             return _measure(root, trials=trials, trial_seconds=trial_seconds, seed=seed,
-                            peak_seconds=peak_seconds, rss=rss, blas_threads=blas_threads)
+                            peak_seconds=peak_seconds, rss=rss, blas_threads=blas_threads, rounds=rounds)
     finally:
         if work_dir is None:
             shutil.rmtree(root, ignore_errors=True)
 
 
-def _measure(root: Path, *, trials: int, trial_seconds: float, seed: int, peak_seconds: float | None,
-             rss: bool, blas_threads: int | None) -> dict[str, Any]:
-    warm_up_s = _warm_up(root, seed + 2)
-    session = write_session(root / "inbox", seed=seed, n_trials=trials, trial_seconds=trial_seconds)
-    static, dynamics, meta = _trial_files(session)
-    files = [static, *dynamics]
+def _one_round(root: Path, files: list[Path], meta: dict[str, Any]) -> tuple[float, dict[str, float]]:
+    """The bare read of ``files`` (best of three), then every stage over them (the
+    static first): ``(read_s, seconds per stage)``."""
     read_s = bare_read_seconds(files)
+    static, dynamics = files[0], files[1:]
     seconds = {n: 0.0 for n in STAGE_ORDER}
     static_work = root / "derived" / static.stem
     _run_capture(static, static_work, None, meta, seconds)
     for original in dynamics:
         _run_capture(original, root / "derived" / original.stem, static_work, meta, seconds,
                      sha256_of_file(static))
+    return read_s, seconds
+
+
+def _measure(root: Path, *, trials: int, trial_seconds: float, seed: int, peak_seconds: float | None,
+             rss: bool, blas_threads: int | None, rounds: int = 1) -> dict[str, Any]:
+    warm_up_s = _warm_up(root, seed + 2)
+    session = write_session(root / "inbox", seed=seed, n_trials=trials, trial_seconds=trial_seconds)
+    static, dynamics, meta = _trial_files(session)
+    files = [static, *dynamics]
+    measured = [_one_round(root, files, meta) for _ in range(max(rounds, 1))]
+    ratios = [sum(seconds.values()) / read for read, seconds in measured]
+    read_s, seconds = measured[sorted(range(len(ratios)), key=ratios.__getitem__)[(len(ratios) - 1) // 2]]
     total = sum(seconds.values())
     without_report = total - seconds["report"]
     result: dict[str, Any] = {
@@ -266,6 +283,7 @@ def _measure(root: Path, *, trials: int, trial_seconds: float, seed: int, peak_s
         "files": len(files), "warm_up_s": warm_up_s,
         "read_s": read_s, "seconds": seconds, "total_s": total, "total_without_report_s": without_report,
         "ratio": total / read_s, "ratio_without_report": without_report / read_s,
+        "round_ratios": ratios,
     }
     result["memory"] = _memory_trial(root, seed + 1, peak_seconds, rss) if peak_seconds else None
     return result
@@ -284,6 +302,9 @@ def format_markdown(r: dict[str, Any], command: str, elapsed_s: float) -> str:
         "(the bare read uses none)",
         f"- first, every stage once on a 2 s session, not counted below: {r['warm_up_s']:.2f} s (what a worker "
         "pays once: the libraries' lazy imports, the reader server's start)",
+        *([f"- {len(r['round_ratios'])} rounds, each the read then the stages; pipeline / read per round: "
+           + ", ".join(f"{x:.1f}x" for x in r["round_ratios"]) + "; the round of the median ratio is shown"]
+          if len(r.get("round_ratios", ())) > 1 else []),
         f"- bare ezc3d read of the same {r['files']} files (best of 3): **{r['read_s']:.3f} s**",
         f"- all stages: {r['total_s']:.2f} s; pipeline / read = **{r['ratio']:.1f}x**",
         f"- without the QC report: {r['total_without_report_s']:.2f} s; pipeline / read = "
@@ -329,12 +350,14 @@ def main() -> None:
     parser.add_argument("--no-rss", action="store_true", help="skip the forked RSS measurement")
     parser.add_argument("--blas-threads", type=int, default=1,
                         help="BLAS threads during the stages, as the pipeline's workers hold them (0: leave)")
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="measure the read and the stages this many times; the median round is shown")
     parser.add_argument("--out", type=Path, default=None, help="write the Markdown table here")
     args = parser.parse_args()
     started = time.perf_counter()
     result = measure_capture_cost(trials=args.trials, trial_seconds=args.trial_seconds, seed=args.seed,
                                   peak_seconds=args.peak_seconds or None, rss=not args.no_rss,
-                                  blas_threads=args.blas_threads or None)
+                                  blas_threads=args.blas_threads or None, rounds=args.rounds)
     command = ".venv/bin/python bench/bench_capture_cost.py " + " ".join(sys.argv[1:])
     text = format_markdown(result, command.strip(), time.perf_counter() - started)
     print(text)

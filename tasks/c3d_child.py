@@ -15,10 +15,10 @@ has them loaded costs a few milliseconds, and the child is as disposable as befo
 The server is single-threaded, so forking it is safe (the caller, with Prefect's or
 Dask's threads, never forks a reader itself).
 
-Output in OUT_DIR: ``arrays.npz`` (points ``(n_frames, n_points, 3)`` float64 in the
-file's unit, residuals ``(n_frames, n_points)`` float32, analog ``(n_channels,
-n_samples)`` float64) and ``meta.json``; or ``error.json`` with the reader's refusal.
-Exit codes: 0 parsed, 2 refused by the reader, 3 out of memory.
+Output in OUT_DIR: one ``.npy`` file per array (``ARRAY_FILES``: points ``(n_frames,
+n_points, 3)`` float64 in the file's unit, residuals ``(n_frames, n_points)`` float32,
+analog ``(n_channels, n_samples)`` float64) and ``meta.json``; or ``error.json`` with the
+reader's refusal. Exit codes: 0 parsed, 2 refused by the reader, 3 out of memory.
 """
 
 from __future__ import annotations
@@ -44,6 +44,13 @@ EXIT_MEMORY = 3
 
 READERS = ("ezc3d", "ezc3d-tolerant", "c3d")
 
+# Plain .npy rather than one .npz: an .npz costs a zip layer on both sides, and in a
+# forked child the import of zipfile (with zlib, bz2, lzma) that the server never made,
+# together three quarters of the time spent handing a typical trial's arrays back.
+ARRAY_FILES = {"points": "points.npy", "residuals": "residuals.npy", "analog": "analog.npy"}
+META_FILE = "meta.json"
+ERROR_FILE = "error.json"
+
 
 def _json_safe(value: Any) -> Any:
     """Turn reader values into JSON: arrays to lists, non-finite floats to strings."""
@@ -62,7 +69,8 @@ def _json_safe(value: Any) -> Any:
     return str(value)
 
 
-def _read_ezc3d(path: str, tolerant: bool) -> tuple[dict, dict[str, np.ndarray]]:
+def _read_ezc3d(path: str, tolerant: bool) -> tuple[dict, dict[str, np.ndarray], Any]:
+    """The file's metadata and arrays, and ezc3d's object for them (see ``run``)."""
     import ezc3d
 
     c = ezc3d.c3d(path, ignore_bad_formatting=tolerant)
@@ -99,7 +107,7 @@ def _read_ezc3d(path: str, tolerant: bool) -> tuple[dict, dict[str, np.ndarray]]
         "analog_rate": float(header["analogs"]["frame_rate"]),
         "parameters": parameters,
     }
-    return meta, {"points": points, "residuals": residuals, "analog": analog}
+    return meta, {"points": points, "residuals": residuals, "analog": analog}, c
 
 
 def _py_c3d_param_value(param: Any) -> Any:
@@ -166,15 +174,23 @@ def _read_py_c3d(path: str) -> tuple[dict, dict[str, np.ndarray]]:
     return meta, {"points": points, "residuals": residuals, "analog": analog}
 
 
-def run(reader: str, path: str, out_dir: Path) -> int:
+def run(reader: str, path: str, out_dir: Path, held: list[Any] | None = None) -> int:
+    """Read ``path`` with ``reader`` and write the outcome into ``out_dir``; the exit code.
+
+    ``held``, when given, receives ezc3d's object of the read, for a process that exits
+    without freeing it: its C++ destructor (an object per point and frame) costs about a
+    sixth of the read, the process's exit next to nothing.
+    """
     try:
         if reader == "c3d":
             meta, arrays = _read_py_c3d(path)
         else:
-            meta, arrays = _read_ezc3d(path, tolerant=reader == "ezc3d-tolerant")
+            meta, arrays, source = _read_ezc3d(path, tolerant=reader == "ezc3d-tolerant")
+            if held is not None:
+                held.append(source)
     except Exception as exc:  # the reader's refusal, reported as data to the parent
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        (out_dir / "error.json").write_text(
+        (out_dir / ERROR_FILE).write_text(
             json.dumps({"type": type(exc).__name__, "message": message[:2000]})
         )
         # A C++ std::bad_alloc or a shared library that cannot be mapped means the
@@ -183,8 +199,9 @@ def run(reader: str, path: str, out_dir: Path) -> int:
             s in message for s in ("bad_alloc", "failed to map segment", "Cannot allocate memory")
         )
         return EXIT_MEMORY if out_of_memory else EXIT_REFUSED
-    np.savez(out_dir / "arrays.npz", **arrays)
-    (out_dir / "meta.json").write_text(json.dumps(meta))
+    for name, array in arrays.items():
+        np.save(out_dir / ARRAY_FILES[name], array, allow_pickle=False)
+    (out_dir / META_FILE).write_text(json.dumps(meta))
     return EXIT_OK
 
 
@@ -192,6 +209,9 @@ def run(reader: str, path: str, out_dir: Path) -> int:
 
 EXIT_CHILD_FAILED = 1
 STDERR_FILE = "stderr.txt"
+# What a forked child's read leaves to be freed by its exit (``os._exit``): empty in the
+# server, which never reads, so every child starts with it empty.
+_HELD_UNTIL_EXIT: list[Any] = []
 
 
 def _child(request: dict[str, Any]) -> int:
@@ -207,14 +227,18 @@ def _child(request: dict[str, Any]) -> int:
     os.dup2(log, 1)
     os.dup2(log, 2)
     sys.stdout = sys.stderr = open(2, "w", closefd=False)
-    os.environ.clear()
-    os.environ.update(request["env"])
+    env = request["env"]
+    # Mostly the environment the server started with: rebuilding it (an unsetenv and a
+    # putenv per variable) costs far more than seeing that it is the same.
+    if dict(os.environ) != env:
+        os.environ.clear()
+        os.environ.update(env)
     memory = int(request["memory_bytes"])
     resource.setrlimit(resource.RLIMIT_AS, (memory, memory))
     resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
     module, reader, path = request["module"], request["reader"], request["path"]
     if module == __spec__.name:
-        return run(reader, path, out_dir)
+        return run(reader, path, out_dir, _HELD_UNTIL_EXIT)
     # Another module (a test's stand-in reader) runs as ``python -m module`` would.
     sys.argv = [module, reader, path, str(out_dir)]
     try:

@@ -55,7 +55,7 @@ from schemas.errors import (
     C3DTruncated,
 )
 from schemas.hashing import sha256_of_file
-from tasks.c3d_child import STDERR_FILE
+from tasks.c3d_child import ARRAY_FILES, ERROR_FILE, META_FILE, STDERR_FILE
 from tasks.c3d_header import PROCESSOR_BY_CODE, C3DLayout, is_finite_number, read_layout
 
 # 1.1.0: the carrier's source_path is the original's place in its package
@@ -134,14 +134,21 @@ def processor_type(path: str | Path) -> str:
     return PROCESSOR_BY_CODE.get(code[0], "unknown") if code else "unknown"
 
 
+# Each read is a freshly forked child whose heap starts empty, so every page it touches
+# is a page fault (over a microsecond each). With malloc asking for transparent huge
+# pages (hugetlb) its heap grows in 2 MiB pages; with the mmap threshold fixed at its
+# largest (32 MiB) the reader's arrays come from that heap too, rather than each from a
+# mapping of its own faulted in 4 KiB at a time. A 12 s, 72-marker trial then takes about
+# 1,600 faults in the child, 2,500 with hugetlb alone, 9,600 with neither (a no-op where
+# the kernel has transparent huge pages off).
+_MALLOC_TUNABLES = {"glibc.malloc.hugetlb": "1", "glibc.malloc.mmap_threshold": str(32 * 1024**2)}
+
+
 def _reader_env() -> dict[str, str]:
     # A reader is one core's work: no BLAS or OpenMP pools of its own.
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-    # Each read is a freshly forked child whose heap starts empty: with malloc asking
-    # for transparent huge pages it takes a few hundred page faults instead of several
-    # thousand, a fifth of the read's time (a no-op where the kernel has them off).
-    tunables = [t for t in env.get("GLIBC_TUNABLES", "").split(":") if t and not t.startswith("glibc.malloc.hugetlb=")]
-    env["GLIBC_TUNABLES"] = ":".join([*tunables, "glibc.malloc.hugetlb=1"])
+    tunables = [t for t in env.get("GLIBC_TUNABLES", "").split(":") if t and t.split("=")[0] not in _MALLOC_TUNABLES]
+    env["GLIBC_TUNABLES"] = ":".join([*tunables, *(f"{k}={v}" for k, v in _MALLOC_TUNABLES.items())])
     return env
 
 
@@ -282,7 +289,7 @@ def parse_isolated(
             raise C3DReaderCrash(path, f"{reader} reader process killed by signal {name}",
                                  judges_file=code != signal.SIGKILL)
         rc = code
-        detail = _child_json(out / "error.json")
+        detail = _child_json(out / ERROR_FILE)
         if rc == 3:
             raise C3DReaderMemory(
                 path,
@@ -296,16 +303,14 @@ def parse_isolated(
             if any(s in tail[0] for s in ("MemoryError", "bad_alloc", "failed to map segment")):
                 raise C3DReaderMemory(path, f"{reader} exceeded its memory bound: {tail[0]}")
             raise C3DReadError(path, f"{reader} reader process failed (exit {rc}): {tail[0]}")
-        meta = _child_json(out / "meta.json")
+        meta = _child_json(out / META_FILE)
         unreadable = f"{reader} reader process reported success but its output is unreadable"
         if meta is None:
             raise C3DReadError(path, unreadable)
         try:
-            with np.load(out / "arrays.npz") as arrays:
-                points = arrays["points"]
-                residuals = arrays["residuals"]
-                analog = arrays["analog"]
-        except (OSError, ValueError, KeyError) as exc:
+            points, residuals, analog = (np.load(out / ARRAY_FILES[name], allow_pickle=False)
+                                         for name in ("points", "residuals", "analog"))
+        except (OSError, EOFError, ValueError) as exc:
             raise C3DReadError(path, f"{unreadable} ({exc})") from exc
     return RawRead(
         reader=meta["reader"],

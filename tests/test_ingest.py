@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import re
 from pathlib import Path
 
 import ezc3d
@@ -303,13 +304,15 @@ def test_corpus_is_present_and_complete():
     assert files == sorted(e["path"] for e in manifest_entries())
 
 
-@pytest.mark.parametrize(("half_write", "error"), [("error:3", C3DReaderMemory), ("error:2", C3DReadError),
-                                                   ("meta:0", C3DReadError)])
-def test_half_written_reader_output_is_a_typed_error(monkeypatch, half_write, error):
-    """A reader that runs out of memory can leave its report cut short: still typed."""
+@pytest.mark.parametrize(("half_write", "error", "reason"), [
+    ("error:3", C3DReaderMemory, "exceeded its memory bound"), ("error:2", C3DReadError, "failed (exit 2)"),
+    ("meta:0", C3DReadError, "output is unreadable"), ("points:0", C3DReadError, "output is unreadable")])
+def test_half_written_reader_output_is_a_typed_error(monkeypatch, half_write, error, reason):
+    """A reader that runs out of memory can leave its report or its arrays cut short:
+    still typed."""
     monkeypatch.setattr("tasks.ingest.CHILD_MODULE", "tests.half_writing_child")
     monkeypatch.setenv("HALF_WRITE", half_write)
     path = shared_c3d_dir() / "cmu" / "cmu_85_02.c3d"
-    with pytest.raises(error) as info:
+    with pytest.raises(error, match=re.escape(reason)) as info:
         parse_isolated(path, "ezc3d")
     assert str(path) in str(info.value)

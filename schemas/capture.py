@@ -116,7 +116,10 @@ class Capture:
         if len(set(self.labels)) != n_points:
             raise ValueError("cleaned labels must be unique")
         missing = self.origin == ORIGIN_MISSING
-        if not np.array_equal(missing, np.isnan(p).any(axis=2)):
+        # Coordinate by coordinate: a reduction over the trailing axis of three costs
+        # several times these whole-array operations, for the same booleans.
+        nan = np.isnan(p[..., 0]) | np.isnan(p[..., 1]) | np.isnan(p[..., 2])
+        if not np.array_equal(missing, nan):
             raise ValueError("origin MISSING must coincide exactly with NaN positions")
         if not np.isin(self.origin, (ORIGIN_MEASURED, ORIGIN_MISSING, ORIGIN_FLAGGED)).all():
             raise ValueError("a capture carries only measured, missing or flagged samples")

@@ -712,6 +712,10 @@ def classify_flagged(points: np.ndarray, residuals: np.ndarray) -> FlaggedSample
     return FlaggedSamples(flagged, plausible, zero, nonfinite, outside_lab, shared)
 
 
+# Frames a scan for a measured sample looks at at once.
+_FRAMES_PER_SCAN_BLOCK = 128
+
+
 def flagged_wanted(raw: RawRead, accept_flagged_samples: bool) -> bool:
     """Whether ingest has to look at the coordinates under negative residuals: when
     told to admit them, or when no marker sample is measured (the refusal then says
@@ -725,8 +729,15 @@ def flagged_wanted(raw: RawRead, accept_flagged_samples: bool) -> bool:
         return False
     if accept_flagged_samples:
         return True
-    missing, _ = missing_mask(raw.points[:, is_marker], raw.residuals[:, is_marker])
-    return bool(missing.all())
+    # Block by block, stopping at the first measured sample: nearly every capture has
+    # one in its first frames, and a mask of a whole 12 s trial costs about 2 ms.
+    markers = slice(None) if is_marker.all() else is_marker
+    for start in range(0, raw.points.shape[0], _FRAMES_PER_SCAN_BLOCK):
+        frames = slice(start, start + _FRAMES_PER_SCAN_BLOCK)
+        missing, _ = missing_mask(raw.points[frames, markers], raw.residuals[frames, markers])
+        if not missing.all():
+            return False
+    return True
 
 
 def _triple(values: np.ndarray) -> str:

@@ -8,8 +8,9 @@ what a worker process pays once), generates a session (``write_session``), reads
 file once with a bare ``ezc3d.c3d(path)`` (the baseline, best of three passes), then
 runs each stage function of ``flows/stages.py`` in sequence per trial, as the pipeline
 runs them (the static trial first, then each dynamic trial with the static trial's work
-folder). The read and the stages are measured ``--rounds`` times (3), each round the
-read then the stages, and the round of the median ratio is reported. Reports per-stage
+folder). The read and the stages are measured in ``--rounds`` rounds (3), each the read,
+the stages and the read again (the faster read counts), and the round of the median
+ratio is reported. Reports per-stage
 seconds, the ratio pipeline / read with and without the QC report, and, for one 60 s
 dynamic trial (72 markers, 120 Hz), the tracemalloc peak of each stage call against the
 size of the trial's float64 marker array, and the resident-memory peak of each stage run
@@ -238,7 +239,7 @@ def measure_capture_cost(*, trials: int = 9, trial_seconds: float = 12.0, seed: 
     that many threads while the stages run, as the pipeline's workers do
     (``flows/work.py``: one thread per capture); None leaves them as they are.
     ``rounds``: the read and the stages are measured that many times, each round the
-    read then the stages; the figures are the round of the median ratio, and
+    read, the stages and the read again (the faster read counts); the figures are the round of the median ratio, and
     ``round_ratios`` every round's (on a shared machine one round's read and stages
     see the same load, where a best-of over the whole run would mix loads).
     """
@@ -254,9 +255,11 @@ def measure_capture_cost(*, trials: int = 9, trial_seconds: float = 12.0, seed: 
 
 
 def _one_round(root: Path, files: list[Path], meta: dict[str, Any]) -> tuple[float, dict[str, float]]:
-    """The bare read of ``files`` (best of three), then every stage over them (the
-    static first): ``(read_s, seconds per stage)``."""
-    read_s = bare_read_seconds(files)
+    """The bare read of ``files`` (best of three passes over all of them), every stage
+    over them (the static first), and the bare read again: ``(read_s, seconds per
+    stage)``, ``read_s`` the faster of the two reads (the baseline most favourable to
+    the read, so the ratio errs high)."""
+    read_before = bare_read_seconds(files)
     static, dynamics = files[0], files[1:]
     seconds = {n: 0.0 for n in STAGE_ORDER}
     static_work = root / "derived" / static.stem
@@ -264,7 +267,7 @@ def _one_round(root: Path, files: list[Path], meta: dict[str, Any]) -> tuple[flo
     for original in dynamics:
         _run_capture(original, root / "derived" / original.stem, static_work, meta, seconds,
                      sha256_of_file(static))
-    return read_s, seconds
+    return min(read_before, bare_read_seconds(files)), seconds
 
 
 def _measure(root: Path, *, trials: int, trial_seconds: float, seed: int, peak_seconds: float | None,
@@ -302,7 +305,8 @@ def format_markdown(r: dict[str, Any], command: str, elapsed_s: float) -> str:
         "(the bare read uses none)",
         f"- first, every stage once on a 2 s session, not counted below: {r['warm_up_s']:.2f} s (what a worker "
         "pays once: the libraries' lazy imports, the reader server's start)",
-        *([f"- {len(r['round_ratios'])} rounds, each the read then the stages; pipeline / read per round: "
+        *([f"- {len(r['round_ratios'])} rounds, each the read, the stages and the read again (the faster read counts); "
+           "pipeline / read per round: "
            + ", ".join(f"{x:.1f}x" for x in r["round_ratios"]) + "; the round of the median ratio is shown"]
           if len(r.get("round_ratios", ())) > 1 else []),
         f"- bare ezc3d read of the same {r['files']} files (best of 3): **{r['read_s']:.3f} s**",

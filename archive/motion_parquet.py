@@ -4,8 +4,8 @@
 Values are float32 (derived ones rounded to the power-of-two grids of
 ``schemas.tables.RESOLUTION``), rows run one point or joint at a time so that each
 column holds smooth time series, floats are written byte-stream-split and ``frame``
-delta-coded, then zstd level 6; names are dictionary-encoded. The four tables of a
-72-marker trial take 0.84 of its C3D where float64 frame-major rows took 2.4 times it;
+delta-coded, then zstd level 3; names are dictionary-encoded. The four tables of a
+72-marker trial take 0.87 of its C3D where float64 frame-major rows took 2.4 times it;
 captures of few markers solving many joints (the CMU set's 41) stay above it, also with
 the derived values as delta-coded DECIMALs (``bench/results_exports.md``). Every file
 carries the file-level key-value metadata every Parquet reader sees: ``provenance``
@@ -55,8 +55,9 @@ FILE_NAMES = {
 COMPRESSION = "zstd"
 # Metadata kept in the footer alone (``read_file_metadata`` has them), not on the Arrow schema.
 FOOTER_ONLY_KEYS = frozenset({"motion_parameters"})
-# Level 6: 15 saves 4 % more for 5 times the time, 19 5 % for 14 times (bench/results_exports.md).
-COMPRESSION_LEVEL = 6
+# Level 3: level 6 saves 2 to 3 % of the bytes for about 1.7 times the write time, 19 about
+# 7 % for 20 times (bench/results_exports.md); the write is a tenth of a trial's exports.
+COMPRESSION_LEVEL = 3
 _DICTIONARY_COLUMNS = ["point", "joint", "parent", "rotation_order"]
 # Per-frame solver arrays that ``tasks.ik.solve_motion`` documents in metres: they go on
 # the position grid like the contract's quality columns; other arrays, of units not

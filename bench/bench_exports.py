@@ -182,7 +182,7 @@ def decimal_array(values: np.ndarray, places: int) -> pa.Array:
                                  null_count=int(missing.sum()))
 
 
-WRITTEN = "as written: float32 on grids, point/joint-major, byte-stream-split, zstd 6"
+WRITTEN = "as written: float32 on grids, point/joint-major, byte-stream-split, zstd 3"
 DECIMALS = "derived values DECIMAL(9,6) m, (9,7) quaternion, (9,4) deg as INT32, delta-coded"
 CANDIDATE = "DECIMALs delta-coded, no Arrow schema, compact JSON (all three ideas together)"
 NO_DELTA = "DECIMALs plain (no delta coding)"
@@ -276,7 +276,7 @@ def layout_study(
         "as written but frame-major rows": lambda: sizes(frame_major=True),
         "as written but plain floats (no byte-stream-split)": lambda: sizes(byte_stream_split=False),
         "as written without the time column": lambda: sizes(with_time=False),
-        "as written at zstd level 3": lambda: sizes(compression_level=3),
+        "as written at zstd level 6": lambda: sizes(compression_level=6),
         "as written at zstd level 19": lambda: sizes(compression_level=19),
     }
     return [(name, *measure()) for name, measure in layouts.items() if only is None or name in only]
@@ -502,9 +502,10 @@ def main() -> None:
         f"{ratio['as written but frame-major rows']:.3f} frame-major.",
         f"- the time column costs {100 * (ratio[WRITTEN] / ratio['as written without the time column'] - 1):.1f} %"
         " of the archive and stays: DuckDB users query time.",
-        f"- zstd level 6: level 19 saves {100 * (1 - ratio['as written at zstd level 19'] / ratio[WRITTEN]):.0f} % "
-        f"for {seconds['as written at zstd level 19']:.0f} times the write time, level 3 costs "
-        f"{100 * (ratio['as written at zstd level 3'] / ratio[WRITTEN] - 1):.0f} %.",
+        f"- zstd level 3: level 6 saves {100 * (1 - ratio['as written at zstd level 6'] / ratio[WRITTEN]):.1f} % "
+        f"for {seconds['as written at zstd level 6']:.2f} times the write time, level 19 "
+        f"{100 * (1 - ratio['as written at zstd level 19'] / ratio[WRITTEN]):.0f} % for "
+        f"{seconds['as written at zstd level 19']:.0f} times.",
         "",
         "Measured and not adopted: the derived values as Parquet DECIMALs (a schema 3.0.0 candidate).",
         "",

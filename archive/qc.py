@@ -57,6 +57,7 @@ from typing import Any
 
 import matplotlib
 import numpy as np
+from isal import isal_zlib
 from matplotlib.backends.backend_agg import RendererAgg
 from matplotlib.colors import to_rgb
 from matplotlib.ft2font import FT2Font
@@ -146,14 +147,20 @@ def _label(text: Any) -> str:
     return str(text).replace("\x00", "")
 
 
-def png_bytes(pixels: np.ndarray, level: int = 3) -> bytes:
+# ISA-L's deflate level for the PNGs (isal_zlib levels run 0 to 3).
+PNG_DEFLATE_LEVEL = 2
+
+
+def png_bytes(pixels: np.ndarray, level: int = PNG_DEFLATE_LEVEL) -> bytes:
     """A PNG of ``(H, W, 3)`` uint8 RGB ``pixels``, its rows unfiltered (PNG filter
     type 0), with no chunk but the image's (no time, no text): the same pixels give
-    the same bytes. Plots are mostly flat colour, which zlib packs better as it is than
-    after the per-row filters that PNG encoders try (matplotlib's and Pillow's):
-    smaller images in a quarter of the time. Level 3 is where zlib's time turns up over
-    the report's figures: levels 1 and 2 gain about 5 % of it for 3 to 5 % larger images,
-    level 4 costs 70 % more for 4 % smaller ones."""
+    the same bytes. Plots are mostly flat colour, which deflate packs better as it is
+    than after the per-row filters that PNG encoders try (matplotlib's and Pillow's):
+    smaller images in a quarter of the time. The deflate stream is ISA-L's
+    (``isal_zlib``, a standard zlib stream that every PNG reader decodes): over a
+    trial's six figures (10 MB of rows) its level 2 took 3.7 ms for 481 kB where
+    zlib's level 3 took 25 ms for 444 kB and its level 1 25 ms for 462 kB; ISA-L's
+    level 3 16 ms for 491 kB."""
     rows, view = _png_rows(*pixels.shape[:2])
     view[...] = pixels
     return _png_of_rows(rows, level)
@@ -171,7 +178,7 @@ def _png_rows(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
     return rows, view
 
 
-def _png_of_rows(rows: np.ndarray, level: int = 3) -> bytes:
+def _png_of_rows(rows: np.ndarray, level: int = PNG_DEFLATE_LEVEL) -> bytes:
     """The PNG of rows made by :func:`_png_rows`."""
     height, width = rows.shape[0], (rows.shape[1] - 1) // 3
 
@@ -180,7 +187,7 @@ def _png_of_rows(rows: np.ndarray, level: int = 3) -> bytes:
 
     header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8 bits, truecolour
     return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header)
-            + chunk(b"IDAT", zlib.compress(rows, level)) + chunk(b"IEND", b""))
+            + chunk(b"IDAT", isal_zlib.compress(rows, level)) + chunk(b"IEND", b""))
 
 
 def _rgb(colour: str | Sequence[float]) -> np.ndarray:

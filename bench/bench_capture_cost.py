@@ -239,9 +239,11 @@ def measure_capture_cost(*, trials: int = 9, trial_seconds: float = 12.0, seed: 
     that many threads while the stages run, as the pipeline's workers do
     (``flows/work.py``: one thread per capture); None leaves them as they are.
     ``rounds``: the read and the stages are measured that many times, each round the
-    read, the stages and the read again (the faster read counts); the figures are the round of the median ratio, and
-    ``round_ratios`` every round's (on a shared machine one round's read and stages
-    see the same load, where a best-of over the whole run would mix loads).
+    read, the stages and the read again (the faster read counts); the figures are the
+    round of the median ratio, ``round_ratios`` every round's (on a shared machine one
+    round's read and stages see the same load), and ``best_ratio`` each stage's
+    fastest round summed against the fastest read (best-of on both sides, as timeit
+    takes it: what the machine gives without another load).
     """
     root = Path(work_dir) if work_dir else Path(tempfile.mkdtemp(prefix="bench-capture-cost-"))
     limits = threadpool_limits(limits=blas_threads) if blas_threads else contextlib.nullcontext()
@@ -287,6 +289,7 @@ def _measure(root: Path, *, trials: int, trial_seconds: float, seed: int, peak_s
         "read_s": read_s, "seconds": seconds, "total_s": total, "total_without_report_s": without_report,
         "ratio": total / read_s, "ratio_without_report": without_report / read_s,
         "round_ratios": ratios,
+        "best_ratio": sum(min(sec[n] for _, sec in measured) for n in STAGE_ORDER) / min(r for r, _ in measured),
     }
     result["memory"] = _memory_trial(root, seed + 1, peak_seconds, rss) if peak_seconds else None
     return result
@@ -307,7 +310,8 @@ def format_markdown(r: dict[str, Any], command: str, elapsed_s: float) -> str:
         "pays once: the libraries' lazy imports, the reader server's start)",
         *([f"- {len(r['round_ratios'])} rounds, each the read, the stages and the read again (the faster read counts); "
            "pipeline / read per round: "
-           + ", ".join(f"{x:.1f}x" for x in r["round_ratios"]) + "; the round of the median ratio is shown"]
+           + ", ".join(f"{x:.1f}x" for x in r["round_ratios"]) + "; the round of the median ratio is shown; "
+           f"each stage's fastest round against the fastest read: {r['best_ratio']:.1f}x"]
           if len(r.get("round_ratios", ())) > 1 else []),
         f"- bare ezc3d read of the same {r['files']} files (best of 3): **{r['read_s']:.3f} s**",
         f"- all stages: {r['total_s']:.2f} s; pipeline / read = **{r['ratio']:.1f}x**",

@@ -30,7 +30,7 @@ from archive.carriers import (
 )
 from archive.description import write_description
 from archive.layout import original_member
-from archive.motion_parquet import write_motion_archive
+from archive.motion_parquet import COMPRESSION_LEVEL, write_motion_archive
 from archive.store import write_json_atomic
 from schemas import tables
 from schemas.capture import Capture, flagged_as_missing, marker_indices_of
@@ -58,8 +58,9 @@ from tasks import (
 )
 from tasks import ingest as ingest_stage
 
-# The QC page is derived like any output: a change in its rendering is a new version.
-QC_VERSION = "1.4.0"
+# The QC page is derived like any output: a change in its rendering is a new version
+# (1.4.1: the same pixels, deflated by ISA-L).
+QC_VERSION = "1.4.1"
 # A marker set applies to a capture when this share of its labels is present.
 MARKERSET_MIN_COVERAGE = 0.9
 
@@ -117,9 +118,11 @@ STAGES: tuple[StageSpec, ...] = (
     StageSpec(
         "export",
         # The Parquet schema is part of what the export stage makes: a new schema version
-        # makes archived exports stale just as a new writer version does.
+        # makes archived exports stale just as a new writer version does; so is the
+        # tables' compression level, which changes their bytes (not their values).
         "+".join((export_bvh.ALGORITHM_VERSION, export_gltf.ALGORITHM_VERSION, export_exr.ALGORITHM_VERSION,
-                  f"parquet-{tables.SCHEMA_VERSION}", f"provenance-{EMBEDDED_PROVENANCE_VERSION}",
+                  f"parquet-{tables.SCHEMA_VERSION}", f"zstd-{COMPRESSION_LEVEL}",
+                  f"provenance-{EMBEDDED_PROVENANCE_VERSION}",
                   f"c3d-{export_c3d.ALGORITHM_VERSION}", f"opensim-{export_opensim.ALGORITHM_VERSION}",
                   f"bvh-root-only-{BVH_ROOT_ONLY_VERSION}")),
         ("markers.parquet", "joints.parquet", "skeleton.parquet", "quality.parquet",

@@ -192,9 +192,10 @@ class BvhChannels:
             self.translations[j] = hold_unsolved(np.asarray(source, dtype=np.float64), sk.offsets[j]) @ c.T * scale
         self.orders = ["".join(_AXES[target[_AXES.index(a)]] for a in sk.rotation_orders[j]) for j in range(n_joints)]
         turned = np.empty((n_frames, n_joints, 4))
+        # Every joint's samples held at once: the same values as joint by joint.
+        held = hold_unsolved(np.asarray(motion.local_rotations, dtype=np.float64), np.array([0.0, 0.0, 0.0, 1.0]))
         for j in range(n_joints):
-            quats = hold_unsolved(np.asarray(motion.local_rotations[:, j], dtype=np.float64),
-                                  np.array([0.0, 0.0, 0.0, 1.0]))
+            quats = np.ascontiguousarray(held[:, j])  # the layout the products below had
             # C R C^T for a proper rotation C: the same angle about the turned axis.
             turned[:, j] = np.concatenate([quats[:, :3] @ c.T, quats[:, 3:]], axis=1)
         self.angles = np.zeros((n_frames, n_joints, 3))

@@ -10,11 +10,10 @@ runs each stage function of ``flows/stages.py`` in sequence per trial, as the pi
 runs them (the static trial first, then each dynamic trial with the static trial's work
 folder). The read and the stages are measured in ``--rounds`` rounds (3), each the read,
 the stages and the read again (the faster read counts), and the round of the median
-ratio is reported. Reports per-stage
-seconds, the ratio pipeline / read with and without the QC report, and, for one 60 s
-dynamic trial (72 markers, 120 Hz), the tracemalloc peak of each stage call against the
-size of the trial's float64 marker array, and the resident-memory peak of each stage run
-in a fresh forked child.
+ratio is reported. Reports per-stage seconds, the ratio pipeline / read with and without
+the QC report, and, for one 60 s dynamic trial (72 markers, 120 Hz), the tracemalloc
+peak of each stage call against the size of the trial's float64 marker array, and the
+resident-memory peak of each stage run in a fresh forked child.
 
 ``measure_capture_cost(...)`` returns the figures as a dict for other benchmarks.
 """
@@ -167,6 +166,20 @@ def _run_capture(original: Path, work: Path, static_work: Path | None, meta: dic
         _check(name, outcome, original)
 
 
+def _run_session(files: list[Path], work_root: Path, meta: dict[str, Any]) -> dict[str, float]:
+    """Every stage on ``files`` as the pipeline runs a session: the static trial
+    (``files[0]``) first, then each dynamic trial with the static's work folder; the
+    seconds of each stage, summed."""
+    static, dynamics = files[0], files[1:]
+    seconds = {n: 0.0 for n in STAGE_ORDER}
+    static_work = work_root / static.stem
+    _run_capture(static, static_work, None, meta, seconds)
+    static_sha = sha256_of_file(static)
+    for original in dynamics:
+        _run_capture(original, work_root / original.stem, static_work, meta, seconds, static_sha)
+    return seconds
+
+
 def _warm_up(root: Path, seed: int) -> float:
     """Every stage once on a 2 s session, untimed in the figures: what a worker process
     pays once, not per trial (the libraries' lazy imports such as scipy.signal and
@@ -175,10 +188,7 @@ def _warm_up(root: Path, seed: int) -> float:
     started = time.perf_counter()
     session = write_session(root / "inbox-warm", seed=seed, n_trials=1, trial_seconds=2.0)
     static, dynamics, meta = _trial_files(session)
-    seconds = {n: 0.0 for n in STAGE_ORDER}
-    _run_capture(static, root / "warm" / static.stem, None, meta, seconds)
-    _run_capture(dynamics[0], root / "warm" / dynamics[0].stem, root / "warm" / static.stem, meta, seconds,
-                 sha256_of_file(static))
+    _run_session([static, dynamics[0]], root / "warm", meta)
     return time.perf_counter() - started
 
 
@@ -258,17 +268,11 @@ def measure_capture_cost(*, trials: int = 9, trial_seconds: float = 12.0, seed: 
 
 def _one_round(root: Path, files: list[Path], meta: dict[str, Any]) -> tuple[float, dict[str, float]]:
     """The bare read of ``files`` (best of three passes over all of them), every stage
-    over them (the static first), and the bare read again: ``(read_s, seconds per
+    over them (:func:`_run_session`), and the bare read again: ``(read_s, seconds per
     stage)``, ``read_s`` the faster of the two reads (the baseline most favourable to
     the read, so the ratio errs high)."""
     read_before = bare_read_seconds(files)
-    static, dynamics = files[0], files[1:]
-    seconds = {n: 0.0 for n in STAGE_ORDER}
-    static_work = root / "derived" / static.stem
-    _run_capture(static, static_work, None, meta, seconds)
-    for original in dynamics:
-        _run_capture(original, root / "derived" / original.stem, static_work, meta, seconds,
-                     sha256_of_file(static))
+    seconds = _run_session(files, root / "derived", meta)
     return min(read_before, bare_read_seconds(files)), seconds
 
 
@@ -280,7 +284,8 @@ def _measure(root: Path, *, trials: int, trial_seconds: float, seed: int, peak_s
     files = [static, *dynamics]
     measured = [_one_round(root, files, meta) for _ in range(max(rounds, 1))]
     ratios = [sum(seconds.values()) / read for read, seconds in measured]
-    read_s, seconds = measured[sorted(range(len(ratios)), key=ratios.__getitem__)[(len(ratios) - 1) // 2]]
+    by_ratio = sorted(range(len(measured)), key=ratios.__getitem__)
+    read_s, seconds = measured[by_ratio[(len(by_ratio) - 1) // 2]]
     total = sum(seconds.values())
     without_report = total - seconds["report"]
     result: dict[str, Any] = {

@@ -34,6 +34,7 @@ from flows import batches, work
 from flows.ingest import read_session
 from flows.jobs import CaptureUnit
 from schemas.hashing import sha256_of_file
+from schemas.provenance import portable_session
 
 HOLDING_PREFIX = "requeue-"
 HELD = "held"
@@ -114,8 +115,10 @@ def _session_again(session: dict[str, Any], inbox: Path | None) -> tuple[dict[st
         return session, "its session description was refused: give --inbox DIR to read it again from the inbox"
     if not folder.is_dir():
         return session, f"its session folder {folder} is gone: the description was not read again"
-    again = read_session(folder, [inbox if inbox is not None and not recorded.is_absolute() else folder])
-    return again, None
+    if recorded.is_absolute():  # a report of an earlier version: judged under its own inbox
+        return read_session(folder, [folder]), None
+    # Relative to the inbox, as the report kept it, so the record stays as recorded.
+    return portable_session(read_session(folder, [inbox]), inbox), None
 
 
 def requeue_one(store: ArchiveStore, sha: str, run_name: str, *,
@@ -147,9 +150,7 @@ def requeue_one(store: ArchiveStore, sha: str, run_name: str, *,
     recorded_path = report.get("path") or original.name
     if report.get("inbox") or Path(recorded_path).is_absolute():  # a report of an earlier version
         where = {"delivered_inbox": report.get("inbox")}
-    elif inbox is not None:  # judged as if delivered again under the inbox
-        where, recorded_path = {"delivered_inbox": str(inbox)}, str(inbox / recorded_path)
-    else:
+    else:  # its path and session relative to the inbox already (``--inbox`` only finds the folder)
         where = {"delivered_as": recorded_path}
     unit = CaptureUnit(path=recorded_path, read_from=str(held / original.name), session=session, role="loose",
                        anchor_event="requeued", accept_flagged_samples=accept_flagged_samples, **where)

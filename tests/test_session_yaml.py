@@ -343,3 +343,22 @@ def test_requeue_reads_a_refused_description_again_from_the_inbox_it_is_given(tm
     assert record["session"]["folder"] == "unknown_marker_set"
     assert record["source_path"] == "unknown_marker_set/static.c3d"
     assert catalog.disk_catalog_differences(archive) == []
+
+
+def test_requeue_with_the_inbox_keeps_a_nested_session_folder_relative(tmp_path):
+    from flows.requeue import requeue
+
+    inbox = _inbox(tmp_path, [])
+    (inbox / "lab" / "a").mkdir(parents=True)
+    (inbox / "good").rename(inbox / "lab" / "a" / "good")
+    broken = inbox / "lab" / "a" / "good" / "trial01.c3d"
+    broken.write_bytes(broken.read_bytes()[:700])  # a valid session, an unreadable trial
+    archive = tmp_path / "archive"
+    (refused,) = [r for r in _run_batch(inbox, archive) if r["status"] == "quarantined"]
+    report_path = archive / "quarantine" / refused["sha256"] / "report.json"
+    assert json.loads(report_path.read_text())["session"]["folder"] == "lab/a/good"
+    _, (again,) = requeue(archive, [refused["sha256"]], inbox=inbox)
+    assert again["status"] == "quarantined", again
+    report = json.loads(report_path.read_text())
+    assert report["session"]["folder"] == "lab/a/good" and report["path"] == "lab/a/good/trial01.c3d"
+    assert str(tmp_path) not in report_path.read_text()

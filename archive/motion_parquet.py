@@ -56,7 +56,7 @@ COMPRESSION = "zstd"
 # Metadata kept in the footer alone (``read_file_metadata`` has them), not on the Arrow schema.
 FOOTER_ONLY_KEYS = frozenset({"motion_parameters"})
 # Level 3: level 6 saves 2 to 3 % of the bytes for about 1.7 times the write time, 19 about
-# 7 % for 20 times (bench/results_exports.md); the write is a tenth of a trial's exports.
+# 7 % for 26 times (bench/results_exports.md); the write is a tenth of a trial's exports.
 COMPRESSION_LEVEL = 3
 _DICTIONARY_COLUMNS = ["point", "joint", "parent", "rotation_order"]
 # Per-frame solver arrays that ``tasks.ik.solve_motion`` documents in metres: they go on

@@ -195,7 +195,7 @@ class BvhChannels:
         # Every joint's samples held at once: the same values as joint by joint.
         held = hold_unsolved(np.asarray(motion.local_rotations, dtype=np.float64), np.array([0.0, 0.0, 0.0, 1.0]))
         for j in range(n_joints):
-            quats = np.ascontiguousarray(held[:, j])  # the layout the products below had
+            quats = np.ascontiguousarray(held[:, j])  # contiguous, as hold_unsolved's copies were
             # C R C^T for a proper rotation C: the same angle about the turned axis.
             turned[:, j] = np.concatenate([quats[:, :3] @ c.T, quats[:, 3:]], axis=1)
         self.angles = np.zeros((n_frames, n_joints, 3))

@@ -303,7 +303,7 @@ def gltf_asset(
     # Every joint's samples held at once: the same values as joint by joint.
     held = hold_unsolved(np.asarray(motion.local_rotations, dtype=np.float64), np.array([0.0, 0.0, 0.0, 1.0]))
     for j in range(n_joints):
-        quats = np.ascontiguousarray(held[:, j])  # the layout the products below had
+        quats = np.ascontiguousarray(held[:, j])  # contiguous, as hold_unsolved's copies were
         # Conjugating by the axis change: q' = (C v, w) for a proper rotation C.
         quats = np.concatenate([quats[:, :3] @ c.T, quats[:, 3:]], axis=1)
         animate(j, "rotation", continuous_quaternions(quats))

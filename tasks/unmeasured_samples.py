@@ -4,7 +4,7 @@ The export formats (BVH, TRC, MOT, glTF, C3D) have no per-sample flag. A writer 
 an unsolved sample at the last solved one (:func:`hold_unsolved`) and records, beside
 the file, the frame runs whose samples were filled, held or missing with their origin
 codes (``schemas.conventions``), so that the archive says which exported samples are
-not measurements. The runs are found here once for every writer.
+not measurements. The writers share these functions, so every file states the runs alike.
 """
 
 from __future__ import annotations
@@ -14,13 +14,14 @@ import itertools
 import numpy as np
 
 from schemas.conventions import ORIGIN_MEASURED
+from tasks.kinematics import finite_rows
 
 
 def hold_unsolved(values: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     """``values`` ``(F, ..., k)`` with every non-finite sample (a row of its last axis)
     replaced by the same column's last finite one, ``fallback`` ``(k,)`` before the
     first."""
-    ok = np.isfinite(values).all(axis=-1)
+    ok = finite_rows(values)
     if ok.all():
         return values
     n_frames, width = values.shape[0], values.shape[-1]

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tasks.kinematics import nan_rows
+
 
 @dataclass(frozen=True)
 class Gap:
@@ -58,9 +60,7 @@ def missing_mask(positions: np.ndarray) -> np.ndarray:
     ``positions`` is ``(n_frames, n_points, 3)``; a sample with any NaN coordinate is
     treated as missing as a whole.
     """
-    # Three elementwise tests, not a reduction over an axis of three: numpy's reductions
-    # pay per call of their inner loop, here one per sample.
-    return np.isnan(positions[..., 0]) | np.isnan(positions[..., 1]) | np.isnan(positions[..., 2])
+    return nan_rows(positions)
 
 
 def find_gaps(missing: np.ndarray) -> list[Gap]:

@@ -38,10 +38,10 @@ from archive import catalog
 from archive.layout import derived_root
 from archive.motion_parquet import read_markers
 from archive.qc import column_codes
+from archive.qc_verdict import fill_mask
 from archive.store import read_json_object
 from schemas.conventions import (
     ORIGIN_COLOURS,
-    ORIGIN_FLAGGED,
     ORIGIN_MEASURED,
     ORIGIN_MISSING,
     ORIGIN_NAMES,
@@ -189,7 +189,7 @@ def sample_summary(origin: np.ndarray, labels: tuple[str, ...], rate: float) -> 
     """
     codes = np.asarray(origin)
     total = max(codes.size, 1)
-    filled = (codes != ORIGIN_MEASURED) & (codes != ORIGIN_MISSING) & (codes != ORIGIN_FLAGGED)
+    filled = fill_mask(codes)
     longest = {"frames": 0, "seconds": 0.0, "marker": None, "start_frame": None}
     lengths, starts = longest_runs(filled)
     if lengths.size and lengths.max() > 0:

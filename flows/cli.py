@@ -206,11 +206,12 @@ def cmd_catalog(args: argparse.Namespace) -> int:
         for name, table in sorted(tables.items()):
             print(f"{name}: {table.num_rows} rows")
         return 0
-    if args.compact and not catalog.is_writable(args.archive):
+    writable = catalog.is_writable(args.archive)
+    if args.compact and not writable:
         print(f"mocap-archive catalog: {args.archive} is not writable here: nothing compacted", file=sys.stderr)
         return 2
     # Without --rebuild: bring the catalog up to date cheaply and say what is in it.
-    folded = catalog.apply_journal(args.archive) if catalog.is_writable(args.archive) else 0
+    folded = catalog.apply_journal(args.archive) if writable else 0
     if args.compact:
         segments = catalog.compact(args.archive)
         print(f"tables written afresh: {segments} segment{'' if segments == 1 else 's'} folded in")

@@ -279,10 +279,14 @@ def weighted_cross_covariance(world: np.ndarray, local: np.ndarray, weights: np.
     return out
 
 
-def _cofactor(m: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """Cofactor matrices ``(3, 3, F)`` (``det(m) * inv(m).T``) of m ``(3, 3, F)``,
-    element by element; the frame axis last keeps every element contiguous. Written
-    into ``out`` ``(3, 3, F)`` when given (not ``m`` itself)."""
+def cofactor_matrices(m: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Cofactor matrices ``(3, 3, F)`` of the 3 x 3 matrices ``m`` ``(3, 3, F)``: entry
+    ``(i, j)`` of frame ``f`` is ``m[i, j, f]``, the frame axis last so that every entry
+    is one contiguous row of F numbers. Unitless (products of two entries of ``m``).
+
+    The cofactor matrix is ``det(m) * inv(m).T``; each entry is formed as ``p * q - u *
+    v`` of two products of entries, element by element. Written into ``out`` ``(3, 3,
+    F)`` when given (not ``m`` itself)."""
     a, b, c = m[0, 0], m[0, 1], m[0, 2]
     d, e, f = m[1, 0], m[1, 1], m[1, 2]
     g, h, i = m[2, 0], m[2, 1], m[2, 2]
@@ -302,8 +306,11 @@ def _cofactor(m: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     return out
 
 
-def _first_row_det(y: np.ndarray, cof: np.ndarray) -> np.ndarray:
-    return y[0, 0] * cof[0, 0] + y[0, 1] * cof[0, 1] + y[0, 2] * cof[0, 2]
+def first_row_determinants(m: np.ndarray, cofactors: np.ndarray) -> np.ndarray:
+    """``(F,)`` determinants of the matrices ``m`` ``(3, 3, F)`` (frame axis last, as
+    :func:`cofactor_matrices`) from their cofactor matrices ``cofactors`` ``(3, 3, F)``:
+    the first row's entries times their cofactors, added left to right."""
+    return m[0, 0] * cofactors[0, 0] + m[0, 1] * cofactors[0, 1] + m[0, 2] * cofactors[0, 2]
 
 
 def nearest_rotation(m: np.ndarray) -> np.ndarray:
@@ -327,10 +334,10 @@ def nearest_rotation(m: np.ndarray) -> np.ndarray:
     ok_scale = scale > 0
     x = safe / np.where(ok_scale, scale, 1.0)[:, None, None]
     xt = np.ascontiguousarray(x.transpose(1, 2, 0))
-    cof_x = _cofactor(xt)
+    cof_x = cofactor_matrices(xt)
     y = xt + cof_x
-    cof = _cofactor(y)
-    det = _first_row_det(y, cof)
+    cof = cofactor_matrices(y)
+    det = first_row_determinants(y, cof)
     newton = ok_scale & (det > 1e-9)
     idx = np.flatnonzero(newton)
     if len(idx) < len(det):
@@ -349,8 +356,8 @@ def nearest_rotation(m: np.ndarray) -> np.ndarray:
         np.abs(cof, out=cof)
         change = cof.max() if len(idx) else 0.0
         y, y_next = y_next, y
-        _cofactor(y, out=cof)
-        det = _first_row_det(y, cof)
+        cofactor_matrices(y, out=cof)
+        det = first_row_determinants(y, cof)
         # Newton converges quadratically: after a step of 1e-8 the next would move y
         # by about 1e-16, so it is not taken.
         if change < NEWTON_STOP:

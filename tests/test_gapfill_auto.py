@@ -19,7 +19,7 @@ from tasks.gapfill.auto_validation import (
     validation_rows,
 )
 from tasks.gapfill.context import FillContext
-from tasks.gapfill.frames import _cofactors, _polar_rotations, _svd_rotations, best_rotations
+from tasks.gapfill.frames import _polar_rotations, _svd_rotations, best_rotations
 from tasks.gapfill.linear import linear_fill, linear_fills
 from tasks.gapfill.neighbours import pairwise_rigidity
 from tasks.gapfill.pca import pca_recipe
@@ -27,6 +27,7 @@ from tasks.gapfill.rigid import fill_rigid3, fill_rigid_ls, fill_rigid_ls_many, 
 from tasks.gapfill.rigid_pca import fill_rigid_pca
 from tasks.gapfill.settings import GapFillSettings
 from tasks.gapfill.spline import _layout_weights, _spline_weights, interpolating_spline_fills, spline_fill
+from tasks.kinematics import cofactor_matrices
 from tests.test_gapfill import (
     RATE_HZ,
     assert_contract,
@@ -213,16 +214,15 @@ def _polar_on_matrices(covariance: np.ndarray, max_iterations: int = 10) -> tupl
     return x, usable & (change < 1e-12)
 
 
-def test_cofactors_of_matrices_held_as_rows_match_the_fancy_indexed_formula() -> None:
+def test_cofactors_of_matrices_frame_axis_last_match_the_fancy_indexed_formula() -> None:
     x = np.random.default_rng(3).normal(size=(257, 3, 3))
-    rows = np.ascontiguousarray(x.reshape(257, 9).T)
-    found = _cofactors(rows).T.reshape(257, 3, 3)
+    found = cofactor_matrices(np.ascontiguousarray(x.transpose(1, 2, 0))).transpose(2, 0, 1)
     assert np.array_equal(found, _fancy_cofactors(x))
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_polar_rotations_on_rows_keep_the_matrix_iteration_bit_for_bit(seed: int) -> None:
-    # The iteration runs on nine long rows for speed; the rotations, their strides
+def test_polar_rotations_frame_axis_last_keep_the_matrix_iteration_bit_for_bit(seed: int) -> None:
+    # The iteration runs with the frame axis last for speed; the rotations, their strides
     # (which later products' summation order can follow) and the convergence flags
     # must be the matrix iteration's exactly, or the fills would move in the last bits.
     rng = np.random.default_rng(seed)

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from tasks.kinematics import cofactor_matrices, first_row_determinants
+
 
 def triad_frames(neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Orthonormal frames built from three markers, one per video frame.
@@ -88,57 +90,28 @@ def _polar_rotations(
     n = covariance.shape[0]
     norm = np.sqrt(np.einsum("nij,nij->n", covariance, covariance))
     x = np.swapaxes(covariance, 1, 2) / np.where(norm > 0, norm, 1.0)[:, None, None]
-    # Iterated on nine rows of n numbers, entry (i, j) of every matrix in row 3 i + j:
-    # each step is then elementwise along long rows, where on (n, 3, 3) arrays numpy's
-    # inner loops run over three numbers at a time.
-    rows = np.ascontiguousarray(x.reshape(n, 9).T)
-    usable = _determinants(rows, _cofactors(rows)) > 1e-9
-    rows[:, ~usable] = np.eye(3).reshape(9, 1)
+    # Iterated on the (3, 3, n) layout, entry (i, j) of every matrix one row of n
+    # numbers: each step is then elementwise along long rows, where on (n, 3, 3) arrays
+    # numpy's inner loops run over three numbers at a time.
+    matrices = np.ascontiguousarray(x.transpose(1, 2, 0))
+    usable = first_row_determinants(matrices, cofactor_matrices(matrices)) > 1e-9
+    matrices[:, :, ~usable] = np.eye(3)[:, :, None]
     change = np.full(n, np.inf)
     for _ in range(max_iterations):
-        cofactors = _cofactors(rows)
-        det = _determinants(rows, cofactors)
+        cofactors = cofactor_matrices(matrices)
+        det = first_row_determinants(matrices, cofactors)
         scale = np.abs(det) ** (-1.0 / 3.0)
-        step = 0.5 * (scale * rows + cofactors / (scale * det))
-        change = np.abs(step - rows).max(axis=0)
-        rows = step
+        step = 0.5 * (scale * matrices + cofactors / (scale * det))
+        change = np.abs(step - matrices).max(axis=(0, 1))
+        matrices = step
         if change.max() < 1e-14:
             break
     # Each matrix column-major in memory, as the iteration on (n, 3, 3) arrays left it:
     # the products later taken with the rotations add in an order that can depend on
     # their strides.
     rotations = np.empty((n, 3, 3)).swapaxes(1, 2)
-    rotations[...] = rows.reshape(3, 3, n).transpose(2, 0, 1)
+    rotations[...] = matrices.transpose(2, 0, 1)
     return rotations, usable & (change < 1e-12)
-
-
-def _cofactors(rows: np.ndarray) -> np.ndarray:
-    """Cofactors of matrices held as rows ``(9, n)`` (entry ``(i, j)`` of each in row
-    ``3 i + j``), in the same layout: cofactor row ``i`` is the cross product of the
-    other two rows of the matrix, so that ``X^-T = C / det X``."""
-    take = _COFACTOR_TAKE
-    return rows[take[0]] * rows[take[1]] - rows[take[2]] * rows[take[3]]
-
-
-def _cofactor_take() -> np.ndarray:
-    """``(4, 9)``: for each entry ``3 i + j`` of a 3x3 matrix, the flat indices of the
-    four entries its cofactor is made of, ``C = x[0] x[1] - x[2] x[3]``."""
-    row, col = np.divmod(np.arange(9), 3)
-
-    def flat(row_shift: int, col_shift: int) -> np.ndarray:
-        return 3 * ((row + row_shift) % 3) + (col + col_shift) % 3
-
-    return np.stack([flat(1, 1), flat(2, 2), flat(1, 2), flat(2, 1)])
-
-
-_COFACTOR_TAKE = _cofactor_take()
-
-
-def _determinants(rows: np.ndarray, cofactors: np.ndarray) -> np.ndarray:
-    """``(n,)`` determinants of matrices held as rows ``(9, n)``, from their cofactors:
-    the first row's entries times its cofactors, added left to right, as numpy's einsum
-    adds them over the (n, 3, 3) layout."""
-    return (rows[0] * cofactors[0] + rows[1] * cofactors[1]) + rows[2] * cofactors[2]
 
 
 def _unit(vectors: np.ndarray) -> np.ndarray:

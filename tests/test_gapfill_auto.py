@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from schemas.conventions import ORIGIN_LINEAR, ORIGIN_MISSING
-from tasks.gapfill import Gap, fill_gaps_with_report, find_gaps
+from tasks.gapfill import Gap, fill_gaps_with_report, find_gaps, spline
 from tasks.gapfill.auto_decision import rigid_error_floor, rigid_error_floors, trust_limit_m
 from tasks.gapfill.auto_validation import (
     MeasuredRuns,
@@ -26,7 +26,13 @@ from tasks.gapfill.pca import pca_recipe
 from tasks.gapfill.rigid import fill_rigid3, fill_rigid_ls, fill_rigid_ls_many, rigid_values
 from tasks.gapfill.rigid_pca import fill_rigid_pca
 from tasks.gapfill.settings import GapFillSettings
-from tasks.gapfill.spline import _layout_weights, _spline_weights, interpolating_spline_fills, spline_fill
+from tasks.gapfill.spline import (
+    _layout_weights,
+    _spline_weights,
+    _WeightsCache,
+    interpolating_spline_fills,
+    spline_fill,
+)
 from tasks.kinematics import cofactor_matrices
 from tests.test_gapfill import (
     RATE_HZ,
@@ -297,6 +303,63 @@ def test_spline_weights_of_a_layout_are_remembered_read_only() -> None:
     assert _layout_weights(12, offsets.tobytes()) is first
     assert not first.flags.writeable
     assert np.array_equal(first, _spline_weights(12, offsets))
+
+
+def _random_layout(rng: np.random.Generator) -> tuple[int, np.ndarray]:
+    """A gap length and context offsets as ``interpolating_spline_fills`` makes them:
+    up to ``n`` frames either side, the two edge frames always measured."""
+    length = int(rng.integers(1, 60))
+    n = int(rng.integers(3, 40))
+    offsets = np.concatenate((np.arange(-n, 0), np.arange(length, length + n)))
+    keep = rng.random(offsets.size) < 0.8
+    keep[[0, 1, n - 1, n, -2, -1]] = True
+    return length, offsets[keep].astype(np.int64)
+
+
+def test_spline_weights_cache_keeps_within_its_byte_budget_and_changes_no_weight() -> None:
+    rng = np.random.default_rng(17)
+    budget = 300_000
+    cache = _WeightsCache(budget)
+    layouts = [_random_layout(rng) for _ in range(80)]
+    largest = max(_spline_weights(length, offsets).nbytes for length, offsets in layouts)
+    assert largest < budget < sum(_spline_weights(length, offsets).nbytes for length, offsets in layouts)
+    for pick in rng.integers(0, len(layouts), 600):
+        length, offsets = layouts[pick]
+        found = cache.weights(length, offsets.tobytes())
+        assert found.tobytes() == _spline_weights(length, offsets).tobytes()
+        assert not found.flags.writeable
+        kept = sum(w.nbytes + len(key[1]) for key, w in cache.entries.items())
+        assert cache.nbytes == kept <= budget
+        # The one just asked for is the most recently used: kept, and evicted last.
+        assert next(reversed(cache.entries)) == (length, offsets.tobytes())
+    assert len(cache.entries) < len(layouts)  # the budget did evict
+
+
+def test_spline_weights_larger_than_the_budget_are_given_but_not_kept() -> None:
+    length, offsets = 12, np.r_[-30:0, 12:42].astype(np.int64)
+    cache = _WeightsCache(_spline_weights(length, offsets).nbytes - 1)
+    assert cache.weights(length, offsets.tobytes()).tobytes() == _spline_weights(length, offsets).tobytes()
+    assert not cache.entries and cache.nbytes == 0
+
+
+def test_interpolating_splines_are_the_same_with_and_without_remembered_weights(monkeypatch) -> None:
+    rng = np.random.default_rng(23)
+    positions = two_segment_body(rng, 600) + rng.normal(0.0, 5e-4, (600, 10, 3))
+    holed = punch_gaps(rng, positions, 60, 45)
+    measured = ~np.isnan(holed).any(axis=2)
+    gaps = [g for g in find_gaps(~measured) if g.is_interior]
+    remembered = spline._LAYOUT_WEIGHTS
+    for _ in range(2):  # the second pass reads every layout back from the cache
+        cached = interpolating_spline_fills(holed, measured, gaps, rate=RATE_HZ, context_s=0.25)
+    assert remembered.entries
+    monkeypatch.setattr(spline, "_LAYOUT_WEIGHTS", _WeightsCache(0))
+    uncached = interpolating_spline_fills(holed, measured, gaps, rate=RATE_HZ, context_s=0.25)
+    assert not spline._LAYOUT_WEIGHTS.entries
+    assert sum(values is not None for values in cached) > 30
+    for with_cache, without in zip(cached, uncached, strict=True):
+        assert (with_cache is None) == (without is None)
+        if with_cache is not None:
+            assert with_cache.tobytes() == without.tobytes()
 
 
 def test_local_frame_pca_maps_the_gap_back_with_the_gap_frames_own_rigid_fits() -> None:

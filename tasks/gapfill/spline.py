@@ -6,7 +6,8 @@ extrapolates: a gap at either end of the trial is refused. Metres, lab frame.
 
 from __future__ import annotations
 
-import functools
+import threading
+from collections import OrderedDict
 
 import numpy as np
 from scipy.interpolate import CubicSpline, make_smoothing_spline
@@ -22,6 +23,11 @@ from tasks.gapfill.outcome import REASON_EDGE_INTERPOLATION, GapOutcome, prechec
 _MIN_SPLINE_SAMPLES = 5
 # LAPACK's tridiagonal solver: (sub-, main, super-diagonal, right-hand sides).
 _tridiagonal_solve = lapack.get_lapack_funcs("gtsv", (np.empty(1),))
+# The spline weights kept from call to call take at most this many bytes. A layout's
+# matrix grows with the square of the frame rate (gap length times context frames):
+# some 0.2 MB for the longest spline gap at 240 Hz, some 4 MB at 1 kHz, so a bound on
+# the number of layouts alone would let a high-rate batch hold a gigabyte.
+SPLINE_WEIGHTS_CACHE_BYTES = 64 * 2**20
 
 
 def context_frames(measured: np.ndarray, gap: Gap, n_context: int) -> np.ndarray:
@@ -134,14 +140,54 @@ def interpolating_spline_fills(
     return results
 
 
-@functools.lru_cache(maxsize=256)
+class _WeightsCache:
+    """The spline weights of the layouts asked for most recently, within ``max_bytes``
+    (each entry counted as its matrix and its key's offsets): past that, the least
+    recently used entries go first, and a matrix larger than the whole budget is not
+    kept. Safe for the threads of one process."""
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max_bytes
+        self.nbytes = 0
+        self.entries: OrderedDict[tuple[int, bytes], np.ndarray] = OrderedDict()
+        self.lock = threading.Lock()
+
+    def weights(self, length: int, offsets: bytes) -> np.ndarray:
+        """``_spline_weights`` for the int64 ``offsets`` given as bytes, read-only."""
+        key = (length, offsets)
+        with self.lock:
+            found = self.entries.get(key)
+            if found is not None:
+                self.entries.move_to_end(key)
+                return found
+        found = _spline_weights(length, np.frombuffer(offsets, dtype=np.int64))
+        found.flags.writeable = False  # shared by every caller
+        size = _entry_bytes(key, found)
+        if size > self.max_bytes:
+            return found
+        with self.lock:
+            if key not in self.entries:  # another thread may have stored it meanwhile
+                self.entries[key] = found
+                self.nbytes += size
+            while self.nbytes > self.max_bytes:
+                old_key, old = self.entries.popitem(last=False)
+                self.nbytes -= _entry_bytes(old_key, old)
+        return found
+
+
+def _entry_bytes(key: tuple[int, bytes], weights: np.ndarray) -> int:
+    return weights.nbytes + len(key[1])
+
+
+_LAYOUT_WEIGHTS = _WeightsCache(SPLINE_WEIGHTS_CACHE_BYTES)
+
+
 def _layout_weights(length: int, offsets: bytes) -> np.ndarray:
-    """``_spline_weights`` for the int64 ``offsets`` given as bytes, remembered: gaps of
-    one length share a few layouts (most often every context frame measured), in one
-    trial's real and artificial gaps and from trial to trial."""
-    weights = _spline_weights(length, np.frombuffer(offsets, dtype=np.int64))
-    weights.flags.writeable = False  # shared by every caller
-    return weights
+    """``_spline_weights`` for the int64 ``offsets`` given as bytes, remembered (within
+    :data:`SPLINE_WEIGHTS_CACHE_BYTES`): gaps of one length share a few layouts (most
+    often every context frame measured), in one trial's real and artificial gaps and
+    from trial to trial."""
+    return _LAYOUT_WEIGHTS.weights(length, offsets)
 
 
 def _spline_weights(length: int, offsets: np.ndarray) -> np.ndarray:

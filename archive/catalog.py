@@ -477,7 +477,7 @@ def rebuild(root: str | Path) -> dict[str, pa.Table]:
         covered = [(path, entry) for path, entry in _pending(root) if _settled(root, entry)]
         tables = build(root)
         _write_tables(root, tables)
-        _remove_segments(root)
+        _remove_segments(root, _segment_files(root))
         for path, _ in covered:
             path.unlink(missing_ok=True)
     return tables
@@ -534,14 +534,17 @@ def _read_tables(root: Path) -> dict[str, pa.Table] | None:
     return assemble(captures, derived, read_audits(root))
 
 
-def _current_rows(root: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]] | None:
-    """The capture and derived rows of the catalog as stored (segments applied), not yet
-    assembled into tables; None as for :func:`_read_tables`."""
+def _current_rows(root: Path, segments: list[tuple[Path, int]],
+                  ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]] | None:
+    """The capture and derived rows of the catalog as stored with ``segments`` (the
+    segment files, as :func:`_segment_files` lists them) applied, not yet assembled into
+    tables; None as for :func:`_read_tables`."""
     stored = _stored(root)
     if stored is None:
         return None
     tables, generation = stored
-    return _resolve(tables["captures"].to_pylist(), tables["derived"].to_pylist(), _segment_ops(root, generation))
+    return _resolve(tables["captures"].to_pylist(), tables["derived"].to_pylist(),
+                    _segment_ops(root, generation, segments))
 
 
 def load(root: str | Path) -> dict[str, pa.Table]:
@@ -583,17 +586,21 @@ def current_in_memory(root: str | Path) -> dict[str, pa.Table]:
 
 
 def _update(root: Path, drop: Callable[[dict[str, Any]], bool], add_captures: list[dict[str, Any]],
-            add_derived: list[dict[str, Any]], drop_derived: Callable[[dict[str, Any]], bool]) -> None:
-    """Write every table afresh with rows dropped and added (the segments folded in)."""
+            add_derived: list[dict[str, Any]], drop_derived: Callable[[dict[str, Any]], bool]) -> int:
+    """Write every table afresh with rows dropped and added (the segments folded in);
+    returns how many segment files there were."""
     with archive_lock(root):
-        current = _current_rows(root)
+        # Listed once: under the lock no other writer adds or removes a segment.
+        segments = _segment_files(root)
+        current = _current_rows(root, segments)
         if current is None:
             rebuild(root)
-            return
+            return len(segments)
         captures = [r for r in current[0] if not drop(r)] + add_captures
         derived = [r for r in current[1] if not drop_derived(r)] + add_derived
         _write_tables(root, assemble(captures, derived, read_audits(root)))
-        _remove_segments(root)
+        _remove_segments(root, segments)
+        return len(segments)
 
 
 def record_capture(root: str | Path, capture_id: str) -> None:
@@ -733,10 +740,13 @@ def _segment_files(root: Path) -> list[tuple[Path, int]]:
     return sorted(found, key=lambda f: f[0].name)
 
 
-def _segment_ops(root: Path, generation: str) -> list[dict[str, Any]]:
-    """The operations of every segment folded onto tables of ``generation``, in order."""
+def _segment_ops(root: Path, generation: str, segments: list[tuple[Path, int]] | None = None,
+                 ) -> list[dict[str, Any]]:
+    """The operations of every segment folded onto tables of ``generation``, in order;
+    ``segments`` the segment files as :func:`_segment_files` lists them (listed here
+    when not given)."""
     ops: list[dict[str, Any]] = []
-    for path, _ in _segment_files(root):
+    for path, _ in _segment_files(root) if segments is None else segments:
         try:
             segment = json.loads(path.read_text())
         except (OSError, ValueError) as exc:
@@ -763,9 +773,10 @@ def _segment_rows(root: Path, generation: str) -> int:
     return sum(n for _, n in _segment_files(root))
 
 
-def _remove_segments(root: Path) -> None:
+def _remove_segments(root: Path, segments: list[tuple[Path, int]]) -> None:
+    """Remove the running count and ``segments`` (as :func:`_segment_files` lists them)."""
     root.joinpath(*SEGMENTS_DIR, SEGMENT_COUNT_FILE).unlink(missing_ok=True)
-    for path, _ in _segment_files(root):
+    for path, _ in segments:
         path.unlink(missing_ok=True)
 
 
@@ -846,11 +857,7 @@ def _rewrite_due(root: Path, segment_rows: int) -> bool:
 def compact(root: str | Path) -> int:
     """Write the tables afresh with every segment folded in, and remove the segments;
     returns how many segment files there were."""
-    root = Path(root).resolve()
-    with archive_lock(root):
-        segments = len(_segment_files(root))
-        _update(root, lambda r: False, [], [], lambda r: False)
-    return segments
+    return _update(Path(root).resolve(), lambda r: False, [], [], lambda r: False)
 
 
 def apply_journal(root: str | Path) -> int:

@@ -112,7 +112,7 @@ def test_segments_left_by_a_writer_killed_after_rewriting_the_tables_are_ignored
     _add_and_fold(root, 0)
     _add_and_fold(root, 1)
 
-    def killed(root):
+    def killed(root, segments):
         raise KeyboardInterrupt("killed between the new tables and the removal of the segments")
 
     monkeypatch.setattr(catalog, "_remove_segments", killed)
@@ -230,3 +230,23 @@ def test_catalog_compact_leaves_a_table_file_complete_on_its_own(tmp_path, capsy
     with pytest.raises(SystemExit) as both:  # one or the other
         main(["catalog", "--archive", str(root), "--compact", "--rebuild"])
     assert both.value.code == 2
+
+
+def test_compact_lists_the_segments_folder_once(tmp_path, monkeypatch):
+    root = tmp_path / "arch"
+    _archive_with(root, 3)
+    for i in range(2):
+        _add_and_fold(root, i)
+    listings = []
+    listed = catalog._segment_files
+
+    def counted(root):
+        listings.append(root)
+        return listed(root)
+
+    monkeypatch.setattr(catalog, "_segment_files", counted)
+    assert catalog.compact(root) == 2
+    assert len(listings) == 1
+    monkeypatch.undo()
+    assert not _segments(root)
+    _assert_equals_rebuild(root)

@@ -291,18 +291,16 @@ class _Glyphs:
             self.masks[key] = found
         return found
 
-    def on_white(self, text: str, size: float, rotation: int, colour: np.ndarray) -> np.ndarray:
+    def on_white(self, text: str, size: float, rotation: int, colour: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """``(h, w, 3)`` uint8: ``text`` at ``size`` points turned by ``rotation`` (0 or
-        90) in ``colour`` (three 0-255 floats) laid on white (:func:`_blend`). Most of a
-        page's texts sit on white, and a page repeats them (tick labels, names, axes):
-        kept, a text costs a copy rather than a blend."""
+        90) in ``colour`` (three 0-255 floats) laid on white (:func:`_blend`), from its
+        coverage ``mask`` ``(h, w)`` uint8 (:meth:`mask`, turned by ``rotation``). Most
+        of a page's texts sit on white, and a page repeats them (tick labels, names,
+        axes): kept, a text costs a copy rather than a blend."""
         key = (text, size, rotation, colour.tobytes())
         found = self.inked.get(key)
         if found is not None:
             return found
-        mask = self.mask(text, size)
-        if rotation == 90:
-            mask = np.rot90(mask)
         found = _blend(np.full((*mask.shape, 3), 255, np.uint8), mask, colour)
         found.flags.writeable = False
         with self.lock:
@@ -505,7 +503,7 @@ class _Canvas:
                 continue
             region = out[y0:y1, x0:x1]
             if region.shape[:2] == mask.shape and region.min() == 255:
-                region[...] = self.glyphs.on_white(text, size, rotation, colour)
+                region[...] = self.glyphs.on_white(text, size, rotation, colour, mask)
             else:
                 region[...] = _blend(region, mask[y0 - top:y1 - top, x0 - left:x1 - left], colour)
         return rows, out

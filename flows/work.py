@@ -194,7 +194,8 @@ def delivered_path(job: CaptureUnit) -> str:
 
 def portable_report(report: dict[str, Any], job: CaptureUnit, staged: Staged, archive_root: str) -> dict[str, Any]:
     """A quarantine or failure report as the archive keeps it: the source path relative
-    to the inbox, the host label, the session's paths relative, and no machine path in
+    to the inbox, the host label, the session's paths relative, every text
+    :func:`displayable` (as :func:`displayable_tree` makes it) and no machine path in
     any message (the delivered path, the staged copy, the inbox and archive roots are
     rewritten; a traceback keeps the code's own paths, which say where the fault is)."""
     relative = delivered_path(job)
@@ -205,14 +206,16 @@ def portable_report(report: dict[str, Any], job: CaptureUnit, staged: Staged, ar
     if inbox:
         prefixes += [(displayable(str(root)) + os.sep, "") for root in (Path(inbox), Path(inbox).resolve())]
 
+    # One walk does both: each text made displayable, then its machine paths rewritten.
     def rewrite(value: Any) -> Any:
         if isinstance(value, str):
+            value = displayable(value)
             for old, new in prefixes:
                 value = value.replace(old, new)
             return value
         if isinstance(value, dict):
-            return {k: rewrite(v) for k, v in value.items()}
-        if isinstance(value, list):
+            return {displayable(k) if isinstance(k, str) else k: rewrite(v) for k, v in value.items()}
+        if isinstance(value, list | tuple):
             return [rewrite(v) for v in value]
         return value
 
@@ -303,7 +306,7 @@ def package(job: CaptureJob, archive_root: str) -> CaptureResult:
         refusal = job.error.get("report") or {"status": "error", "path": job.path, "sha256": job.sha256,
                                               "errors": [job.error], "warnings": result["warnings"]}
         # Kept so that the original can be judged again later as the trial it was.
-        refusal = portable_report(displayable_tree({**refusal, "role": job.role}), job, staged, archive_root)
+        refusal = portable_report({**refusal, "role": job.role}, job, staged, archive_root)
         # Journaled ahead of the move: a kill right after it leaves the entry behind.
         catalog.journal_quarantine(archive_root, job.sha256, staging=staged.staging_dir)
         where = store.quarantine_staged(staged, refusal)
@@ -390,7 +393,7 @@ def failure_result(job: CaptureUnit, staged_job: CaptureJob | None, archive_root
                    "role": job.role}
         if unjudged:
             failure["unjudged_tries"] = tries
-        failure = portable_report(displayable_tree(failure), job, staged, archive_root)
+        failure = portable_report(failure, job, staged, archive_root)
         if quarantine:
             catalog.journal_quarantine(archive_root, staged.sha256, staging=staged.staging_dir)
             result["quarantine"] = str(store.quarantine_staged(staged, failure))

@@ -2,7 +2,7 @@
 thousands of loose files, a re-process of a whole archive after a version bump.
 
     .venv/bin/python bench/bench_scale.py [--out bench/results_scale.md]
-        [--trial-seconds 12] [--migration-files 3000] [--skip-migration]
+        [--trial-seconds 12] [--pairs 3] [--migration-files 3000] [--skip-migration]
         [--migration-from bench/results_scale.json]
 
 Everything runs in this one process against one Prefect API (a local server started
@@ -17,7 +17,10 @@ same time. Measured:
   against a bare ezc3d read of the same files gives the pipeline's cost per trial.
 - Ingest of a batch of sessions x (1 static + 3 dynamic) on a local Dask cluster of
   1 and of 2 worker processes; clusters are started before timing (their start is
-  reported apart, as a CLI run pays it once).
+  reported apart, as a CLI run pays it once). The runs come in ``--pairs`` pairs (1
+  then 2 workers, the next pair 2 then 1), each pair followed by the machine's own
+  1-against-2 ratio on a pure-Python loop: the host's load moves from minute to
+  minute, so each pair's ratio is read beside what two processes got at that time.
 - Time per capture at 8, 16 and 32 captures on 2 workers (cost growth).
 - Re-process of the 32-capture archive after a motion-stage version bump (applied in
   this process and in every worker), on 1 and on 2 workers.
@@ -158,6 +161,21 @@ def _array_sweeps(n: int) -> float:
     return float(a[0])
 
 
+def python_loop_ratio(size: int = 4_000_000) -> float:
+    """What two processes get here now: 4 equal pieces of a pure-Python loop on a
+    pool of 1 against a pool of 2 (wall time of 1 over wall time of 2)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    walls = {}
+    for n in (1, 2):
+        with ProcessPoolExecutor(n) as pool:
+            list(pool.map(_python_loop, [size // 20] * n))
+            started = time.perf_counter()
+            list(pool.map(_python_loop, [size] * 4))
+            walls[n] = time.perf_counter() - started
+    return walls[1] / walls[2]
+
+
 def machine_scaling() -> dict:
     """The machine's own ceiling: a pure-Python loop and memory-bound numpy sweeps, the
     same work on a process pool of 1 and of 2 (alternated 1, 2, 1, 2), so that the
@@ -197,6 +215,8 @@ def main() -> None:
     # more than the workers.
     parser.add_argument("--trial-seconds", type=float, default=12.0)
     parser.add_argument("--batch-sessions", type=int, default=8)
+    parser.add_argument("--pairs", type=int, default=3,
+                        help="pairs of 1- and 2-worker runs, for ingest and for re-process")
     parser.add_argument("--migration-files", type=int, default=3000)
     parser.add_argument("--migration-seconds", type=float, default=0.5)
     parser.add_argument("--skip-migration", action="store_true")
@@ -267,13 +287,17 @@ def main() -> None:
                 ingest([warm], work / f"arch-warm{n}", cluster.scheduler_address)
 
             facts["ingest"] = {}
-            for n in (1, 2, 1, 2):  # alternated, each twice: the machine is noisy
+            facts["machine_beside"] = {"ingest": [], "reprocess": []}
+            order = [n for i in range(args.pairs) for n in ((1, 2) if i % 2 == 0 else (2, 1))]
+            for i, n in enumerate(order):  # alternated pairs: the machine is noisy
                 cluster = clusters[n][0]
                 run = ingest(batch, work / f"arch-batch{n}-{time.monotonic_ns()}", cluster.scheduler_address)
                 facts["ingest"].setdefault(n, []).append(
                     {"wall": run["wall"], "count": run["count"], "units_s": _units_seconds(run), "cpu_s": run["cpu_s"],
                      "statuses": sorted({r["status"] for r in run["results"]})})
                 print(f"ingest {run['count']} on {n}: {run['wall']:.1f} s", file=sys.stderr)
+                if i % 2:
+                    facts["machine_beside"]["ingest"].append(python_loop_ratio())
 
             facts["growth"] = {}
             address2 = clusters[2][0].scheduler_address
@@ -289,7 +313,7 @@ def main() -> None:
             facts["machine"] = machine_scaling()
 
             facts["reprocess"] = {}
-            for i, n in enumerate((1, 2, 1, 2)):
+            for i, n in enumerate(order):
                 tag = f"+bench{i}"
                 bump_motion_version(tag)
                 for _, client, _ in clusters.values():
@@ -299,6 +323,8 @@ def main() -> None:
                     {"wall": run["wall"], "count": run["count"], "units_s": _units_seconds(run), "cpu_s": run["cpu_s"],
                      "statuses": sorted({r["status"] for r in run["results"]})})
                 print(f"reprocess {run['count']} on {n}: {run['wall']:.1f} s", file=sys.stderr)
+                if i % 2:
+                    facts["machine_beside"]["reprocess"].append(python_loop_ratio())
 
             if args.skip_migration and args.migration_from:
                 earlier = json.loads(args.migration_from.read_text())
@@ -381,14 +407,18 @@ def report(facts: dict, args: argparse.Namespace) -> list[str]:
         "",
         "Local Dask clusters started before timing "
         f"({', '.join(f'{n} worker(s): {s:.1f} s' for n, s in facts['cluster_start_s'].items())}), "
-        "warmed by a one-capture run; runs alternated 1, 2, 1, 2.",
+        "warmed by a one-capture run; runs in pairs, 1 then 2 workers, the next pair 2 then 1.",
         "",
-        "Busy: the captures' own seconds over the wall time and the workers (how full the "
-        "orchestration keeps them). One capture 2 / 1: a capture's mean time when two run at "
-        "once against one at a time (what the machine gives two processes).",
+        "Throughput 2 / 1: the median over the pairs of each pair's ratio (pairs in brackets). "
+        "Machine beside: right after each pair, 4 pieces of a pure-Python loop on a pool of 1 "
+        "against a pool of 2, the most two processes got from the host at that time. Busy: the "
+        "captures' own seconds over the wall time and the workers (how full the orchestration "
+        "keeps them). One capture 2 / 1: a capture's mean time when two run at once against one "
+        "at a time.",
         "",
-        "| work | captures | 1 worker (s) | 2 workers (s) | throughput 2 / 1 | busy on 2 | one capture 2 / 1 |",
-        "|---|---:|---|---|---:|---:|---:|",
+        "| work | captures | 1 worker (s) | 2 workers (s) | throughput 2 / 1 | machine beside | busy on 2 "
+        "| one capture 2 / 1 |",
+        "|---|---:|---|---|---:|---:|---:|---:|",
     ]
 
     def busy_and_slowdown(walls: dict, units: dict) -> tuple[str, str]:
@@ -402,9 +432,13 @@ def report(facts: dict, args: argparse.Namespace) -> list[str]:
         one, two = [r["wall"] for r in runs[1]], [r["wall"] for r in runs[2]]
         busy, slow = busy_and_slowdown({n: [r["wall"] for r in runs[n]] for n in (1, 2)},
                                        {n: [r["units_s"] for r in runs[n]] for n in (1, 2)})
+        pairs = [a / b for a, b in zip(one, two, strict=True)]
+        beside = facts.get("machine_beside", {}).get(name, [])
         lines.append(f"| {name} | {runs[1][0]['count']} | {', '.join(f'{w:.1f}' for w in one)} | "
-                     f"{', '.join(f'{w:.1f}' for w in two)} | **{_median(one) / _median(two):.2f}x** | "
-                     f"{busy} | {slow} |")
+                     f"{', '.join(f'{w:.1f}' for w in two)} | **{_median(pairs):.2f}x** "
+                     f"({', '.join(f'{r:.2f}' for r in pairs)}) | "
+                     + (f"{_median(beside):.2f}x ({', '.join(f'{r:.2f}' for r in beside)})" if beside else "")
+                     + f" | {busy} | {slow} |")
     raw = facts["raw"]
     one, two = raw["walls"][1], raw["walls"][2]
     cpu_lines = []
@@ -420,11 +454,11 @@ def report(facts: dict, args: argparse.Namespace) -> list[str]:
     lines.append(f"| the same work without Prefect or Dask: {raw['files']} loose {raw['seconds']:g} s trials "
                  f"on a process pool | {raw['files']} | "
                  f"{', '.join(f'{w:.1f}' for w in one)} | {', '.join(f'{w:.1f}' for w in two)} | "
-                 f"{_median(one) / _median(two):.2f}x | {busy} | {slow} |")
+                 f"{_median(one) / _median(two):.2f}x | | {busy} | {slow} |")
     for kernel, walls in facts.get("machine", {}).items():
         one, two = walls[1], walls[2]
         lines.append(f"| the machine alone: {kernel}, 4 equal pieces | | {', '.join(f'{w:.2f}' for w in one)} | "
-                     f"{', '.join(f'{w:.2f}' for w in two)} | {_median(one) / _median(two):.2f}x | | |")
+                     f"{', '.join(f'{w:.2f}' for w in two)} | {_median(one) / _median(two):.2f}x | | | |")
     if cpu_lines:
         lines += ["", "CPU per capture (ms): the workers and their reader and bagit children; this process "
                   "(the flow, its Prefect client, the Dask scheduler); the run's API server. On 2 cores the last "

@@ -16,7 +16,9 @@ place with one ``rename``, so an interrupted run leaves no partial package.
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import itertools
 import json
 import os
 import re
@@ -147,10 +149,181 @@ def read_json_object(path: Path) -> dict[str, Any]:
 
 
 def write_json_atomic(path: Path, data: Any, *, indent: int | None = 2) -> None:
-    """Write JSON to ``path`` through a temporary file and a rename; ``indent`` None
-    writes one line (Python's C encoder: several times faster than an indented one)."""
+    """Write JSON to ``path`` through a temporary file and a rename, keys sorted, NaN
+    and infinity refused (ValueError). ``indent`` None writes one line; an ``indent``
+    writes :func:`readable_json`'s layout."""
+    text = json.dumps(data, sort_keys=True, allow_nan=False) if indent is None else readable_json(data, indent)
     with atomic_path(path, ".json") as tmp:
-        tmp.write_text(json.dumps(data, indent=indent, sort_keys=True, allow_nan=False) + "\n")
+        tmp.write_text(text + "\n")
+
+
+# Python's JSON encoder runs in C only without indentation. An indented document is
+# put together here from what the C encoder writes in a few calls: in one call every
+# value that goes on one line and every list of lists (cut apart by
+# :func:`_one_line_texts`), in one call per depth the dicts with no container in them
+# (:func:`_flat_dict_texts`). Python walks only the containers above those.
+_CONTAINERS = (dict, list, tuple)
+# ``any(map(isinstance, values, _ANY_CONTAINER))``: whether ``values`` hold a container.
+_ANY_CONTAINER = itertools.repeat(_CONTAINERS)
+_ANY_LIST = itertools.repeat((list, tuple))
+# Keys and values apart by a character no JSON text holds unescaped, so that one
+# document of many values can be cut back into their texts.
+_CUT = "\x00"
+_ONE_LINE_BATCH = json.JSONEncoder(separators=(", ", _CUT), allow_nan=False)
+_ONE_LINE = json.JSONEncoder(separators=(", ", ": "), sort_keys=True, allow_nan=False)
+_text = json.encoder.encode_basestring_ascii  # a str as JSON text, as json.dumps writes it
+
+
+def readable_json(data: Any, indent: int = 2) -> str:
+    """``data`` as JSON text for a person to read, keys sorted, NaN and infinity refused
+    (ValueError), what ``json.loads`` reads back as ``data``.
+
+    Layout: ``json.dumps(data, indent=indent)``'s, one key or item a line, each level
+    indented by ``indent`` spaces, except that a list (or tuple) holding no list, tuple
+    or dict is written on one line, items separated by ``", "`` (``[1.5, 2, "a"]``), so a
+    3 x 3 matrix takes three lines. Empty containers are ``{}`` and ``[]``.
+    """
+    layout = _Layout(" " * indent)
+    layout.add(data, "\n")
+    return layout.text()
+
+
+class _Layout:
+    """The pieces of one :func:`readable_json` text. The values that go on one line, the
+    lists of lists and the dicts with no container in them are left as places to fill,
+    filled at the end from a few calls of the C encoder."""
+
+    def __init__(self, step: str) -> None:
+        self.step = step
+        self.pieces: list[str] = []
+        self.one_line_places: list[int] = []
+        self.one_line: list[Any] = []
+        self.list_lists: list[tuple[int, Any, str]] = []  # place, list, its newline
+        self.flat_dicts: dict[str, tuple[list[int], list[dict]]] = {}  # line start -> places, dicts
+        self.enclosing: set[int] = set()
+
+    def add(self, value: Any, newline: str) -> None:
+        """Append ``value``, its first line at the current position and any other line
+        after ``newline`` (a line break and the current indentation)."""
+        if isinstance(value, dict) and value:
+            if any(map(isinstance, value.values(), _ANY_CONTAINER)):
+                self.add_dict(value, newline)
+            else:
+                places, dicts = self.flat_dicts.setdefault(newline + self.step, ([], []))
+                places.append(len(self.pieces))
+                dicts.append(value)
+                self.pieces.append("")
+        elif isinstance(value, list | tuple) and any(map(isinstance, value, _ANY_CONTAINER)):
+            if all(map(isinstance, value, _ANY_LIST)):
+                self.list_lists.append((len(self.pieces), value, newline))
+                self.pieces.append("")
+            else:
+                self.add_list(value, newline)
+        else:
+            self.one_line_places.append(len(self.pieces))
+            self.one_line.append(value)
+            self.pieces.append("")
+
+    def add_dict(self, value: dict, newline: str) -> None:
+        """:meth:`add` of a dict one key a line."""
+        self._enter(value)
+        pieces = self.pieces
+        inner = newline + self.step
+        separator = "{" + inner
+        for key, item in sorted(value.items()):
+            # A key that is not text is named as json.dumps names it.
+            name = _text(key) if isinstance(key, str) else _ONE_LINE.encode({key: 0})[1:-4]
+            pieces.append(separator + name + ": ")
+            if isinstance(item, _CONTAINERS):
+                self._add_item(item, inner)
+            else:
+                self.one_line_places.append(len(pieces))
+                self.one_line.append(item)
+                pieces.append("")
+            separator = "," + inner
+        pieces.append(newline + "}")
+        self.enclosing.discard(id(value))
+
+    def add_list(self, value: list | tuple, newline: str) -> None:
+        """:meth:`add` of a list one item a line."""
+        self._enter(value)
+        pieces = self.pieces
+        inner = newline + self.step
+        separator = "[" + inner
+        for item in value:
+            pieces.append(separator)
+            self._add_item(item, inner)
+            separator = "," + inner
+        pieces.append(newline + "]")
+        self.enclosing.discard(id(value))
+
+    def _add_item(self, item: Any, newline: str) -> None:
+        """:meth:`add` of a container's item; a value that goes on one line (the most
+        common item of the archive's files) without a call."""
+        if not isinstance(item, _CONTAINERS) or (
+                not isinstance(item, dict) and not any(map(isinstance, item, _ANY_CONTAINER))):
+            self.one_line_places.append(len(self.pieces))
+            self.one_line.append(item)
+            self.pieces.append("")
+        else:
+            self.add(item, newline)
+
+    def _enter(self, container: Any) -> None:
+        if id(container) in self.enclosing:
+            raise ValueError("Circular reference detected")
+        self.enclosing.add(id(container))
+
+    def text(self) -> str:
+        pieces = self.pieces
+        lists = [value for _, value, _ in self.list_lists]
+        texts = _one_line_texts(self.one_line + lists)
+        if texts is None:  # a list of lists holds a dict: its text is made item by item
+            texts = [*_one_line_texts(self.one_line), *[None] * len(lists)]
+        for place, text in zip(self.one_line_places, texts, strict=False):
+            pieces[place] = text
+        for (place, value, newline), text in zip(self.list_lists, texts[len(self.one_line):], strict=True):
+            # Every item is a list, so each puts one "[" or more in the text, exactly one
+            # when it holds no list; without text ('"') a "[" or "{" is a container and
+            # "], [" lies between two items.
+            if text is None or '"' in text or "{" in text or text.count("[") != len(value) + 1:
+                layout = _Layout(self.step)
+                layout.add_list(value, newline)
+                pieces[place] = layout.text()
+            else:
+                inner = newline + self.step
+                pieces[place] = "[" + inner + text[1:-1].replace("], [", "]," + inner + "[") + newline + "]"
+        for inner, (places, dicts) in self.flat_dicts.items():
+            for place, text in zip(places, _flat_dict_texts(dicts, inner, inner[:-len(self.step) or None]),
+                                   strict=True):
+                pieces[place] = text
+        return "".join(pieces)
+
+
+def _one_line_texts(values: list[Any]) -> list[str] | None:
+    """The one-line JSON text of each of ``values``; None when one of them holds a dict."""
+    if not values:
+        return []
+    # {"0"<cut>v0, "1"<cut>v1, ...}: each cut piece after the first is a value, ", " and
+    # the next key (of digits only), the last a value and the closing brace. A dict in a
+    # value would cut it too.
+    cut = _ONE_LINE_BATCH.encode(dict(enumerate(values))).split(_CUT)
+    if len(cut) != len(values) + 1:
+        return None
+    return [piece[:piece.rindex(", ")] for piece in cut[1:-1]] + [cut[-1][:-1]]
+
+
+@functools.lru_cache(maxsize=64)
+def _lines_encoder(item_separator: str) -> json.JSONEncoder:
+    return json.JSONEncoder(separators=(item_separator, ": "), sort_keys=True, allow_nan=False)
+
+
+def _flat_dict_texts(dicts: list[dict], inner: str, newline: str) -> list[str]:
+    """The text of each of ``dicts`` (non-empty, no container among their values), one
+    key a line after ``inner``, the closing brace after ``newline``."""
+    # [{k: v,<inner>k: v},<inner>{...}]: with no container among the values, a "}" and
+    # a separator come only where one dict ends and the next starts.
+    bodies = _lines_encoder("," + inner).encode(dicts)[2:-2].split("}," + inner + "{")
+    return ["{" + inner + body + newline + "}" for body in bodies]
 
 
 def latest_version_key(record: dict[str, Any]) -> str:

@@ -57,6 +57,7 @@ from tasks import (
     validate,
 )
 from tasks import ingest as ingest_stage
+from tasks.unmeasured_samples import OriginRuns
 
 # The QC page is derived like any output: a change in its rendering is a new version
 # (1.4.1: the same pixels, deflated by ISA-L).
@@ -352,14 +353,23 @@ def run_export(work: Path, provenance: dict[str, Any]) -> StageOutcome:
         meta: dict[str, Any] = {"parquet": sorted(p.name for p in written.values())}
         meta["exr"] = export_exr.write_exr(motion, work / "motion.exr", markers=markers,
                                            provenance=provenance_in_files)
-        # Both BVH files (this one and the root-only one) from one set of angles.
-        bvh = export_bvh.BvhChannels(motion) if motion is not None else None
+        # What several writers record or animate, found once: the runs of samples that
+        # are not measurements (markers: TRC, glTF, C3D; joints: BVH, glTF, MOT) and the
+        # joints' held rotations in the export axes (BVH, glTF).
+        marker_runs = OriginRuns.of(markers.origin)
+        joint_runs = OriginRuns.of(motion.joint_origin) if motion is not None else None
+        bvh = None
         if motion is not None:
+            rotations = export_bvh.export_rotations(motion)
+            # Both BVH files (this one and the root-only one) from one set of angles.
+            bvh = export_bvh.BvhChannels(motion, rotations=rotations, joint_runs=joint_runs)
             meta["bvh"] = export_bvh.write_document(bvh.document(export_bvh.SOCKET_CHANNELS), work / "motion.bvh")
             meta["gltf"] = export_gltf.write_gltf(motion, work / "motion.glb", markers=markers,
-                                                  provenance=provenance_in_files)
+                                                  provenance=provenance_in_files, rotations=rotations,
+                                                  joint_runs=joint_runs, marker_runs=marker_runs)
         files = meta["parquet"] + ["motion.exr"] + (["motion.bvh", "motion.glb"] if motion else [])
-        files += write_biomechanics_exports(work, markers, motion, capture, meta, bvh=bvh)
+        files += write_biomechanics_exports(work, markers, motion, capture, meta, bvh=bvh, marker_runs=marker_runs,
+                                            joint_runs=joint_runs)
         write_json_atomic(work / "exports.json", meta)
         return "done", ", ".join(files), {"files": files}
 
@@ -367,26 +377,33 @@ def run_export(work: Path, provenance: dict[str, Any]) -> StageOutcome:
 
 
 def write_biomechanics_exports(work: Path, markers: MarkerSamples, motion: Any, capture: dict[str, Any],
-                               meta: dict[str, Any], bvh: export_bvh.BvhChannels | None = None) -> list[str]:
+                               meta: dict[str, Any], bvh: export_bvh.BvhChannels | None = None, *,
+                               marker_runs: OriginRuns | None = None,
+                               joint_runs: OriginRuns | None = None) -> list[str]:
     """The gap-filled C3D, the TRC and, with a motion, the MOT and the root-only BVH
     into ``work``; their metadata into ``meta``. Returns the names written. ``bvh``:
-    the motion's BVH channels when they are made already (for ``motion.bvh``).
+    the motion's BVH channels when they are made already (for ``motion.bvh``);
+    ``marker_runs`` and ``joint_runs``: ``OriginRuns.of`` the markers' and the joints'
+    origin, when they are found already.
 
     A C3D the format cannot hold (more runs of filled samples than a parameter section
     has room for) is recorded in ``meta`` with the reason instead of failing the stage.
     """
     written = []
+    marker_runs = OriginRuns.of(markers.origin) if marker_runs is None else marker_runs
     try:
         meta["c3d"] = export_c3d.write_c3d(markers, work / C3D_FILE, units_declared=capture["units_declared"],
-                                           unit_scale=float(capture["unit_scale"]))
+                                           unit_scale=float(capture["unit_scale"]), marker_runs=marker_runs)
         written.append(C3D_FILE)
     except export_c3d.C3dExportError as exc:
         meta["c3d"] = {"format": "c3d", "not_written": str(exc)}
-    meta["trc"] = export_opensim.write_trc(markers, work / TRC_FILE)
+    meta["trc"] = export_opensim.write_trc(markers, work / TRC_FILE, marker_runs=marker_runs)
     written.append(TRC_FILE)
     if motion is not None:
-        meta["mot"] = export_opensim.write_mot(motion, work / MOT_FILE)
-        channels = bvh if bvh is not None else export_bvh.BvhChannels(motion)
+        if joint_runs is None:
+            joint_runs = OriginRuns.of(motion.joint_origin)
+        meta["mot"] = export_opensim.write_mot(motion, work / MOT_FILE, joint_runs=joint_runs)
+        channels = bvh if bvh is not None else export_bvh.BvhChannels(motion, joint_runs=joint_runs)
         root_only = export_bvh.write_document(channels.document(export_bvh.SOCKET_REST), work / BVH_ROOT_ONLY_FILE)
         meta["bvh_root_only"] = {**root_only, "file": BVH_ROOT_ONLY_FILE, "drops": BVH_ROOT_ONLY_DROPS}
         written += [MOT_FILE, BVH_ROOT_ONLY_FILE]

@@ -50,7 +50,7 @@ from scipy.spatial.transform import Rotation
 from schemas.conventions import ORIGIN_FLAGGED, documented_origin_names
 from schemas.motion import MotionResult, forward_kinematics
 from tasks.decimal_text import FixedPointText
-from tasks.unmeasured_samples import hold_unsolved, origin_runs_by_column
+from tasks.unmeasured_samples import OriginRuns, hold_unsolved
 
 ALGORITHM_VERSION: Final = "1.0.0"
 
@@ -153,6 +153,21 @@ def socket_joints(motion: MotionResult) -> list[int]:
     return [j for j in range(1, motion.skeleton.n_joints) if deviation[j] > MOVING_JOINT_TOLERANCE]
 
 
+def export_rotations(motion: MotionResult, lab_to_export: np.ndarray = LAB_TO_Y_UP) -> np.ndarray:
+    """Every joint's local rotation in the export axes, ``(F, J, 4)`` float64 unit
+    quaternions xyzw, an unsolved sample held at the last solved one (identity before
+    the first): what the BVH and the glTF animate."""
+    c = np.asarray(lab_to_export, dtype=np.float64)
+    turned = np.empty((motion.n_frames, motion.skeleton.n_joints, 4))
+    # Every joint's samples held at once: the same values as joint by joint.
+    held = hold_unsolved(np.asarray(motion.local_rotations, dtype=np.float64), np.array([0.0, 0.0, 0.0, 1.0]))
+    for j in range(motion.skeleton.n_joints):
+        quats = np.ascontiguousarray(held[:, j])  # contiguous, as hold_unsolved's copies were
+        # C R C^T for a proper rotation C: the same angle about the turned axis, q' = (C v, w).
+        turned[:, j] = np.concatenate([quats[:, :3] @ c.T, quats[:, 3:]], axis=1)
+    return turned
+
+
 def _depth_first(parents: np.ndarray) -> list[int]:
     children: dict[int, list[int]] = {}
     for j in range(1, len(parents)):
@@ -169,10 +184,15 @@ class BvhChannels:
     """What the BVH variants of one motion share, computed once: the rest offsets, the
     joints that move in their socket, each joint's rotation angles and the translations
     of the root and of those joints (``unit``, ``lab_to_export`` axes), and the runs of
-    samples that are not measurements. :meth:`document` makes one variant."""
+    samples that are not measurements. :meth:`document` makes one variant.
+
+    ``rotations`` (``export_rotations(motion, lab_to_export)``) and ``joint_runs``
+    (``OriginRuns.of(motion.joint_origin)``), when they are made already for the other
+    exports of the motion."""
 
     def __init__(self, motion: MotionResult, unit: str = DEFAULT_UNIT,
-                 lab_to_export: np.ndarray = LAB_TO_Y_UP) -> None:
+                 lab_to_export: np.ndarray = LAB_TO_Y_UP, *, rotations: np.ndarray | None = None,
+                 joint_runs: OriginRuns | None = None) -> None:
         if unit not in UNIT_SCALE:
             raise ValueError(f"unit must be one of {sorted(UNIT_SCALE)}, got {unit!r}")
         if not motion.rate > 0:
@@ -191,23 +211,17 @@ class BvhChannels:
             source = motion.root_translation if j == 0 else local_t[:, j]
             self.translations[j] = hold_unsolved(np.asarray(source, dtype=np.float64), sk.offsets[j]) @ c.T * scale
         self.orders = ["".join(_AXES[target[_AXES.index(a)]] for a in sk.rotation_orders[j]) for j in range(n_joints)]
-        turned = np.empty((n_frames, n_joints, 4))
-        # Every joint's samples held at once: the same values as joint by joint.
-        held = hold_unsolved(np.asarray(motion.local_rotations, dtype=np.float64), np.array([0.0, 0.0, 0.0, 1.0]))
-        for j in range(n_joints):
-            quats = np.ascontiguousarray(held[:, j])  # contiguous, as hold_unsolved's copies were
-            # C R C^T for a proper rotation C: the same angle about the turned axis.
-            turned[:, j] = np.concatenate([quats[:, :3] @ c.T, quats[:, 3:]], axis=1)
+        turned = export_rotations(motion, c) if rotations is None else rotations
         self.angles = np.zeros((n_frames, n_joints, 3))
         if n_frames:
             # One decomposition for all the joints of one rotation order.
             for order in sorted(set(self.orders)):
                 joints = [j for j in range(n_joints) if self.orders[j] == order]
-                rotations = Rotation.from_quat(turned[:, joints].reshape(-1, 4))
-                self.angles[:, joints] = continuous_euler(rotations, order, n_frames)
+                of_order = Rotation.from_quat(turned[:, joints].reshape(-1, 4))
+                self.angles[:, joints] = continuous_euler(of_order, order, n_frames)
+        found = OriginRuns.of(motion.joint_origin) if joint_runs is None else joint_runs
         self.not_measured = {
-            joint: runs for joint, runs in zip(sk.joint_names, origin_runs_by_column(motion.joint_origin), strict=True)
-            if runs
+            joint: runs for joint, runs in zip(sk.joint_names, found.by_column, strict=True) if runs
         }
         # The motion section of the variant with every socket's channels; the others
         # are its rows without some columns. Per joint, where its columns start.

@@ -61,7 +61,7 @@ from schemas.conventions import (
 )
 from schemas.tables import MarkerSamples
 from tasks.c3d_header import parameter_records
-from tasks.unmeasured_samples import column_runs
+from tasks.unmeasured_samples import OriginRuns
 
 ALGORITHM_VERSION: Final = "1.0.0"
 ORIGIN_GROUP: Final = "ORIGIN"
@@ -103,14 +103,15 @@ def original_unit(units_declared: str | None, unit_scale: float) -> C3dUnit:
     raise C3dExportError(f"no C3D unit is {unit_scale} m")
 
 
-def origin_runs(origin: np.ndarray, first_frame: int) -> np.ndarray:
+def origin_runs(origin: np.ndarray, first_frame: int, found: OriginRuns | None = None) -> np.ndarray:
     """The runs of samples that are not measured, float64 ``(4, n_runs)``: point
     (1-based), first frame (C3D numbering, ``first_frame`` for row 0), frames, code.
 
     origin ``(n_frames, n_points)`` uint8 codes. Points in order, runs in time.
+    ``found``: ``OriginRuns.of(origin)`` when it is made already.
     """
-    column, start, length, code = column_runs(origin)
-    return np.stack([column + 1, first_frame + start, length, code]).astype(np.float64)
+    runs = OriginRuns.of(origin) if found is None else found
+    return np.stack([runs.column + 1, first_frame + runs.start, runs.length, runs.code]).astype(np.float64)
 
 
 def run_parameter_names(n_runs: int) -> list[str]:
@@ -131,14 +132,16 @@ def written_residuals(markers: MarkerSamples) -> np.ndarray:
     return np.where(invalid, -1.0, np.where(measured, kept, 0.0))
 
 
-def checked_runs(markers: MarkerSamples, path_for_errors: str = "the C3D export") -> np.ndarray:
+def checked_runs(markers: MarkerSamples, path_for_errors: str = "the C3D export",
+                 marker_runs: OriginRuns | None = None) -> np.ndarray:
     """:func:`origin_runs` of ``markers``, after the checks that the C3D can hold them
-    (a positive rate, frames from 1, room in the parameter section)."""
+    (a positive rate, frames from 1, room in the parameter section). ``marker_runs``:
+    ``OriginRuns.of(markers.origin)`` when it is made already."""
     if not markers.rate > 0:
         raise C3dExportError(f"{path_for_errors}: a C3D needs a positive frame rate, got {markers.rate}")
     if markers.first_frame < 1:
         raise C3dExportError(f"{path_for_errors}: C3D frames count from 1, got first frame {markers.first_frame}")
-    runs = origin_runs(markers.origin, markers.first_frame)
+    runs = origin_runs(markers.origin, markers.first_frame, marker_runs)
     names = run_parameter_names(runs.shape[1])
     room = PARAMETER_SECTION_BYTES - OTHER_PARAMETERS_RESERVE_BYTES
     needed = runs.shape[1] * RUN_BYTES + len(names) * PARAMETER_RECORD_BYTES
@@ -253,13 +256,17 @@ def probe_frames(residuals: np.ndarray) -> np.ndarray:
                      np.argmin(residuals, axis=0)])
 
 
-def _int16_parameter(section: bytes, group_name: str, name: str) -> int | None:
-    """Offset in ``section`` (a C3D parameter section, Intel) of the value of the scalar
-    int16 parameter ``group_name:name``, or None."""
+def _int16_parameters(section: bytes, names: list[tuple[str, str]]) -> dict[tuple[str, str], int | None]:
+    """Per ``(group, name)`` of ``names``, the offset in ``section`` (a C3D parameter
+    section, Intel) of the value of that scalar int16 parameter: its first record's,
+    None when that is not a scalar int16 or there is none."""
+    offsets: dict[tuple[str, str], int | None] = {}
+    wanted = set(names)
     for record in parameter_records(section, "Intel"):
-        if record.group == group_name and record.name == name:
-            return record.data_offset if record.kind == 2 and record.dims == () else None
-    return None
+        key = (record.group, record.name)
+        if key in wanted and key not in offsets:
+            offsets[key] = record.data_offset if record.kind == 2 and record.dims == () else None
+    return {key: offsets.get(key) for key in names}
 
 
 def data_blocks(data_bytes: int) -> int:
@@ -289,8 +296,9 @@ def _file_head(probe: bytes, n_probe_frames: int, n_points: int, n_frames: int, 
     section = bytes(head[parameters_start:])
     counts = {("POINT", "FRAMES"): (n_probe_frames, n_frames),
               ("ROTATION", "DATA_START"): (data_start + probe_blocks, data_start + blocks)}
-    for (group_name, name), (in_probe, value) in counts.items():
-        at = _int16_parameter(section, group_name, name)
+    offsets = _int16_parameters(section, list(counts))
+    for key, (in_probe, value) in counts.items():
+        at = offsets[key]
         if at is None or struct.unpack_from("<h", section, at)[0] != in_probe:
             return None
         struct.pack_into("<h", head, parameters_start + at, value)
@@ -330,12 +338,14 @@ def write_c3d(
     *,
     units_declared: str | None,
     unit_scale: float,
+    marker_runs: OriginRuns | None = None,
 ) -> dict[str, Any]:
     """Write the gap-filled C3D of ``markers`` to ``path`` in the original's unit
     (``units_declared`` and ``unit_scale`` as ingest recorded them); returns what the
-    archive records of it."""
+    archive records of it. ``marker_runs``: ``OriginRuns.of(markers.origin)`` when it
+    is made already."""
     unit = original_unit(units_declared, unit_scale)
-    runs = checked_runs(markers, str(path))
+    runs = checked_runs(markers, str(path), marker_runs)
     write_c3d_file(markers, unit, runs, path)
     return {
         "format": "c3d",

@@ -40,8 +40,8 @@ import numpy as np
 from schemas.conventions import ORIGIN_FLAGGED, ORIGIN_MISSING, documented_origin_names
 from schemas.motion import MotionResult
 from schemas.tables import MarkerSamples
-from tasks.export_bvh import LAB_TO_Y_UP, socket_joints
-from tasks.unmeasured_samples import hold_unsolved, origin_runs_by_column
+from tasks.export_bvh import LAB_TO_Y_UP, export_rotations, socket_joints
+from tasks.unmeasured_samples import OriginRuns, hold_unsolved
 
 ALGORITHM_VERSION: Final = "1.0.0"
 
@@ -236,8 +236,16 @@ def gltf_asset(
     markers: MarkerSamples | None = None,
     provenance: dict[str, Any] | None = None,
     lab_to_export: np.ndarray = LAB_TO_Y_UP,
+    rotations: np.ndarray | None = None,
+    joint_runs: OriginRuns | None = None,
+    marker_runs: OriginRuns | None = None,
 ) -> GltfAsset:
-    """The glTF document of ``motion`` (and ``markers``); module docstring: contents."""
+    """The glTF document of ``motion`` (and ``markers``); module docstring: contents.
+
+    ``rotations`` (``export_rotations(motion, lab_to_export)``), ``joint_runs``
+    (``OriginRuns.of(motion.joint_origin)``) and ``marker_runs``
+    (``OriginRuns.of(markers.origin)``): when they are made already for the other
+    exports of the capture."""
     if not motion.rate > 0:
         raise ValueError("an animation needs a positive frame rate")
     if motion.n_frames < 1:
@@ -255,7 +263,7 @@ def gltf_asset(
         rest_world[j] = rest_world[int(sk.parents[j])] + rest_offsets[j]
 
     nodes: list[dict[str, Any]] = []
-    joint_runs = origin_runs_by_column(motion.joint_origin)
+    joint_not_measured = (OriginRuns.of(motion.joint_origin) if joint_runs is None else joint_runs).by_column
     for j, name in enumerate(sk.joint_names):
         node: dict[str, Any] = {"name": name}
         if np.any(rest_offsets[j]):
@@ -263,8 +271,8 @@ def gltf_asset(
         children = [k for k in range(n_joints) if sk.parents[k] == j]
         if children:
             node["children"] = children
-        if joint_runs[j]:
-            node["extras"] = {"not_measured": joint_runs[j]}
+        if joint_not_measured[j]:
+            node["extras"] = {"not_measured": joint_not_measured[j]}
         nodes.append(node)
 
     # Skinned mesh in the bind (rest) pose, export frame.
@@ -300,13 +308,9 @@ def gltf_asset(
         channels.append({"sampler": len(samplers) - 1, "target": {"node": node, "path": path}})
 
     sockets = set(socket_joints(motion))
-    # Every joint's samples held at once: the same values as joint by joint.
-    held = hold_unsolved(np.asarray(motion.local_rotations, dtype=np.float64), np.array([0.0, 0.0, 0.0, 1.0]))
+    turned = export_rotations(motion, c) if rotations is None else rotations
     for j in range(n_joints):
-        quats = np.ascontiguousarray(held[:, j])  # contiguous, as hold_unsolved's copies were
-        # Conjugating by the axis change: q' = (C v, w) for a proper rotation C.
-        quats = np.concatenate([quats[:, :3] @ c.T, quats[:, 3:]], axis=1)
-        animate(j, "rotation", continuous_quaternions(quats))
+        animate(j, "rotation", continuous_quaternions(np.ascontiguousarray(turned[:, j])))
         if j == 0 or j in sockets:
             source = motion.root_translation if j == 0 else motion.local_translations[:, j]
             animate(j, "translation", hold_unsolved(np.asarray(source, dtype=np.float64), sk.offsets[j]) @ c.T)
@@ -329,15 +333,15 @@ def gltf_asset(
             }
         )
         tracks = hold_unsolved(markers.positions, np.zeros(3)) @ c.T
-        marker_runs = origin_runs_by_column(markers.origin)
+        marker_not_measured = (OriginRuns.of(markers.origin) if marker_runs is None else marker_runs).by_column
         # A flagged sample is hidden like a missing one: it is no measurement.
         present = ~np.isin(markers.origin, (ORIGIN_MISSING, ORIGIN_FLAGGED))
         hidden = ~present.all(axis=0)
         for p, label in enumerate(markers.labels):
             node_index = len(nodes)
             node = {"name": f"marker:{label}", "mesh": 1}
-            if marker_runs[p]:
-                node["extras"] = {"not_measured": marker_runs[p]}
+            if marker_not_measured[p]:
+                node["extras"] = {"not_measured": marker_not_measured[p]}
             nodes.append(node)
             scene_nodes.append(node_index)
             animate(node_index, "translation", tracks[:, p])
@@ -387,9 +391,14 @@ def write_gltf(
     markers: MarkerSamples | None = None,
     provenance: dict[str, Any] | None = None,
     lab_to_export: np.ndarray = LAB_TO_Y_UP,
+    rotations: np.ndarray | None = None,
+    joint_runs: OriginRuns | None = None,
+    marker_runs: OriginRuns | None = None,
 ) -> dict[str, Any]:
-    """Write ``.glb`` (or ``.gltf``, chosen by the suffix) and return its metadata."""
-    asset = gltf_asset(motion, markers=markers, provenance=provenance, lab_to_export=lab_to_export)
+    """Write ``.glb`` (or ``.gltf``, chosen by the suffix) and return its metadata;
+    ``rotations``, ``joint_runs``, ``marker_runs``: as :func:`gltf_asset` takes them."""
+    asset = gltf_asset(motion, markers=markers, provenance=provenance, lab_to_export=lab_to_export,
+                       rotations=rotations, joint_runs=joint_runs, marker_runs=marker_runs)
     path = Path(path)
     binary = path.suffix.lower() != ".gltf"
     path.write_bytes(asset.glb() if binary else asset.gltf())

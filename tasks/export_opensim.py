@@ -47,7 +47,7 @@ from schemas.motion import MotionResult
 from schemas.tables import MarkerSamples
 from tasks.decimal_text import fixed_point_rows
 from tasks.export_bvh import LAB_TO_Y_UP
-from tasks.unmeasured_samples import hold_unsolved, origin_runs_by_column
+from tasks.unmeasured_samples import OriginRuns, hold_unsolved
 
 ALGORITHM_VERSION: Final = "1.0.0"
 UNIT_PER_METRE: Final[dict[str, float]] = {"mm": 1000.0, "cm": 100.0, "m": 1.0}
@@ -84,10 +84,13 @@ def trc_document(
     name: str = "markers.trc",
     unit: str = DEFAULT_TRC_UNIT,
     lab_to_export: np.ndarray = LAB_TO_Y_UP,
+    marker_runs: OriginRuns | None = None,
 ) -> TextExport:
     """The TRC file of ``markers`` (positions ``(F, P, 3)`` metres, lab frame),
-    written in ``unit`` and the ``lab_to_export`` frame (module docstring)."""
-    header, rows, metadata = trc_parts(markers, name=name, unit=unit, lab_to_export=lab_to_export)
+    written in ``unit`` and the ``lab_to_export`` frame (module docstring).
+    ``marker_runs``: ``OriginRuns.of(markers.origin)`` when it is made already."""
+    header, rows, metadata = trc_parts(markers, name=name, unit=unit, lab_to_export=lab_to_export,
+                                       marker_runs=marker_runs)
     return TextExport(header + b"".join(rows).decode("ascii"), metadata)
 
 
@@ -101,6 +104,7 @@ def trc_parts(
     name: str = "markers.trc",
     unit: str = DEFAULT_TRC_UNIT,
     lab_to_export: np.ndarray = LAB_TO_Y_UP,
+    marker_runs: OriginRuns | None = None,
 ) -> tuple[str, Iterator[bytes], dict[str, Any]]:
     """:func:`trc_document`'s header (its lines up to the data, each ended by ``\\n``),
     its data rows as ASCII chunks of :data:`TRC_ROWS_PER_CHUNK` frames, made as they are
@@ -136,6 +140,7 @@ def trc_parts(
                                     chunk], axis=1)
             yield fixed_point_rows(table, decimals, non_finite=NON_FINITE_TEXT)
 
+    found = OriginRuns.of(markers.origin) if marker_runs is None else marker_runs
     metadata = {
         "format": "trc",
         "algorithm_version": ALGORITHM_VERSION,
@@ -151,7 +156,7 @@ def trc_parts(
         "origin_codes": {str(k): v for k, v in
                          documented_origin_names(bool((markers.origin == ORIGIN_FLAGGED).any())).items()},
         "not_measured": {label: runs for label, runs in
-                         zip(markers.labels, origin_runs_by_column(markers.origin), strict=True) if runs},
+                         zip(markers.labels, found.by_column, strict=True) if runs},
     }
     return "\n".join(header) + "\n", rows(), metadata
 
@@ -178,8 +183,9 @@ def mot_values(motion: MotionResult) -> np.ndarray:
     return np.concatenate([root, angles.reshape(motion.n_frames, -1)], axis=1)
 
 
-def mot_document(motion: MotionResult, *, name: str = "motion.mot") -> TextExport:
-    """The MOT file of ``motion`` (module docstring: its columns and their meaning)."""
+def mot_document(motion: MotionResult, *, name: str = "motion.mot", joint_runs: OriginRuns | None = None) -> TextExport:
+    """The MOT file of ``motion`` (module docstring: its columns and their meaning).
+    ``joint_runs``: ``OriginRuns.of(motion.joint_origin)`` when it is made already."""
     if not motion.rate > 0:
         raise ValueError("a MOT needs a positive frame rate")
     columns = ["time", *mot_columns(motion)]
@@ -189,6 +195,7 @@ def mot_document(motion: MotionResult, *, name: str = "motion.mot") -> TextExpor
     # The times (frame / rate, a positive rate) are finite: NaN text is for the values.
     rows = fixed_point_rows(data, [8] + [6] * (data.shape[1] - 1), non_finite=NON_FINITE_TEXT)
     sk = motion.skeleton
+    found = OriginRuns.of(motion.joint_origin) if joint_runs is None else joint_runs
     metadata = {
         "format": "mot",
         "algorithm_version": ALGORITHM_VERSION,
@@ -204,8 +211,7 @@ def mot_document(motion: MotionResult, *, name: str = "motion.mot") -> TextExpor
         "origin_codes": {str(k): v for k, v in documented_origin_names(
             bool((motion.joint_origin == ORIGIN_FLAGGED).any())).items()},
         "not_measured": {
-            joint: runs for joint, runs in zip(sk.joint_names, origin_runs_by_column(motion.joint_origin), strict=True)
-            if runs
+            joint: runs for joint, runs in zip(sk.joint_names, found.by_column, strict=True) if runs
         },
     }
     return TextExport("\n".join(lines) + "\n" + rows.decode("ascii"), metadata)
@@ -222,8 +228,8 @@ def write_trc(markers: MarkerSamples, path: Path, **options: Any) -> dict[str, A
     return metadata
 
 
-def write_mot(motion: MotionResult, path: Path) -> dict[str, Any]:
+def write_mot(motion: MotionResult, path: Path, *, joint_runs: OriginRuns | None = None) -> dict[str, Any]:
     """Write :func:`mot_document` to ``path``; returns its metadata."""
-    document = mot_document(motion, name=Path(path).name)
+    document = mot_document(motion, name=Path(path).name, joint_runs=joint_runs)
     Path(path).write_bytes(document.encode())
     return document.metadata

@@ -9,7 +9,9 @@ not measurements. The writers share these functions, so every file states the ru
 
 from __future__ import annotations
 
+import functools
 import itertools
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -60,7 +62,31 @@ def column_runs(origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
 
 def origin_runs_by_column(origin: np.ndarray) -> list[list[list[int]]]:
     """:func:`origin_runs` of each column of ``origin`` ``(F, N)``."""
-    column, start, length, code = column_runs(origin)
-    rows = np.stack([start, length, code], axis=1).tolist()
-    bounds = np.concatenate([[0], np.cumsum(np.bincount(column, minlength=np.shape(origin)[1]))]).tolist()
-    return [rows[a:b] for a, b in itertools.pairwise(bounds)]
+    return OriginRuns.of(origin).by_column
+
+
+@dataclass(frozen=True, eq=False)
+class OriginRuns:
+    """The runs of samples that are not ``ORIGIN_MEASURED`` in every column of one
+    origin array ``(F, N)``, found once for every writer that records them:
+    :func:`column_runs`' column, start frame, length and code (int64 ``(n_runs,)``
+    each) and ``n_columns`` (N)."""
+
+    column: np.ndarray
+    start: np.ndarray
+    length: np.ndarray
+    code: np.ndarray
+    n_columns: int
+
+    @classmethod
+    def of(cls, origin: np.ndarray) -> OriginRuns:
+        """The runs of ``origin`` ``(F, N)`` uint8 codes."""
+        return cls(*column_runs(origin), n_columns=np.shape(origin)[1])
+
+    @functools.cached_property
+    def by_column(self) -> list[list[list[int]]]:
+        """Per column its runs ``[start_frame, length, code]`` (:func:`origin_runs`).
+        The lists are shared by every caller: not to be changed."""
+        rows = np.stack([self.start, self.length, self.code], axis=1).tolist()
+        bounds = np.concatenate([[0], np.cumsum(np.bincount(self.column, minlength=self.n_columns))]).tolist()
+        return [rows[a:b] for a, b in itertools.pairwise(bounds)]

@@ -226,10 +226,12 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
 
+    import dask
     from bench_capture_cost import bare_read_seconds
     from distributed import Client, LocalCluster
 
     from flows.api import run_api
+    from flows.executors import LOCAL_CLUSTER_CONFIG
     from flows.ingest import find_c3d_files
     from synthetic.session import write_session
 
@@ -273,8 +275,10 @@ def main() -> None:
             clusters = {}
             for n in (1, 2):
                 started = time.perf_counter()
-                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                                       silence_logs=40)
+                # As ``--dask-workers N`` starts its cluster (flows.executors).
+                with dask.config.set(LOCAL_CLUSTER_CONFIG):
+                    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                           dashboard_address=None, silence_logs=40)
                 client = Client(cluster)
                 client.wait_for_workers(n)
                 clusters[n] = (cluster, client, time.perf_counter() - started)

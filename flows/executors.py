@@ -17,6 +17,18 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
+# A local cluster's own housekeeping, made rarer: by default each worker samples its
+# stacks every 10 ms for Dask's profiler, every nanny reads its worker's memory every
+# 100 ms and every process ticks its event loop every 20 ms. Idle, two workers then
+# burn about a tenth of a core; on a machine of few cores that is taken from the
+# captures. Memory is still watched (the nanny's limit holds), once a second.
+LOCAL_CLUSTER_CONFIG: dict[str, Any] = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "200ms",
+    "distributed.admin.system-monitor.interval": "2s",
+    "distributed.worker.memory.monitor-interval": "1s",
+}
+
 
 @dataclass
 class Executor:
@@ -56,13 +68,15 @@ def open_executor(workers: int = 0, address: str | None = None) -> Iterator[Exec
             yield _dask_executor(client, "dask", f"Dask scheduler {address}")
         return
     if workers > 0:
+        import dask
         from distributed import Client, LocalCluster
 
         # Worker processes inherit this environment: PREFECT_API_URL among it, so a
         # worker that ever reported to Prefect would report to the run's one API.
         env = {k: os.environ[k] for k in ("PREFECT_API_URL",) if os.environ.get(k)}
-        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                          env=env) as cluster, \
+        with dask.config.set(LOCAL_CLUSTER_CONFIG), \
+                LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                             env=env) as cluster, \
                 Client(cluster) as client:
             client.wait_for_workers(workers, timeout=120)
             yield _dask_executor(client, "local-dask", f"local Dask cluster of {workers} worker processes")

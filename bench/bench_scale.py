@@ -452,8 +452,12 @@ def report(facts: dict, args: argparse.Namespace) -> list[str]:
             if runs:
                 count = sum(r["count"] for r in runs)
                 per = {k: 1000 * sum(r["cpu_s"][k] for r in runs) / count for k in runs[0]["cpu_s"]}
+                # Two cores shared by two workers and the flow and API: at most 2 W / (W + O)
+                # of one worker's throughput, O running on the idle core beside one worker.
+                ceiling = 2 * per["workers"] / (per["workers"] + per["flow"] + per["api"])
                 cpu_lines.append(f"| {name} | {n} | " + " | ".join(f"{per[k]:.0f}" for k in ("workers", "flow", "api"))
-                                 + f" | {100 * (per['flow'] + per['api']) / per['workers']:.0f}% |")
+                                 + f" | {100 * (per['flow'] + per['api']) / per['workers']:.0f}% | "
+                                 + (f"{ceiling:.2f}x |" if n == 2 else "|"))
     busy, slow = busy_and_slowdown(raw["walls"], raw.get("units_s", {}))
     lines.append(f"| the same work without Prefect or Dask: {raw['files']} loose {raw['seconds']:g} s trials "
                  f"on a process pool | {raw['files']} | "
@@ -466,9 +470,13 @@ def report(facts: dict, args: argparse.Namespace) -> list[str]:
     if cpu_lines:
         lines += ["", "CPU per capture (ms): the workers and their reader and bagit children; this process "
                   "(the flow, its Prefect client, the Dask scheduler); the run's API server. On 2 cores the last "
-                  "two take from the workers once both are busy.", "",
-                  "| work | workers | workers and their children | flow | API server | flow + API against workers |",
-                  "|---|---:|---:|---:|---:|---:|", *cpu_lines]
+                  "two take from the workers once both are busy. Ceiling on 2 cores: 2 W / (W + O), W the "
+                  "workers' CPU and O the flow's and API's, per capture: the most two workers could give "
+                  "against one with this CPU, on a host that gave two processes the full two cores "
+                  "(derived from the CPU figures, not timed).", "",
+                  "| work | workers | workers and their children | flow | API server | flow + API against workers "
+                  "| ceiling on 2 cores |",
+                  "|---|---:|---:|---:|---:|---:|---:|", *cpu_lines]
     lines += ["", "Statuses: " + "; ".join(
         f"{name} on {n}: {sorted({s for r in facts[name][n] for s in r['statuses']})}"
         for name in ("ingest", "reprocess") for n in (1, 2)), ""]

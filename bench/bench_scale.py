@@ -161,36 +161,33 @@ def _array_sweeps(n: int) -> float:
     return float(a[0])
 
 
+def _pool_seconds(kernel, size: int, n: int) -> float:
+    """Wall time of 4 equal pieces ``kernel(size)`` on a new process pool of ``n``, the
+    pool started and its processes' imports made first."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(n) as pool:
+        list(pool.map(kernel, [size // 20] * n))
+        started = time.perf_counter()
+        list(pool.map(kernel, [size] * 4))
+        return time.perf_counter() - started
+
+
 def python_loop_ratio(size: int = 4_000_000) -> float:
     """What two processes get here now: 4 equal pieces of a pure-Python loop on a
     pool of 1 against a pool of 2 (wall time of 1 over wall time of 2)."""
-    from concurrent.futures import ProcessPoolExecutor
-
-    walls = {}
-    for n in (1, 2):
-        with ProcessPoolExecutor(n) as pool:
-            list(pool.map(_python_loop, [size // 20] * n))
-            started = time.perf_counter()
-            list(pool.map(_python_loop, [size] * 4))
-            walls[n] = time.perf_counter() - started
-    return walls[1] / walls[2]
+    return _pool_seconds(_python_loop, size, 1) / _pool_seconds(_python_loop, size, 2)
 
 
 def machine_scaling() -> dict:
     """The machine's own ceiling: a pure-Python loop and memory-bound numpy sweeps, the
     same work on a process pool of 1 and of 2 (alternated 1, 2, 1, 2), so that the
     workers' scaling can be read against what two processes get here at all."""
-    from concurrent.futures import ProcessPoolExecutor
-
     kernels = {"python loop": (_python_loop, 8_000_000), "numpy sweeps over 32 MB arrays": (_array_sweeps, 60)}
     out: dict[str, dict[int, list[float]]] = {}
     for name, (kernel, size) in kernels.items():
         for n in (1, 2, 1, 2):
-            with ProcessPoolExecutor(n) as pool:
-                list(pool.map(kernel, [size // 20] * n))  # started and imported
-                started = time.perf_counter()
-                list(pool.map(kernel, [size] * 4))
-                out.setdefault(name, {}).setdefault(n, []).append(time.perf_counter() - started)
+            out.setdefault(name, {}).setdefault(n, []).append(_pool_seconds(kernel, size, n))
     return out
 
 

@@ -1532,9 +1532,14 @@ def _align(labels: Sequence[str], other: Sequence[str], array: np.ndarray) -> np
     lookup = {name: i for i, name in enumerate(other)}
     if not all(name in lookup for name in labels):
         return None
-    order = [lookup[name] for name in labels]
-    # In the same order already (as the pipeline writes them): the array as it is.
-    return array if order == list(range(array.shape[1])) else array[:, order]
+    return _point_columns(array, [lookup[name] for name in labels])
+
+
+def _point_columns(array: np.ndarray, order: Sequence[int]) -> np.ndarray:
+    """``array``'s point columns (axis 1) in ``order``: the array itself, not a copy,
+    when they are in that order already (as the pipeline writes them: most captures
+    are all markers, in the order the other files keep)."""
+    return array if np.array_equal(order, np.arange(array.shape[1])) else array[:, order]
 
 
 def inputs_from_derived(directory: str | Path) -> tuple[QCInputs, dict[str, str]]:
@@ -1561,11 +1566,7 @@ def inputs_from_derived(directory: str | Path) -> tuple[QCInputs, dict[str, str]
             keep = marker_indices_of(capture["point_kinds"])
             labels = tuple(capture["labels"][i] for i in keep)
             rate = float(capture["rate"])
-            if np.array_equal(keep, np.arange(n_points)):
-                # Every point a marker (as most captures are): the arrays as they are.
-                positions, origin = all_positions, all_origin
-            else:
-                positions, origin = all_positions[:, keep], all_origin[:, keep]
+            positions, origin = _point_columns(all_positions, keep), _point_columns(all_origin, keep)
         except Exception as exc:
             notes["capture carrier"] = f"unreadable: {type(exc).__name__}: {exc}"
     if any((directory / f).is_file() for f in ("markers.parquet", "joints.parquet")):

@@ -253,8 +253,9 @@ def _array_of_rows(path: Path, name: str, dtype_name: str, shape: list[int], par
     if not isinstance(shape, list) or any(not isinstance(n, int) or n < 0 for n in shape):
         raise CarrierError(f"{path}: array {name!r} has the shape {shape!r}, not a list of sizes")
     expected = math.prod(shape) * dtype.itemsize
-    if sum(p.size for p in parts) != expected:
-        raise CarrierError(f"{path}: array {name!r} holds {sum(p.size for p in parts)} bytes, "
+    held = sum(p.size for p in parts)
+    if held != expected:
+        raise CarrierError(f"{path}: array {name!r} holds {held} bytes, "
                            f"not the {expected} of {dtype_name} {tuple(shape)}")
     # One copy, so that stages may write into what they read, as they could with .npz
     # arrays; joined as bytes, since a part need not end on an element.

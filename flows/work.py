@@ -41,6 +41,7 @@ from archive.store import (
     write_json_atomic,
 )
 from flows import stages
+from flows.allocator import keep_freed_memory_for_reuse
 from flows.ingest import refusal_reason
 from flows.jobs import CaptureJob, CaptureResult, CaptureUnit, ReprocessPlan
 from schemas.errors import InputFileError, InputRefused, SessionFileError
@@ -428,6 +429,7 @@ def archive_capture(unit: CaptureUnit, archive_root: str, flow_run_id: str | Non
     on our side a failed one with the original under ``failed/``.
     """
     started = time.perf_counter()
+    keep_freed_memory_for_reuse()
     staged_job: CaptureJob | None = None
     try:
         if unit.refused:
@@ -489,6 +491,7 @@ def reprocess_capture(plan: ReprocessPlan, archive_root: str, flow_run_id: str |
     """Redo the stale stages of one capture into a new derived directory (see
     ``flows.reprocess``); returns what was redone and reused."""
     started = time.perf_counter()
+    keep_freed_memory_for_reuse()
     store = ArchiveStore(archive_root)
     package_dir = Path(plan.package)
     record = json.loads((package_dir / "capture.json").read_text())

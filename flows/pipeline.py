@@ -5,15 +5,19 @@ under the given paths) is written to a run folder (``flows.batches``) and the fl
 given that folder, never the list of files. One executor (``flows.executors``: this
 process, a local Dask cluster, or an existing scheduler) is started per run; each
 session's static trial goes first and its dynamic trials then join the common queue.
-Each capture is one Prefect task run, whose body hands the capture to a worker slot
-and waits (``flows.work.archive_capture`` does the work, without Prefect). At most
-``slots + 1`` captures are in flight, so memory and the API's load stay bounded
-whatever the batch size. Results are appended to the run folder as they come.
+Prefect sees a task run per run of captures on one lane: a lane takes the next ready
+capture from the queue, hands it to a worker slot, waits, logs its outcome and takes
+the next, up to ``CAPTURES_PER_TASK_RUN`` of them (``flows.work.archive_capture`` does
+the work, without Prefect). There are ``slots + 1`` lanes, so at most that many
+captures are in flight, and memory and the API's load stay bounded whatever the batch
+size. Results are appended to the run folder as they come.
 """
 
 from __future__ import annotations
 
+import itertools
 import queue
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -31,13 +35,18 @@ from flows import batches, progress, work
 from flows.executors import Executor, open_executor
 from flows.jobs import CaptureResult, CaptureUnit, JobRecordError, ReprocessPlan
 
-# Executors of the runs in this process, by flow run id (which every task is given):
-# an executor holds a live cluster connection and is not a task parameter.
-_EXECUTORS: dict[str, Executor] = {}
+# The scheduling state of the runs in this process, by flow run id (which every task is
+# given): it holds a live cluster connection and the queue, and is not a task parameter.
+_RUNS: dict[str, _LaneRun] = {}
 # The catalog journal is folded into the tables at most this often during a run.
 CATALOG_FOLD_INTERVAL_S = 10.0
 # Enough task-runner threads for any window: they only wait on a worker slot.
 MAX_IN_FLIGHT = 64
+# Captures per task run. Each task run costs the flow and the API about 40 ms of CPU
+# (three state changes recorded); taken from the same cores as the workers, per
+# capture that was 5 % of a capture's own CPU. In runs of 8, a lane's task run is still
+# short enough to show the run's progress, and each capture has its own log line.
+CAPTURES_PER_TASK_RUN = 8
 
 
 def _unit_label(unit: dict[str, Any]) -> str:
@@ -45,16 +54,7 @@ def _unit_label(unit: dict[str, Any]) -> str:
     return displayable(Path(unit.get("path") or unit.get("package") or unit["key"]).name)[:80]
 
 
-def _hand_to_worker(fn: Callable[..., CaptureResult], unit: CaptureUnit | ReprocessPlan, archive_root: str,
-                    flow_run_id: str) -> CaptureResult:
-    return _EXECUTORS[flow_run_id].submit(fn, unit, archive_root, flow_run_id).result()
-
-
-@task(name="archive-capture", task_run_name="capture-{label}", cache_policy=NO_CACHE)
-def archive_capture_task(unit: CaptureUnit, archive_root: str, flow_run_id: str, label: str) -> CaptureResult:
-    """One capture through every stage on a worker slot; its result (small dict)."""
-    result = _hand_to_worker(work.archive_capture, unit, archive_root, flow_run_id)
-    logger = get_run_logger()
+def _log_capture(logger, label: str, result: CaptureResult) -> None:
     where = result.get("worker", {})
     logger.info("%s: %s (%.1f s on %s pid %s)", label, result["status"], result.get("seconds", 0.0),
                 where.get("host"), where.get("pid"))
@@ -63,7 +63,28 @@ def archive_capture_task(unit: CaptureUnit, archive_root: str, flow_run_id: str,
     for stage, rec in result.get("stages", {}).items():
         if rec.get("status") == "failed":
             logger.warning("%s: stage %s failed: %s", label, stage, rec.get("note", "")[:300])
-    return result
+
+
+def _log_reprocessed(logger, label: str, result: CaptureResult) -> None:
+    if result["status"] == "failed":
+        logger.warning("%s: failed: %s", label, "; ".join(result.get("errors", []))[:300])
+        return
+    logger.info("%s: %s -> %s (%.1f s)", label, result["previous"], result["version_key"],
+                result.get("seconds", 0.0))
+
+
+@task(name="archive-captures", task_run_name="captures-from-{label}", cache_policy=NO_CACHE)
+def archive_captures_task(flow_run_id: str, lane: int, first: dict[str, Any], label: str) -> dict[str, int]:
+    """A lane of captures through every stage, one at a time on a worker slot, starting
+    with ``first``; the count of each status."""
+    return _RUNS[flow_run_id].run_lane(lane, first, get_run_logger(), _log_capture)
+
+
+@task(name="reprocess-captures", task_run_name="reprocess-from-{label}", cache_policy=NO_CACHE)
+def reprocess_captures_task(flow_run_id: str, lane: int, first: dict[str, Any], label: str) -> dict[str, int]:
+    """A lane of re-processing plans, one at a time on a worker slot, starting with
+    ``first``; the count of each status."""
+    return _RUNS[flow_run_id].run_lane(lane, first, get_run_logger(), _log_reprocessed)
 
 
 # Captures listed by name in a run's summary artifact; the rest are in results.jsonl.
@@ -136,95 +157,165 @@ def release_after_static(unit: dict[str, Any], static_result: CaptureResult, arc
             "static_capture_id": static_result.get("capture_id")}
 
 
-def run_units(folder: Path, archive_root: str, unit_task, unit_type: type[CaptureUnit] | type[ReprocessPlan],
-              release: Callable, digest: RunDigest, *, dask_workers: int = 0, dask_address: str | None = None,
-              overrides: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Every unit of ``folder/inputs.jsonl`` through ``unit_task`` on one executor.
+class _LaneRun:
+    """What one run's lanes share: the queue, the executor, the results file, the
+    digest. Lanes run in the flow's task-runner threads; the queue, the results file
+    and the digest are touched under one lock. ``events`` wakes the run's loop when a
+    unit finishes (units it follows may be ready) or a lane ends."""
 
-    The queue orders the records of ``inputs.jsonl``; each is given to its task as a
+    def __init__(self, folder: Path, archive_root: str, executor: Executor, fn: Callable[..., CaptureResult],
+                 unit_type: type[CaptureUnit] | type[ReprocessPlan], release: Callable, digest: RunDigest,
+                 flow_run_id: str, overrides: dict[str, Any] | None) -> None:
+        self.folder, self.archive_root, self.executor, self.fn = folder, archive_root, executor, fn
+        self.unit_type, self.digest, self.flow_run_id, self.overrides = unit_type, digest, flow_run_id, overrides
+        self.lock = threading.Lock()
+        self.log = batches.ResultLog(folder)
+        self.units = batches.WorkQueue(batches.read_lines(folder / batches.INPUTS),
+                                       lambda unit, prior: release(unit, prior, archive_root))
+        self.events: queue.SimpleQueue = queue.SimpleQueue()
+        self.running: dict[int, dict[str, Any]] = {}  # lane -> the unit it has taken
+        self.total = 0
+
+    def next_ready(self, orphans_too: bool = False) -> dict[str, Any] | None:
+        """The next unit that can run; with ``orphans_too`` (nothing in flight), also the
+        units whose predecessor is not in the batch."""
+        with self.lock:
+            unit = self.units.next_ready()
+            if unit is None and orphans_too and self.units.release_orphans():
+                unit = self.units.next_ready()
+            return unit
+
+    def take(self, lane: int, unit: dict[str, Any]) -> None:
+        with self.lock:
+            self.running[lane] = unit
+
+    def run_one(self, unit: dict[str, Any]) -> CaptureResult:
+        """One unit on a worker slot; a unit that raised (a worker lost, a bug of ours)
+        or a record that is not a job is a failed result, never dropped."""
+        try:
+            job = self.unit_type.from_json({**unit, **self.overrides} if self.overrides else unit)
+        except JobRecordError as exc:  # a run folder written by other code
+            return {"path": unit.get("path"), "capture_id": unit.get("capture_id"), "status": "failed",
+                    "errors": [f"{self.folder / batches.INPUTS}: record {unit.get('index')}: {exc}"]}
+        try:
+            return self.executor.submit(self.fn, job, self.archive_root, self.flow_run_id).result()
+        except Exception as exc:
+            return self.failed(job, exc)
+
+    def failed(self, job: CaptureUnit | ReprocessPlan, exc: BaseException) -> CaptureResult:
+        if isinstance(job, ReprocessPlan):  # the archived versions are untouched
+            return {"capture_id": job.capture_id, "status": "failed",
+                    "errors": [f"{job.capture_id}: internal error: {type(exc).__name__}: {exc}"]}
+        return work.failure_result(job, None, self.archive_root, exc)
+
+    def finish(self, lane: int, unit: dict[str, Any], result: CaptureResult) -> None:
+        with self.lock:
+            self.total += 1
+            result["index"] = unit.get("index")
+            self.units.done(unit, result)
+            self.log.append(result)
+            self.digest.add(result)
+            self.running.pop(lane, None)
+        self.events.put(("unit", lane, None))
+
+    def run_lane(self, lane: int, first: dict[str, Any], logger,
+                 log_result: Callable[[Any, str, CaptureResult], None]) -> dict[str, int]:
+        """Units one after another, from ``first``, until ``CAPTURES_PER_TASK_RUN`` are
+        done or none is ready; the count of each status."""
+        counts: dict[str, int] = {}
+        unit: dict[str, Any] | None = first
+        while unit is not None:
+            self.take(lane, unit)
+            result = self.run_one(unit)
+            # Recorded before it is logged: a log that breaks cannot lose the result.
+            self.finish(lane, unit, result)
+            log_result(logger, _unit_label(unit), result)
+            counts[str(result.get("status"))] = counts.get(str(result.get("status")), 0) + 1
+            unit = self.next_ready() if sum(counts.values()) < CAPTURES_PER_TASK_RUN else None
+        return counts
+
+    def lane_ended(self, lane: int, future) -> None:
+        """A lane whose task run broke or never started (not one capture: the task-run
+        machinery, the API) leaves the unit it had taken recorded as failed, with the
+        original kept."""
+        try:
+            future.result()
+        except Exception as exc:
+            with self.lock:
+                unit = self.running.pop(lane, None)
+            if unit is None:
+                return
+            try:
+                job = self.unit_type.from_json(unit)
+            except JobRecordError:
+                job = None
+            result = self.failed(job, exc) if job is not None else {
+                "path": unit.get("path"), "status": "failed", "errors": [f"lane broke: {exc}"]}
+            self.finish(lane, unit, result)
+
+
+def run_units(folder: Path, archive_root: str, lane_task, fn: Callable[..., CaptureResult],
+              unit_type: type[CaptureUnit] | type[ReprocessPlan], release: Callable, digest: RunDigest, *,
+              dask_workers: int = 0, dask_address: str | None = None,
+              overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Every unit of ``folder/inputs.jsonl`` through ``fn`` on one executor, in lanes
+    that are task runs of ``lane_task``.
+
+    The queue orders the records of ``inputs.jsonl``; each is given to ``fn`` as a
     ``unit_type`` (``flows.jobs``), typed at the boundary.
 
-    Called inside a flow. Keeps at most the executor's slots plus one units in flight,
-    appends each result to ``folder/results.jsonl``, folds the catalog journal in
-    every ``CATALOG_FOLD_INTERVAL_S``. ``overrides`` (the run's explicit departures
-    from the archive's rules, such as ``accept_flagged_samples``) are given to every
-    unit and recorded in the summary. Returns the run's summary (also written to
-    ``folder/summary.json``)."""
+    Called inside a flow. Keeps the executor's slots plus one lanes, so as many units,
+    in flight, appends each result to ``folder/results.jsonl``, folds the catalog
+    journal in every ``CATALOG_FOLD_INTERVAL_S``. ``overrides`` (the run's explicit
+    departures from the archive's rules, such as ``accept_flagged_samples``) are given
+    to every unit and recorded in the summary. Returns the run's summary (also written
+    to ``folder/summary.json``)."""
     logger = get_run_logger()
     flow_run_id = str(get_run_context().flow_run.id)
     started = time.perf_counter()
-    log = batches.ResultLog(folder)
-    units = batches.WorkQueue(batches.read_lines(folder / batches.INPUTS),
-                              lambda unit, prior: release(unit, prior, archive_root))
-    finished: queue.SimpleQueue = queue.SimpleQueue()
-    total = 0
     with open_executor(dask_workers, dask_address) as executor:
         executor_start_s = time.perf_counter() - started
         logger.info("running on %s (%d slots, ready in %.1f s)", executor.description, executor.slots,
                     executor_start_s)
-        _EXECUTORS[flow_run_id] = executor
+        run = _LaneRun(folder, archive_root, executor, fn, unit_type, release, digest, flow_run_id, overrides)
+        _RUNS[flow_run_id] = run
         window = min(MAX_IN_FLIGHT, executor.slots + (1 if executor.kind != "in-process" else 0))
-        in_flight = 0
-
-        def finish(unit: dict[str, Any], result: CaptureResult) -> None:
-            nonlocal total
-            total += 1
-            result["index"] = unit.get("index")
-            units.done(unit, result)
-            log.append(result)
-            digest.add(result)
-
+        active: set[int] = set()
+        lanes = itertools.count()
         last_fold = time.monotonic()
         try:
             while True:
-                while in_flight < window:
-                    unit = units.next_ready()
-                    if unit is None and in_flight == 0 and units.release_orphans():
-                        continue
+                while len(active) < window:
+                    unit = run.next_ready(orphans_too=not active)
                     if unit is None:
                         break
-                    try:
-                        job = unit_type.from_json({**unit, **overrides} if overrides else unit)
-                    except JobRecordError as exc:  # a run folder written by other code
-                        finish(unit, {"path": unit.get("path"), "capture_id": unit.get("capture_id"),
-                                      "status": "failed",
-                                      "errors": [f"{folder / batches.INPUTS}: record {unit.get('index')}: {exc}"]})
-                        continue
-                    future = unit_task.submit(job, archive_root, flow_run_id, _unit_label(unit))
-                    future.add_done_callback(lambda f, u=unit, j=job: finished.put((u, j, f)))
-                    in_flight += 1
-                if in_flight == 0:
+                    lane = next(lanes)
+                    # Taken before the task run exists: one that never starts leaves it failed.
+                    run.take(lane, unit)
+                    future = lane_task.submit(flow_run_id, lane, unit, _unit_label(unit))
+                    future.add_done_callback(lambda f, lane=lane: run.events.put(("lane", lane, f)))
+                    active.add(lane)
+                if not active:
                     break
-                unit, job, future = finished.get()
-                in_flight -= 1
-                finish(unit, _result_of(job, future, archive_root))
+                kind, lane, future = run.events.get()
+                if kind == "lane":
+                    active.discard(lane)
+                    run.lane_ended(lane, future)
                 if time.monotonic() - last_fold > CATALOG_FOLD_INTERVAL_S:
                     catalog.apply_journal(archive_root)
                     last_fold = time.monotonic()
         finally:
-            _EXECUTORS.pop(flow_run_id, None)
-            log.close()
+            _RUNS.pop(flow_run_id, None)
+            run.log.close()
             catalog.apply_journal(archive_root)
-    summary = {"run": folder.name, "units": total, "counts": log.counts,
+    summary = {"run": folder.name, "units": run.total, "counts": run.log.counts,
                "seconds": round(time.perf_counter() - started, 3), "executor_start_s": round(executor_start_s, 3),
                "executor": executor.description,
-               "slots": executor.slots, "flow_run_id": flow_run_id, "results": str(log.path)}
+               "slots": executor.slots, "flow_run_id": flow_run_id, "results": str(run.log.path)}
     if overrides:
         summary["overrides"] = dict(overrides)
     write_json_atomic(folder / batches.SUMMARY, summary)
     return summary
-
-
-def _result_of(job: CaptureUnit | ReprocessPlan, future, archive_root: str) -> CaptureResult:
-    """A unit's result; a task that raised (a worker lost, a bug of ours) is recorded
-    as failed with the original kept, never dropped."""
-    try:
-        return future.result()
-    except Exception as exc:
-        if isinstance(job, ReprocessPlan):  # the archived versions are untouched
-            return {"capture_id": job.capture_id, "status": "failed",
-                    "errors": [f"{job.capture_id}: internal error: {type(exc).__name__}: {exc}"]}
-        return work.failure_result(job, None, archive_root, exc)
 
 
 @flow(name="archive-batch", flow_run_name="batch-{run_name}", log_prints=True,
@@ -247,7 +338,8 @@ def archive_batch(run_folder: str, archive_root: str, run_name: str = "", dask_w
     digest = RunDigest()
     if accept_flagged_samples:
         logger.warning("samples flagged invalid by the recorder are admitted (--accept-flagged-samples)")
-    summary = run_units(Path(run_folder), archive_root, archive_capture_task, CaptureUnit, release_after_static,
+    summary = run_units(Path(run_folder), archive_root, archive_captures_task, work.archive_capture, CaptureUnit,
+                        release_after_static,
                         digest, dask_workers=dask_workers, dask_address=dask_address,
                         overrides={"accept_flagged_samples": True} if accept_flagged_samples else None)
     counts = summary["counts"]
@@ -283,15 +375,6 @@ def _release_reprocess(unit: dict[str, Any], _static_result: dict[str, Any], _ar
     return unit
 
 
-@task(name="reprocess-capture", task_run_name="reprocess-{label}", cache_policy=NO_CACHE)
-def reprocess_capture_task(plan: ReprocessPlan, archive_root: str, flow_run_id: str, label: str) -> CaptureResult:
-    """Redo the stale stages of one capture on a worker slot."""
-    result = _hand_to_worker(work.reprocess_capture, plan, archive_root, flow_run_id)
-    get_run_logger().info("%s: %s -> %s (%.1f s)", label, result["previous"], result["version_key"],
-                          result.get("seconds", 0.0))
-    return result
-
-
 @flow(name="reprocess", flow_run_name="reprocess-{run_name}", log_prints=True,
       task_runner=ThreadPoolTaskRunner(max_workers=MAX_IN_FLIGHT))
 def reprocess_batch(run_folder: str, archive_root: str, run_name: str = "", dask_workers: int = 0,
@@ -299,7 +382,8 @@ def reprocess_batch(run_folder: str, archive_root: str, run_name: str = "", dask
     """Redo every plan listed in ``run_folder/inputs.jsonl``; returns a summary, the
     results being in ``run_folder/results.jsonl``."""
     digest = RunDigest()
-    summary = run_units(Path(run_folder), archive_root, reprocess_capture_task, ReprocessPlan, _release_reprocess,
+    summary = run_units(Path(run_folder), archive_root, reprocess_captures_task, work.reprocess_capture,
+                        ReprocessPlan, _release_reprocess,
                         digest, dask_workers=dask_workers, dask_address=dask_address)
     get_run_logger().info("re-processed %d captures: %s", summary["units"], summary["counts"])
     digest.publish(Path(run_folder), summary, f"Re-process run {run_name or Path(run_folder).name}")

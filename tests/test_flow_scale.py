@@ -103,7 +103,13 @@ def _cli(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess:
 
 def test_a_two_worker_cli_run_reports_to_the_one_configured_api(prefect_harness, inbox, tmp_path):
     from prefect import get_client
-    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterName, TaskRunFilter
+    from prefect.client.schemas.filters import (
+        FlowRunFilter,
+        FlowRunFilterName,
+        LogFilter,
+        LogFilterFlowRunId,
+        TaskRunFilter,
+    )
     from prefect.settings import PREFECT_API_URL
 
     api = PREFECT_API_URL.value()
@@ -122,8 +128,14 @@ def test_a_two_worker_cli_run_reports_to_the_one_configured_api(prefect_harness,
         assert len(json.dumps(flow_runs[0].parameters)) < 1000
         task_runs = client.read_task_runs(flow_run_filter=FlowRunFilter(id={"any_": [flow_runs[0].id]}),
                                           task_run_filter=TaskRunFilter())
-    assert sorted(t.name for t in task_runs) == sorted(f"capture-{Path(r['path']).name}" for r in results)
+        logs = client.read_logs(LogFilter(flow_run_id=LogFilterFlowRunId(any_=[flow_runs[0].id])))
+    # Task runs are lanes of captures, each named by its first; every capture has its line.
+    names = {Path(r["path"]).name for r in results}
+    assert 1 <= len(task_runs) < len(results)
+    assert all(t.name.startswith("captures-from-") and t.name[len("captures-from-"):] in names for t in task_runs)
     assert all(t.state.is_completed() for t in task_runs)
+    lines = [log.message for log in logs if log.task_run_id is not None]
+    assert sorted(m.split(":")[0] for m in lines if ": archived (" in m) == sorted(names)
 
 
 def test_without_an_api_the_cli_starts_exactly_one_server_for_a_two_worker_run(inbox, tmp_path):

@@ -44,6 +44,7 @@ from threadpoolctl import threadpool_limits  # noqa: E402
 
 from archive.carriers import load_capture  # noqa: E402
 from flows import stages  # noqa: E402
+from flows.allocator import keep_freed_memory_for_reuse  # noqa: E402
 from schemas.hashing import sha256_of_file  # noqa: E402
 from synthetic.session import write_session  # noqa: E402
 
@@ -247,7 +248,9 @@ def measure_capture_cost(*, trials: int = 9, trial_seconds: float = 12.0, seed: 
     not measured). ``work_dir`` keeps the generated files; otherwise a temporary
     folder is used and removed. ``blas_threads`` holds the BLAS and OpenMP pools to
     that many threads while the stages run, as the pipeline's workers do
-    (``flows/work.py``: one thread per capture); None leaves them as they are.
+    (``flows/work.py``: one thread per capture); None leaves them as they are. The C
+    allocator keeps freed memory for reuse, as every unit of work sets it
+    (``flows/allocator.py``), before the baseline and the stages alike.
     ``rounds``: the read and the stages are measured that many times, each round the
     read, the stages and the read again (the faster read counts); the figures are the
     round of the median ratio, ``round_ratios`` every round's (on a shared machine one
@@ -255,6 +258,7 @@ def measure_capture_cost(*, trials: int = 9, trial_seconds: float = 12.0, seed: 
     fastest round summed against the fastest read (best-of on both sides, as timeit
     takes it: what the machine gives without another load).
     """
+    keep_freed_memory_for_reuse()
     root = Path(work_dir) if work_dir else Path(tempfile.mkdtemp(prefix="bench-capture-cost-"))
     limits = threadpool_limits(limits=blas_threads) if blas_threads else contextlib.nullcontext()
     try:

@@ -319,7 +319,12 @@ def main() -> None:
                 bump_motion_version(tag)
                 for _, client, _ in clusters.values():
                     client.run(bump_motion_version, tag)
-                run = reprocess(big_archive, clusters[n][0].scheduler_address)
+                # Each run starts from its own copy of the same archive: re-processing the
+                # one archive again and again would give each later run one more derived
+                # version per bag, and a bag's update re-hashes all of them.
+                archive = work / f"arch-reprocess{i}"
+                shutil.copytree(big_archive, archive, symlinks=True)
+                run = reprocess(archive, clusters[n][0].scheduler_address)
                 facts["reprocess"].setdefault(n, []).append(
                     {"wall": run["wall"], "count": run["count"], "units_s": _units_seconds(run), "cpu_s": run["cpu_s"],
                      "statuses": sorted({r["status"] for r in run["results"]})})
@@ -408,7 +413,9 @@ def report(facts: dict, args: argparse.Namespace) -> list[str]:
         "",
         "Local Dask clusters started before timing "
         f"({', '.join(f'{n} worker(s): {s:.1f} s' for n, s in facts['cluster_start_s'].items())}), "
-        "warmed by a one-capture run; runs in pairs, 1 then 2 workers, the next pair 2 then 1.",
+        "warmed by a one-capture run; runs in pairs, 1 then 2 workers, the next pair 2 then 1. "
+        "Each re-process run works on its own copy of the same archive (one derived version per "
+        "capture before it, two after).",
         "",
         "Throughput 2 / 1: the median over the pairs of each pair's ratio (pairs in brackets). "
         "Machine beside: right after each pair, 4 pieces of a pure-Python loop on a pool of 1 "

@@ -48,6 +48,9 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("PREFECT_SERVER_LOGGING_LEVEL", "CRITICAL")
 os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
 
+# Rounds of the cost-growth runs (8, 16 and 32 captures on 2 workers).
+GROWTH_ROUNDS = 3
+
 
 def bump_motion_version(tag: str) -> str:
     """A new motion-stage version in this process (run in every worker too)."""
@@ -300,15 +303,20 @@ def main() -> None:
                 if i % 2:
                     facts["machine_beside"]["ingest"].append(python_loop_ratio())
 
+            # GROWTH_ROUNDS rounds, each size once per round in a rotated order: one run per size
+            # on a shared host measures the host's hour as much as the batch's size.
             facts["growth"] = {}
             address2 = clusters[2][0].scheduler_address
-            for k in (2, 4, 8):
-                archive = work / f"arch-growth{k}"
-                run = ingest(sessions[:k], archive, address2)
-                facts["growth"][run["count"]] = {"wall": run["wall"],
-                                                 "statuses": sorted({r["status"] for r in run["results"]})}
-                print(f"growth {run['count']}: {run['wall']:.1f} s", file=sys.stderr)
-            big_archive = work / "arch-growth8"
+            sizes = (2, 4, 8)
+            for round_ in range(GROWTH_ROUNDS):
+                for k in sizes[round_ % len(sizes):] + sizes[:round_ % len(sizes)]:
+                    archive = work / f"arch-growth{k}-{round_}"
+                    run = ingest(sessions[:k], archive, address2)
+                    entry = facts["growth"].setdefault(run["count"], {"walls": [], "statuses": []})
+                    entry["walls"].append(run["wall"])
+                    entry["statuses"] = sorted(set(entry["statuses"]) | {r["status"] for r in run["results"]})
+                    print(f"growth {run['count']}: {run['wall']:.1f} s", file=sys.stderr)
+            big_archive = work / "arch-growth8-0"
 
             facts["raw"] = raw_scaling(work, seconds=args.trial_seconds)
             facts["machine"] = machine_scaling()
@@ -486,12 +494,15 @@ def report(facts: dict, args: argparse.Namespace) -> list[str]:
         for name in ("ingest", "reprocess") for n in (1, 2)), ""]
     growth = facts["growth"]
     base = None
-    lines += ["## Cost growth (2 workers)", "", "| captures | wall (s) | s per capture | against 8 |",
-              "|---:|---:|---:|---:|"]
+    lines += ["## Cost growth (2 workers)", "",
+              f"{GROWTH_ROUNDS} rounds, each size once per round, the order rotated from round to round; "
+              "the median wall of each size.", "",
+              "| captures | walls (s) | s per capture, median | against 8 |", "|---:|---|---:|---:|"]
     for count, g in sorted(growth.items(), key=lambda kv: int(kv[0])):
-        per = g["wall"] / int(count)
+        walls = g.get("walls") or [g["wall"]]
+        per = _median(walls) / int(count)
         base = base or per
-        lines.append(f"| {count} | {g['wall']:.1f} | {per:.2f} | {per / base:.2f} |")
+        lines.append(f"| {count} | {', '.join(f'{w:.1f}' for w in walls)} | {per:.2f} | {per / base:.2f} |")
     if "migration" in facts:
         m = facts["migration"]
         lines += ["", "## Migration of loose files (2 workers)", "",

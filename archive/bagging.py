@@ -16,10 +16,14 @@ Adding a derived version to an archived bag never edits it in place:
 
 1. under the archive lock, the bag is cloned into ``.staging/upd-*/bag`` (payload files
    hard-linked, since bagit never rewrites them; tag files copied, since bagit
-   rewrites those in place), the new derived directory is moved into the clone, and the
-   clone's manifests are regenerated with ``bagit``;
-2. every payload file the old bag listed must hash the same in the clone, so a file
-   that rotted on disk is refused rather than blessed by the new manifest;
+   rewrites those in place) and the new derived directory is moved into the clone;
+2. the clone's payload manifests are the old bag's lines as they were, plus the new
+   version's files hashed: an update costs the new version, not the bag. What the new
+   version is made from must hash as the old manifest says, or the update is refused:
+   the original, and the archived files a reused stage hard-linked into it. No other
+   archived file is read, nor ever listed with a new hash, so a file that rotted on
+   disk is never blessed by an update: it keeps its recorded hash and the fixity audit
+   (``mocap-archive verify``) finds it;
 3. a journal ``swap.json`` is written, then the clone and the archived bag are
    exchanged with one ``renameat2(RENAME_EXCHANGE)`` (atomic on Linux ext4, xfs,
    btrfs, tmpfs); where that call is unavailable, two renames are made instead and
@@ -41,6 +45,7 @@ from __future__ import annotations
 import atexit
 import ctypes
 import errno
+import hashlib
 import json
 import os
 import re
@@ -294,6 +299,54 @@ def is_valid_bag(package_dir: str | Path, *, processes: int = 1) -> bool:
 
 # -- adding a derived version to an archived bag ------------------------------------
 
+def _file_digests(path: Path) -> dict[str, str]:
+    """The hex digest of ``path`` under each of ``ALGORITHMS``, read once."""
+    hashers = {name: hashlib.new(name) for name in ALGORITHMS}
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            for h in hashers.values():
+                h.update(block)
+    return {name: h.hexdigest() for name, h in hashers.items()}
+
+
+def _write_carried_manifests(old_bag: bagit.Bag, new: Path, version_key: str, capture_id: str) -> str:
+    """Write the clone's payload manifests and return its Payload-Oxum.
+
+    The old bag's entries are carried over as they are and only the new version's files
+    are hashed, so an update costs the new version, not the whole bag with every version
+    before it. What the new version is made from is hashed too and must agree with the
+    old manifest: the original (read again when ingest is re-run) and every file of the
+    new version that is a hard link of an archived one (a reused stage's outputs). Any
+    other archived file is neither read nor re-listed with a new hash: a file that rotted
+    on disk keeps its recorded hash, so the fixity audit finds it; no update blesses it.
+    Raises ``BagUpdateError`` naming the files that differ.
+    """
+    old_entries = old_bag.payload_entries()
+    by_inode = {}
+    for rel in old_entries:
+        stat = (new / rel).stat()
+        by_inode[(stat.st_dev, stat.st_ino)] = rel
+    entries = dict(old_entries)
+    differ = [rel for rel in old_entries if rel.split("/")[:2] == ["data", "original"]
+              and _file_digests(new / rel) != old_entries[rel]]
+    version_dir = derived_version(new, version_key)
+    for path in sorted(p for p in version_dir.rglob("*") if p.is_file()):
+        rel = path.relative_to(new).as_posix()
+        digests = _file_digests(path)
+        stat = path.stat()
+        source = by_inode.get((stat.st_dev, stat.st_ino))
+        if source is not None and digests != old_entries[source]:
+            differ.append(source)
+        entries[rel] = digests
+    if differ:
+        raise BagUpdateError(f"{capture_id}: files differ from the archived manifest: {', '.join(sorted(differ))}")
+    for name in ALGORITHMS:
+        lines = "".join(f"{digests[name]}  {bagit._encode_filename(rel)}\n" for rel, digests in sorted(entries.items()))
+        (new / f"manifest-{name}.txt").write_text(lines, encoding="utf-8")
+    sizes = [(new / rel).stat().st_size for rel in entries]
+    return f"{sum(sizes)}.{len(sizes)}"
+
+
 def _clone_bag(source: Path, target: Path) -> None:
     """Copy a bag's tree: payload files hard-linked (copied across filesystems), tag
     files copied, so that rewriting the clone's tag files never touches the source."""
@@ -442,13 +495,17 @@ def add_derived_version(
             write_json_atomic(new / RECORD_NAME, record)
             info = bag_info_for(record, _derived_keys(new / "data"))
             info["Bagging-Date"] = old_bag.info.get("Bagging-Date", info["Bagging-Date"])
-            _run_bagit("save", new, info=info, processes=processes, manifests=True)
-            bag = bagit.Bag(str(new))
-            changed = [p for p, h in old_bag.payload_entries().items() if bag.entries.get(p) != h]
-            if changed:
-                raise BagUpdateError(f"{capture_id}: files differ from the archived manifest: "
-                                     f"{', '.join(sorted(changed))}")
-            bag.validate(processes=processes, completeness_only=True)
+            if set(old_bag.algorithms) == set(ALGORITHMS):
+                info["Payload-Oxum"] = _write_carried_manifests(old_bag, new, version_key, capture_id)
+                _run_bagit("save", new, info=info, processes=processes, manifests=False)
+            else:  # a bag made with other algorithms: every file hashed again, with its own
+                _run_bagit("save", new, info=info, processes=processes, manifests=True)
+                rehashed = bagit.Bag(str(new)).entries
+                changed = [p for p, h in old_bag.payload_entries().items() if rehashed.get(p) != h]
+                if changed:
+                    raise BagUpdateError(f"{capture_id}: files differ from the archived manifest: "
+                                         f"{', '.join(sorted(changed))}")
+            bagit.Bag(str(new)).validate(processes=processes, completeness_only=True)
             # Swap and anchor under the log's lock: a bag whose anchor could not be
             # written is swapped back, so the archived bag and its anchor never part.
             with anchors.appending(root) as log:

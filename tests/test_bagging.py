@@ -347,3 +347,59 @@ def test_an_update_killed_by_a_signal_leaves_the_archive_as_it_was(tmp_path):
     derived_files(again)
     add_derived_version(root, package.name, again, "v-0000000000000002")
     assert is_valid_bag(package)
+
+
+def _second_version(root: Path, package: Path, key: str = "v-0000000000000002", reuse: str | None = None) -> Path:
+    """A new derived version; ``reuse`` names a file hard-linked from the first version,
+    as a re-process links a reused stage's outputs."""
+    outputs = root / ".staging" / f"work-{key}"
+    derived_files(outputs, extra=key.encode())
+    if reuse is not None:
+        (outputs / reuse).unlink()
+        os.link(package / "data" / "derived" / "v-0000000000000001" / reuse, outputs / reuse)
+    return add_derived_version(root, package.name, outputs, key, {"chain": [], "created_utc": "2026-02-01T00:00:00Z"})
+
+
+def test_an_update_hashes_the_original_and_the_new_version_only(tmp_path, monkeypatch):
+    root = tmp_path / "arch"
+    package = archive_capture(root)
+    _second_version(root, package)
+    hashed: list[str] = []
+    real = bagging._file_digests
+    monkeypatch.setattr(bagging, "_file_digests", lambda path: hashed.append(str(path)) or real(path))
+    _second_version(root, package, key="v-0000000000000003")
+    # The paths hashed are in the clone being built: named here from its data/ on.
+    assert sorted(p.split("/bag/data/", 1)[1] for p in hashed) == [
+        "derived/v-0000000000000003/markers.bin", "derived/v-0000000000000003/provenance.json",
+        "derived/v-0000000000000003/validation.json", "original/trial01.c3d"]
+    bag = bagit.Bag(str(package))
+    bag.validate()
+    payload = [p for p in (package / "data").rglob("*") if p.is_file()]
+    assert len(payload) == 10 and bag.info["Payload-Oxum"] == f"{sum(p.stat().st_size for p in payload)}.10"
+
+
+def test_a_rotted_earlier_version_keeps_its_recorded_hash_through_an_update(tmp_path):
+    root = tmp_path / "arch"
+    package = archive_capture(root)
+    rotted = package / "data" / "derived" / "v-0000000000000001" / "validation.json"
+    recorded = bagit.Bag(str(package)).entries["data/derived/v-0000000000000001/validation.json"]
+    flip_byte(rotted)
+    _second_version(root, package)
+    bag = bagit.Bag(str(package))
+    # Not blessed: the manifest still holds the hash of the file as archived ...
+    assert bag.entries["data/derived/v-0000000000000001/validation.json"] == recorded
+    # ... so the fixity audit finds it, and nothing else.
+    with pytest.raises(bagit.BagValidationError) as found:
+        bag.validate()
+    assert [d.path for d in found.value.details] == ["data/derived/v-0000000000000001/validation.json"]
+
+
+def test_a_version_made_from_a_rotted_archived_file_is_refused(tmp_path):
+    root = tmp_path / "arch"
+    package = archive_capture(root)
+    flip_byte(package / "data" / "derived" / "v-0000000000000001" / "markers.bin")
+    manifest_before = (package / "manifest-sha256.txt").read_bytes()
+    with pytest.raises(BagUpdateError, match=r"data/derived/v-0000000000000001/markers\.bin"):
+        _second_version(root, package, reuse="markers.bin")
+    assert (package / "manifest-sha256.txt").read_bytes() == manifest_before
+    assert not (package / "data" / "derived" / "v-0000000000000002").exists()

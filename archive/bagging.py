@@ -45,7 +45,6 @@ from __future__ import annotations
 import atexit
 import ctypes
 import errno
-import hashlib
 import json
 import os
 import re
@@ -65,6 +64,7 @@ from archive.catalog import archive_lock
 from archive.layout import derived_root, derived_version, original_member
 from archive.store import contained_path, safe_component, write_json_atomic
 from schemas.errors import ChecksumMismatch, UnsafeNameError
+from schemas.hashing import sha256_of_file
 
 ALGORITHMS = ("sha256",)
 BAGIT_VERSION = "1.0"
@@ -299,18 +299,8 @@ def is_valid_bag(package_dir: str | Path, *, processes: int = 1) -> bool:
 
 # -- adding a derived version to an archived bag ------------------------------------
 
-def _file_digests(path: Path) -> dict[str, str]:
-    """The hex digest of ``path`` under each of ``ALGORITHMS``, read once."""
-    hashers = {name: hashlib.new(name) for name in ALGORITHMS}
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            for h in hashers.values():
-                h.update(block)
-    return {name: h.hexdigest() for name, h in hashers.items()}
-
-
 def _write_carried_manifests(old_bag: bagit.Bag, new: Path, version_key: str, capture_id: str) -> str:
-    """Write the clone's payload manifests and return its Payload-Oxum.
+    """Write the clone's payload manifest and return its Payload-Oxum.
 
     The old bag's entries are carried over as they are and only the new version's files
     are hashed, so an update costs the new version, not the whole bag with every version
@@ -319,32 +309,36 @@ def _write_carried_manifests(old_bag: bagit.Bag, new: Path, version_key: str, ca
     new version that is a hard link of an archived one (a reused stage's outputs). Any
     other archived file is neither read nor re-listed with a new hash: a file that rotted
     on disk keeps its recorded hash, so the fixity audit finds it; no update blesses it.
-    Raises ``BagUpdateError`` naming the files that differ.
+    Raises ``BagUpdateError`` naming the files that differ, or for a bag whose manifests
+    are not those of ``ALGORITHMS`` (this archive makes none).
     """
-    old_entries = old_bag.payload_entries()
-    by_inode = {}
-    for rel in old_entries:
+    if set(old_bag.algorithms) != set(ALGORITHMS):
+        raise BagUpdateError(f"{capture_id}: the bag's manifests are {sorted(old_bag.algorithms)}, "
+                             f"not {list(ALGORITHMS)}")
+    (algorithm,) = ALGORITHMS
+    recorded = {rel: digests[algorithm] for rel, digests in old_bag.payload_entries().items()}
+    by_inode, total_bytes = {}, 0
+    for rel in recorded:
         stat = (new / rel).stat()
         by_inode[(stat.st_dev, stat.st_ino)] = rel
-    entries = dict(old_entries)
-    differ = [rel for rel in old_entries if rel.split("/")[:2] == ["data", "original"]
-              and _file_digests(new / rel) != old_entries[rel]]
-    version_dir = derived_version(new, version_key)
-    for path in sorted(p for p in version_dir.rglob("*") if p.is_file()):
+        total_bytes += stat.st_size
+    entries = dict(recorded)
+    differ = [rel for rel in recorded if rel.split("/")[:2] == ["data", "original"]
+              and sha256_of_file(new / rel) != recorded[rel]]
+    for path in sorted(p for p in derived_version(new, version_key).rglob("*") if p.is_file()):
         rel = path.relative_to(new).as_posix()
-        digests = _file_digests(path)
+        digest = sha256_of_file(path)
         stat = path.stat()
         source = by_inode.get((stat.st_dev, stat.st_ino))
-        if source is not None and digests != old_entries[source]:
+        if source is not None and digest != recorded[source]:
             differ.append(source)
-        entries[rel] = digests
+        entries[rel] = digest
+        total_bytes += stat.st_size
     if differ:
         raise BagUpdateError(f"{capture_id}: files differ from the archived manifest: {', '.join(sorted(differ))}")
-    for name in ALGORITHMS:
-        lines = "".join(f"{digests[name]}  {bagit._encode_filename(rel)}\n" for rel, digests in sorted(entries.items()))
-        (new / f"manifest-{name}.txt").write_text(lines, encoding="utf-8")
-    sizes = [(new / rel).stat().st_size for rel in entries]
-    return f"{sum(sizes)}.{len(sizes)}"
+    lines = "".join(f"{digest}  {bagit._encode_filename(rel)}\n" for rel, digest in sorted(entries.items()))
+    (new / f"manifest-{algorithm}.txt").write_text(lines, encoding="utf-8")
+    return f"{total_bytes}.{len(entries)}"
 
 
 def _clone_bag(source: Path, target: Path) -> None:
@@ -495,16 +489,8 @@ def add_derived_version(
             write_json_atomic(new / RECORD_NAME, record)
             info = bag_info_for(record, _derived_keys(new / "data"))
             info["Bagging-Date"] = old_bag.info.get("Bagging-Date", info["Bagging-Date"])
-            if set(old_bag.algorithms) == set(ALGORITHMS):
-                info["Payload-Oxum"] = _write_carried_manifests(old_bag, new, version_key, capture_id)
-                _run_bagit("save", new, info=info, processes=processes, manifests=False)
-            else:  # a bag made with other algorithms: every file hashed again, with its own
-                _run_bagit("save", new, info=info, processes=processes, manifests=True)
-                rehashed = bagit.Bag(str(new)).entries
-                changed = [p for p, h in old_bag.payload_entries().items() if rehashed.get(p) != h]
-                if changed:
-                    raise BagUpdateError(f"{capture_id}: files differ from the archived manifest: "
-                                         f"{', '.join(sorted(changed))}")
+            info["Payload-Oxum"] = _write_carried_manifests(old_bag, new, version_key, capture_id)
+            _run_bagit("save", new, info=info, processes=processes, manifests=False)
             bagit.Bag(str(new)).validate(processes=processes, completeness_only=True)
             # Swap and anchor under the log's lock: a bag whose anchor could not be
             # written is swapped back, so the archived bag and its anchor never part.

@@ -365,8 +365,8 @@ def test_an_update_hashes_the_original_and_the_new_version_only(tmp_path, monkey
     package = archive_capture(root)
     _second_version(root, package)
     hashed: list[str] = []
-    real = bagging._file_digests
-    monkeypatch.setattr(bagging, "_file_digests", lambda path: hashed.append(str(path)) or real(path))
+    real = bagging.sha256_of_file
+    monkeypatch.setattr(bagging, "sha256_of_file", lambda path: hashed.append(str(path)) or real(path))
     _second_version(root, package, key="v-0000000000000003")
     # The paths hashed are in the clone being built: named here from its data/ on.
     assert sorted(p.split("/bag/data/", 1)[1] for p in hashed) == [

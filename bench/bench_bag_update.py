@@ -16,7 +16,6 @@ capture, so the first column is its cost per capture at each count of versions.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import shutil
 import sys
 import tempfile
@@ -30,6 +29,7 @@ import numpy as np
 from archive.bagging import add_derived_version, make_package_bag
 from archive.layout import derived_version
 from archive.store import ArchiveStore
+from schemas.hashing import sha256_of_file
 
 
 def _first_package(root: Path, files: int, file_bytes: int) -> tuple[Path, str]:
@@ -56,8 +56,7 @@ def _hash_payload_seconds(package: Path) -> float:
     started = time.perf_counter()
     for path in sorted((package / "data").rglob("*")):
         if path.is_file():
-            with path.open("rb") as f:
-                hashlib.file_digest(f, "sha256")
+            sha256_of_file(path)
     return time.perf_counter() - started
 
 

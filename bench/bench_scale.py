@@ -329,7 +329,7 @@ def main() -> None:
                     client.run(bump_motion_version, tag)
                 # Each run starts from its own copy of the same archive: re-processing the
                 # one archive again and again would give each later run one more derived
-                # version per bag, and a bag's update re-hashes all of them.
+                # version per bag, and a bag's update grows with its versions.
                 archive = work / f"arch-reprocess{i}"
                 shutil.copytree(big_archive, archive, symlinks=True)
                 run = reprocess(archive, clusters[n][0].scheduler_address)

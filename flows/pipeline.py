@@ -19,6 +19,7 @@ import itertools
 import queue
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -174,35 +175,33 @@ class _LaneRun:
                                        lambda unit, prior: release(unit, prior, archive_root))
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.running: dict[int, dict[str, Any]] = {}  # lane -> the unit it has taken
-        self.total = 0
 
-    def next_ready(self, orphans_too: bool = False) -> dict[str, Any] | None:
-        """The next unit that can run; with ``orphans_too`` (nothing in flight), also the
-        units whose predecessor is not in the batch."""
+    def take_next(self, lane: int, orphans_too: bool = False) -> dict[str, Any] | None:
+        """The next unit that can run, taken by ``lane`` (so a lane that breaks leaves
+        it failed, never lost); with ``orphans_too`` (nothing in flight), also the units
+        whose predecessor is not in the batch."""
         with self.lock:
             unit = self.units.next_ready()
             if unit is None and orphans_too and self.units.release_orphans():
                 unit = self.units.next_ready()
+            if unit is not None:
+                self.running[lane] = unit
             return unit
 
-    def take(self, lane: int, unit: dict[str, Any]) -> None:
-        with self.lock:
-            self.running[lane] = unit
-
-    def run_one(self, unit: dict[str, Any]) -> CaptureResult:
-        """One unit on a worker slot; a unit that raised (a worker lost, a bug of ours)
-        or a record that is not a job is a failed result, never dropped."""
+    def run_one(self, unit: dict[str, Any], exc: BaseException | None = None) -> CaptureResult:
+        """One unit on a worker slot, or, given the ``exc`` that stopped its lane, its
+        failed result. A unit that raised (a worker lost, a bug of ours) or a record that
+        is not a job is a failed result, never dropped."""
         try:
             job = self.unit_type.from_json({**unit, **self.overrides} if self.overrides else unit)
-        except JobRecordError as exc:  # a run folder written by other code
+        except JobRecordError as bad:  # a run folder written by other code
             return {"path": unit.get("path"), "capture_id": unit.get("capture_id"), "status": "failed",
-                    "errors": [f"{self.folder / batches.INPUTS}: record {unit.get('index')}: {exc}"]}
-        try:
-            return self.executor.submit(self.fn, job, self.archive_root, self.flow_run_id).result()
-        except Exception as exc:
-            return self.failed(job, exc)
-
-    def failed(self, job: CaptureUnit | ReprocessPlan, exc: BaseException) -> CaptureResult:
+                    "errors": [f"{self.folder / batches.INPUTS}: record {unit.get('index')}: {bad}"]}
+        if exc is None:
+            try:
+                return self.executor.submit(self.fn, job, self.archive_root, self.flow_run_id).result()
+            except Exception as raised:
+                exc = raised
         if isinstance(job, ReprocessPlan):  # the archived versions are untouched
             return {"capture_id": job.capture_id, "status": "failed",
                     "errors": [f"{job.capture_id}: internal error: {type(exc).__name__}: {exc}"]}
@@ -210,7 +209,6 @@ class _LaneRun:
 
     def finish(self, lane: int, unit: dict[str, Any], result: CaptureResult) -> None:
         with self.lock:
-            self.total += 1
             result["index"] = unit.get("index")
             self.units.done(unit, result)
             self.log.append(result)
@@ -222,17 +220,16 @@ class _LaneRun:
                  log_result: Callable[[Any, str, CaptureResult], None]) -> dict[str, int]:
         """Units one after another, from ``first``, until ``CAPTURES_PER_TASK_RUN`` are
         done or none is ready; the count of each status."""
-        counts: dict[str, int] = {}
+        counts: Counter[str] = Counter()
         unit: dict[str, Any] | None = first
         while unit is not None:
-            self.take(lane, unit)
             result = self.run_one(unit)
             # Recorded before it is logged: a log that breaks cannot lose the result.
             self.finish(lane, unit, result)
             log_result(logger, _unit_label(unit), result)
-            counts[str(result.get("status"))] = counts.get(str(result.get("status")), 0) + 1
-            unit = self.next_ready() if sum(counts.values()) < CAPTURES_PER_TASK_RUN else None
-        return counts
+            counts[str(result.get("status"))] += 1
+            unit = self.take_next(lane) if counts.total() < CAPTURES_PER_TASK_RUN else None
+        return dict(counts)
 
     def lane_ended(self, lane: int, future) -> None:
         """A lane whose task run broke or never started (not one capture: the task-run
@@ -242,16 +239,9 @@ class _LaneRun:
             future.result()
         except Exception as exc:
             with self.lock:
-                unit = self.running.pop(lane, None)
-            if unit is None:
-                return
-            try:
-                job = self.unit_type.from_json(unit)
-            except JobRecordError:
-                job = None
-            result = self.failed(job, exc) if job is not None else {
-                "path": unit.get("path"), "status": "failed", "errors": [f"lane broke: {exc}"]}
-            self.finish(lane, unit, result)
+                unit = self.running.get(lane)
+            if unit is not None:
+                self.finish(lane, unit, self.run_one(unit, exc))
 
 
 def run_units(folder: Path, archive_root: str, lane_task, fn: Callable[..., CaptureResult],
@@ -286,12 +276,11 @@ def run_units(folder: Path, archive_root: str, lane_task, fn: Callable[..., Capt
         try:
             while True:
                 while len(active) < window:
-                    unit = run.next_ready(orphans_too=not active)
-                    if unit is None:
-                        break
                     lane = next(lanes)
                     # Taken before the task run exists: one that never starts leaves it failed.
-                    run.take(lane, unit)
+                    unit = run.take_next(lane, orphans_too=not active)
+                    if unit is None:
+                        break
                     future = lane_task.submit(flow_run_id, lane, unit, _unit_label(unit))
                     future.add_done_callback(lambda f, lane=lane: run.events.put(("lane", lane, f)))
                     active.add(lane)
@@ -308,7 +297,7 @@ def run_units(folder: Path, archive_root: str, lane_task, fn: Callable[..., Capt
             _RUNS.pop(flow_run_id, None)
             run.log.close()
             catalog.apply_journal(archive_root)
-    summary = {"run": folder.name, "units": run.total, "counts": run.log.counts,
+    summary = {"run": folder.name, "units": sum(run.log.counts.values()), "counts": run.log.counts,
                "seconds": round(time.perf_counter() - started, 3), "executor_start_s": round(executor_start_s, 3),
                "executor": executor.description,
                "slots": executor.slots, "flow_run_id": flow_run_id, "results": str(run.log.path)}

@@ -8,9 +8,9 @@ session's static trial goes first and its dynamic trials then join the common qu
 Prefect sees a task run per run of captures on one lane: a lane takes the next ready
 capture from the queue, hands it to a worker slot, waits, logs its outcome and takes
 the next, up to ``CAPTURES_PER_TASK_RUN`` of them (``flows.work.archive_capture`` does
-the work, without Prefect). There are ``slots + 1`` lanes, so at most that many
-captures are in flight, and memory and the API's load stay bounded whatever the batch
-size. Results are appended to the run folder as they come.
+the work, without Prefect). On workers there are ``UNITS_PER_SLOT`` lanes per slot,
+so at most that many captures are in flight per slot, and memory and the API's load
+stay bounded whatever the batch size. Results are appended to the run folder as they come.
 """
 
 from __future__ import annotations
@@ -48,6 +48,11 @@ MAX_IN_FLIGHT = 64
 # capture that was 5 % of a capture's own CPU. In runs of 8, a lane's task run is still
 # short enough to show the run's progress, and each capture has its own log line.
 CAPTURES_PER_TASK_RUN = 8
+# Lanes per worker slot: one capture running, one waiting on the worker for it. With a
+# single spare lane for the whole cluster, the worker that did not hold it waited for
+# each hand-over (a result back, the next unit sent: about 20 ms a capture) and ended
+# runs of 32 re-processed captures with 15 against 17 of them and a second of idle.
+UNITS_PER_SLOT = 2
 
 
 def _unit_label(unit: dict[str, Any]) -> str:
@@ -254,8 +259,8 @@ def run_units(folder: Path, archive_root: str, lane_task, fn: Callable[..., Capt
     The queue orders the records of ``inputs.jsonl``; each is given to ``fn`` as a
     ``unit_type`` (``flows.jobs``), typed at the boundary.
 
-    Called inside a flow. Keeps the executor's slots plus one lanes, so as many units,
-    in flight, appends each result to ``folder/results.jsonl``, folds the catalog
+    Called inside a flow. Keeps ``UNITS_PER_SLOT`` lanes per worker slot (one in this
+    process), so as many units in flight, appends each result to ``folder/results.jsonl``, folds the catalog
     journal in every ``CATALOG_FOLD_INTERVAL_S``. ``overrides`` (the run's explicit
     departures from the archive's rules, such as ``accept_flagged_samples``) are given
     to every unit and recorded in the summary. Returns the run's summary (also written
@@ -269,7 +274,7 @@ def run_units(folder: Path, archive_root: str, lane_task, fn: Callable[..., Capt
                     executor_start_s)
         run = _LaneRun(folder, archive_root, executor, fn, unit_type, release, digest, flow_run_id, overrides)
         _RUNS[flow_run_id] = run
-        window = min(MAX_IN_FLIGHT, executor.slots + (1 if executor.kind != "in-process" else 0))
+        window = 1 if executor.kind == "in-process" else min(MAX_IN_FLIGHT, UNITS_PER_SLOT * executor.slots)
         active: set[int] = set()
         lanes = itertools.count()
         last_fold = time.monotonic()

@@ -3,11 +3,15 @@ takes, and what is left when a lane's task run breaks."""
 
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
 from flows import batches, pipeline
+from flows.executors import Executor
 from tests.c3d_files import body_like, write_c3d
 
 pytestmark = pytest.mark.flow
@@ -65,3 +69,40 @@ def test_a_lane_whose_task_run_breaks_leaves_its_capture_failed_and_kept(prefect
     assert "internal error: RuntimeError: the task run broke" in results["t1.c3d"]["errors"][0]
     assert (inbox / "t1.c3d").is_file()  # the original is where it was delivered
     assert {results[f"t{i}.c3d"]["status"] for i in (0, 2)} == {"archived"}
+
+
+def test_each_worker_slot_has_a_capture_waiting_behind_the_one_it_runs(prefect_harness, tmp_path, monkeypatch):
+    """Two slots: four captures in flight, never more, so no slot waits for a hand-over."""
+    in_flight, most = [0], [0]
+    changed = threading.Condition()
+    all_lanes_up = threading.Event()
+    pool = ThreadPoolExecutor(max_workers=1)  # the units themselves run one at a time
+
+    def submit(fn, *args):
+        with changed:
+            in_flight[0] += 1
+            most[0] = max(most[0], in_flight[0])
+            if in_flight[0] == pipeline.UNITS_PER_SLOT * 2:
+                all_lanes_up.set()
+
+        def run():
+            # The first unit waits until every lane has handed in one; after 30 s the
+            # rest go on at once, and the count below tells.
+            if not all_lanes_up.wait(timeout=30):
+                all_lanes_up.set()
+            try:
+                return fn(*args)
+            finally:
+                with changed:
+                    in_flight[0] -= 1
+        return pool.submit(run)
+
+    @contextmanager
+    def two_slots(workers=0, address=None):
+        yield Executor("local-dask", 2, submit, "two slots of a test")
+
+    monkeypatch.setattr(pipeline, "open_executor", two_slots)
+    _folder, summary = _ingest(_loose_inbox(tmp_path / "inbox", 6), tmp_path / "archive")
+    pool.shutdown()
+    assert summary["counts"] == {"archived": 6}
+    assert most[0] == pipeline.UNITS_PER_SLOT * 2 == 4

@@ -226,9 +226,17 @@ def _text(value: Any) -> str | None:
 
 
 def _bag_info(package: Path) -> dict[str, Any]:
+    """The tags of a bag's ``bag-info.txt`` (a tag given twice: a list), in the encoding
+    its ``bagit.txt`` declares; empty for a folder that is not a readable bag.
+
+    Only the two tag files are read: opening the bag with bagit would also parse every
+    manifest line and resolve each path, a cost that grows with the bag's versions and
+    is paid by every catalog fold."""
     try:
-        return dict(bagit.Bag(str(package)).info)
-    except bagit.BagError:
+        declaration = bagit._load_tag_file(str(package / "bagit.txt"))
+        encoding = declaration.get("Tag-File-Character-Encoding", "UTF-8")
+        return dict(bagit._load_tag_file(str(package / "bag-info.txt"), encoding=encoding))
+    except (OSError, LookupError, UnicodeDecodeError, bagit.BagError):
         return {}
 
 

@@ -299,18 +299,27 @@ def is_valid_bag(package_dir: str | Path, *, processes: int = 1) -> bool:
 
 # -- adding a derived version to an archived bag ------------------------------------
 
-def _write_carried_manifests(old_bag: bagit.Bag, new: Path, version_key: str, capture_id: str) -> str:
+def _hash_files(directory: Path) -> dict[str, tuple[str, os.stat_result]]:
+    """The sha256 and stat of every file under ``directory``, by its path relative to it."""
+    return {path.relative_to(directory).as_posix(): (sha256_of_file(path), path.stat())
+            for path in sorted(p for p in directory.rglob("*") if p.is_file())}
+
+
+def _write_carried_manifests(old_bag: bagit.Bag, new: Path, version_key: str, capture_id: str,
+                             version_files: dict[str, tuple[str, os.stat_result]],
+                             original_files: dict[str, tuple[str, os.stat_result]]) -> str:
     """Write the clone's payload manifest and return its Payload-Oxum.
 
     The old bag's entries are carried over as they are and only the new version's files
-    are hashed, so an update costs the new version, not the whole bag with every version
-    before it. What the new version is made from is hashed too and must agree with the
-    old manifest: the original (read again when ingest is re-run) and every file of the
-    new version that is a hard link of an archived one (a reused stage's outputs). Any
-    other archived file is neither read nor re-listed with a new hash: a file that rotted
-    on disk keeps its recorded hash, so the fixity audit finds it; no update blesses it.
-    Raises ``BagUpdateError`` naming the files that differ, or for a bag whose manifests
-    are not those of ``ALGORITHMS`` (this archive makes none).
+    (``version_files``, hashed by the caller: :func:`_hash_files` of the version's
+    directory) are added, so an update costs the new version, not the whole bag with
+    every version before it. What the new version is made from must agree with the old
+    manifest: the original (``original_files``, read again when ingest is re-run) and
+    every file of the new version that is a hard link of an archived one (a reused
+    stage's outputs). Any other archived file is neither read nor re-listed with a new
+    hash: a file that rotted on disk keeps its recorded hash, so the fixity audit finds
+    it; no update blesses it. Raises ``BagUpdateError`` naming the files that differ, or
+    for a bag whose manifests are not those of ``ALGORITHMS`` (this archive makes none).
     """
     if set(old_bag.algorithms) != set(ALGORITHMS):
         raise BagUpdateError(f"{capture_id}: the bag's manifests are {sorted(old_bag.algorithms)}, "
@@ -323,16 +332,16 @@ def _write_carried_manifests(old_bag: bagit.Bag, new: Path, version_key: str, ca
         by_inode[(stat.st_dev, stat.st_ino)] = rel
         total_bytes += stat.st_size
     entries = dict(recorded)
-    differ = [rel for rel in recorded if rel.split("/")[:2] == ["data", "original"]
-              and sha256_of_file(new / rel) != recorded[rel]]
-    for path in sorted(p for p in derived_version(new, version_key).rglob("*") if p.is_file()):
-        rel = path.relative_to(new).as_posix()
-        digest = sha256_of_file(path)
-        stat = path.stat()
+    originals = [rel for rel in recorded if rel.split("/")[:2] == ["data", "original"]]
+    differ = [rel for rel in originals
+              if rel.removeprefix("data/original/") not in original_files
+              or original_files[rel.removeprefix("data/original/")][0] != recorded[rel]]
+    version_rel = derived_version(new, version_key).relative_to(new).as_posix()
+    for name, (digest, stat) in version_files.items():
         source = by_inode.get((stat.st_dev, stat.st_ino))
         if source is not None and digest != recorded[source]:
             differ.append(source)
-        entries[rel] = digest
+        entries[f"{version_rel}/{name}"] = digest
         total_bytes += stat.st_size
     if differ:
         raise BagUpdateError(f"{capture_id}: files differ from the archived manifest: {', '.join(sorted(differ))}")
@@ -471,9 +480,16 @@ def add_derived_version(
     source_dir = Path(source_dir).resolve()
     if safe_component(version_key) != version_key:
         raise UnsafeNameError(version_key, "a version key must be a plain safe name")
+    package = contained_path(root / "captures", safe_component(capture_id))
+    # Hashed before the lock: the new version's files are this writer's own (in staging),
+    # and the archived ones they are checked against, the original and the files a
+    # reused stage hard-linked, are never rewritten. The archive lock is then held for
+    # the clone, the manifests and the swap only, not for reading 25 MB per capture, so
+    # writers on many workers do not queue behind each other's hashing.
+    version_files = _hash_files(source_dir)
+    original_files = _hash_files(package / "data" / "original") if package.is_dir() else {}
     with archive_lock(root):
         recover_interrupted_updates(root)
-        package = contained_path(root / "captures", safe_component(capture_id))
         old_bag = bagit.Bag(str(package))
         if derived_version(package, version_key).exists():
             raise FileExistsError(f"{capture_id}: derived version {version_key} already archived")
@@ -489,7 +505,8 @@ def add_derived_version(
             write_json_atomic(new / RECORD_NAME, record)
             info = bag_info_for(record, _derived_keys(new / "data"))
             info["Bagging-Date"] = old_bag.info.get("Bagging-Date", info["Bagging-Date"])
-            info["Payload-Oxum"] = _write_carried_manifests(old_bag, new, version_key, capture_id)
+            info["Payload-Oxum"] = _write_carried_manifests(old_bag, new, version_key, capture_id,
+                                                            version_files, original_files)
             _run_bagit("save", new, info=info, processes=processes, manifests=False)
             bagit.Bag(str(new)).validate(processes=processes, completeness_only=True)
             # Swap and anchor under the log's lock: a bag whose anchor could not be

@@ -11,11 +11,18 @@ changed. Each addition is timed, and so, in the same process right after it, is 
 baseline: a sha256 of every payload file of the bag as it stands (what an update that
 re-hashed the whole bag would read). A re-process of the archive pays one addition per
 capture, so the first column is its cost per capture at each count of versions.
+
+Also timed: how long each addition holds the archive lock (every writer of the archive,
+on every worker, waits while it is held, so a unit of U seconds that holds it L seconds
+lets at most U / L workers write without queueing), and the catalog's read of the
+package's rows after it (``archive.catalog.capture_rows``, paid for each capture by every
+catalog fold during a run).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import shutil
 import sys
 import tempfile
@@ -26,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
 
+from archive import bagging, catalog
 from archive.bagging import add_derived_version, make_package_bag
 from archive.layout import derived_version
 from archive.store import ArchiveStore
@@ -60,8 +68,30 @@ def _hash_payload_seconds(package: Path) -> float:
     return time.perf_counter() - started
 
 
+def _timing_the_archive_lock(held: list[float]):
+    """``archive_lock`` as bagging calls it, appending to ``held`` how long each outermost
+    exclusive hold lasted."""
+    real = bagging.archive_lock
+    depth = [0]
+
+    @contextlib.contextmanager
+    def timed(root, **kwargs):
+        with real(root, **kwargs):
+            depth[0] += 1
+            started = time.perf_counter()
+            try:
+                yield
+            finally:
+                depth[0] -= 1
+                if depth[0] == 0 and not kwargs.get("shared"):
+                    held.append(time.perf_counter() - started)
+    return timed
+
+
 def measure(versions: int, files: int, file_bytes: int) -> list[dict[str, float]]:
     work = Path(tempfile.mkdtemp(prefix="bench-bag-update-"))
+    held: list[float] = []
+    real_lock, bagging.archive_lock = bagging.archive_lock, _timing_the_archive_lock(held)
     try:
         root = work / "archive"
         package, latest = _first_package(root, files, file_bytes)
@@ -72,14 +102,21 @@ def measure(versions: int, files: int, file_bytes: int) -> list[dict[str, float]
             for path in outputs.iterdir():
                 path.write_bytes(path.read_bytes()[:-1] + bytes([n % 256]))
             key = f"v-{n:04d}"
+            held.clear()
             started = time.perf_counter()
             add_derived_version(root, package.name, outputs, key, {"chain": [], "created_utc": "2026-01-01T00:00:00Z"})
             add_s = time.perf_counter() - started
-            rows.append({"version": n, "add_s": add_s, "full_hash_s": _hash_payload_seconds(package)})
+            lock_s = sum(held)
+            started = time.perf_counter()
+            catalog.capture_rows(package)
+            rows_s = time.perf_counter() - started
+            rows.append({"version": n, "add_s": add_s, "lock_s": lock_s, "rows_s": rows_s,
+                         "full_hash_s": _hash_payload_seconds(package)})
             latest = key
-            print(f"version {n}: {add_s * 1000:.0f} ms", file=sys.stderr)
+            print(f"version {n}: {add_s * 1000:.0f} ms, lock held {lock_s * 1000:.0f} ms", file=sys.stderr)
         return rows
     finally:
+        bagging.archive_lock = real_lock
         shutil.rmtree(work, ignore_errors=True)
 
 
@@ -90,12 +127,15 @@ def format_markdown(rows: list[dict[str, float]], args: argparse.Namespace, comm
              f"{args.files} files of {args.file_kib} KiB ({mb:.0f} MiB) each, added one after another.", "",
              "Add: `add_derived_version` (clone, manifests, bagit tag files, swap, anchor). Full re-hash: a "
              "sha256 of every payload file of the bag after it, timed right after (the baseline: what an "
-             "update re-hashing the whole bag reads).", "",
-             "| version added | add (ms) | full re-hash (ms) | add / full re-hash | add / add of the 2nd |",
-             "|---:|---:|---:|---:|---:|"]
+             "update re-hashing the whole bag reads). Lock held: the part of the add that holds the archive "
+             "lock. Catalog rows: `catalog.capture_rows` of the package after the add.", "",
+             "| version added | add (ms) | lock held (ms) | catalog rows (ms) | full re-hash (ms) "
+             "| add / full re-hash | add / add of the 2nd |",
+             "|---:|---:|---:|---:|---:|---:|---:|"]
     first = rows[0]["add_s"]
     for r in rows:
-        lines.append(f"| {r['version']} | {r['add_s'] * 1000:.0f} | {r['full_hash_s'] * 1000:.0f} | "
+        lines.append(f"| {r['version']} | {r['add_s'] * 1000:.0f} | {r['lock_s'] * 1000:.0f} "
+                     f"| {r['rows_s'] * 1000:.1f} | {r['full_hash_s'] * 1000:.0f} | "
                      f"{r['add_s'] / r['full_hash_s']:.2f} | {r['add_s'] / first:.2f} |")
     return "\n".join(lines) + "\n"
 

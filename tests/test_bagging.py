@@ -368,10 +368,12 @@ def test_an_update_hashes_the_original_and_the_new_version_only(tmp_path, monkey
     real = bagging.sha256_of_file
     monkeypatch.setattr(bagging, "sha256_of_file", lambda path: hashed.append(str(path)) or real(path))
     _second_version(root, package, key="v-0000000000000003")
-    # The paths hashed are in the clone being built: named here from its data/ on.
-    assert sorted(p.split("/bag/data/", 1)[1] for p in hashed) == [
-        "derived/v-0000000000000003/markers.bin", "derived/v-0000000000000003/provenance.json",
-        "derived/v-0000000000000003/validation.json", "original/trial01.c3d"]
+    # Hashed before the clone is made: the new version where it was staged, the
+    # original where it is archived.
+    new_version = ".staging/work-v-0000000000000003"
+    assert sorted(Path(p).relative_to(root).as_posix() for p in hashed) == sorted([
+        f"{new_version}/markers.bin", f"{new_version}/provenance.json", f"{new_version}/validation.json",
+        f"captures/{package.name}/data/original/trial01.c3d"])
     bag = bagit.Bag(str(package))
     bag.validate()
     payload = [p for p in (package / "data").rglob("*") if p.is_file()]

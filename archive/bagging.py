@@ -332,10 +332,14 @@ def _write_carried_manifests(old_bag: bagit.Bag, new: Path, version_key: str, ca
         by_inode[(stat.st_dev, stat.st_ino)] = rel
         total_bytes += stat.st_size
     entries = dict(recorded)
-    originals = [rel for rel in recorded if rel.split("/")[:2] == ["data", "original"]]
-    differ = [rel for rel in originals
-              if rel.removeprefix("data/original/") not in original_files
-              or original_files[rel.removeprefix("data/original/")][0] != recorded[rel]]
+    differ = []
+    for rel in recorded:
+        if rel.split("/")[:2] == ["data", "original"]:
+            # One the caller could not read before the lock (the bag was being swapped
+            # by a writer without renameat2) is read now.
+            known = original_files.get(rel.removeprefix("data/original/"))
+            if (known[0] if known else sha256_of_file(new / rel)) != recorded[rel]:
+                differ.append(rel)
     version_rel = derived_version(new, version_key).relative_to(new).as_posix()
     for name, (digest, stat) in version_files.items():
         source = by_inode.get((stat.st_dev, stat.st_ino))

@@ -405,3 +405,23 @@ def test_a_version_made_from_a_rotted_archived_file_is_refused(tmp_path):
         _second_version(root, package, reuse="markers.bin")
     assert (package / "manifest-sha256.txt").read_bytes() == manifest_before
     assert not (package / "data" / "derived" / "v-0000000000000002").exists()
+
+
+@pytest.mark.parametrize("rotted", [False, True])
+def test_an_original_not_read_before_the_lock_is_read_under_it(tmp_path, monkeypatch, rotted):
+    # As when the bag was being swapped by a writer without renameat2: the original
+    # could not be read before the lock, so it is checked from the clone.
+    root = tmp_path / "arch"
+    package = archive_capture(root)
+    real = bagging._hash_files
+    monkeypatch.setattr(bagging, "_hash_files",
+                        lambda directory: {} if directory.name == "original" else real(directory))
+    if rotted:
+        flip_byte(package / "data" / "original" / "trial01.c3d")
+        with pytest.raises(BagUpdateError, match=r"data/original/trial01\.c3d"):
+            _second_version(root, package)
+        assert not (package / "data" / "derived" / "v-0000000000000002").exists()
+    else:
+        _second_version(root, package)
+        bagit.Bag(str(package)).validate()
+        assert (package / "data" / "derived" / "v-0000000000000002").is_dir()

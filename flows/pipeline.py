@@ -10,7 +10,8 @@ capture from the queue, hands it to a worker slot, waits, logs its outcome and t
 the next, up to ``CAPTURES_PER_TASK_RUN`` of them (``flows.work.archive_capture`` does
 the work, without Prefect). On workers there are ``UNITS_PER_SLOT`` lanes per slot,
 so at most that many captures are in flight per slot, and memory and the API's load
-stay bounded whatever the batch size. Results are appended to the run folder as they come.
+stay bounded whatever the batch size. Results are appended to the run folder as they
+come.
 """
 
 from __future__ import annotations
@@ -260,8 +261,9 @@ def run_units(folder: Path, archive_root: str, lane_task, fn: Callable[..., Capt
     ``unit_type`` (``flows.jobs``), typed at the boundary.
 
     Called inside a flow. Keeps ``UNITS_PER_SLOT`` lanes per worker slot (one in this
-    process), so as many units in flight, appends each result to ``folder/results.jsonl``, folds the catalog
-    journal in every ``CATALOG_FOLD_INTERVAL_S``. ``overrides`` (the run's explicit
+    process), so as many units in flight, appends each result to
+    ``folder/results.jsonl``, folds the catalog journal in every
+    ``CATALOG_FOLD_INTERVAL_S``. ``overrides`` (the run's explicit
     departures from the archive's rules, such as ``accept_flagged_samples``) are given
     to every unit and recorded in the summary. Returns the run's summary (also written
     to ``folder/summary.json``)."""

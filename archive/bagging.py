@@ -18,12 +18,13 @@ Adding a derived version to an archived bag never edits it in place:
    hard-linked, since bagit never rewrites them; tag files copied, since bagit
    rewrites those in place) and the new derived directory is moved into the clone;
 2. the clone's payload manifests are the old bag's lines as they were, plus the new
-   version's files hashed: an update costs the new version, not the bag. What the new
-   version is made from must hash as the old manifest says, or the update is refused:
-   the original, and the archived files a reused stage hard-linked into it. No other
-   archived file is read, nor ever listed with a new hash, so a file that rotted on
-   disk is never blessed by an update: it keeps its recorded hash and the fixity audit
-   (``mocap-archive verify``) finds it;
+   version's files, hashed before the lock was taken (they are the writer's own, in
+   staging): an update costs the new version, not the bag. What the new version is
+   made from must hash as the old manifest says, or the update is refused: the
+   original (also hashed before the lock) and the archived files a reused stage
+   hard-linked into it. No other archived file is read, nor ever listed with a new
+   hash, so a file that rotted on disk is never blessed by an update: it keeps its
+   recorded hash and the fixity audit (``mocap-archive verify``) finds it;
 3. a journal ``swap.json`` is written, then the clone and the archived bag are
    exchanged with one ``renameat2(RENAME_EXCHANGE)`` (atomic on Linux ext4, xfs,
    btrfs, tmpfs); where that call is unavailable, two renames are made instead and
@@ -485,13 +486,18 @@ def add_derived_version(
     if safe_component(version_key) != version_key:
         raise UnsafeNameError(version_key, "a version key must be a plain safe name")
     package = contained_path(root / "captures", safe_component(capture_id))
+    if derived_version(package, version_key).exists():  # checked again under the lock
+        raise FileExistsError(f"{capture_id}: derived version {version_key} already archived")
     # Hashed before the lock: the new version's files are this writer's own (in staging),
     # and the archived ones they are checked against, the original and the files a
     # reused stage hard-linked, are never rewritten. The archive lock is then held for
     # the clone, the manifests and the swap only, not for reading 25 MB per capture, so
     # writers on many workers do not queue behind each other's hashing.
     version_files = _hash_files(source_dir)
-    original_files = _hash_files(package / "data" / "original") if package.is_dir() else {}
+    try:
+        original_files = _hash_files(package / "data" / "original")
+    except OSError:  # the bag is being swapped (no renameat2): read under the lock
+        original_files = {}
     with archive_lock(root):
         recover_interrupted_updates(root)
         old_bag = bagit.Bag(str(package))

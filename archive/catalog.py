@@ -227,16 +227,19 @@ def _text(value: Any) -> str | None:
 
 def _bag_info(package: Path) -> dict[str, Any]:
     """The tags of a bag's ``bag-info.txt`` (a tag given twice: a list), in the encoding
-    its ``bagit.txt`` declares; empty for a folder that is not a readable bag.
+    its ``bagit.txt`` declares; empty when the folder has no bag declaration naming a
+    version and an encoding, or its tag files cannot be read.
 
-    Only the two tag files are read: opening the bag with bagit would also parse every
-    manifest line and resolve each path, a cost that grows with the bag's versions and
-    is paid by every catalog fold."""
+    Only the two tag files are read (the manifests are the fixity audit's business):
+    opening the bag with bagit would also parse every manifest line and resolve each
+    path, a cost that grows with the bag's versions and is paid by every catalog fold."""
     try:
         declaration = bagit._load_tag_file(str(package / "bagit.txt"))
-        encoding = declaration.get("Tag-File-Character-Encoding", "UTF-8")
+        version, encoding = declaration.get("BagIt-Version"), declaration.get("Tag-File-Character-Encoding")
+        if not isinstance(version, str) or not isinstance(encoding, str):
+            return {}
         return dict(bagit._load_tag_file(str(package / "bag-info.txt"), encoding=encoding))
-    except (OSError, LookupError, UnicodeDecodeError, bagit.BagError):
+    except (OSError, LookupError, UnicodeError, bagit.BagError):
         return {}
 
 

@@ -252,3 +252,22 @@ def test_a_failed_original_is_listed_until_its_retry_is_archived(tmp_path):
     _, rows = query(root, "SELECT status, capture_id FROM captures")
     assert rows == [("archived", package.name)]
     assert catalog.load(root)["captures"].equals(catalog.build(root)["captures"])
+
+
+def test_bag_info_reads_the_tags_bagit_reads_and_nothing_from_a_non_bag(tmp_path):
+    import bagit
+
+    package = archive_capture(tmp_path / "arch")
+    # A tag given twice is kept as a list, as bagit keeps it.
+    with open(package / "bag-info.txt", "a", encoding="utf-8") as info:
+        info.write("Internal-Sender-Identifier: first\nInternal-Sender-Identifier: second\n")
+    expected = dict(bagit.Bag(str(package)).info)
+    assert expected["Internal-Sender-Identifier"] == ["first", "second"]
+    assert catalog._bag_info(package) == expected and expected["Payload-Oxum"]
+
+    assert catalog._bag_info(tmp_path / "not-a-bag") == {}
+    undeclared = tmp_path / "undeclared"
+    undeclared.mkdir()
+    (undeclared / "bagit.txt").write_text("BagIt-Version: 1.0\n", encoding="utf-8")
+    (undeclared / "bag-info.txt").write_text("Payload-Oxum: 1.1\n", encoding="utf-8")
+    assert catalog._bag_info(undeclared) == {}

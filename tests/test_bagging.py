@@ -414,8 +414,13 @@ def test_an_original_not_read_before_the_lock_is_read_under_it(tmp_path, monkeyp
     root = tmp_path / "arch"
     package = archive_capture(root)
     real = bagging._hash_files
-    monkeypatch.setattr(bagging, "_hash_files",
-                        lambda directory: {} if directory.name == "original" else real(directory))
+
+    def original_swapped_away(directory):
+        if directory.name == "original":
+            raise FileNotFoundError(2, "No such file or directory", str(directory))
+        return real(directory)
+
+    monkeypatch.setattr(bagging, "_hash_files", original_swapped_away)
     if rotted:
         flip_byte(package / "data" / "original" / "trial01.c3d")
         with pytest.raises(BagUpdateError, match=r"data/original/trial01\.c3d"):

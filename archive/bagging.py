@@ -327,19 +327,16 @@ def _write_carried_manifests(old_bag: bagit.Bag, new: Path, version_key: str, ca
                              f"not {list(ALGORITHMS)}")
     (algorithm,) = ALGORITHMS
     recorded = {rel: digests[algorithm] for rel, digests in old_bag.payload_entries().items()}
-    by_inode, total_bytes = {}, 0
-    for rel in recorded:
+    entries, differ, by_inode, total_bytes = dict(recorded), [], {}, 0
+    for rel, digest in recorded.items():
         stat = (new / rel).stat()
         by_inode[(stat.st_dev, stat.st_ino)] = rel
         total_bytes += stat.st_size
-    entries = dict(recorded)
-    differ = []
-    for rel in recorded:
-        if rel.split("/")[:2] == ["data", "original"]:
+        if rel.startswith("data/original/"):
             # One the caller could not read before the lock (the bag was being swapped
             # by a writer without renameat2) is read now.
             known = original_files.get(rel.removeprefix("data/original/"))
-            if (known[0] if known else sha256_of_file(new / rel)) != recorded[rel]:
+            if (known[0] if known else sha256_of_file(new / rel)) != digest:
                 differ.append(rel)
     version_rel = derived_version(new, version_key).relative_to(new).as_posix()
     for name, (digest, stat) in version_files.items():

@@ -499,7 +499,7 @@ def report(facts: dict, args: argparse.Namespace) -> list[str]:
               "the median wall of each size.", "",
               "| captures | walls (s) | s per capture, median | against 8 |", "|---:|---|---:|---:|"]
     for count, g in sorted(growth.items(), key=lambda kv: int(kv[0])):
-        walls = g.get("walls") or [g["wall"]]
+        walls = g["walls"]
         per = _median(walls) / int(count)
         base = base or per
         lines.append(f"| {count} | {', '.join(f'{w:.1f}' for w in walls)} | {per:.2f} | {per / base:.2f} |")

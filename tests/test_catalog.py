@@ -8,6 +8,7 @@ import shutil
 import time
 from pathlib import Path
 
+import bagit
 import pyarrow.parquet as pq
 import pytest
 
@@ -255,8 +256,6 @@ def test_a_failed_original_is_listed_until_its_retry_is_archived(tmp_path):
 
 
 def test_bag_info_reads_the_tags_bagit_reads_and_nothing_from_a_non_bag(tmp_path):
-    import bagit
-
     package = archive_capture(tmp_path / "arch")
     # A tag given twice is kept as a list, as bagit keeps it.
     with open(package / "bag-info.txt", "a", encoding="utf-8") as info:
